@@ -1,0 +1,242 @@
+"""Mission files: the scenario and every parameter of the paper, read from TOML.
+
+Nothing numeric about a scenario lives in code: the world model, the learner and
+the planner all take a :class:`Mission`. Loading validates strictly (unknown keys,
+wrong types, impossible values) and raises :class:`MissionError` whose message is
+one line naming the file and the offending key, because an operator editing a
+mission by hand needs to know exactly what to fix.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+Pos = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+Ratio = Annotated[float, Field(ge=0, le=1)]
+Count = Annotated[int, Field(gt=0)]
+
+
+class MissionError(ValueError):
+    """A mission file that cannot be used; the message is a single line."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+
+class Origin(_Strict):
+    """WGS84 point of the grid's south-west corner (cell (0, 0) lies north-east of it)."""
+
+    latitude_deg: Annotated[float, Field(ge=-90, le=90)]
+    longitude_deg: Annotated[float, Field(ge=-180, le=180)]
+    altitude_m: float = 0.0
+
+
+class MissionInfo(_Strict):
+    name: str
+    description: str = ""
+    origin: Origin
+
+
+class Area(_Strict):
+    width_m: Pos
+    height_m: Pos
+    cell_m: Pos
+
+    @property
+    def cols(self) -> int:
+        return round(self.width_m / self.cell_m)
+
+    @property
+    def rows(self) -> int:
+        return round(self.height_m / self.cell_m)
+
+    @model_validator(mode="after")
+    def _whole_cells(self) -> Area:
+        for key, size in (("width_m", self.width_m), ("height_m", self.height_m)):
+            n = size / self.cell_m
+            if abs(n - round(n)) > 1e-9:
+                raise ValueError(f"{key}={size} is not a whole number of cells of {self.cell_m} m")
+        return self
+
+
+class Uav(_Strict):
+    count: Count
+    speed_mps: Pos
+    altitude_m: Pos
+    initial_cell: tuple[int, int] = Field(description="(row, col) of the launch cell")
+    propulsion_power_w: Pos
+    energy_budget_j: Pos
+    camera_fov_deg: tuple[Annotated[float, Field(gt=0, lt=180)], Annotated[float, Field(gt=0, lt=180)]]
+
+
+class Slot(_Strict):
+    """The paper's slot decomposition: flight, decision, capture, communication."""
+
+    flight_s: Pos
+    decision_s: NonNeg
+    coverage_s: NonNeg
+    comm_s: Pos
+
+    @property
+    def total_s(self) -> float:
+        return self.flight_s + self.decision_s + self.coverage_s + self.comm_s
+
+
+class Users(_Strict):
+    count: Count
+    mean_speed_mps: NonNeg
+    mean_heading_rad: float
+    memory: Ratio
+    speed_std_mps: NonNeg
+    heading_std_rad: NonNeg
+    initial_data_mbit: Pos
+
+
+class Channel(_Strict):
+    bandwidth_hz: Pos
+    subchannels: Count
+    qos_threshold: Pos
+    tx_power_w: Pos
+    path_loss_exponent: Pos
+    rician_k: NonNeg
+    ref_gain: Pos
+    noise_w: Pos
+
+
+class Task(_Strict):
+    rho_c: Ratio
+    rho_r: Ratio
+    termination: Literal["full", "thresholds"] = "full"
+    reward: Literal["increment", "ratio"] = "increment"
+
+
+class Training(_Strict):
+    """Section IV and Table II of the paper; the learner reads these and nothing else."""
+
+    episodes: Count
+    gamma: Annotated[float, Field(gt=0, le=1)]
+    softmax_tau: Pos
+    ema_alpha: Ratio
+    lr_actor_critic: Pos
+    lr_step_weight: Pos
+    lr_dqn: Pos
+    replay_size: Count
+    target_update_steps: Count
+    batch_size: Count
+    hidden: Count
+    epsilon_start: Ratio
+    epsilon_end: Ratio
+    epsilon_decay_slots: Count
+    delta_0: Ratio
+    delta_beta: float
+    delta_min: Ratio
+    delta_max: Ratio
+    lambda_reward: NonNeg
+    lambda_deficit: NonNeg
+    lambda_episode: NonNeg
+    static_weight_cov: Ratio
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Training:
+        if self.delta_min > self.delta_max:
+            raise ValueError(f"delta_min={self.delta_min} exceeds delta_max={self.delta_max}")
+        if self.epsilon_end > self.epsilon_start:
+            raise ValueError("epsilon_end exceeds epsilon_start")
+        if self.lambda_reward + self.lambda_deficit + self.lambda_episode <= 0:
+            raise ValueError("lambda_reward + lambda_deficit + lambda_episode must be positive")
+        return self
+
+
+class Mission(_Strict):
+    mission: MissionInfo
+    area: Area
+    uav: Uav
+    slot: Slot
+    users: Users
+    channel: Channel
+    task: Task
+    training: Training
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Mission:
+        rows, cols = self.area.rows, self.area.cols
+        r, c = self.uav.initial_cell
+        if not (0 <= r < rows and 0 <= c < cols):
+            raise ValueError(f"uav.initial_cell {self.uav.initial_cell} is outside the {rows}x{cols} grid")
+        if self.uav.count > rows * cols:
+            raise ValueError(f"uav.count={self.uav.count} exceeds the {rows * cols} cells of the grid")
+        reach = self.uav.speed_mps * self.slot.flight_s
+        if reach + 1e-9 < self.area.cell_m:
+            raise ValueError(
+                f"uav.speed_mps * slot.flight_s = {reach:g} m cannot reach the next cell ({self.area.cell_m:g} m)"
+            )
+        for axis, fov in zip(("horizontal", "vertical"), self.uav.camera_fov_deg, strict=True):
+            footprint = 2 * self.uav.altitude_m * math.tan(math.radians(fov) / 2)
+            if footprint + 1e-6 < self.area.cell_m:
+                raise ValueError(
+                    f"uav.camera_fov_deg: {axis} footprint {footprint:.1f} m at {self.uav.altitude_m:g} m "
+                    f"is smaller than a {self.area.cell_m:g} m cell"
+                )
+        if self.uav.energy_budget_j < self.energy_per_slot_j:
+            raise ValueError("uav.energy_budget_j does not cover a single slot")
+        return self
+
+    # Derived quantities used everywhere; computed here once so no module re-derives them.
+    @property
+    def energy_per_slot_j(self) -> float:
+        """Propulsion energy of one slot: the paper's power over the whole slot."""
+        return self.uav.propulsion_power_w * self.slot.total_s
+
+    @property
+    def slots_per_budget(self) -> int:
+        return int(self.uav.energy_budget_j // self.energy_per_slot_j + 1e-9)
+
+    @property
+    def source(self) -> str:
+        return self.mission.name
+
+
+def _format_error(path: str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif first["type"] == "missing":
+        msg = "missing key"
+    where = f"{loc}: " if loc else ""
+    more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"{path}: {where}{msg}{more}"
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate a mission file; every failure is a one-line MissionError."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise MissionError(f"{p}: cannot read mission file ({exc.strerror or exc})") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise MissionError(f"{p}: not valid TOML ({str(exc).splitlines()[0]})") from None
+    return mission_from_dict(data, source=str(p))
+
+
+def mission_from_dict(data: dict, source: str = "<mission>") -> Mission:
+    try:
+        return Mission.model_validate(data)
+    except ValidationError as exc:
+        raise MissionError(_format_error(source, exc)) from None
+
+
+def mission_to_dict(m: Mission) -> dict:
+    """Plain, TOML/JSON-friendly dict: stored beside checkpoints and in the database."""
+    return m.model_dump(mode="json")

@@ -1,0 +1,495 @@
+"""The HDWDRL system model (paper section II), vectorised over environments, UAVs and users.
+
+One :class:`World` holds ``B`` independent episodes of the same mission. Every piece of
+state is an array whose first axis is the environment, so a single environment is just
+``B = 1`` and the training loop, the evaluator and the MAVLink simulator all run the same
+code. The physics of one slot, in the order the paper's slot decomposition gives it:
+
+1. decision (``t_d``): each UAV picks one of four moves; moves are resolved in priority
+   order (UAV 0 first) so that no two airborne UAVs ever share a cell (constraint (d));
+2. flight (``t_f``): the UAV flies to the centre of the neighbouring cell (100 m at 20 m/s);
+3. capture (``t_cov``): it photographs the cell it arrived at (``C^t``);
+4. communication (``t_comm``): ground users (GUs) upload over OFDMA sub-channels through
+   Rician channels (eq. 4-5), subject to the QoS threshold on ``|h|``;
+
+and, over the whole slot, the GUs move by Gauss-Markov mobility and every flying UAV
+spends ``p_prop * t_slot`` of its energy budget. Interpretations of the paper are listed
+in ``docs/PAPER.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim_bridge.mission import Mission
+
+#: The paper's four moves as (d_row, d_col); rows grow northward, columns eastward.
+MOVES = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.int64)
+MOVE_NAMES = ("north", "south", "east", "west")
+N_ACTIONS = len(MOVES)
+
+
+# --------------------------------------------------------------------------- physics
+# Pure functions of the mission, so that tests can check them against hand computation
+# and the planner can reuse them without a World.
+
+
+def large_scale_gain(mission: Mission, horizontal_m: np.ndarray | float) -> np.ndarray:
+    """beta_mn = alpha_mn / (h^2 + d^2)^(K_ps / 2): path loss at altitude h (eq. 4)."""
+    h2 = mission.uav.altitude_m**2
+    return mission.channel.ref_gain / np.power(h2 + np.square(horizontal_m), mission.channel.path_loss_exponent / 2)
+
+
+def rate_bps(mission: Mission, power_gain: np.ndarray | float) -> np.ndarray:
+    """Achievable rate on one sub-channel, eq. 5: B_s log2(1 + |h|^2 p_tx / sigma^2)."""
+    ch = mission.channel
+    bs = ch.bandwidth_hz / ch.subchannels
+    return bs * np.log2(1.0 + np.asarray(power_gain) * ch.tx_power_w / ch.noise_w)
+
+
+def qos_radius_m(mission: Mission) -> float:
+    """Horizontal distance at which the mean channel amplitude meets the QoS threshold.
+
+    With |h~|^2 = 1 (its mean), |h| >= h_min  <=>  beta >= h_min^2, solved for d.
+    """
+    ch = mission.channel
+    r2 = (ch.ref_gain / ch.qos_threshold**2) ** (2 / ch.path_loss_exponent) - mission.uav.altitude_m**2
+    return float(np.sqrt(max(r2, 0.0)))
+
+
+def bits_per_slot(mission: Mission, horizontal_m: float) -> float:
+    """Data a GU uploads in one slot at the mean channel gain and a given distance."""
+    return float(rate_bps(mission, large_scale_gain(mission, horizontal_m)) * mission.slot.comm_s)
+
+
+# --------------------------------------------------------------------------- state
+
+
+@dataclass
+class FleetState:
+    """Everything the observation builder and the metrics need, for B environments.
+
+    The World owns one and mutates it in place; the planner service fills one from
+    telemetry and GU reports, so the policy sees the same structure in both places.
+    """
+
+    cell: np.ndarray  # (B, M, 2) int: (row, col) of each UAV
+    departed: np.ndarray  # (B, M) bool: has left the launch cell (airborne, occupies a cell)
+    energy_j: np.ndarray  # (B, M) float: energy left
+    captured: np.ndarray  # (B, H, W) bool: C^t
+    gu_pos: np.ndarray  # (B, N, 2) float: (x east, y north) in metres
+    gu_data: np.ndarray  # (B, N) float: D_n(t) in bits
+    assoc: np.ndarray  # (B, N) int: serving UAV in the last slot, -1 if none
+    gain: np.ndarray  # (B, N) float: |h|^2 to the serving UAV in the last slot (0 if none)
+    data0_total: float  # sum_n D_n(0) in bits
+    t: np.ndarray = field(default=None)  # (B,) int: slots elapsed  # type: ignore[assignment]
+
+    @property
+    def coverage(self) -> np.ndarray:
+        """C(t): fraction of cells captured, per environment."""
+        return self.captured.sum(axis=(1, 2)) / self.captured[0].size
+
+    @property
+    def comm_ratio(self) -> np.ndarray:
+        """R(t) = 1 - sum D_n(t) / sum D_n(0), per environment."""
+        return 1.0 - self.gu_data.sum(axis=1) / self.data0_total
+
+
+@dataclass
+class StepResult:
+    reward: np.ndarray  # (B, M, 2): [coverage, communication] per UAV
+    done: np.ndarray  # (B,) bool: the episode ended in this slot
+    new_cells: np.ndarray  # (B, M) bool: UAV captured a new cell
+    uploaded_bits: np.ndarray  # (B, M) float: data received by each UAV this slot
+    hovered: np.ndarray  # (B, M) bool: the requested move was illegal, the UAV held
+
+
+# --------------------------------------------------------------------------- association
+
+
+def associate(gain: np.ndarray, eligible: np.ndarray, capacity: int) -> np.ndarray:
+    """Match GUs to UAVs: a GU to at most one UAV, a UAV to at most ``capacity`` GUs.
+
+    GU-proposing deferred acceptance on the channel gain (vectorised over environments):
+    each unmatched GU proposes to its best UAV that has not yet refused it; each UAV keeps
+    its ``capacity`` strongest proposers. The result is stable: no GU and UAV both prefer
+    each other to what they got. One round suffices unless a UAV is over-subscribed.
+
+    gain, eligible: (B, M, N). Returns (B, N) int with -1 for unmatched GUs.
+    """
+    b, m, n = gain.shape
+    score = np.where(eligible, gain, -1.0)
+    assoc = np.full((b, n), -1, dtype=np.int64)
+    if not eligible.any():
+        return assoc
+    uav_ids = np.arange(m)[None, :, None]
+    for _ in range(m + 1):  # a GU can be refused by each UAV at most once
+        best = score.argmax(axis=1)  # (B, N)
+        best_score = np.take_along_axis(score, best[:, None, :], axis=1)[:, 0, :]
+        propose = (assoc < 0) & (best_score >= 0)
+        if not propose.any():
+            break
+        assoc = np.where(propose, best, assoc)
+        held = assoc[:, None, :] == uav_ids  # (B, M, N)
+        if (held.sum(axis=2) <= capacity).all():
+            break
+        # Rank each UAV's holders by gain; those beyond capacity are refused for good.
+        order = np.argsort(-np.where(held, score, -1.0), axis=2, kind="stable")
+        rank = np.empty_like(order)
+        np.put_along_axis(rank, order, np.broadcast_to(np.arange(n), order.shape), axis=2)
+        refused = held & (rank >= capacity)
+        score = np.where(refused, -1.0, score)
+        assoc = np.where(refused.any(axis=1), -1, assoc)
+    return assoc
+    bi = np.arange(b)[:, None]
+    ni = np.arange(n)[None, :]
+    for _ in range(m):
+        free = assoc < 0
+        best = score.argmax(axis=1)  # (B, N)
+        has = np.take_along_axis(score, best[:, None, :], axis=1)[:, 0, :] >= 0
+        propose = free & has
+        if not propose.any():
+            break
+        assoc = np.where(propose, best, assoc)
+        held = assoc[:, None, :] == np.arange(m)[None, :, None]  # (B, M, N)
+        if (held.sum(axis=2) <= capacity).all():
+            break
+        # Rank each UAV's holders by gain; those beyond capacity are refused for good.
+        held_score = np.where(held, np.take_along_axis(score, np.maximum(assoc, 0)[:, None, :], 1), -1.0)
+        held_score = np.where(held, held_score, -1.0)
+        order = np.argsort(-held_score, axis=2, kind="stable")
+        rank = np.empty_like(order)
+        np.put_along_axis(rank, order, np.arange(n)[None, None, :], axis=2)
+        refused = held & (rank >= capacity)
+        score = np.where(refused, -1.0, score)
+        gone = refused.any(axis=1)
+        assoc = np.where(gone, -1, assoc)
+        del bi, ni  # only needed for clarity above
+        bi = ni = None
+    return assoc
+
+
+# --------------------------------------------------------------------------- the world
+
+
+class World:
+    """B independent episodes of one mission, stepped together.
+
+    The same seed gives the same episodes. Random draws per slot have a fixed shape
+    whatever the UAVs do, so the users' trajectories and fading depend only on the seed:
+    two planners evaluated on one seed face exactly the same users.
+    """
+
+    def __init__(self, mission: Mission, n_envs: int = 1, seed: int | None = None) -> None:
+        if n_envs < 1:
+            raise ValueError("n_envs must be at least 1")
+        self.mission = mission
+        self.B = n_envs
+        self.M = mission.uav.count
+        self.N = mission.users.count
+        self.H = mission.area.rows
+        self.W = mission.area.cols
+        self.cell_m = mission.area.cell_m
+        self.e_slot = mission.energy_per_slot_j
+        self.t_slot = mission.slot.total_s
+        self.capacity = mission.channel.subchannels
+        k = mission.channel.rician_k
+        self._los = np.sqrt(k / (k + 1.0))
+        self._nlos = np.sqrt(1.0 / (k + 1.0)) / np.sqrt(2.0)  # per real dimension of CN(0,1)
+        self._qos_gain = mission.channel.qos_threshold**2  # the threshold is on |h|
+        self._snr_scale = mission.channel.tx_power_w / mission.channel.noise_w
+        self._bs = mission.channel.bandwidth_hz / mission.channel.subchannels
+        self._h2 = mission.uav.altitude_m**2
+        self._kps_half = mission.channel.path_loss_exponent / 2
+        self._gm_a = mission.users.memory
+        self._gm_noise = np.sqrt(1.0 - self._gm_a**2)
+        self._size = np.array([mission.area.width_m, mission.area.height_m])
+        self._data0 = mission.users.initial_data_mbit * 1e6
+        self._lower_prio = np.triu(np.ones((self.M, self.M), dtype=bool), k=1)  # [m, j]: j > m
+        self._higher_prio = self._lower_prio.T  # [m, j]: j < m
+        self._b_idx = np.arange(n_envs)[:, None]
+        self._n_idx = np.arange(self.N)[None, :]
+        self._bm_idx = np.broadcast_to(self._b_idx, (n_envs, self.M))
+        self.rng = np.random.default_rng(seed)
+        B, M, N, H, W = self.B, self.M, self.N, self.H, self.W
+        self.state = FleetState(
+            cell=np.zeros((B, M, 2), np.int64),
+            departed=np.zeros((B, M), bool),
+            energy_j=np.zeros((B, M)),
+            captured=np.zeros((B, H, W), bool),
+            gu_pos=np.zeros((B, N, 2)),
+            gu_data=np.zeros((B, N)),
+            assoc=np.full((B, N), -1, np.int64),
+            gain=np.zeros((B, N)),
+            data0_total=self._data0 * N,
+            t=np.zeros(B, np.int64),
+        )
+        self.gu_speed = np.zeros((B, N))
+        self.gu_heading = np.zeros((B, N))
+        self.done = np.zeros(B, bool)
+        self.completion_slot = np.full(B, -1, np.int64)
+        self.collisions = np.zeros(B, np.int64)
+        self.hovers = np.zeros(B, np.int64)
+        self.reset()
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, seed: int | None = None, envs: np.ndarray | None = None) -> None:
+        """Start new episodes in ``envs`` (a (B,) bool mask; all when None)."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        sel = np.ones(self.B, bool) if envs is None else np.asarray(envs, bool)
+        k = int(sel.sum())
+        if k == 0:
+            return
+        s, u = self.state, self.mission.users
+        r0, c0 = self.mission.uav.initial_cell
+        s.cell[sel] = (r0, c0)
+        s.departed[sel] = False
+        s.energy_j[sel] = self.mission.uav.energy_budget_j
+        s.captured[sel] = False
+        s.captured[sel, r0, c0] = True  # the launch cell is photographed at take-off
+        s.gu_pos[sel] = self.rng.uniform(0.0, 1.0, (k, self.N, 2)) * self._size
+        # Start the Gauss-Markov processes in their stationary distribution.
+        self.gu_speed[sel] = u.mean_speed_mps + u.speed_std_mps * self.rng.standard_normal((k, self.N))
+        self.gu_heading[sel] = u.mean_heading_rad + u.heading_std_rad * self.rng.standard_normal((k, self.N))
+        s.gu_data[sel] = self._data0
+        s.assoc[sel] = -1
+        s.gain[sel] = 0.0
+        s.t[sel] = 0
+        self.done[sel] = False
+        self.completion_slot[sel] = -1
+        self.collisions[sel] = 0
+        self.hovers[sel] = 0
+
+    # ------------------------------------------------------------------ derived state
+    @property
+    def active(self) -> np.ndarray:
+        """(B, M): the UAV has energy for one more whole slot."""
+        return self.state.energy_j >= self.e_slot * (1 - 1e-12)
+
+    def _flat(self, cell: np.ndarray) -> np.ndarray:
+        return cell[..., 0] * self.W + cell[..., 1]
+
+    def _blocking(self) -> np.ndarray:
+        """(B, M): the UAV occupies its cell in the air (departed and still flying)."""
+        return self.state.departed & self.active
+
+    # ------------------------------------------------------------------ actions
+    def legal_mask(self, m: int, new_flat: np.ndarray, new_block: np.ndarray) -> np.ndarray:
+        """(B, 4) moves UAV ``m`` may take, given its predecessors' decisions this slot.
+
+        ``new_flat``/``new_block`` (B, M) hold, for UAVs j < m, the cell they will occupy and
+        whether they will be airborne; for j > m the current cell and airborne flag. A move
+        is legal when it stays on the grid and its cell is occupied by none of them. Moving
+        into a lower-priority UAV's current cell is refused too: that UAV has not moved yet,
+        and forbidding it also rules out head-on swaps.
+        """
+        cell = self.state.cell[:, m]  # (B, 2)
+        tgt = cell[:, None, :] + MOVES[None]  # (B, 4, 2)
+        inb = (tgt[..., 0] >= 0) & (tgt[..., 0] < self.H) & (tgt[..., 1] >= 0) & (tgt[..., 1] < self.W)
+        tflat = self._flat(tgt)
+        others = new_block.copy()
+        others[:, m] = False
+        hit = ((tflat[:, :, None] == new_flat[:, None, :]) & others[:, None, :]).any(axis=2)
+        return inb & ~hit & self.active[:, m : m + 1] & ~self.done[:, None]
+
+    def decide(self, choose) -> np.ndarray:
+        """Sequential decisions in priority order, each UAV seeing its predecessors' moves.
+
+        ``choose(m, mask) -> (B,) int`` is called for m = 0..M-1 with the (B, 4) legal-move
+        mask of UAV m. Returns the (B, M) actions. Where a UAV has no legal move at all its
+        action is irrelevant (it holds), and ``choose`` may return anything there.
+        """
+        s = self.state
+        new_flat = self._flat(s.cell).copy()
+        new_block = self._blocking().copy()
+        actions = np.zeros((self.B, self.M), np.int64)
+        for m in range(self.M):
+            mask = self.legal_mask(m, new_flat, new_block)
+            a = np.asarray(choose(m, mask), dtype=np.int64)
+            actions[:, m] = a
+            ok = mask[np.arange(self.B), a]
+            tgt = s.cell[:, m] + MOVES[a]
+            new_flat[:, m] = np.where(ok, self._flat(tgt), new_flat[:, m])
+            new_block[:, m] = new_block[:, m] | (ok & self.active[:, m])
+        return actions
+
+    def _resolve(self, actions: np.ndarray, can_fly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Apply the priority rule to simultaneous requests; returns (new cells, moved).
+
+        Equivalent to checking UAV 0, then 1, ... against ``legal_mask``, but vectorised:
+        UAV m's legality depends only on UAVs j < m, so iterating "assume the current
+        guess, recompute legality" reaches the sequential answer in at most M rounds
+        (usually two: the first guess is right whenever nobody conflicts).
+        """
+        s = self.state
+        cur = s.cell
+        tgt = cur + MOVES[actions]  # (B, M, 2)
+        inb = (tgt[..., 0] >= 0) & (tgt[..., 0] < self.H) & (tgt[..., 1] >= 0) & (tgt[..., 1] < self.W)
+        active = can_fly
+        can = inb & can_fly
+        cur_flat = self._flat(cur)
+        tgt_flat = np.where(inb, self._flat(tgt), -1)
+        cur_block = s.departed & active
+        # Conflicts with lower-priority UAVs' current cells do not depend on the guess.
+        vs_cur = (tgt_flat[:, :, None] == cur_flat[:, None, :]) & cur_block[:, None, :] & self._lower_prio
+        can &= ~vs_cur.any(axis=2)
+        ok = can.copy()
+        for _ in range(self.M):
+            new_flat = np.where(ok, tgt_flat, cur_flat)
+            new_block = cur_block | (ok & active)
+            vs_new = (tgt_flat[:, :, None] == new_flat[:, None, :]) & new_block[:, None, :] & self._higher_prio
+            nxt = can & ~vs_new.any(axis=2)
+            if np.array_equal(nxt, ok):
+                break
+            ok = nxt
+        new = np.where(ok[..., None], tgt, cur)
+        return new, ok
+
+    # ------------------------------------------------------------------ the slot
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Advance every live environment by one slot. ``actions``: (B, M) ints in [0, 4).
+
+        A move that is illegal for the priority rule (off the grid, or into a cell taken by
+        another UAV) is not flown: the UAV holds its cell, and the hold is counted. Finished
+        environments do not change until they are reset.
+        """
+        s = self.state
+        actions = np.asarray(actions, dtype=np.int64).reshape(self.B, self.M)
+        if actions.min(initial=0) < 0 or actions.max(initial=0) >= N_ACTIONS:
+            raise ValueError(f"actions must be in [0, {N_ACTIONS})")
+        live = ~self.done
+        active = self.active & live[:, None]  # flies this slot
+
+        # 1-2. decision and flight
+        new_cell, moved = self._resolve(actions, active)
+        hovered = active & ~moved
+        s.cell[...] = new_cell
+        s.departed |= moved
+        airborne = s.departed & active
+
+        # 3. capture at the cell centre reached
+        bi = self._bm_idx
+        rows, cols = new_cell[..., 0], new_cell[..., 1]
+        new_cells = moved & ~s.captured[bi, rows, cols]
+        s.captured[bi[moved], rows[moved], cols[moved]] = True
+
+        # GU mobility over the slot (Gauss-Markov, standard form, reflection at the edges)
+        all_live = bool(live.all())
+        self._move_users(live, all_live)
+
+        # 4. communication at the new positions
+        uploaded = self._communicate(airborne, live, all_live)
+
+        # energy for the whole slot, for every UAV that flew it
+        s.energy_j -= np.where(active, self.e_slot, 0.0)
+        s.t += live
+
+        # bookkeeping: collisions (a guard: the priority rule makes them impossible)
+        flat = np.where(airborne, self._flat(s.cell), -1 - np.arange(self.M))  # unique when grounded
+        self.collisions += ((flat[:, :, None] == flat[:, None, :]) & self._lower_prio).sum(axis=(1, 2))
+        self.hovers += hovered.sum(axis=1)
+
+        cov = s.coverage
+        comm = s.comm_ratio
+        task = self.mission.task
+        met = (cov >= task.rho_c - 1e-12) & (comm >= task.rho_r - 1e-12)
+        first = met & (self.completion_slot < 0) & live
+        self.completion_slot[first] = s.t[first]
+        if task.termination == "thresholds":
+            finished = met
+        else:
+            finished = s.captured.all(axis=(1, 2)) & (s.gu_data <= 0).all(axis=1)
+        ended = live & (finished | ~(s.energy_j >= self.e_slot * (1 - 1e-12)).any(axis=1))
+        self.done |= ended
+
+        if task.reward == "increment":
+            reward = np.empty((self.B, self.M, 2))
+            reward[..., 0] = new_cells * (1.0 / (self.H * self.W))
+            reward[..., 1] = uploaded * (1.0 / s.data0_total)
+        else:  # "ratio": the paper's literal Q targets, C(t) and R(t), shared by all UAVs
+            reward = np.broadcast_to(np.stack([cov, comm], -1)[:, None, :], (self.B, self.M, 2)).copy()
+        reward[~live] = 0.0
+        return StepResult(reward=reward, done=ended, new_cells=new_cells, uploaded_bits=uploaded, hovered=hovered)
+
+    def _move_users(self, live: np.ndarray, all_live: bool) -> None:
+        u, s = self.mission.users, self.state
+        a = self._gm_a
+        noise = self.rng.standard_normal((2, self.B, self.N))
+        speed = a * self.gu_speed + ((1 - a) * u.mean_speed_mps) + (self._gm_noise * u.speed_std_mps) * noise[0]
+        heading = a * self.gu_heading + ((1 - a) * u.mean_heading_rad) + (self._gm_noise * u.heading_std_rad) * noise[1]
+        # A negative Gauss-Markov speed would walk backwards; users stop instead.
+        step = np.maximum(speed, 0.0) * self.t_slot
+        pos = np.empty_like(s.gu_pos)
+        pos[..., 0] = s.gu_pos[..., 0] + step * np.cos(heading)
+        pos[..., 1] = s.gu_pos[..., 1] + step * np.sin(heading)
+        # Reflect at the area boundary: position mirrored, heading mirrored with it.
+        out = (pos < 0) | (pos > self._size)
+        if out.any():
+            pos = np.abs(pos)
+            pos = np.where(pos > self._size, 2 * self._size - pos, pos)
+            np.clip(pos, 0.0, self._size, out=pos)  # a step longer than the area (never by default)
+            heading = np.where(out[..., 0], np.pi - heading, heading)
+            heading = np.where(out[..., 1], -heading, heading)
+            heading = np.remainder(heading + np.pi, 2 * np.pi) - np.pi
+        if all_live:
+            s.gu_pos[...] = pos
+            self.gu_speed[...] = speed
+            self.gu_heading[...] = heading
+        else:
+            lv = live[:, None]
+            s.gu_pos[...] = np.where(lv[..., None], pos, s.gu_pos)
+            self.gu_speed[...] = np.where(lv, speed, self.gu_speed)
+            self.gu_heading[...] = np.where(lv, heading, self.gu_heading)
+
+    def channel_gain(self) -> np.ndarray:
+        """(B, M, N) instantaneous |h_mn|^2 for the current positions, one fading draw."""
+        s = self.state
+        ux = (s.cell[:, :, 1:2] + 0.5) * self.cell_m  # (B, M, 1) east
+        uy = (s.cell[:, :, 0:1] + 0.5) * self.cell_m  # (B, M, 1) north
+        dist = np.square(ux - s.gu_pos[:, None, :, 0]) + np.square(uy - s.gu_pos[:, None, :, 1]) + self._h2
+        beta = self.mission.channel.ref_gain / (dist if self._kps_half == 1 else np.power(dist, self._kps_half))
+        # Rician small-scale fading, drawn in float32 (its precision is irrelevant here).
+        z = self.rng.standard_normal((2, self.B, self.M, self.N), dtype=np.float32)
+        fade = np.square(z[0] * np.float32(self._nlos) + np.float32(self._los)) + np.square(z[1] * np.float32(self._nlos))
+        return beta * fade
+
+    def _communicate(self, airborne: np.ndarray, live: np.ndarray, all_live: bool) -> np.ndarray:
+        s = self.state
+        gain = self.channel_gain()
+        eligible = (gain >= self._qos_gain) & airborne[:, :, None] & (s.gu_data > 0)[:, None, :]
+        if not all_live:
+            eligible &= live[:, None, None]
+        assoc = associate(gain, eligible, self.capacity)
+        served = assoc >= 0
+        g = np.where(served, gain[self._b_idx, np.maximum(assoc, 0), self._n_idx], 0.0)
+        bits = np.log2(1.0 + g * self._snr_scale) * (self._bs * self.mission.slot.comm_s)
+        np.minimum(bits, s.gu_data, out=bits)
+        s.gu_data -= bits
+        np.maximum(s.gu_data, 0.0, out=s.gu_data)
+        if all_live:
+            s.assoc[...] = assoc
+            s.gain[...] = g
+        else:
+            keep = live[:, None]
+            s.assoc[...] = np.where(keep, assoc, s.assoc)
+            s.gain[...] = np.where(keep, g, s.gain)
+        # per-UAV credit: data received
+        flat = np.where(served, assoc + self._b_idx * self.M, self.B * self.M)
+        per_uav = np.bincount(flat.ravel(), weights=bits.ravel(), minlength=self.B * self.M + 1)
+        return per_uav[: self.B * self.M].reshape(self.B, self.M)
+
+    # ------------------------------------------------------------------ metrics
+    def metrics(self) -> dict[str, np.ndarray]:
+        """Per-environment C(t), R(t), slots elapsed, completion slot T (-1 if not met)."""
+        s = self.state
+        return {
+            "coverage": s.coverage,
+            "communication": s.comm_ratio,
+            "slots": s.t.copy(),
+            "completion_slot": self.completion_slot.copy(),
+            "collisions": self.collisions.copy(),
+            "hovers": self.hovers.copy(),
+        }
