@@ -19,6 +19,7 @@ in ``docs/PAPER.md``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -143,32 +144,66 @@ def associate(gain: np.ndarray, eligible: np.ndarray, capacity: int) -> np.ndarr
         score = np.where(refused, -1.0, score)
         assoc = np.where(refused.any(axis=1), -1, assoc)
     return assoc
-    bi = np.arange(b)[:, None]
-    ni = np.arange(n)[None, :]
-    for _ in range(m):
-        free = assoc < 0
-        best = score.argmax(axis=1)  # (B, N)
-        has = np.take_along_axis(score, best[:, None, :], axis=1)[:, 0, :] >= 0
-        propose = free & has
-        if not propose.any():
-            break
-        assoc = np.where(propose, best, assoc)
-        held = assoc[:, None, :] == np.arange(m)[None, :, None]  # (B, M, N)
-        if (held.sum(axis=2) <= capacity).all():
-            break
-        # Rank each UAV's holders by gain; those beyond capacity are refused for good.
-        held_score = np.where(held, np.take_along_axis(score, np.maximum(assoc, 0)[:, None, :], 1), -1.0)
-        held_score = np.where(held, held_score, -1.0)
-        order = np.argsort(-held_score, axis=2, kind="stable")
-        rank = np.empty_like(order)
-        np.put_along_axis(rank, order, np.arange(n)[None, None, :], axis=2)
-        refused = held & (rank >= capacity)
-        score = np.where(refused, -1.0, score)
-        gone = refused.any(axis=1)
-        assoc = np.where(gone, -1, assoc)
-        del bi, ni  # only needed for clarity above
-        bi = ni = None
-    return assoc
+
+
+# --------------------------------------------------------------------------- moves
+
+Chooser = Callable[[int, np.ndarray], np.ndarray]
+
+
+def _on_grid(tgt: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    return (tgt[..., 0] >= 0) & (tgt[..., 0] < shape[0]) & (tgt[..., 1] >= 0) & (tgt[..., 1] < shape[1])
+
+
+def decide_sequential(
+    cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, shape: tuple[int, int], choose: Chooser
+) -> np.ndarray:
+    """Decisions in priority order (UAV 0 first), each UAV seeing its predecessors' moves.
+
+    This is how the paper enforces constraint (d). ``cell`` (B, M, 2) holds the UAVs'
+    cells, ``blocking`` (B, M) whether each occupies its cell in the air, ``can_fly`` (B, M)
+    whether it flies this slot. ``choose(m, mask) -> (B,) int`` is called for m = 0..M-1
+    with the (B, 4) mask of UAV m's legal moves: on the grid, and into a cell that neither
+    a predecessor will occupy nor a successor occupies now (the successor has not moved
+    yet; refusing its cell also rules out head-on swaps). Where a UAV has no legal move it
+    holds its cell and ``choose`` may return anything. Returns the (B, M) actions.
+    """
+    B, M, _ = cell.shape
+    W = shape[1]
+    new_flat = cell[..., 0] * W + cell[..., 1]
+    new_block = blocking.copy()
+    actions = np.zeros((B, M), np.int64)
+    rows = np.arange(B)
+    for m in range(M):
+        tgt = cell[:, m, None, :] + MOVES[None]  # (B, 4, 2)
+        tflat = tgt[..., 0] * W + tgt[..., 1]
+        others = new_block.copy()
+        others[:, m] = False
+        hit = ((tflat[:, :, None] == new_flat[:, None, :]) & others[:, None, :]).any(axis=2)
+        mask = _on_grid(tgt, shape) & ~hit & can_fly[:, m : m + 1]
+        a = np.asarray(choose(m, mask), dtype=np.int64).reshape(B)
+        actions[:, m] = a
+        ok = mask[rows, a]
+        new_flat[:, m] = np.where(ok, tflat[rows, a], new_flat[:, m])
+        new_block[:, m] |= ok
+    return actions
+
+
+def slot_start_masks(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(B, M, 4) legal moves of every UAV against the others' current cells.
+
+    What each UAV knows before anyone has decided; the sequential masks of
+    :func:`decide_sequential` are never looser than these for UAV 0 and may be stricter
+    for later UAVs.
+    """
+    M = cell.shape[1]
+    W = shape[1]
+    tgt = cell[:, :, None, :] + MOVES[None, None]  # (B, M, 4, 2)
+    tflat = tgt[..., 0] * W + tgt[..., 1]
+    cur = cell[..., 0] * W + cell[..., 1]
+    others = blocking[:, None, :] & ~np.eye(M, dtype=bool)[None]  # (B, M, M) [m, j]
+    hit = ((tflat[..., None] == cur[:, None, None, :]) & others[:, :, None, :]).any(axis=-1)
+    return _on_grid(tgt, shape) & ~hit & can_fly[..., None]
 
 
 # --------------------------------------------------------------------------- the world
@@ -230,6 +265,7 @@ class World:
         self.gu_heading = np.zeros((B, N))
         self.done = np.zeros(B, bool)
         self.completion_slot = np.full(B, -1, np.int64)
+        self.at_completion = np.full((B, 2), np.nan)  # C(T), R(T) at the completion slot
         self.collisions = np.zeros(B, np.int64)
         self.hovers = np.zeros(B, np.int64)
         self.reset()
@@ -260,6 +296,7 @@ class World:
         s.t[sel] = 0
         self.done[sel] = False
         self.completion_slot[sel] = -1
+        self.at_completion[sel] = np.nan
         self.collisions[sel] = 0
         self.hovers[sel] = 0
 
@@ -272,49 +309,11 @@ class World:
     def _flat(self, cell: np.ndarray) -> np.ndarray:
         return cell[..., 0] * self.W + cell[..., 1]
 
-    def _blocking(self) -> np.ndarray:
-        """(B, M): the UAV occupies its cell in the air (departed and still flying)."""
-        return self.state.departed & self.active
-
     # ------------------------------------------------------------------ actions
-    def legal_mask(self, m: int, new_flat: np.ndarray, new_block: np.ndarray) -> np.ndarray:
-        """(B, 4) moves UAV ``m`` may take, given its predecessors' decisions this slot.
-
-        ``new_flat``/``new_block`` (B, M) hold, for UAVs j < m, the cell they will occupy and
-        whether they will be airborne; for j > m the current cell and airborne flag. A move
-        is legal when it stays on the grid and its cell is occupied by none of them. Moving
-        into a lower-priority UAV's current cell is refused too: that UAV has not moved yet,
-        and forbidding it also rules out head-on swaps.
-        """
-        cell = self.state.cell[:, m]  # (B, 2)
-        tgt = cell[:, None, :] + MOVES[None]  # (B, 4, 2)
-        inb = (tgt[..., 0] >= 0) & (tgt[..., 0] < self.H) & (tgt[..., 1] >= 0) & (tgt[..., 1] < self.W)
-        tflat = self._flat(tgt)
-        others = new_block.copy()
-        others[:, m] = False
-        hit = ((tflat[:, :, None] == new_flat[:, None, :]) & others[:, None, :]).any(axis=2)
-        return inb & ~hit & self.active[:, m : m + 1] & ~self.done[:, None]
-
-    def decide(self, choose) -> np.ndarray:
-        """Sequential decisions in priority order, each UAV seeing its predecessors' moves.
-
-        ``choose(m, mask) -> (B,) int`` is called for m = 0..M-1 with the (B, 4) legal-move
-        mask of UAV m. Returns the (B, M) actions. Where a UAV has no legal move at all its
-        action is irrelevant (it holds), and ``choose`` may return anything there.
-        """
-        s = self.state
-        new_flat = self._flat(s.cell).copy()
-        new_block = self._blocking().copy()
-        actions = np.zeros((self.B, self.M), np.int64)
-        for m in range(self.M):
-            mask = self.legal_mask(m, new_flat, new_block)
-            a = np.asarray(choose(m, mask), dtype=np.int64)
-            actions[:, m] = a
-            ok = mask[np.arange(self.B), a]
-            tgt = s.cell[:, m] + MOVES[a]
-            new_flat[:, m] = np.where(ok, self._flat(tgt), new_flat[:, m])
-            new_block[:, m] = new_block[:, m] | (ok & self.active[:, m])
-        return actions
+    def decide(self, choose: Chooser) -> np.ndarray:
+        """Priority-ordered decisions for every environment; see :func:`decide_sequential`."""
+        can_fly = self.active & ~self.done[:, None]
+        return decide_sequential(self.state.cell, self.state.departed & can_fly, can_fly, (self.H, self.W), choose)
 
     def _resolve(self, actions: np.ndarray, can_fly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Apply the priority rule to simultaneous requests; returns (new cells, moved).
@@ -327,7 +326,7 @@ class World:
         s = self.state
         cur = s.cell
         tgt = cur + MOVES[actions]  # (B, M, 2)
-        inb = (tgt[..., 0] >= 0) & (tgt[..., 0] < self.H) & (tgt[..., 1] >= 0) & (tgt[..., 1] < self.W)
+        inb = _on_grid(tgt, (self.H, self.W))
         active = can_fly
         can = inb & can_fly
         cur_flat = self._flat(cur)
@@ -398,6 +397,8 @@ class World:
         met = (cov >= task.rho_c - 1e-12) & (comm >= task.rho_r - 1e-12)
         first = met & (self.completion_slot < 0) & live
         self.completion_slot[first] = s.t[first]
+        self.at_completion[first, 0] = cov[first]
+        self.at_completion[first, 1] = comm[first]
         if task.termination == "thresholds":
             finished = met
         else:
@@ -453,7 +454,9 @@ class World:
         beta = self.mission.channel.ref_gain / (dist if self._kps_half == 1 else np.power(dist, self._kps_half))
         # Rician small-scale fading, drawn in float32 (its precision is irrelevant here).
         z = self.rng.standard_normal((2, self.B, self.M, self.N), dtype=np.float32)
-        fade = np.square(z[0] * np.float32(self._nlos) + np.float32(self._los)) + np.square(z[1] * np.float32(self._nlos))
+        fade = np.square(z[0] * np.float32(self._nlos) + np.float32(self._los)) + np.square(
+            z[1] * np.float32(self._nlos)
+        )
         return beta * fade
 
     def _communicate(self, airborne: np.ndarray, live: np.ndarray, all_live: bool) -> np.ndarray:

@@ -1,0 +1,110 @@
+"""Run episodes of a mission with a planner and summarise them the way the paper reports.
+
+C(T), R(T) and T are taken at the completion slot T, the first slot at which both
+C >= rho_c and R >= rho_r (docs/PAPER.md); an episode that never gets there within the
+energy budget is a failure, and its C and R are taken at the end. T's mean and std are
+over the successful episodes only (and ``null`` when there are none).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from policies.bound import episode_bound, mission_bound
+from policies.reference import Planner
+from sim_bridge.mission import Mission
+from sim_bridge.world import World
+
+
+@dataclass
+class EpisodeResults:
+    coverage: np.ndarray  # C(T), or at the end for failures
+    communication: np.ndarray  # R(T), or at the end for failures
+    completion_slot: np.ndarray  # T, -1 for failures
+    episode_slots: np.ndarray  # slots until the episode ended
+    final_coverage: np.ndarray
+    final_communication: np.ndarray
+    collisions: np.ndarray
+    hovers: np.ndarray
+    episode_bound: np.ndarray  # lower bound per episode (from the users' start positions)
+
+
+def run_episodes(
+    mission: Mission, planner: Planner, episodes: int, seed: int, progress: bool = False
+) -> EpisodeResults:
+    """All episodes at once, as one batched world seeded with ``seed``."""
+    world = World(mission, episodes, seed=seed)
+    planner.reset(world)
+    bounds = np.array([episode_bound(mission, world.state.gu_pos[b]) for b in range(episodes)])
+    limit = mission.slots_per_budget + 1
+    with tqdm(total=limit, desc=f"{planner.name}", unit="slot", disable=not progress, leave=False) as bar:
+        while not world.done.all():
+            world.step(planner.act(world))
+            bar.update(1)
+    m = world.metrics()
+    ok = m["completion_slot"] >= 0
+    return EpisodeResults(
+        coverage=np.where(ok, world.at_completion[:, 0], m["coverage"]),
+        communication=np.where(ok, world.at_completion[:, 1], m["communication"]),
+        completion_slot=m["completion_slot"],
+        episode_slots=m["slots"],
+        final_coverage=m["coverage"],
+        final_communication=m["communication"],
+        collisions=m["collisions"],
+        hovers=m["hovers"],
+        episode_bound=bounds,
+    )
+
+
+def _stat(x: np.ndarray) -> dict[str, float | None]:
+    if x.size == 0:
+        return {"mean": None, "std": None}
+    return {"mean": float(np.mean(x)), "std": float(np.std(x))}
+
+
+def summarise(mission: Mission, method: str, seed: int, r: EpisodeResults) -> dict[str, Any]:
+    ok = r.completion_slot >= 0
+    bound = mission_bound(mission)
+    return {
+        "mission": mission.mission.name,
+        "method": method,
+        "episodes": int(r.coverage.size),
+        "seed": seed,
+        "success_rate": float(ok.mean()),
+        "coverage": _stat(r.coverage),
+        "communication": _stat(r.communication),
+        "completion_time_slots": {**_stat(r.completion_slot[ok].astype(float)), "n": int(ok.sum())},
+        "final_coverage": _stat(r.final_coverage),
+        "final_communication": _stat(r.final_communication),
+        "episode_slots": _stat(r.episode_slots.astype(float)),
+        "collisions": int(r.collisions.sum()),
+        "hovers_per_episode": float(r.hovers.mean()),
+        "lower_bound_slots": bound.completion_slots,
+        "lower_bound_episode_slots": _stat(r.episode_bound.astype(float)),
+        "energy_budget_slots": bound.energy_slots,
+    }
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    def pm(d: dict[str, float | None], fmt: str = ".3f") -> str:
+        if d["mean"] is None:
+            return "n/a"
+        return f"{d['mean']:{fmt}} +- {d['std']:{fmt}}"
+
+    lines = [
+        f"mission {s['mission']}, method {s['method']}, {s['episodes']} episodes, seed {s['seed']}",
+        f"  success rate        {s['success_rate']:.2%}  (C >= rho_c and R >= rho_r within the energy budget)",
+        f"  C(T)                {pm(s['coverage'])}",
+        f"  R(T)                {pm(s['communication'])}",
+        f"  T (slots)           {pm(s['completion_time_slots'], '.2f')}"
+        f"  over {s['completion_time_slots']['n']} successes",
+        f"  lower bound on T    {s['lower_bound_slots']} slots (mission), "
+        f"{pm(s['lower_bound_episode_slots'], '.2f')} (per episode, mean channel gain)",
+        f"  collisions          {s['collisions']}",
+        f"  held moves/episode  {s['hovers_per_episode']:.2f}",
+    ]
+    return "\n".join(lines)

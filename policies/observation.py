@@ -1,0 +1,154 @@
+"""The observation contract of section III-B: one builder for training and for service.
+
+The training environment and the planner service both call these functions on a
+:class:`~sim_bridge.world.FleetState`, so the policy sees, bit for bit, the same input in
+both places. Everything is normalised to roughly [0, 1] and has a fixed size:
+
+* local state  x_t = [P_m, U_m, P_-m, U_-m, C_m]          (per UAV, :func:`local_states`)
+* global context g_t = [C, R, 1-C, 1-R, a_k, 1-a_k, C-R]   (per env, :func:`global_context`)
+* episode state s_k^ep = [C_bar, R_bar, zeta_k, a_{k-1}]   (:class:`EpisodeTracker`)
+
+Layout choices (see docs/PAPER.md): positions are (x east, y north) divided by the area
+size; each UAV's GU list is padded to the sub-channel count with rows of zeros, a GU row
+being (x, y, D_n / D_n(0)) sorted by GU id (a served GU always has data left, so a zero
+data column marks padding); other UAVs come in priority order; C_m is the 3x3 capture
+window around the UAV, rows north to south, with cells outside the grid read as captured
+(there is nothing to gain there).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge.mission import Mission
+from sim_bridge.world import FleetState
+
+GU_FEATURES = 3  # x, y, data fraction
+GLOBAL_CONTEXT_DIM = 7
+EPISODE_STATE_DIM = 4
+
+
+@dataclass(frozen=True)
+class ObsLayout:
+    """Sizes and offsets of the local state, so that tests and tools can slice it."""
+
+    uavs: int
+    slots: int  # sub-channels: GU rows per UAV
+
+    @property
+    def own_pos(self) -> slice:
+        return slice(0, 2)
+
+    @property
+    def own_users(self) -> slice:
+        return slice(2, 2 + self.slots * GU_FEATURES)
+
+    @property
+    def other_pos(self) -> slice:
+        s = self.own_users.stop
+        return slice(s, s + 2 * (self.uavs - 1))
+
+    @property
+    def other_users(self) -> slice:
+        s = self.other_pos.stop
+        return slice(s, s + (self.uavs - 1) * self.slots * GU_FEATURES)
+
+    @property
+    def capture(self) -> slice:
+        s = self.other_users.stop
+        return slice(s, s + 9)
+
+    @property
+    def dim(self) -> int:
+        return self.capture.stop
+
+
+def layout(mission: Mission) -> ObsLayout:
+    return ObsLayout(uavs=mission.uav.count, slots=mission.channel.subchannels)
+
+
+def local_state_dim(mission: Mission) -> int:
+    return layout(mission).dim
+
+
+# The 3x3 window around a UAV: (d_row, d_col), rows from north (+1) to south (-1).
+_WINDOW = np.array([(dr, dc) for dr in (1, 0, -1) for dc in (-1, 0, 1)], dtype=np.int64)
+
+
+def local_states(state: FleetState, mission: Mission) -> np.ndarray:
+    """(B, M, D) float32 local states x_t of every UAV in every environment."""
+    lay = layout(mission)
+    B, M, _ = state.cell.shape
+    N = state.gu_pos.shape[1]
+    S = lay.slots
+    width, height = mission.area.width_m, mission.area.height_m
+    H, W = state.captured.shape[1:]
+    cell_m = mission.area.cell_m
+
+    # P: UAV positions as normalised cell centres (x, y).
+    pos = np.empty((B, M, 2), np.float64)
+    pos[..., 0] = (state.cell[..., 1] + 0.5) * cell_m / width
+    pos[..., 1] = (state.cell[..., 0] + 0.5) * cell_m / height
+
+    # U: per-UAV padded list of the GUs it served in the last slot.
+    gu = np.empty((B, N, GU_FEATURES), np.float64)
+    gu[..., 0] = state.gu_pos[..., 0] / width
+    gu[..., 1] = state.gu_pos[..., 1] / height
+    gu[..., 2] = state.gu_data / (state.data0_total / N)
+    users = np.zeros((B, M, S, GU_FEATURES), np.float64)
+    onehot = state.assoc[:, None, :] == np.arange(M)[None, :, None]  # (B, M, N)
+    if onehot.any():
+        slot = np.cumsum(onehot, axis=2) - 1
+        b, m, n = np.nonzero(onehot & (slot < S))
+        users[b, m, slot[b, m, n]] = gu[b, n]
+    users = users.reshape(B, M, S * GU_FEATURES)
+
+    # Others, in priority order, excluding self.
+    others = np.array([[j for j in range(M) if j != m] for m in range(M)], dtype=np.int64).reshape(M, M - 1)
+    other_pos = pos[:, others].reshape(B, M, 2 * (M - 1))
+    other_users = users[:, others].reshape(B, M, (M - 1) * S * GU_FEATURES)
+
+    # C_m: 3x3 window, outside the grid counts as captured.
+    padded = np.ones((B, H + 2, W + 2), np.float64)
+    padded[:, 1:-1, 1:-1] = state.captured
+    rows = state.cell[..., 0][:, :, None] + _WINDOW[None, None, :, 0] + 1
+    cols = state.cell[..., 1][:, :, None] + _WINDOW[None, None, :, 1] + 1
+    window = padded[np.arange(B)[:, None, None], rows, cols]  # (B, M, 9)
+
+    out = np.concatenate([pos, users, other_pos, other_users, window], axis=2)
+    return out.astype(np.float32)
+
+
+def global_context(coverage: np.ndarray, comm: np.ndarray, alpha: np.ndarray | float) -> np.ndarray:
+    """(B, 7) g_t = [C, R, 1-C, 1-R, a_k, 1-a_k, C-R] for the step-level weight network."""
+    c = np.asarray(coverage, np.float64)
+    r = np.asarray(comm, np.float64)
+    a = np.broadcast_to(np.asarray(alpha, np.float64), c.shape)
+    return np.stack([c, r, 1 - c, 1 - r, a, 1 - a, c - r], axis=-1).astype(np.float32)
+
+
+class EpisodeTracker:
+    """Exponential moving averages of C(T) and R(T) across episodes, and s_k^ep.
+
+    C_bar_k = (1 - a_ema) C_bar_{k-1} + a_ema C_k (the paper's footnote); before the first
+    episode both averages are 0, the paper's implicit start.
+    """
+
+    def __init__(self, ema_alpha: float, alpha0: float = 0.5) -> None:
+        self.ema_alpha = ema_alpha
+        self.c_bar = 0.0
+        self.r_bar = 0.0
+        self.alpha_prev = alpha0
+
+    def state(self) -> np.ndarray:
+        """s_k^ep = [C_bar_{k-1}, R_bar_{k-1}, zeta_k, alpha_{k-1}]."""
+        zeta = (self.c_bar - self.r_bar + 1.0) / 2.0
+        return np.array([self.c_bar, self.r_bar, zeta, self.alpha_prev], np.float32)
+
+    def update(self, coverage: float, comm: float, alpha: float) -> None:
+        a = self.ema_alpha
+        self.c_bar = (1 - a) * self.c_bar + a * float(coverage)
+        self.r_bar = (1 - a) * self.r_bar + a * float(comm)
+        self.alpha_prev = float(alpha)

@@ -1,0 +1,176 @@
+"""Non-learning reference planners: what a planner engineer would try before any RL.
+
+All of them act on a batched :class:`~sim_bridge.world.World` through the same
+priority-ordered, masked decision as the learned policy (``World.decide``), so none can
+cause a collision and all are compared on equal terms.
+
+* ``random``: a uniformly random legal move.
+* ``lawnmower``: the grid's boustrophedon (serpentine) path, split into M contiguous
+  pieces, one per UAV; each UAV flies to the first uncaptured cell of its piece. When its
+  piece is done it helps with the nearest uncaptured cell anywhere, and when the whole
+  grid is captured it flies to the users with the most data left ("serving the users in
+  reach": the channel serves whoever is within the QoS radius on the way).
+* ``greedy``: each UAV heads for the nearest uncaptured cell that no higher-priority UAV
+  has taken as its target this slot, ties broken toward cells holding more undelivered
+  user data; then the same user service as the lawnmower.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from policies.actions import MOVES
+from sim_bridge.world import World
+
+
+class Planner:
+    """A policy over a batched world: ``act(world) -> (B, M)`` actions."""
+
+    name = "planner"
+
+    def reset(self, world: World) -> None:
+        """Called once after ``world.reset()``."""
+
+    def act(self, world: World) -> np.ndarray:
+        raise NotImplementedError
+
+
+class RandomPlanner(Planner):
+    name = "random"
+
+    def __init__(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, world: World) -> np.ndarray:
+        def choose(m: int, mask: np.ndarray) -> np.ndarray:
+            return np.where(mask, self.rng.random(mask.shape), -1.0).argmax(axis=1)
+
+        return world.decide(choose)
+
+
+def serpentine(rows: int, cols: int, start: tuple[int, int]) -> np.ndarray:
+    """Flat cell indices of a boustrophedon path over the grid beginning at a corner near ``start``.
+
+    Rows are swept in turn from the start's side; the first row runs away from the start's
+    column. For a non-corner start the nearest corner is used.
+    """
+    r0 = 0 if start[0] < rows / 2 else rows - 1
+    c0 = 0 if start[1] < cols / 2 else cols - 1
+    order = range(rows) if r0 == 0 else range(rows - 1, -1, -1)
+    path = []
+    for k, r in enumerate(order):
+        cs = range(cols) if (c0 == 0) == (k % 2 == 0) else range(cols - 1, -1, -1)
+        path.extend(r * cols + c for c in cs)
+    return np.array(path, np.int64)
+
+
+class _TargetPlanner(Planner):
+    """Shared machinery: pick a target cell per UAV, then take the legal move toward it."""
+
+    def reset(self, world: World) -> None:
+        H, W = world.H, world.W
+        rr, cc = np.divmod(np.arange(H * W), W)
+        self._cells = np.stack([rr, cc], axis=1)  # (HW, 2)
+
+    def _distances(self, world: World, m: int) -> np.ndarray:
+        """(B, HW) Manhattan distance from UAV m to every cell."""
+        cell = world.state.cell[:, m]
+        return np.abs(self._cells[None, :, 0] - cell[:, None, 0]) + np.abs(self._cells[None, :, 1] - cell[:, None, 1])
+
+    def _user_data_per_cell(self, world: World) -> np.ndarray:
+        """(B, HW) undelivered bits of the users standing in each cell."""
+        s = world.state
+        col = np.clip((s.gu_pos[..., 0] // world.cell_m).astype(np.int64), 0, world.W - 1)
+        row = np.clip((s.gu_pos[..., 1] // world.cell_m).astype(np.int64), 0, world.H - 1)
+        flat = row * world.W + col + np.arange(world.B)[:, None] * (world.H * world.W)
+        per = np.bincount(flat.ravel(), weights=s.gu_data.ravel(), minlength=world.B * world.H * world.W)
+        return per.reshape(world.B, world.H * world.W)
+
+    def _toward(self, world: World, m: int, mask: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The legal move that brings UAV m closest (Manhattan) to ``target`` (B,) flat cells."""
+        tr, tc = np.divmod(target, world.W)
+        nxt = world.state.cell[:, m, None, :] + MOVES[None]  # (B, 4, 2)
+        dist = np.abs(nxt[..., 0] - tr[:, None]) + np.abs(nxt[..., 1] - tc[:, None])
+        return np.where(mask, -dist, -np.inf).argmax(axis=1)
+
+    def _serve_targets(self, world: World, m: int, data: np.ndarray, taken: np.ndarray) -> np.ndarray:
+        """Cell of the not-yet-taken user cell with the most data left (B,)."""
+        score = np.where(taken, -1.0, data)
+        return score.argmax(axis=1)
+
+    def _frontier(self, world: World, m: int, uncaptured: np.ndarray, data: np.ndarray) -> np.ndarray:
+        dist = self._distances(world, m).astype(np.float64)
+        tie = data / (data.max(axis=1, keepdims=True) + 1.0)  # < 1: only breaks ties
+        return np.where(uncaptured, dist - 0.5 * tie, np.inf).argmin(axis=1)
+
+    def _own_target(self, world: World, m: int, uncaptured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(target, has_target): a planner-specific coverage target for UAV m."""
+        raise NotImplementedError
+
+    def act(self, world: World) -> np.ndarray:
+        s = world.state
+        uncaptured = ~s.captured.reshape(world.B, -1)
+        data = self._user_data_per_cell(world)
+        taken_cover = np.zeros_like(uncaptured)
+        taken_serve = np.zeros_like(uncaptured)
+        # Cells within one step of a served cell count as taken for service, to spread UAVs.
+        neigh = self._neighbourhood(world)
+
+        def choose(m: int, mask: np.ndarray) -> np.ndarray:
+            own, has_own = self._own_target(world, m, uncaptured & ~taken_cover)
+            left = uncaptured & ~taken_cover
+            any_left = left.any(axis=1)
+            front = self._frontier(world, m, left, data)
+            serve = self._serve_targets(world, m, data, taken_serve)
+            target = np.where(has_own, own, np.where(any_left, front, serve))
+            covering = has_own | any_left
+            rows = np.arange(world.B)
+            taken_cover[rows[covering], target[covering]] = True
+            taken_serve[~covering] |= neigh[target[~covering]]
+            return self._toward(world, m, mask, target)
+
+        return world.decide(choose)
+
+    def _neighbourhood(self, world: World) -> np.ndarray:
+        """(HW, HW) cells within Chebyshev distance 2 of each cell (one UAV's service area)."""
+        if getattr(self, "_neigh", None) is None or self._neigh.shape[0] != world.H * world.W:
+            c = self._cells
+            self._neigh = np.abs(c[:, None, :] - c[None, :, :]).max(axis=2) <= 2
+        return self._neigh
+
+
+class GreedyPlanner(_TargetPlanner):
+    name = "greedy"
+
+    def _own_target(self, world: World, m: int, uncaptured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        none = np.zeros(world.B, bool)
+        return np.zeros(world.B, np.int64), none
+
+
+class LawnmowerPlanner(_TargetPlanner):
+    name = "lawnmower"
+
+    def reset(self, world: World) -> None:
+        super().reset(world)
+        path = serpentine(world.H, world.W, world.mission.uav.initial_cell)
+        # Piece k of the path goes to UAV M-1-k: the farthest piece to the highest
+        # priority, so the convoy leaving the launch cell is led by the UAV going farthest
+        # (a UAV may not enter a lower-priority UAV's cell, so the leader must outrank).
+        pieces = np.array_split(path, world.M)
+        self._piece = [pieces[world.M - 1 - m] for m in range(world.M)]
+
+    def _own_target(self, world: World, m: int, uncaptured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        piece = self._piece[m]
+        left = uncaptured[:, piece]  # (B, L) in sweep order
+        has = left.any(axis=1)
+        return piece[left.argmax(axis=1)], has
+
+
+PLANNERS: dict[str, type[Planner]] = {p.name: p for p in (RandomPlanner, LawnmowerPlanner, GreedyPlanner)}
+
+
+def make_planner(name: str, seed: int | None = None) -> Planner:
+    if name not in PLANNERS:
+        raise KeyError(name)
+    cls = PLANNERS[name]
+    return cls(seed) if cls is RandomPlanner else cls()
