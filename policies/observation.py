@@ -10,8 +10,9 @@ both places. Everything is normalised to roughly [0, 1] and has a fixed size:
 
 Layout choices (see docs/PAPER.md): positions are (x east, y north) divided by the area
 size; each UAV's GU list is padded to the sub-channel count with rows of zeros, a GU row
-being (x, y, D_n / D_n(0)) sorted by GU id (a served GU always has data left, so a zero
-data column marks padding); other UAVs come in priority order; C_m is the 3x3 capture
+being (1, x, y, D_n / D_n(0)) sorted by GU id (the leading 1 marks a real row: a GU served
+in the last slot may have just emptied its queue, so data alone cannot mark padding);
+other UAVs come in priority order; C_m is the 3x3 capture
 window around the UAV, rows north to south, with cells outside the grid read as captured
 (there is nothing to gain there).
 """
@@ -25,7 +26,7 @@ import numpy as np
 from sim_bridge.mission import Mission
 from sim_bridge.world import FleetState
 
-GU_FEATURES = 3  # x, y, data fraction
+GU_FEATURES = 4  # present, x, y, data fraction
 GLOBAL_CONTEXT_DIM = 7
 EPISODE_STATE_DIM = 4
 
@@ -94,9 +95,10 @@ def local_states(state: FleetState, mission: Mission) -> np.ndarray:
 
     # U: per-UAV padded list of the GUs it served in the last slot.
     gu = np.empty((B, N, GU_FEATURES), np.float64)
-    gu[..., 0] = state.gu_pos[..., 0] / width
-    gu[..., 1] = state.gu_pos[..., 1] / height
-    gu[..., 2] = state.gu_data / (state.data0_total / N)
+    gu[..., 0] = 1.0
+    gu[..., 1] = state.gu_pos[..., 0] / width
+    gu[..., 2] = state.gu_pos[..., 1] / height
+    gu[..., 3] = state.gu_data / (state.data0_total / N)
     users = np.zeros((B, M, S, GU_FEATURES), np.float64)
     onehot = state.assoc[:, None, :] == np.arange(M)[None, :, None]  # (B, M, N)
     if onehot.any():

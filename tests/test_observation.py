@@ -1,0 +1,71 @@
+"""The observation contract of section III-B: sizes, contents and normalisation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from policies.observation import EpisodeTracker, global_context, layout, local_state_dim, local_states
+from sim_bridge.world import World
+
+
+def test_local_state_size(paper, small) -> None:
+    """x_t = [P_m (2), U_m (10 x 4), P_-m (5 x 2), U_-m (5 x 10 x 4), C_m (9)] = 261 for the paper."""
+    assert local_state_dim(paper) == 2 + 40 + 10 + 200 + 9 == 261
+    assert local_state_dim(small) == 2 + 40 + 2 + 40 + 9
+
+
+def test_contents_match_the_state(paper) -> None:
+    w = World(paper, 3, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        w.step(rng.integers(0, 4, (3, 6)))
+    x = local_states(w.state, paper)
+    lay = layout(paper)
+    assert x.shape == (3, 6, 261) and x.dtype == np.float32
+    assert np.isfinite(x).all() and (x >= 0).all() and (x <= 1).all()
+    s = w.state
+    for b in range(3):
+        for m in range(6):
+            r, c = s.cell[b, m]
+            assert np.allclose(x[b, m, lay.own_pos], [(c + 0.5) / 10, (r + 0.5) / 10])
+            users = x[b, m, lay.own_users].reshape(10, 4)
+            mine = np.nonzero(s.assoc[b] == m)[0]
+            assert users[:, 0].sum() == len(mine)
+            assert (users[len(mine) :] == 0).all()
+            for k, n in enumerate(mine):
+                expect = [1, s.gu_pos[b, n, 0] / 1000, s.gu_pos[b, n, 1] / 1000, s.gu_data[b, n] / 1e8]
+                assert np.allclose(users[k], expect)
+            others = [j for j in range(6) if j != m]
+            op = x[b, m, lay.other_pos].reshape(5, 2)
+            assert np.allclose(op, x[b, others][:, lay.own_pos])
+            ou = x[b, m, lay.other_users].reshape(5, 40)
+            assert np.allclose(ou, x[b, others][:, lay.own_users])
+            win = x[b, m, lay.capture].reshape(3, 3)
+            for i, dr in enumerate((1, 0, -1)):
+                for j, dc in enumerate((-1, 0, 1)):
+                    rr, cc = r + dr, c + dc
+                    inside = 0 <= rr < 10 and 0 <= cc < 10
+                    assert win[i, j] == (s.captured[b, rr, cc] if inside else 1.0)
+
+
+def test_corner_window_reads_outside_as_captured(paper) -> None:
+    w = World(paper, 1, seed=0)
+    x = local_states(w.state, paper)[0, 0]
+    win = x[layout(paper).capture].reshape(3, 3)
+    # at (0, 0): the south row and west column are outside; centre captured; N, NE, E not yet
+    assert win.tolist() == [[1, 0, 0], [1, 1, 0], [1, 1, 1]]
+
+
+def test_global_context() -> None:
+    g = global_context(np.array([0.3]), np.array([0.9]), 0.25)
+    assert np.allclose(g, [[0.3, 0.9, 0.7, 0.1, 0.25, 0.75, -0.6]])
+
+
+def test_episode_state_ema() -> None:
+    """C_bar_k = 0.75 C_bar_{k-1} + 0.25 C_k; zeta = (C_bar - R_bar + 1) / 2."""
+    t = EpisodeTracker(0.25, alpha0=0.5)
+    assert np.allclose(t.state(), [0, 0, 0.5, 0.5])
+    t.update(0.8, 0.4, alpha=0.6)
+    assert np.allclose(t.state(), [0.2, 0.1, 0.55, 0.6])
+    t.update(0.8, 0.4, alpha=0.7)
+    assert np.allclose(t.state(), [0.35, 0.175, 0.5875, 0.7])
