@@ -10,8 +10,14 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
+from policies.errors import CheckpointError
 from sim_bridge.mission import MissionError, load_mission
+
+
+class CliError(Exception):
+    """A user error found after parsing; printed as one line."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -53,13 +59,84 @@ def _positive_float(text: str) -> float:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from planner.evaluate import format_summary, run_episodes, summarise
-    from policies.reference import make_planner
+    from policies import checkpoint
+    from policies.hdwdrl import LearnedPlanner
+    from policies.methods import METHODS
+    from policies.reference import PLANNERS, make_planner
 
     mission = load_mission(args.mission)
-    planner = make_planner(args.method, seed=args.seed)
+    if args.method is None and args.policy is None:
+        raise CliError("give --method or --policy")
+    if args.policy is not None or args.method in METHODS:
+        path = args.policy or checkpoint.shipped(mission, args.method)
+        if args.policy is None and not checkpoint.paths(path)[0].exists():
+            raise CliError(f"no shipped {args.method} policy for mission '{mission.mission.name}'; give --policy PATH")
+        agent, info = checkpoint.load(path, mission)
+        if args.method is not None and args.method != info["method"]:
+            raise CliError(f"{path} is a {info['method']} policy, not {args.method}")
+        planner = LearnedPlanner(agent, mission)
+        name = info["method"]
+    elif args.method in PLANNERS:
+        planner, name = make_planner(args.method, seed=args.seed), args.method
+    else:  # argparse's choices make this unreachable; kept as the one place that says so
+        raise CliError(f"unknown method {args.method!r}")
     results = run_episodes(mission, planner, args.episodes, args.seed, progress=not args.json and sys.stderr.isatty())
-    summary = summarise(mission, args.method, args.seed, results)
+    summary = summarise(mission, name, args.seed, results)
+    if args.policy is not None:
+        summary["policy"] = str(args.policy)
     print(json.dumps(summary) if args.json else format_summary(summary))
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from policies import checkpoint
+    from policies.hdwdrl import Config, train
+
+    mission = load_mission(args.mission)
+    try:
+        cfg = Config.from_mission(
+            mission, args.method, seed=args.seed, episodes=args.episodes, eval_every=args.eval_every
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    out = Path(args.out)
+    res = train(mission, cfg, out_dir=out, progress=sys.stderr.isatty() or args.progress)
+    pt = checkpoint.save(out / "policy.pt", res.agent, mission, {"trained_episodes": args.episodes, "seed": args.seed})
+    last = res.episodes[-1]
+    print(
+        f"trained {args.method} on {mission.mission.name}: {args.episodes} episodes, {res.slots} slots in "
+        f"{res.wall_s:.1f} s ({res.slots / res.wall_s:.0f} slots/s)"
+    )
+    if res.evaluations:
+        e = res.evaluations[-1]
+        print(
+            f"  greedy evaluation: success {e['success_rate']:.0%}, C(T) {e['coverage']:.3f}, "
+            f"R(T) {e['communication']:.3f}, T {e['completion_slot']:.1f}"
+        )
+    print(f"  last episode: C(T) {last['coverage']:.3f}, R(T) {last['communication']:.3f}, T {last['completion_slot']}")
+    print(f"  checkpoint {pt} (+ .json), log {out / 'episodes.csv'}, TensorBoard {out / 'tb'}")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from policies.compare import compare, format_table
+    from policies.methods import METHODS
+
+    methods = tuple(args.methods or METHODS)
+    summary = compare(
+        args.mission,
+        Path(args.out),
+        seeds=args.seeds,
+        episodes=args.episodes,
+        methods=methods,
+        jobs=args.jobs,
+        eval_every=args.eval_every,
+        progress=sys.stderr.isatty(),
+    )
+    print(format_table(summary), end="")
+    print(
+        f"written: {Path(args.out) / 'compare.md'}, {Path(args.out) / 'curves.png'}, {Path(args.out) / 'compare.json'}"
+    )
     return 0
 
 
@@ -98,6 +175,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from policies.methods import METHODS
     from policies.reference import PLANNERS
 
     p = _Parser(prog="planner", description="HDWDRL multi-UAV coverage + communication planner")
@@ -105,11 +183,36 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="run episodes of a mission and report C(T), R(T), T")
     ev.add_argument("--mission", required=True, help="mission TOML file")
-    ev.add_argument("--method", required=True, choices=sorted(PLANNERS), help="planner to evaluate")
+    ev.add_argument(
+        "--method",
+        choices=sorted(PLANNERS) + list(METHODS),
+        help="reference planner, or learned method (its shipped policy unless --policy is given)",
+    )
+    ev.add_argument("--policy", help="checkpoint (.pt) written by planner train")
     ev.add_argument("--episodes", type=_positive_int, default=100)
     ev.add_argument("--seed", type=_nonneg_int, default=0)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_cmd_evaluate)
+
+    tr = sub.add_parser("train", help="train a policy offline on a mission")
+    tr.add_argument("--mission", required=True)
+    tr.add_argument("--method", required=True, choices=list(METHODS))
+    tr.add_argument("--episodes", type=_positive_int, default=300)
+    tr.add_argument("--seed", type=_nonneg_int, default=0)
+    tr.add_argument("--out", required=True, help="output folder: checkpoint, episodes.csv, TensorBoard")
+    tr.add_argument("--eval-every", type=_nonneg_int, default=10, help="greedy evaluation period (0: never)")
+    tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
+    tr.set_defaults(func=_cmd_train)
+
+    cp = sub.add_parser("compare", help="train every method on several seeds and compare (the paper's Fig. 2)")
+    cp.add_argument("--mission", required=True)
+    cp.add_argument("--seeds", type=_positive_int, default=5)
+    cp.add_argument("--episodes", type=_positive_int, default=300)
+    cp.add_argument("--methods", nargs="+", choices=list(METHODS))
+    cp.add_argument("--jobs", type=_positive_int, default=2, help="training processes in parallel")
+    cp.add_argument("--eval-every", type=_positive_int, default=10)
+    cp.add_argument("--out", default="runs/compare")
+    cp.set_defaults(func=_cmd_compare)
 
     bd = sub.add_parser("bound", help="lower bound on the completion time T of a mission")
     bd.add_argument("--mission", required=True)
@@ -132,7 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except MissionError as exc:
+    except (MissionError, CliError, CheckpointError) as exc:
         print(f"planner: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -8,56 +8,15 @@ over the successful episodes only (and ``null`` when there are none).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from policies.bound import episode_bound, mission_bound
-from policies.reference import Planner
+from policies.bound import mission_bound
+from policies.rollout import EpisodeResults, run_episodes
 from sim_bridge.mission import Mission
-from sim_bridge.world import World
 
-
-@dataclass
-class EpisodeResults:
-    coverage: np.ndarray  # C(T), or at the end for failures
-    communication: np.ndarray  # R(T), or at the end for failures
-    completion_slot: np.ndarray  # T, -1 for failures
-    episode_slots: np.ndarray  # slots until the episode ended
-    final_coverage: np.ndarray
-    final_communication: np.ndarray
-    collisions: np.ndarray
-    hovers: np.ndarray
-    episode_bound: np.ndarray  # lower bound per episode (from the users' start positions)
-
-
-def run_episodes(
-    mission: Mission, planner: Planner, episodes: int, seed: int, progress: bool = False
-) -> EpisodeResults:
-    """All episodes at once, as one batched world seeded with ``seed``."""
-    world = World(mission, episodes, seed=seed)
-    planner.reset(world)
-    bounds = np.array([episode_bound(mission, world.state.gu_pos[b]) for b in range(episodes)])
-    limit = mission.slots_per_budget + 1
-    with tqdm(total=limit, desc=f"{planner.name}", unit="slot", disable=not progress, leave=False) as bar:
-        while not world.done.all():
-            world.step(planner.act(world))
-            bar.update(1)
-    m = world.metrics()
-    ok = m["completion_slot"] >= 0
-    return EpisodeResults(
-        coverage=np.where(ok, world.at_completion[:, 0], m["coverage"]),
-        communication=np.where(ok, world.at_completion[:, 1], m["communication"]),
-        completion_slot=m["completion_slot"],
-        episode_slots=m["slots"],
-        final_coverage=m["coverage"],
-        final_communication=m["communication"],
-        collisions=m["collisions"],
-        hovers=m["hovers"],
-        episode_bound=bounds,
-    )
+__all__ = ["format_summary", "run_episodes", "summarise"]
 
 
 def _stat(x: np.ndarray) -> dict[str, float | None]:

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from conftest import variant
 
-from planner.evaluate import run_episodes
 from policies.bound import (
     communication_bound,
     coverage_bound,
@@ -16,6 +15,7 @@ from policies.bound import (
     service_slots,
 )
 from policies.reference import PLANNERS, make_planner, serpentine
+from policies.rollout import run_episodes
 
 
 def test_bound_of_the_paper_mission(paper) -> None:

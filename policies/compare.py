@@ -1,0 +1,190 @@
+"""The paper's comparison (Fig. 2): every method trained on several seeds, read side by side.
+
+``planner compare`` trains each (method, seed) pair in a process pool, then writes into its
+output folder:
+
+* ``curves.png``: greedy-evaluation C(T), R(T) and T against training episode, the mean
+  over seeds with a +-1 std band (the analogue of the paper's Fig. 2);
+* ``compare.md`` and ``compare.json``: per method, the first training episode at which the
+  greedy policy meets both thresholds, and the final policy's C(T), R(T), T and success rate
+  on 100 held-out episodes, next to the reference planners and the lower bound;
+* one folder per run with its ``episodes.csv``, TensorBoard scalars and checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies import checkpoint
+from policies.bound import mission_bound
+from policies.hdwdrl import METHODS, Config, LearnedPlanner, train
+from policies.reference import make_planner
+from policies.rollout import run_episodes
+from sim_bridge.mission import Mission, load_mission
+
+#: Greedy success rate at which a method "meets both thresholds" during training.
+MEETS = 0.9
+FINAL_EPISODES = 100
+
+
+def _train_one(args: tuple[str, str, int, int, str, int]) -> dict[str, Any]:
+    mission_path, method, seed, episodes, out, eval_every = args
+    import torch
+
+    torch.set_num_threads(1)
+    mission = load_mission(mission_path)
+    cfg = Config.from_mission(mission, method, seed=seed, episodes=episodes, eval_every=eval_every)
+    res = train(mission, cfg, out_dir=Path(out), progress=False)
+    checkpoint.save(Path(out) / "policy.pt", res.agent, mission, {"trained_episodes": episodes, "seed": seed})
+    final = _final(mission, LearnedPlanner(res.agent, mission), cfg.eval_seed)
+    return {
+        "method": method,
+        "seed": seed,
+        "wall_s": res.wall_s,
+        "slots": res.slots,
+        "evaluations": res.evaluations,
+        "final": final,
+    }
+
+
+def _final(mission: Mission, planner, seed: int) -> dict[str, Any]:
+    r = run_episodes(mission, planner, FINAL_EPISODES, seed)
+    ok = r.completion_slot > 0
+    return {
+        "success_rate": float(ok.mean()),
+        "coverage": float(r.coverage.mean()),
+        "communication": float(r.communication.mean()),
+        "completion_slot": float(r.completion_slot[ok].mean()) if ok.any() else float("nan"),
+        "collisions": int(r.collisions.sum()),
+    }
+
+
+def first_meeting(evaluations: list[dict[str, float]], threshold: float = MEETS) -> int | None:
+    for e in evaluations:
+        if e["success_rate"] >= threshold:
+            return int(e["episode"])
+    return None
+
+
+def _ms(values: list[float]) -> str:
+    v = np.array([x for x in values if x is not None and not math.isnan(x)], float)
+    if v.size == 0:
+        return "n/a"
+    return f"{v.mean():.3f} +- {v.std():.3f}" if v.mean() < 2 else f"{v.mean():.1f} +- {v.std():.1f}"
+
+
+def plot_curves(runs: list[dict[str, Any]], path: Path, bound: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    keys = [("coverage", "C(T)", 0.8), ("communication", "R(T)", 0.98), ("completion_slot", "T (slots)", bound)]
+    for method in METHODS:
+        mine = [r for r in runs if r["method"] == method]
+        if not mine:
+            continue
+        ep = np.array([e["episode"] for e in mine[0]["evaluations"]])
+        for ax, (key, _, _) in zip(axes, keys, strict=True):
+            # T of a greedy evaluation with no success is NaN and leaves a gap in the curve.
+            vals = np.array([[e[key] for e in r["evaluations"]] for r in mine], float)
+            mean, std = np.nanmean(vals, axis=0), np.nanstd(vals, axis=0)
+            ax.plot(ep, mean, label=method)
+            ax.fill_between(ep, mean - std, mean + std, alpha=0.2)
+    for ax, (_, label, ref) in zip(axes, keys, strict=True):
+        ax.axhline(ref, color="k", ls="--", lw=0.8)
+        ax.set_xlabel("training episode")
+        ax.set_ylabel(label + " (greedy)")
+        ax.grid(alpha=0.3)
+    axes[2].set_title("dashed: lower bound", fontsize=9)
+    axes[0].set_title("dashed: rho_c", fontsize=9)
+    axes[1].set_title("dashed: rho_r", fontsize=9)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def compare(
+    mission_path: str,
+    out_dir: Path,
+    seeds: int = 5,
+    episodes: int = 300,
+    methods: tuple[str, ...] = METHODS,
+    jobs: int = 2,
+    eval_every: int = 10,
+    progress: bool = True,
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    mission = load_mission(mission_path)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tasks = [
+        (mission_path, m, s, episodes, str(out_dir / m / f"seed{s}"), eval_every) for m in methods for s in range(seeds)
+    ]
+    runs: list[dict[str, Any]] = []
+    jobs = max(1, min(jobs, len(tasks), os.cpu_count() or 1))
+    with ProcessPoolExecutor(jobs) as pool:
+        futures = [pool.submit(_train_one, t) for t in tasks]
+        for f in tqdm(as_completed(futures), total=len(futures), desc="runs", disable=not progress):
+            runs.append(f.result())
+    runs.sort(key=lambda r: (METHODS.index(r["method"]), r["seed"]))
+    bound = mission_bound(mission).completion_slots
+    eval_seed = Config.from_mission(mission, "hdwdrl").eval_seed
+    table = []
+    for m in methods:
+        mine = [r for r in runs if r["method"] == m]
+        meets = [first_meeting(r["evaluations"]) for r in mine]
+        table.append(
+            {
+                "method": m,
+                "first_meets_episode": [x for x in meets],
+                "final_success_rate": [r["final"]["success_rate"] for r in mine],
+                "final_coverage": [r["final"]["coverage"] for r in mine],
+                "final_communication": [r["final"]["communication"] for r in mine],
+                "final_completion_slot": [r["final"]["completion_slot"] for r in mine],
+                "wall_s": [r["wall_s"] for r in mine],
+                "slots": [r["slots"] for r in mine],
+            }
+        )
+    refs = {name: _final(mission, make_planner(name, seed=0), eval_seed) for name in ("lawnmower", "greedy", "random")}
+    summary = {"mission": mission.mission.name, "seeds": seeds, "episodes": episodes, "lower_bound_slots": bound}
+    summary.update({"methods": table, "reference": refs})
+    (out_dir / "compare.json").write_text(json.dumps({**summary, "runs": runs}, indent=1, default=float))
+    plot_curves(runs, out_dir / "curves.png", bound)
+    (out_dir / "compare.md").write_text(format_table(summary))
+    return summary
+
+
+def format_table(s: dict[str, Any]) -> str:
+    lines = [
+        f"Mission `{s['mission']}`, {s['seeds']} seeds x {s['episodes']} episodes; lower bound T >= "
+        f"{s['lower_bound_slots']} slots. 'Meets' = first training episode whose greedy policy succeeds in "
+        f">= {MEETS:.0%} of its evaluation episodes (never: counted as missing). Final = greedy policy after "
+        f"training on {FINAL_EPISODES} held-out episodes.",
+        "",
+        "| method | meets at episode | runs that meet | final success | final C(T) | final R(T) | final T (slots) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in s["methods"]:
+        meets = [x for x in row["first_meets_episode"] if x is not None]
+        lines.append(
+            f"| {row['method']} | {_ms(meets) if meets else 'never'} | {len(meets)}/{len(row['first_meets_episode'])} "
+            f"| {_ms(row['final_success_rate'])} | {_ms(row['final_coverage'])} | {_ms(row['final_communication'])} "
+            f"| {_ms(row['final_completion_slot'])} |"
+        )
+    for name, r in s["reference"].items():
+        lines.append(
+            f"| {name} (reference) | - | - | {r['success_rate']:.3f} | {r['coverage']:.3f} | "
+            f"{r['communication']:.3f} | {r['completion_slot']:.1f} |"
+        )
+    lines.append(f"| lower bound | - | - | - | - | - | {s['lower_bound_slots']} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,670 @@
+"""HDWDRL (paper section III) and the baselines it is compared with, in one learner.
+
+Read top to bottom, CleanRL style: the configuration, the networks, the weighting
+(episode level, step level, fusion), the agent that acts, the learner that trains, and the
+training loop. Every hyper-parameter comes from the mission's ``[training]`` table
+(section IV and Table II) through :class:`Config`; the few the paper leaves open are
+marked there and discussed in docs/PAPER.md.
+
+The methods differ only where the paper says they differ:
+
+=================  ======================  =====================  ==========================
+method             episode weight w_ep      step weight w_st        fused weight w_t
+=================  ======================  =====================  ==========================
+``hdwdrl``         actor-critic alpha_k     net, self-supervised   (1-delta) w_ep + delta w_st
+``hdwdrl-no-eac``  fixed [0.5, 0.5]         net, self-supervised   (1-delta) w_ep + delta w_st
+``hdwdrl-no-sws``  actor-critic alpha_k     none                   w_ep
+``static``         fixed [w, 1-w]           none                   w_ep
+``dynamic``        none                     state+history rule     w_st, and Q sees w (Envelope)
+=================  ======================  =====================  ==========================
+
+All use the same multi-head Q-network (one head per task, each with its own Bellman
+target, eq. 8-9), the same replay, epsilon schedule and priority-ordered masked choice.
+Each UAV has its own decision module (its own Q and step-level networks), as the paper
+says; the M modules are stored as one batched ensemble so they train in one pass.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import itertools
+import json
+import math
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from policies.methods import METHODS
+from policies.observation import GLOBAL_CONTEXT_DIM, EpisodeTracker, global_context, local_state_dim, local_states
+from policies.rollout import run_episodes
+from sim_bridge.mission import Mission
+from sim_bridge.world import N_ACTIONS, World, slot_start_masks
+
+
+# =============================================================================== configuration
+@dataclass
+class Config:
+    """All hyper-parameters of one training run (the mission's [training] plus the method)."""
+
+    method: str
+    seed: int
+    episodes: int
+    gamma: float
+    softmax_tau: float
+    ema_alpha: float
+    lr_actor_critic: float
+    lr_step_weight: float
+    lr_dqn: float
+    replay_size: int
+    target_update_steps: int
+    batch_size: int
+    hidden: int
+    epsilon_start: float
+    epsilon_end: float
+    epsilon_decay_slots: int
+    delta_0: float
+    delta_beta: float
+    delta_min: float
+    delta_max: float
+    lambda_reward: float
+    lambda_deficit: float
+    lambda_episode: float
+    static_weight_cov: float
+    # Open choices (docs/PAPER.md), not in the mission because they are not the paper's.
+    reward_scale: float = 100.0  # rewards x H*W: a new cell is worth 1, so is 1/HW of the data
+    learning_starts: int = 256  # transitions per UAV before the first update
+    alpha_noise: float = 0.1  # exploration of the episode-level actor
+    ac_updates: int = 20  # actor-critic gradient steps after each episode
+    huber_delta: float = 1.0
+    grad_clip: float = 10.0
+    share_parameters: bool = False  # one decision module for all UAVs (not the paper's)
+    eval_every: int = 10  # greedy evaluation period (episodes); 0 disables
+    eval_episodes: int = 10
+    eval_seed: int = 1_000_003  # never a training seed
+
+    @classmethod
+    def from_mission(cls, mission: Mission, method: str, seed: int = 0, **overrides: Any) -> Config:
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        t = mission.training
+        base = {f.name: getattr(t, f.name) for f in dataclasses.fields(cls) if hasattr(t, f.name)}
+        base.update(method=method, seed=seed, reward_scale=float(mission.area.rows * mission.area.cols))
+        base.update(overrides)
+        cfg = cls(**base)
+        for name in ("lr_actor_critic", "lr_step_weight", "lr_dqn", "batch_size", "episodes"):
+            if not getattr(cfg, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(cfg, name)}")
+        return cfg
+
+    # which parts the method has
+    @property
+    def uses_eac(self) -> bool:
+        return self.method in ("hdwdrl", "hdwdrl-no-sws")
+
+    @property
+    def uses_step_net(self) -> bool:
+        return self.method in ("hdwdrl", "hdwdrl-no-eac")
+
+    @property
+    def conditions_on_weight(self) -> bool:
+        return self.method == "dynamic"
+
+
+# =============================================================================== networks
+class EnsembleLinear(nn.Module):
+    """K independent linear layers applied to K batches at once: (K, n, i) -> (K, n, o)."""
+
+    def __init__(self, k: int, i: int, o: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(i)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(k, i, o).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(k, 1, o).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+def _mlp(k: int, sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in itertools.pairwise(sizes):
+        layers += [EnsembleLinear(k, a, b), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])  # no activation after the last layer
+
+
+class MultiHeadQ(nn.Module):
+    """Shared backbone, one value head per task: Q(x) -> (K, n, 2 heads, 4 actions)."""
+
+    def __init__(self, k: int, obs_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.backbone = nn.Sequential(_mlp(k, [obs_dim, hidden, hidden]), nn.ReLU())
+        self.heads = nn.ModuleList([_mlp(k, [hidden, hidden // 2, N_ACTIONS]) for _ in range(2)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.backbone(x)
+        return torch.stack([head(h) for head in self.heads], dim=2)
+
+
+class StepWeightNet(nn.Module):
+    """f_xi: two ReLU layers on [x_t, g_t], temperature-scaled softmax -> w_t^st (K, n, 2)."""
+
+    def __init__(self, k: int, in_dim: int, hidden: int, tau: float) -> None:
+        super().__init__()
+        self.net = _mlp(k, [in_dim, hidden, hidden, 2])
+        self.tau = tau
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self.net(x) / self.tau, dim=-1)
+
+
+class EpisodeActor(nn.Module):
+    """f_phi: MLP with ReLU hidden layers and a sigmoid output, alpha_k = f_phi(s_k^ep)."""
+
+    def __init__(self, hidden: int = 32) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(4, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
+        )
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.net(s)).squeeze(-1)
+
+
+class EpisodeCritic(nn.Module):
+    """V_psi(s_k^ep, alpha_k): the value of running an episode with weight alpha_k."""
+
+    def __init__(self, hidden: int = 32) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(5, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
+        )
+
+    def forward(self, s: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([s, alpha.unsqueeze(-1)], dim=-1)).squeeze(-1)
+
+
+# =============================================================================== weighting
+def normalize(v: np.ndarray, empty: str = "uniform") -> np.ndarray:
+    """L1-normalise the last axis. A zero vector becomes uniform, or stays zero (``empty="zero"``)."""
+    s = v.sum(axis=-1, keepdims=True)
+    fallback = np.full_like(v, 1.0 / v.shape[-1]) if empty == "uniform" else np.zeros_like(v)
+    return np.where(s > 0, v / np.where(s > 0, s, 1.0), fallback)
+
+
+def mixing_coefficient(cfg: Config, coverage: np.ndarray, comm: np.ndarray) -> np.ndarray:
+    """delta_t = clip(delta_0 + beta d_t, delta_min, delta_max), d_t = |(1-C) - (1-R)|."""
+    d = np.abs((1 - coverage) - (1 - comm))
+    return np.clip(cfg.delta_0 + cfg.delta_beta * d, cfg.delta_min, cfg.delta_max)
+
+
+def fuse(w_ep: np.ndarray, w_st: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """w_t = Normalize((1 - delta_t) w_k^ep + delta_t w_t^st)."""
+    delta = np.asarray(delta)[..., None]
+    return normalize((1 - delta) * w_ep + delta * w_st)
+
+
+def step_target(
+    cfg: Config, reward: np.ndarray, coverage: np.ndarray, comm: np.ndarray, w_ep: np.ndarray
+) -> np.ndarray:
+    """w_t^target = Normalize(l1 G_t + l2 b_t + l3 w_k^ep) for the step-level network.
+
+    G_t = Normalize([max(r_cov, 0), max(r_comm, 0)]) (zero when the step earned nothing, so
+    the term then drops out) and b_t = Normalize([1 - C(t), 1 - R(t)]).
+    """
+    g = normalize(np.maximum(reward, 0.0), empty="zero")
+    b = normalize(np.stack([1 - coverage, 1 - comm], axis=-1))
+    b = np.broadcast_to(b, g.shape)
+    return normalize(cfg.lambda_reward * g + cfg.lambda_deficit * b + cfg.lambda_episode * w_ep)
+
+
+class DynamicWeights:
+    """The [song2024energy]-style baseline: weights from the current state and history.
+
+    w_t = Normalize(b_t + (1 - Gbar_t)): the current deficits b_t = [1-C, 1-R] plus, per
+    task, how little it progressed recently (Gbar_t, an EMA over slots of the normalised
+    fleet progress [dC, dR]). No learning, no episode-level prior; the Q-network is
+    conditioned on w_t (a weight-conditioned vector Q, the closest public form,
+    Envelope-style). Vectorised over B environments; the same for every UAV of one.
+    """
+
+    def __init__(self, n_envs: int, ema: float) -> None:
+        self.ema = ema
+        self.g_bar = np.full((n_envs, 2), 0.5)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        self.g_bar[:] = 0.5
+        self._last = None
+
+    def weights(self, coverage: np.ndarray, comm: np.ndarray) -> np.ndarray:
+        """(B, 2) weights now; also folds the progress since the last call into the history."""
+        coverage, comm = np.asarray(coverage, float), np.asarray(comm, float)
+        if self._last is not None:
+            g = normalize(np.stack([coverage - self._last[0], comm - self._last[1]], -1).clip(0), empty="zero")
+            self.g_bar = (1 - self.ema) * self.g_bar + self.ema * g
+        self._last = (coverage.copy(), comm.copy())
+        b = normalize(np.stack([1 - coverage, 1 - comm], -1))
+        return normalize(b + (1 - self.g_bar))
+
+
+# =============================================================================== the agent
+class HdwdrlAgent(nn.Module):
+    """Everything a trained policy needs to act: Q ensemble, step-level net, episode actor."""
+
+    def __init__(self, cfg: Config, n_agents: int, obs_dim: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.n_agents = n_agents
+        self.obs_dim = obs_dim
+        k = 1 if cfg.share_parameters else n_agents
+        q_in = obs_dim + (2 if cfg.conditions_on_weight else 0)
+        self.q = MultiHeadQ(k, q_in, cfg.hidden)
+        self.step_net = (
+            StepWeightNet(k, obs_dim + GLOBAL_CONTEXT_DIM, cfg.hidden, cfg.softmax_tau) if cfg.uses_step_net else None
+        )
+        self.actor = EpisodeActor() if cfg.uses_eac else None
+        self.critic = EpisodeCritic() if cfg.uses_eac else None
+        # The last episode state of training: a deployed policy starts from it.
+        self.register_buffer("episode_state", torch.tensor([0.0, 0.0, 0.5, 0.5]))
+
+    # -- layout helpers: (B, M, D) numpy <-> (K, B*, D) torch ensemble batches
+    def _to_ens(self, x: np.ndarray) -> torch.Tensor:
+        t = torch.as_tensor(x, dtype=torch.float32).transpose(0, 1)  # (M, B, D)
+        if self.cfg.share_parameters:
+            t = t.reshape(1, -1, t.shape[-1])
+        return t
+
+    def _from_ens(self, t: torch.Tensor, b: int) -> torch.Tensor:
+        if self.cfg.share_parameters:
+            t = t.reshape(self.n_agents, b, *t.shape[2:])
+        return t.transpose(0, 1)  # (B, M, ...)
+
+    def episode_alpha(self, s_ep: np.ndarray, noise: float = 0.0, rng: np.random.Generator | None = None) -> float:
+        """alpha_k from the actor; fixed by the method when it has no episode level."""
+        if self.actor is None:
+            return self.cfg.static_weight_cov if self.cfg.method == "static" else 0.5
+        with torch.no_grad():
+            a = float(self.actor(torch.as_tensor(s_ep, dtype=torch.float32)))
+        if noise > 0 and rng is not None:
+            a = float(np.clip(a + noise * rng.standard_normal(), 0.01, 0.99))
+        return a
+
+    def step_weights(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(B, M, 2) w_t^st from the step-level net for local states x (B, M, D) and g (B, 7)."""
+        b = x.shape[0]
+        inp = np.concatenate([x, np.broadcast_to(g[:, None, :], (b, self.n_agents, g.shape[-1]))], axis=-1)
+        with torch.no_grad():
+            return self._from_ens(self.step_net(self._to_ens(inp)), b).numpy().astype(np.float64)
+
+    def weights(
+        self, x: np.ndarray, coverage: np.ndarray, comm: np.ndarray, alpha: float, dyn: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(B, M, 2) fused weights w_t = [w_cov, w_comm] for every UAV in every environment."""
+        b = x.shape[0]
+        w_ep = np.broadcast_to(np.array([alpha, 1 - alpha]), (b, self.n_agents, 2))
+        if self.cfg.method == "dynamic":
+            return np.broadcast_to(dyn[:, None, :], (b, self.n_agents, 2)).copy()
+        if self.step_net is None:
+            return w_ep.copy()
+        w_st = self.step_weights(x, global_context(coverage, comm, alpha))
+        return fuse(w_ep, w_st, mixing_coefficient(self.cfg, coverage, comm)[:, None])
+
+    def q_values(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(B, M, 2, 4) task-specific Q-values."""
+        b = x.shape[0]
+        inp = np.concatenate([x, w], axis=-1) if self.cfg.conditions_on_weight else x
+        with torch.no_grad():
+            return self._from_ens(self.q(self._to_ens(inp)), b).numpy()
+
+    def decide(
+        self, world: World, x: np.ndarray, w: np.ndarray, epsilon: float = 0.0, rng: np.random.Generator | None = None
+    ) -> np.ndarray:
+        """Priority-ordered epsilon-greedy choice on the scalarised Q = <w_t, Q_heads>."""
+        q = self.q_values(x, w)
+        scalar = np.einsum("bmh,bmha->bma", w, q)
+
+        def choose(m: int, mask: np.ndarray) -> np.ndarray:
+            s = np.where(mask, scalar[:, m], -np.inf)
+            a = s.argmax(axis=1)
+            if epsilon > 0 and rng is not None:
+                explore = rng.random(len(a)) < epsilon
+                if explore.any():
+                    rand = np.where(mask, rng.random(mask.shape), -1.0).argmax(axis=1)
+                    a = np.where(explore, rand, a)
+            return a
+
+        return world.decide(choose)
+
+
+class LearnedPlanner:
+    """A trained agent as a planner: ``act(world)`` is the greedy policy, batched over B."""
+
+    def __init__(self, agent: HdwdrlAgent, mission: Mission, name: str | None = None) -> None:
+        self.agent = agent
+        self.mission = mission
+        self.name = name or agent.cfg.method
+        self.alpha = agent.episode_alpha(agent.episode_state.numpy())
+        self._dyn = DynamicWeights(1, agent.cfg.ema_alpha)
+
+    def reset(self, world: World) -> None:
+        self._dyn = DynamicWeights(world.B, self.agent.cfg.ema_alpha)
+
+    def act(self, world: World) -> np.ndarray:
+        s = world.state
+        x = local_states(s, self.mission)
+        dyn = self._dyn.weights(s.coverage, s.comm_ratio) if self.agent.cfg.method == "dynamic" else None
+        w = self.agent.weights(x, s.coverage, s.comm_ratio, self.alpha, dyn)
+        return self.agent.decide(world, x, w)
+
+
+# =============================================================================== the learner
+class Replay:
+    """One ring buffer per UAV, stored as (M, capacity, ...) arrays."""
+
+    def __init__(self, m: int, capacity: int, obs_dim: int) -> None:
+        self.m, self.capacity = m, capacity
+        self.obs = np.zeros((m, capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((m, capacity, obs_dim), np.float32)
+        self.action = np.zeros((m, capacity), np.int64)
+        self.reward = np.zeros((m, capacity, 2), np.float32)
+        self.done = np.zeros((m, capacity), np.float32)
+        self.w = np.zeros((m, capacity, 2), np.float32)
+        self.next_w = np.zeros((m, capacity, 2), np.float32)
+        self.next_mask = np.zeros((m, capacity, N_ACTIONS), bool)
+        self.pos = 0
+        self.size = 0
+
+    def add(self, obs, action, reward, next_obs, done, w, next_w, next_mask) -> None:
+        i = self.pos
+        self.obs[:, i], self.action[:, i], self.reward[:, i] = obs, action, reward
+        self.next_obs[:, i], self.done[:, i] = next_obs, done
+        self.w[:, i], self.next_w[:, i], self.next_mask[:, i] = w, next_w, next_mask
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        idx = rng.integers(0, self.size, (self.m, n))
+        rows = np.arange(self.m)[:, None]
+        pick = {
+            "obs": self.obs,
+            "next_obs": self.next_obs,
+            "action": self.action,
+            "reward": self.reward,
+            "done": self.done,
+            "w": self.w,
+            "next_w": self.next_w,
+            "next_mask": self.next_mask,
+        }
+        return {k: torch.as_tensor(v[rows, idx]) for k, v in pick.items()}
+
+
+def epsilon_at(cfg: Config, slot: int) -> float:
+    """The paper's linear schedule eps_t = 1 - t / 7500 (1 - 0.0025), held at its end value."""
+    frac = min(slot / cfg.epsilon_decay_slots, 1.0)
+    return cfg.epsilon_start - frac * (cfg.epsilon_start - cfg.epsilon_end)
+
+
+def episode_return(mission: Mission, coverage: float, comm: float, completion_slot: int, slots: int) -> float:
+    """The episode-level critic's target: minus the completion time as a share of the budget.
+
+    A failed episode counts as the whole budget plus its shortfalls, so alpha is pushed toward
+    the weight that completes both tasks soonest (the objective P1).
+    """
+    budget = mission.slots_per_budget
+    if completion_slot > 0:
+        return -completion_slot / budget
+    short = max(0.0, mission.task.rho_c - coverage) + max(0.0, mission.task.rho_r - comm)
+    return -(max(slots, budget) / budget) - short
+
+
+class Learner:
+    """Trains an HdwdrlAgent online in one environment (B = 1), episode after episode."""
+
+    def __init__(self, mission: Mission, cfg: Config) -> None:
+        self.mission, self.cfg = mission, cfg
+        self.M = mission.uav.count
+        self.obs_dim = local_state_dim(mission)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.agent = HdwdrlAgent(cfg, self.M, self.obs_dim)
+        q_in = self.obs_dim + (2 if cfg.conditions_on_weight else 0)
+        self.target_q = MultiHeadQ(1 if cfg.share_parameters else self.M, q_in, cfg.hidden)
+        self.target_q.load_state_dict(self.agent.q.state_dict())
+        self.q_opt = torch.optim.Adam(self.agent.q.parameters(), lr=cfg.lr_dqn, fused=True)
+        self.step_opt = (
+            torch.optim.Adam(self.agent.step_net.parameters(), lr=cfg.lr_step_weight, fused=True) if self.agent.step_net else None
+        )
+        if self.agent.actor is not None:
+            self.actor_opt = torch.optim.Adam(self.agent.actor.parameters(), lr=cfg.lr_actor_critic, fused=True)
+            self.critic_opt = torch.optim.Adam(self.agent.critic.parameters(), lr=cfg.lr_actor_critic, fused=True)
+        self.replay = Replay(self.M, cfg.replay_size, self.obs_dim)
+        self.world = World(mission, 1, seed=cfg.seed)
+        self.tracker = EpisodeTracker(cfg.ema_alpha)
+        self.dyn = DynamicWeights(1, cfg.ema_alpha)
+        self.episode_buffer: list[tuple[np.ndarray, float, float]] = []
+        self.slots = 0
+        self.updates = 0
+
+    # -- one DQN update, both heads with their own Bellman targets
+    def _q_update(self) -> float:
+        cfg, b = self.cfg, self.replay.sample(self.cfg.batch_size, self.rng)
+        share = cfg.share_parameters
+
+        def ens(t: torch.Tensor) -> torch.Tensor:  # (M, n, ...) -> ensemble layout
+            return t.reshape(1, -1, *t.shape[2:]) if share else t
+
+        def back(t: torch.Tensor) -> torch.Tensor:
+            return t.reshape(self.M, -1, *t.shape[2:]) if share else t
+
+        obs, nxt = b["obs"], b["next_obs"]
+        if cfg.conditions_on_weight:
+            obs, nxt = torch.cat([obs, b["w"]], -1), torch.cat([nxt, b["next_w"]], -1)
+        q = back(self.agent.q(ens(obs)))  # (M, n, 2, 4)
+        q_a = q.gather(3, b["action"][:, :, None, None].expand(-1, -1, 2, 1)).squeeze(3)
+        with torch.no_grad():
+            # a* = the action the fused-weight policy would take in x' (eq. 8-9: Q under pi).
+            q_next = back(self.agent.q(ens(nxt)))
+            scal = torch.einsum("mnh,mnha->mna", b["next_w"], q_next).masked_fill(~b["next_mask"], -1e9)
+            a_star = scal.argmax(-1)
+            q_tgt = back(self.target_q(ens(nxt))).gather(3, a_star[:, :, None, None].expand(-1, -1, 2, 1)).squeeze(3)
+            y = b["reward"] + cfg.gamma * (1 - b["done"])[..., None] * q_tgt
+        loss = F.smooth_l1_loss(q_a, y, beta=cfg.huber_delta, reduction="none").mean(dim=(0, 1)).sum()
+        self.q_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.agent.q.parameters(), cfg.grad_clip)
+        self.q_opt.step()
+        self.updates += 1
+        if self.updates % cfg.target_update_steps == 0:
+            self.target_q.load_state_dict(self.agent.q.state_dict())
+        return float(loss.detach())
+
+    def _step_update(self, x: np.ndarray, g: np.ndarray, target: np.ndarray) -> float:
+        """L_xi = ||w_st - w_target||^2 on this slot's samples (online, self-supervised)."""
+        inp = np.concatenate([x, np.broadcast_to(g[:, None, :], (x.shape[0], self.M, g.shape[-1]))], axis=-1)
+        w_st = self.agent._from_ens(self.agent.step_net(self.agent._to_ens(inp)), x.shape[0])
+        loss = ((w_st - torch.as_tensor(target, dtype=torch.float32)) ** 2).sum(-1).mean()
+        self.step_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.step_opt.step()
+        return float(loss.detach())
+
+    def _episode_update(self, s_ep: np.ndarray, alpha: float, ret: float) -> tuple[float, float]:
+        """Critic regresses the episode return; the actor climbs V(s, f_phi(s))."""
+        self.episode_buffer.append((s_ep, alpha, ret))
+        s = torch.as_tensor(np.array([e[0] for e in self.episode_buffer]), dtype=torch.float32)
+        a = torch.as_tensor([e[1] for e in self.episode_buffer], dtype=torch.float32)
+        r = torch.as_tensor([e[2] for e in self.episode_buffer], dtype=torch.float32)
+        c_loss = a_loss = torch.tensor(0.0)
+        for _ in range(self.cfg.ac_updates):
+            c_loss = F.mse_loss(self.agent.critic(s, a), r)
+            self.critic_opt.zero_grad(set_to_none=True)
+            c_loss.backward()
+            self.critic_opt.step()
+            a_loss = -self.agent.critic(s, self.agent.actor(s)).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            a_loss.backward()
+            self.actor_opt.step()
+        return float(c_loss.detach()), float(a_loss.detach())
+
+    def _weights(self, x: np.ndarray, alpha: float) -> np.ndarray:
+        st = self.world.state
+        dyn = self.dyn.weights(st.coverage, st.comm_ratio) if self.cfg.method == "dynamic" else None
+        return self.agent.weights(x, st.coverage, st.comm_ratio, alpha, dyn)
+
+    def run_episode(self) -> dict[str, float]:
+        """One training episode: act, store, learn every slot; episode-level update at the end."""
+        cfg, w = self.cfg, self.world
+        w.reset()
+        self.dyn.reset()
+        s_ep = self.tracker.state()
+        alpha = self.agent.episode_alpha(s_ep, cfg.alpha_noise, self.rng)
+        st = w.state
+        x = local_states(st, self.mission)
+        wt = self._weights(x, alpha)
+        q_losses, step_losses, w_cov = [], [], []
+        while not w.done[0]:
+            eps = epsilon_at(cfg, self.slots)
+            cov0, comm0 = st.coverage.copy(), st.comm_ratio.copy()
+            actions = self.agent.decide(w, x, wt, eps, self.rng)
+            res = w.step(actions)
+            self.slots += 1
+            reward = res.reward[0] * cfg.reward_scale  # (M, 2)
+            x2 = local_states(st, self.mission)
+            wt2 = self._weights(x2, alpha)
+            can_fly = w.active & ~w.done[:, None]
+            mask2 = slot_start_masks(st.cell, st.departed & can_fly, can_fly, (w.H, w.W))[0]
+            self.replay.add(x[0], actions[0], reward, x2[0], float(res.done[0]), wt[0], wt2[0], mask2)
+            if self.agent.step_net is not None:
+                w_ep = np.broadcast_to(np.array([alpha, 1 - alpha]), (self.M, 2))
+                tgt = step_target(cfg, reward, cov0[0], comm0[0], w_ep)
+                step_losses.append(self._step_update(x, global_context(cov0, comm0, alpha), tgt[None]))
+            if self.replay.size >= cfg.learning_starts:
+                q_losses.append(self._q_update())
+            w_cov.append(float(wt[0, :, 0].mean()))
+            x, wt = x2, wt2
+        m = w.metrics()
+        done_t = int(m["completion_slot"][0])
+        cov_t = float(w.at_completion[0, 0]) if done_t > 0 else float(m["coverage"][0])
+        comm_t = float(w.at_completion[0, 1]) if done_t > 0 else float(m["communication"][0])
+        ret = episode_return(self.mission, cov_t, comm_t, done_t, int(m["slots"][0]))
+        c_loss = a_loss = float("nan")
+        if self.agent.actor is not None:
+            c_loss, a_loss = self._episode_update(s_ep, alpha, ret)
+        self.tracker.update(cov_t, comm_t, alpha)
+        self.agent.episode_state.copy_(torch.as_tensor(self.tracker.state()))
+        return {
+            "coverage": cov_t,
+            "communication": comm_t,
+            "completion_slot": done_t,
+            "success": float(done_t > 0),
+            "slots": int(m["slots"][0]),
+            "epsilon": epsilon_at(cfg, self.slots),
+            "alpha": alpha,
+            "w_cov_mean": float(np.mean(w_cov)) if w_cov else float("nan"),
+            "loss_q": float(np.mean(q_losses)) if q_losses else float("nan"),
+            "loss_step": float(np.mean(step_losses)) if step_losses else float("nan"),
+            "loss_critic": c_loss,
+            "loss_actor": a_loss,
+            "episode_return": ret,
+        }
+
+
+# =============================================================================== training loop
+@dataclass
+class TrainResult:
+    agent: HdwdrlAgent
+    episodes: list[dict[str, float]] = field(default_factory=list)
+    evaluations: list[dict[str, float]] = field(default_factory=list)
+    wall_s: float = 0.0
+    slots: int = 0
+
+
+def greedy_evaluation(agent: HdwdrlAgent, mission: Mission, episodes: int, seed: int) -> dict[str, float]:
+    """Greedy (epsilon = 0) batched episodes on seeds the training never sees."""
+    r = run_episodes(mission, LearnedPlanner(agent, mission), episodes, seed)
+    ok = r.completion_slot > 0
+    return {
+        "success_rate": float(ok.mean()),
+        "coverage": float(r.coverage.mean()),
+        "communication": float(r.communication.mean()),
+        "completion_slot": float(r.completion_slot[ok].mean()) if ok.any() else float("nan"),
+    }
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def train(
+    mission: Mission,
+    cfg: Config,
+    out_dir: Path | None = None,
+    progress: bool = True,
+    on_episode: Callable[[int, dict[str, float]], None] | None = None,
+) -> TrainResult:
+    """Train one method for ``cfg.episodes`` episodes; write CSV, TensorBoard and checkpoints."""
+    from tqdm import tqdm
+
+    seed_everything(cfg.seed)
+    torch.set_num_threads(1)  # small networks: threads cost more than they give, and break bit-reproducibility
+    learner = Learner(mission, cfg)
+    result = TrainResult(agent=learner.agent)
+    writer = csv_file = csv_writer = None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out_dir / "tb"))
+        csv_file = open(out_dir / "episodes.csv", "w", newline="")  # noqa: SIM115 - closed below
+        (out_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    t0 = time.perf_counter()
+    bar = tqdm(range(1, cfg.episodes + 1), desc=cfg.method, unit="ep", disable=not progress)
+    try:
+        for k in bar:
+            row = {"episode": k, **learner.run_episode()}
+            if cfg.eval_every and (k % cfg.eval_every == 0 or k == cfg.episodes):
+                ev = greedy_evaluation(learner.agent, mission, cfg.eval_episodes, cfg.eval_seed)
+                result.evaluations.append({"episode": k, **ev})
+                row.update({f"eval_{key}": v for key, v in ev.items()})
+            row["wall_s"] = time.perf_counter() - t0
+            result.episodes.append(row)
+            if csv_file is not None:
+                if csv_writer is None:
+                    keys = list(row) + [
+                        f"eval_{k2}" for k2 in ("success_rate", "coverage", "communication", "completion_slot")
+                    ]
+                    csv_writer = csv.DictWriter(csv_file, fieldnames=list(dict.fromkeys(keys)), restval="")
+                    csv_writer.writeheader()
+                csv_writer.writerow(row)
+                csv_file.flush()
+            if writer is not None:
+                for key, v in row.items():
+                    if key != "episode" and isinstance(v, int | float) and math.isfinite(v):
+                        writer.add_scalar(key, v, k)
+            bar.set_postfix(
+                C=f"{row['coverage']:.2f}",
+                R=f"{row['communication']:.2f}",
+                T=row["completion_slot"],
+                eps=f"{row['epsilon']:.2f}",
+            )
+            if on_episode is not None:
+                on_episode(k, row)
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+        if csv_file is not None:
+            csv_file.close()
+    result.wall_s = time.perf_counter() - t0
+    result.slots = learner.slots
+    return result

@@ -1,0 +1,139 @@
+"""Training end to end on the small mission: it learns, it saves, and what it saves acts the same."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import MISSIONS, ROOT, variant
+
+from policies import checkpoint
+from policies.errors import CheckpointError
+from policies.hdwdrl import Config, LearnedPlanner, train
+from policies.reference import make_planner
+from policies.rollout import run_episodes
+from sim_bridge.world import World
+
+
+@pytest.fixture(scope="module")
+def trained(small):
+    """hdwdrl on small.toml for 40 episodes (a few seconds), epsilon annealed over 1500 slots."""
+    cfg = Config.from_mission(small, "hdwdrl", seed=0, episodes=40, eval_every=0, epsilon_decay_slots=1500)
+    return train(small, cfg, progress=False)
+
+
+def _mean_t(results, budget: int = 86) -> float:
+    return float(np.where(results.completion_slot > 0, results.completion_slot, budget).mean())
+
+
+def test_short_training_beats_random(small, trained) -> None:
+    """A pilot would see the trained fleet finish the small mission much sooner than random moves."""
+    learned = run_episodes(small, LearnedPlanner(trained.agent, small), 30, seed=777)
+    rnd = run_episodes(small, make_planner("random", seed=1), 30, seed=777)
+    assert learned.collisions.sum() == 0
+    assert (learned.completion_slot > 0).mean() >= 0.8
+    assert _mean_t(learned) < 0.6 * _mean_t(rnd)
+
+
+def test_checkpoint_round_trip_gives_identical_actions(small, trained, tmp_path) -> None:
+    pt = checkpoint.save(tmp_path / "p.pt", trained.agent, small)
+    agent, info = checkpoint.load(pt, small)
+    assert info["method"] == "hdwdrl" and info["n_agents"] == 2
+    a, b = LearnedPlanner(trained.agent, small), LearnedPlanner(agent, small)
+    wa, wb = World(small, 8, seed=5), World(small, 8, seed=5)
+    a.reset(wa)
+    b.reset(wb)
+    while not wa.done.all():
+        xa, xb = a.act(wa), b.act(wb)
+        assert np.array_equal(xa, xb)
+        wa.step(xa)
+        wb.step(xb)
+    assert not list(tmp_path.glob(".*")), "temporary files left behind"
+
+
+def test_checkpoint_for_another_mission_is_refused(small, trained, tmp_path) -> None:
+    pt = checkpoint.save(tmp_path / "p.pt", trained.agent, small)
+    other = variant("small", uav={"count": 3})
+    with pytest.raises(CheckpointError, match=r"differs from 'small' in uav\.count \(2 in training, 3 here\)"):
+        checkpoint.load(pt, other)
+    # a different name or training schedule does not matter: the physics and task are the same
+    same = variant("small", mission={"name": "renamed"}, training={"episodes": 5})
+    checkpoint.load(pt, same)
+
+
+def test_corrupt_checkpoints_give_one_line(small, trained, tmp_path) -> None:
+    pt = checkpoint.save(tmp_path / "p.pt", trained.agent, small)
+    blob = pt.read_bytes()
+    pt.write_bytes(blob[:-10] + b"0123456789")
+    with pytest.raises(CheckpointError, match="weights do not match"):
+        checkpoint.load(pt, small)
+    meta = pt.with_suffix(".json")
+    meta.write_text("{not json")
+    with pytest.raises(CheckpointError, match="unreadable checkpoint metadata"):
+        checkpoint.load(pt, small)
+    meta.unlink()
+    with pytest.raises(CheckpointError, match="metadata not found"):
+        checkpoint.load(pt, small)
+    # a .pt that is not a torch file but whose hash matches its metadata
+    junk = tmp_path / "junk.pt"
+    checkpoint.save(junk, trained.agent, small)
+    info = json.loads(junk.with_suffix(".json").read_text())
+    junk.write_bytes(b"not a zip file at all")
+    import hashlib
+
+    info["weights_sha256"] = hashlib.sha256(b"not a zip file at all").hexdigest()
+    junk.with_suffix(".json").write_text(json.dumps(info))
+    with pytest.raises(CheckpointError, match="unusable weights"):
+        checkpoint.load(junk, small)
+
+
+def _planner(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "planner.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+def test_train_and_evaluate_from_the_command_line(tmp_path) -> None:
+    """planner train writes a checkpoint, CSV and TensorBoard; planner evaluate --policy loads it."""
+    small = str(MISSIONS / "small.toml")
+    out = tmp_path / "run"
+    p = _planner("train", "--mission", small, "--method", "static", "--episodes", "3", "--seed", "1", "--out", str(out), "--eval-every", "3")
+    assert p.returncode == 0, p.stderr
+    assert (out / "policy.pt").exists() and (out / "policy.json").exists()
+    rows = (out / "episodes.csv").read_text().splitlines()
+    assert len(rows) == 4 and "epsilon" in rows[0] and "alpha" in rows[0] and "loss_q" in rows[0]
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    p = _planner("evaluate", "--mission", small, "--policy", str(out / "policy.pt"), "--episodes", "4", "--json")
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["method"] == "static" and s["episodes"] == 4 and s["collisions"] == 0
+    # the same checkpoint against the paper's mission: refused, one line, nothing overwritten
+    before = (out / "policy.pt").read_bytes()
+    p = _planner("evaluate", "--mission", str(MISSIONS / "paper-default.toml"), "--policy", str(out / "policy.pt"))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "trained on mission 'small'" in p.stderr
+    assert (out / "policy.pt").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("args", "expect"),
+    [
+        (["train", "--mission", "M", "--method", "ppo", "--out", "x"], "invalid choice: 'ppo'"),
+        (["train", "--mission", "M", "--method", "hdwdrl", "--episodes", "0", "--out", "x"], "must be positive"),
+        (["evaluate", "--mission", "M", "--policy", "/nonexistent/p.pt"], "metadata not found"),
+        (["evaluate", "--mission", "M"], "give --method or --policy"),
+    ],
+)
+def test_training_cli_bad_input(args: list[str], expect: str, tmp_path) -> None:
+    args = [str(MISSIONS / "small.toml") if a == "M" else a for a in args]
+    p = _planner(*args)
+    assert p.returncode == 2
+    assert len(p.stderr.strip().splitlines()) == 1 and expect in p.stderr, p.stderr
+
+
+def test_negative_learning_rate_in_mission_file(tmp_path) -> None:
+    bad = tmp_path / "m.toml"
+    bad.write_text((MISSIONS / "small.toml").read_text().replace("lr_dqn = 1.0e-3", "lr_dqn = -1.0e-3"))
+    p = _planner("train", "--mission", str(bad), "--method", "hdwdrl", "--out", str(tmp_path / "o"))
+    assert p.returncode == 2 and "training.lr_dqn" in p.stderr
+    assert not (tmp_path / "o").exists()
