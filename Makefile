@@ -16,8 +16,12 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The main job until the planner service exists: the shipped HDWDRL policy on the paper's
+# mission, next to the lower bound and the best reference planner.
 demo: $(STAMP)
-	$(BIN)/planner evaluate --mission missions/paper-default.toml --method lawnmower --episodes 100
+	$(BIN)/planner bound --mission missions/paper-default.toml
+	$(BIN)/planner evaluate --mission missions/paper-default.toml --method hdwdrl --episodes 100 --seed 2026
+	$(BIN)/planner evaluate --mission missions/paper-default.toml --method lawnmower --episodes 100 --seed 2026
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -101,7 +101,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     out = Path(args.out)
     res = train(mission, cfg, out_dir=out, progress=sys.stderr.isatty() or args.progress)
-    pt = checkpoint.save(out / "policy.pt", res.agent, mission, {"trained_episodes": args.episodes, "seed": args.seed})
+    meta = {"trained_episodes": args.episodes, "seed": args.seed}
+    pt = checkpoint.save(out / "policy.pt", res.agent, mission, meta)
+    if res.best is not None:
+        checkpoint.save(out / "best.pt", res.best, mission, {**meta, "selected_at_episode": res.best_episode})
     last = res.episodes[-1]
     print(
         f"trained {args.method} on {mission.mission.name}: {args.episodes} episodes, {res.slots} slots in "
@@ -115,6 +118,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         )
     print(f"  last episode: C(T) {last['coverage']:.3f}, R(T) {last['communication']:.3f}, T {last['completion_slot']}")
     print(f"  checkpoint {pt} (+ .json), log {out / 'episodes.csv'}, TensorBoard {out / 'tb'}")
+    if res.best is not None:
+        print(f"  best greedy evaluation at episode {res.best_episode}: {out / 'best.pt'}")
     return 0
 
 

@@ -37,6 +37,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
+        os.fchmod(fd, 0o644)  # mkstemp's 0600 would hide a shipped checkpoint from other users
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

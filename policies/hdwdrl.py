@@ -26,6 +26,7 @@ says; the M modules are stored as one batched ensemble so they train in one pass
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import itertools
@@ -440,7 +441,9 @@ class Learner:
         self.target_q.load_state_dict(self.agent.q.state_dict())
         self.q_opt = torch.optim.Adam(self.agent.q.parameters(), lr=cfg.lr_dqn, fused=True)
         self.step_opt = (
-            torch.optim.Adam(self.agent.step_net.parameters(), lr=cfg.lr_step_weight, fused=True) if self.agent.step_net else None
+            torch.optim.Adam(self.agent.step_net.parameters(), lr=cfg.lr_step_weight, fused=True)
+            if self.agent.step_net
+            else None
         )
         if self.agent.actor is not None:
             self.actor_opt = torch.optim.Adam(self.agent.actor.parameters(), lr=cfg.lr_actor_critic, fused=True)
@@ -580,11 +583,19 @@ class Learner:
 # =============================================================================== training loop
 @dataclass
 class TrainResult:
-    agent: HdwdrlAgent
+    agent: HdwdrlAgent  # after the last episode
     episodes: list[dict[str, float]] = field(default_factory=list)
     evaluations: list[dict[str, float]] = field(default_factory=list)
     wall_s: float = 0.0
     slots: int = 0
+    best: HdwdrlAgent | None = None  # the agent at its best greedy evaluation
+    best_episode: int = 0
+
+
+def _eval_key(e: dict[str, float]) -> tuple[float, float]:
+    """Order greedy evaluations: more successes first, then a shorter mean T."""
+    t = e["completion_slot"]
+    return (e["success_rate"], -t if math.isfinite(t) else -math.inf)
 
 
 def greedy_evaluation(agent: HdwdrlAgent, mission: Mission, episodes: int, seed: int) -> dict[str, float]:
@@ -627,6 +638,7 @@ def train(
         writer = SummaryWriter(str(out_dir / "tb"))
         csv_file = open(out_dir / "episodes.csv", "w", newline="")  # noqa: SIM115 - closed below
         (out_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    best_eval: dict[str, float] = {}
     t0 = time.perf_counter()
     bar = tqdm(range(1, cfg.episodes + 1), desc=cfg.method, unit="ep", disable=not progress)
     try:
@@ -635,6 +647,10 @@ def train(
             if cfg.eval_every and (k % cfg.eval_every == 0 or k == cfg.episodes):
                 ev = greedy_evaluation(learner.agent, mission, cfg.eval_episodes, cfg.eval_seed)
                 result.evaluations.append({"episode": k, **ev})
+                if result.best is None or _eval_key(ev) > _eval_key(best_eval):
+                    best_eval = ev
+                    result.best = copy.deepcopy(learner.agent)
+                    result.best_episode = k
                 row.update({f"eval_{key}": v for key, v in ev.items()})
             row["wall_s"] = time.perf_counter() - t0
             result.episodes.append(row)

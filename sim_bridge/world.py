@@ -318,7 +318,8 @@ class World:
     def _resolve(self, actions: np.ndarray, can_fly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Apply the priority rule to simultaneous requests; returns (new cells, moved).
 
-        Equivalent to checking UAV 0, then 1, ... against ``legal_mask``, but vectorised:
+        Equivalent to checking UAV 0, then 1, ... against the masks of
+        :func:`decide_sequential`, but vectorised:
         UAV m's legality depends only on UAVs j < m, so iterating "assume the current
         guess, recompute legality" reaches the sequential answer in at most M rounds
         (usually two: the first guess is right whenever nobody conflicts).
@@ -327,18 +328,17 @@ class World:
         cur = s.cell
         tgt = cur + MOVES[actions]  # (B, M, 2)
         inb = _on_grid(tgt, (self.H, self.W))
-        active = can_fly
         can = inb & can_fly
         cur_flat = self._flat(cur)
         tgt_flat = np.where(inb, self._flat(tgt), -1)
-        cur_block = s.departed & active
+        cur_block = s.departed & can_fly
         # Conflicts with lower-priority UAVs' current cells do not depend on the guess.
         vs_cur = (tgt_flat[:, :, None] == cur_flat[:, None, :]) & cur_block[:, None, :] & self._lower_prio
         can &= ~vs_cur.any(axis=2)
         ok = can.copy()
         for _ in range(self.M):
             new_flat = np.where(ok, tgt_flat, cur_flat)
-            new_block = cur_block | (ok & active)
+            new_block = cur_block | ok
             vs_new = (tgt_flat[:, :, None] == new_flat[:, None, :]) & new_block[:, None, :] & self._higher_prio
             nxt = can & ~vs_new.any(axis=2)
             if np.array_equal(nxt, ok):
@@ -403,7 +403,7 @@ class World:
             finished = met
         else:
             finished = s.captured.all(axis=(1, 2)) & (s.gu_data <= 0).all(axis=1)
-        ended = live & (finished | ~(s.energy_j >= self.e_slot * (1 - 1e-12)).any(axis=1))
+        ended = live & (finished | ~self.active.any(axis=1))
         self.done |= ended
 
         if task.reward == "increment":
