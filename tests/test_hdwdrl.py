@@ -27,7 +27,15 @@ from policies.observation import local_state_dim
 def test_every_hyper_parameter_comes_from_the_mission(paper) -> None:
     cfg = Config.from_mission(paper, "hdwdrl")
     t = paper.training
-    for name in ("gamma", "softmax_tau", "lr_dqn", "replay_size", "target_update_steps", "delta_0", "epsilon_decay_slots"):
+    for name in (
+        "gamma",
+        "softmax_tau",
+        "lr_dqn",
+        "replay_size",
+        "target_update_steps",
+        "delta_0",
+        "epsilon_decay_slots",
+    ):
         assert getattr(cfg, name) == getattr(t, name)
     assert cfg.reward_scale == 100
 

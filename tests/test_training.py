@@ -91,14 +91,30 @@ def test_corrupt_checkpoints_give_one_line(small, trained, tmp_path) -> None:
 
 
 def _planner(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "planner.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "planner.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
 
 
 def test_train_and_evaluate_from_the_command_line(tmp_path) -> None:
     """planner train writes a checkpoint, CSV and TensorBoard; planner evaluate --policy loads it."""
     small = str(MISSIONS / "small.toml")
     out = tmp_path / "run"
-    p = _planner("train", "--mission", small, "--method", "static", "--episodes", "3", "--seed", "1", "--out", str(out), "--eval-every", "3")
+    p = _planner(
+        "train",
+        "--mission",
+        small,
+        "--method",
+        "static",
+        "--episodes",
+        "3",
+        "--seed",
+        "1",
+        "--out",
+        str(out),
+        "--eval-every",
+        "3",
+    )
     assert p.returncode == 0, p.stderr
     assert (out / "policy.pt").exists() and (out / "policy.json").exists()
     rows = (out / "episodes.csv").read_text().splitlines()
@@ -137,3 +153,14 @@ def test_negative_learning_rate_in_mission_file(tmp_path) -> None:
     p = _planner("train", "--mission", str(bad), "--method", "hdwdrl", "--out", str(tmp_path / "o"))
     assert p.returncode == 2 and "training.lr_dqn" in p.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_shipped_policy_meets_the_target(paper) -> None:
+    """The policy the service flies by default completes the paper's mission near the bound."""
+    agent, info = checkpoint.load(checkpoint.shipped(paper), paper)
+    assert info["method"] == "hdwdrl"
+    r = run_episodes(paper, LearnedPlanner(agent, paper), 40, seed=4242)
+    ok = r.completion_slot > 0
+    assert ok.mean() >= 0.95
+    assert r.completion_slot[ok].mean() <= 1.3 * 15
+    assert r.collisions.sum() == 0
