@@ -355,19 +355,30 @@ class World:
         another UAV) is not flown: the UAV holds its cell, and the hold is counted. Finished
         environments do not change until they are reset.
         """
-        s = self.state
         actions = np.asarray(actions, dtype=np.int64).reshape(self.B, self.M)
         if actions.min(initial=0) < 0 or actions.max(initial=0) >= N_ACTIONS:
             raise ValueError(f"actions must be in [0, {N_ACTIONS})")
-        live = ~self.done
-        active = self.active & live[:, None]  # flies this slot
-
+        active = self.active & ~self.done[:, None]  # flies this slot
         # 1-2. decision and flight
         new_cell, moved = self._resolve(actions, active)
+        return self.advance(new_cell, moved)
+
+    def advance(self, new_cell: np.ndarray, moved: np.ndarray) -> StepResult:
+        """The rest of the slot once the UAVs have reached ``new_cell`` (B, M, 2).
+
+        ``moved`` (B, M) says which UAVs flew to a new cell this slot. ``step`` calls this after
+        the priority rule; the MAVLink simulator calls it with the cells its vehicles actually
+        reached, so both run the same capture, mobility, channel, queue and energy code.
+        """
+        s = self.state
+        live = ~self.done
+        active = self.active & live[:, None]
+        moved = moved & active
         hovered = active & ~moved
-        s.cell[...] = new_cell
+        s.cell[...] = np.where(active[..., None], new_cell, s.cell)
         s.departed |= moved
         airborne = s.departed & active
+        new_cell = s.cell
 
         # 3. capture at the cell centre reached
         bi = self._bm_idx
