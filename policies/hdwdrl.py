@@ -48,7 +48,7 @@ from policies.methods import METHODS
 from policies.observation import GLOBAL_CONTEXT_DIM, EpisodeTracker, global_context, local_state_dim, local_states
 from policies.rollout import run_episodes
 from sim_bridge.mission import Mission
-from sim_bridge.world import N_ACTIONS, World, slot_start_masks
+from sim_bridge.world import N_ACTIONS, Chooser, World, slot_start_masks
 
 
 # =============================================================================== configuration
@@ -326,9 +326,18 @@ class HdwdrlAgent(nn.Module):
             return self._from_ens(self.q(self._to_ens(inp)), b).numpy()
 
     def decide(
-        self, world: World, x: np.ndarray, w: np.ndarray, epsilon: float = 0.0, rng: np.random.Generator | None = None
+        self,
+        decide_fn: Callable[[Chooser], np.ndarray],
+        x: np.ndarray,
+        w: np.ndarray,
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
     ) -> np.ndarray:
-        """Priority-ordered epsilon-greedy choice on the scalarised Q = <w_t, Q_heads>."""
+        """Priority-ordered epsilon-greedy choice on the scalarised Q = <w_t, Q_heads>.
+
+        ``decide_fn(choose)`` runs the priority order with masks: ``World.decide`` in training,
+        :func:`~policies.actions.decide_sequential` on the service's fleet state.
+        """
         q = self.q_values(x, w)
         scalar = np.einsum("bmh,bmha->bma", w, q)
 
@@ -342,7 +351,7 @@ class HdwdrlAgent(nn.Module):
                     a = np.where(explore, rand, a)
             return a
 
-        return world.decide(choose)
+        return decide_fn(choose)
 
 
 class LearnedPlanner:
@@ -363,7 +372,7 @@ class LearnedPlanner:
         x = local_states(s, self.mission)
         dyn = self._dyn.weights(s.coverage, s.comm_ratio) if self.agent.cfg.method == "dynamic" else None
         w = self.agent.weights(x, s.coverage, s.comm_ratio, self.alpha, dyn)
-        return self.agent.decide(world, x, w)
+        return self.agent.decide(world.decide, x, w)
 
 
 # =============================================================================== the learner
@@ -536,7 +545,7 @@ class Learner:
         while not w.done[0]:
             eps = epsilon_at(cfg, self.slots)
             cov0, comm0 = st.coverage.copy(), st.comm_ratio.copy()
-            actions = self.agent.decide(w, x, wt, eps, self.rng)
+            actions = self.agent.decide(w.decide, x, wt, eps, self.rng)
             res = w.step(actions)
             self.slots += 1
             reward = res.reward[0] * cfg.reward_scale  # (M, 2)
