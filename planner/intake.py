@@ -1,0 +1,76 @@
+"""The intake stage: zenoh subscriptions that validate and queue, nothing more.
+
+Zenoh calls back on its own threads, and a callback must neither block nor publish. So each
+callback only decodes (:class:`~sim_bridge.bus.Decoder` refuses and counts bad payloads) and
+puts the result on a queue; the service's loop drains the queue and applies it to the
+mission state in its own thread.
+"""
+
+from __future__ import annotations
+
+import queue
+from collections import Counter
+from typing import Any
+
+import zenoh
+
+from sim_bridge.bus import Capture, Decoder, GuReport, Keys, Status, Telemetry
+
+
+class Intake:
+    """Subscribes to one mission's telemetry, captures, GU reports, status and liveliness."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.session = session
+        self.keys = keys
+        self.decoder = Decoder()
+        self.inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self.received: Counter[str] = Counter()
+        self._subs: list = []
+
+    def start(self) -> Intake:
+        s, k = self.session, self.keys
+
+        def sub(key: str, kind: str, model) -> None:
+            def cb(sample: zenoh.Sample) -> None:
+                msg = self.decoder.decode(sample.payload.to_bytes(), model)
+                self.received[kind] += 1
+                if msg is not None:
+                    self.inbox.put((kind, msg))
+
+            self._subs.append(s.declare_subscriber(key, cb))
+
+        sub(k.telemetry(), "telemetry", Telemetry)
+        sub(k.capture(), "capture", Capture)
+        sub(k.gu_report(), "gu", GuReport)
+        sub(k.status, "status", Status)
+
+        def alive(kind: str, index: int):
+            def cb(sample: zenoh.Sample) -> None:
+                ident = Keys.last_id(str(sample.key_expr), index)
+                if ident is None:
+                    self.decoder.errors["bad_liveliness_key"] += 1
+                    return
+                up = sample.kind == zenoh.SampleKind.PUT
+                self.inbox.put((f"{kind}_{'up' if up else 'down'}", ident))
+
+            return cb
+
+        live = s.liveliness()
+        self._subs.append(live.declare_subscriber(k.alive_uav(), alive("uav", -1), history=True))
+        self._subs.append(live.declare_subscriber(k.alive_gu(), alive("gu", -1), history=True))
+        return self
+
+    def stop(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()
+
+    def drain(self, limit: int = 100_000) -> list[tuple[str, Any]]:
+        out = []
+        for _ in range(limit):
+            try:
+                out.append(self.inbox.get_nowait())
+            except queue.Empty:
+                break
+        return out
