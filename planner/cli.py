@@ -179,6 +179,52 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+    import time
+
+    from sim_bridge.simulator import SimulatedWorld
+
+    mission = load_mission(args.mission)
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # Ctrl-C or a service manager's SIGTERM: stop cleanly
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    world = SimulatedWorld(
+        mission,
+        speedup=args.speedup,
+        seed=args.seed,
+        base_port=args.base_port,
+        base_client_port=args.base_client_port,
+        zenoh_listen=tuple(args.zenoh_listen),
+        zenoh_connect=tuple(args.zenoh_connect),
+        zenoh_config=args.zenoh_config,
+        drop_rate=args.drop_rate,
+    )
+    try:
+        world.start()
+    except OSError as exc:
+        raise CliError(f"cannot start the simulator: {exc.strerror or exc}") from None
+    try:
+        print(f"simulating {mission.mission.name}: {mission.uav.count} UAVs, {mission.users.count} users, "
+              f"speedup {args.speedup:g}, zenoh {', '.join(args.zenoh_listen) or 'config'}", flush=True)  # fmt: skip
+        for v in world.fleet:
+            print(f"  UAV {v.sysid}: MAVSDK {v.connection_url}  (or udpout://127.0.0.1:{v.port})", flush=True)
+        t0 = time.monotonic()
+        while not stop.wait(1.0):
+            print(f"t {time.monotonic() - t0:6.1f} s  {world.status_line()}", flush=True)
+            if args.duration and time.monotonic() - t0 >= args.duration:
+                break
+    finally:
+        world.stop()
+    print("simulator stopped", flush=True)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from policies.methods import METHODS
     from policies.reference import PLANNERS
@@ -218,6 +264,19 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--eval-every", type=_positive_int, default=10)
     cp.add_argument("--out", default="runs/compare")
     cp.set_defaults(func=_cmd_compare)
+
+    sm = sub.add_parser("sim", help="run the simulated world: MAVLink UAVs, GU/channel simulator, telemetry bridge")
+    sm.add_argument("--mission", required=True)
+    sm.add_argument("--speedup", type=_positive_float, default=1.0, help="time warp of flight and energy")
+    sm.add_argument("--seed", type=_nonneg_int, default=0)
+    sm.add_argument("--base-port", type=_positive_int, default=14580, help="UDP port of UAV 1 (PX4 SITL: 14580)")
+    sm.add_argument("--base-client-port", type=_positive_int, default=14540, help="where UAV 1 sends (MAVSDK: 14540)")
+    sm.add_argument("--zenoh-listen", nargs="*", default=["tcp/127.0.0.1:7447"], help="zenoh endpoints to listen on")
+    sm.add_argument("--zenoh-connect", nargs="*", default=[], help="zenoh endpoints (router) to connect to")
+    sm.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file instead of the embedded defaults")
+    sm.add_argument("--drop-rate", type=float, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
+    sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
+    sm.set_defaults(func=_cmd_sim)
 
     bd = sub.add_parser("bound", help="lower bound on the completion time T of a mission")
     bd.add_argument("--mission", required=True)

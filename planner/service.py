@@ -187,7 +187,8 @@ class PlannerService:
                 st.vehicle_gone(s)
         h = self.mission.uav.altitude_m
         ground = [s for s, u in st.uavs.items() if u.alive and not u.lost and not u.airborne and s not in self.rtl]
-        threads = [threading.Thread(target=self._launch, args=(s, h)) for s in ground]
+        amsl = self.mission.mission.origin.altitude_m + h
+        threads = [threading.Thread(target=self._launch, args=(s, amsl)) for s in ground]
         for t in threads:
             t.start()
         for t in threads:

@@ -1,0 +1,206 @@
+"""The simulated world behind real interfaces: the bridge on zenoh, `planner sim`, and the promise
+that a policy trained offline flies the same mission over MAVLink."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import MISSIONS, ROOT
+
+from planner.mavlink_out import VehicleLink
+from policies.actions import MOVES
+from policies.reference import make_planner
+from sim_bridge.bus import Decoder, GuReport, Keys, Telemetry, open_session
+from sim_bridge.geo import Grid
+from sim_bridge.simulator import SimulatedWorld
+from sim_bridge.telemetry_bridge import TelemetryBridge
+from sim_bridge.vehicle import SoftwareUav
+from sim_bridge.world import World
+
+
+def _wait(pred, timeout: float, poll: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return pred()
+
+
+def test_bridge_republishes_a_vehicle_and_notices_its_loss(small) -> None:
+    """A ground station on zenoh sees the vehicle's position and mode, and sees it vanish when
+    its heartbeat stops."""
+    keys = Keys("bridge-test")
+    got: list[Telemetry] = []
+    alive: list[tuple[str, str]] = []
+    dec = Decoder()
+    uav = SoftwareUav(small, 1, port=25010, client=("127.0.0.1", 25011))
+    with open_session(listen=["tcp/127.0.0.1:27510"]) as a, open_session(connect=["tcp/127.0.0.1:27510"]) as b:
+        sub = b.declare_subscriber(keys.telemetry(), lambda s: got.append(dec.decode(s.payload.to_bytes(), Telemetry)))
+        live = b.liveliness().declare_subscriber(
+            keys.alive_uav(), lambda s: alive.append((str(s.key_expr), str(s.kind))), history=True
+        )
+        uav.start()
+        bridge = TelemetryBridge(a, keys, ["udpout:127.0.0.1:25010"], heartbeat_timeout_s=1.5).start()
+        try:
+            assert _wait(lambda: len(got) >= 10, 5.0)
+            t = got[-1]
+            assert t is not None and t.sysid == 1 and t.mode == "hold" and not t.armed and t.landed == "on_ground"
+            lat, lon, _ = Grid.from_mission(small).cell_center_wgs84(0, 0)
+            assert abs(t.lat - lat) < 1e-6 and abs(t.lon - lon) < 1e-6
+            assert t.battery_pct == 100
+            assert _wait(lambda: any("PUT" in k for _, k in alive), 3.0)
+            uav.stop()
+            t_stop = time.monotonic()
+            assert _wait(lambda: any("DELETE" in k for _, k in alive), 4.0), alive
+            assert time.monotonic() - t_stop < 3.5
+            assert bridge.alive() == []
+        finally:
+            bridge.stop()
+            uav.stop()
+            sub.undeclare()
+            live.undeclare()
+    assert dec.total == 0
+
+
+def test_planner_sim_runs_and_stops_on_ctrl_c(small) -> None:
+    """`planner sim` serves MAVLink and zenoh, prints a status line a second, and Ctrl-C ends it
+    cleanly (exit 0, ports free again)."""
+    cmd = [sys.executable, "-m", "planner.cli", "sim", "--mission", str(MISSIONS / "small.toml"), "--speedup", "20",
+           "--base-port", "25020", "--base-client-port", "25030", "--zenoh-listen", "tcp/127.0.0.1:27520"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    reports: list[bytes] = []
+    try:
+        with open_session(connect=["tcp/127.0.0.1:27520"]) as s:
+            keys = Keys("small")
+            sub = s.declare_subscriber(keys.gu_report(), lambda x: reports.append(x.payload.to_bytes()))
+            links = [VehicleLink(f"udpout:127.0.0.1:{25020 + i}", i + 1).start() for i in range(2)]
+            try:
+                for link in links:
+                    assert link.arm() == 0
+                    assert link.takeoff(small.mission.origin.altitude_m + 50.0) == 0
+                # the slot clock starts once both are up: 10 users report each slot
+                assert _wait(lambda: len(reports) >= 20, 20.0), len(reports)
+            finally:
+                for link in links:
+                    link.stop()
+                sub.undeclare()
+        dec = Decoder()
+        msgs = [dec.decode(r, GuReport) for r in reports]
+        assert dec.total == 0 and {m.gu for m in msgs} == set(range(10))
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+    assert proc.returncode == 0, out
+    assert "simulator stopped" in out and out.count(" slot ") >= 1
+    # ports are free again
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 25020))
+    sock.close()
+
+
+def test_same_seed_same_moves_same_mission_over_mavlink(small) -> None:
+    """An episode of the training environment, replayed move by move through MAVLink guided
+    targets, gives the same C(t), R(t) and D_n(t) in the simulator, slot by slot."""
+    seed = 5
+    ref = World(small, 1, seed=seed)
+    p = make_planner("lawnmower")
+    p.reset(ref)
+    plan, trace = [], []
+    while not ref.done[0] and len(plan) < 30:
+        acts = p.act(ref)
+        before = ref.state.cell[0].copy()
+        ref.step(acts)
+        plan.append(np.where((ref.state.cell[0] != before).any(1)[:, None], ref.state.cell[0], -1))
+        trace.append((ref.state.coverage[0], ref.state.comm_ratio[0], ref.state.gu_data[0].copy()))
+    grid = Grid.from_mission(small)
+    sim = SimulatedWorld(small, speedup=50, seed=seed, base_port=25040, base_client_port=25050,
+                         zenoh_listen=("tcp/127.0.0.1:27540",), clock=False)  # fmt: skip
+    with sim:
+        links = [VehicleLink(f"udpout:127.0.0.1:{25040 + i}", i + 1).start() for i in range(2)]
+        try:
+            for link in links:
+                assert link.arm() == 0 and link.takeoff(small.mission.origin.altitude_m + 50.0) == 0
+            assert _wait(lambda: sim.positions()[1].all(), 20.0)
+            for k, targets in enumerate(plan):
+                for i, (r, c) in enumerate(targets):
+                    if r >= 0:
+                        links[i].goto(*grid.cell_center_wgs84(int(r), int(c), small.uav.altitude_m))
+
+                def arrived(targets=targets):
+                    """Every moving vehicle is over its target cell's centre (and has photographed it)."""
+                    for i, (r, c) in enumerate(targets):
+                        s = sim.fleet[i].state()
+                        x, y = grid.cell_center_local(int(r), int(c))
+                        if r >= 0 and np.hypot(s.x_m - x, s.y_m - y) > 1.0:
+                            return False
+                    return True
+
+                assert _wait(arrived, 5.0), f"slot {k + 1}: vehicles did not arrive"
+                st = sim.close_slot()
+                cov, comm, data = trace[k]
+                assert st["slot"] == k + 1
+                assert abs(st["coverage"] - cov) < 1e-12, f"slot {k + 1}"
+                assert np.allclose(sim.gu.world.state.gu_data[0], data, rtol=0, atol=1e-3), f"slot {k + 1}"
+                assert abs(sim.gu.world.state.comm_ratio[0] - comm) < 1e-9
+        finally:
+            for link in links:
+                link.stop()
+    assert len(plan) >= 10
+
+
+def test_garbage_and_stale_gu_payloads_never_reach_the_state(small) -> None:
+    """Random bytes, wrong versions, out-of-range values and old slots are refused and counted."""
+    from planner.intake import Intake
+    from planner.state import MissionState
+
+    keys = Keys("small")
+    state = MissionState(small, [1, 2])
+    good = GuReport(gu=3, slot=7, x_m=120.0, y_m=40.0, lat=47.4, lon=8.5, data_bits=5e7, serving_sysid=1, gain=1e-9)
+    with open_session(listen=["tcp/127.0.0.1:27560"]) as a, open_session(connect=["tcp/127.0.0.1:27560"]) as b:
+        intake = Intake(a, keys).start()
+        try:
+            time.sleep(0.3)
+            pub = b.declare_publisher(keys.gu_report(3))
+            rng = np.random.default_rng(0)
+            bad = [bytes(rng.integers(0, 256, n, dtype=np.uint8)) for n in (0, 1, 17, 300)]
+            bad += [b"{}", b"[]", b'{"v": 2, "kind": "gu"}', b"null", b'{"v": 1, "kind": "gu", "gu": -1}']
+            bad += [good.model_copy(update={"x_m": float("nan")}).model_dump_json().encode()]
+            bad += [good.model_dump_json().replace('"slot":7', '"slot":7,"extra":1').encode()]
+            for payload in bad:
+                pub.put(payload)
+            pub.put(good.model_dump_json().encode())
+            pub.put(good.model_copy(update={"slot": 5, "data_bits": 1.0}).model_dump_json().encode())  # stale
+            pub.put(good.model_copy(update={"x_m": 9999.0}).model_dump_json().encode())  # outside the area
+            assert _wait(lambda: intake.received["gu"] >= len(bad) + 3, 5.0)
+            for kind, msg in intake.drain():
+                assert kind == "gu"
+                state.apply_gu(msg)
+            pub.undeclare()
+        finally:
+            intake.stop()
+    assert intake.decoder.total == len(bad)
+    assert state.refused["stale_gu"] == 1 and state.refused["gu_out_of_range"] == 1
+    assert state.gu_data[3] == 5e7 and state.gu_slot[3] == 7 and tuple(state.gu_pos[3]) == (120.0, 40.0)
+    untouched = np.delete(np.arange(10), 3)
+    assert (state.gu_data[untouched] == 1e8).all() and not state.gu_reported[untouched].any()
+
+
+@pytest.fixture(autouse=True)
+def _no_leftover_threads():
+    before = set(threading.enumerate())
+    yield
+    assert _wait(lambda: not [t for t in threading.enumerate() if t not in before and not t.daemon], 5.0)
+
+
+def test_moves_table_is_the_action_contract() -> None:
+    assert MOVES.shape == (4, 2) and os.environ.get("MAVLINK20") == "1"
