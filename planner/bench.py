@@ -49,3 +49,107 @@ def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: 
         "batched_uav_steps_per_s": statistics.median(batches),
         "batched_uav_steps_per_s_all": batches,
     }
+
+
+def bench_sim(mission: Mission, speedups: tuple[float, ...] = (1, 10, 50, 100, 200), seconds: float = 5.0,
+              base_port: int = 26000) -> list[dict[str, Any]]:  # fmt: skip
+    """CPU use of the simulated world, and whether telemetry and slots keep their rates.
+
+    For each speedup: start the world, take the fleet off and send it across the grid, then
+    count, over ``seconds`` of wall time, this process's CPU time, the telemetry samples the
+    bridge publishes per vehicle (PX4's 10 Hz is the target) and the slots closed (target
+    ``speedup / t_slot`` per second).
+    """
+    from planner.mavlink_out import VehicleLink
+    from sim_bridge.bus import open_session
+    from sim_bridge.simulator import SimulatedWorld
+
+    out = []
+    for k, speedup in enumerate(speedups):
+        port = base_port + 200 * k
+        zport = 27700 + k
+        world = SimulatedWorld(mission, speedup=speedup, base_port=port, base_client_port=port + 100,
+                               zenoh_listen=(f"tcp/127.0.0.1:{zport}",), start_timeout_s=5.0)  # fmt: skip
+        counts: dict[str, int] = {}
+        with world, open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as s:
+
+            def count(sample, counts=counts) -> None:
+                key = str(sample.key_expr).split("/")[-1]
+                counts[key] = counts.get(key, 0) + 1
+
+            sub = s.declare_subscriber(world.keys.telemetry(), count)
+            links = [VehicleLink(f"udpout:127.0.0.1:{v.port}", v.sysid).start() for v in world.fleet]
+            amsl = mission.mission.origin.altitude_m + mission.uav.altitude_m
+            for link in links:
+                link.arm()
+                link.takeoff(amsl)
+            world.clock_started.wait(30.0)
+            far = world.gu.frame.to_wgs84(mission.area.width_m - 50, mission.area.height_m - 50, mission.uav.altitude_m)
+            for link in links:
+                link.goto(*far)
+            time.sleep(0.5)
+            counts.clear()
+            slots0, cpu0, t0 = world.slots_closed, time.process_time(), time.perf_counter()
+            time.sleep(seconds)
+            wall = time.perf_counter() - t0
+            cpu = time.process_time() - cpu0
+            slots = world.slots_closed - slots0
+            n = counts.get("telemetry", 0)
+            sub.undeclare()
+            for link in links:
+                link.stop()
+        per_vehicle_hz = n / wall / mission.uav.count
+        expected_slots = wall * speedup / mission.slot.total_s
+        out.append({
+            "speedup": speedup,
+            "cpu_percent_of_one_core": 100 * cpu / wall,
+            "telemetry_hz_per_vehicle": per_vehicle_hz,
+            "slots_per_s": slots / wall,
+            "slots_expected_per_s": expected_slots / wall,
+            "holds": per_vehicle_hz >= 9.5 and slots >= 0.95 * expected_slots - 1,
+        })  # fmt: skip
+    return out
+
+
+def bench_upload(mission: Mission, items: int = 100, repeats: int = 10, port: int = 26900) -> dict[str, Any]:
+    """MAVSDK (the C++ library's ctypes binding) uploading and downloading ``items`` on loopback."""
+    import mavsdk
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.mission_raw import MissionItem, MissionRaw
+
+    from sim_bridge.geo import Grid
+    from sim_bridge.vehicle import SoftwareUav
+
+    grid = Grid.from_mission(mission)
+    cells = [(k // grid.cols % grid.rows, k % grid.cols) for k in range(items)]
+    plan = []
+    for seq, (r, c) in enumerate(cells):
+        lat, lon, _ = grid.cell_center_wgs84(r, c)
+        plan.append(MissionItem(seq=seq, frame=6, command=16, current=int(seq == 0), autocontinue=1, param1=0.0,
+                                param2=1.0, param3=0.0, param4=float("nan"), x=round(lat * 1e7), y=round(lon * 1e7),
+                                z=mission.uav.altitude_m, mission_type=0))  # fmt: skip
+    mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.WARN)  # keep stdout clean
+    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    uav = SoftwareUav(mission, 1, port=port, client=("127.0.0.1", port + 1))
+    try:
+        sdk.add_any_connection(uav.connection_url)
+        uav.start()
+        system = sdk.first_autopilot(5.0)
+        if system is None:
+            raise RuntimeError("MAVSDK did not discover the vehicle")
+        raw = MissionRaw(system)
+        up, down = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            raw.upload_mission(plan)
+            up.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            got = raw.download_mission()
+            down.append(time.perf_counter() - t0)
+            if len(got) != items:
+                raise RuntimeError(f"downloaded {len(got)} items, uploaded {items}")
+    finally:
+        sdk.destroy()
+        uav.stop()
+    return {"items": items, "repeats": repeats, "upload_ms_median": 1e3 * statistics.median(up),
+            "upload_ms_max": 1e3 * max(up), "download_ms_median": 1e3 * statistics.median(down)}  # fmt: skip

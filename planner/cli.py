@@ -166,9 +166,32 @@ def _cmd_bound(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from planner.bench import bench_env
+    from planner.bench import bench_env, bench_sim, bench_upload
 
     mission = load_mission(args.mission)
+    if args.what == "sim":
+        rows = bench_sim(mission, seconds=args.seconds)
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        print(f"mission {mission.mission.name}: simulated world, {args.seconds:g} s per speedup")
+        print("  speedup   CPU (% of a core)   telemetry Hz/vehicle   slots/s (expected)   holds")
+        for r in rows:
+            hold = "yes" if r["holds"] else "NO"
+            print(f"  {r['speedup']:7g}   {r['cpu_percent_of_one_core']:17.1f}   {r['telemetry_hz_per_vehicle']:20.1f}"
+                  f"   {r['slots_per_s']:6.2f} ({r['slots_expected_per_s']:.2f})      {hold}")  # fmt: skip
+        return 0
+    if args.what == "upload":
+        r = bench_upload(mission)
+        if args.json:
+            print(json.dumps(r))
+            return 0
+        print(
+            f"MAVSDK mission_raw, {r['items']} items on loopback, {r['repeats']} runs: upload median "
+            f"{r['upload_ms_median']:.1f} ms (max {r['upload_ms_max']:.1f}), "
+            f"download median {r['download_ms_median']:.1f} ms"
+        )
+        return 0
     r = bench_env(mission, envs=args.envs, seconds=args.seconds, repeats=args.repeats)
     if args.json:
         print(json.dumps(r))
@@ -284,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     bd.set_defaults(func=_cmd_bound)
 
     be = sub.add_parser("bench", help="speed benchmarks")
-    be.add_argument("what", choices=["env"], help="what to benchmark")
+    be.add_argument("what", choices=["env", "sim", "upload"], help="world model, simulated world, MAVSDK upload")
     be.add_argument("--mission", default="missions/paper-default.toml")
     be.add_argument("--envs", type=_positive_int, default=256)
     be.add_argument("--seconds", type=_positive_float, default=2.0)
