@@ -62,8 +62,14 @@ def bench_sim(mission: Mission, speedups: tuple[float, ...] = (1, 10, 50, 100, 2
     """
     from planner.mavlink_out import VehicleLink
     from sim_bridge.bus import open_session
+    from sim_bridge.mission import mission_from_dict, mission_to_dict
     from sim_bridge.simulator import SimulatedWorld
 
+    # A budget 1000 times the paper's, so that neither the batteries nor the world's 85-slot
+    # energy horizon end the run at high time warps: the load is measured in steady state.
+    d = mission_to_dict(mission)
+    d["uav"]["energy_budget_j"] *= 1000
+    mission = mission_from_dict(d)
     out = []
     for k, speedup in enumerate(speedups):
         port = base_port + 200 * k

@@ -170,7 +170,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     mission = load_mission(args.mission)
     if args.what == "sim":
-        rows = bench_sim(mission, seconds=args.seconds)
+        rows = bench_sim(mission, speedups=tuple(args.speedups), seconds=args.seconds)
         if args.json:
             print(json.dumps(rows))
             return 0
@@ -312,6 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--envs", type=_positive_int, default=256)
     be.add_argument("--seconds", type=_positive_float, default=2.0)
     be.add_argument("--repeats", type=_positive_int, default=5)
+    be.add_argument("--speedups", type=_positive_float, nargs="+", default=[1, 10, 50, 100, 200, 500, 1000],
+                    help="time warps to try (bench sim)")  # fmt: skip
     be.add_argument("--json", action="store_true")
     be.set_defaults(func=_cmd_bench)
     return p
