@@ -128,7 +128,7 @@ def associate(gain: np.ndarray, eligible: np.ndarray, capacity: int) -> np.ndarr
     uav_ids = np.arange(m)[None, :, None]
     for _ in range(m + 1):  # a GU can be refused by each UAV at most once
         best = score.argmax(axis=1)  # (B, N)
-        best_score = np.take_along_axis(score, best[:, None, :], axis=1)[:, 0, :]
+        best_score = score.max(axis=1)
         propose = (assoc < 0) & (best_score >= 0)
         if not propose.any():
             break
