@@ -248,6 +248,98 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _setup_logging(verbose: bool) -> None:
+    import logging
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("planner").setLevel(logging.INFO)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from planner.service import PlannerService, ServiceOptions, summary_dict
+    from planner.store import Store, StoreError
+    from policies import checkpoint
+    from sim_bridge.bus import Keys, open_session
+
+    _setup_logging(args.verbose)
+    mission = load_mission(args.mission)
+    agent, _ = checkpoint.load(args.policy or checkpoint.shipped(mission), mission)
+    conns = args.vehicles or [f"udpout:127.0.0.1:{14580 + i}" for i in range(mission.uav.count)]
+    sysids = args.sysids or list(range(1, len(conns) + 1))
+    if len(sysids) != len(conns):
+        raise CliError(f"{len(conns)} --vehicles but {len(sysids)} --sysids")
+    if len(conns) != mission.uav.count:
+        raise CliError(f"mission '{mission.mission.name}' has {mission.uav.count} UAVs, {len(conns)} vehicles given")
+    db = Path(args.db or f"runs/{mission.mission.name}.sqlite")
+    if args.fresh:
+        for suffix in ("", "-wal", "-shm"):
+            Path(str(db) + suffix).unlink(missing_ok=True)
+    try:
+        store = Store(db, mission)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout)
+    with open_session(listen=args.zenoh_listen, connect=args.zenoh_connect, config_file=args.zenoh_config) as session:
+        service = PlannerService(mission, agent, session, dict(zip(sysids, conns, strict=True)), store, opts,
+                                 keys=Keys(mission.mission.name), stop=stop)  # fmt: skip
+        try:
+            service.start()
+            summary = service.run()
+            if not stop.is_set():
+                service.wait_landed()
+        finally:
+            service.close()
+            store.close()
+    print(json.dumps(summary_dict(summary)) if args.json else summary.text(), flush=True)
+    return 0 if summary.success else 1
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import threading
+
+    from planner.demo import run_demo
+
+    _setup_logging(args.verbose)
+    mission = load_mission(args.mission)
+    out = Path(args.out)
+    db = out / f"{mission.mission.name}-demo.sqlite"
+    for suffix in ("", "-wal", "-shm"):
+        Path(str(db) + suffix).unlink(missing_ok=True)
+    summary, png = run_demo(mission, args.mission, args.policy, args.speedup, args.seed, args.base_port,
+                            args.zenoh_port, str(db), out / f"{mission.mission.name}-flight.png",
+                            threading.Event())  # fmt: skip
+    print(summary.text())
+    print(f"flight plot: {png}; mission database: {db}")
+    return 0 if summary.success else 1
+
+
+def _cmd_export_plan(args: argparse.Namespace) -> int:
+    from planner.export import routes_from_db, routes_from_rollout, write_plans
+
+    mission = load_mission(args.mission)
+    if args.db:
+        if not Path(args.db).exists():
+            raise CliError(f"{args.db}: no such database")
+        routes = routes_from_db(args.db)
+    else:
+        from policies import checkpoint
+        from policies.hdwdrl import LearnedPlanner
+
+        agent, _ = checkpoint.load(args.policy or checkpoint.shipped(mission), mission)
+        routes = routes_from_rollout(mission, LearnedPlanner(agent, mission), args.seed)
+    if not routes:
+        raise CliError("no route to export")
+    for p in write_plans(mission, routes, args.out):
+        print(p)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from policies.methods import METHODS
     from policies.reference import PLANNERS
@@ -300,6 +392,44 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--drop-rate", type=float, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
     sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
     sm.set_defaults(func=_cmd_sim)
+
+    sv = sub.add_parser("serve", help="run the planner service against MAVLink vehicles and zenoh")
+    sv.add_argument("--mission", required=True)
+    sv.add_argument("--policy", help="checkpoint (default: the shipped policy of the mission)")
+    sv.add_argument("--vehicles", nargs="+", help="pymavlink connection per UAV (default udpout:127.0.0.1:14580+i)")
+    sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default 1..M)")
+    sv.add_argument("--zenoh-connect", nargs="*", default=["tcp/127.0.0.1:7447"])
+    sv.add_argument("--zenoh-listen", nargs="*", default=[])
+    sv.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file instead of the embedded defaults")
+    sv.add_argument("--db", help="SQLite file (default runs/<mission>.sqlite); an existing one is resumed")
+    sv.add_argument("--fresh", action="store_true", help="delete the database first instead of resuming")
+    sv.add_argument("--sync", choices=["sim", "timer"], default="sim", help="slot clock: the simulator's or our own")
+    sv.add_argument("--speedup", type=_positive_float, default=1.0, help="time warp of the own slot clock")
+    sv.add_argument(
+        "--slot-timeout", type=_positive_float, default=120.0, help="give up after this long without a slot"
+    )
+    sv.add_argument("--json", action="store_true")
+    sv.add_argument("-v", "--verbose", action="store_true")
+    sv.set_defaults(func=_cmd_serve)
+
+    dm = sub.add_parser("demo", help="simulator + bridge + service on a mission, to the end, with a flight plot")
+    dm.add_argument("--mission", default="missions/paper-default.toml")
+    dm.add_argument("--policy")
+    dm.add_argument("--speedup", type=_positive_float, default=50.0)
+    dm.add_argument("--seed", type=_nonneg_int, default=0)
+    dm.add_argument("--base-port", type=_positive_int, default=14580)
+    dm.add_argument("--zenoh-port", type=_positive_int, default=7447)
+    dm.add_argument("--out", default="runs/demo")
+    dm.add_argument("-v", "--verbose", action="store_true")
+    dm.set_defaults(func=_cmd_demo)
+
+    ex = sub.add_parser("export-plan", help="routes per UAV as QGroundControl .plan files")
+    ex.add_argument("--mission", required=True)
+    ex.add_argument("--db", help="a service database: export the routes flown")
+    ex.add_argument("--policy", help="without --db: export the routes the policy plans (world model rollout)")
+    ex.add_argument("--seed", type=_nonneg_int, default=0)
+    ex.add_argument("--out", default="runs/plans")
+    ex.set_defaults(func=_cmd_export_plan)
 
     bd = sub.add_parser("bound", help="lower bound on the completion time T of a mission")
     bd.add_argument("--mission", required=True)

@@ -1,9 +1,10 @@
 """The intake stage: zenoh subscriptions that validate and queue, nothing more.
 
 Zenoh calls back on its own threads, and a callback must neither block nor publish. So each
-callback only decodes (:class:`~sim_bridge.bus.Decoder` refuses and counts bad payloads) and
-puts the result on a queue; the service's loop drains the queue and applies it to the
-mission state in its own thread.
+callback only puts the raw payload on a queue; the service's loop drains the queue, decodes
+(:class:`~sim_bridge.bus.Decoder` refuses and counts bad payloads) and applies the messages to
+the mission state in its own thread. Keeping the callbacks this small also keeps them from
+competing for the interpreter while the loop computes a decision.
 """
 
 from __future__ import annotations
@@ -27,16 +28,17 @@ class Intake:
         self.inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
         self.received: Counter[str] = Counter()
         self._subs: list = []
+        self._models: dict[str, type] = {}
 
     def start(self) -> Intake:
         s, k = self.session, self.keys
 
         def sub(key: str, kind: str, model) -> None:
+            self._models[kind] = model
+
             def cb(sample: zenoh.Sample) -> None:
-                msg = self.decoder.decode(sample.payload.to_bytes(), model)
                 self.received[kind] += 1
-                if msg is not None:
-                    self.inbox.put((kind, msg))
+                self.inbox.put((kind, sample.payload.to_bytes()))
 
             self._subs.append(s.declare_subscriber(key, cb))
 
@@ -67,10 +69,17 @@ class Intake:
         self._subs.clear()
 
     def drain(self, limit: int = 100_000) -> list[tuple[str, Any]]:
+        """Queued inputs, decoded: (kind, message) for payloads, (kind, id) for liveliness."""
         out = []
         for _ in range(limit):
             try:
-                out.append(self.inbox.get_nowait())
+                kind, item = self.inbox.get_nowait()
             except queue.Empty:
                 break
+            model = self._models.get(kind)
+            if model is not None:
+                item = self.decoder.decode(item, model)
+                if item is None:
+                    continue
+            out.append((kind, item))
         return out

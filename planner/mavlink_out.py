@@ -55,7 +55,7 @@ class VehicleLink:
         self.ack_timeout_s = ack_timeout_s
         self.retries = retries
         self.stats: Counter[str] = Counter()
-        self._queue: queue.Queue[_Cmd] = queue.Queue()
+        self._queue: queue.Queue[_Cmd | None] = queue.Queue()  # None: a guided target is pending
         self._pending_goto: _Cmd | None = None
         self._goto_lock = threading.Lock()
         self._stop = threading.Event()
@@ -113,6 +113,7 @@ class VehicleLink:
             if self._pending_goto is not None:
                 self.stats["goto_superseded"] += 1
             self._pending_goto = cmd
+        self._queue.put(None)  # wake the link thread now
 
     # -- the link thread
     def _send(self, cmd: _Cmd) -> None:
@@ -176,7 +177,7 @@ class VehicleLink:
                 cmd, self._pending_goto = self._pending_goto, None
             if cmd is None:
                 try:
-                    cmd = self._queue.get(timeout=0.02)
+                    cmd = self._queue.get(timeout=0.05)
                 except queue.Empty:
                     try:  # drain what the vehicle streams at us
                         while self._conn.recv_msg() is not None:
@@ -184,4 +185,6 @@ class VehicleLink:
                     except Exception:
                         self.stats["bad_frames"] += 1
                     continue
+                if cmd is None:
+                    continue  # the wake-up of goto(): take the pending target at the top
             self._execute(cmd)

@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
+import torch
 
 from planner.decide import Decider, Decision
 from planner.intake import Intake
@@ -107,6 +109,7 @@ class PlannerService:
         self._plan_pubs: dict[int, object] = {}
         self._status_pub = None
         self.last_slot = -1
+        self.tracks: dict[int, list[tuple[float, float]]] = {s: [] for s in vehicles}  # commanded cell centres
 
     # ------------------------------------------------------------------ helpers
     def _once(self, kind: str, text: str) -> None:
@@ -157,6 +160,12 @@ class PlannerService:
 
     # ------------------------------------------------------------------ phases
     def start(self) -> None:
+        # The decision is a few hundred microseconds of numpy / torch calls, each of which
+        # releases the GIL; with the default 5 ms switch interval, every release could hand the
+        # interpreter to a zenoh or link thread for 5 ms. A short interval and one torch
+        # thread keep the slot's decision within the paper's t_d = 10 ms.
+        sys.setswitchinterval(2e-4)
+        torch.set_num_threads(1)
         self.intake.start()
         for link in self.links.values():
             link.start()
@@ -248,6 +257,13 @@ class PlannerService:
             if can_fly[0, m] and d.actions[m] >= 0:
                 lat, lon, alt = d.waypoints[m]
                 self.links[s].goto(float(lat), float(lon), float(alt))
+            if can_fly[0, m]:
+                st.commanded[s] = (int(d.cells[m, 0]), int(d.cells[m, 1]))
+                L = self.mission.area.cell_m
+                if not self.tracks[s]:
+                    r0, c0 = fs.cell[0, m]
+                    self.tracks[s].append(((c0 + 0.5) * L, (r0 + 0.5) * L))
+                self.tracks[s].append(((d.cells[m, 1] + 0.5) * L, (d.cells[m, 0] + 0.5) * L))
             r, c = d.cells[m]
             lat, lon, alt = d.waypoints[m]
             plan = Plan(sysid=s, slot=slot, action=int(d.actions[m]), row=int(r), col=int(c), lat=float(lat),

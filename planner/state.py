@@ -74,6 +74,7 @@ class MissionState:
         self.sim_slot = -1
         self.refused: Counter[str] = Counter()
         self.captures_seen: set[tuple[int, int]] = set()
+        self.commanded: dict[int, tuple[int, int]] = {}  # last target cell sent to each vehicle
         self._lock = threading.RLock()
 
     # ------------------------------------------------------------------ inputs
@@ -183,19 +184,42 @@ class MissionState:
     def _ordered(self) -> list[UavTrack]:
         return [self.uavs[s] for s in self.sysids]
 
+    def expected_cell(self, u: UavTrack) -> tuple[int, int] | None:
+        """Where the vehicle is at the slot boundary: its commanded cell while its telemetry is
+        on the way there (within 1.5 cells of the target centre), else its reported cell.
+
+        Telemetry is sampled at 10 Hz of wall time, so under a time warp the last sample can be
+        most of a slot old; the model, like any slotted planner, plans from the cell each UAV
+        was sent to, and telemetry tells when a vehicle did not get there.
+        """
+        target = self.commanded.get(u.sysid)
+        if target is None or not math.isfinite(u.x):
+            return u.cell
+        L = self.mission.area.cell_m
+        tx, ty = (target[1] + 0.5) * L, (target[0] + 0.5) * L
+        return target if math.hypot(u.x - tx, u.y - ty) <= 1.5 * L else u.cell
+
     def fleet_state(self) -> tuple[FleetState, np.ndarray, np.ndarray]:
         """(FleetState with B = 1, can_fly (1, M), blocking (1, M)) for the decision stage.
 
         A lost vehicle keeps blocking the last cell it reported: it may still be flying there.
-        Users that left are removed from the policy's view (no position, no data).
+        Users that left are removed from the policy's view (no position, no data). A cell a
+        vehicle is arriving at counts as photographed in this view (it will be within the slot).
         """
         with self._lock:
             uavs = self._ordered()
             M = len(uavs)
-            cell = np.array([u.cell if u.cell is not None else self.launch for u in uavs], np.int64).reshape(1, M, 2)
+            cells = [self.expected_cell(u) for u in uavs]
+            cell = np.array([c if c is not None else self.launch for c in cells], np.int64).reshape(1, M, 2)
             can_fly = self.flying()[None]
-            departed = np.array([u.departed for u in uavs])[None]
-            blocking = departed & np.array([u.cell is not None for u in uavs])[None]
+            departed = np.array(
+                [u.departed or (c is not None and c != self.launch) for u, c in zip(uavs, cells, strict=True)]
+            )[None]
+            blocking = departed & np.array([c is not None for c in cells])[None]
+            captured = self.captured.copy()
+            for u, c in zip(uavs, cells, strict=True):
+                if c is not None and c == self.commanded.get(u.sysid) and u.alive and not u.lost:
+                    captured[c] = True
             energy = np.array(
                 [self.mission.uav.energy_budget_j * (u.battery_pct / 100 if u.battery_pct >= 0 else 1.0) for u in uavs]
             )[None]
@@ -205,7 +229,7 @@ class MissionState:
                 cell=cell,
                 departed=departed,
                 energy_j=energy,
-                captured=self.captured[None].copy(),
+                captured=captured[None],
                 gu_pos=self.gu_pos[None].copy(),
                 gu_data=np.where(present, self.gu_data, 0.0)[None],
                 assoc=assoc[None],
