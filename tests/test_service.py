@@ -1,0 +1,190 @@
+"""The planner service end to end: real MAVLink, real zenoh, separate processes, faults."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import MISSIONS, ROOT
+
+from planner.demo import start_simulator, stop_process
+from planner.service import PlannerService, ServiceOptions
+from planner.store import Store
+from policies import checkpoint
+from policies.hdwdrl import LearnedPlanner
+from policies.rollout import run_episodes
+from sim_bridge.bus import Keys, open_session
+from sim_bridge.simulator import SimulatedWorld
+
+SMALL = str(MISSIONS / "small.toml")
+PAPER = str(MISSIONS / "paper-default.toml")
+
+
+def serve(mission: str, base_port: int, zport: int, db, *extra: str, timeout: float = 120) -> subprocess.Popen:
+    n = 2 if mission == SMALL else 6
+    cmd = [sys.executable, "-m", "planner.cli", "serve", "--mission", mission, "--json", "--db", str(db),
+           "--zenoh-connect", f"tcp/127.0.0.1:{zport}", "--slot-timeout", "30",
+           "--vehicles", *[f"udpout:127.0.0.1:{base_port + i}" for i in range(n)], *extra]  # fmt: skip
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
+
+
+def finish(proc: subprocess.Popen, timeout: float = 120) -> dict:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode in (0, 1), err[-3000:]
+    return json.loads(out.strip().splitlines()[-1])
+
+
+@pytest.fixture
+def sim_small(request):
+    """`planner sim` on the small mission in its own process; stopped (SIGINT) afterwards."""
+    base, zport, seed = request.param if hasattr(request, "param") else (25400, 27610, 0)
+    proc = start_simulator(SMALL, 50, seed, base, zport)
+    yield base, zport, seed
+    out = stop_process(proc)
+    assert proc.returncode == 0, out[-2000:]
+
+
+def test_small_mission_end_to_end(sim_small, tmp_path) -> None:
+    """Simulator and service as separate processes over MAVLink and zenoh: the fleet takes off,
+    completes both thresholds, returns home and lands; the summary says so."""
+    base, zport, _ = sim_small
+    s = finish(serve(SMALL, base, zport, tmp_path / "m.sqlite"))
+    assert s["success"] and s["coverage"] >= 0.8 and s["communication"] >= 0.98
+    assert 10 <= s["completion_slot"] <= 20
+    assert s["lost_vehicles"] == [] and s["decision_latency_ms_p99"] < 10
+    assert all(e > 0 for e in s["energy_used_j"].values())
+    db = sqlite3.connect(tmp_path / "m.sqlite")
+    assert db.execute("SELECT COUNT(DISTINCT slot) FROM decisions").fetchone()[0] >= 9
+    assert db.execute("SELECT COUNT(*) FROM coverage").fetchone()[0] >= 20
+
+
+def test_paper_mission_demo(tmp_path) -> None:
+    """`planner demo` flies the paper's mission with the shipped policy to both thresholds and
+    leaves nothing running."""
+    cmd = [sys.executable, "-m", "planner.cli", "demo", "--base-port", "25450", "--zenoh-port", "27620",
+           "--out", str(tmp_path)]  # fmt: skip
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stdout + p.stderr[-3000:]
+    assert "T = " in p.stdout and "thresholds NOT met" not in p.stdout
+    assert (tmp_path / "paper-default-flight.png").stat().st_size > 10_000
+    ps = subprocess.run(["pgrep", "-f", "planner.cli sim .*25450"], capture_output=True, text=True)
+    assert ps.stdout.strip() == ""
+
+
+def test_served_missions_agree_with_evaluate(tmp_path) -> None:
+    """Same policy, same seeds: the flown missions' T and C(T), R(T) match `planner evaluate`."""
+    from sim_bridge.mission import load_mission
+
+    small = load_mission(SMALL)
+    agent, _ = checkpoint.load(checkpoint.shipped(small), small)
+    served, offline = [], []
+    for k, seed in enumerate((11, 12, 13)):
+        base, zport = 25500 + 20 * k, 27630 + k
+        proc = start_simulator(SMALL, 50, seed, base, zport)
+        try:
+            served.append(finish(serve(SMALL, base, zport, tmp_path / f"{seed}.sqlite")))
+        finally:
+            stop_process(proc)
+        r = run_episodes(small, LearnedPlanner(agent, small), 1, seed)
+        offline.append((int(r.completion_slot[0]), float(r.coverage[0]), float(r.communication[0])))
+    assert all(s["success"] for s in served)
+    t_served = np.mean([s["completion_slot"] for s in served])
+    t_offline = np.mean([o[0] for o in offline])
+    assert abs(t_served - t_offline) <= 0.1 * t_offline, (served, offline)
+    assert abs(np.mean([s["coverage"] for s in served]) - np.mean([o[1] for o in offline])) <= 0.1
+    assert abs(np.mean([s["communication"] for s in served]) - np.mean([o[2] for o in offline])) <= 0.1
+
+
+def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> None:
+    """kill -9 of the service mid-mission: restarted on the same database, it keeps every cell
+    and user report it had, counts no cell twice, and still finishes the mission."""
+    base, zport, _ = sim_small
+    db = tmp_path / "m.sqlite"
+    proc = serve(SMALL, base, zport, db)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            time.sleep(0.05)
+            try:
+                with sqlite3.connect(db) as c:
+                    if (c.execute("SELECT MAX(slot) FROM slots").fetchone()[0] or 0) >= 4:
+                        break
+            except sqlite3.OperationalError:
+                pass
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with sqlite3.connect(db) as c:
+        before = set(c.execute("SELECT row, col FROM coverage").fetchall())
+        slots_before = c.execute("SELECT MAX(slot) FROM slots").fetchone()[0]
+        data_before = dict(c.execute("SELECT gu, data_bits FROM users").fetchall())
+    assert slots_before >= 4 and len(before) >= 5
+    s = finish(serve(SMALL, base, zport, db))
+    with sqlite3.connect(db) as c:
+        after = set(c.execute("SELECT row, col FROM coverage").fetchall())
+        data_after = dict(c.execute("SELECT gu, data_bits FROM users").fetchall())
+        dup = c.execute("SELECT COUNT(*) - COUNT(DISTINCT row || ',' || col) FROM coverage").fetchone()[0]
+    assert before <= after and dup == 0
+    assert all(data_after[g] <= data_before[g] for g in data_before)
+    assert s["success"] and s["coverage"] >= 0.8
+
+
+def test_a_lost_vehicle_is_replanned_around(paper, tmp_path) -> None:
+    """One of six vehicles goes silent mid-mission: it is marked lost within seconds and the
+    other five still photograph at least 80 % of the area."""
+    agent, _ = checkpoint.load(checkpoint.shipped(paper), paper)
+    sim = SimulatedWorld(paper, speedup=25, seed=3, base_port=25600, base_client_port=25700,
+                         zenoh_listen=("tcp/127.0.0.1:27650",))  # fmt: skip
+    with sim, open_session(connect=["tcp/127.0.0.1:27650"]) as session:
+        vehicles = {i + 1: f"udpout:127.0.0.1:{25600 + i}" for i in range(6)}
+        store = Store(tmp_path / "m.sqlite", paper)
+        svc = PlannerService(paper, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30),
+                             keys=Keys("paper-default"))  # fmt: skip
+        svc.start()
+        result = {}
+        t = threading.Thread(target=lambda: result.update(s=svc.run()))
+        t.start()
+        try:
+            assert _wait(lambda: svc.last_slot >= 5, 60)
+            sim.fleet[3].stop()  # UAV 4: radio silence, mid-air
+            killed = time.monotonic()
+            assert _wait(lambda: svc.state.uavs[4].lost, 10)
+            assert time.monotonic() - killed < 6
+            t.join(timeout=120)
+        finally:
+            svc.stop_event.set()
+            t.join(timeout=10)
+            svc.close()
+            store.close()
+    s = result["s"]
+    assert 4 in s.lost_vehicles
+    assert s.coverage >= 0.8
+    assert svc.state.captured.mean() >= 0.8
+
+
+def _wait(pred, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
+
+def test_mission_that_does_not_match_the_policy_is_refused(tmp_path) -> None:
+    p = subprocess.run([sys.executable, "-m", "planner.cli", "serve", "--mission", SMALL, "--policy",
+                        str(checkpoint.SHIPPED_DIR / "paper-default-hdwdrl.pt"), "--db", str(tmp_path / "x.sqlite")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert p.returncode == 2
+    assert len(p.stderr.strip().splitlines()) == 1 and "trained on mission 'paper-default'" in p.stderr
