@@ -5,6 +5,7 @@ Each figure is the median of several timed repeats, since this machine is noisy.
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from typing import Any
@@ -159,3 +160,56 @@ def bench_upload(mission: Mission, items: int = 100, repeats: int = 10, port: in
         uav.stop()
     return {"items": items, "repeats": repeats, "upload_ms_median": 1e3 * statistics.median(up),
             "upload_ms_max": 1e3 * max(up), "download_ms_median": 1e3 * statistics.median(down)}  # fmt: skip
+
+
+def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, share: bool = False) -> dict[str, Any]:
+    """Decision latency of one slot: observation + weights + policy + masking + waypoints + the
+    MAVLink encoding of every guided target, on a fleet of ``uavs`` (a scaled copy of the
+    mission with an untrained agent when it is not the shipped policy's fleet)."""
+    import torch
+
+    from planner.decide import Decider
+    from policies import checkpoint
+    from policies.hdwdrl import Config, HdwdrlAgent
+    from policies.observation import local_state_dim
+    from sim_bridge.mission import mission_from_dict, mission_to_dict
+
+    torch.set_num_threads(1)
+    if uavs != mission.uav.count:
+        d = mission_to_dict(mission)
+        side = int(np.ceil(np.sqrt(max(4 * uavs, 100))))  # 4 cells per UAV, at least the paper's 10x10
+        d["area"].update(width_m=side * d["area"]["cell_m"], height_m=side * d["area"]["cell_m"])
+        d["uav"]["count"] = uavs
+        d["users"]["count"] = max(mission.users.count, 4 * uavs)
+        mission = mission_from_dict(d)
+        cfg = Config.from_mission(mission, "hdwdrl", share_parameters=share)
+        agent = HdwdrlAgent(cfg, uavs, local_state_dim(mission))
+        policy = "untrained, " + ("one module shared by all UAVs" if share else "one module per UAV")
+    else:
+        agent, _ = checkpoint.load(checkpoint.shipped(mission), mission)
+        policy = "shipped, one module per UAV"
+    decider = Decider(mission, agent)
+    world = World(mission, 1, seed=seed)
+    rng = np.random.default_rng(seed)
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink.dialects.v20 import common as mav
+
+    enc = mav.MAVLink(None, srcSystem=190, srcComponent=mav.MAV_COMP_ID_MISSIONPLANNER)
+    lat = []
+    for _ in range(slots):
+        if world.done[0]:
+            world.reset()
+        can_fly = world.active & ~world.done[:, None]
+        t0 = time.perf_counter()
+        d = decider.decide(world.state, can_fly, world.state.departed & can_fly)
+        for m in range(uavs):
+            if d.actions[m] >= 0:
+                w = d.waypoints[m]
+                enc.command_int_encode(m + 1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0,
+                                       float("nan"), round(w[0] * 1e7), round(w[1] * 1e7), w[2]).pack(enc)  # fmt: skip
+        lat.append(time.perf_counter() - t0)
+        world.step(rng.integers(0, 4, (1, uavs)))
+    ms = np.array(lat) * 1e3
+    return {"uavs": uavs, "users": mission.users.count, "grid": f"{mission.area.rows}x{mission.area.cols}",
+            "policy": policy, "slots": slots, "p50_ms": float(np.percentile(ms, 50)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}  # fmt: skip

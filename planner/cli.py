@@ -181,6 +181,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             print(f"  {r['speedup']:7g}   {r['cpu_percent_of_one_core']:17.1f}   {r['telemetry_hz_per_vehicle']:20.1f}"
                   f"   {r['slots_per_s']:6.2f} ({r['slots_expected_per_s']:.2f})      {hold}")  # fmt: skip
         return 0
+    if args.what == "decide":
+        from planner.bench import bench_decide
+
+        rows = [bench_decide(mission, n) for n in args.uavs]
+        rows += [bench_decide(mission, n, share=True) for n in args.uavs if n != mission.uav.count]
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        for r in rows:
+            print(f"{r['uavs']:4d} UAVs, {r['users']} users, {r['grid']} grid ({r['policy']}): decision "
+                  f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms")  # fmt: skip
+        return 0
     if args.what == "upload":
         r = bench_upload(mission)
         if args.json:
@@ -437,7 +449,10 @@ def build_parser() -> argparse.ArgumentParser:
     bd.set_defaults(func=_cmd_bound)
 
     be = sub.add_parser("bench", help="speed benchmarks")
-    be.add_argument("what", choices=["env", "sim", "upload"], help="world model, simulated world, MAVSDK upload")
+    be.add_argument(
+        "what", choices=["env", "sim", "upload", "decide"], help="world model, simulated world, MAVSDK upload, decision"
+    )
+    be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
     be.add_argument("--mission", default="missions/paper-default.toml")
     be.add_argument("--envs", type=_positive_int, default=256)
     be.add_argument("--seconds", type=_positive_float, default=2.0)

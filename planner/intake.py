@@ -10,6 +10,8 @@ competing for the interpreter while the loop computes a decision.
 from __future__ import annotations
 
 import queue
+import threading
+import time
 from collections import Counter
 from typing import Any
 
@@ -29,6 +31,8 @@ class Intake:
         self.received: Counter[str] = Counter()
         self._subs: list = []
         self._models: dict[str, type] = {}
+        self.last_status_arrival = 0.0
+        self.wake = threading.Event()
 
     def start(self) -> Intake:
         s, k = self.session, self.keys
@@ -39,6 +43,9 @@ class Intake:
             def cb(sample: zenoh.Sample) -> None:
                 self.received[kind] += 1
                 self.inbox.put((kind, sample.payload.to_bytes()))
+                if kind == "status":
+                    self.last_status_arrival = time.monotonic()  # for end-to-end latency
+                    self.wake.set()  # a slot may have closed: wake the loop now
 
             self._subs.append(s.declare_subscriber(key, cb))
 

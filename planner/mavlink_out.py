@@ -38,6 +38,7 @@ class _Cmd:
     frame: int = mav.MAV_FRAME_GLOBAL
     done: threading.Event | None = None
     result: int | None = None
+    stamp: float | None = None
 
 
 class VehicleLink:
@@ -61,6 +62,7 @@ class VehicleLink:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._conn = None
+        self.latencies: list[float] = []  # input arrival -> first transmission of a guided target (s)
 
     # -- lifecycle
     def start(self) -> VehicleLink:
@@ -101,13 +103,18 @@ class VehicleLink:
     def rtl(self, wait: bool = False) -> int | None:
         return self.command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, wait=wait)
 
-    def goto(self, lat: float, lon: float, alt_amsl: float) -> None:
-        """Guided target (DO_REPOSITION); replaces a target not yet sent. Never blocks."""
+    def goto(self, lat: float, lon: float, alt_amsl: float, stamp: float | None = None) -> None:
+        """Guided target (DO_REPOSITION); replaces a target not yet sent. Never blocks.
+
+        ``stamp`` (monotonic seconds) is when the input that caused it arrived: the time from
+        there to the command on the wire is kept in ``latencies``.
+        """
         cmd = _Cmd(
             "goto",
             mav.MAV_CMD_DO_REPOSITION,
             (-1.0, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, float("nan"), lat, lon, alt_amsl),
             as_int=True,
+            stamp=stamp,
         )
         with self._goto_lock:
             if self._pending_goto is not None:
@@ -152,6 +159,8 @@ class VehicleLink:
             if attempt:
                 self.stats["retries"] += 1
             self._send(cmd)
+            if attempt == 0 and cmd.stamp is not None:
+                self.latencies.append(time.monotonic() - cmd.stamp)
             result = self._await_ack(cmd)
             if result is not None:
                 break

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+import resource
 import sys
 import threading
 import time
@@ -61,6 +62,9 @@ class Summary:
     command_stats: dict[str, int] = field(default_factory=dict)
     decision_latency_ms_p50: float = 0.0
     decision_latency_ms_p99: float = 0.0
+    end_to_end_ms_p50: float = 0.0  # simulator's slot message on zenoh -> guided target on the wire
+    end_to_end_ms_p99: float = 0.0
+    max_rss_mb: float = 0.0
 
     def text(self) -> str:
         t = f"T = {self.completion_slot} slots" if self.success else "thresholds NOT met"
@@ -69,7 +73,9 @@ class Summary:
             f"{self.slots} slots flown",
             "energy used per UAV (kJ): "
             + ", ".join(f"{s}: {e / 1e3:.1f}" for s, e in sorted(self.energy_used_j.items())),
-            f"decision latency p50 {self.decision_latency_ms_p50:.2f} ms, p99 {self.decision_latency_ms_p99:.2f} ms",
+            f"decision latency p50 {self.decision_latency_ms_p50:.2f} ms, p99 {self.decision_latency_ms_p99:.2f} ms; "
+            f"zenoh input to MAVLink command p50 {self.end_to_end_ms_p50:.2f} ms, p99 {self.end_to_end_ms_p99:.2f} ms; "
+            f"memory {self.max_rss_mb:.0f} MB",
         ]
         if self.lost_vehicles:
             lines.append(f"lost vehicles: {self.lost_vehicles}")
@@ -155,7 +161,8 @@ class PlannerService:
                 return True
             if deadline is not None and time.monotonic() > deadline:
                 return False
-            time.sleep(poll)
+            self.intake.wake.wait(poll)  # set by the intake when a slot message arrives
+            self.intake.wake.clear()
         return False
 
     # ------------------------------------------------------------------ phases
@@ -242,7 +249,7 @@ class PlannerService:
     def _slot_ready(self) -> bool:
         return self.sim_status is not None and self.sim_status.slot > self.last_slot
 
-    def step(self, slot: int) -> Decision:
+    def step(self, slot: int, stamp: float | None = None) -> Decision:
         """One decision: state -> observation -> policy -> masked actions -> waypoints -> MAVLink."""
         st = self.state
         for s in st.sysids:
@@ -256,7 +263,7 @@ class PlannerService:
         for m, s in enumerate(st.sysids):
             if can_fly[0, m] and d.actions[m] >= 0:
                 lat, lon, alt = d.waypoints[m]
-                self.links[s].goto(float(lat), float(lon), float(alt))
+                self.links[s].goto(float(lat), float(lon), float(alt), stamp=stamp)
             if can_fly[0, m]:
                 st.commanded[s] = (int(d.cells[m, 0]), int(d.cells[m, 1]))
                 L = self.mission.area.cell_m
@@ -319,7 +326,7 @@ class PlannerService:
             if not active or slot >= max_slots:
                 log.warning("stopping at slot %d: %s", slot, "no vehicle left" if not active else "slot limit")
                 break
-            d = self.step(slot)
+            d = self.step(slot, stamp=self.intake.last_status_arrival if opt.sync == "sim" else None)
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot
@@ -344,6 +351,9 @@ class PlannerService:
             for k, v in link.stats.items():
                 stats[k] = stats.get(k, 0) + v
         refused = dict(self.intake.decoder.errors) | dict(st.refused)
+        e2e = np.array([x for link in self.links.values() for x in link.latencies]) * 1e3
+        if e2e.size == 0:
+            e2e = np.zeros(1)
         return Summary(
             mission=self.mission.mission.name,
             slots=max(slots, 0),
@@ -357,6 +367,9 @@ class PlannerService:
             command_stats=stats,
             decision_latency_ms_p50=float(np.percentile(lat, 50)),
             decision_latency_ms_p99=float(np.percentile(lat, 99)),
+            end_to_end_ms_p50=float(np.percentile(e2e, 50)),
+            end_to_end_ms_p99=float(np.percentile(e2e, 99)),
+            max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         )
 
 
