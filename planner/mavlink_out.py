@@ -7,7 +7,10 @@ delays the next slot. Every command is checked by its COMMAND_ACK and re-sent on
 (``retries`` times, ``ack_timeout_s`` apart, MAVSDK's defaults); outcomes are counted.
 
 Guided targets are DO_REPOSITION as COMMAND_INT in the global frame (AMSL), PX4's guided
-"go to" that MAVSDK's ``goto_location`` also uses.
+"go to" that MAVSDK's ``goto_location`` also uses. A vehicle that refuses DO_REPOSITION as
+unsupported (MAVSDK's server plugins, some autopilots) is steered by mission upload instead:
+each target becomes a one-waypoint mission (MISSION_COUNT / MISSION_REQUEST_INT /
+MISSION_ITEM_INT / MISSION_ACK, with retries) followed by MISSION_START.
 """
 
 from __future__ import annotations
@@ -63,6 +66,7 @@ class VehicleLink:
         self._thread: threading.Thread | None = None
         self._conn = None
         self.latencies: list[float] = []  # input arrival -> first transmission of a guided target (s)
+        self.steering = "reposition"  # or "mission" once the vehicle refused DO_REPOSITION
 
     # -- lifecycle
     def start(self) -> VehicleLink:
@@ -153,7 +157,55 @@ class VehicleLink:
             return int(msg.result)
         return None
 
+    def _upload_waypoint(self, lat: float, lon: float, alt_amsl: float) -> int | None:
+        """A one-item mission by the MAVLink mission protocol; returns the MAV_MISSION_RESULT."""
+        c = self._conn
+        item = c.mav.mission_item_int_encode(
+            self.target, 1, 0, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_WAYPOINT, 1, 1,
+            0, 0, 0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_amsl, mav.MAV_MISSION_TYPE_MISSION,
+        )  # fmt: skip
+        for attempt in range(self.retries + 1):
+            if self._stop.is_set():
+                return None
+            if attempt:
+                self.stats["retries"] += 1
+            c.mav.mission_count_send(self.target, 1, 1, mav.MAV_MISSION_TYPE_MISSION)
+            deadline = time.monotonic() + self.ack_timeout_s
+            while time.monotonic() < deadline and not self._stop.is_set():
+                try:
+                    msg = c.recv_match(blocking=True, timeout=0.05)
+                except Exception:
+                    self.stats["bad_frames"] += 1
+                    continue
+                if msg is None or msg.get_srcSystem() != self.target:
+                    continue
+                if msg.get_type() not in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
+                    continue
+                if msg.get_type() == "MISSION_ACK":
+                    return int(msg.type)
+                if msg.seq == 0:
+                    c.mav.send(item)
+                    deadline = time.monotonic() + self.ack_timeout_s
+        return None
+
+    def _goto_by_mission(self, cmd: _Cmd) -> int | None:
+        p = cmd.params
+        result = self._upload_waypoint(p[4], p[5], p[6])
+        if result != mav.MAV_MISSION_ACCEPTED:
+            return None if result is None else mav.MAV_RESULT_FAILED
+        start = _Cmd("mission_start", mav.MAV_CMD_MISSION_START, (0.0,) * 7)
+        if self.stats["mission_start_no_ack"] and not self.stats["mission_start_ok"]:
+            self._send(start)  # it never answers: send once, do not spend the retries every slot
+        else:
+            self._execute(start)
+        return mav.MAV_RESULT_ACCEPTED
+
     def _execute(self, cmd: _Cmd) -> None:
+        if cmd.name == "goto" and self.steering == "mission":
+            if cmd.stamp is not None:
+                self.latencies.append(time.monotonic() - cmd.stamp)
+            self._finish(cmd, self._goto_by_mission(cmd))
+            return
         result = None
         for attempt in range(self.retries + 1):
             if attempt:
@@ -164,6 +216,19 @@ class VehicleLink:
             result = self._await_ack(cmd)
             if result is not None:
                 break
+        # UNSUPPORTED, or silence from a vehicle that acknowledges other commands but never a
+        # DO_REPOSITION (MAVSDK's server plugins do not answer it): steer by missions instead.
+        answers_others = any(k.endswith(("_ok", "_refused")) and not k.startswith("goto") for k in self.stats)
+        never_repositioned = not (self.stats["goto_ok"] or self.stats["goto_refused"])
+        if cmd.name == "goto" and (
+            result == mav.MAV_RESULT_UNSUPPORTED or (result is None and answers_others and never_repositioned)
+        ):
+            log.info("vehicle %d does not take DO_REPOSITION: steering by mission upload", self.target)
+            self.steering = "mission"
+            result = self._goto_by_mission(cmd)
+        self._finish(cmd, result)
+
+    def _finish(self, cmd: _Cmd, result: int | None) -> None:
         cmd.result = result
         if result is None:
             self.stats[f"{cmd.name}_no_ack"] += 1
