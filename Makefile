@@ -16,12 +16,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The main job until the planner service exists: the shipped HDWDRL policy on the paper's
-# mission, next to the lower bound and the best reference planner.
+# The main job: simulator (software UAVs on MAVLink, users and channel on zenoh), telemetry
+# bridge and the planner service with the shipped HDWDRL policy, on the paper's mission at 50x.
 demo: $(STAMP)
-	$(BIN)/planner bound --mission missions/paper-default.toml
-	$(BIN)/planner evaluate --mission missions/paper-default.toml --method hdwdrl --episodes 100 --seed 2026
-	$(BIN)/planner evaluate --mission missions/paper-default.toml --method lawnmower --episodes 100 --seed 2026
+	$(BIN)/planner demo --mission missions/paper-default.toml --out runs/demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .
