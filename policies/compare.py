@@ -55,15 +55,7 @@ def _train_one(args: tuple[str, str, int, int, str, int]) -> dict[str, Any]:
 
 
 def _final(mission: Mission, planner, seed: int) -> dict[str, Any]:
-    r = run_episodes(mission, planner, FINAL_EPISODES, seed)
-    ok = r.completion_slot > 0
-    return {
-        "success_rate": float(ok.mean()),
-        "coverage": float(r.coverage.mean()),
-        "communication": float(r.communication.mean()),
-        "completion_slot": float(r.completion_slot[ok].mean()) if ok.any() else float("nan"),
-        "collisions": int(r.collisions.sum()),
-    }
+    return run_episodes(mission, planner, FINAL_EPISODES, seed).means()
 
 
 def first_meeting(evaluations: list[dict[str, float]], threshold: float = MEETS) -> int | None:

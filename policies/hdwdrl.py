@@ -609,14 +609,9 @@ def _eval_key(e: dict[str, float]) -> tuple[float, float]:
 
 def greedy_evaluation(agent: HdwdrlAgent, mission: Mission, episodes: int, seed: int) -> dict[str, float]:
     """Greedy (epsilon = 0) batched episodes on seeds the training never sees."""
-    r = run_episodes(mission, LearnedPlanner(agent, mission), episodes, seed)
-    ok = r.completion_slot > 0
-    return {
-        "success_rate": float(ok.mean()),
-        "coverage": float(r.coverage.mean()),
-        "communication": float(r.communication.mean()),
-        "completion_slot": float(r.completion_slot[ok].mean()) if ok.any() else float("nan"),
-    }
+    m = run_episodes(mission, LearnedPlanner(agent, mission), episodes, seed).means()
+    del m["collisions"]
+    return m
 
 
 def seed_everything(seed: int) -> None:

@@ -25,6 +25,17 @@ class EpisodeResults:
     hovers: np.ndarray
     episode_bound: np.ndarray  # lower bound per episode (from the users' start positions)
 
+    def means(self) -> dict[str, float]:
+        """Success rate, mean C(T), R(T), T over successes (NaN if none), total collisions."""
+        ok = self.completion_slot > 0
+        return {
+            "success_rate": float(ok.mean()),
+            "coverage": float(self.coverage.mean()),
+            "communication": float(self.communication.mean()),
+            "completion_slot": float(self.completion_slot[ok].mean()) if ok.any() else float("nan"),
+            "collisions": int(self.collisions.sum()),
+        }
+
 
 def run_episodes(
     mission: Mission, planner: Planner, episodes: int, seed: int, progress: bool = False
