@@ -232,7 +232,8 @@ class VehicleLink:
         cmd.result = result
         if result is None:
             self.stats[f"{cmd.name}_no_ack"] += 1
-            log.warning("vehicle %d: %s never acknowledged", self.target, cmd.name)
+            if self.stats[f"{cmd.name}_no_ack"] == 1:  # once per kind; the counter keeps the rest
+                log.warning("vehicle %d: %s never acknowledged", self.target, cmd.name)
         elif result == mav.MAV_RESULT_ACCEPTED:
             self.stats[f"{cmd.name}_ok"] += 1
         else:

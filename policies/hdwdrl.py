@@ -85,6 +85,8 @@ class Config:
     learning_starts: int = 256  # transitions per UAV before the first update
     alpha_noise: float = 0.1  # exploration of the episode-level actor
     ac_updates: int = 20  # actor-critic gradient steps after each episode
+    ac_hidden: int = 32  # width of the episode-level actor's and critic's hidden layers
+    alpha_bounds: tuple[float, float] = (0.01, 0.99)  # exploration keeps alpha_k inside these
     huber_delta: float = 1.0
     grad_clip: float = 10.0
     share_parameters: bool = False  # one decision module for all UAVs (not the paper's)
@@ -169,7 +171,7 @@ class StepWeightNet(nn.Module):
 class EpisodeActor(nn.Module):
     """f_phi: MLP with ReLU hidden layers and a sigmoid output, alpha_k = f_phi(s_k^ep)."""
 
-    def __init__(self, hidden: int = 32) -> None:
+    def __init__(self, hidden: int) -> None:
         super().__init__()
         self.net = nn.Sequential(
             nn.Linear(4, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
@@ -182,7 +184,7 @@ class EpisodeActor(nn.Module):
 class EpisodeCritic(nn.Module):
     """V_psi(s_k^ep, alpha_k): the value of running an episode with weight alpha_k."""
 
-    def __init__(self, hidden: int = 32) -> None:
+    def __init__(self, hidden: int) -> None:
         super().__init__()
         self.net = nn.Sequential(
             nn.Linear(5, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
@@ -271,8 +273,8 @@ class HdwdrlAgent(nn.Module):
         self.step_net = (
             StepWeightNet(k, obs_dim + GLOBAL_CONTEXT_DIM, cfg.hidden, cfg.softmax_tau) if cfg.uses_step_net else None
         )
-        self.actor = EpisodeActor() if cfg.uses_eac else None
-        self.critic = EpisodeCritic() if cfg.uses_eac else None
+        self.actor = EpisodeActor(cfg.ac_hidden) if cfg.uses_eac else None
+        self.critic = EpisodeCritic(cfg.ac_hidden) if cfg.uses_eac else None
         # The last episode state of training: a deployed policy starts from it.
         self.register_buffer("episode_state", torch.tensor([0.0, 0.0, 0.5, 0.5]))
 
@@ -295,7 +297,7 @@ class HdwdrlAgent(nn.Module):
         with torch.no_grad():
             a = float(self.actor(torch.as_tensor(s_ep, dtype=torch.float32)))
         if noise > 0 and rng is not None:
-            a = float(np.clip(a + noise * rng.standard_normal(), 0.01, 0.99))
+            a = float(np.clip(a + noise * rng.standard_normal(), *self.cfg.alpha_bounds))
         return a
 
     def step_weights(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:

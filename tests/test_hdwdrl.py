@@ -55,9 +55,9 @@ def test_network_shapes_and_ranges() -> None:
     w = net(torch.randn(6, 32, 268))
     assert w.shape == (6, 32, 2)
     assert torch.allclose(w.sum(-1), torch.ones(6, 32)) and (w > 0).all()
-    a = EpisodeActor()(torch.rand(16, 4))
+    a = EpisodeActor(32)(torch.rand(16, 4))
     assert a.shape == (16,) and ((a > 0) & (a < 1)).all()
-    v = EpisodeCritic()(torch.rand(16, 4), a)
+    v = EpisodeCritic(32)(torch.rand(16, 4), a)
     assert v.shape == (16,)
 
 

@@ -1,0 +1,82 @@
+"""What the service does with inputs it should not trust: unknown vehicles, users that leave,
+commands nobody acknowledges."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import pytest
+
+from planner.intake import Intake
+from planner.mavlink_out import VehicleLink
+from planner.state import MissionState
+from sim_bridge.bus import Keys, Telemetry, encode, open_session
+from sim_bridge.geo import Grid
+
+
+def _telemetry(small, sysid: int, row: int = 0, col: int = 1, **kw) -> Telemetry:
+    lat, lon, alt = Grid.from_mission(small).cell_center_wgs84(row, col, 50.0)
+    base = dict(sysid=sysid, time_s=time.time(), lat=lat, lon=lon, alt_m=alt, rel_alt_m=50.0, vx=0, vy=0, vz=0,
+                heading_deg=0, battery_pct=90, mode="hold", armed=True, landed="in_air")  # fmt: skip
+    return Telemetry(**{**base, **kw})
+
+
+def test_telemetry_from_an_unknown_vehicle_or_far_away_is_refused(small) -> None:
+    st = MissionState(small, [1, 2])
+    assert st.apply_telemetry(_telemetry(small, 1))
+    assert st.uavs[1].cell == (0, 1) and st.uavs[1].departed
+    assert not st.apply_telemetry(_telemetry(small, 7))
+    far = _telemetry(small, 2, lat=small.mission.origin.latitude_deg + 0.1)
+    assert not st.apply_telemetry(far)
+    assert st.refused == {"unknown_sysid": 1, "out_of_area": 1}
+    assert not st.uavs[2].alive
+
+
+def test_users_whose_liveliness_ends_are_dropped(small) -> None:
+    """A ground user's token disappears: the service stops counting its data in R."""
+    keys = Keys("small")
+    st = MissionState(small, [1, 2])
+    with open_session(listen=["tcp/127.0.0.1:27670"]) as a, open_session(connect=["tcp/127.0.0.1:27670"]) as b:
+        intake = Intake(a, keys).start()
+        try:
+            time.sleep(0.3)
+            tokens = [b.liveliness().declare_token(keys.alive_gu(n)) for n in range(3)]
+            b.put(keys.telemetry(9), encode(_telemetry(small, 2)))
+            b.put(keys.gu_report(1), b"\x00garbage")
+            time.sleep(0.5)
+            tokens[1].undeclare()
+            end = time.monotonic() + 5
+            events = []
+            while time.monotonic() < end and ("gu_down", 1) not in events:
+                events += intake.drain()
+                time.sleep(0.05)
+            for t in (tokens[0], tokens[2]):
+                t.undeclare()
+        finally:
+            intake.stop()
+    assert ("gu_up", 0) in events and ("gu_up", 1) in events and ("gu_down", 1) in events
+    assert intake.decoder.errors["not_json"] == 1
+    st.gu_data[:] = 0.0
+    st.gu_data[1] = 100e6  # the user that left had all its data
+    assert st.comm_ratio == pytest.approx(0.9)
+    st.gu_gone(1)
+    assert st.comm_ratio == 1.0
+    fs, _, _ = st.fleet_state()
+    assert fs.gu_data[0, 1] == 0 and fs.assoc[0, 1] == -1
+
+
+def test_a_command_nobody_acknowledges_is_counted_and_logged_once(caplog) -> None:
+    """Nothing listens on the port: each command gives up after its retries, is counted, and
+    the warning is logged once per kind of command."""
+    link = VehicleLink("udpout:127.0.0.1:25990", 1, ack_timeout_s=0.05, retries=2).start()
+    try:
+        with caplog.at_level(logging.WARNING, logger="planner.mavlink_out"):
+            t0 = time.monotonic()
+            assert link.arm() is None
+            assert link.arm() is None
+            assert time.monotonic() - t0 < 2.0
+    finally:
+        link.stop()
+    assert link.stats["arm_no_ack"] == 2 and link.stats["retries"] == 4
+    assert sum("arm never acknowledged" in r.message for r in caplog.records) == 1
