@@ -80,3 +80,30 @@ def test_a_command_nobody_acknowledges_is_counted_and_logged_once(caplog) -> Non
         link.stop()
     assert link.stats["arm_no_ack"] == 2 and link.stats["retries"] == 4
     assert sum("arm never acknowledged" in r.message for r in caplog.records) == 1
+
+
+def test_a_uav_is_sent_home_when_its_energy_would_not_cover_the_way_back(paper) -> None:
+    """Far from the launch point with little battery left: the service sends it home (RTL) and
+    stops giving it targets, while the others fly on."""
+    import numpy as np
+
+    from planner.service import PlannerService
+    from planner.store import Store
+    from policies import checkpoint
+
+    agent, _ = checkpoint.load(checkpoint.shipped(paper), paper)
+    vehicles = {s: f"udpout:127.0.0.1:{25950 + s}" for s in range(1, 7)}
+    svc = PlannerService(paper, agent, None, vehicles, Store(":memory:", paper), keys=Keys("paper-default"))
+    svc._plan_pubs = {s: type("P", (), {"put": lambda self, b: None})() for s in vehicles}  # no zenoh here
+    for s in vehicles:
+        cell = (9, 9) if s == 3 else (s, 0)
+        svc.state.apply_telemetry(_telemetry(paper, s, *cell, battery_pct=100.0))
+    # UAV 3 is 1270 m from home: 64 s at 20 m/s + 50 s of descent ~ 57 kJ, plus two slots ~ 6 kJ
+    svc.state.uavs[3].battery_pct = 100 * 50e3 / paper.uav.energy_budget_j  # 50 kJ left: not enough
+    svc.state.uavs[5].battery_pct = 100 * 80e3 / paper.uav.energy_budget_j  # 80 kJ, 560 m away: enough
+    assert svc._needs_home(3) and not svc._needs_home(5)
+    d = svc.step(slot=1)
+    assert svc.rtl == {3}
+    assert d.actions[2] == -1 and (d.actions[[0, 1, 3, 4, 5]] >= 0).all()
+    assert np.array_equal(d.cells[2], (9, 9))
+    assert svc.links[3]._queue.qsize() == 1  # the RTL command, waiting for the link thread
