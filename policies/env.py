@@ -23,14 +23,7 @@ from pettingzoo import ParallelEnv
 
 from policies.observation import local_state_dim, local_states
 from sim_bridge.mission import Mission
-from sim_bridge.world import N_ACTIONS, World, slot_start_masks
-
-
-def _slot_start_masks(world: World) -> np.ndarray:
-    """(B, M, 4) legal moves against the other UAVs' current cells (nobody has moved yet)."""
-    s = world.state
-    can_fly = world.active & ~world.done[:, None]
-    return slot_start_masks(s.cell, s.departed & can_fly, can_fly, (world.H, world.W))
+from sim_bridge.world import N_ACTIONS, World
 
 
 class CoverageCommEnv(ParallelEnv):
@@ -67,7 +60,7 @@ class CoverageCommEnv(ParallelEnv):
 
     def _observe(self) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         obs = local_states(self.world.state, self.mission)[0]
-        masks = _slot_start_masks(self.world)[0]
+        masks = self.world.slot_start_masks()[0]
         cov = float(self.world.state.coverage[0])
         comm = float(self.world.state.comm_ratio[0])
         observations = {a: obs[i] for i, a in enumerate(self.possible_agents) if a in self.agents}

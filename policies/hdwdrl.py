@@ -48,7 +48,7 @@ from policies.methods import METHODS
 from policies.observation import GLOBAL_CONTEXT_DIM, EpisodeTracker, global_context, local_state_dim, local_states
 from policies.rollout import run_episodes
 from sim_bridge.mission import Mission
-from sim_bridge.world import N_ACTIONS, Chooser, World, slot_start_masks
+from sim_bridge.world import N_ACTIONS, Chooser, World
 
 
 # =============================================================================== configuration
@@ -553,8 +553,7 @@ class Learner:
             reward = res.reward[0] * cfg.reward_scale  # (M, 2)
             x2 = local_states(st, self.mission)
             wt2 = self._weights(x2, alpha)
-            can_fly = w.active & ~w.done[:, None]
-            mask2 = slot_start_masks(st.cell, st.departed & can_fly, can_fly, (w.H, w.W))[0]
+            mask2 = w.slot_start_masks()[0]
             self.replay.add(x[0], actions[0], reward, x2[0], float(res.done[0]), wt[0], wt2[0], mask2)
             if self.agent.step_net is not None:
                 w_ep = np.broadcast_to(np.array([alpha, 1 - alpha]), (self.M, 2))

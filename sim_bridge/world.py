@@ -315,6 +315,11 @@ class World:
         can_fly = self.active & ~self.done[:, None]
         return decide_sequential(self.state.cell, self.state.departed & can_fly, can_fly, (self.H, self.W), choose)
 
+    def slot_start_masks(self) -> np.ndarray:
+        """(B, M, 4) legal moves against the others' current cells; see :func:`slot_start_masks`."""
+        can_fly = self.active & ~self.done[:, None]
+        return slot_start_masks(self.state.cell, self.state.departed & can_fly, can_fly, (self.H, self.W))
+
     def _resolve(self, actions: np.ndarray, can_fly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Apply the priority rule to simultaneous requests; returns (new cells, moved).
 
