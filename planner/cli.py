@@ -49,6 +49,23 @@ _nonneg_int = _number(int, 0, strict=False)
 _positive_float = _number(float, 0.0, strict=True)
 
 
+def _seed(text: str) -> int:
+    v = _nonneg_int(text)
+    if v >= 2**32:
+        raise argparse.ArgumentTypeError(f"must be below 2**32, got {v}")
+    return v
+
+
+def _probability(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {v}")
+    return v
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from planner.evaluate import format_summary, run_episodes, summarise
     from policies import checkpoint
@@ -275,6 +292,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     sysids = args.sysids or list(range(1, len(conns) + 1))
     if len(sysids) != len(conns):
         raise CliError(f"{len(conns)} --vehicles but {len(sysids)} --sysids")
+    if len(set(sysids)) != len(sysids) or max(sysids) > 255:
+        raise CliError(f"--sysids must be distinct MAVLink system ids (1..255), got {sysids}")
     if len(conns) != mission.uav.count:
         raise CliError(f"mission '{mission.mission.name}' has {mission.uav.count} UAVs, {len(conns)} vehicles given")
     db = Path(args.db or f"runs/{mission.mission.name}.sqlite")
@@ -284,7 +303,15 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     try:
         store = Store(db, mission)
     except StoreError as exc:
-        raise CliError(str(exc)) from None
+        raise CliError(f"{exc}; use another --db or --fresh") from None
+    if store.last_slot >= 0 and not args.resume:
+        store.close()
+        raise CliError(
+            f"{db} holds a mission flown to slot {store.last_slot}: --resume to continue it, --fresh to start over"
+        )
+    if store.completed_slot is not None:
+        store.close()
+        raise CliError(f"{db}: that mission was completed at slot {store.completed_slot}; --fresh to fly it again")
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -330,7 +357,13 @@ def _cmd_export_plan(args: argparse.Namespace) -> int:
     if args.db:
         if not Path(args.db).exists():
             raise CliError(f"{args.db}: no such database")
-        routes = routes_from_db(args.db)
+        from planner.store import Store, StoreError
+
+        try:
+            Store(args.db, mission, read_only=True).close()  # refuses another mission's database
+            routes = routes_from_db(args.db)
+        except StoreError as exc:
+            raise CliError(str(exc)) from None
     else:
         from policies import checkpoint
         from policies.hdwdrl import LearnedPlanner
@@ -360,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--policy", help="checkpoint (.pt) written by planner train")
     ev.add_argument("--episodes", type=_positive_int, default=100)
-    ev.add_argument("--seed", type=_nonneg_int, default=0)
+    ev.add_argument("--seed", type=_seed, default=0)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=_cmd_evaluate)
 
@@ -368,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--mission", required=True)
     tr.add_argument("--method", required=True, choices=list(METHODS))
     tr.add_argument("--episodes", type=_positive_int, default=300)
-    tr.add_argument("--seed", type=_nonneg_int, default=0)
+    tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--out", required=True, help="output folder: checkpoint, episodes.csv, TensorBoard")
     tr.add_argument("--eval-every", type=_nonneg_int, default=10, help="greedy evaluation period (0: never)")
     tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
@@ -387,13 +420,13 @@ def build_parser() -> argparse.ArgumentParser:
     sm = sub.add_parser("sim", help="run the simulated world: MAVLink UAVs, GU/channel simulator, telemetry bridge")
     sm.add_argument("--mission", required=True)
     sm.add_argument("--speedup", type=_positive_float, default=1.0, help="time warp of flight and energy")
-    sm.add_argument("--seed", type=_nonneg_int, default=0)
+    sm.add_argument("--seed", type=_seed, default=0)
     sm.add_argument("--base-port", type=_positive_int, default=14580, help="UDP port of UAV 1 (PX4 SITL: 14580)")
     sm.add_argument("--base-client-port", type=_positive_int, default=14540, help="where UAV 1 sends (MAVSDK: 14540)")
     sm.add_argument("--zenoh-listen", nargs="*", default=["tcp/127.0.0.1:7447"], help="zenoh endpoints to listen on")
     sm.add_argument("--zenoh-connect", nargs="*", default=[], help="zenoh endpoints (router) to connect to")
     sm.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file instead of the embedded defaults")
-    sm.add_argument("--drop-rate", type=float, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
+    sm.add_argument("--drop-rate", type=_probability, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
     sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
     sm.set_defaults(func=_cmd_sim)
 
@@ -405,8 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--zenoh-connect", nargs="*", default=["tcp/127.0.0.1:7447"])
     sv.add_argument("--zenoh-listen", nargs="*", default=[])
     sv.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file instead of the embedded defaults")
-    sv.add_argument("--db", help="SQLite file (default runs/<mission>.sqlite); an existing one is resumed")
-    sv.add_argument("--fresh", action="store_true", help="delete the database first instead of resuming")
+    sv.add_argument("--db", help="SQLite file (default runs/<mission>.sqlite)")
+    sv.add_argument("--fresh", action="store_true", help="delete the database first")
+    sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")
     sv.add_argument("--sync", choices=["sim", "timer"], default="sim", help="slot clock: the simulator's or our own")
     sv.add_argument("--speedup", type=_positive_float, default=1.0, help="time warp of the own slot clock")
     sv.add_argument(
@@ -420,7 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--mission", default="missions/paper-default.toml")
     dm.add_argument("--policy")
     dm.add_argument("--speedup", type=_positive_float, default=50.0)
-    dm.add_argument("--seed", type=_nonneg_int, default=0)
+    dm.add_argument("--seed", type=_seed, default=0)
     dm.add_argument("--base-port", type=_positive_int, default=14580)
     dm.add_argument("--zenoh-port", type=_positive_int, default=7447)
     dm.add_argument("--out", default="runs/demo")
@@ -431,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--mission", required=True)
     ex.add_argument("--db", help="a service database: export the routes flown")
     ex.add_argument("--policy", help="without --db: export the routes the policy plans (world model rollout)")
-    ex.add_argument("--seed", type=_nonneg_int, default=0)
+    ex.add_argument("--seed", type=_seed, default=0)
     ex.add_argument("--out", default="runs/plans")
     ex.set_defaults(func=_cmd_export_plan)
 

@@ -58,7 +58,8 @@ class Decider:
                 masks[m] = mask[0].copy()
                 return choose(m, mask)
 
-            return decide_sequential(fs.cell, blocking, can_fly, (self.grid.rows, self.grid.cols), recording)
+            shape = (self.grid.rows, self.grid.cols)
+            return decide_sequential(fs.cell, blocking, can_fly, shape, recording, self.mission.uav.initial_cell)
 
         acts = self.agent.decide(run, x, w)[0]
         legal = np.array([masks[m][a] for m, a in enumerate(acts)])

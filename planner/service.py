@@ -127,31 +127,45 @@ class PlannerService:
         """Apply everything queued by the intake to the state (in this thread)."""
         st = self.state
         for kind, msg in self.intake.drain():
-            if kind == "telemetry":
-                st.apply_telemetry(msg)
-            elif kind == "capture":
-                st.apply_capture(msg)
-            elif kind == "gu":
-                st.apply_gu(msg)
-            elif kind == "status":
-                if msg.source == "simulator" and (self.sim_status is None or msg.slot >= self.sim_status.slot):
-                    self.sim_status = msg
-            elif kind == "uav_down":
-                if msg in st.uavs and not st.uavs[msg].lost:
-                    st.vehicle_gone(msg)
-                    log.warning("vehicle %d lost (liveliness ended): re-planning with the others", msg)
-                    self.store.event("vehicle_lost", str(msg))
-            elif kind == "uav_up":
-                st.vehicle_back(msg)
-            elif kind == "gu_down":
-                st.gu_gone(msg)
-                self.store.event("gu_gone", str(msg))
+            try:
+                self._apply(kind, msg)
+            except Exception as exc:  # a message that validated but still cannot be used: count, carry on
+                self.intake.decoder.errors["unusable"] += 1
+                self._once("unusable", f"refusing an input ({kind}): {exc.__class__.__name__}: {exc}")
         for kind, n in list(self.intake.decoder.errors.items()) + list(st.refused.items()):
             if n:
                 self._once(kind, f"refusing inputs ({kind}): {self.intake.decoder.first.get(kind, kind)}")
         for s in st.mark_stale(self.opt.telemetry_timeout_s):
             log.warning("vehicle %d lost (no telemetry for %.1f s)", s, self.opt.telemetry_timeout_s)
             self.store.event("vehicle_silent", str(s))
+
+    def _apply(self, kind: str, msg) -> None:
+        """One decoded input into the state (the loop's thread)."""
+        st = self.state
+        if kind == "telemetry":
+            st.apply_telemetry(msg)
+        elif kind == "capture":
+            st.apply_capture(msg)
+        elif kind == "gu":
+            st.apply_gu(msg)
+        elif kind == "status":
+            # The simulator's slot only moves forward, a few at a time (more while we restart):
+            # a status far ahead is not believed, so one bad message cannot end the mission.
+            last = self.sim_status.slot if self.sim_status is not None else max(self.last_slot, 0)
+            if msg.source == "simulator" and last <= msg.slot <= last + 1000:
+                self.sim_status = msg
+            elif msg.source == "simulator":
+                st.refused["implausible_slot"] += 1
+        elif kind == "uav_down":
+            if msg in st.uavs and not st.uavs[msg].lost:
+                st.vehicle_gone(msg)
+                log.warning("vehicle %d lost (liveliness ended): re-planning with the others", msg)
+                self.store.event("vehicle_lost", str(msg))
+        elif kind == "uav_up":
+            st.vehicle_back(msg)
+        elif kind == "gu_down":
+            st.gu_gone(msg)
+            self.store.event("gu_gone", str(msg))
 
     def _wait(self, pred, timeout: float | None, poll: float = 0.005) -> bool:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -321,6 +335,7 @@ class PlannerService:
                 slot += 1
             if self._check_completion(slot):
                 self.store.save_slot(slot, self.state, None, self.rtl)
+                self.store.mark_completed(self.completion_slot)
                 break
             active = [s for s, u in self.state.uavs.items() if u.alive and not u.lost and s not in self.rtl]
             if not active or slot >= max_slots:

@@ -47,22 +47,40 @@ class StoreError(RuntimeError):
 
 
 class Store:
-    def __init__(self, path: str | Path, mission: Mission) -> None:
+    def __init__(self, path: str | Path, mission: Mission, read_only: bool = False) -> None:
         self.path = str(path)
-        if self.path != ":memory:":
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-        self.db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=NORMAL")
-        self.db.executescript(SCHEMA)
+        try:
+            if read_only:
+                self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+            else:
+                if self.path != ":memory:":
+                    Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+                self.db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+                self.db.execute("PRAGMA journal_mode=WAL")
+                self.db.execute("PRAGMA synchronous=NORMAL")
+                self.db.executescript(SCHEMA)
+            row = self.db.execute("SELECT value FROM meta WHERE key = 'mission'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: not a planner database ({exc})") from None
         self._lock = threading.Lock()
         here = json.dumps(mission_to_dict(mission), sort_keys=True)
-        row = self.db.execute("SELECT value FROM meta WHERE key = 'mission'").fetchone()
-        if row is None:
+        if row is None and not read_only:
             self.db.execute("INSERT INTO meta VALUES ('mission', ?)", (here,))
+        elif row is None:
+            raise StoreError(f"{self.path}: not a planner database (no mission recorded)")
         elif row[0] != here:
             name = json.loads(row[0])["mission"]["name"]
-            raise StoreError(f"{self.path}: holds mission '{name}', not this one; use another --db")
+            raise StoreError(f"{self.path}: holds mission '{name}', not this one")
+
+    @property
+    def completed_slot(self) -> int | None:
+        """The slot at which this database's mission met both thresholds, if it did."""
+        row = self.db.execute("SELECT value FROM meta WHERE key = 'completed'").fetchone()
+        return None if row is None else int(row[0])
+
+    def mark_completed(self, slot: int) -> None:
+        with self._lock:
+            self.db.execute("INSERT OR REPLACE INTO meta VALUES ('completed', ?)", (str(int(slot)),))
 
     def close(self) -> None:
         self.db.close()

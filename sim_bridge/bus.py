@@ -34,11 +34,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 VERSION = 1
 DEFAULT_PREFIX = "hdw"
+MAX_PAYLOAD = 16_384  # bytes; every message here is a few hundred
 
 Lat = Annotated[float, Field(ge=-90, le=90, allow_inf_nan=False)]
 Lon = Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 SysId = Annotated[int, Field(ge=1, le=255)]
+#: Counters on the wire stay well inside SQLite's and numpy's 64-bit integers.
+Count = Annotated[int, Field(ge=0, le=2**31 - 1)]
 
 
 # ------------------------------------------------------------------------ sessions
@@ -124,9 +127,9 @@ class Telemetry(_Msg):
     mode: str
     armed: bool
     landed: Literal["unknown", "on_ground", "in_air", "takeoff", "landing"]
-    mission_seq: Annotated[int, Field(ge=-1)] = -1
-    mission_reached: Annotated[int, Field(ge=-1)] = -1
-    captures: Annotated[int, Field(ge=0)] = 0
+    mission_seq: Annotated[int, Field(ge=-1, le=2**31 - 1)] = -1
+    mission_reached: Annotated[int, Field(ge=-1, le=2**31 - 1)] = -1
+    captures: Count = 0
 
 
 class Capture(_Msg):
@@ -134,7 +137,7 @@ class Capture(_Msg):
 
     kind: Literal["capture"] = "capture"
     sysid: SysId
-    image_index: Annotated[int, Field(ge=0)]
+    image_index: Count
     lat: Lat
     lon: Lon
     alt_m: Finite
@@ -145,8 +148,8 @@ class GuReport(_Msg):
     """A ground user's report, once per slot: where it is, what it still has to send."""
 
     kind: Literal["gu"] = "gu"
-    gu: Annotated[int, Field(ge=0)]
-    slot: Annotated[int, Field(ge=0)]
+    gu: Count
+    slot: Count
     x_m: Annotated[float, Field(ge=0, allow_inf_nan=False)]  # east of the mission origin
     y_m: Annotated[float, Field(ge=0, allow_inf_nan=False)]  # north of the mission origin
     lat: Lat
@@ -161,10 +164,10 @@ class Plan(_Msg):
 
     kind: Literal["plan"] = "plan"
     sysid: SysId
-    slot: Annotated[int, Field(ge=0)]
+    slot: Count
     action: Annotated[int, Field(ge=-1, le=3)]  # -1: hold
-    row: Annotated[int, Field(ge=0)]
-    col: Annotated[int, Field(ge=0)]
+    row: Count
+    col: Count
     lat: Lat
     lon: Lon
     alt_m: Finite
@@ -177,12 +180,12 @@ class Status(_Msg):
 
     kind: Literal["status"] = "status"
     source: str
-    slot: Annotated[int, Field(ge=0)]
+    slot: Count
     coverage: Annotated[float, Field(ge=0, le=1)]
     communication: Annotated[float, Field(ge=0, le=1)]
-    completion_slot: Annotated[int, Field(ge=-1)]
-    uavs: Annotated[int, Field(ge=0)]
-    users: Annotated[int, Field(ge=0)]
+    completion_slot: Annotated[int, Field(ge=-1, le=2**31 - 1)]
+    uavs: Count
+    users: Count
 
 
 M = TypeVar("M", bound=_Msg)
@@ -210,9 +213,12 @@ class Decoder:
             self.first.setdefault(kind, detail)
 
     def decode(self, payload: bytes, model: type[M]) -> M | None:
+        if len(payload) > MAX_PAYLOAD:
+            self._fault("too_large", f"{model.__name__}: {len(payload)} bytes")
+            return None
         try:
             data = json.loads(payload)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, huge ints, deep nesting
             self._fault("not_json", f"{model.__name__}: {exc.__class__.__name__}")
             return None
         if not isinstance(data, dict) or data.get("v") != VERSION:
@@ -221,7 +227,10 @@ class Decoder:
             return None
         try:
             return model.model_validate(data)
-        except ValidationError as exc:
+        except (ValidationError, RecursionError) as exc:
+            if isinstance(exc, RecursionError):
+                self._fault("invalid", f"{model.__name__}: nested too deep")
+                return None
             e = exc.errors()[0]
             self._fault("invalid", f"{model.__name__}: {'.'.join(map(str, e['loc']))}: {e['msg']}")
             return None

@@ -8,8 +8,9 @@ training environment's, to the bit: the same seed and the same moves give the sa
 R(t) and D_n(t) whether the UAVs are the training environment's integers or MAVLink
 vehicles (tested).
 
-Coverage truth C^t is kept from the vehicles' camera captures (:meth:`capture`), and a UAV
-counts as departed once it has been over a cell other than the launch cell, as in the model.
+Coverage truth C^t is kept from the vehicles' camera captures only (:meth:`capture`); a UAV
+counts as departed once it has been over a cell other than the launch cell, as in the model,
+and serves users only while it is in the air at mission altitude.
 Each slot, every user publishes a :class:`~sim_bridge.bus.GuReport` and the simulator a
 :class:`~sim_bridge.bus.Status`; every user holds a liveliness token while it takes part.
 """
@@ -98,7 +99,7 @@ class GuChannelSim:
             moved = airborne & (cells != prev).any(axis=1)
             # A grounded vehicle keeps the cell it is on (it does not fly, and cannot serve).
             new = np.where(airborne[:, None], cells, prev)
-            w.advance(new[None], moved[None])
+            w.advance(new[None], moved[None], flying=airborne[None], capture=False)
             self.slot = int(w.state.t[0])
             reports = self._reports() if self.session is not None else []
             m = w.metrics()

@@ -22,12 +22,17 @@ Ratio = Annotated[float, Field(ge=0, le=1)]
 Count = Annotated[int, Field(gt=0)]
 
 
+MAX_CELLS = 10_000  # 100 x 100: arrays stay small enough for a laptop
+MAX_UAVS = 250  # MAVLink system ids
+MAX_USERS = 100_000
+
+
 class MissionError(ValueError):
     """A mission file that cannot be used; the message is a single line."""
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False, allow_inf_nan=False)
 
 
 class Origin(_Strict):
@@ -167,6 +172,10 @@ class Mission(_Strict):
     @model_validator(mode="after")
     def _consistent(self) -> Mission:
         rows, cols = self.area.rows, self.area.cols
+        if rows * cols > MAX_CELLS:
+            raise ValueError(f"area: {rows}x{cols} cells is more than the {MAX_CELLS} this planner handles")
+        if self.users.count > MAX_USERS or self.uav.count > MAX_UAVS:
+            raise ValueError(f"at most {MAX_UAVS} UAVs and {MAX_USERS} users")
         r, c = self.uav.initial_cell
         if not (0 <= r < rows and 0 <= c < cols):
             raise ValueError(f"uav.initial_cell {self.uav.initial_cell} is outside the {rows}x{cols} grid")

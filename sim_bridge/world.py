@@ -155,8 +155,27 @@ def _on_grid(tgt: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return (tgt[..., 0] >= 0) & (tgt[..., 0] < shape[0]) & (tgt[..., 1] >= 0) & (tgt[..., 1] < shape[1])
 
 
+def _pad_closed(
+    tflat: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, launch: tuple[int, int] | None, W: int
+) -> np.ndarray:
+    """Moves into the launch cell while UAVs still wait there to take off (they would climb
+    through the arriving UAV, or swap cells with it): refused for every UAV already in the air.
+
+    ``tflat`` (B, M, K) target cells; returns a (B, M, K) bool "refused"."""
+    if launch is None:
+        return np.zeros(tflat.shape, bool)
+    waiting = (can_fly & ~blocking).any(axis=1)  # (B,): the launch queue is not empty
+    pad = launch[0] * W + launch[1]
+    return (tflat == pad) & (waiting[:, None] & blocking)[..., None]
+
+
 def decide_sequential(
-    cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, shape: tuple[int, int], choose: Chooser
+    cell: np.ndarray,
+    blocking: np.ndarray,
+    can_fly: np.ndarray,
+    shape: tuple[int, int],
+    choose: Chooser,
+    launch: tuple[int, int] | None = None,
 ) -> np.ndarray:
     """Decisions in priority order (UAV 0 first), each UAV seeing its predecessors' moves.
 
@@ -165,11 +184,14 @@ def decide_sequential(
     whether it flies this slot. ``choose(m, mask) -> (B,) int`` is called for m = 0..M-1
     with the (B, 4) mask of UAV m's legal moves: on the grid, and into a cell that neither
     a predecessor will occupy nor a successor occupies now (the successor has not moved
-    yet; refusing its cell also rules out head-on swaps). Where a UAV has no legal move it
-    holds its cell and ``choose`` may return anything. Returns the (B, M) actions.
+    yet; refusing its cell also rules out head-on swaps), nor, with ``launch`` given, the
+    launch cell while UAVs still wait there. Where a UAV has no legal move it holds its cell
+    and ``choose`` may return anything. Returns the (B, M) actions.
     """
     B, M, _ = cell.shape
     W = shape[1]
+    all_tgt = cell[:, :, None, :] + MOVES[None, None]  # (B, M, 4, 2)
+    pad = _pad_closed(all_tgt[..., 0] * W + all_tgt[..., 1], blocking, can_fly, launch, W)  # (B, M, 4)
     new_flat = cell[..., 0] * W + cell[..., 1]
     new_block = blocking.copy()
     actions = np.zeros((B, M), np.int64)
@@ -180,7 +202,7 @@ def decide_sequential(
         others = new_block.copy()
         others[:, m] = False
         hit = ((tflat[:, :, None] == new_flat[:, None, :]) & others[:, None, :]).any(axis=2)
-        mask = _on_grid(tgt, shape) & ~hit & can_fly[:, m : m + 1]
+        mask = _on_grid(tgt, shape) & ~hit & can_fly[:, m : m + 1] & ~pad[:, m]
         a = np.asarray(choose(m, mask), dtype=np.int64).reshape(B)
         actions[:, m] = a
         ok = mask[rows, a]
@@ -189,7 +211,13 @@ def decide_sequential(
     return actions
 
 
-def slot_start_masks(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def slot_start_masks(
+    cell: np.ndarray,
+    blocking: np.ndarray,
+    can_fly: np.ndarray,
+    shape: tuple[int, int],
+    launch: tuple[int, int] | None = None,
+) -> np.ndarray:
     """(B, M, 4) legal moves of every UAV against the others' current cells.
 
     What each UAV knows before anyone has decided; the sequential masks of
@@ -203,7 +231,7 @@ def slot_start_masks(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray
     cur = cell[..., 0] * W + cell[..., 1]
     others = blocking[:, None, :] & ~np.eye(M, dtype=bool)[None]  # (B, M, M) [m, j]
     hit = ((tflat[..., None] == cur[:, None, None, :]) & others[:, :, None, :]).any(axis=-1)
-    return _on_grid(tgt, shape) & ~hit & can_fly[..., None]
+    return _on_grid(tgt, shape) & ~hit & can_fly[..., None] & ~_pad_closed(tflat, blocking, can_fly, launch, W)
 
 
 # --------------------------------------------------------------------------- the world
@@ -230,6 +258,7 @@ class World:
         self.e_slot = mission.energy_per_slot_j
         self.t_slot = mission.slot.total_s
         self.capacity = mission.channel.subchannels
+        self.launch = tuple(mission.uav.initial_cell)
         k = mission.channel.rician_k
         self._los = np.sqrt(k / (k + 1.0))
         self._nlos = np.sqrt(1.0 / (k + 1.0)) / np.sqrt(2.0)  # per real dimension of CN(0,1)
@@ -313,12 +342,14 @@ class World:
     def decide(self, choose: Chooser) -> np.ndarray:
         """Priority-ordered decisions for every environment; see :func:`decide_sequential`."""
         can_fly = self.active & ~self.done[:, None]
-        return decide_sequential(self.state.cell, self.state.departed & can_fly, can_fly, (self.H, self.W), choose)
+        s = self.state
+        return decide_sequential(s.cell, s.departed & can_fly, can_fly, (self.H, self.W), choose, self.launch)
 
     def slot_start_masks(self) -> np.ndarray:
         """(B, M, 4) legal moves against the others' current cells; see :func:`slot_start_masks`."""
         can_fly = self.active & ~self.done[:, None]
-        return slot_start_masks(self.state.cell, self.state.departed & can_fly, can_fly, (self.H, self.W))
+        s = self.state
+        return slot_start_masks(s.cell, s.departed & can_fly, can_fly, (self.H, self.W), self.launch)
 
     def _resolve(self, actions: np.ndarray, can_fly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Apply the priority rule to simultaneous requests; returns (new cells, moved).
@@ -340,6 +371,7 @@ class World:
         # Conflicts with lower-priority UAVs' current cells do not depend on the guess.
         vs_cur = (tgt_flat[:, :, None] == cur_flat[:, None, :]) & cur_block[:, None, :] & self._lower_prio
         can &= ~vs_cur.any(axis=2)
+        can &= ~_pad_closed(tgt_flat[..., None], cur_block, can_fly, self.launch, self.W)[..., 0]
         ok = can.copy()
         for _ in range(self.M):
             new_flat = np.where(ok, tgt_flat, cur_flat)
@@ -368,12 +400,17 @@ class World:
         new_cell, moved = self._resolve(actions, active)
         return self.advance(new_cell, moved)
 
-    def advance(self, new_cell: np.ndarray, moved: np.ndarray) -> StepResult:
+    def advance(
+        self, new_cell: np.ndarray, moved: np.ndarray, flying: np.ndarray | None = None, capture: bool = True
+    ) -> StepResult:
         """The rest of the slot once the UAVs have reached ``new_cell`` (B, M, 2).
 
         ``moved`` (B, M) says which UAVs flew to a new cell this slot. ``step`` calls this after
         the priority rule; the MAVLink simulator calls it with the cells its vehicles actually
-        reached, so both run the same capture, mobility, channel, queue and energy code.
+        reached, so both run the same capture, mobility, channel, queue and energy code. The
+        simulator also passes ``flying`` (B, M), which vehicles are in the air at mission
+        altitude now (a landed or lost vehicle serves nobody), and ``capture=False``: its
+        coverage truth comes from the vehicles' cameras, not from arrival.
         """
         s = self.state
         live = ~self.done
@@ -383,13 +420,18 @@ class World:
         s.cell[...] = np.where(active[..., None], new_cell, s.cell)
         s.departed |= moved
         airborne = s.departed & active
+        if flying is not None:
+            airborne &= flying
         new_cell = s.cell
 
         # 3. capture at the cell centre reached
         bi = self._bm_idx
         rows, cols = new_cell[..., 0], new_cell[..., 1]
         new_cells = moved & ~s.captured[bi, rows, cols]
-        s.captured[bi[moved], rows[moved], cols[moved]] = True
+        if capture:
+            s.captured[bi[moved], rows[moved], cols[moved]] = True
+        else:
+            new_cells[...] = False
 
         # GU mobility over the slot (Gauss-Markov, standard form, reflection at the edges)
         all_live = bool(live.all())

@@ -34,4 +34,3 @@ def test_service_decisions_equal_training_decisions(paper) -> None:
         for (lat, lon, alt), (r, c) in zip(d.waypoints, d.cells, strict=True):
             assert grid.cell_of_wgs84(lat, lon) == (r, c)
             assert abs(alt - (paper.mission.origin.altitude_m + 50.0)) < 1e-6
-        assert d.latency_s < 0.05

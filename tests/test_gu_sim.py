@@ -38,11 +38,34 @@ def test_same_moves_same_slots(paper) -> None:
     sim = GuChannelSim(paper, positions, seed=21)
     for i, (cov, comm, data) in enumerate(trace):
         k["i"] = i
+        for r, c in cells[i]:  # the cameras photograph the cells reached
+            sim.capture((c + 0.5) * L, (r + 0.5) * L)
         st = sim.step_slot()
         assert st["slot"] == i + 1
         assert st["coverage"] == cov
         assert np.array_equal(sim.world.state.gu_data[0], data)
         assert abs(sim.world.state.comm_ratio[0] - comm) < 1e-12
+
+
+def test_landed_vehicles_serve_nobody_and_arrival_alone_captures_nothing(small) -> None:
+    """A vehicle over users but on the ground uploads nothing; without a camera capture the
+    cell it reached stays unphotographed in the truth."""
+    L = small.area.cell_m
+    state = {"air": True}
+
+    def positions():
+        xyz = np.array([[1.5 * L, 0.5 * L, 50.0], [0.5 * L, 0.5 * L, 50.0]])
+        return xyz, np.array([state["air"], False])
+
+    sim = GuChannelSim(small, positions, seed=0)
+    sim.world.state.gu_pos[0] = (1.5 * L, 0.5 * L)  # everybody right below UAV 1's cell
+    sim.step_slot()
+    assert sim.world.state.gu_data[0].sum() < 10 * 100e6  # flying over them: they upload
+    assert not sim.world.state.captured[0, 0, 1]  # no camera capture was reported
+    state["air"] = False
+    before = sim.world.state.gu_data[0].copy()
+    sim.step_slot()
+    assert np.array_equal(sim.world.state.gu_data[0], before)
 
 
 def test_capture_marks_the_cell_below(small) -> None:

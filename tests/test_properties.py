@@ -32,7 +32,18 @@ def test_invariants_over_random_moves(seed: int, moves: list[list[int]]) -> None
     rng = np.random.default_rng(seed)
     for row in moves:
         acts = np.array([row, rng.permutation(row), rng.integers(0, 4, 6)])
+        before = w.state.cell.copy()
+        was_up = w.state.departed & w.active
         w.step(acts)
+        # no two UAVs exchange cells in one slot (a head-on pass), counting those taking off
+        moved = (w.state.cell != before).any(-1)
+        for b in range(3):
+            for i in range(6):
+                for j in range(6):
+                    if i != j and moved[b, i] and moved[b, j] and (was_up[b, i] or was_up[b, j]):
+                        assert not (
+                            (w.state.cell[b, i] == before[b, j]).all() and (w.state.cell[b, j] == before[b, i]).all()
+                        )
         for cells in _airborne_cells(w):
             assert len(cells) == len(set(cells))
         c, r = w.state.coverage, w.state.comm_ratio

@@ -197,3 +197,21 @@ def test_bad_actions_are_refused(paper) -> None:
         w.step([[0, 1, 2, 3, 4, 0]])
     with pytest.raises(ValueError):
         w.step([[-1, 0, 0, 0, 0, 0]])
+
+
+def test_the_launch_cell_is_closed_to_arrivals_while_uavs_wait_there(paper) -> None:
+    """A UAV in the air may not fly back into the launch cell while others still wait on it to
+    take off: it would swap cells with a climbing UAV. Once the queue is empty it may."""
+    w = World(paper, 1, seed=0)
+    w.step([[N, E, N, N, N, N]])  # UAV 0 to (1, 0), UAV 1 to (0, 1); four wait at (0, 0)
+    res = w.step([[S, E, N, N, N, N]])  # UAV 0 wants back to (0, 0) while UAV 2 leaves to (1, 0)
+    assert res.hovered[0, 0] and w.state.cell[0, 0].tolist() == [1, 0]
+    assert w.collisions[0] == 0
+    for _ in range(4):  # let the queue empty: UAVs 2..5 leave north / east as cells free up
+        w.step([[N, E, N, N, E, N]])
+    assert w.state.departed[0].all()
+    w2 = World(paper, 1, seed=0)  # and with nobody waiting, returning to the launch cell is fine
+    w2.state.departed[0] = True
+    w2.state.cell[0] = [[1, 0], [5, 5], [6, 6], [7, 7], [8, 8], [9, 9]]
+    res = w2.step([[S, N, N, N, N, N]])
+    assert not res.hovered[0, 0] and w2.state.cell[0, 0].tolist() == [0, 0]
