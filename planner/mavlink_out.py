@@ -4,7 +4,7 @@ One :class:`VehicleLink` per vehicle owns a pymavlink connection and one thread,
 sending and receiving (pymavlink connections are not thread-safe). The decision loop only
 enqueues: :meth:`VehicleLink.goto` replaces any guided target not yet sent, so a late ACK never
 delays the next slot. Every command is checked by its COMMAND_ACK and re-sent on silence
-(``retries`` times, ``ack_timeout_s`` apart, MAVSDK's defaults); outcomes are counted.
+(``retries`` times, ``ack_timeout_s`` apart: MAVSDK's command sender uses 0.5 s and 3 retries); outcomes are counted.
 
 Guided targets are DO_REPOSITION as COMMAND_INT in the global frame (AMSL), PX4's guided
 "go to" that MAVSDK's ``goto_location`` also uses. A vehicle that refuses DO_REPOSITION as
@@ -129,6 +129,11 @@ class VehicleLink:
     # -- the link thread
     def _send(self, cmd: _Cmd) -> None:
         c = self._conn
+        try:  # drop late ACKs of earlier commands first, so none is taken for this one's
+            while c.recv_msg() is not None:
+                pass
+        except Exception:
+            self.stats["bad_frames"] += 1
         if cmd.as_int:
             p = cmd.params
             c.mav.command_int_send(

@@ -236,5 +236,6 @@ class MissionState:
                 gain=np.where(present, self.gu_gain, 0.0)[None],
                 data0_total=self.mission.users.initial_data_mbit * 1e6 * self.mission.users.count,
                 t=np.array([max(self.sim_slot, 0)]),
+                present=present[None].copy(),
             )
         return fs, can_fly, blocking

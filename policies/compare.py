@@ -32,6 +32,8 @@ from sim_bridge.mission import Mission, load_mission
 #: Greedy success rate at which a method "meets both thresholds" during training.
 MEETS = 0.9
 FINAL_EPISODES = 100
+#: The final figures use episodes that neither training nor its periodic evaluations saw.
+FINAL_SEED = 2026
 
 
 def _train_one(args: tuple[str, str, int, int, str, int]) -> dict[str, Any]:
@@ -43,7 +45,7 @@ def _train_one(args: tuple[str, str, int, int, str, int]) -> dict[str, Any]:
     cfg = Config.from_mission(mission, method, seed=seed, episodes=episodes, eval_every=eval_every)
     res = train(mission, cfg, out_dir=Path(out), progress=False)
     checkpoint.save(Path(out) / "policy.pt", res.agent, mission, {"trained_episodes": episodes, "seed": seed})
-    final = _final(mission, LearnedPlanner(res.agent, mission), cfg.eval_seed)
+    final = _final(mission, LearnedPlanner(res.agent, mission), FINAL_SEED)
     return {
         "method": method,
         "seed": seed,
@@ -130,7 +132,6 @@ def compare(
             runs.append(f.result())
     runs.sort(key=lambda r: (METHODS.index(r["method"]), r["seed"]))
     bound = mission_bound(mission).completion_slots
-    eval_seed = Config.from_mission(mission, "hdwdrl").eval_seed
     table = []
     for m in methods:
         mine = [r for r in runs if r["method"] == m]
@@ -147,7 +148,7 @@ def compare(
                 "slots": [r["slots"] for r in mine],
             }
         )
-    refs = {name: _final(mission, make_planner(name, seed=0), eval_seed) for name in ("lawnmower", "greedy", "random")}
+    refs = {name: _final(mission, make_planner(name, seed=0), FINAL_SEED) for name in ("lawnmower", "greedy", "random")}
     summary = {"mission": mission.mission.name, "seeds": seeds, "episodes": episodes, "lower_bound_slots": bound}
     summary.update({"methods": table, "reference": refs})
     (out_dir / "compare.json").write_text(json.dumps({**summary, "runs": runs}, indent=1, default=float))
@@ -161,7 +162,7 @@ def format_table(s: dict[str, Any]) -> str:
         f"Mission `{s['mission']}`, {s['seeds']} seeds x {s['episodes']} episodes; lower bound T >= "
         f"{s['lower_bound_slots']} slots. 'Meets' = first training episode whose greedy policy succeeds in "
         f">= {MEETS:.0%} of its evaluation episodes (never: counted as missing). Final = greedy policy after "
-        f"training on {FINAL_EPISODES} held-out episodes.",
+        f"training on {FINAL_EPISODES} held-out episodes (seed {FINAL_SEED}).",
         "",
         "| method | meets at episode | runs that meet | final success | final C(T) | final R(T) | final T (slots) |",
         "|---|---|---|---|---|---|---|",

@@ -391,11 +391,13 @@ class Replay:
         self.w = np.zeros((m, capacity, 2), np.float32)
         self.next_w = np.zeros((m, capacity, 2), np.float32)
         self.next_mask = np.zeros((m, capacity, N_ACTIONS), bool)
+        self.flown = np.zeros((m, capacity), np.float32)  # 0: the UAV had no legal move and held
         self.pos = 0
         self.size = 0
 
-    def add(self, obs, action, reward, next_obs, done, w, next_w, next_mask) -> None:
+    def add(self, obs, action, reward, next_obs, done, w, next_w, next_mask, flown) -> None:
         i = self.pos
+        self.flown[:, i] = flown
         self.obs[:, i], self.action[:, i], self.reward[:, i] = obs, action, reward
         self.next_obs[:, i], self.done[:, i] = next_obs, done
         self.w[:, i], self.next_w[:, i], self.next_mask[:, i] = w, next_w, next_mask
@@ -414,6 +416,7 @@ class Replay:
             "w": self.w,
             "next_w": self.next_w,
             "next_mask": self.next_mask,
+            "flown": self.flown,
         }
         return {k: torch.as_tensor(v[rows, idx]) for k, v in pick.items()}
 
@@ -490,7 +493,11 @@ class Learner:
             a_star = scal.argmax(-1)
             q_tgt = back(self.target_q(ens(nxt))).gather(3, a_star[:, :, None, None].expand(-1, -1, 2, 1)).squeeze(3)
             y = b["reward"] + cfg.gamma * (1 - b["done"])[..., None] * q_tgt
-        loss = F.smooth_l1_loss(q_a, y, beta=cfg.huber_delta, reduction="none").mean(dim=(0, 1)).sum()
+        # A UAV with no legal move held its cell whatever it "chose": that sample teaches nothing
+        # about the action stored, so it is left out of the loss.
+        per = F.smooth_l1_loss(q_a, y, beta=cfg.huber_delta, reduction="none").sum(-1)  # (M, n), both heads
+        flown = b["flown"]
+        loss = (per * flown).sum() / flown.sum().clamp(min=1.0)
         self.q_opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.agent.q.parameters(), cfg.grad_clip)
@@ -554,7 +561,8 @@ class Learner:
             x2 = local_states(st, self.mission)
             wt2 = self._weights(x2, alpha)
             mask2 = w.slot_start_masks()[0]
-            self.replay.add(x[0], actions[0], reward, x2[0], float(res.done[0]), wt[0], wt2[0], mask2)
+            flown = (~res.hovered[0]).astype(np.float32)
+            self.replay.add(x[0], actions[0], reward, x2[0], float(res.done[0]), wt[0], wt2[0], mask2, flown)
             if self.agent.step_net is not None:
                 w_ep = np.broadcast_to(np.array([alpha, 1 - alpha]), (self.M, 2))
                 tgt = step_target(cfg, reward, cov0[0], comm0[0], w_ep)

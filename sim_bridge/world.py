@@ -86,6 +86,7 @@ class FleetState:
     gain: np.ndarray  # (B, N) float: |h|^2 to the serving UAV in the last slot (0 if none)
     data0_total: float  # sum_n D_n(0) in bits
     t: np.ndarray = field(default=None)  # (B,) int: slots elapsed  # type: ignore[assignment]
+    present: np.ndarray | None = None  # (B, N) bool: users still taking part (None: all)
 
     @property
     def coverage(self) -> np.ndarray:
@@ -94,8 +95,12 @@ class FleetState:
 
     @property
     def comm_ratio(self) -> np.ndarray:
-        """R(t) = 1 - sum D_n(t) / sum D_n(0), per environment."""
-        return 1.0 - self.gu_data.sum(axis=1) / self.data0_total
+        """R(t) = 1 - sum D_n(t) / sum D_n(0), per environment (over the users present)."""
+        if self.present is None:
+            return 1.0 - self.gu_data.sum(axis=1) / self.data0_total
+        d0 = self.data0_total / self.gu_data.shape[1]
+        n = np.maximum(self.present.sum(axis=1), 1)
+        return 1.0 - (self.gu_data * self.present).sum(axis=1) / (d0 * n)
 
 
 @dataclass
@@ -126,7 +131,7 @@ def associate(gain: np.ndarray, eligible: np.ndarray, capacity: int) -> np.ndarr
     if not eligible.any():
         return assoc
     uav_ids = np.arange(m)[None, :, None]
-    for _ in range(m + 1):  # a GU can be refused by each UAV at most once
+    for _ in range(m * n + 1):  # each round refuses at least one (GU, UAV) pair for good
         best = score.argmax(axis=1)  # (B, N)
         best_score = score.max(axis=1)
         propose = (assoc < 0) & (best_score >= 0)
@@ -492,7 +497,10 @@ class World:
             np.clip(pos, 0.0, self._size, out=pos)  # a step longer than the area (never by default)
             heading = np.where(out[..., 0], np.pi - heading, heading)
             heading = np.where(out[..., 1], -heading, heading)
-            heading = np.remainder(heading + np.pi, 2 * np.pi) - np.pi
+            # Wrap only the mirrored headings: wrapping changes the next Gauss-Markov value
+            # (a theta - 2 pi != a theta - 2 pi a), so users that did not reflect must not be touched.
+            bounced = out.any(axis=-1)
+            heading = np.where(bounced, np.remainder(heading + np.pi, 2 * np.pi) - np.pi, heading)
         if all_live:
             s.gu_pos[...] = pos
             self.gu_speed[...] = speed
