@@ -37,7 +37,8 @@ CREATE TABLE IF NOT EXISTS users (
     gu INTEGER PRIMARY KEY, slot INTEGER NOT NULL, x REAL NOT NULL, y REAL NOT NULL,
     data_bits REAL NOT NULL, assoc INTEGER NOT NULL, gain REAL NOT NULL, present INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS vehicles (
-    sysid INTEGER PRIMARY KEY, departed INTEGER NOT NULL, lost INTEGER NOT NULL, rtl INTEGER NOT NULL);
+    sysid INTEGER PRIMARY KEY, departed INTEGER NOT NULL, lost INTEGER NOT NULL, rtl INTEGER NOT NULL,
+    target_row INTEGER, target_col INTEGER);
 CREATE TABLE IF NOT EXISTS events (wall_time REAL NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL);
 """
 
@@ -138,8 +139,11 @@ class Store:
                     for n in range(len(state.gu_data))
                 ]
                 cur.executemany("INSERT OR REPLACE INTO users VALUES (?,?,?,?,?,?,?,?)", users)
-                vehicles = [(s, int(u.departed), int(u.lost), int(s in rtl)) for s, u in state.uavs.items()]
-                cur.executemany("INSERT OR REPLACE INTO vehicles VALUES (?,?,?,?)", vehicles)
+                vehicles = [
+                    (s, int(u.departed), int(u.lost), int(s in rtl), *state.commanded.get(s, (None, None)))
+                    for s, u in state.uavs.items()
+                ]
+                cur.executemany("INSERT OR REPLACE INTO vehicles VALUES (?,?,?,?,?,?)", vehicles)
                 cur.execute("COMMIT")
             except BaseException:
                 cur.execute("ROLLBACK")
@@ -158,9 +162,12 @@ class Store:
                     state.gu_assoc[n], state.gu_gain[n], state.gu_present[n] = assoc, gain, bool(present)
                     state.gu_reported[n] = slot >= 0
             rtl = set()
-            for s, departed, _lost, home in self.db.execute("SELECT * FROM vehicles"):  # liveness is re-learnt live
+            rows = self.db.execute("SELECT sysid, departed, rtl, target_row, target_col FROM vehicles")
+            for s, departed, home, tr, tc in rows:  # liveness is re-learnt live
                 if s in state.uavs:
                     state.uavs[s].departed = bool(departed)
+                    if tr is not None:
+                        state.commanded[s] = (int(tr), int(tc))  # plan on from where it was sent
                     if home:
                         rtl.add(s)
         return self.last_slot, rtl

@@ -171,7 +171,10 @@ class TelemetryBridge:
             self.bad_frames += 1
             return
         sysid = msg.get_srcSystem()
-        if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1 or sysid == self.source_system:
+        if sysid == self.source_system:
+            return
+        # The autopilot speaks for the vehicle; a camera is a component of its own (100 on PX4).
+        if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1 and kind != "CAMERA_IMAGE_CAPTURED":
             return
         with self._lock:
             v = self.vehicles.get(sysid)
@@ -196,15 +199,17 @@ class TelemetryBridge:
             elif kind == "MISSION_ITEM_REACHED":
                 v.mission_reached = int(msg.seq)
             elif kind == "CAMERA_IMAGE_CAPTURED":
+                if msg.capture_result != 1:  # a failed photo covers nothing
+                    return
                 v.captures += 1
-                cap = Capture(
-                    sysid=sysid,
-                    image_index=max(0, int(msg.image_index)),
-                    lat=msg.lat / 1e7,
-                    lon=msg.lon / 1e7,
-                    alt_m=msg.alt / 1e3,
-                    time_s=time.time(),
-                )
+                # A camera that does not number its images (-1) gets numbers of our own, far from its.
+                index = int(msg.image_index) if msg.image_index >= 0 else 2**30 + v.captures
+                try:
+                    cap = Capture(sysid=sysid, image_index=index, lat=msg.lat / 1e7, lon=msg.lon / 1e7,
+                                  alt_m=msg.alt / 1e3, time_s=time.time())  # fmt: skip
+                except ValueError:  # "unknown" positions (INT32_MAX) and the like: counted, skipped
+                    self.bad_frames += 1
+                    return
                 self._publisher(self.keys.capture(sysid)).put(encode(cap))
                 self.published += 1
             elif kind == "GLOBAL_POSITION_INT":

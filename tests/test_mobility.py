@@ -66,3 +66,18 @@ def test_moves_are_independent_of_the_uavs(paper) -> None:
         a.step(rng.integers(0, 4, (3, 6)))
         b.step(np.zeros((3, 6), np.int64))
     assert np.array_equal(a.state.gu_pos, b.state.gu_pos)
+
+
+def test_reflection_at_the_edge_by_hand() -> None:
+    """A user 10 m from the east edge walking east 20 m ends 10 m back inside, facing west;
+    one near the north edge walking north is mirrored the same way."""
+    m = variant(users={"count": 2, "speed_std_mps": 0.0, "heading_std_rad": 0.0, "memory": 1.0})
+    w = World(m, 1, seed=0)
+    step = 20.0 / m.slot.total_s  # speed that walks 20 m in one slot
+    w.state.gu_pos[0] = [(990.0, 500.0), (500.0, 995.0)]
+    w.gu_speed[0] = step
+    w.gu_heading[0] = [0.0, np.pi / 2]
+    w._move_users(np.ones(1, bool), True)
+    assert np.allclose(w.state.gu_pos[0], [(990.0, 500.0), (500.0, 985.0)])
+    assert np.allclose(np.cos(w.gu_heading[0, 0]), -1.0)  # now walking west
+    assert np.allclose(np.sin(w.gu_heading[0, 1]), -1.0)  # now walking south

@@ -107,3 +107,64 @@ def test_a_uav_is_sent_home_when_its_energy_would_not_cover_the_way_back(paper) 
     assert d.actions[2] == -1 and (d.actions[[0, 1, 3, 4, 5]] >= 0).all()
     assert np.array_equal(d.cells[2], (9, 9))
     assert svc.links[3]._queue.qsize() == 1  # the RTL command, waiting for the link thread
+
+
+class _FakeSession:
+    """Enough of a zenoh session for the bridge's message handling (no network)."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, bytes]] = []
+
+    def declare_publisher(self, key: str):
+        sent = self.sent
+
+        class Pub:
+            def put(self, payload: bytes) -> None:
+                sent.append((key, payload))
+
+            def undeclare(self) -> None:
+                pass
+
+        return Pub()
+
+    def liveliness(self):
+        class Live:
+            def declare_token(self, key: str):
+                return type("T", (), {"undeclare": lambda self: None})()
+
+        return Live()
+
+
+def _frame(enc_sys: int, enc_comp: int, build):
+    from pymavlink.dialects.v20 import common as mav
+
+    enc = mav.MAVLink(None, srcSystem=enc_sys, srcComponent=enc_comp)
+    buf = build(enc).pack(enc)
+    return mav.MAVLink(None).parse_char(buf)
+
+
+def test_bridge_takes_camera_captures_from_a_camera_component_and_skips_bad_ones() -> None:
+    """PX4 reports photos from its camera component (100); failed photos and 'unknown'
+    positions are skipped without stopping the bridge."""
+    from pymavlink.dialects.v20 import common as mav
+
+    from sim_bridge.telemetry_bridge import TelemetryBridge
+
+    sess = _FakeSession()
+    bridge = TelemetryBridge(sess, Keys("m"), [])
+    hb = _frame(1, 1, lambda e: e.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, 0))
+    bridge._handle(hb)
+
+    def cap(lat, result, index):
+        return _frame(1, 100, lambda e: e.camera_image_captured_encode(0, 0, 1, lat, 85000000, 500000, 0,
+                                                                       [1, 0, 0, 0], index, result, b""))  # fmt: skip
+
+    bridge._handle(cap(474000000, 1, 7))
+    bridge._handle(cap(474000000, 0, 8))  # failed photo
+    bridge._handle(cap(2**31 - 1, 1, 9))  # position unknown
+    bridge._handle(cap(474000000, 1, -1))  # camera without image numbers
+    caps = [p for k, p in sess.sent if k.endswith("/capture")]
+    assert len(caps) == 2 and bridge.bad_frames == 1
+    import json
+
+    assert [json.loads(c)["image_index"] for c in caps] == [7, 2**30 + 3]
