@@ -304,14 +304,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         store = Store(db, mission)
     except StoreError as exc:
         raise CliError(f"{exc}; use another --db or --fresh") from None
-    if store.last_slot >= 0 and not args.resume:
+    last, done = store.last_slot, store.completed_slot
+    if done is not None or (last >= 0 and not args.resume):
         store.close()
-        raise CliError(
-            f"{db} holds a mission flown to slot {store.last_slot}: --resume to continue it, --fresh to start over"
-        )
-    if store.completed_slot is not None:
-        store.close()
-        raise CliError(f"{db}: that mission was completed at slot {store.completed_slot}; --fresh to fly it again")
+        if done is not None:
+            raise CliError(f"{db}: that mission was completed at slot {done}; --fresh to fly it again")
+        raise CliError(f"{db} holds a mission flown to slot {last}: --resume to continue it, --fresh to start over")
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

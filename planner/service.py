@@ -323,8 +323,12 @@ class PlannerService:
         period = self.mission.slot.total_s / opt.speedup
         next_tick = time.monotonic()
         slot = self.last_slot
+        first = self.last_slot < 0  # a fresh mission: the first decision starts slot 1 at once
         while not self.stop_event.is_set():
-            if opt.sync == "sim":
+            if opt.sync == "sim" and first:
+                slot, first = 0, False
+                self._pump()
+            elif opt.sync == "sim":
                 if not self._wait(self._slot_ready, opt.slot_timeout_s):
                     log.warning("no slot from the simulator: stopping")
                     break

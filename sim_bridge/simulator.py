@@ -3,7 +3,9 @@
 ``planner sim`` runs one :class:`SimulatedWorld` in the foreground. The vehicles speak MAVLink
 on PX4 SITL's ports; the telemetry bridge reads them over MAVLink like any other vehicle and
 republishes on zenoh; the GU/channel simulator closes a slot every ``t_slot / speedup`` wall
-seconds once the fleet is in the air, publishing every user's report and the true C(t), R(t).
+seconds, publishing every user's report and the true C(t), R(t). Its first slot begins with
+the planner's first plan on zenoh once the fleet is in the air (so that slot 1 is the first
+slot flown, as in the model), or ``start_timeout_s`` after take-off when no planner speaks.
 Captures reach the GU simulator straight from the vehicles' cameras (coverage truth).
 
 With ``clock=False`` no slot closes by itself: tests call :meth:`SimulatedWorld.close_slot`
@@ -70,6 +72,8 @@ class SimulatedWorld:
         self._cap_lock = threading.Lock()
         self.slots_closed = 0
         self.clock_started = threading.Event()
+        self.first_plan = threading.Event()
+        self._plan_sub = None
 
     # -- lifecycle
     def start(self) -> SimulatedWorld:
@@ -77,6 +81,8 @@ class SimulatedWorld:
         self.session = open_session(listen=listen, connect=connect, config_file=cfg)
         try:
             self.gu = GuChannelSim(self.mission, self.positions, seed=self.seed, session=self.session, keys=self.keys)
+            # Setting an Event is all this callback does (never block in a zenoh callback).
+            self._plan_sub = self.session.declare_subscriber(self.keys.plan(), lambda sample: self.first_plan.set())
             self.fleet.start()
             conns = [f"udpout:127.0.0.1:{v.port}" for v in self.fleet]
             self.bridge = TelemetryBridge(self.session, self.keys, conns).start()
@@ -94,6 +100,9 @@ class SimulatedWorld:
             self._clock_thread.join(timeout=5.0)
         if self.bridge is not None:
             self.bridge.stop()
+        if self._plan_sub is not None:
+            self._plan_sub.undeclare()
+            self._plan_sub = None
         self.fleet.stop()
         if self.gu is not None:
             self.gu.close()
@@ -131,13 +140,17 @@ class SimulatedWorld:
         return self.gu.step_slot()
 
     def _run_clock(self) -> None:
-        """Start once the whole fleet is in the air (or after a timeout with part of it), then tick."""
-        t0 = time.monotonic()
+        """Start with the first plan once the fleet is up (or a timeout after take-off), then tick."""
+        up_since = None
         while not self._stop.is_set():
             _, airborne = self.positions()
-            if airborne.all() or (airborne.any() and time.monotonic() - t0 > self.start_timeout_s):
+            if airborne.any() and up_since is None:
+                up_since = time.monotonic()
+            if airborne.all() and self.first_plan.is_set():
                 break
-            time.sleep(0.01)
+            if up_since is not None and time.monotonic() - up_since > self.start_timeout_s:
+                break
+            time.sleep(0.002)
         if self._stop.is_set():
             return
         self.clock_started.set()

@@ -89,7 +89,7 @@ def test_served_missions_agree_with_evaluate(tmp_path) -> None:
     served, offline = [], []
     for k, seed in enumerate((11, 12, 13)):
         base, zport = 25500 + 20 * k, 27630 + k
-        proc = start_simulator(SMALL, 50, seed, base, zport)
+        proc = start_simulator(SMALL, 20, seed, base, zport)  # 20x: slack for a loaded machine
         try:
             served.append(finish(serve(SMALL, base, zport, tmp_path / f"{seed}.sqlite")))
         finally:
@@ -99,6 +99,7 @@ def test_served_missions_agree_with_evaluate(tmp_path) -> None:
     assert all(s["success"] for s in served)
     t_served = np.mean([s["completion_slot"] for s in served])
     t_offline = np.mean([o[0] for o in offline])
+    print("served T", [s["completion_slot"] for s in served], "offline T", [o[0] for o in offline])
     assert abs(t_served - t_offline) <= 0.1 * t_offline, (served, offline)
     assert abs(np.mean([s["coverage"] for s in served]) - np.mean([o[1] for o in offline])) <= 0.1
     assert abs(np.mean([s["communication"] for s in served]) - np.mean([o[2] for o in offline])) <= 0.1

@@ -86,7 +86,15 @@ def test_planner_sim_runs_and_stops_on_ctrl_c(small) -> None:
                 for link in links:
                     assert link.arm() == 0
                     assert link.takeoff(small.mission.origin.altitude_m + 50.0) == 0
-                # the slot clock starts once both are up: 10 users report each slot
+                # the slot clock starts with a planner's first plan once both are up: then
+                # 10 users report each slot
+                from sim_bridge.bus import Plan, encode
+
+                time.sleep(1.0)
+                plan = Plan(
+                    sysid=1, slot=0, action=-1, row=0, col=0, lat=47.4, lon=8.5, alt_m=538.0, w_cov=0.5, w_comm=0.5
+                )
+                s.put(keys.plan(1), encode(plan))
                 assert _wait(lambda: len(reports) >= 20, 20.0), len(reports)
             finally:
                 for link in links:
