@@ -345,7 +345,8 @@ class PlannerService:
             if not active or slot >= max_slots:
                 log.warning("stopping at slot %d: %s", slot, "no vehicle left" if not active else "slot limit")
                 break
-            d = self.step(slot, stamp=self.intake.last_status_arrival if opt.sync == "sim" else None)
+            triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
+            d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot
