@@ -307,12 +307,19 @@ class PlannerService:
         self._status_pub.put(encode(status))
 
     def _check_completion(self, slot: int) -> bool:
+        """Both thresholds met? The simulator's truth when it reports one, else our estimate
+        (captures and user reports can arrive a little after the slot they belong to)."""
         st, task = self.state, self.mission.task
-        met = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
+        sim = self.sim_status if self.opt.sync == "sim" else None
+        if sim is not None and sim.completion_slot >= 0:
+            met, at, cov, comm = True, sim.completion_slot, sim.coverage, sim.communication
+        else:
+            met = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
+            at, cov, comm = slot, st.coverage, st.comm_ratio
         if met and self.completion_slot < 0:
-            self.completion_slot = slot
-            self.at_completion = (st.coverage, st.comm_ratio)
-            log.info("slot %d: both thresholds met (C %.3f, R %.3f)", slot, st.coverage, st.comm_ratio)
+            self.completion_slot = at
+            self.at_completion = (cov, comm)
+            log.info("slot %d: both thresholds met (C %.3f, R %.3f)", at, cov, comm)
         return met
 
     def run(self) -> Summary:

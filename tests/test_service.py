@@ -89,7 +89,7 @@ def test_served_missions_agree_with_evaluate(tmp_path) -> None:
     served, offline = [], []
     for k, seed in enumerate((11, 12, 13)):
         base, zport = 25500 + 20 * k, 27630 + k
-        proc = start_simulator(SMALL, 20, seed, base, zport)  # 20x: slack for a loaded machine
+        proc = start_simulator(SMALL, 10, seed, base, zport)  # 10x: slack for a loaded machine
         try:
             served.append(finish(serve(SMALL, base, zport, tmp_path / f"{seed}.sqlite")))
         finally:
