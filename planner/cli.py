@@ -279,8 +279,9 @@ def _setup_logging(verbose: bool) -> None:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import signal
     import threading
+    from dataclasses import asdict
 
-    from planner.service import PlannerService, ServiceOptions, summary_dict
+    from planner.service import PlannerService, ServiceOptions
     from planner.store import Store, StoreError
     from policies import checkpoint
     from sim_bridge.bus import Keys, open_session
@@ -325,7 +326,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         finally:
             service.close()
             store.close()
-    print(json.dumps(summary_dict(summary)) if args.json else summary.text(), flush=True)
+    print(json.dumps(asdict(summary)) if args.json else summary.text(), flush=True)
     return 0 if summary.success else 1
 
 

@@ -18,7 +18,7 @@ import resource
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -398,7 +398,3 @@ class PlannerService:
             end_to_end_ms_p99=float(np.percentile(e2e, 99)),
             max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         )
-
-
-def summary_dict(s: Summary) -> dict:
-    return asdict(s)

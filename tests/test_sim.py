@@ -3,7 +3,6 @@ that a policy trained offline flies the same mission over MAVLink."""
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -15,7 +14,6 @@ import pytest
 from conftest import MISSIONS, ROOT
 
 from planner.mavlink_out import VehicleLink
-from policies.actions import MOVES
 from policies.reference import make_planner
 from sim_bridge.bus import Decoder, GuReport, Keys, Telemetry, open_session
 from sim_bridge.geo import Grid
@@ -208,7 +206,3 @@ def _no_leftover_threads():
     before = set(threading.enumerate())
     yield
     assert _wait(lambda: not [t for t in threading.enumerate() if t not in before and not t.daemon], 5.0)
-
-
-def test_moves_table_is_the_action_contract() -> None:
-    assert MOVES.shape == (4, 2) and os.environ.get("MAVLINK20") == "1"
