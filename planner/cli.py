@@ -68,8 +68,6 @@ def _probability(text: str) -> float:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from planner.evaluate import format_summary, run_episodes, summarise
-    from policies import checkpoint
-    from policies.hdwdrl import LearnedPlanner
     from policies.methods import METHODS
     from policies.reference import PLANNERS, make_planner
 
@@ -77,6 +75,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.method is None and args.policy is None:
         raise CliError("give --method or --policy")
     if args.policy is not None or args.method in METHODS:
+        # torch only where a learned policy runs: importing it is most of a reference run's time.
+        import torch
+
+        from policies import checkpoint
+        from policies.hdwdrl import LearnedPlanner
+
+        # Small networks: a second thread only adds contention (7x slower on a busy machine).
+        torch.set_num_threads(1)
         path = args.policy or checkpoint.shipped(mission, args.method)
         if args.policy is None and not checkpoint.paths(path)[0].exists():
             raise CliError(f"no shipped {args.method} policy for mission '{mission.mission.name}'; give --policy PATH")
@@ -89,7 +95,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         planner, name = make_planner(args.method, seed=args.seed), args.method
     else:  # argparse's choices make this unreachable; kept as the one place that says so
         raise CliError(f"unknown method {args.method!r}")
-    results = run_episodes(mission, planner, args.episodes, args.seed, progress=not args.json and sys.stderr.isatty())
+    results = run_episodes(
+        mission, planner, args.episodes, args.seed, progress=not args.json and sys.stderr.isatty(), full=args.full
+    )
     summary = summarise(mission, name, args.seed, results)
     if args.policy is not None:
         summary["policy"] = str(args.policy)
@@ -394,6 +402,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=_positive_int, default=100)
     ev.add_argument("--seed", type=_seed, default=0)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.add_argument(
+        "--full",
+        action="store_true",
+        help="run every episode to the paper's termination (not just to T) and report C, R at the end too",
+    )
     ev.set_defaults(func=_cmd_evaluate)
 
     tr = sub.add_parser("train", help="train a policy offline on a mission")

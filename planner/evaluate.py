@@ -28,7 +28,7 @@ def _stat(x: np.ndarray) -> dict[str, float | None]:
 def summarise(mission: Mission, method: str, seed: int, r: EpisodeResults) -> dict[str, Any]:
     ok = r.completion_slot >= 0
     bound = mission_bound(mission)
-    return {
+    out: dict[str, Any] = {
         "mission": mission.mission.name,
         "method": method,
         "episodes": int(r.coverage.size),
@@ -37,15 +37,18 @@ def summarise(mission: Mission, method: str, seed: int, r: EpisodeResults) -> di
         "coverage": _stat(r.coverage),
         "communication": _stat(r.communication),
         "completion_time_slots": {**_stat(r.completion_slot[ok].astype(float)), "n": int(ok.sum())},
-        "final_coverage": _stat(r.final_coverage),
-        "final_communication": _stat(r.final_communication),
         "episode_slots": _stat(r.episode_slots.astype(float)),
         "collisions": int(r.collisions.sum()),
         "hovers_per_episode": float(r.hovers.mean()),
         "lower_bound_slots": bound.completion_slots,
         "lower_bound_episode_slots": _stat(r.episode_bound.astype(float)),
         "energy_budget_slots": bound.energy_slots,
+        "full": r.final_coverage is not None,
     }
+    if r.final_coverage is not None:  # only a --full run flies on to the paper's termination
+        out["final_coverage"] = _stat(r.final_coverage)
+        out["final_communication"] = _stat(r.final_communication)
+    return out
 
 
 def format_summary(s: dict[str, Any]) -> str:

@@ -19,8 +19,8 @@ class EpisodeResults:
     communication: np.ndarray  # R(T), or at the end for failures
     completion_slot: np.ndarray  # T, -1 for failures
     episode_slots: np.ndarray  # slots until the episode ended
-    final_coverage: np.ndarray
-    final_communication: np.ndarray
+    final_coverage: np.ndarray | None  # at the paper's termination; None unless run with full=True
+    final_communication: np.ndarray | None
     collisions: np.ndarray
     hovers: np.ndarray
     episode_bound: np.ndarray  # lower bound per episode (from the users' start positions)
@@ -38,10 +38,15 @@ class EpisodeResults:
 
 
 def run_episodes(
-    mission: Mission, planner: Planner, episodes: int, seed: int, progress: bool = False
+    mission: Mission, planner: Planner, episodes: int, seed: int, progress: bool = False, full: bool = False
 ) -> EpisodeResults:
-    """All episodes at once, as one batched world seeded with ``seed``."""
-    world = World(mission, episodes, seed=seed)
+    """All episodes at once, as one batched world seeded with ``seed``.
+
+    Each episode stops at its completion slot T (C(T), R(T) and T are all the paper reports);
+    ``full=True`` flies on to the mission's termination and also fills the final C and R.
+    T, C(T) and R(T) are the same either way for the same seed.
+    """
+    world = World(mission, episodes, seed=seed, stop_at_completion=not full)
     planner.reset(world)
     bounds = np.array([episode_bound(mission, world.state.gu_pos[b]) for b in range(episodes)])
     limit = mission.slots_per_budget + 1
@@ -56,8 +61,8 @@ def run_episodes(
         communication=np.where(ok, world.at_completion[:, 1], m["communication"]),
         completion_slot=m["completion_slot"],
         episode_slots=m["slots"],
-        final_coverage=m["coverage"],
-        final_communication=m["communication"],
+        final_coverage=m["coverage"] if full else None,
+        final_communication=m["communication"] if full else None,
         collisions=m["collisions"],
         hovers=m["hovers"],
         episode_bound=bounds,

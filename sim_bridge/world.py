@@ -250,7 +250,13 @@ class World:
     two planners evaluated on one seed face exactly the same users.
     """
 
-    def __init__(self, mission: Mission, n_envs: int = 1, seed: int | None = None) -> None:
+    def __init__(
+        self, mission: Mission, n_envs: int = 1, seed: int | None = None, stop_at_completion: bool = False
+    ) -> None:
+        """``stop_at_completion`` ends each episode at its completion slot T whatever the mission's
+        ``task.termination`` says: an evaluation that only reports C(T), R(T) and T need not fly
+        on to the paper's full termination. The random draws keep their shape, so every episode
+        that runs is the same as without it."""
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
         self.mission = mission
@@ -263,6 +269,7 @@ class World:
         self.e_slot = mission.energy_per_slot_j
         self.t_slot = mission.slot.total_s
         self.capacity = mission.channel.subchannels
+        self.stop_at_completion = stop_at_completion
         self.launch = tuple(mission.uav.initial_cell)
         k = mission.channel.rician_k
         self._los = np.sqrt(k / (k + 1.0))
@@ -462,7 +469,7 @@ class World:
         self.completion_slot[first] = s.t[first]
         self.at_completion[first, 0] = cov[first]
         self.at_completion[first, 1] = comm[first]
-        if task.termination == "thresholds":
+        if task.termination == "thresholds" or self.stop_at_completion:
             finished = met
         else:
             finished = s.captured.all(axis=(1, 2)) & (s.gu_data <= 0).all(axis=1)

@@ -86,3 +86,20 @@ def test_lower_bound_holds_for_every_episode(paper) -> None:
     r = run_episodes(paper, make_planner("greedy"), episodes=30, seed=4)
     ok = r.completion_slot > 0
     assert (r.completion_slot[ok] >= r.episode_bound[ok]).all()
+
+
+@pytest.mark.parametrize("name", ["lawnmower", "random"])
+def test_evaluation_stops_at_completion_with_the_same_results(paper, name) -> None:
+    """An evaluation stops each episode at T: T, C(T), R(T) are those of a run to the paper's end."""
+    short = run_episodes(paper, make_planner(name, seed=5), episodes=12, seed=9)
+    full = run_episodes(paper, make_planner(name, seed=5), episodes=12, seed=9, full=True)
+    np.testing.assert_array_equal(short.completion_slot, full.completion_slot)
+    np.testing.assert_array_equal(short.coverage, full.coverage)
+    np.testing.assert_array_equal(short.communication, full.communication)
+    ok = short.completion_slot > 0
+    assert ok.any()
+    # Stopped at T, not flown on; the full run flew on past T and reports where it ended.
+    np.testing.assert_array_equal(short.episode_slots[ok], short.completion_slot[ok])
+    assert (full.episode_slots[ok] > full.completion_slot[ok]).all()
+    assert short.final_coverage is None and full.final_coverage is not None
+    assert (full.final_coverage >= full.coverage).all()
