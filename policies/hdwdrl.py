@@ -81,7 +81,9 @@ class Config:
     lambda_episode: float
     static_weight_cov: float
     # Open choices (docs/PAPER.md), not in the mission because they are not the paper's.
-    reward_scale: float = 100.0  # rewards x H*W: a new cell is worth 1, so is 1/HW of the data
+    # Increment rewards x H*W: a new cell is worth 1, so is 1/HW of the data. The literal "ratio"
+    # rewards (C(t), R(t) in [0, 1] every slot) are left unscaled: x H*W they make Q ~ 1000.
+    reward_scale: float = 100.0
     learning_starts: int = 256  # transitions per UAV before the first update
     alpha_noise: float = 0.1  # exploration of the episode-level actor
     ac_updates: int = 20  # actor-critic gradient steps after each episode
@@ -90,6 +92,8 @@ class Config:
     huber_delta: float = 1.0
     grad_clip: float = 10.0
     share_parameters: bool = False  # one decision module for all UAVs (not the paper's)
+    n_envs: int = 1  # environments stepped together by the learner (1: the paper's loop)
+    updates_per_step: int = 1  # DQN updates after each (batched) slot
     eval_every: int = 10  # greedy evaluation period (episodes); 0 disables
     eval_episodes: int = 10
     eval_seed: int = 1_000_003  # never a training seed
@@ -100,10 +104,11 @@ class Config:
             raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
         t = mission.training
         base = {f.name: getattr(t, f.name) for f in dataclasses.fields(cls) if hasattr(t, f.name)}
-        base.update(method=method, seed=seed, reward_scale=float(mission.area.rows * mission.area.cols))
+        scale = float(mission.area.rows * mission.area.cols) if mission.task.reward == "increment" else 1.0
+        base.update(method=method, seed=seed, reward_scale=scale)
         base.update(overrides)
         cfg = cls(**base)
-        for name in ("lr_actor_critic", "lr_step_weight", "lr_dqn", "batch_size", "episodes"):
+        for name in ("lr_actor_critic", "lr_step_weight", "lr_dqn", "batch_size", "episodes", "n_envs"):
             if not getattr(cfg, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(cfg, name)}")
         return cfg
@@ -241,19 +246,23 @@ class DynamicWeights:
     def __init__(self, n_envs: int, ema: float) -> None:
         self.ema = ema
         self.g_bar = np.full((n_envs, 2), 0.5)
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._last = np.zeros((n_envs, 2))
+        self._has_last = np.zeros(n_envs, bool)
 
-    def reset(self) -> None:
-        self.g_bar[:] = 0.5
-        self._last = None
+    def reset(self, envs: np.ndarray | None = None) -> None:
+        """Forget the history of ``envs`` (a (B,) bool mask; all when None): a new episode."""
+        sel = slice(None) if envs is None else np.asarray(envs, bool)
+        self.g_bar[sel] = 0.5
+        self._has_last[sel] = False
 
     def weights(self, coverage: np.ndarray, comm: np.ndarray) -> np.ndarray:
         """(B, 2) weights now; also folds the progress since the last call into the history."""
         coverage, comm = np.asarray(coverage, float), np.asarray(comm, float)
-        if self._last is not None:
-            g = normalize(np.stack([coverage - self._last[0], comm - self._last[1]], -1).clip(0), empty="zero")
-            self.g_bar = (1 - self.ema) * self.g_bar + self.ema * g
-        self._last = (coverage.copy(), comm.copy())
+        now = np.stack(np.broadcast_arrays(coverage, comm), -1).reshape(self.g_bar.shape)
+        g = normalize((now - self._last).clip(0), empty="zero")
+        self.g_bar = np.where(self._has_last[:, None], (1 - self.ema) * self.g_bar + self.ema * g, self.g_bar)
+        self._last = now
+        self._has_last[:] = True
         b = normalize(np.stack([1 - coverage, 1 - comm], -1))
         return normalize(b + (1 - self.g_bar))
 
@@ -308,11 +317,17 @@ class HdwdrlAgent(nn.Module):
             return self._from_ens(self.step_net(self._to_ens(inp)), b).numpy().astype(np.float64)
 
     def weights(
-        self, x: np.ndarray, coverage: np.ndarray, comm: np.ndarray, alpha: float, dyn: np.ndarray | None = None
+        self,
+        x: np.ndarray,
+        coverage: np.ndarray,
+        comm: np.ndarray,
+        alpha: float | np.ndarray,
+        dyn: np.ndarray | None = None,
     ) -> np.ndarray:
         """(B, M, 2) fused weights w_t = [w_cov, w_comm] for every UAV in every environment."""
         b = x.shape[0]
-        w_ep = np.broadcast_to(np.array([alpha, 1 - alpha]), (b, self.n_agents, 2))
+        a = np.asarray(alpha, np.float64).reshape(-1, 1)  # one alpha_k, or one per environment
+        w_ep = np.broadcast_to(np.concatenate([a, 1 - a], -1)[:, None, :], (b, self.n_agents, 2))
         if self.cfg.method == "dynamic":
             return np.broadcast_to(dyn[:, None, :], (b, self.n_agents, 2)).copy()
         if self.step_net is None:
@@ -379,46 +394,54 @@ class LearnedPlanner:
 
 # =============================================================================== the learner
 class Replay:
-    """One ring buffer per UAV, stored as (M, capacity, ...) arrays."""
+    """One ring buffer per UAV, every field packed in one (M, capacity, F) float32 array.
+
+    Sampling is then one gather per update instead of one per field; the fields are views
+    (slices) of the gathered block.
+    """
 
     def __init__(self, m: int, capacity: int, obs_dim: int) -> None:
-        self.m, self.capacity = m, capacity
-        self.obs = np.zeros((m, capacity, obs_dim), np.float32)
-        self.next_obs = np.zeros((m, capacity, obs_dim), np.float32)
-        self.action = np.zeros((m, capacity), np.int64)
-        self.reward = np.zeros((m, capacity, 2), np.float32)
-        self.done = np.zeros((m, capacity), np.float32)
-        self.w = np.zeros((m, capacity, 2), np.float32)
-        self.next_w = np.zeros((m, capacity, 2), np.float32)
-        self.next_mask = np.zeros((m, capacity, N_ACTIONS), bool)
-        self.flown = np.zeros((m, capacity), np.float32)  # 0: the UAV had no legal move and held
+        self.m, self.capacity, self.d = m, capacity, obs_dim
+        d = obs_dim
+        names = [("obs", d), ("next_obs", d), ("reward", 2), ("w", 2), ("next_w", 2)]
+        names += [("next_mask", N_ACTIONS), ("action", 1), ("done", 1), ("flown", 1)]
+        self.fields: dict[str, slice] = {}
+        at = 0
+        for name, width in names:
+            self.fields[name] = slice(at, at + width)
+            at += width
+        self.data = np.zeros((m, capacity, at), np.float32)
         self.pos = 0
         self.size = 0
 
     def add(self, obs, action, reward, next_obs, done, w, next_w, next_mask, flown) -> None:
-        i = self.pos
-        self.flown[:, i] = flown
-        self.obs[:, i], self.action[:, i], self.reward[:, i] = obs, action, reward
-        self.next_obs[:, i], self.done[:, i] = next_obs, done
-        self.w[:, i], self.next_w[:, i], self.next_mask[:, i] = w, next_w, next_mask
-        self.pos = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        """Store B transitions per UAV; arguments are (B, M, ...) arrays (B = environments)."""
+        b = obs.shape[0]
+        idx = (self.pos + np.arange(b)) % self.capacity
+        f = self.fields
+        rows = np.empty((b, self.m, self.data.shape[-1]), np.float32)
+        rows[..., f["obs"]] = obs
+        rows[..., f["next_obs"]] = next_obs
+        rows[..., f["reward"]] = reward
+        rows[..., f["w"]] = w
+        rows[..., f["next_w"]] = next_w
+        rows[..., f["next_mask"]] = next_mask
+        rows[..., f["action"]] = action[..., None]
+        rows[..., f["done"]] = np.broadcast_to(np.asarray(done, np.float32).reshape(b, 1, 1), (b, self.m, 1))
+        rows[..., f["flown"]] = flown[..., None]
+        self.data[:, idx] = rows.transpose(1, 0, 2)
+        self.pos = int((self.pos + b) % self.capacity)
+        self.size = min(self.size + b, self.capacity)
 
     def sample(self, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         idx = rng.integers(0, self.size, (self.m, n))
-        rows = np.arange(self.m)[:, None]
-        pick = {
-            "obs": self.obs,
-            "next_obs": self.next_obs,
-            "action": self.action,
-            "reward": self.reward,
-            "done": self.done,
-            "w": self.w,
-            "next_w": self.next_w,
-            "next_mask": self.next_mask,
-            "flown": self.flown,
-        }
-        return {k: torch.as_tensor(v[rows, idx]) for k, v in pick.items()}
+        block = torch.from_numpy(self.data[np.arange(self.m)[:, None], idx])  # (M, n, F): one gather
+        out = {k: block[..., sl] for k, sl in self.fields.items()}
+        out["action"] = out["action"][..., 0].long()
+        out["next_mask"] = out["next_mask"] > 0.5
+        for k in ("done", "flown"):
+            out[k] = out[k][..., 0]
+        return out
 
 
 def epsilon_at(cfg: Config, slot: int) -> float:
@@ -441,11 +464,20 @@ def episode_return(mission: Mission, coverage: float, comm: float, completion_sl
 
 
 class Learner:
-    """Trains an HdwdrlAgent online in one environment (B = 1), episode after episode."""
+    """Trains an HdwdrlAgent online on ``cfg.n_envs`` environments stepped together.
+
+    Every slot, all environments act with the same networks (batched), every transition goes
+    to the replay, and ``cfg.updates_per_step`` DQN updates follow. An environment whose
+    episode ends is reset at once and starts its next episode with a fresh episode weight
+    alpha_k, so episodes overlap; the episode-level actor-critic and the EMA state s_k^ep are
+    updated once per finished episode, in the order they finish. With ``n_envs = 1`` this is
+    the paper's loop: one episode after another, one update per slot.
+    """
 
     def __init__(self, mission: Mission, cfg: Config) -> None:
         self.mission, self.cfg = mission, cfg
         self.M = mission.uav.count
+        self.B = cfg.n_envs
         self.obs_dim = local_state_dim(mission)
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
@@ -453,6 +485,8 @@ class Learner:
         q_in = self.obs_dim + (2 if cfg.conditions_on_weight else 0)
         self.target_q = MultiHeadQ(1 if cfg.share_parameters else self.M, q_in, cfg.hidden)
         self.target_q.load_state_dict(self.agent.q.state_dict())
+        for p in self.target_q.parameters():
+            p.requires_grad_(False)
         self.q_opt = torch.optim.Adam(self.agent.q.parameters(), lr=cfg.lr_dqn, fused=True)
         self.step_opt = (
             torch.optim.Adam(self.agent.step_net.parameters(), lr=cfg.lr_step_weight, fused=True)
@@ -463,12 +497,22 @@ class Learner:
             self.actor_opt = torch.optim.Adam(self.agent.actor.parameters(), lr=cfg.lr_actor_critic, fused=True)
             self.critic_opt = torch.optim.Adam(self.agent.critic.parameters(), lr=cfg.lr_actor_critic, fused=True)
         self.replay = Replay(self.M, cfg.replay_size, self.obs_dim)
-        self.world = World(mission, 1, seed=cfg.seed)
+        self.world = World(mission, self.B, seed=cfg.seed)
         self.tracker = EpisodeTracker(cfg.ema_alpha)
-        self.dyn = DynamicWeights(1, cfg.ema_alpha)
+        self.dyn = DynamicWeights(self.B, cfg.ema_alpha)
         self.episode_buffer: list[tuple[np.ndarray, float, float]] = []
-        self.slots = 0
+        self.slots = 0  # environment slots, summed over environments (the epsilon schedule's clock)
         self.updates = 0
+        # per-environment episode bookkeeping
+        self.s_ep = np.zeros((self.B, 4), np.float32)
+        self.alpha = np.zeros(self.B)
+        self._w_cov = np.zeros(self.B)
+        self._ep_slots = np.zeros(self.B, np.int64)
+        self._q_losses: list[float] = []
+        self._step_losses: list[float] = []
+        self._start(np.ones(self.B, bool))
+        self.x = local_states(self.world.state, mission)
+        self.wt = self._weights(self.x)
 
     # -- one DQN update, both heads with their own Bellman targets
     def _q_update(self) -> float:
@@ -500,7 +544,7 @@ class Learner:
         loss = (per * flown).sum() / flown.sum().clamp(min=1.0)
         self.q_opt.zero_grad(set_to_none=True)
         loss.backward()
-        nn.utils.clip_grad_norm_(self.agent.q.parameters(), cfg.grad_clip)
+        nn.utils.clip_grad_norm_(self.agent.q.parameters(), cfg.grad_clip, foreach=True)
         self.q_opt.step()
         self.updates += 1
         if self.updates % cfg.target_update_steps == 0:
@@ -535,67 +579,92 @@ class Learner:
             self.actor_opt.step()
         return float(c_loss.detach()), float(a_loss.detach())
 
-    def _weights(self, x: np.ndarray, alpha: float) -> np.ndarray:
+    def _weights(self, x: np.ndarray) -> np.ndarray:
         st = self.world.state
         dyn = self.dyn.weights(st.coverage, st.comm_ratio) if self.cfg.method == "dynamic" else None
-        return self.agent.weights(x, st.coverage, st.comm_ratio, alpha, dyn)
+        return self.agent.weights(x, st.coverage, st.comm_ratio, self.alpha, dyn)
 
-    def run_episode(self) -> dict[str, float]:
-        """One training episode: act, store, learn every slot; episode-level update at the end."""
-        cfg, w = self.cfg, self.world
-        w.reset()
-        self.dyn.reset()
-        s_ep = self.tracker.state()
-        alpha = self.agent.episode_alpha(s_ep, cfg.alpha_noise, self.rng)
-        st = w.state
-        x = local_states(st, self.mission)
-        wt = self._weights(x, alpha)
-        q_losses, step_losses, w_cov = [], [], []
-        while not w.done[0]:
-            eps = epsilon_at(cfg, self.slots)
-            cov0, comm0 = st.coverage.copy(), st.comm_ratio.copy()
-            actions = self.agent.decide(w.decide, x, wt, eps, self.rng)
-            res = w.step(actions)
-            self.slots += 1
-            reward = res.reward[0] * cfg.reward_scale  # (M, 2)
-            x2 = local_states(st, self.mission)
-            wt2 = self._weights(x2, alpha)
-            mask2 = w.slot_start_masks()[0]
-            flown = (~res.hovered[0]).astype(np.float32)
-            self.replay.add(x[0], actions[0], reward, x2[0], float(res.done[0]), wt[0], wt2[0], mask2, flown)
-            if self.agent.step_net is not None:
-                w_ep = np.broadcast_to(np.array([alpha, 1 - alpha]), (self.M, 2))
-                tgt = step_target(cfg, reward, cov0[0], comm0[0], w_ep)
-                step_losses.append(self._step_update(x, global_context(cov0, comm0, alpha), tgt[None]))
-            if self.replay.size >= cfg.learning_starts:
-                q_losses.append(self._q_update())
-            w_cov.append(float(wt[0, :, 0].mean()))
-            x, wt = x2, wt2
-        m = w.metrics()
-        done_t = int(m["completion_slot"][0])
-        cov_t = float(w.at_completion[0, 0]) if done_t > 0 else float(m["coverage"][0])
-        comm_t = float(w.at_completion[0, 1]) if done_t > 0 else float(m["communication"][0])
-        ret = episode_return(self.mission, cov_t, comm_t, done_t, int(m["slots"][0]))
+    def _start(self, envs: np.ndarray) -> None:
+        """New episodes in ``envs``: the world, the dynamic baseline's history, alpha_k from s_k^ep."""
+        self.world.reset(envs=envs)
+        self.dyn.reset(envs)
+        for b in np.nonzero(envs)[0]:
+            self.s_ep[b] = self.tracker.state()
+            self.alpha[b] = self.agent.episode_alpha(self.s_ep[b], self.cfg.alpha_noise, self.rng)
+        self._w_cov[envs] = 0.0
+        self._ep_slots[envs] = 0
+
+    def _finish(self, b: int) -> dict[str, float]:
+        """Close environment b's episode: episode-level update, EMA state, the episode's row."""
+        w = self.world
+        done_t = int(w.completion_slot[b])
+        cov_t = float(w.at_completion[b, 0]) if done_t > 0 else float(w.state.coverage[b])
+        comm_t = float(w.at_completion[b, 1]) if done_t > 0 else float(w.state.comm_ratio[b])
+        slots = int(w.state.t[b])
+        ret = episode_return(self.mission, cov_t, comm_t, done_t, slots)
         c_loss = a_loss = float("nan")
         if self.agent.actor is not None:
-            c_loss, a_loss = self._episode_update(s_ep, alpha, ret)
-        self.tracker.update(cov_t, comm_t, alpha)
+            c_loss, a_loss = self._episode_update(self.s_ep[b], float(self.alpha[b]), ret)
+        self.tracker.update(cov_t, comm_t, float(self.alpha[b]))
         self.agent.episode_state.copy_(torch.as_tensor(self.tracker.state()))
-        return {
+        row = {
             "coverage": cov_t,
             "communication": comm_t,
             "completion_slot": done_t,
             "success": float(done_t > 0),
-            "slots": int(m["slots"][0]),
-            "epsilon": epsilon_at(cfg, self.slots),
-            "alpha": alpha,
-            "w_cov_mean": float(np.mean(w_cov)) if w_cov else float("nan"),
-            "loss_q": float(np.mean(q_losses)) if q_losses else float("nan"),
-            "loss_step": float(np.mean(step_losses)) if step_losses else float("nan"),
+            "slots": slots,
+            "epsilon": epsilon_at(self.cfg, self.slots),
+            "alpha": float(self.alpha[b]),
+            "w_cov_mean": float(self._w_cov[b] / max(self._ep_slots[b], 1)),
+            "loss_q": float(np.mean(self._q_losses)) if self._q_losses else float("nan"),
+            "loss_step": float(np.mean(self._step_losses)) if self._step_losses else float("nan"),
             "loss_critic": c_loss,
             "loss_actor": a_loss,
             "episode_return": ret,
         }
+        return row
+
+    def step(self) -> list[dict[str, float]]:
+        """One slot in every environment: act, store, learn. Returns the rows of finished episodes."""
+        cfg, w, st = self.cfg, self.world, self.world.state
+        x, wt = self.x, self.wt
+        eps = epsilon_at(cfg, self.slots)
+        cov0, comm0 = st.coverage.copy(), st.comm_ratio.copy()
+        actions = self.agent.decide(w.decide, x, wt, eps, self.rng)
+        res = w.step(actions)
+        self.slots += self.B
+        self._ep_slots += 1
+        self._w_cov += wt[:, :, 0].mean(axis=1)
+        reward = res.reward * cfg.reward_scale  # (B, M, 2)
+        x2 = local_states(st, self.mission)
+        wt2 = self._weights(x2)
+        mask2 = w.slot_start_masks()
+        flown = (~res.hovered).astype(np.float32)
+        self.replay.add(x, actions, reward, x2, res.done.astype(np.float32), wt, wt2, mask2, flown)
+        if self.agent.step_net is not None:
+            w_ep = np.stack([self.alpha, 1 - self.alpha], -1)[:, None, :]
+            tgt = step_target(cfg, reward, cov0[:, None], comm0[:, None], w_ep)
+            self._step_losses.append(self._step_update(x, global_context(cov0, comm0, self.alpha), tgt))
+        if self.replay.size >= cfg.learning_starts:
+            for _ in range(cfg.updates_per_step):
+                self._q_losses.append(self._q_update())
+        rows = []
+        if res.done.any():
+            for b in np.nonzero(res.done)[0]:
+                rows.append(self._finish(int(b)))
+            self._q_losses, self._step_losses = [], []
+            self._start(res.done)
+            x2 = local_states(st, self.mission)
+            wt2 = self._weights(x2)
+        self.x, self.wt = x2, wt2
+        return rows
+
+    def run_episode(self) -> dict[str, float]:
+        """Step until the next episode ends (with one environment: exactly one episode)."""
+        while True:
+            rows = self.step()
+            if rows:
+                return rows[0]
 
 
 # =============================================================================== training loop
@@ -629,6 +698,17 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _episodes(learner: Learner, n: int):
+    """(k, row) for the first n episodes to finish, k = 1..n, in the order they finish."""
+    k = 0
+    while k < n:
+        for row in learner.step():
+            k += 1
+            yield k, row
+            if k == n:
+                return
+
+
 def train(
     mission: Mission,
     cfg: Config,
@@ -653,10 +733,11 @@ def train(
         (out_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
     best_eval: dict[str, float] = {}
     t0 = time.perf_counter()
-    bar = tqdm(range(1, cfg.episodes + 1), desc=cfg.method, unit="ep", disable=not progress)
+    bar = tqdm(total=cfg.episodes, desc=cfg.method, unit="ep", disable=not progress)
     try:
-        for k in bar:
-            row = {"episode": k, **learner.run_episode()}
+        for k, finished in _episodes(learner, cfg.episodes):
+            bar.update(1)
+            row = {"episode": k, **finished}
             if cfg.eval_every and (k % cfg.eval_every == 0 or k == cfg.episodes):
                 ev = greedy_evaluation(learner.agent, mission, cfg.eval_episodes, cfg.eval_seed)
                 result.evaluations.append({"episode": k, **ev})

@@ -24,9 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_bridge.mission import Mission
-from sim_bridge.world import FleetState
+from sim_bridge.world import MOVES, FleetState
 
 GU_FEATURES = 4  # present, x, y, data fraction
+GUIDANCE_DIM = 16  # 4 moves x nearest gap, 4 half-planes x (gaps, own gaps, data left)
 GLOBAL_CONTEXT_DIM = 7
 EPISODE_STATE_DIM = 4
 
@@ -62,8 +63,13 @@ class ObsLayout:
         return slice(s, s + 9)
 
     @property
+    def guidance(self) -> slice:
+        s = self.capture.stop
+        return slice(s, s + GUIDANCE_DIM)
+
+    @property
     def dim(self) -> int:
-        return self.capture.stop
+        return self.guidance.stop
 
 
 def layout(mission: Mission) -> ObsLayout:
@@ -119,8 +125,66 @@ def local_states(state: FleetState, mission: Mission) -> np.ndarray:
     cols = state.cell[..., 1][:, :, None] + _WINDOW[None, None, :, 1] + 1
     window = padded[np.arange(B)[:, None, None], rows, cols]  # (B, M, 9)
 
-    out = np.concatenate([pos, users, other_pos, other_users, window], axis=2)
+    out = np.concatenate([pos, users, other_pos, other_users, window, guidance(state, mission)], axis=2)
     return out.astype(np.float32)
+
+
+def guidance(state: FleetState, mission: Mission) -> np.ndarray:
+    """(B, M, 16) F_m: where the work is, beyond the 3x3 window (the project's addition to x_t).
+
+    The paper's x_t shows a UAV the captures of its 3x3 window only: once its neighbourhood is
+    done it cannot tell where the uncaptured cells are, nor which of them another UAV will reach
+    first, nor where the undelivered data is. These features are what a lawnmower or a greedy
+    planner reads from the fleet state, compressed to a fixed size:
+
+    * for each move (N, S, E, W): the Manhattan distance from the cell it reaches to the nearest
+      uncaptured cell, divided by H + W (1 for a move off the grid, or when all is captured);
+    * for each half-plane (north of the UAV's row, south, east of its column, west): the share
+      of all cells that are uncaptured there; the share that are uncaptured and no farther from
+      this UAV than from any other (its "territory"); and the share of the users' initial data
+      still undelivered there (users no longer present excluded).
+    """
+    B, M, _ = state.cell.shape
+    H, W = state.captured.shape[1:]
+    hw = H * W
+    rr, cc = np.divmod(np.arange(hw), W)
+    unc = ~state.captured.reshape(B, hw)  # (B, HW)
+    r = state.cell[..., 0][..., None]  # (B, M, 1)
+    c = state.cell[..., 1][..., None]
+    out = np.empty((B, M, GUIDANCE_DIM), np.float64)
+
+    # nearest uncaptured cell from each move's target
+    big = H + W
+    tgt = state.cell[:, :, None, :] + MOVES[None, None]  # (B, M, 4, 2)
+    tr, tc = tgt[..., 0:1], tgt[..., 1:2]  # (B, M, 4, 1)
+    d = np.abs(tr - rr) + np.abs(tc - cc)  # (B, M, 4, HW)
+    d = np.where(unc[:, None, None, :], d, big).min(axis=-1)
+    inside = (tgt[..., 0] >= 0) & (tgt[..., 0] < H) & (tgt[..., 1] >= 0) & (tgt[..., 1] < W)
+    out[..., 0:4] = np.where(inside, d, big) / big
+
+    # half-planes, in the order of the moves: north (row > r), south, east (col > c), west
+    half = np.stack([rr > r, rr < r, cc > c, cc < c], axis=2)  # (B, M, 4, HW)
+    out[..., 4:8] = (half & unc[:, None, None, :]).sum(-1) / hw
+    own = np.abs(rr - r) + np.abs(cc - c)  # (B, M, HW) distance of every cell from each UAV
+    if M > 1:
+        others = np.where(np.eye(M, dtype=bool)[None, :, :, None], big, own[:, None, :, :]).min(axis=2)
+        mine = own <= others
+    else:
+        mine = np.ones_like(own, dtype=bool)
+    out[..., 8:12] = (half & (unc[:, None, :] & mine)[:, :, None, :]).sum(-1) / hw
+
+    # undelivered data per half-plane, by the users' positions against the UAV's cell centre
+    cell_m = mission.area.cell_m
+    ux = ((state.cell[..., 1] + 0.5) * cell_m)[..., None]  # (B, M, 1)
+    uy = ((state.cell[..., 0] + 0.5) * cell_m)[..., None]
+    gx, gy = state.gu_pos[:, None, :, 0], state.gu_pos[:, None, :, 1]  # (B, 1, N)
+    data = state.gu_data if state.present is None else state.gu_data * state.present
+    data = data[:, None, :] / state.data0_total
+    out[..., 12] = (data * (gy > uy)).sum(-1)
+    out[..., 13] = (data * (gy < uy)).sum(-1)
+    out[..., 14] = (data * (gx > ux)).sum(-1)
+    out[..., 15] = (data * (gx < ux)).sum(-1)
+    return out
 
 
 def global_context(coverage: np.ndarray, comm: np.ndarray, alpha: np.ndarray | float) -> np.ndarray:

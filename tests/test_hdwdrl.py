@@ -40,6 +40,15 @@ def test_every_hyper_parameter_comes_from_the_mission(paper) -> None:
     assert cfg.reward_scale == 100
 
 
+def test_only_the_increment_reward_is_scaled(paper) -> None:
+    """x H W makes a new cell worth 1; the literal C(t), R(t) rewards are already in [0, 1]."""
+    from conftest import variant
+
+    literal = variant("paper-default", task={"reward": "ratio"})
+    assert Config.from_mission(literal, "hdwdrl").reward_scale == 1.0
+    assert Config.from_mission(paper, "hdwdrl").reward_scale == paper.area.rows * paper.area.cols
+
+
 def test_unknown_method_and_bad_learning_rate(paper) -> None:
     with pytest.raises(ValueError, match="unknown method"):
         Config.from_mission(paper, "ppo")
@@ -192,3 +201,32 @@ def test_seeded_training_is_reproducible(small) -> None:
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     c = _short(small, "hdwdrl", episodes=4, seed=8)
     assert any(ra["completion_slot"] != rc["completion_slot"] for ra, rc in zip(a.episodes, c.episodes, strict=True))
+
+
+def test_vectorised_learner_runs_its_episodes_reproducibly(small) -> None:
+    """With several environments stepped together, episodes overlap but each is counted once,
+    each starts from a fresh episode weight, and the same seed gives the same run."""
+    kw = dict(seed=3, episodes=10, eval_every=0, learning_starts=16, n_envs=4, updates_per_step=2)
+    a = train(small, Config.from_mission(small, "hdwdrl", **kw), progress=False)
+    b = train(small, Config.from_mission(small, "hdwdrl", **kw), progress=False)
+    assert [r["episode"] for r in a.episodes] == list(range(1, 11))
+    assert [r["completion_slot"] for r in a.episodes] == [r["completion_slot"] for r in b.episodes]
+    assert a.slots >= sum(r["slots"] for r in a.episodes)  # unfinished episodes also ran
+    sa, sb = a.agent.state_dict(), b.agent.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    # the episode-level weight is drawn per episode: the four first episodes do not share one alpha
+    assert len({round(r["alpha"], 9) for r in a.episodes[:4]}) > 1
+
+
+def test_dynamic_weights_forget_only_the_reset_environment() -> None:
+    """A new episode in one environment resets its history and leaves the others' alone."""
+    from policies.hdwdrl import DynamicWeights
+
+    d = DynamicWeights(2, ema=0.25)
+    d.weights(np.array([0.0, 0.0]), np.array([0.0, 0.0]))
+    d.weights(np.array([0.1, 0.1]), np.array([0.0, 0.0]))  # coverage progressed in both
+    assert np.allclose(d.g_bar, [[0.625, 0.375], [0.625, 0.375]])  # 0.75 * 0.5 + 0.25 * [1, 0]
+    d.reset(np.array([True, False]))
+    d.weights(np.array([0.0, 0.2]), np.array([0.0, 0.0]))
+    # env 0: first call of its episode, no progress folded in; env 1: coverage progressed again
+    assert np.allclose(d.g_bar[0], [0.5, 0.5]) and np.allclose(d.g_bar[1], [0.71875, 0.28125])

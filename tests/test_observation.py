@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.observation import EpisodeTracker, global_context, layout, local_state_dim, local_states
+from policies.observation import EpisodeTracker, global_context, guidance, layout, local_state_dim, local_states
 from sim_bridge.world import World
 
 
 def test_local_state_size(paper, small) -> None:
-    """x_t = [P_m (2), U_m (10 x 4), P_-m (5 x 2), U_-m (5 x 10 x 4), C_m (9)] = 261 for the paper."""
-    assert local_state_dim(paper) == 2 + 40 + 10 + 200 + 9 == 261
-    assert local_state_dim(small) == 2 + 40 + 2 + 40 + 9
+    """x_t = [P_m (2), U_m (10 x 4), P_-m (5 x 2), U_-m (5 x 10 x 4), C_m (9), F_m (16)] = 277 for the paper."""
+    assert local_state_dim(paper) == 2 + 40 + 10 + 200 + 9 + 16 == 277
+    assert local_state_dim(small) == 2 + 40 + 2 + 40 + 9 + 16
 
 
 def test_contents_match_the_state(paper) -> None:
@@ -21,7 +21,7 @@ def test_contents_match_the_state(paper) -> None:
         w.step(rng.integers(0, 4, (3, 6)))
     x = local_states(w.state, paper)
     lay = layout(paper)
-    assert x.shape == (3, 6, 261) and x.dtype == np.float32
+    assert x.shape == (3, 6, 277) and x.dtype == np.float32
     assert np.isfinite(x).all() and (x >= 0).all() and (x <= 1).all()
     s = w.state
     for b in range(3):
@@ -69,3 +69,46 @@ def test_episode_state_ema() -> None:
     assert np.allclose(t.state(), [0.2, 0.1, 0.55, 0.6])
     t.update(0.8, 0.4, alpha=0.7)
     assert np.allclose(t.state(), [0.35, 0.175, 0.5875, 0.7])
+
+
+def test_guidance_by_hand(small) -> None:
+    """F_m on a 5x5 grid with two UAVs, read off a drawing of the grid.
+
+    UAV 0 at (row 1, col 1), UAV 1 at (3, 3); everything captured except cells (4, 0) and (0, 4),
+    and one user holding half its data at (x 50, y 450), in cell (4, 0)."""
+    w = World(small, 1, seed=0)
+    s = w.state
+    H, W = small.area.rows, small.area.cols
+    assert (H, W, small.uav.count) == (5, 5, 2)
+    s.cell[0] = [[1, 1], [3, 3]]
+    s.departed[0] = True
+    s.captured[0] = True
+    s.captured[0, 4, 0] = s.captured[0, 0, 4] = False
+    s.gu_data[0] = 0.0
+    s.gu_pos[0, 0] = [0.5 * small.area.cell_m, 4.5 * small.area.cell_m]
+    s.gu_data[0, 0] = 0.5 * s.data0_total / small.users.count
+    f = guidance(s, small)[0]
+    big = H + W
+    # UAV 0: N -> (2,1): 3 to (4,0); S -> (0,1): 3 to (0,4); E -> (1,2): 3 to (0,4); W -> (1,0): 3 to (4,0)
+    assert np.allclose(f[0, 0:4], np.array([3, 3, 3, 3]) / big)
+    # UAV 1 at (3,3): N -> (4,3): 3; S -> (2,3): 3 to (0,4); E -> (3,4): 3 to (0,4); W -> (3,2): 3 to (4,0)
+    assert np.allclose(f[1, 0:4], np.array([3, 3, 3, 3]) / big)
+    # half-planes: (4, 0) is north and west of both UAVs, (0, 4) south and east of both
+    assert np.allclose(f[:, 4:8], 1 / 25)
+    # (4,0) is 4 from UAV 0 and 4 from UAV 1, (0,4) likewise: a tie is in both territories
+    assert np.allclose(f[:, 8:12], 1 / 25)
+    # UAV 1 moved to (3, 4): (0, 4) is 3 from it and 4 from UAV 0, (4, 0) 5 from it and 4 from UAV 0:
+    # one gap each; (0, 4) lies south of UAV 1 and in its own column (neither east nor west)
+    s.cell[0, 1] = [3, 4]
+    f = guidance(s, small)[0]
+    assert np.allclose(f[0, 8:12], [1 / 25, 0, 0, 1 / 25]) and np.allclose(f[1, 8:12], [0, 1 / 25, 0, 0])
+    s.cell[0, 1] = [3, 3]
+    f = guidance(s, small)[0]
+    # the user (x 50, y 450) is north and west of UAV 0's centre (150, 150), north-west of UAV 1's
+    share = 0.5 / small.users.count
+    assert np.allclose(f[0, 12:16], [share, 0, 0, share]) and np.allclose(f[1, 12:16], [share, 0, 0, share])
+    # off the grid, or nothing left to capture: distance 1
+    s.cell[0, 0] = [0, 0]
+    s.captured[0] = True
+    f = guidance(s, small)[0]
+    assert np.allclose(f[:, 0:4], 1.0) and np.allclose(f[:, 4:12], 0.0)
