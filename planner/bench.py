@@ -213,3 +213,55 @@ def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, s
     return {"uavs": uavs, "users": mission.users.count, "grid": f"{mission.area.rows}x{mission.area.cols}",
             "policy": policy, "slots": slots, "p50_ms": float(np.percentile(ms, 50)),
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}  # fmt: skip
+
+
+def bench_train(mission: Mission, episodes: int | None = None, seed: int = 0, test_episodes: int = 100,
+                test_seed: int = 2026, progress: bool = False) -> list[dict[str, Any]]:  # fmt: skip
+    """Training wall time and the quality it buys: the paper's loop against the default learner.
+
+    Both train ``hdwdrl`` for the same episodes and seed, one after the other in this process,
+    and the policy each ends with (its last, not its best) is tested greedily on
+    ``test_episodes`` held-out episodes. "paper loop" is one environment and one update per
+    slot (the learner before vectorised actors); "default" is the learner's defaults.
+    """
+    import torch
+
+    from policies.hdwdrl import Config, LearnedPlanner, train
+    from policies.rollout import run_episodes
+
+    torch.set_num_threads(1)
+    rows = []
+    for label, overrides in (("paper loop", {"n_envs": 1, "updates_per_step": 1}), ("default", {})):
+        kw = {"episodes": episodes} if episodes else {}
+        cfg = Config.from_mission(mission, "hdwdrl", seed=seed, eval_every=0, **kw, **overrides)
+        res = train(mission, cfg, progress=progress)
+        test = run_episodes(mission, LearnedPlanner(res.agent, mission), test_episodes, test_seed).means()
+        rows.append({"learner": label, "episodes": cfg.episodes, "n_envs": cfg.n_envs,
+                     "updates_per_step": cfg.updates_per_step, "wall_s": res.wall_s, "slots": res.slots,
+                     "slots_per_s": res.slots / res.wall_s, "test_success": test["success_rate"],
+                     "test_T": test["completion_slot"]})  # fmt: skip
+    rows[1]["speedup"] = rows[0]["wall_s"] / rows[1]["wall_s"]
+    return rows
+
+
+def bench_evaluate(mission_file: str, methods: tuple[str, ...] = ("lawnmower", "hdwdrl"), episodes: int = 100,
+                   seed: int = 2026, repeats: int = 3) -> list[dict[str, Any]]:  # fmt: skip
+    """Wall time of ``planner evaluate`` as a user runs it (a fresh process: imports included),
+    stopping each episode at T (the default) and flying on to the paper's termination (--full)."""
+    import subprocess
+    import sys
+
+    rows = []
+    for method in methods:
+        for full in (True, False):
+            cmd = [sys.executable, "-m", "planner.cli", "evaluate", "--mission", mission_file,
+                   "--method", method, "--episodes", str(episodes), "--seed", str(seed), "--json"]  # fmt: skip
+            if full:
+                cmd.append("--full")
+            walls = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                subprocess.run(cmd, check=True, capture_output=True)
+                walls.append(time.perf_counter() - t0)
+            rows.append({"method": method, "full": full, "wall_s_median": statistics.median(walls), "walls": walls})
+    return rows

@@ -210,6 +210,30 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             print(f"{r['uavs']:4d} UAVs, {r['users']} users, {r['grid']} grid ({r['policy']}): decision "
                   f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms")  # fmt: skip
         return 0
+    if args.what == "train":
+        from planner.bench import bench_train
+
+        rows = bench_train(mission, episodes=args.episodes, progress=sys.stderr.isatty())
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        for r in rows:
+            print(f"{r['learner']:>10}: {r['episodes']} episodes ({r['n_envs']} envs, {r['updates_per_step']} "
+                  f"update(s)/slot) in {r['wall_s']:.1f} s, {r['slots_per_s']:.0f} slots/s; last policy on "
+                  f"100 held-out episodes: success {r['test_success']:.0%}, T {r['test_T']:.2f}")  # fmt: skip
+        print(f"  wall-time ratio: {rows[1]['speedup']:.2f}x")
+        return 0
+    if args.what == "evaluate":
+        from planner.bench import bench_evaluate
+
+        rows = bench_evaluate(args.mission, repeats=args.repeats)
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        for r in rows:
+            mode = "to the paper's termination (--full)" if r["full"] else "to T (default)"
+            print(f"planner evaluate --method {r['method']}, 100 episodes, {mode}: {r['wall_s_median']:.2f} s")
+        return 0
     if args.what == "upload":
         r = bench_upload(mission)
         if args.json:
@@ -488,8 +512,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     be = sub.add_parser("bench", help="speed benchmarks")
     be.add_argument(
-        "what", choices=["env", "sim", "upload", "decide"], help="world model, simulated world, MAVSDK upload, decision"
+        "what",
+        choices=["env", "sim", "upload", "decide", "train", "evaluate"],
+        help="world model, simulated world, MAVSDK upload, decision, training, evaluation",
     )
+    be.add_argument("--episodes", type=_positive_int, default=None, help="training episodes (bench train)")
     be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
     be.add_argument("--mission", default="missions/paper-default.toml")
     be.add_argument("--envs", type=_positive_int, default=256)

@@ -94,6 +94,11 @@ class Config:
     share_parameters: bool = False  # one decision module for all UAVs (not the paper's)
     n_envs: int = 1  # environments stepped together by the learner (1: the paper's loop)
     updates_per_step: int = 1  # DQN updates after each (batched) slot
+    # "termination": episodes run to the paper's termination; "completion": they end at T, and
+    # the slot that completes both thresholds pays each head what is left of its task, split
+    # over the UAVs (docs/PAPER.md), so that finishing sooner is always worth more.
+    train_until: str = "termination"
+    n_step: int = 1  # n-step returns; above 1, an episode's transitions enter the replay when it ends
     eval_every: int = 10  # greedy evaluation period (episodes); 0 disables
     eval_episodes: int = 10
     eval_seed: int = 1_000_003  # never a training seed
@@ -497,7 +502,9 @@ class Learner:
             self.actor_opt = torch.optim.Adam(self.agent.actor.parameters(), lr=cfg.lr_actor_critic, fused=True)
             self.critic_opt = torch.optim.Adam(self.agent.critic.parameters(), lr=cfg.lr_actor_critic, fused=True)
         self.replay = Replay(self.M, cfg.replay_size, self.obs_dim)
-        self.world = World(mission, self.B, seed=cfg.seed)
+        if cfg.train_until not in ("termination", "completion"):
+            raise ValueError(f"train_until must be 'termination' or 'completion', got {cfg.train_until!r}")
+        self.world = World(mission, self.B, seed=cfg.seed, stop_at_completion=cfg.train_until == "completion")
         self.tracker = EpisodeTracker(cfg.ema_alpha)
         self.dyn = DynamicWeights(self.B, cfg.ema_alpha)
         self.episode_buffer: list[tuple[np.ndarray, float, float]] = []
@@ -508,6 +515,7 @@ class Learner:
         self.alpha = np.zeros(self.B)
         self._w_cov = np.zeros(self.B)
         self._ep_slots = np.zeros(self.B, np.int64)
+        self._traj: list[list[tuple]] = [[] for _ in range(self.B)]  # n-step: each episode so far
         self._q_losses: list[float] = []
         self._step_losses: list[float] = []
         self._start(np.ones(self.B, bool))
@@ -536,7 +544,7 @@ class Learner:
             scal = torch.einsum("mnh,mnha->mna", b["next_w"], q_next).masked_fill(~b["next_mask"], -1e9)
             a_star = scal.argmax(-1)
             q_tgt = back(self.target_q(ens(nxt))).gather(3, a_star[:, :, None, None].expand(-1, -1, 2, 1)).squeeze(3)
-            y = b["reward"] + cfg.gamma * (1 - b["done"])[..., None] * q_tgt
+            y = b["reward"] + cfg.gamma**cfg.n_step * (1 - b["done"])[..., None] * q_tgt
         # A UAV with no legal move held its cell whatever it "chose": that sample teaches nothing
         # about the action stored, so it is left out of the loss.
         per = F.smooth_l1_loss(q_a, y, beta=cfg.huber_delta, reduction="none").sum(-1)  # (M, n), both heads
@@ -636,11 +644,19 @@ class Learner:
         self._ep_slots += 1
         self._w_cov += wt[:, :, 0].mean(axis=1)
         reward = res.reward * cfg.reward_scale  # (B, M, 2)
+        if cfg.train_until == "completion" and self.mission.task.reward == "increment":
+            done_now = res.done & (w.completion_slot == st.t)  # completed in this very slot
+            if done_now.any():
+                left = np.stack([1 - st.coverage, 1 - st.comm_ratio], -1).clip(0) * (cfg.reward_scale / self.M)
+                reward = reward + np.where(done_now[:, None, None], left[:, None, :], 0.0)
         x2 = local_states(st, self.mission)
         wt2 = self._weights(x2)
         mask2 = w.slot_start_masks()
         flown = (~res.hovered).astype(np.float32)
-        self.replay.add(x, actions, reward, x2, res.done.astype(np.float32), wt, wt2, mask2, flown)
+        if cfg.n_step == 1:
+            self.replay.add(x, actions, reward, x2, res.done.astype(np.float32), wt, wt2, mask2, flown)
+        else:
+            self._store_n_step(x, actions, reward, x2, res.done, wt, wt2, mask2, flown)
         if self.agent.step_net is not None:
             w_ep = np.stack([self.alpha, 1 - self.alpha], -1)[:, None, :]
             tgt = step_target(cfg, reward, cov0[:, None], comm0[:, None], w_ep)
@@ -658,6 +674,30 @@ class Learner:
             wt2 = self._weights(x2)
         self.x, self.wt = x2, wt2
         return rows
+
+    def _store_n_step(self, x, actions, reward, x2, done, wt, wt2, mask2, flown) -> None:
+        """Keep each environment's episode; when it ends, store its n-step transitions.
+
+        Transition t gets y = sum_{k<n} gamma^k r_{t+k} + gamma^n Q(x_{t+n}) (each head), cut at
+        the episode's end, where it is terminal. The replay keeps its layout: the stored reward
+        is the n-step sum and the Bellman update discounts the stored next state by gamma^n.
+        """
+        n, g = self.cfg.n_step, self.cfg.gamma
+        for b in range(self.B):
+            self._traj[b].append((x[b], actions[b], reward[b], x2[b], wt[b], wt2[b], mask2[b], flown[b]))
+            if not done[b]:
+                continue
+            tr = self._traj[b]
+            L = len(tr)
+            obs, act, rew, nxt, w, w2, mk, fl = (np.stack(v) for v in zip(*tr, strict=True))
+            disc = g ** np.arange(n)
+            ret = np.zeros_like(rew)
+            for k in range(min(n, L)):  # ret[t] = sum_k gamma^k rew[t + k], within the episode
+                ret[: L - k] += disc[k] * rew[k:]
+            j = np.minimum(np.arange(L) + n - 1, L - 1)  # the last transition inside the window
+            term = (np.arange(L) + n - 1 >= L - 1).astype(np.float32)
+            self.replay.add(obs, act, ret, nxt[j], term, w, w2[j], mk[j], fl)
+            self._traj[b] = []
 
     def run_episode(self) -> dict[str, float]:
         """Step until the next episode ends (with one environment: exactly one episode)."""

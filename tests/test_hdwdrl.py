@@ -230,3 +230,34 @@ def test_dynamic_weights_forget_only_the_reset_environment() -> None:
     d.weights(np.array([0.0, 0.2]), np.array([0.0, 0.0]))
     # env 0: first call of its episode, no progress folded in; env 1: coverage progressed again
     assert np.allclose(d.g_bar[0], [0.5, 0.5]) and np.allclose(d.g_bar[1], [0.71875, 0.28125])
+
+
+def test_n_step_transitions_by_hand(small) -> None:
+    """A 4-slot episode with n = 3: returns r_t + g r_t+1 + g^2 r_t+2, cut and terminal at the end."""
+    from policies.hdwdrl import Learner
+
+    cfg = Config.from_mission(small, "static", seed=0, episodes=1, eval_every=0, n_step=3)
+    ln = Learner(small, cfg)
+    g, M, D = cfg.gamma, small.uav.count, ln.obs_dim
+    for t in range(4):
+        x = np.full((1, M, D), t, np.float32)
+        rew = np.zeros((1, M, 2), np.float32)
+        rew[..., 0] = 10.0**t  # 1, 10, 100, 1000: each slot's share is readable in the sum
+        ln._store_n_step(
+            x,
+            np.zeros((1, M), np.int64),
+            rew,
+            x + 1,
+            np.array([t == 3]),
+            np.zeros((1, M, 2)),
+            np.zeros((1, M, 2)),
+            np.ones((1, M, 4), bool),
+            np.ones((1, M)),
+        )
+    f = ln.replay.fields
+    stored = ln.replay.data[0, :4]
+    expect = [1 + 10 * g + 100 * g**2, 10 + 100 * g + 1000 * g**2, 100 + 1000 * g, 1000]
+    assert np.allclose(stored[:, f["reward"]][:, 0], expect)
+    # next state of t is x_{t+3} (= t + 3), capped at the end (4); every window but the first reaches the end: terminal
+    assert np.allclose(stored[:, f["next_obs"]][:, 0], [3, 4, 4, 4])
+    assert stored[:, f["done"]][:, 0].tolist() == [0, 1, 1, 1]
