@@ -14,6 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 Pos = Annotated[float, Field(gt=0)]
@@ -25,6 +26,7 @@ Count = Annotated[int, Field(gt=0)]
 MAX_CELLS = 10_000  # 100 x 100: arrays stay small enough for a laptop
 MAX_UAVS = 250  # MAVLink system ids
 MAX_USERS = 100_000
+MIN_CENTRE_SHARE = 0.01  # hotspots drawn at a minimum distance need this much of the area
 
 
 class MissionError(ValueError):
@@ -95,6 +97,16 @@ class Slot(_Strict):
 
 
 class Users(_Strict):
+    """The ground users: how many, how they move, how much they upload, where they start.
+
+    ``layout = "uniform"`` (the default) draws start positions uniformly over the area.
+    ``layout = "clusters"`` starts them around ``clusters`` hotspots (user n at hotspot
+    n mod K), Gaussian with ``cluster_spread_m`` per axis, reflected into the area. The
+    hotspots are either ``cluster_centres_m`` (fixed, (x east, y north) in metres), or drawn
+    uniformly per episode at least ``cluster_min_distance_m`` from the launch cell's centre,
+    so that they need not lie on the coverage sweep's natural path.
+    """
+
     count: Count
     mean_speed_mps: NonNeg
     mean_heading_rad: float
@@ -102,11 +114,42 @@ class Users(_Strict):
     speed_std_mps: NonNeg
     heading_std_rad: NonNeg
     initial_data_mbit: Pos
+    layout: Literal["uniform", "clusters"] = "uniform"
+    clusters: Count | None = None
+    cluster_spread_m: Pos | None = None
+    cluster_centres_m: list[tuple[float, float]] | None = None
+    cluster_min_distance_m: NonNeg | None = None
+
+    @model_validator(mode="after")
+    def _layout(self) -> Users:
+        keys = ("clusters", "cluster_spread_m", "cluster_centres_m", "cluster_min_distance_m")
+        if self.layout == "uniform":
+            for key in keys:
+                if getattr(self, key) is not None:
+                    raise ValueError(f"{key} is only used with layout = 'clusters'")
+            return self
+        if self.clusters is None:
+            raise ValueError("layout = 'clusters' needs clusters (the number of hotspots)")
+        if self.cluster_spread_m is None:
+            raise ValueError("layout = 'clusters' needs cluster_spread_m (metres, > 0)")
+        if self.clusters > self.count:
+            raise ValueError(f"clusters={self.clusters} is more than the {self.count} users")
+        if (self.cluster_centres_m is None) == (self.cluster_min_distance_m is None):
+            raise ValueError("layout = 'clusters' needs exactly one of cluster_centres_m, cluster_min_distance_m")
+        if self.cluster_centres_m is not None and len(self.cluster_centres_m) != self.clusters:
+            raise ValueError(f"cluster_centres_m lists {len(self.cluster_centres_m)} centres, clusters={self.clusters}")
+        return self
 
 
 class Channel(_Strict):
+    """Eq. 4-5. ``subchannel_scope``: "uav" gives every UAV ``subchannels`` sub-channels of
+    B / subchannels (one GU each); "fleet" reads the paper's "B equally partitioned into N
+    sub-channels" as N sub-channels for the whole fleet: at most ``subchannels`` GUs served
+    per slot fleet-wide, each at B / subchannels."""
+
     bandwidth_hz: Pos
     subchannels: Count
+    subchannel_scope: Literal["uav", "fleet"] = "uav"
     qos_threshold: Pos
     tx_power_w: Pos
     path_loss_exponent: Pos
@@ -195,6 +238,29 @@ class Mission(_Strict):
                 )
         if self.uav.energy_budget_j < self.energy_per_slot_j:
             raise ValueError("uav.energy_budget_j does not cover a single slot")
+        size = (self.area.width_m, self.area.height_m)
+        for k, xy in enumerate(self.users.cluster_centres_m or ()):
+            if not all(0.0 <= v <= lim for v, lim in zip(xy, size, strict=True)):
+                raise ValueError(
+                    f"users.cluster_centres_m[{k}] = {list(xy)} is outside the {size[0]:g} x {size[1]:g} m area"
+                )
+        if self.users.cluster_min_distance_m is not None:
+            far = max(math.dist(self.launch_xy_m, corner) for corner in ((0, 0), (size[0], 0), (0, size[1]), size))
+            if self.users.cluster_min_distance_m >= far:
+                raise ValueError(
+                    f"users.cluster_min_distance_m={self.users.cluster_min_distance_m:g} leaves no point of the "
+                    f"area (the farthest is {far:.0f} m from the launch cell)"
+                )
+            # Centres are drawn by rejection; a sliver of the area would make that loop long.
+            g = (np.arange(100) + 0.5) / 100
+            gx, gy = np.meshgrid(g * size[0], g * size[1])
+            lx, ly = self.launch_xy_m
+            share = float((np.hypot(gx - lx, gy - ly) >= self.users.cluster_min_distance_m).mean())
+            if share < MIN_CENTRE_SHARE:
+                raise ValueError(
+                    f"users.cluster_min_distance_m={self.users.cluster_min_distance_m:g} leaves {share:.1%} of the "
+                    f"area for hotspots (at least {MIN_CENTRE_SHARE:.0%} needed)"
+                )
         return self
 
     # Derived quantities used everywhere; computed here once so no module re-derives them.
@@ -202,6 +268,12 @@ class Mission(_Strict):
     def energy_per_slot_j(self) -> float:
         """Propulsion energy of one slot: the paper's power over the whole slot."""
         return self.uav.propulsion_power_w * self.slot.total_s
+
+    @property
+    def launch_xy_m(self) -> tuple[float, float]:
+        """(x east, y north) of the launch cell's centre in metres."""
+        r, c = self.uav.initial_cell
+        return ((c + 0.5) * self.area.cell_m, (r + 0.5) * self.area.cell_m)
 
     @property
     def slots_per_budget(self) -> int:
@@ -220,6 +292,8 @@ def _format_error(path: str, err: ValidationError) -> str:
         msg = "unknown key"
     elif first["type"] == "missing":
         msg = "missing key"
+    elif first["type"] == "value_error":
+        msg = msg.removeprefix("Value error, ")
     where = f"{loc}: " if loc else ""
     more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
     return f"{path}: {where}{msg}{more}"

@@ -151,6 +151,33 @@ def associate(gain: np.ndarray, eligible: np.ndarray, capacity: int) -> np.ndarr
     return assoc
 
 
+def associate_fleet(gain: np.ndarray, eligible: np.ndarray, capacity: int) -> np.ndarray:
+    """Match GUs to UAVs when the fleet shares ``capacity`` sub-channels (``subchannel_scope = "fleet"``).
+
+    Each GU takes its best eligible UAV (strongest gain); the ``capacity`` GUs whose best
+    gains are strongest are served, the rest wait. With no per-UAV limit left, this is the
+    matching that maximises the slot's sum rate (every GU's rate depends only on its own UAV,
+    so the best any matching can do is the ``capacity`` largest per-GU best rates), and it is
+    stable in the same sense as :func:`associate`: no waiting GU has a stronger channel than a
+    served one, and no served GU prefers another UAV. Ties go to the lower GU index.
+
+    gain, eligible: (B, M, N). Returns (B, N) int with -1 for unmatched GUs.
+    """
+    score = np.where(eligible, gain, -1.0)
+    best = score.argmax(axis=1)  # (B, N)
+    best_score = score.max(axis=1)
+    order = np.argsort(-best_score, axis=1, kind="stable")
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.broadcast_to(np.arange(order.shape[1]), order.shape), axis=1)
+    return np.where((best_score >= 0) & (rank < capacity), best, -1)
+
+
+def reflect_into(pos: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Fold positions into [0, size] per axis by mirror reflection at the edges (any distance)."""
+    q = np.mod(pos, 2 * size)
+    return np.where(q > size, 2 * size - q, q)
+
+
 # --------------------------------------------------------------------------- moves
 
 Chooser = Callable[[int, np.ndarray], np.ndarray]
@@ -320,7 +347,10 @@ class World:
         s.energy_j[sel] = self.mission.uav.energy_budget_j
         s.captured[sel] = False
         s.captured[sel, r0, c0] = True  # the launch cell is photographed at take-off
-        s.gu_pos[sel] = self.rng.uniform(0.0, 1.0, (k, self.N, 2)) * self._size
+        if u.layout == "uniform":
+            s.gu_pos[sel] = self.rng.uniform(0.0, 1.0, (k, self.N, 2)) * self._size
+        else:
+            s.gu_pos[sel] = self._clustered_positions(k)
         # Start the Gauss-Markov processes in their stationary distribution.
         self.gu_speed[sel] = u.mean_speed_mps + u.speed_std_mps * self.rng.standard_normal((k, self.N))
         self.gu_heading[sel] = u.mean_heading_rad + u.heading_std_rad * self.rng.standard_normal((k, self.N))
@@ -333,6 +363,35 @@ class World:
         self.at_completion[sel] = np.nan
         self.collisions[sel] = 0
         self.hovers[sel] = 0
+
+    def _clustered_positions(self, k: int) -> np.ndarray:
+        """(k, N, 2) start positions around the hotspots (``users.layout = "clusters"``).
+
+        User n belongs to hotspot n mod K, so every hotspot holds N / K users whatever the
+        draw (a fair comparison across seeds); the offset is Gaussian with the spread per
+        axis and reflected into the area, like the users' motion at the edges.
+        """
+        u = self.mission.users
+        K = int(u.clusters)
+        if u.cluster_centres_m is not None:
+            centres = np.broadcast_to(np.asarray(u.cluster_centres_m, float), (k, K, 2))
+        else:
+            centres = self._draw_centres(k, K, float(u.cluster_min_distance_m))
+        pos = centres[:, np.arange(self.N) % K] + u.cluster_spread_m * self.rng.standard_normal((k, self.N, 2))
+        return reflect_into(pos, self._size)
+
+    def _draw_centres(self, k: int, K: int, min_dist: float) -> np.ndarray:
+        """(k, K, 2) hotspots uniform over the part of the area at least ``min_dist`` from the
+        launch cell's centre, by rejection (the mission validator ensures that part is >= 1 %)."""
+        launch = np.asarray(self.mission.launch_xy_m)
+        out = np.empty((k, K, 2))
+        todo = np.ones((k, K), bool)
+        while todo.any():
+            cand = self.rng.uniform(0.0, 1.0, (k, K, 2)) * self._size
+            ok = todo & (np.linalg.norm(cand - launch, axis=-1) >= min_dist)
+            out[ok] = cand[ok]
+            todo &= ~ok
+        return out
 
     # ------------------------------------------------------------------ derived state
     @property
@@ -531,7 +590,8 @@ class World:
         eligible = (gain >= self._qos_gain) & airborne[:, :, None] & (s.gu_data > 0)[:, None, :]
         if not all_live:
             eligible &= live[:, None, None]
-        assoc = associate(gain, eligible, self.capacity)
+        match = associate_fleet if self.mission.channel.subchannel_scope == "fleet" else associate
+        assoc = match(gain, eligible, self.capacity)
         served = assoc >= 0
         g = np.where(served, gain[self._b_idx, np.maximum(assoc, 0), self._n_idx], 0.0)
         bits = np.log2(1.0 + g * self._snr_scale) * (self._bs * self.mission.slot.comm_s)
