@@ -13,6 +13,10 @@ cause a collision and all are compared on equal terms.
 * ``greedy``: each UAV heads for the nearest uncaptured cell that no higher-priority UAV
   has taken as its target this slot, ties broken toward cells holding more undelivered
   user data; then the same user service as the lawnmower.
+* ``coverage``: coverage only, the lawnmower blind to users (no service target, no
+  tie-break on data); after the grid is captured it keeps sweeping its piece.
+* ``comm``: communication only, every UAV heads for the cell with the most data left that
+  is not in a higher-priority UAV's service area; it never aims at a cell to photograph.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from policies.actions import MOVES
-from sim_bridge.world import World
+from sim_bridge.world import World, qos_radius_m, rate_bps
 
 
 class Planner:
@@ -107,10 +111,21 @@ class _TargetPlanner(Planner):
         """(target, has_target): a planner-specific coverage target for UAV m."""
         raise NotImplementedError
 
+    #: Does the planner look at the users at all? (False: the coverage-only planner.)
+    sees_users = True
+    #: Does the planner photograph cells? (False: the communication-only planner.)
+    covers = True
+
+    def _idle_target(self, world: World, m: int, data: np.ndarray, taken_serve: np.ndarray) -> np.ndarray:
+        """Where UAV m goes once no uncaptured cell is left for it: serve the users."""
+        return self._serve_targets(world, m, data, taken_serve)
+
     def act(self, world: World) -> np.ndarray:
         s = world.state
         uncaptured = ~s.captured.reshape(world.B, -1)
-        data = self._user_data_per_cell(world)
+        if not self.covers:
+            uncaptured = np.zeros_like(uncaptured)
+        data = self._user_data_per_cell(world) if self.sees_users else np.zeros(uncaptured.shape)
         taken_cover = np.zeros_like(uncaptured)
         taken_serve = np.zeros_like(uncaptured)
         # Cells within one step of a served cell count as taken for service, to spread UAVs.
@@ -121,8 +136,8 @@ class _TargetPlanner(Planner):
             left = uncaptured & ~taken_cover
             any_left = left.any(axis=1)
             front = self._frontier(world, m, left, data)
-            serve = self._serve_targets(world, m, data, taken_serve)
-            target = np.where(has_own, own, np.where(any_left, front, serve))
+            idle = self._idle_target(world, m, data, taken_serve)
+            target = np.where(has_own, own, np.where(any_left, front, idle))
             covering = has_own | any_left
             rows = np.arange(world.B)
             taken_cover[rows[covering], target[covering]] = True
@@ -166,7 +181,92 @@ class LawnmowerPlanner(_TargetPlanner):
         return piece[left.argmax(axis=1)], has
 
 
-PLANNERS: dict[str, type[Planner]] = {p.name: p for p in (RandomPlanner, LawnmowerPlanner, GreedyPlanner)}
+class CoveragePlanner(LawnmowerPlanner):
+    """Coverage only: the lawnmower that never looks at a user.
+
+    It sweeps its piece, then helps with the nearest uncaptured cell (no tie-break on user
+    data), and once the grid is captured keeps sweeping its own piece end to end. What it
+    serves, it serves by passing: the yardstick for "communication for free".
+    """
+
+    name = "coverage"
+    sees_users = False
+
+    def reset(self, world: World) -> None:
+        super().reset(world)
+        self._heading_to_end = np.ones((world.B, world.M), bool)  # toward the piece's last cell
+
+    def _idle_target(self, world: World, m: int, data: np.ndarray, taken_serve: np.ndarray) -> np.ndarray:
+        piece = self._piece[m]
+        ends = np.array([piece[0], piece[-1]])
+        at = world.state.cell[:, m, 0] * world.W + world.state.cell[:, m, 1]
+        go = self._heading_to_end[:, m]
+        go ^= at == ends[go.astype(np.int64)]  # reached the end it was flying to: turn round
+        return ends[go.astype(np.int64)]
+
+
+class CommPlanner(_TargetPlanner):
+    """Communication only: every UAV flies to where it can deliver the most data.
+
+    A cell's worth for UAV m is the data it could collect there in one slot at mean channel
+    gain, ``sum_n w_n min(D_n, bits_per_slot(d_cn))`` over the users within the QoS radius,
+    discounted by ``DISCOUNT`` per slot of travel (a hotspot far away is worth going to only
+    if nothing near is). UAVs are spread out by claims, in priority order: a UAV that picks a
+    cell with ``k`` (weighted) users in reach takes ``min(1, S / k)`` of each one's weight
+    ``w_n``, S being the users it can serve per slot, so the next UAV goes to users this one
+    cannot serve; for the same reason a cell's worth is scaled by ``min(1, S / k)``.
+    It never aims at a cell to photograph it; it captures what it passes over.
+    """
+
+    name = "comm"
+    covers = False
+    #: value of a target per slot of travel to it
+    DISCOUNT = 0.97
+
+    def reset(self, world: World) -> None:
+        super().reset(world)
+        L = world.cell_m
+        self._centres = np.stack([(self._cells[:, 1] + 0.5) * L, (self._cells[:, 0] + 0.5) * L], axis=1)
+        self._r2 = qos_radius_m(world.mission) ** 2
+
+    @staticmethod
+    def _capacity(world: World) -> float:
+        """Users one UAV can serve per slot: its S sub-channels, or its share S / M of the
+        fleet's S when the band is fleet-wide (then UAVs should sit right above few users)."""
+        if world.mission.channel.subchannel_scope == "fleet":
+            return world.capacity / world.M
+        return float(world.capacity)
+
+    def act(self, world: World) -> np.ndarray:
+        s, ch = world.state, world.mission.channel
+        d2 = np.square(self._centres[None, :, None, :] - s.gu_pos[:, None, :, :]).sum(-1)  # (B, HW, N)
+        reach = d2 <= self._r2
+        gain = ch.ref_gain / np.power(d2 + world.mission.uav.altitude_m**2, ch.path_loss_exponent / 2)
+        per_slot = rate_bps(world.mission, gain) * world.mission.slot.comm_s
+        bits = np.where(reach, np.minimum(per_slot, s.gu_data[:, None, :]), 0.0)  # (B, HW, N)
+        weight = np.ones((world.B, world.N))
+        rows = np.arange(world.B)
+        cap = self._capacity(world)
+
+        def choose(m: int, mask: np.ndarray) -> np.ndarray:
+            worth = np.einsum("bcn,bn->bc", bits, weight)
+            users = np.einsum("bcn,bn->bc", reach & (bits > 0), weight)
+            worth *= np.minimum(1.0, cap / np.maximum(users, 1e-9))  # it serves at most cap of them
+            worth *= np.power(self.DISCOUNT, self._distances(world, m))
+            here = s.cell[:, m, 0] * world.W + s.cell[:, m, 1]
+            target = np.where(worth.max(axis=1) > 0, worth.argmax(axis=1), here)
+            took = reach[rows, target] & (bits[rows, target] > 0)  # (B, N)
+            k = (weight * took).sum(axis=1, keepdims=True)
+            share = np.minimum(1.0, cap / np.maximum(k, 1e-9))
+            weight[...] = np.where(took, weight * (1.0 - share), weight)
+            return self._toward(world, m, mask, target)
+
+        return world.decide(choose)
+
+
+PLANNERS: dict[str, type[Planner]] = {
+    p.name: p for p in (RandomPlanner, LawnmowerPlanner, GreedyPlanner, CoveragePlanner, CommPlanner)
+}
 
 
 def make_planner(name: str, seed: int | None = None) -> Planner:
