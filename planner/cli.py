@@ -164,11 +164,17 @@ def _cmd_bound(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"mission": mission.mission.name, **asdict(b)}))
         return 0
-    print(f"mission {mission.mission.name}: T >= {b.completion_slots} slots")
+    scope = "per UAV" if mission.channel.subchannel_scope == "uav" else "for the fleet"
+    print(f"mission {mission.mission.name}: T >= {b.completion_slots} slots (provable)")
     print(f"  coverage  C >= {mission.task.rho_c:g}: >= {b.coverage_slots} slots (C = 1: >= {b.full_coverage_slots})")
     print(
         f"  communication R >= {mission.task.rho_r:g}: >= {b.communication_slots} slots "
-        f"({b.service_slots} slots of service per user at the best mean rate)"
+        f"(users served at least once, {mission.channel.subchannels} sub-channels {scope})"
+    )
+    print(
+        f"  estimate at mean channel gain (not a bound, fading can beat it): T ~ {b.completion_slots_estimate} "
+        f"slots; R >= {mission.task.rho_r:g} ~ {b.communication_slots_estimate} slots, "
+        f"{b.service_slots_estimate} slots of service per user at the best mean rate"
     )
     print(f"  energy budget: {b.energy_slots} slots")
     return 0

@@ -3,7 +3,9 @@
 C(T), R(T) and T are taken at the completion slot T, the first slot at which both
 C >= rho_c and R >= rho_r (docs/PAPER.md); an episode that never gets there within the
 energy budget is a failure, and its C and R are taken at the end. T's mean and std are
-over the successful episodes only (and ``null`` when there are none).
+over the successful episodes only (and ``null`` when there are none). ``lower_bound_slots`` is
+provable; ``estimate_slots`` and ``estimate_episode_slots`` assume mean channel gain and are
+beaten by fading in some episodes (policies/bound.py).
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ def summarise(mission: Mission, method: str, seed: int, r: EpisodeResults) -> di
         "collisions": int(r.collisions.sum()),
         "hovers_per_episode": float(r.hovers.mean()),
         "lower_bound_slots": bound.completion_slots,
-        "lower_bound_episode_slots": _stat(r.episode_bound.astype(float)),
+        "estimate_slots": bound.completion_slots_estimate,
+        "estimate_episode_slots": _stat(r.episode_estimate.astype(float)),
         "energy_budget_slots": bound.energy_slots,
     }
 
@@ -61,8 +64,9 @@ def format_summary(s: dict[str, Any]) -> str:
         f"  R(T)                {pm(s['communication'])}",
         f"  T (slots)           {pm(s['completion_time_slots'], '.2f')}"
         f"  over {s['completion_time_slots']['n']} successes",
-        f"  lower bound on T    {s['lower_bound_slots']} slots (mission), "
-        f"{pm(s['lower_bound_episode_slots'], '.2f')} (per episode, mean channel gain)",
+        f"  lower bound on T    {s['lower_bound_slots']} slots (provable, from the mission)",
+        f"  estimate of T       {s['estimate_slots']} slots (mission), {pm(s['estimate_episode_slots'], '.2f')} "
+        "(per episode); at mean channel gain, fading can beat it",
         f"  collisions          {s['collisions']}",
         f"  held moves/episode  {s['hovers_per_episode']:.2f}",
     ]

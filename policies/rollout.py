@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from policies.bound import episode_bound
+from policies.bound import episode_estimate
 from policies.reference import Planner
 from sim_bridge.mission import Mission
 from sim_bridge.world import World
@@ -23,7 +23,7 @@ class EpisodeResults:
     final_communication: np.ndarray
     collisions: np.ndarray
     hovers: np.ndarray
-    episode_bound: np.ndarray  # lower bound per episode (from the users' start positions)
+    episode_estimate: np.ndarray  # mean-gain estimate of T per episode (users' start positions); not a bound
 
     def means(self) -> dict[str, float]:
         """Success rate, mean C(T), R(T), T over successes (NaN if none), total collisions."""
@@ -43,7 +43,7 @@ def run_episodes(
     """All episodes at once, as one batched world seeded with ``seed``."""
     world = World(mission, episodes, seed=seed)
     planner.reset(world)
-    bounds = np.array([episode_bound(mission, world.state.gu_pos[b]) for b in range(episodes)])
+    estimates = np.array([episode_estimate(mission, world.state.gu_pos[b]) for b in range(episodes)])
     limit = mission.slots_per_budget + 1
     with tqdm(total=limit, desc=f"{planner.name}", unit="slot", disable=not progress, leave=False) as bar:
         while not world.done.all():
@@ -60,5 +60,5 @@ def run_episodes(
         final_communication=m["communication"],
         collisions=m["collisions"],
         hovers=m["hovers"],
-        episode_bound=bounds,
+        episode_estimate=estimates,
     )
