@@ -111,7 +111,8 @@ def communication_estimate(mission: Mission, gu_xy: np.ndarray | None = None) ->
 
     Delivered data by slot t is at most the users' own limits (``D_n(0)``, the best mean rate
     from their first possible service slot on) and the sub-channels' (``users_per_slot_max``
-    users per slot at the best mean rate). An estimate, not a bound: fading beats the mean.
+    users per slot, each delivering at most the best mean rate or its whole queue). An estimate,
+    not a bound: fading beats the mean.
     """
     per = bits_per_slot(mission, 0.0)
     d0 = mission.users.initial_data_mbit * 1e6
@@ -121,7 +122,7 @@ def communication_estimate(mission: Mission, gu_xy: np.ndarray | None = None) ->
     horizon = mission.slots_per_budget + service_slots_estimate(mission) + 1
     channels = 0.0
     for t in range(1, horizon + 1):
-        channels += users_per_slot_max(mission, t) * per
+        channels += users_per_slot_max(mission, t) * min(per, d0)  # a sub-channel empties one user at most
         own = np.minimum(d0, np.maximum(0, t - start + 1) * per).sum()
         if min(own, channels) >= need:
             return t
@@ -137,7 +138,7 @@ class Bound:
     energy_slots: int  # slots the energy budget lasts
     service_slots_estimate: int  # per GU at the best mean-gain rate (estimate)
     communication_slots_estimate: int  # to R >= rho_r at mean gain (estimate)
-    completion_slots_estimate: int  # max of coverage and the communication estimate
+    completion_slots_estimate: int  # max of the bound and the communication estimate
 
 
 def mission_bound(mission: Mission) -> Bound:
@@ -153,10 +154,11 @@ def mission_bound(mission: Mission) -> Bound:
         energy_slots=mission.slots_per_budget,
         service_slots_estimate=service_slots_estimate(mission),
         communication_slots_estimate=r_est,
-        completion_slots_estimate=max(1, c, r_est),
+        completion_slots_estimate=max(1, c, r, r_est),
     )
 
 
 def episode_estimate(mission: Mission, gu_xy: np.ndarray) -> int:
     """Mean-gain estimate of T for one episode given the users' start positions (N, 2)."""
-    return max(1, coverage_bound(mission, mission.task.rho_c), communication_estimate(mission, gu_xy))
+    c = coverage_bound(mission, mission.task.rho_c)
+    return max(1, c, communication_bound(mission), communication_estimate(mission, gu_xy))

@@ -11,7 +11,7 @@ from conftest import MISSIONS, mission_dict
 from sim_bridge.mission import MissionError, load_mission, mission_from_dict
 
 
-@pytest.mark.parametrize("name", ["paper-default", "small", "large"])
+@pytest.mark.parametrize("name", ["paper-default", "small", "large", "clustered", "paper-fleet-band"])
 def test_shipped_missions_load(name: str) -> None:
     m = load_mission(MISSIONS / f"{name}.toml")
     assert m.mission.name == name
@@ -38,6 +38,10 @@ def test_paper_default_holds_section_iv_and_table_ii() -> None:
     assert (t.delta_0, t.delta_beta, t.delta_min, t.delta_max) == (0.45, 0.20, 0.15, 0.45)
     assert (t.epsilon_start, t.epsilon_end, t.epsilon_decay_slots) == (1.0, 0.0025, 7500)
     assert m.mission.origin.latitude_deg != 0
+
+
+CLUSTERS = {"users__layout": "clusters", "users__clusters": 3, "users__cluster_spread_m": 50.0}
+FAR = {**CLUSTERS, "users__cluster_min_distance_m": 500.0}
 
 
 def _broken(**edits) -> dict:
@@ -69,6 +73,21 @@ def _broken(**edits) -> dict:
         ({"training__lr_dqn": -1e-3}, "training.lr_dqn"),
         ({"training__delta_min": 0.5}, "delta_min"),
         ({"task__termination": "never"}, "task.termination"),
+        ({"users__layout": "rings"}, "users.layout"),
+        ({"channel__subchannel_scope": "band"}, "channel.subchannel_scope"),
+        ({**FAR, "users__cluster_spread_m": 0.0}, "users.cluster_spread_m"),
+        ({**FAR, "users__clusters": 51}, "clusters=51 is more than the 50 users"),
+        (CLUSTERS, "exactly one of cluster_centres_m, cluster_min_distance_m"),
+        ({**CLUSTERS, "users__cluster_centres_m": [[100, 100], [900, 900]]}, "lists 2 centres, clusters=3"),
+        (
+            {**CLUSTERS, "users__cluster_centres_m": [[100, 100], [900, 900], [500, 1000.5]]},
+            "users.cluster_centres_m[2] = [500.0, 1000.5] is outside the 1000 x 1000 m area",
+        ),
+        ({**FAR, "users__cluster_min_distance_m": 1400.0}, "users.cluster_min_distance_m=1400 leaves no point"),
+        ({**FAR, "users__cluster_min_distance_m": 1330.0}, "leaves 0.0% of the area"),
+        ({"users__layout": "clusters", "users__cluster_spread_m": 50.0}, "needs clusters"),
+        ({"users__layout": "clusters", "users__clusters": 2}, "needs cluster_spread_m"),
+        ({"users__clusters": 3}, "clusters is only used with layout = 'clusters'"),
     ],
 )
 def test_invalid_values_name_the_key(edits: dict, expect: str) -> None:
@@ -108,3 +127,25 @@ def test_shipped_variants_differ_only_in_size() -> None:
         other = tomllib.loads((MISSIONS / f"{name}.toml").read_text())
         for section in ("slot", "channel", "task", "training"):
             assert other[section] == base[section], (name, section)
+
+
+def test_scenario_missions_differ_from_the_paper_only_where_documented() -> None:
+    """paper-fleet-band changes the band's scope, clustered the users' layout and data; the rest
+    stays the paper's."""
+    base = tomllib.loads((MISSIONS / "paper-default.toml").read_text())
+    changed = {
+        "paper-fleet-band": {("channel", "subchannel_scope")},
+        "clustered": {("users", k) for k in ("layout", "clusters", "cluster_spread_m", "cluster_min_distance_m")}
+        | {("users", "initial_data_mbit")},
+    }
+    for name, keys in changed.items():
+        other = tomllib.loads((MISSIONS / f"{name}.toml").read_text())
+        for section in ("area", "uav", "slot", "task", "training"):
+            assert other[section] == base[section], (name, section)
+        diff = {
+            (sec, k)
+            for sec in ("users", "channel")
+            for k in set(base[sec]) | set(other[sec])
+            if base[sec].get(k) != other[sec].get(k)
+        }
+        assert diff == keys, name
