@@ -160,5 +160,10 @@ def mission_bound(mission: Mission) -> Bound:
 
 def episode_estimate(mission: Mission, gu_xy: np.ndarray) -> int:
     """Mean-gain estimate of T for one episode given the users' start positions (N, 2)."""
-    c = coverage_bound(mission, mission.task.rho_c)
-    return max(1, c, communication_bound(mission), communication_estimate(mission, gu_xy))
+    return int(episode_estimates(mission, gu_xy[None])[0])
+
+
+def episode_estimates(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
+    """(B,) :func:`episode_estimate` for B episodes (B, N, 2); the mission's parts computed once."""
+    c = max(1, coverage_bound(mission, mission.task.rho_c), communication_bound(mission))
+    return np.array([max(c, communication_estimate(mission, g)) for g in gu_xy], np.int64)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from policies.bound import episode_estimate
+from policies.bound import episode_estimates
 from policies.reference import Planner
 from sim_bridge.mission import Mission
 from sim_bridge.world import World
@@ -48,7 +48,7 @@ def run_episodes(
     """
     world = World(mission, episodes, seed=seed, stop_at_completion=not full)
     planner.reset(world)
-    estimates = np.array([episode_estimate(mission, world.state.gu_pos[b]) for b in range(episodes)])
+    estimates = episode_estimates(mission, world.state.gu_pos)
     limit = mission.slots_per_budget + 1
     with tqdm(total=limit, desc=f"{planner.name}", unit="slot", disable=not progress, leave=False) as bar:
         while not world.done.all():

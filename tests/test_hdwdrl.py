@@ -236,7 +236,7 @@ def test_n_step_transitions_by_hand(small) -> None:
     """A 4-slot episode with n = 3: returns r_t + g r_t+1 + g^2 r_t+2, cut and terminal at the end."""
     from policies.hdwdrl import Learner
 
-    cfg = Config.from_mission(small, "static", seed=0, episodes=1, eval_every=0, n_step=3)
+    cfg = Config.from_mission(small, "static", seed=0, episodes=1, eval_every=0, n_step=3, n_envs=1)
     ln = Learner(small, cfg)
     g, M, D = cfg.gamma, small.uav.count, ln.obs_dim
     for t in range(4):
