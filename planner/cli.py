@@ -141,10 +141,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from policies.compare import compare, format_table
+    from policies.compare import compare, format_table, parse_variant
     from policies.methods import METHODS
 
     methods = tuple(args.methods or METHODS)
+    for spec in methods:
+        try:
+            parse_variant(spec)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
     summary = compare(
         args.mission,
         Path(args.out),
@@ -453,7 +458,13 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--mission", required=True)
     cp.add_argument("--seeds", type=_positive_int, default=5)
     cp.add_argument("--episodes", type=_positive_int, default=300)
-    cp.add_argument("--methods", nargs="+", choices=list(METHODS))
+    cp.add_argument(
+        "--methods",
+        nargs="+",
+        metavar="METHOD[key=value,...]",
+        help=f"methods ({', '.join(METHODS)}), each optionally with overrides, e.g. 'static[static_weight_cov=0.1]'"
+        " or 'hdwdrl[delta_0=0.15]' (default: the five methods as configured)",
+    )
     cp.add_argument("--jobs", type=_positive_int, default=2, help="training processes in parallel")
     cp.add_argument("--eval-every", type=_positive_int, default=10)
     cp.add_argument("--out", default="runs/compare")

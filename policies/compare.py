@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -34,20 +35,51 @@ MEETS = 0.9
 FINAL_EPISODES = 100
 #: The final figures use episodes that neither training nor its periodic evaluations saw.
 FINAL_SEED = 2026
+#: Reference planners read beside the learned methods (policies/reference.py).
+REFERENCES = ("lawnmower", "greedy", "coverage", "comm", "random")
+
+
+#: Configuration fields a variant may set, with their types (everything else is refused).
+_VARIANT_KEYS = {"static_weight_cov": float, "delta_0": float, "delta_beta": float, "delta_min": float,
+                 "delta_max": float, "lambda_reward": float, "lambda_deficit": float, "lambda_episode": float,
+                 "n_envs": int, "n_step": int, "hidden": int, "gamma": float, "train_until": str}  # fmt: skip
+
+
+def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"static[static_weight_cov=0.1]"`` -> ``("static", {"static_weight_cov": 0.1})``; a bare
+    method name has no overrides. Raises ValueError with a one-line reason."""
+    name, _, rest = spec.partition("[")
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r} in {spec!r}; choose one of {', '.join(METHODS)}")
+    over: dict[str, Any] = {}
+    if rest:
+        if not rest.endswith("]"):
+            raise ValueError(f"{spec!r}: expected METHOD[key=value,...]")
+        for item in filter(None, rest[:-1].split(",")):
+            key, eq, value = item.partition("=")
+            key = key.strip()
+            if not eq or key not in _VARIANT_KEYS:
+                raise ValueError(f"{spec!r}: {item!r} is not key=value with key one of {', '.join(_VARIANT_KEYS)}")
+            try:
+                over[key] = _VARIANT_KEYS[key](value.strip())
+            except ValueError:
+                raise ValueError(f"{spec!r}: {key} must be a {_VARIANT_KEYS[key].__name__}") from None
+    return name, over
 
 
 def _train_one(args: tuple[str, str, int, int, str, int]) -> dict[str, Any]:
-    mission_path, method, seed, episodes, out, eval_every = args
+    mission_path, spec, seed, episodes, out, eval_every = args
     import torch
 
     torch.set_num_threads(1)
     mission = load_mission(mission_path)
-    cfg = Config.from_mission(mission, method, seed=seed, episodes=episodes, eval_every=eval_every)
+    method, over = parse_variant(spec)
+    cfg = Config.from_mission(mission, method, seed=seed, episodes=episodes, eval_every=eval_every, **over)
     res = train(mission, cfg, out_dir=Path(out), progress=False)
     checkpoint.save(Path(out) / "policy.pt", res.agent, mission, {"trained_episodes": episodes, "seed": seed})
     final = _final(mission, LearnedPlanner(res.agent, mission), FINAL_SEED)
     return {
-        "method": method,
+        "method": spec,
         "seed": seed,
         "wall_s": res.wall_s,
         "slots": res.slots,
@@ -74,7 +106,9 @@ def _ms(values: list[float]) -> str:
     return f"{v.mean():.3f} +- {v.std():.3f}" if v.mean() < 2 else f"{v.mean():.1f} +- {v.std():.1f}"
 
 
-def plot_curves(runs: list[dict[str, Any]], path: Path, bound: int) -> None:
+def plot_curves(
+    runs: list[dict[str, Any]], path: Path, bound: int, refs: dict[str, dict[str, float]] | None = None
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -82,7 +116,7 @@ def plot_curves(runs: list[dict[str, Any]], path: Path, bound: int) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     keys = [("coverage", "C(T)", 0.8), ("communication", "R(T)", 0.98), ("completion_slot", "T (slots)", bound)]
-    for method in METHODS:
+    for method in dict.fromkeys(r["method"] for r in runs):
         mine = [r for r in runs if r["method"] == method]
         if not mine:
             continue
@@ -90,7 +124,9 @@ def plot_curves(runs: list[dict[str, Any]], path: Path, bound: int) -> None:
         for ax, (key, _, _) in zip(axes, keys, strict=True):
             # T of a greedy evaluation with no success is NaN and leaves a gap in the curve.
             vals = np.array([[e[key] for e in r["evaluations"]] for r in mine], float)
-            mean, std = np.nanmean(vals, axis=0), np.nanstd(vals, axis=0)
+            with warnings.catch_warnings():  # an evaluation where no seed succeeded has no T: a gap
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, std = np.nanmean(vals, axis=0), np.nanstd(vals, axis=0)
             ax.plot(ep, mean, label=method)
             ax.fill_between(ep, mean - std, mean + std, alpha=0.2)
     for ax, (_, label, ref) in zip(axes, keys, strict=True):
@@ -98,10 +134,14 @@ def plot_curves(runs: list[dict[str, Any]], path: Path, bound: int) -> None:
         ax.set_xlabel("training episode")
         ax.set_ylabel(label + " (greedy)")
         ax.grid(alpha=0.3)
-    axes[2].set_title("dashed: lower bound", fontsize=9)
+    for k, (name, r) in enumerate((refs or {}).items()):
+        for ax, (key, _, _) in zip(axes, keys, strict=True):
+            if math.isfinite(r[key]):
+                ax.axhline(r[key], color=f"C{k % 10}", ls=":", lw=1.2, label=f"{name} (reference)")
+    axes[2].set_title("dashed: lower bound; dotted: reference planners", fontsize=9)
     axes[0].set_title("dashed: rho_c", fontsize=9)
     axes[1].set_title("dashed: rho_r", fontsize=9)
-    axes[0].legend(fontsize=8)
+    axes[2].legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -121,8 +161,13 @@ def compare(
 
     mission = load_mission(mission_path)
     out_dir.mkdir(parents=True, exist_ok=True)
+    methods = tuple(methods)
+    for spec in methods:
+        parse_variant(spec)  # refuse a bad spec before any training starts
     tasks = [
-        (mission_path, m, s, episodes, str(out_dir / m / f"seed{s}"), eval_every) for m in methods for s in range(seeds)
+        (mission_path, m, s, episodes, str(out_dir / _folder(m) / f"seed{s}"), eval_every)
+        for m in methods
+        for s in range(seeds)
     ]
     runs: list[dict[str, Any]] = []
     jobs = max(1, min(jobs, len(tasks), os.cpu_count() or 1))
@@ -130,7 +175,7 @@ def compare(
         futures = [pool.submit(_train_one, t) for t in tasks]
         for f in tqdm(as_completed(futures), total=len(futures), desc="runs", disable=not progress):
             runs.append(f.result())
-    runs.sort(key=lambda r: (METHODS.index(r["method"]), r["seed"]))
+    runs.sort(key=lambda r: (methods.index(r["method"]), r["seed"]))
     bound = mission_bound(mission).completion_slots
     table = []
     for m in methods:
@@ -148,13 +193,18 @@ def compare(
                 "slots": [r["slots"] for r in mine],
             }
         )
-    refs = {name: _final(mission, make_planner(name, seed=0), FINAL_SEED) for name in ("lawnmower", "greedy", "random")}
+    refs = {name: _final(mission, make_planner(name, seed=0), FINAL_SEED) for name in REFERENCES}
     summary = {"mission": mission.mission.name, "seeds": seeds, "episodes": episodes, "lower_bound_slots": bound}
     summary.update({"methods": table, "reference": refs})
     (out_dir / "compare.json").write_text(json.dumps({**summary, "runs": runs}, indent=1, default=float))
-    plot_curves(runs, out_dir / "curves.png", bound)
+    plot_curves(runs, out_dir / "curves.png", bound, {k: v for k, v in refs.items() if k != "random"})
     (out_dir / "compare.md").write_text(format_table(summary))
     return summary
+
+
+def _folder(spec: str) -> str:
+    """A run folder name for a method spec: letters, digits, '-', '_', '.' and '='."""
+    return "".join(c if c.isalnum() or c in "-_.=" else "_" for c in spec).strip("_")
 
 
 def format_table(s: dict[str, Any]) -> str:

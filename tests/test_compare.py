@@ -1,0 +1,47 @@
+"""The paper's comparison: method variants, one run folder each, reference lines and table."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import MISSIONS
+
+from policies.compare import compare, parse_variant
+
+
+def test_variant_specs() -> None:
+    assert parse_variant("static") == ("static", {})
+    assert parse_variant("static[static_weight_cov=0.1]") == ("static", {"static_weight_cov": 0.1})
+    assert parse_variant("hdwdrl[delta_0=0.15,delta_min=0.15]") == ("hdwdrl", {"delta_0": 0.15, "delta_min": 0.15})
+
+
+@pytest.mark.parametrize(
+    ("spec", "expect"),
+    [
+        ("ppo", "unknown method 'ppo'"),
+        ("static[w=0.1]", "is not key=value"),
+        ("static[static_weight_cov=high]", "static_weight_cov must be a float"),
+        ("static[static_weight_cov=0.1", "expected METHOD"),
+    ],
+)
+def test_bad_variant_specs(spec: str, expect: str) -> None:
+    with pytest.raises(ValueError, match=expect):
+        parse_variant(spec)
+
+
+def test_small_comparison_with_a_variant(tmp_path) -> None:
+    """Two methods, one of them a static variant, one seed, a few episodes: every run has its folder,
+    the table names both and every reference planner, the figure is written."""
+    out = tmp_path / "cmp"
+    s = compare(str(MISSIONS / "small.toml"), out, seeds=1, episodes=6, eval_every=3, jobs=1, progress=False,
+                methods=("static", "static[static_weight_cov=0.9]"))  # fmt: skip
+    assert [row["method"] for row in s["methods"]] == ["static", "static[static_weight_cov=0.9]"]
+    assert set(s["reference"]) == {"lawnmower", "greedy", "coverage", "comm", "random"}
+    assert (out / "static" / "seed0" / "policy.pt").exists()
+    assert (out / "static_static_weight_cov=0.9" / "seed0" / "policy.pt").exists()
+    cfg = json.loads((out / "static_static_weight_cov=0.9" / "seed0" / "config.json").read_text())
+    assert cfg["static_weight_cov"] == 0.9
+    table = (out / "compare.md").read_text()
+    assert "static[static_weight_cov=0.9]" in table and "coverage (reference)" in table
+    assert (out / "curves.png").stat().st_size > 10_000
