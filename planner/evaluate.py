@@ -27,6 +27,12 @@ def _stat(x: np.ndarray) -> dict[str, float | None]:
     return {"mean": float(np.mean(x)), "std": float(np.std(x))}
 
 
+def _reached(slot: np.ndarray) -> dict[str, float | None]:
+    """Mean and std of the first slot a threshold was met, over the episodes that met it."""
+    ok = slot >= 0
+    return {**_stat(slot[ok].astype(float)), "n": int(ok.sum())}
+
+
 def summarise(mission: Mission, method: str, seed: int, r: EpisodeResults) -> dict[str, Any]:
     ok = r.completion_slot >= 0
     bound = mission_bound(mission)
@@ -39,6 +45,8 @@ def summarise(mission: Mission, method: str, seed: int, r: EpisodeResults) -> di
         "coverage": _stat(r.coverage),
         "communication": _stat(r.communication),
         "completion_time_slots": {**_stat(r.completion_slot[ok].astype(float)), "n": int(ok.sum())},
+        "coverage_time_slots": _reached(r.coverage_slot),
+        "communication_time_slots": _reached(r.communication_slot),
         "final_coverage": _stat(r.final_coverage),
         "final_communication": _stat(r.final_communication),
         "episode_slots": _stat(r.episode_slots.astype(float)),
@@ -47,6 +55,8 @@ def summarise(mission: Mission, method: str, seed: int, r: EpisodeResults) -> di
         "lower_bound_slots": bound.completion_slots,
         "estimate_slots": bound.completion_slots_estimate,
         "estimate_episode_slots": _stat(r.episode_estimate.astype(float)),
+        # how often fading beat the per-episode mean-gain estimate (successes only)
+        "below_estimate_share": float((r.completion_slot[ok] < r.episode_estimate[ok]).mean()) if ok.any() else None,
         "energy_budget_slots": bound.energy_slots,
     }
 
@@ -64,9 +74,13 @@ def format_summary(s: dict[str, Any]) -> str:
         f"  R(T)                {pm(s['communication'])}",
         f"  T (slots)           {pm(s['completion_time_slots'], '.2f')}"
         f"  over {s['completion_time_slots']['n']} successes",
+        f"  C >= rho_c at slot  {pm(s['coverage_time_slots'], '.2f')}  in {s['coverage_time_slots']['n']} episodes",
+        f"  R >= rho_r at slot  {pm(s['communication_time_slots'], '.2f')}"
+        f"  in {s['communication_time_slots']['n']} episodes",
         f"  lower bound on T    {s['lower_bound_slots']} slots (provable, from the mission)",
         f"  estimate of T       {s['estimate_slots']} slots (mission), {pm(s['estimate_episode_slots'], '.2f')} "
-        "(per episode); at mean channel gain, fading can beat it",
+        "(per episode); at mean channel gain, fading can beat it"
+        + (f": T below it in {s['below_estimate_share']:.1%}" if s["below_estimate_share"] is not None else ""),
         f"  collisions          {s['collisions']}",
         f"  held moves/episode  {s['hovers_per_episode']:.2f}",
     ]

@@ -18,6 +18,8 @@ class EpisodeResults:
     coverage: np.ndarray  # C(T), or at the end for failures
     communication: np.ndarray  # R(T), or at the end for failures
     completion_slot: np.ndarray  # T, -1 for failures
+    coverage_slot: np.ndarray  # first slot with C >= rho_c, -1 if never
+    communication_slot: np.ndarray  # first slot with R >= rho_r, -1 if never
     episode_slots: np.ndarray  # slots until the episode ended
     final_coverage: np.ndarray
     final_communication: np.ndarray
@@ -55,6 +57,8 @@ def run_episodes(
         coverage=np.where(ok, world.at_completion[:, 0], m["coverage"]),
         communication=np.where(ok, world.at_completion[:, 1], m["communication"]),
         completion_slot=m["completion_slot"],
+        coverage_slot=m["coverage_slot"],
+        communication_slot=m["communication_slot"],
         episode_slots=m["slots"],
         final_coverage=m["coverage"],
         final_communication=m["communication"],

@@ -327,6 +327,7 @@ class World:
         self.done = np.zeros(B, bool)
         self.completion_slot = np.full(B, -1, np.int64)
         self.at_completion = np.full((B, 2), np.nan)  # C(T), R(T) at the completion slot
+        self.task_slot = np.full((B, 2), -1, np.int64)  # first slot with C >= rho_c, with R >= rho_r
         self.collisions = np.zeros(B, np.int64)
         self.hovers = np.zeros(B, np.int64)
         self.reset()
@@ -361,6 +362,7 @@ class World:
         self.done[sel] = False
         self.completion_slot[sel] = -1
         self.at_completion[sel] = np.nan
+        self.task_slot[sel] = -1
         self.collisions[sel] = 0
         self.hovers[sel] = 0
 
@@ -516,7 +518,9 @@ class World:
         cov = s.coverage
         comm = s.comm_ratio
         task = self.mission.task
-        met = (cov >= task.rho_c - 1e-12) & (comm >= task.rho_r - 1e-12)
+        each = np.stack([cov >= task.rho_c - 1e-12, comm >= task.rho_r - 1e-12], axis=1)  # (B, 2)
+        self.task_slot[...] = np.where(each & (self.task_slot < 0) & live[:, None], s.t[:, None], self.task_slot)
+        met = each.all(axis=1)
         first = met & (self.completion_slot < 0) & live
         self.completion_slot[first] = s.t[first]
         self.at_completion[first, 0] = cov[first]
@@ -612,13 +616,16 @@ class World:
 
     # ------------------------------------------------------------------ metrics
     def metrics(self) -> dict[str, np.ndarray]:
-        """Per-environment C(t), R(t), slots elapsed, completion slot T (-1 if not met)."""
+        """Per-environment C(t), R(t), slots elapsed, completion slot T and the first slots at
+        which C >= rho_c and R >= rho_r were each met (-1 if not met): which task binds."""
         s = self.state
         return {
             "coverage": s.coverage,
             "communication": s.comm_ratio,
             "slots": s.t.copy(),
             "completion_slot": self.completion_slot.copy(),
+            "coverage_slot": self.task_slot[:, 0].copy(),
+            "communication_slot": self.task_slot[:, 1].copy(),
             "collisions": self.collisions.copy(),
             "hovers": self.hovers.copy(),
         }

@@ -99,3 +99,23 @@ def test_random_centres_keep_their_distance_from_the_launch() -> None:
     a.reset(envs=np.arange(300) < 150)
     assert not np.array_equal(a.state.gu_pos[:150], b.state.gu_pos[:150])
     assert np.array_equal(a.state.gu_pos[150:], b.state.gu_pos[150:])
+
+
+def test_first_slot_of_each_task_and_t(small) -> None:
+    """The world records the first slot each threshold is met (C and R only grow), and T is
+    the later of the two, as tracked here slot by slot."""
+    m = variant("small", users={"initial_data_mbit": 300.0})
+    w = World(m, 50, seed=4)
+    rng = np.random.default_rng(4)
+    tc = np.full(50, -1)
+    tr = np.full(50, -1)
+    while not w.done.all():
+        live = ~w.done
+        w.step(rng.integers(0, 4, (50, 2)))
+        tc = np.where(live & (tc < 0) & (w.state.coverage >= 0.8 - 1e-12), w.state.t, tc)
+        tr = np.where(live & (tr < 0) & (w.state.comm_ratio >= 0.98 - 1e-12), w.state.t, tr)
+    got = w.metrics()
+    assert np.array_equal(got["coverage_slot"], tc) and np.array_equal(got["communication_slot"], tr)
+    both = (tc > 0) & (tr > 0)
+    assert both.any() and (tc != tr).any()
+    assert np.array_equal(got["completion_slot"][both], np.maximum(tc, tr)[both])
