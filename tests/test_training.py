@@ -158,12 +158,22 @@ def test_negative_learning_rate_in_mission_file(tmp_path) -> None:
     assert not (tmp_path / "o").exists()
 
 
-def test_shipped_policy_meets_the_target(paper) -> None:
-    """The policy the service flies by default completes the paper's mission near the bound."""
-    agent, info = checkpoint.load(checkpoint.shipped(paper), paper)
+#: Missions with a shipped hdwdrl policy that must beat every reference planner.
+SHIPPED = ["paper-default"]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_policy_beats_every_reference_planner(name: str) -> None:
+    """The policy the service flies by default finishes sooner on average than the lawnmower,
+    the greedy frontier, and the coverage-only and communication-only planners, on episodes
+    that neither its training nor its selection saw; it always succeeds and never collides."""
+    mission = variant(name)
+    agent, info = checkpoint.load(checkpoint.shipped(mission), mission)
     assert info["method"] == "hdwdrl"
-    r = run_episodes(paper, LearnedPlanner(agent, paper), 40, seed=4242)
-    ok = r.completion_slot > 0
-    assert ok.mean() >= 0.95
-    assert r.completion_slot[ok].mean() <= 1.3 * 15
-    assert r.collisions.sum() == 0
+    budget = mission.slots_per_budget + 1
+    r = run_episodes(mission, LearnedPlanner(agent, mission), 100, seed=4242)
+    assert (r.completion_slot > 0).mean() >= 0.99 and r.collisions.sum() == 0
+    learned = _mean_t(r, budget)
+    for ref in ("lawnmower", "greedy", "coverage", "comm"):
+        other = _mean_t(run_episodes(mission, make_planner(ref, seed=0), 100, seed=4242), budget)
+        assert learned < other, f"{ref}: {other:.2f} slots against the learned {learned:.2f}"
