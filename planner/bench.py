@@ -172,6 +172,7 @@ def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, s
     from policies import checkpoint
     from policies.hdwdrl import Config, HdwdrlAgent
     from policies.observation import local_state_dim
+    from policies.policy import NumpyPolicy
     from sim_bridge.mission import mission_from_dict, mission_to_dict
 
     torch.set_num_threads(1)
@@ -183,10 +184,12 @@ def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, s
         d["users"]["count"] = max(mission.users.count, 4 * uavs)
         mission = mission_from_dict(d)
         cfg = Config.from_mission(mission, "hdwdrl", share_parameters=share)
-        agent = HdwdrlAgent(cfg, uavs, local_state_dim(mission))
+        net = HdwdrlAgent(cfg, uavs, local_state_dim(mission))
+        # the service flies the numpy policy (policies/policy.py), so that is what is timed
+        agent = NumpyPolicy(cfg, uavs, local_state_dim(mission), {k: v.numpy() for k, v in net.state_dict().items()})
         policy = "untrained, " + ("one module shared by all UAVs" if share else "one module per UAV")
     else:
-        agent, _ = checkpoint.load(checkpoint.shipped(mission), mission)
+        agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
         policy = "shipped, one module per UAV"
     decider = Decider(mission, agent)
     world = World(mission, 1, seed=seed)

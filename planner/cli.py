@@ -75,18 +75,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.method is None and args.policy is None:
         raise CliError("give --method or --policy")
     if args.policy is not None or args.method in METHODS:
-        # torch only where a learned policy runs: importing it is most of a reference run's time.
-        import torch
-
+        # The numpy policy: importing torch would be most of the run's time (policies/policy.py).
         from policies import checkpoint
-        from policies.hdwdrl import LearnedPlanner
-
-        # Small networks: a second thread only adds contention (7x slower on a busy machine).
-        torch.set_num_threads(1)
+        from policies.policy import LearnedPlanner
         path = args.policy or checkpoint.shipped(mission, args.method)
         if args.policy is None and not checkpoint.paths(path)[0].exists():
             raise CliError(f"no shipped {args.method} policy for mission '{mission.mission.name}'; give --policy PATH")
-        agent, info = checkpoint.load(path, mission)
+        agent, info = checkpoint.load_policy(path, mission)
         if args.method is not None and args.method != info["method"]:
             raise CliError(f"{path} is a {info['method']} policy, not {args.method}")
         planner = LearnedPlanner(agent, mission)
@@ -331,7 +326,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     _setup_logging(args.verbose)
     mission = load_mission(args.mission)
-    agent, _ = checkpoint.load(args.policy or checkpoint.shipped(mission), mission)
+    agent, _ = checkpoint.load_policy(args.policy or checkpoint.shipped(mission), mission)
     conns = args.vehicles or [f"udpout:127.0.0.1:{14580 + i}" for i in range(mission.uav.count)]
     sysids = args.sysids or list(range(1, len(conns) + 1))
     if len(sysids) != len(conns):
@@ -408,9 +403,9 @@ def _cmd_export_plan(args: argparse.Namespace) -> int:
             raise CliError(str(exc)) from None
     else:
         from policies import checkpoint
-        from policies.hdwdrl import LearnedPlanner
+        from policies.policy import LearnedPlanner
 
-        agent, _ = checkpoint.load(args.policy or checkpoint.shipped(mission), mission)
+        agent, _ = checkpoint.load_policy(args.policy or checkpoint.shipped(mission), mission)
         routes = routes_from_rollout(mission, LearnedPlanner(agent, mission), args.seed)
     if not routes:
         raise CliError("no route to export")

@@ -14,8 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from policies.actions import MOVES, decide_sequential
-from policies.hdwdrl import DynamicWeights, HdwdrlAgent
 from policies.observation import local_states
+from policies.policy import PolicyMixin
+from policies.weighting import DynamicWeights
 from sim_bridge.geo import Grid
 from sim_bridge.mission import Mission
 from sim_bridge.world import FleetState
@@ -31,10 +32,11 @@ class Decision:
 
 
 class Decider:
-    def __init__(self, mission: Mission, agent: HdwdrlAgent) -> None:
+    def __init__(self, mission: Mission, agent: PolicyMixin) -> None:
+        """``agent``: the numpy policy the service flies, or a torch agent (same decisions)."""
         self.mission = mission
         self.agent = agent
-        self.alpha = agent.episode_alpha(agent.episode_state.numpy())
+        self.alpha = agent.episode_alpha(np.asarray(agent.episode_state, np.float32))
         self.dyn = DynamicWeights(1, agent.cfg.ema_alpha)
         self.grid = Grid.from_mission(mission)
         rows, cols = np.meshgrid(np.arange(self.grid.rows), np.arange(self.grid.cols), indexing="ij")

@@ -100,7 +100,7 @@ def run_demo(
     png: Path,
     stop: threading.Event | None = None,
 ) -> tuple[Summary, Path]:
-    agent, _ = checkpoint.load(policy or checkpoint.shipped(mission), mission)
+    agent, _ = checkpoint.load_policy(policy or checkpoint.shipped(mission), mission)
     keys = Keys(mission.mission.name)
     proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port)
     try:

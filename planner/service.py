@@ -22,14 +22,13 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-import torch
 
 from planner.decide import Decider, Decision
 from planner.intake import Intake
 from planner.mavlink_out import VehicleLink
 from planner.state import MissionState
 from planner.store import Store
-from policies.hdwdrl import HdwdrlAgent
+from policies.policy import PolicyMixin
 from sim_bridge.bus import Keys, Plan, Status, encode
 from sim_bridge.mission import Mission
 
@@ -88,7 +87,7 @@ class PlannerService:
     def __init__(
         self,
         mission: Mission,
-        agent: HdwdrlAgent,
+        agent: PolicyMixin,
         session,
         vehicles: dict[int, str],
         store: Store,
@@ -181,12 +180,11 @@ class PlannerService:
 
     # ------------------------------------------------------------------ phases
     def start(self) -> None:
-        # The decision is a few hundred microseconds of numpy / torch calls, each of which
-        # releases the GIL; with the default 5 ms switch interval, every release could hand the
-        # interpreter to a zenoh or link thread for 5 ms. A short interval and one torch
-        # thread keep the slot's decision within the paper's t_d = 10 ms.
+        # The decision is a few hundred microseconds of numpy calls, each of which may release
+        # the GIL; with the default 5 ms switch interval, every release could hand the
+        # interpreter to a zenoh or link thread for 5 ms. A short interval keeps the slot's
+        # decision within the paper's t_d = 10 ms. (The numpy policy runs on this thread only.)
         sys.setswitchinterval(2e-4)
-        torch.set_num_threads(1)
         self.intake.start()
         for link in self.links.values():
             link.start()

@@ -25,7 +25,8 @@ import numpy as np
 
 from policies import checkpoint
 from policies.bound import mission_bound
-from policies.hdwdrl import METHODS, Config, LearnedPlanner, train
+from policies.hdwdrl import Config, LearnedPlanner, train
+from policies.methods import METHODS
 from policies.reference import make_planner
 from policies.rollout import run_episodes
 from sim_bridge.mission import Mission, load_mission

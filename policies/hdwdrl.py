@@ -37,99 +37,19 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from policies.methods import METHODS
+from policies.config import Config
 from policies.observation import GLOBAL_CONTEXT_DIM, EpisodeTracker, global_context, local_state_dim, local_states
+from policies.policy import LearnedPlanner, PolicyMixin
 from policies.rollout import run_episodes
+from policies.weighting import DynamicWeights, step_target
 from sim_bridge.mission import Mission
-from sim_bridge.world import N_ACTIONS, Chooser, World
-
-
-# =============================================================================== configuration
-@dataclass
-class Config:
-    """All hyper-parameters of one training run (the mission's [training] plus the method)."""
-
-    method: str
-    seed: int
-    episodes: int
-    gamma: float
-    softmax_tau: float
-    ema_alpha: float
-    lr_actor_critic: float
-    lr_step_weight: float
-    lr_dqn: float
-    replay_size: int
-    target_update_steps: int
-    batch_size: int
-    hidden: int
-    epsilon_start: float
-    epsilon_end: float
-    epsilon_decay_slots: int
-    delta_0: float
-    delta_beta: float
-    delta_min: float
-    delta_max: float
-    lambda_reward: float
-    lambda_deficit: float
-    lambda_episode: float
-    static_weight_cov: float
-    # Open choices (docs/PAPER.md), not in the mission because they are not the paper's.
-    # Increment rewards x H*W: a new cell is worth 1, so is 1/HW of the data. The literal "ratio"
-    # rewards (C(t), R(t) in [0, 1] every slot) are left unscaled: x H*W they make Q ~ 1000.
-    reward_scale: float = 100.0
-    learning_starts: int = 256  # transitions per UAV before the first update
-    alpha_noise: float = 0.1  # exploration of the episode-level actor
-    ac_updates: int = 20  # actor-critic gradient steps after each episode
-    ac_hidden: int = 32  # width of the episode-level actor's and critic's hidden layers
-    alpha_bounds: tuple[float, float] = (0.01, 0.99)  # exploration keeps alpha_k inside these
-    huber_delta: float = 1.0
-    grad_clip: float = 10.0
-    share_parameters: bool = False  # one decision module for all UAVs (not the paper's)
-    n_envs: int = 8  # environments stepped together by the learner (1: the paper's loop)
-    updates_per_step: int = 1  # DQN updates after each (batched) slot
-    # "termination": episodes run to the paper's termination; "completion": they end at T, and
-    # the slot that completes both thresholds pays each head what is left of its task, split
-    # over the UAVs (docs/PAPER.md), so that finishing sooner is always worth more.
-    train_until: str = "completion"
-    n_step: int = 1  # n-step returns; above 1, an episode's transitions enter the replay when it ends
-    eval_every: int = 10  # greedy evaluation period (episodes); 0 disables
-    eval_episodes: int = 10
-    eval_seed: int = 1_000_003  # never a training seed
-
-    @classmethod
-    def from_mission(cls, mission: Mission, method: str, seed: int = 0, **overrides: Any) -> Config:
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-        t = mission.training
-        base = {f.name: getattr(t, f.name) for f in dataclasses.fields(cls) if hasattr(t, f.name)}
-        scale = float(mission.area.rows * mission.area.cols) if mission.task.reward == "increment" else 1.0
-        base.update(method=method, seed=seed, reward_scale=scale)
-        base.update(overrides)
-        cfg = cls(**base)
-        for name in ("lr_actor_critic", "lr_step_weight", "lr_dqn", "batch_size", "episodes", "n_envs"):
-            if not getattr(cfg, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(cfg, name)}")
-        return cfg
-
-    # which parts the method has
-    @property
-    def uses_eac(self) -> bool:
-        return self.method in ("hdwdrl", "hdwdrl-no-sws")
-
-    @property
-    def uses_step_net(self) -> bool:
-        return self.method in ("hdwdrl", "hdwdrl-no-eac")
-
-    @property
-    def conditions_on_weight(self) -> bool:
-        return self.method == "dynamic"
+from sim_bridge.world import N_ACTIONS, World
 
 
 # =============================================================================== networks
@@ -204,77 +124,13 @@ class EpisodeCritic(nn.Module):
         return self.net(torch.cat([s, alpha.unsqueeze(-1)], dim=-1)).squeeze(-1)
 
 
-# =============================================================================== weighting
-def normalize(v: np.ndarray, empty: str = "uniform") -> np.ndarray:
-    """L1-normalise the last axis. A zero vector becomes uniform, or stays zero (``empty="zero"``)."""
-    s = v.sum(axis=-1, keepdims=True)
-    fallback = np.full_like(v, 1.0 / v.shape[-1]) if empty == "uniform" else np.zeros_like(v)
-    return np.where(s > 0, v / np.where(s > 0, s, 1.0), fallback)
-
-
-def mixing_coefficient(cfg: Config, coverage: np.ndarray, comm: np.ndarray) -> np.ndarray:
-    """delta_t = clip(delta_0 + beta d_t, delta_min, delta_max), d_t = |(1-C) - (1-R)|."""
-    d = np.abs((1 - coverage) - (1 - comm))
-    return np.clip(cfg.delta_0 + cfg.delta_beta * d, cfg.delta_min, cfg.delta_max)
-
-
-def fuse(w_ep: np.ndarray, w_st: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """w_t = Normalize((1 - delta_t) w_k^ep + delta_t w_t^st)."""
-    delta = np.asarray(delta)[..., None]
-    return normalize((1 - delta) * w_ep + delta * w_st)
-
-
-def step_target(
-    cfg: Config, reward: np.ndarray, coverage: np.ndarray, comm: np.ndarray, w_ep: np.ndarray
-) -> np.ndarray:
-    """w_t^target = Normalize(l1 G_t + l2 b_t + l3 w_k^ep) for the step-level network.
-
-    G_t = Normalize([max(r_cov, 0), max(r_comm, 0)]) (zero when the step earned nothing, so
-    the term then drops out) and b_t = Normalize([1 - C(t), 1 - R(t)]).
-    """
-    g = normalize(np.maximum(reward, 0.0), empty="zero")
-    b = normalize(np.stack([1 - coverage, 1 - comm], axis=-1))
-    b = np.broadcast_to(b, g.shape)
-    return normalize(cfg.lambda_reward * g + cfg.lambda_deficit * b + cfg.lambda_episode * w_ep)
-
-
-class DynamicWeights:
-    """The [song2024energy]-style baseline: weights from the current state and history.
-
-    w_t = Normalize(b_t + (1 - Gbar_t)): the current deficits b_t = [1-C, 1-R] plus, per
-    task, how little it progressed recently (Gbar_t, an EMA over slots of the normalised
-    fleet progress [dC, dR]). No learning, no episode-level prior; the Q-network is
-    conditioned on w_t (a weight-conditioned vector Q, the closest public form,
-    Envelope-style). Vectorised over B environments; the same for every UAV of one.
-    """
-
-    def __init__(self, n_envs: int, ema: float) -> None:
-        self.ema = ema
-        self.g_bar = np.full((n_envs, 2), 0.5)
-        self._last = np.zeros((n_envs, 2))
-        self._has_last = np.zeros(n_envs, bool)
-
-    def reset(self, envs: np.ndarray | None = None) -> None:
-        """Forget the history of ``envs`` (a (B,) bool mask; all when None): a new episode."""
-        sel = slice(None) if envs is None else np.asarray(envs, bool)
-        self.g_bar[sel] = 0.5
-        self._has_last[sel] = False
-
-    def weights(self, coverage: np.ndarray, comm: np.ndarray) -> np.ndarray:
-        """(B, 2) weights now; also folds the progress since the last call into the history."""
-        coverage, comm = np.asarray(coverage, float), np.asarray(comm, float)
-        now = np.stack(np.broadcast_arrays(coverage, comm), -1).reshape(self.g_bar.shape)
-        g = normalize((now - self._last).clip(0), empty="zero")
-        self.g_bar = np.where(self._has_last[:, None], (1 - self.ema) * self.g_bar + self.ema * g, self.g_bar)
-        self._last = now
-        self._has_last[:] = True
-        b = normalize(np.stack([1 - coverage, 1 - comm], -1))
-        return normalize(b + (1 - self.g_bar))
-
-
 # =============================================================================== the agent
-class HdwdrlAgent(nn.Module):
-    """Everything a trained policy needs to act: Q ensemble, step-level net, episode actor."""
+class HdwdrlAgent(PolicyMixin, nn.Module):
+    """Everything a trained policy needs to act: Q ensemble, step-level net, episode actor.
+
+    How weights and Q-values become moves is :class:`~policies.policy.PolicyMixin`, shared
+    with the numpy policy that the evaluator and the service fly.
+    """
 
     def __init__(self, cfg: Config, n_agents: int, obs_dim: int) -> None:
         super().__init__()
@@ -292,6 +148,10 @@ class HdwdrlAgent(nn.Module):
         # The last episode state of training: a deployed policy starts from it.
         self.register_buffer("episode_state", torch.tensor([0.0, 0.0, 0.5, 0.5]))
 
+    @property
+    def has_step_net(self) -> bool:
+        return self.step_net is not None
+
     # -- layout helpers: (B, M, D) numpy <-> (K, B*, D) torch ensemble batches
     def _to_ens(self, x: np.ndarray) -> torch.Tensor:
         t = torch.as_tensor(x, dtype=torch.float32).transpose(0, 1)  # (M, B, D)
@@ -307,7 +167,7 @@ class HdwdrlAgent(nn.Module):
     def episode_alpha(self, s_ep: np.ndarray, noise: float = 0.0, rng: np.random.Generator | None = None) -> float:
         """alpha_k from the actor; fixed by the method when it has no episode level."""
         if self.actor is None:
-            return self.cfg.static_weight_cov if self.cfg.method == "static" else 0.5
+            return self._fixed_alpha()
         with torch.no_grad():
             a = float(self.actor(torch.as_tensor(s_ep, dtype=torch.float32)))
         if noise > 0 and rng is not None:
@@ -321,80 +181,12 @@ class HdwdrlAgent(nn.Module):
         with torch.no_grad():
             return self._from_ens(self.step_net(self._to_ens(inp)), b).numpy().astype(np.float64)
 
-    def weights(
-        self,
-        x: np.ndarray,
-        coverage: np.ndarray,
-        comm: np.ndarray,
-        alpha: float | np.ndarray,
-        dyn: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """(B, M, 2) fused weights w_t = [w_cov, w_comm] for every UAV in every environment."""
-        b = x.shape[0]
-        a = np.asarray(alpha, np.float64).reshape(-1, 1)  # one alpha_k, or one per environment
-        w_ep = np.broadcast_to(np.concatenate([a, 1 - a], -1)[:, None, :], (b, self.n_agents, 2))
-        if self.cfg.method == "dynamic":
-            return np.broadcast_to(dyn[:, None, :], (b, self.n_agents, 2)).copy()
-        if self.step_net is None:
-            return w_ep.copy()
-        w_st = self.step_weights(x, global_context(coverage, comm, alpha))
-        return fuse(w_ep, w_st, mixing_coefficient(self.cfg, coverage, comm)[:, None])
-
     def q_values(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
         """(B, M, 2, 4) task-specific Q-values."""
         b = x.shape[0]
         inp = np.concatenate([x, w], axis=-1) if self.cfg.conditions_on_weight else x
         with torch.no_grad():
             return self._from_ens(self.q(self._to_ens(inp)), b).numpy()
-
-    def decide(
-        self,
-        decide_fn: Callable[[Chooser], np.ndarray],
-        x: np.ndarray,
-        w: np.ndarray,
-        epsilon: float = 0.0,
-        rng: np.random.Generator | None = None,
-    ) -> np.ndarray:
-        """Priority-ordered epsilon-greedy choice on the scalarised Q = <w_t, Q_heads>.
-
-        ``decide_fn(choose)`` runs the priority order with masks: ``World.decide`` in training,
-        :func:`~policies.actions.decide_sequential` on the service's fleet state.
-        """
-        q = self.q_values(x, w)
-        scalar = np.einsum("bmh,bmha->bma", w, q)
-
-        def choose(m: int, mask: np.ndarray) -> np.ndarray:
-            s = np.where(mask, scalar[:, m], -np.inf)
-            a = s.argmax(axis=1)
-            if epsilon > 0 and rng is not None:
-                explore = rng.random(len(a)) < epsilon
-                if explore.any():
-                    rand = np.where(mask, rng.random(mask.shape), -1.0).argmax(axis=1)
-                    a = np.where(explore, rand, a)
-            return a
-
-        return decide_fn(choose)
-
-
-class LearnedPlanner:
-    """A trained agent as a planner: ``act(world)`` is the greedy policy, batched over B."""
-
-    def __init__(self, agent: HdwdrlAgent, mission: Mission, name: str | None = None) -> None:
-        self.agent = agent
-        self.mission = mission
-        self.name = name or agent.cfg.method
-        self.alpha = agent.episode_alpha(agent.episode_state.numpy())
-        self._dyn = DynamicWeights(1, agent.cfg.ema_alpha)
-
-    def reset(self, world: World) -> None:
-        self._dyn = DynamicWeights(world.B, self.agent.cfg.ema_alpha)
-
-    def act(self, world: World) -> np.ndarray:
-        s = world.state
-        x = local_states(s, self.mission)
-        dyn = self._dyn.weights(s.coverage, s.comm_ratio) if self.agent.cfg.method == "dynamic" else None
-        w = self.agent.weights(x, s.coverage, s.comm_ratio, self.alpha, dyn)
-        return self.agent.decide(world.decide, x, w)
 
 
 # =============================================================================== the learner

@@ -14,14 +14,11 @@ from policies.hdwdrl import (
     MultiHeadQ,
     StepWeightNet,
     epsilon_at,
-    fuse,
-    mixing_coefficient,
-    normalize,
-    step_target,
     train,
 )
 from policies.methods import METHODS
 from policies.observation import local_state_dim
+from policies.weighting import fuse, mixing_coefficient, normalize, step_target
 
 
 def test_every_hyper_parameter_comes_from_the_mission(paper) -> None:
@@ -220,7 +217,7 @@ def test_vectorised_learner_runs_its_episodes_reproducibly(small) -> None:
 
 def test_dynamic_weights_forget_only_the_reset_environment() -> None:
     """A new episode in one environment resets its history and leaves the others' alone."""
-    from policies.hdwdrl import DynamicWeights
+    from policies.weighting import DynamicWeights
 
     d = DynamicWeights(2, ema=0.25)
     d.weights(np.array([0.0, 0.0]), np.array([0.0, 0.0]))
