@@ -107,7 +107,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     mission = load_mission(args.mission)
     try:
         cfg = Config.from_mission(
-            mission, args.method, seed=args.seed, episodes=args.episodes, eval_every=args.eval_every
+            mission,
+            args.method,
+            seed=args.seed,
+            episodes=args.episodes,
+            eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -131,7 +136,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     print(f"  last episode: C(T) {last['coverage']:.3f}, R(T) {last['communication']:.3f}, T {last['completion_slot']}")
     print(f"  checkpoint {pt} (+ .json), log {out / 'episodes.csv'}, TensorBoard {out / 'tb'}")
     if res.best is not None:
-        print(f"  best greedy evaluation at episode {res.best_episode}: {out / 'best.pt'}")
+        print(f"  best greedy evaluation at episode {res.best_episode}: {out / 'best.pt'} (the one to fly)")
     return 0
 
 
@@ -442,10 +447,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a policy offline on a mission")
     tr.add_argument("--mission", required=True)
     tr.add_argument("--method", required=True, choices=list(METHODS))
-    tr.add_argument("--episodes", type=_positive_int, default=300)
+    tr.add_argument(
+        "--episodes",
+        type=_positive_int,
+        default=2500,
+        help="training episodes (default 2500, a policy to fly; the paper's comparison uses 300: planner compare)",
+    )
     tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--out", required=True, help="output folder: checkpoint, episodes.csv, TensorBoard")
-    tr.add_argument("--eval-every", type=_nonneg_int, default=10, help="greedy evaluation period (0: never)")
+    tr.add_argument(
+        "--eval-every", type=_nonneg_int, default=50, help="greedy evaluation period in episodes (0: never)"
+    )
+    tr.add_argument(
+        "--eval-episodes", type=_positive_int, default=50, help="episodes per greedy evaluation (it chooses best.pt)"
+    )
     tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
     tr.set_defaults(func=_cmd_train)
 
