@@ -159,7 +159,7 @@ def test_negative_learning_rate_in_mission_file(tmp_path) -> None:
 
 
 #: Missions with a shipped hdwdrl policy that must beat every reference planner.
-SHIPPED = ["paper-default", "clustered", "paper-fleet-band"]
+SHIPPED = ["paper-default", "clustered", "paper-fleet-band", "small"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
