@@ -13,7 +13,7 @@ from sim_bridge.world import World
 
 def test_service_decisions_equal_training_decisions(paper) -> None:
     """Fed the world's own state, the service picks the moves the evaluator picks, slot by slot."""
-    agent, _ = checkpoint.load(checkpoint.shipped(paper), paper)
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(paper), paper)
     planner = LearnedPlanner(agent, paper)
     decider = Decider(paper, agent)
     w = World(paper, 1, seed=99)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sqlite3
 import threading
 
 import pytest
@@ -114,7 +115,7 @@ def test_planner_reads_and_steers_a_mavsdk_server_vehicle(small, tmp_path) -> No
     try:
         with open_session(listen=["tcp/127.0.0.1:27680"]) as a, open_session(connect=["tcp/127.0.0.1:27680"]) as b:
             bridge = TelemetryBridge(a, keys, [f"udpout:127.0.0.1:{p}" for p in ports]).start()
-            agent, _ = checkpoint.load(checkpoint.shipped(small), small)
+            agent, _ = checkpoint.load_policy(checkpoint.shipped(small), small)
             store = Store(tmp_path / "m.sqlite", small)
             conns = {i + 1: f"udpout:127.0.0.1:{p}" for i, p in enumerate(ports)}
             opts = ServiceOptions(speedup=20.0, sync="timer", max_slots=20, preflight_timeout_s=20)
@@ -140,7 +141,13 @@ def test_planner_reads_and_steers_a_mavsdk_server_vehicle(small, tmp_path) -> No
         assert abs(cells[0][0] - r0) + abs(cells[0][1] - c0) == 1  # a neighbour of the launch cell
     # telemetry went MAVSDK -> bridge -> zenoh -> planner state
     assert all(u.alive and u.departed for u in svc.state.uavs.values())
-    assert summary.slots == 20
+    # it flew until the 20 slots it was given ran out, or until both vehicles had been sent home
+    # (these vehicles report their battery, not the paper's energy model, and no camera)
+    with sqlite3.connect(tmp_path / "m.sqlite") as db:
+        rows = db.execute("SELECT detail FROM events WHERE kind = 'rtl' AND detail LIKE '%energy%'").fetchall()
+    sent_home_for_energy = {int(d.split()[0]) for (d,) in rows}
+    assert summary.slots == 20 or sent_home_for_energy == {1, 2}
+    assert summary.slots >= 10
     assert summary.command_stats["goto_ok"] >= 10  # a target nearly every slot once steering by mission
     for v in vehicles:
         assert len(v.missions) >= 5

@@ -91,7 +91,7 @@ def test_a_uav_is_sent_home_when_its_energy_would_not_cover_the_way_back(paper) 
     from planner.store import Store
     from policies import checkpoint
 
-    agent, _ = checkpoint.load(checkpoint.shipped(paper), paper)
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(paper), paper)
     vehicles = {s: f"udpout:127.0.0.1:{25950 + s}" for s in range(1, 7)}
     svc = PlannerService(paper, agent, None, vehicles, Store(":memory:", paper), keys=Keys("paper-default"))
     svc._plan_pubs = {s: type("P", (), {"put": lambda self, b: None})() for s in vehicles}  # no zenoh here

@@ -85,7 +85,7 @@ def test_served_missions_agree_with_evaluate(tmp_path) -> None:
     from sim_bridge.mission import load_mission
 
     small = load_mission(SMALL)
-    agent, _ = checkpoint.load(checkpoint.shipped(small), small)
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(small), small)
     served, offline = [], []
     for k, seed in enumerate((11, 12, 13)):
         base, zport = 25500 + 20 * k, 27630 + k
@@ -150,7 +150,7 @@ def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> 
 def test_a_lost_vehicle_is_replanned_around(paper, tmp_path) -> None:
     """One of six vehicles goes silent mid-mission: it is marked lost within seconds and the
     other five still photograph at least 80 % of the area."""
-    agent, _ = checkpoint.load(checkpoint.shipped(paper), paper)
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(paper), paper)
     sim = SimulatedWorld(paper, speedup=25, seed=3, base_port=25600, base_client_port=25700,
                          zenoh_listen=("tcp/127.0.0.1:27650",))  # fmt: skip
     with sim, open_session(connect=["tcp/127.0.0.1:27650"]) as session:

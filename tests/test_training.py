@@ -168,7 +168,7 @@ def test_shipped_policy_beats_every_reference_planner(name: str) -> None:
     the greedy frontier, and the coverage-only and communication-only planners, on episodes
     that neither its training nor its selection saw; it always succeeds and never collides."""
     mission = variant(name)
-    agent, info = checkpoint.load(checkpoint.shipped(mission), mission)
+    agent, info = checkpoint.load_policy(checkpoint.shipped(mission), mission)
     assert info["method"] == "hdwdrl"
     budget = mission.slots_per_budget + 1
     r = run_episodes(mission, LearnedPlanner(agent, mission), 100, seed=4242)
