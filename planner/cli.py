@@ -174,6 +174,23 @@ def _cmd_bound(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_optimum(args: argparse.Namespace) -> int:
+    from policies.optimum import OptimumUnavailable, format_result, solve
+
+    mission = load_mission(args.mission)
+    try:
+        res = solve(mission, time_limit_s=args.time_limit, workers=args.workers)
+    except OptimumUnavailable as exc:
+        raise CliError(str(exc)) from None
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res.to_json()) + "\n")
+    print(json.dumps(res.to_json()) if args.json else format_result(res, args.out))
+    # 0: a plan was found and the World replays it exactly; 1: none found in time, or no valid replay
+    return 0 if res.replay is not None and res.replay["ok"] else 1
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from planner.bench import bench_env, bench_sim, bench_upload
 
@@ -472,6 +489,16 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--mission", required=True)
     bd.add_argument("--json", action="store_true")
     bd.set_defaults(func=_cmd_bound)
+
+    op = sub.add_parser(
+        "optimum", help="exact coverage optimum (fewest slots to C >= rho_c) by CP-SAT, replayed in the World"
+    )
+    op.add_argument("--mission", required=True)
+    op.add_argument("--time-limit", type=_positive_float, default=600.0, help="seconds for all solves together")
+    op.add_argument("--workers", type=_positive_int, default=2, help="CP-SAT search workers")
+    op.add_argument("--json", action="store_true", help="print one JSON object (routes included)")
+    op.add_argument("--out", help="write the result with the routes as JSON here")
+    op.set_defaults(func=_cmd_optimum)
 
     be = sub.add_parser("bench", help="speed benchmarks")
     be.add_argument(

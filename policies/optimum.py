@@ -75,6 +75,7 @@ class _Model:
     x: list  # [u][t] dict cell -> var
     g: list  # [u][t] var (grounded)
     hd: list  # [u][s] dict cell -> var (hold)
+    cov: list  # captured cells other than the launch cell, after T slots
 
 
 def _symmetries(H: int, W: int, launch: tuple[int, int]) -> list:
@@ -93,16 +94,15 @@ def _symmetries(H: int, W: int, launch: tuple[int, int]) -> list:
     return maps
 
 
-def build_model(mission: Mission, T: int, symmetry: bool = True) -> _Model:
-    """The feasibility model "C >= rho_c after T slots"."""
+def build_model(mission: Mission, T: int, symmetry: bool = True, need: int | None = None) -> _Model:
+    """The feasibility model "at least ``need`` cells (default: C >= rho_c) after T slots";
+    ``need=0`` leaves the count free (e.g. to maximise it)."""
     cp_model = _cp_model()
     H, W, M = mission.area.rows, mission.area.cols, mission.uav.count
     L = tuple(mission.uav.initial_cell)
     cells = [(r, c) for r in range(H) for c in range(W)]
     dist = {c: abs(c[0] - L[0]) + abs(c[1] - L[1]) for c in cells}
-    nbr = {
-        c: [(d, (c[0] + int(MOVES[d][0]), c[1] + int(MOVES[d][1]))) for d in range(len(MOVES))] for c in cells
-    }
+    nbr = {c: [(d, (c[0] + int(MOVES[d][0]), c[1] + int(MOVES[d][1]))) for d in range(len(MOVES))] for c in cells}
     edge = {c: any(not (0 <= n[0] < H and 0 <= n[1] < W) for _, n in nbr[c]) for c in cells}
     m = cp_model.CpModel()
 
@@ -133,7 +133,7 @@ def build_model(mission: Mission, T: int, symmetry: bool = True) -> _Model:
                 hd[u][s][c] = h
                 m.Add(sum(outs) + h == xv)
             for n, xv in x[u][s + 1].items():
-                m.Add(sum(into[u][s].get(n, [])) + (hd[u][s][n] if n in hd[u][s] else 0) == xv)
+                m.Add(sum(into[u][s].get(n, [])) + hd[u][s].get(n, 0) == xv)
             # grounded after the slot <=> grounded before it and held
             hl = hd[u][s][L]
             m.AddImplication(g[u][s + 1], g[u][s])
@@ -198,14 +198,16 @@ def build_model(mission: Mission, T: int, symmetry: bool = True) -> _Model:
         v = m.NewBoolVar(f"cov{c}")
         m.Add(v <= sum(seen))
         cov.append(v)
-    m.Add(sum(cov) >= target_cells(mission) - 1)
+    need = target_cells(mission) if need is None else need
+    if need > 1:
+        m.Add(sum(cov) >= need - 1)
 
     if symmetry and T >= 1:
         maps = _symmetries(H, W, L)
         for _, n in nbr[L]:
             if n in x[0][1] and min(f(n) for f in maps) != n:
                 m.Add(x[0][1][n] == 0)
-    return _Model(model=m, T=T, x=x, g=g, hd=hd)
+    return _Model(model=m, T=T, x=x, g=g, hd=hd, cov=cov)
 
 
 def _extract(solver, mm: _Model, M: int) -> list[list[tuple[int, int]]]:
@@ -215,7 +217,9 @@ def _extract(solver, mm: _Model, M: int) -> list[list[tuple[int, int]]]:
 # --------------------------------------------------------------------------- routes -> actions
 
 
-def requested_actions(mission: Mission, routes: list[list[tuple[int, int]]]) -> tuple[list[list[int]], list[list[bool]]]:
+def requested_actions(
+    mission: Mission, routes: list[list[tuple[int, int]]]
+) -> tuple[list[list[int]], list[list[bool]]]:
     """Open-loop actions that make the World fly ``routes`` (per UAV, T+1 cells), and the holds.
 
     A move is its direction; a hold is a request the World refuses: off the grid where the
@@ -355,30 +359,31 @@ def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmet
         solve_s=0.0,
     )
     proven = True  # every T below the current one is infeasible
-    T = lb
-    while T <= mission.slots_per_budget:
+    slots = lb
+    while slots <= mission.slots_per_budget:
         left = time_limit_s - (time.perf_counter() - start)
         if left <= 0:
             break
         t0 = time.perf_counter()
-        mm = build_model(mission, T, symmetry=symmetry)
+        mm = build_model(mission, slots, symmetry=symmetry)
         solver = cp_model.CpSolver()
         solver.parameters.max_time_in_seconds = max(left - (time.perf_counter() - t0), 0.01)
         solver.parameters.num_workers = workers
+        solver.parameters.linearization_level = 2  # T = 15 on paper-default: proven in 48 s instead of > 120 s
         st = solver.Solve(mm.model)
         name = solver.StatusName(st)
-        res.attempts.append({"slots": T, "status": name, "wall_s": round(time.perf_counter() - t0, 3)})
+        res.attempts.append({"slots": slots, "status": name, "wall_s": round(time.perf_counter() - t0, 3)})
         if st in (cp_model.OPTIMAL, cp_model.FEASIBLE):
-            res.slots = T
+            res.slots = slots
             res.routes = _extract(solver, mm, M)
             res.status = "optimal" if proven else "feasible"
             break
         if st == cp_model.INFEASIBLE:
             if proven:
-                res.lower_bound = T + 1
+                res.lower_bound = slots + 1
         else:
             proven = False
-        T += 1
+        slots += 1
     else:
         if proven:
             res.status = "infeasible"
@@ -387,3 +392,30 @@ def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmet
         res.actions, res.holds = requested_actions(mission, res.routes)
         res.replay = verify(mission, res.routes, res.actions, res.holds, res.slots)
     return res
+
+
+def format_result(res: OptimumResult, out: str | None = None) -> str:
+    """Human-readable summary of :func:`solve`."""
+    tries = ", ".join(f"T={a['slots']} {a['status']} {a['wall_s']:.1f} s" for a in res.attempts)
+    lines = []
+    if res.slots is None:
+        what = "no plan within the energy budget" if res.status == "infeasible" else "no plan found in the time limit"
+        lines.append(f"mission {res.mission}: coverage optimum: {what} (proven T >= {res.lower_bound})")
+    else:
+        proof = "optimal" if res.status == "optimal" else f"best found, not proven: gap {res.gap}"
+        lines.append(f"mission {res.mission}: coverage optimum T = {res.slots} slots ({proof}), C >= rho_c = "
+                     f"{res.target_cells} cells")  # fmt: skip
+    lines.append(f"  lower bounds: policies.bound {res.coverage_bound}, proven here {res.lower_bound}")
+    lines.append(f"  solve {res.solve_s:.1f} s ({tries})")
+    if res.replay is not None:
+        r = res.replay
+        verdict = "OK" if r["ok"] else "MISMATCH"
+        lines.append(
+            f"  replay in the World (seed {r['seed']}): C >= rho_c first at slot {r['coverage_slot']}, "
+            f"cells {'match' if r['cells_match'] else 'DIFFER'}, holds {r['holds']} "
+            f"({'as planned' if r['holds_match'] else 'NOT as planned'}), collisions "
+            f"{'none' if r['no_collisions'] else 'SOME'}: {verdict}"
+        )
+    if out:
+        lines.append(f"  routes written to {out}")
+    return "\n".join(lines)
