@@ -340,14 +340,17 @@ def verify(mission: Mission, routes, actions, holds, slots: int, seed: int = 0) 
 
 def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmetry: bool = True) -> OptimumResult:
     """Feasibility for T = bound, bound + 1, ... up to the energy budget; the first feasible T
-    is the optimum when all smaller T were proven infeasible. An attempt that times out
-    leaves the lower bound where it is and the search goes on with T + 1 for a solution."""
+    is the optimum when all smaller T were proven infeasible.
+
+    Each attempt of the upward search gets at most half of the time left, so that an attempt
+    that times out (the lower bound stays there) still leaves time to find a plan at a larger
+    T. Once a plan is found, the time left goes to the smallest unproven T: proven infeasible,
+    the lower bound rises; feasible, it is the new best plan."""
     from policies.bound import coverage_bound
 
     cp_model = _cp_model()
     start = time.perf_counter()
     M = mission.uav.count
-    need = target_cells(mission)
     lb = coverage_bound(mission, mission.task.rho_c)
     res = OptimumResult(
         mission=mission.mission.name,
@@ -355,38 +358,51 @@ def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmet
         slots=None,
         lower_bound=lb,
         coverage_bound=lb,
-        target_cells=need,
+        target_cells=target_cells(mission),
         solve_s=0.0,
     )
-    proven = True  # every T below the current one is infeasible
-    slots = lb
-    while slots <= mission.slots_per_budget:
-        left = time_limit_s - (time.perf_counter() - start)
-        if left <= 0:
-            break
+
+    def left() -> float:
+        return time_limit_s - (time.perf_counter() - start)
+
+    def attempt(slots: int, limit: float) -> str:
         t0 = time.perf_counter()
         mm = build_model(mission, slots, symmetry=symmetry)
         solver = cp_model.CpSolver()
-        solver.parameters.max_time_in_seconds = max(left - (time.perf_counter() - t0), 0.01)
+        solver.parameters.max_time_in_seconds = max(limit - (time.perf_counter() - t0), 0.01)
         solver.parameters.num_workers = workers
-        solver.parameters.linearization_level = 2  # T = 15 on paper-default: proven in 48 s instead of > 120 s
+        solver.parameters.linearization_level = 2  # the LP with all constraints: refutes T = 15 on paper-default
         st = solver.Solve(mm.model)
-        name = solver.StatusName(st)
-        res.attempts.append({"slots": slots, "status": name, "wall_s": round(time.perf_counter() - t0, 3)})
+        res.attempts.append(
+            {"slots": slots, "status": solver.StatusName(st), "wall_s": round(time.perf_counter() - t0, 3)}
+        )
         if st in (cp_model.OPTIMAL, cp_model.FEASIBLE):
-            res.slots = slots
-            res.routes = _extract(solver, mm, M)
-            res.status = "optimal" if proven else "feasible"
+            res.slots, res.routes = slots, _extract(solver, mm, M)
+            return "feasible"
+        return "infeasible" if st == cp_model.INFEASIBLE else "unknown"
+
+    proven = True  # every T below the current one is infeasible
+    slots = lb
+    while slots <= mission.slots_per_budget and left() > 0:
+        out = attempt(slots, left() / 2 if left() > 1 else left())
+        if out == "feasible":
             break
-        if st == cp_model.INFEASIBLE:
-            if proven:
-                res.lower_bound = slots + 1
-        else:
-            proven = False
+        if out == "infeasible" and proven:
+            res.lower_bound = slots + 1
+        proven = proven and out == "infeasible"
         slots += 1
     else:
-        if proven:
+        if proven and res.slots is None and left() > 0:
             res.status = "infeasible"
+    # the smallest unproven T, with all the time left
+    while res.slots is not None and res.lower_bound < res.slots and left() > 0:
+        out = attempt(res.lower_bound, left())
+        if out == "infeasible":
+            res.lower_bound += 1
+        elif out == "unknown":
+            break
+    if res.slots is not None:
+        res.status = "optimal" if res.lower_bound == res.slots else "feasible"
     res.solve_s = round(time.perf_counter() - start, 3)
     if res.routes is not None:
         res.actions, res.holds = requested_actions(mission, res.routes)
