@@ -225,7 +225,8 @@ def bench_train(mission: Mission, episodes: int | None = None, seed: int = 0, te
     Both train ``hdwdrl`` for the same episodes and seed, one after the other in this process,
     and the policy each ends with (its last, not its best) is tested greedily on
     ``test_episodes`` held-out episodes. "paper loop" is one environment and one update per
-    slot (the learner before vectorised actors); "default" is the learner's defaults.
+    slot, episodes to the paper's termination (the learner of version 0.1, with today's
+    observation); "default" is the learner's defaults.
     """
     import torch
 
@@ -234,7 +235,8 @@ def bench_train(mission: Mission, episodes: int | None = None, seed: int = 0, te
 
     torch.set_num_threads(1)
     rows = []
-    for label, overrides in (("paper loop", {"n_envs": 1, "updates_per_step": 1}), ("default", {})):
+    paper_loop = {"n_envs": 1, "updates_per_step": 1, "train_until": "termination"}
+    for label, overrides in (("paper loop", paper_loop), ("default", {})):
         kw = {"episodes": episodes} if episodes else {}
         cfg = Config.from_mission(mission, "hdwdrl", seed=seed, eval_every=0, **kw, **overrides)
         res = train(mission, cfg, progress=progress)
