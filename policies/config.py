@@ -56,10 +56,11 @@ class Config:
     share_parameters: bool = False  # one decision module for all UAVs (not the paper's)
     n_envs: int = 8  # environments stepped together by the learner (1: the paper's loop)
     updates_per_step: int = 1  # DQN updates after each (batched) slot
-    # "termination": episodes run to the paper's termination; "completion": they end at T, and
+    # "termination": episodes run to the paper's termination (default: better at the paper's 300
+    # episodes, which then hold more slots to learn from); "completion": they end at T, and
     # the slot that completes both thresholds pays each head what is left of its task, split
     # over the UAVs (docs/PAPER.md), so that finishing sooner is always worth more.
-    train_until: str = "completion"
+    train_until: str = "termination"
     n_step: int = 1  # n-step returns; above 1, an episode's transitions enter the replay when it ends
     eval_every: int = 10  # greedy evaluation period (episodes); 0 disables
     eval_episodes: int = 10
