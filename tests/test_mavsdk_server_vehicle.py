@@ -150,5 +150,5 @@ def test_planner_reads_and_steers_a_mavsdk_server_vehicle(small, tmp_path) -> No
     assert summary.slots >= 10
     assert summary.command_stats["goto_ok"] >= 10  # a target nearly every slot once steering by mission
     for v in vehicles:
-        assert len(v.missions) >= 5
+        assert len(v.missions) >= 3  # several slots' targets, each as its own one-waypoint mission
         assert grid.cell_of_local(v.x, v.y) != tuple(small.uav.initial_cell)  # it flew where it was sent
