@@ -147,31 +147,48 @@ def guidance(state: FleetState, mission: Mission) -> np.ndarray:
     B, M, _ = state.cell.shape
     H, W = state.captured.shape[1:]
     hw = H * W
-    rr, cc = np.divmod(np.arange(hw), W)
-    unc = ~state.captured.reshape(B, hw)  # (B, HW)
-    r = state.cell[..., 0][..., None]  # (B, M, 1)
-    c = state.cell[..., 1][..., None]
+    big = H + W
+    unc = ~state.captured  # (B, H, W)
+    r, c = state.cell[..., 0], state.cell[..., 1]  # (B, M)
     out = np.empty((B, M, GUIDANCE_DIM), np.float64)
 
-    # nearest uncaptured cell from each move's target
-    big = H + W
+    # Distance of every cell to the nearest uncaptured one: the Manhattan distance transform,
+    # separable (a forward and a backward sweep along the columns, then along the rows).
+    d = np.where(unc, 0, big).astype(np.int64)
+    for k in range(1, W):
+        np.minimum(d[:, :, k], d[:, :, k - 1] + 1, out=d[:, :, k])
+    for k in range(W - 2, -1, -1):
+        np.minimum(d[:, :, k], d[:, :, k + 1] + 1, out=d[:, :, k])
+    for k in range(1, H):
+        np.minimum(d[:, k], d[:, k - 1] + 1, out=d[:, k])
+    for k in range(H - 2, -1, -1):
+        np.minimum(d[:, k], d[:, k + 1] + 1, out=d[:, k])
+    np.minimum(d, big, out=d)
     tgt = state.cell[:, :, None, :] + MOVES[None, None]  # (B, M, 4, 2)
-    tr, tc = tgt[..., 0:1], tgt[..., 1:2]  # (B, M, 4, 1)
-    d = np.abs(tr - rr) + np.abs(tc - cc)  # (B, M, 4, HW)
-    d = np.where(unc[:, None, None, :], d, big).min(axis=-1)
-    inside = (tgt[..., 0] >= 0) & (tgt[..., 0] < H) & (tgt[..., 1] >= 0) & (tgt[..., 1] < W)
-    out[..., 0:4] = np.where(inside, d, big) / big
+    tr, tc = tgt[..., 0], tgt[..., 1]
+    inside = (tr >= 0) & (tr < H) & (tc >= 0) & (tc < W)
+    near = d[np.arange(B)[:, None, None], np.clip(tr, 0, H - 1), np.clip(tc, 0, W - 1)]
+    out[..., 0:4] = np.where(inside, near, big) / big
 
-    # half-planes, in the order of the moves: north (row > r), south, east (col > c), west
-    half = np.stack([rr > r, rr < r, cc > c, cc < c], axis=2)  # (B, M, 4, HW)
-    out[..., 4:8] = (half & unc[:, None, None, :]).sum(-1) / hw
-    own = np.abs(rr - r) + np.abs(cc - c)  # (B, M, HW) distance of every cell from each UAV
-    if M > 1:
-        others = np.where(np.eye(M, dtype=bool)[None, :, :, None], big, own[:, None, :, :]).min(axis=2)
-        mine = own <= others
-    else:
-        mine = np.ones_like(own, dtype=bool)
-    out[..., 8:12] = (half & (unc[:, None, :] & mine)[:, :, None, :]).sum(-1) / hw
+    # Half-planes, in the order of the moves: north (row > r), south, east (col > c), west;
+    # counted from prefix sums of uncaptured cells per row and per column.
+    def halves(per_row: np.ndarray, per_col: np.ndarray) -> np.ndarray:
+        """(B, M, H) and (B, M, W) counts -> (B, M, 4) counts beyond each UAV's row / column."""
+        rs, cs = np.cumsum(per_row, axis=-1), np.cumsum(per_col, axis=-1)
+        upto_r = np.take_along_axis(rs, r[..., None], -1)[..., 0]  # rows <= r
+        upto_c = np.take_along_axis(cs, c[..., None], -1)[..., 0]
+        at_r = np.take_along_axis(per_row, r[..., None], -1)[..., 0]
+        at_c = np.take_along_axis(per_col, c[..., None], -1)[..., 0]
+        return np.stack([rs[..., -1] - upto_r, upto_r - at_r, cs[..., -1] - upto_c, upto_c - at_c], -1)
+
+    rows_unc, cols_unc = unc.sum(axis=2), unc.sum(axis=1)  # (B, H), (B, W)
+    out[..., 4:8] = halves(np.repeat(rows_unc[:, None], M, 1), np.repeat(cols_unc[:, None], M, 1)) / hw
+    # Territory: the cells no other UAV is nearer to, i.e. those where this UAV is at the fleet's
+    # minimum distance (ties shared).
+    rr, cc = np.divmod(np.arange(hw), W)
+    own = np.abs(rr - r[..., None]) + np.abs(cc - c[..., None])  # (B, M, HW)
+    mine = (own == own.min(axis=1, keepdims=True)).reshape(B, M, H, W) & unc[:, None]
+    out[..., 8:12] = halves(mine.sum(axis=3), mine.sum(axis=2)) / hw
 
     # undelivered data per half-plane, by the users' positions against the UAV's cell centre
     cell_m = mission.area.cell_m

@@ -112,3 +112,46 @@ def test_guidance_by_hand(small) -> None:
     s.captured[0] = True
     f = guidance(s, small)[0]
     assert np.allclose(f[:, 0:4], 1.0) and np.allclose(f[:, 4:12], 0.0)
+
+
+def _guidance_reference(state, mission) -> np.ndarray:
+    """F_m[:12] by brute force over every (UAV, move, cell): the definition the fast path must match."""
+    B, M, _ = state.cell.shape
+    H, W = state.captured.shape[1:]
+    big, hw = H + W, H * W
+    out = np.zeros((B, M, 12))
+    moves = [(1, 0), (-1, 0), (0, 1), (0, -1)]
+    for b in range(B):
+        gaps = [(i, j) for i in range(H) for j in range(W) if not state.captured[b, i, j]]
+        for m in range(M):
+            r, c = state.cell[b, m]
+            for k, (dr, dc) in enumerate(moves):
+                tr, tc = r + dr, c + dc
+                inside = 0 <= tr < H and 0 <= tc < W
+                nearest = min((abs(tr - i) + abs(tc - j) for i, j in gaps), default=big)
+                out[b, m, k] = (nearest if inside else big) / big
+            def nearest_uav(i: int, j: int, b: int = b) -> int:
+                return min(abs(r2 - i) + abs(c2 - j) for r2, c2 in state.cell[b])
+
+            mine = [(i, j) for i, j in gaps if abs(r - i) + abs(c - j) <= nearest_uav(i, j)]
+            sides = [[i > r, i < r, j > c, j < c] for i, j in gaps]
+            sides_mine = [[i > r, i < r, j > c, j < c] for i, j in mine]
+            for k in range(4):
+                out[b, m, 4 + k] = sum(s[k] for s in sides) / hw
+                out[b, m, 8 + k] = sum(s[k] for s in sides_mine) / hw
+    return out
+
+
+def test_guidance_matches_its_definition_on_random_states(paper, small) -> None:
+    """The distance transform and prefix sums give exactly the brute-force features."""
+    rng = np.random.default_rng(7)
+    for mission in (paper, small):
+        w = World(mission, 6, seed=3)
+        for t in range(25):
+            w.step(rng.integers(0, 4, (6, mission.uav.count)))
+            if t % 6 == 5:
+                fast = guidance(w.state, mission)
+                np.testing.assert_allclose(fast[..., :12], _guidance_reference(w.state, mission))
+    # and with nothing left to capture anywhere
+    w.state.captured[...] = True
+    np.testing.assert_allclose(guidance(w.state, small)[..., :12], _guidance_reference(w.state, small))
