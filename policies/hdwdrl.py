@@ -1,10 +1,12 @@
 """HDWDRL (paper section III) and the baselines it is compared with, in one learner.
 
-Read top to bottom, CleanRL style: the configuration, the networks, the weighting
-(episode level, step level, fusion), the agent that acts, the learner that trains, and the
-training loop. Every hyper-parameter comes from the mission's ``[training]`` table
-(section IV and Table II) through :class:`Config`; the few the paper leaves open are
-marked there and discussed in docs/PAPER.md.
+Read top to bottom, CleanRL style: the networks, the agent, the learner that trains it, and
+the training loop. Three torch-free pieces live beside it, because the flying policy needs
+them without torch: every hyper-parameter in one dataclass (:class:`Config`,
+policies/config.py, from the mission's ``[training]`` table: section IV and Table II; the
+few the paper leaves open are marked there and discussed in docs/PAPER.md), the weighting
+(episode level, step level, fusion: policies/weighting.py), and how weights and Q-values
+become moves (policies/policy.py).
 
 The methods differ only where the paper says they differ:
 
