@@ -159,7 +159,7 @@ def test_negative_learning_rate_in_mission_file(tmp_path) -> None:
 
 
 #: Missions with a shipped hdwdrl policy that must beat every reference planner.
-SHIPPED = ["paper-default", "clustered", "paper-fleet-band", "small"]
+SHIPPED = ["paper-default", "clustered", "paper-fleet-band", "small", "large"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -171,9 +171,10 @@ def test_shipped_policy_beats_every_reference_planner(name: str) -> None:
     agent, info = checkpoint.load_policy(checkpoint.shipped(mission), mission)
     assert info["method"] == "hdwdrl"
     budget = mission.slots_per_budget + 1
-    r = run_episodes(mission, LearnedPlanner(agent, mission), 100, seed=4242)
+    episodes = 40 if name == "large" else 100  # 24 UAVs, 400 users: keep the test under half a minute
+    r = run_episodes(mission, LearnedPlanner(agent, mission), episodes, seed=4242)
     assert (r.completion_slot > 0).mean() >= 0.99 and r.collisions.sum() == 0
     learned = _mean_t(r, budget)
     for ref in ("lawnmower", "greedy", "coverage", "comm"):
-        other = _mean_t(run_episodes(mission, make_planner(ref, seed=0), 100, seed=4242), budget)
+        other = _mean_t(run_episodes(mission, make_planner(ref, seed=0), episodes, seed=4242), budget)
         assert learned < other, f"{ref}: {other:.2f} slots against the learned {learned:.2f}"
