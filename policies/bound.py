@@ -106,7 +106,14 @@ def earliest_service_slot(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
     return slot.min(axis=1)
 
 
-def communication_estimate(mission: Mission, gu_xy: np.ndarray | None = None) -> int:
+def _channel_capacity(mission: Mission, horizon: int) -> np.ndarray:
+    """(horizon,) most users served in slots 1..horizon (``users_per_slot_max``)."""
+    return np.array([users_per_slot_max(mission, t) for t in range(1, horizon + 1)], np.int64)
+
+
+def communication_estimate(
+    mission: Mission, gu_xy: np.ndarray | None = None, capacity: np.ndarray | None = None
+) -> int:
     """Fewest slots to R >= rho_r at mean channel gain; with start positions, for that episode.
 
     Delivered data by slot t is at most the users' own limits (``D_n(0)``, the best mean rate
@@ -120,9 +127,11 @@ def communication_estimate(mission: Mission, gu_xy: np.ndarray | None = None) ->
     start = np.ones(n, np.int64) if gu_xy is None else earliest_service_slot(mission, gu_xy)
     need = mission.task.rho_r * d0 * n - 1e-6
     horizon = mission.slots_per_budget + service_slots_estimate(mission) + 1
+    if capacity is None:
+        capacity = _channel_capacity(mission, horizon)
     channels = 0.0
     for t in range(1, horizon + 1):
-        channels += users_per_slot_max(mission, t) * min(per, d0)  # a sub-channel empties one user at most
+        channels += capacity[t - 1] * min(per, d0)  # a sub-channel empties one user at most
         own = np.minimum(d0, np.maximum(0, t - start + 1) * per).sum()
         if min(own, channels) >= need:
             return t
@@ -166,4 +175,5 @@ def episode_estimate(mission: Mission, gu_xy: np.ndarray) -> int:
 def episode_estimates(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
     """(B,) :func:`episode_estimate` for B episodes (B, N, 2); the mission's parts computed once."""
     c = max(1, coverage_bound(mission, mission.task.rho_c), communication_bound(mission))
-    return np.array([max(c, communication_estimate(mission, g)) for g in gu_xy], np.int64)
+    cap = _channel_capacity(mission, mission.slots_per_budget + service_slots_estimate(mission) + 1)
+    return np.array([max(c, communication_estimate(mission, g, cap)) for g in gu_xy], np.int64)
