@@ -493,13 +493,6 @@ class Learner:
             self.replay.add(obs, act, ret, nxt[j], term, w, w2[j], mk[j], fl)
             self._traj[b] = []
 
-    def run_episode(self) -> dict[str, float]:
-        """Step until the next episode ends (with one environment: exactly one episode)."""
-        while True:
-            rows = self.step()
-            if rows:
-                return rows[0]
-
 
 # =============================================================================== training loop
 @dataclass
