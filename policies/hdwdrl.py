@@ -308,7 +308,6 @@ class Learner:
         self.s_ep = np.zeros((self.B, 4), np.float32)
         self.alpha = np.zeros(self.B)
         self._w_cov = np.zeros(self.B)
-        self._ep_slots = np.zeros(self.B, np.int64)
         self._traj: list[list[tuple]] = [[] for _ in range(self.B)]  # n-step: each episode so far
         self._q_losses: list[float] = []
         self._step_losses: list[float] = []
@@ -381,9 +380,9 @@ class Learner:
             self.actor_opt.step()
         return float(c_loss.detach()), float(a_loss.detach())
 
-    def _weights(self, x: np.ndarray) -> np.ndarray:
+    def _weights(self, x: np.ndarray, fold: bool = True) -> np.ndarray:
         st = self.world.state
-        dyn = self.dyn.weights(st.coverage, st.comm_ratio) if self.cfg.method == "dynamic" else None
+        dyn = self.dyn.weights(st.coverage, st.comm_ratio, fold) if self.cfg.method == "dynamic" else None
         return self.agent.weights(x, st.coverage, st.comm_ratio, self.alpha, dyn)
 
     def _start(self, envs: np.ndarray) -> None:
@@ -394,7 +393,6 @@ class Learner:
             self.s_ep[b] = self.tracker.state()
             self.alpha[b] = self.agent.episode_alpha(self.s_ep[b], self.cfg.alpha_noise, self.rng)
         self._w_cov[envs] = 0.0
-        self._ep_slots[envs] = 0
 
     def _finish(self, b: int) -> dict[str, float]:
         """Close environment b's episode: episode-level update, EMA state, the episode's row."""
@@ -417,7 +415,7 @@ class Learner:
             "slots": slots,
             "epsilon": epsilon_at(self.cfg, self.slots),
             "alpha": float(self.alpha[b]),
-            "w_cov_mean": float(self._w_cov[b] / max(self._ep_slots[b], 1)),
+            "w_cov_mean": float(self._w_cov[b] / max(slots, 1)),
             "loss_q": float(np.mean(self._q_losses)) if self._q_losses else float("nan"),
             "loss_step": float(np.mean(self._step_losses)) if self._step_losses else float("nan"),
             "loss_critic": c_loss,
@@ -435,7 +433,6 @@ class Learner:
         actions = self.agent.decide(w.decide, x, wt, eps, self.rng)
         res = w.step(actions)
         self.slots += self.B
-        self._ep_slots += 1
         self._w_cov += wt[:, :, 0].mean(axis=1)
         reward = res.reward * cfg.reward_scale  # (B, M, 2)
         if cfg.train_until == "completion" and self.mission.task.reward == "increment":
@@ -465,7 +462,7 @@ class Learner:
             self._q_losses, self._step_losses = [], []
             self._start(res.done)
             x2 = local_states(st, self.mission)
-            wt2 = self._weights(x2)
+            wt2 = self._weights(x2, fold=False)  # the slot's progress is already folded in
         self.x, self.wt = x2, wt2
         return rows
 

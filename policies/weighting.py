@@ -63,12 +63,18 @@ class DynamicWeights:
         self.g_bar[sel] = 0.5
         self._has_last[sel] = False
 
-    def weights(self, coverage: np.ndarray, comm: np.ndarray) -> np.ndarray:
-        """(B, 2) weights now; also folds the progress since the last call into the history."""
+    def weights(self, coverage: np.ndarray, comm: np.ndarray, fold: bool = True) -> np.ndarray:
+        """(B, 2) weights now; also folds the progress since the last call into the history.
+
+        ``fold=False`` is a second look within the same slot (the learner's, after resetting
+        some environments): the history is left as it is, and a fresh environment starts its
+        record from here.
+        """
         coverage, comm = np.asarray(coverage, float), np.asarray(comm, float)
         now = np.stack(np.broadcast_arrays(coverage, comm), -1).reshape(self.g_bar.shape)
-        g = normalize((now - self._last).clip(0), empty="zero")
-        self.g_bar = np.where(self._has_last[:, None], (1 - self.ema) * self.g_bar + self.ema * g, self.g_bar)
+        if fold:
+            g = normalize((now - self._last).clip(0), empty="zero")
+            self.g_bar = np.where(self._has_last[:, None], (1 - self.ema) * self.g_bar + self.ema * g, self.g_bar)
         self._last = now
         self._has_last[:] = True
         b = normalize(np.stack([1 - coverage, 1 - comm], -1))

@@ -258,3 +258,28 @@ def test_n_step_transitions_by_hand(small) -> None:
     # next state of t is x_{t+3} (= t + 3), capped at the end (4); every window but the first reaches the end: terminal
     assert np.allclose(stored[:, f["next_obs"]][:, 0], [3, 4, 4, 4])
     assert stored[:, f["done"]][:, 0].tolist() == [0, 1, 1, 1]
+
+
+def test_dynamic_history_folds_each_slot_once_with_several_environments(small) -> None:
+    """When one environment's episode ends and it is reset, the others' progress history still
+    takes exactly one EMA step for that slot (a second, zero-progress fold would decay it)."""
+    from policies.hdwdrl import Learner
+    from policies.weighting import normalize
+
+    cfg = Config.from_mission(small, "dynamic", seed=2, episodes=50, eval_every=0, n_envs=3, learning_starts=10**9)
+    ln = Learner(small, cfg)
+    checked = 0
+    for _ in range(400):
+        g_bar, last = ln.dyn.g_bar.copy(), ln.dyn._last.copy()
+        rows = ln.step()
+        if not rows:
+            continue
+        st = ln.world.state
+        going = ~(st.t == 0)  # the environments that were not reset this slot
+        now = np.stack([st.coverage, st.comm_ratio], -1)
+        expect = 0.75 * g_bar + 0.25 * normalize((now - last).clip(0), empty="zero")
+        np.testing.assert_allclose(ln.dyn.g_bar[going], expect[going])
+        checked += int(going.sum())
+        if checked >= 5:
+            break
+    assert checked >= 5
