@@ -44,7 +44,7 @@ def summarise(mission: Mission, method: str, seed: int, r: EpisodeResults) -> di
         "success_rate": float(ok.mean()),
         "coverage": _stat(r.coverage),
         "communication": _stat(r.communication),
-        "completion_time_slots": {**_stat(r.completion_slot[ok].astype(float)), "n": int(ok.sum())},
+        "completion_time_slots": _reached(r.completion_slot),
         "coverage_time_slots": _reached(r.coverage_slot),
         "communication_time_slots": _reached(r.communication_slot),
         "episode_slots": _stat(r.episode_slots.astype(float)),

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from policies.actions import MOVES
-from sim_bridge.world import World, qos_radius_m, rate_bps
+from sim_bridge.world import World, large_scale_gain, qos_radius_m, rate_bps
 
 
 class Planner:
@@ -113,8 +113,6 @@ class _TargetPlanner(Planner):
 
     #: Does the planner look at the users at all? (False: the coverage-only planner.)
     sees_users = True
-    #: Does the planner photograph cells? (False: the communication-only planner.)
-    covers = True
 
     def _idle_target(self, world: World, m: int, data: np.ndarray, taken_serve: np.ndarray) -> np.ndarray:
         """Where UAV m goes once no uncaptured cell is left for it: serve the users."""
@@ -123,8 +121,6 @@ class _TargetPlanner(Planner):
     def act(self, world: World) -> np.ndarray:
         s = world.state
         uncaptured = ~s.captured.reshape(world.B, -1)
-        if not self.covers:
-            uncaptured = np.zeros_like(uncaptured)
         data = self._user_data_per_cell(world) if self.sees_users else np.zeros(uncaptured.shape)
         taken_cover = np.zeros_like(uncaptured)
         taken_serve = np.zeros_like(uncaptured)
@@ -219,7 +215,6 @@ class CommPlanner(_TargetPlanner):
     """
 
     name = "comm"
-    covers = False
     #: value of a target per slot of travel to it
     DISCOUNT = 0.97
 
@@ -238,11 +233,10 @@ class CommPlanner(_TargetPlanner):
         return float(world.capacity)
 
     def act(self, world: World) -> np.ndarray:
-        s, ch = world.state, world.mission.channel
+        s = world.state
         d2 = np.square(self._centres[None, :, None, :] - s.gu_pos[:, None, :, :]).sum(-1)  # (B, HW, N)
         reach = d2 <= self._r2
-        gain = ch.ref_gain / np.power(d2 + world.mission.uav.altitude_m**2, ch.path_loss_exponent / 2)
-        per_slot = rate_bps(world.mission, gain) * world.mission.slot.comm_s
+        per_slot = rate_bps(world.mission, large_scale_gain(world.mission, np.sqrt(d2))) * world.mission.slot.comm_s
         bits = np.where(reach, np.minimum(per_slot, s.gu_data[:, None, :]), 0.0)  # (B, HW, N)
         weight = np.ones((world.B, world.N))
         rows = np.arange(world.B)
