@@ -113,6 +113,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             episodes=args.episodes,
             eval_every=args.eval_every,
             eval_episodes=args.eval_episodes,
+            train_until=args.train_until,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -477,6 +478,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--eval-episodes", type=_positive_int, default=50, help="episodes per greedy evaluation (it chooses best.pt)"
+    )
+    tr.add_argument(
+        "--train-until",
+        choices=["termination", "completion"],
+        default="termination",
+        help="end training episodes at the paper's termination (default) or at T (docs/PAPER.md)",
     )
     tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
     tr.set_defaults(func=_cmd_train)
