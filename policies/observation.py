@@ -173,7 +173,7 @@ def guidance(state: FleetState, mission: Mission) -> np.ndarray:
     # Half-planes, in the order of the moves: north (row > r), south, east (col > c), west;
     # counted from prefix sums of uncaptured cells per row and per column.
     def halves(per_row: np.ndarray, per_col: np.ndarray) -> np.ndarray:
-        """(B, M, H) and (B, M, W) counts -> (B, M, 4) counts beyond each UAV's row / column."""
+        """(B, M or 1, H) and (B, M or 1, W) counts -> (B, M, 4) counts beyond each UAV's row / column."""
         rs, cs = np.cumsum(per_row, axis=-1), np.cumsum(per_col, axis=-1)
         upto_r = np.take_along_axis(rs, r[..., None], -1)[..., 0]  # rows <= r
         upto_c = np.take_along_axis(cs, c[..., None], -1)[..., 0]
@@ -182,7 +182,7 @@ def guidance(state: FleetState, mission: Mission) -> np.ndarray:
         return np.stack([rs[..., -1] - upto_r, upto_r - at_r, cs[..., -1] - upto_c, upto_c - at_c], -1)
 
     rows_unc, cols_unc = unc.sum(axis=2), unc.sum(axis=1)  # (B, H), (B, W)
-    out[..., 4:8] = halves(np.repeat(rows_unc[:, None], M, 1), np.repeat(cols_unc[:, None], M, 1)) / hw
+    out[..., 4:8] = halves(rows_unc[:, None], cols_unc[:, None]) / hw  # the same counts for every UAV
     # Territory: the cells no other UAV is nearer to, i.e. those where this UAV is at the fleet's
     # minimum distance (ties shared).
     rr, cc = np.divmod(np.arange(hw), W)
