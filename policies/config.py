@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from policies.methods import METHODS
+from policies.reference import PLANNERS
 from sim_bridge.mission import Mission
 
 
@@ -61,7 +62,23 @@ class Config:
     # the slot that completes both thresholds pays each head what is left of its task, split
     # over the UAVs (docs/PAPER.md), so that finishing sooner is always worth more.
     train_until: str = "termination"
+    # "own": each UAV is paid for what it captured and delivered (the paper's per-agent credit);
+    # "team": every UAV is paid the fleet's gain, so a UAV that lets another take a cell loses nothing.
+    reward_credit: str = "own"
     n_step: int = 1  # n-step returns; above 1, an episode's transitions enter the replay when it ends
+    # Learning from a teacher (DQfD, Hester et al. 2018; docs/PAPER.md): episodes flown by a
+    # reference planner fill a second, permanent replay; the Q-networks are pre-trained on it
+    # and every later update adds teacher samples with a large-margin loss that keeps the
+    # teacher's move the greedy one where the TD targets do not show a better one.
+    # "auto": the best reference planner of the mission (success, then mean T, on teacher_seed);
+    # "none": no teacher (the paper's learner); or a planner name (policies/reference.py).
+    teacher: str = "none"
+    teacher_episodes: int = 256  # teacher episodes in the permanent replay (at most replay_size rows)
+    teacher_pretrain_updates: int = 2000  # updates on teacher samples alone, before the first slot
+    teacher_batch: int = 16  # teacher samples added to every online update's batch
+    teacher_margin: float = 0.8  # l(a_E, a): the margin, in reward units (a new cell is worth 1)
+    teacher_weight: float = 1.0  # lambda_E of the large-margin loss
+    teacher_seed: int = 2_000_003  # never a training, evaluation or test seed
     eval_every: int = 10  # greedy evaluation period (episodes); 0 disables
     eval_episodes: int = 10
     eval_seed: int = 1_000_003  # never a training seed
@@ -79,6 +96,13 @@ class Config:
         for name in ("lr_actor_critic", "lr_step_weight", "lr_dqn", "batch_size", "episodes", "n_envs"):
             if not getattr(cfg, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(cfg, name)}")
+        if cfg.teacher != "none":
+            if cfg.teacher != "auto" and cfg.teacher not in PLANNERS:
+                raise ValueError(f"unknown teacher {cfg.teacher!r}; choose auto, none or one of {', '.join(PLANNERS)}")
+            if cfg.n_step != 1:
+                raise ValueError("a teacher needs n_step = 1 (its samples are one-step transitions)")
+            if not cfg.teacher_episodes > 0:
+                raise ValueError(f"teacher_episodes must be positive, got {cfg.teacher_episodes}")
         return cfg
 
     # which parts the method has

@@ -48,6 +48,7 @@ from torch.nn import functional as F
 from policies.config import Config
 from policies.observation import GLOBAL_CONTEXT_DIM, EpisodeTracker, global_context, local_state_dim, local_states
 from policies.policy import LearnedPlanner, PolicyMixin
+from policies.reference import make_planner
 from policies.rollout import run_episodes
 from policies.weighting import DynamicWeights, step_target
 from sim_bridge.mission import Mission
@@ -203,7 +204,7 @@ class Replay:
         self.m, self.capacity, self.d = m, capacity, obs_dim
         d = obs_dim
         names = [("obs", d), ("next_obs", d), ("reward", 2), ("w", 2), ("next_w", 2)]
-        names += [("next_mask", N_ACTIONS), ("action", 1), ("done", 1), ("flown", 1)]
+        names += [("mask", N_ACTIONS), ("next_mask", N_ACTIONS), ("action", 1), ("done", 1), ("flown", 1)]
         self.fields: dict[str, slice] = {}
         at = 0
         for name, width in names:
@@ -213,8 +214,12 @@ class Replay:
         self.pos = 0
         self.size = 0
 
-    def add(self, obs, action, reward, next_obs, done, w, next_w, next_mask, flown) -> None:
-        """Store B transitions per UAV; arguments are (B, M, ...) arrays (B = environments)."""
+    def add(self, obs, action, reward, next_obs, done, w, next_w, next_mask, flown, mask) -> None:
+        """Store B transitions per UAV; arguments are (B, M, ...) arrays (B = environments).
+
+        ``mask`` holds the legal moves at ``obs`` (slot-start masks): the large-margin loss of
+        the teacher's samples compares the teacher's move with the legal ones only.
+        """
         b = obs.shape[0]
         idx = (self.pos + np.arange(b)) % self.capacity
         f = self.fields
@@ -225,6 +230,7 @@ class Replay:
         rows[..., f["w"]] = w
         rows[..., f["next_w"]] = next_w
         rows[..., f["next_mask"]] = next_mask
+        rows[..., f["mask"]] = mask
         rows[..., f["action"]] = action[..., None]
         rows[..., f["done"]] = np.broadcast_to(np.asarray(done, np.float32).reshape(b, 1, 1), (b, self.m, 1))
         rows[..., f["flown"]] = flown[..., None]
@@ -238,6 +244,7 @@ class Replay:
         out = {k: block[..., sl] for k, sl in self.fields.items()}
         out["action"] = out["action"][..., 0].long()
         out["next_mask"] = out["next_mask"] > 0.5
+        out["mask"] = out["mask"] > 0.5
         for k in ("done", "flown"):
             out[k] = out[k][..., 0]
         return out
@@ -260,6 +267,24 @@ def episode_return(mission: Mission, coverage: float, comm: float, completion_sl
         return -completion_slot / budget
     short = max(0.0, mission.task.rho_c - coverage) + max(0.0, mission.task.rho_r - comm)
     return -(max(slots, budget) / budget) - short
+
+
+#: Reference planners a teacher is chosen from (``teacher = "auto"``); random never teaches.
+TEACHER_CANDIDATES = ("lawnmower", "greedy", "coverage", "comm")
+
+
+def best_reference(mission: Mission, seed: int, episodes: int = 16) -> str:
+    """The reference planner with the most successes, then the shortest mean T, on ``seed``.
+
+    Ties go to the earlier name of :data:`TEACHER_CANDIDATES`. ``seed`` must be none of the
+    seeds the policy is evaluated on later, or the choice would peek at the test.
+    """
+    scores: dict[str, tuple[float, float]] = {}
+    for name in TEACHER_CANDIDATES:
+        m = run_episodes(mission, make_planner(name, seed=seed), episodes, seed).means()
+        t = m["completion_slot"]
+        scores[name] = (m["success_rate"], -t if math.isfinite(t) else -math.inf)
+    return max(scores, key=lambda k: scores[k])
 
 
 class Learner:
@@ -314,10 +339,28 @@ class Learner:
         self._start(np.ones(self.B, bool))
         self.x = local_states(self.world.state, mission)
         self.wt = self._weights(self.x)
+        self.mask = self.world.slot_start_masks()
+        self.teacher_name = "none"
+        self.teacher: Replay | None = None
+        if cfg.teacher != "none":
+            self.teacher_name = best_reference(mission, cfg.teacher_seed) if cfg.teacher == "auto" else cfg.teacher
+            self.teacher = self._teacher_replay(self.teacher_name)
 
     # -- one DQN update, both heads with their own Bellman targets
-    def _q_update(self) -> float:
-        cfg, b = self.cfg, self.replay.sample(self.cfg.batch_size, self.rng)
+    def _q_update(self, teacher_only: bool = False) -> float:
+        """TD loss on a replay batch; with a teacher, plus the large-margin loss on its samples.
+
+        ``teacher_only``: the batch is all teacher samples (pre-training, DQfD's first phase).
+        """
+        cfg = self.cfg
+        if teacher_only:
+            b, nt = self.teacher.sample(cfg.batch_size, self.rng), cfg.batch_size
+        else:
+            b, nt = self.replay.sample(cfg.batch_size, self.rng), 0
+            if self.teacher is not None and cfg.teacher_batch > 0:
+                t = self.teacher.sample(cfg.teacher_batch, self.rng)
+                b = {k: torch.cat([b[k], t[k]], dim=1) for k in b}
+                nt = cfg.teacher_batch
         share = cfg.share_parameters
 
         def ens(t: torch.Tensor) -> torch.Tensor:  # (M, n, ...) -> ensemble layout
@@ -343,6 +386,16 @@ class Learner:
         per = F.smooth_l1_loss(q_a, y, beta=cfg.huber_delta, reduction="none").sum(-1)  # (M, n), both heads
         flown = b["flown"]
         loss = (per * flown).sum() / flown.sum().clamp(min=1.0)
+        if nt:
+            # J_E = max_a [Q(x, a) + l(a_E, a)] - Q(x, a_E) on the scalarised Q, legal moves only:
+            # zero once the teacher's move leads every other legal one by the margin.
+            qs = torch.einsum("mnh,mnha->mna", b["w"][:, -nt:], q[:, -nt:])
+            a_e = b["action"][:, -nt:, None]
+            margin = torch.full_like(qs, cfg.teacher_margin).scatter(2, a_e, 0.0)
+            best = (qs + margin).masked_fill(~b["mask"][:, -nt:], -1e9).max(-1).values
+            j_e = best - qs.gather(2, a_e).squeeze(2)
+            fl = flown[:, -nt:]
+            loss = loss + cfg.teacher_weight * (j_e * fl).sum() / fl.sum().clamp(min=1.0)
         self.q_opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.agent.q.parameters(), cfg.grad_clip, foreach=True)
@@ -379,6 +432,101 @@ class Learner:
             a_loss.backward()
             self.actor_opt.step()
         return float(c_loss.detach()), float(a_loss.detach())
+
+    def _reward(self, world: World, res) -> np.ndarray:
+        """(B, M, 2) the learner's rewards for a slot: scaled increments, and with
+        ``train_until = "completion"`` what is left of each task paid in the completing slot."""
+        cfg, st = self.cfg, world.state
+        reward = res.reward * cfg.reward_scale
+        if cfg.train_until == "completion" and self.mission.task.reward == "increment":
+            done_now = res.done & (world.completion_slot == st.t)  # completed in this very slot
+            if done_now.any():
+                left = np.stack([1 - st.coverage, 1 - st.comm_ratio], -1).clip(0) * (cfg.reward_scale / self.M)
+                reward = reward + np.where(done_now[:, None, None], left[:, None, :], 0.0)
+        if cfg.reward_credit == "team":
+            reward = np.broadcast_to(reward.sum(axis=1, keepdims=True), reward.shape).copy()
+        return reward
+
+    #: teacher episodes flown together (one batched world per round bounds the memory)
+    TEACHER_ROUND = 32
+
+    def _teacher_replay(self, name: str) -> Replay:
+        """Up to ``teacher_episodes`` episodes flown by planner ``name``, stored as the learner would.
+
+        Same world settings, rewards, observations and weights as the learner's own transitions
+        (the weights from the untrained agent at the tracker's initial state); a slot's rows are
+        kept only for environments whose episode was still running. Episodes are flown in
+        rounds of :attr:`TEACHER_ROUND` until ``teacher_episodes`` are done or the rows reach the
+        replay's size (``replay_size`` per UAV); a random subset of that size is kept.
+        """
+        cfg = self.cfg
+        chunks: list[tuple[np.ndarray, ...]] = []
+        rows, done, k = 0, 0, 0
+        while done < cfg.teacher_episodes and rows < cfg.replay_size:
+            n = min(self.TEACHER_ROUND, cfg.teacher_episodes - done)
+            chunks += self._teacher_round(name, n, cfg.teacher_seed + k)
+            rows = sum(len(c[0]) for c in chunks)
+            done, k = done + n, k + 1
+        data = [np.concatenate(field) for field in zip(*chunks, strict=True)]
+        if rows > cfg.replay_size:
+            keep = np.sort(np.random.default_rng(cfg.teacher_seed).choice(rows, cfg.replay_size, replace=False))
+            data = [d[keep] for d in data]
+        buf = Replay(self.M, len(data[0]), self.obs_dim)
+        buf.add(*data)
+        return buf
+
+    def _teacher_round(self, name: str, n: int, seed: int) -> list[tuple[np.ndarray, ...]]:
+        """n teacher episodes in one batched world: per slot, the live environments' rows."""
+        cfg, mission = self.cfg, self.mission
+        world = World(mission, n, seed=seed, stop_at_completion=cfg.train_until == "completion")
+        planner = make_planner(name, seed=seed)
+        planner.reset(world)
+        st = world.state
+        dyn = DynamicWeights(n, cfg.ema_alpha)
+        alpha = np.full(n, self.agent.episode_alpha(self.tracker.state()))
+
+        def weights(x: np.ndarray) -> np.ndarray:
+            d = dyn.weights(st.coverage, st.comm_ratio) if cfg.method == "dynamic" else None
+            return self.agent.weights(x, st.coverage, st.comm_ratio, alpha, d)
+
+        # The masks each UAV was offered in the priority order (a UAV may enter a cell that a
+        # predecessor leaves in the same slot, so the slot-start masks would be wrong here).
+        mask = np.zeros((n, self.M, N_ACTIONS), bool)
+        decide = world.decide
+
+        def recording(choose):
+            def spy(m: int, legal: np.ndarray) -> np.ndarray:
+                mask[:, m] = legal
+                return choose(m, legal)
+
+            return decide(spy)
+
+        world.decide = recording  # this world is the teacher's alone
+        x = local_states(st, mission)
+        w = weights(x)
+        chunks = []
+        while not world.done.all():
+            live = ~world.done
+            actions = planner.act(world)
+            res = world.step(actions)
+            reward = self._reward(world, res)
+            x2 = local_states(st, mission)
+            w2, mask2 = weights(x2), world.slot_start_masks()
+            flown = (~res.hovered).astype(np.float32)
+            row = (x, actions, reward, x2, res.done.astype(np.float32), w, w2, mask2, flown, mask.copy())
+            chunks.append(tuple(a[live] for a in row))
+            x, w = x2, w2
+        return chunks
+
+    def pretrain(self, progress: bool = False) -> None:
+        """DQfD's first phase: ``teacher_pretrain_updates`` updates on the teacher's samples alone."""
+        if self.teacher is None:
+            return
+        from tqdm import trange
+
+        for _ in trange(self.cfg.teacher_pretrain_updates, desc=f"teacher {self.teacher_name}", disable=not progress):
+            self._q_losses.append(self._q_update(teacher_only=True))
+        self._q_losses = []
 
     def _weights(self, x: np.ndarray, fold: bool = True) -> np.ndarray:
         st = self.world.state
@@ -434,20 +582,15 @@ class Learner:
         res = w.step(actions)
         self.slots += self.B
         self._w_cov += wt[:, :, 0].mean(axis=1)
-        reward = res.reward * cfg.reward_scale  # (B, M, 2)
-        if cfg.train_until == "completion" and self.mission.task.reward == "increment":
-            done_now = res.done & (w.completion_slot == st.t)  # completed in this very slot
-            if done_now.any():
-                left = np.stack([1 - st.coverage, 1 - st.comm_ratio], -1).clip(0) * (cfg.reward_scale / self.M)
-                reward = reward + np.where(done_now[:, None, None], left[:, None, :], 0.0)
+        reward = self._reward(w, res)  # (B, M, 2)
         x2 = local_states(st, self.mission)
         wt2 = self._weights(x2)
         mask2 = w.slot_start_masks()
         flown = (~res.hovered).astype(np.float32)
         if cfg.n_step == 1:
-            self.replay.add(x, actions, reward, x2, res.done.astype(np.float32), wt, wt2, mask2, flown)
+            self.replay.add(x, actions, reward, x2, res.done.astype(np.float32), wt, wt2, mask2, flown, self.mask)
         else:
-            self._store_n_step(x, actions, reward, x2, res.done, wt, wt2, mask2, flown)
+            self._store_n_step(x, actions, reward, x2, res.done, wt, wt2, mask2, flown, self.mask)
         if self.agent.step_net is not None:
             w_ep = np.stack([self.alpha, 1 - self.alpha], -1)[:, None, :]
             tgt = step_target(cfg, reward, cov0[:, None], comm0[:, None], w_ep)
@@ -463,10 +606,11 @@ class Learner:
             self._start(res.done)
             x2 = local_states(st, self.mission)
             wt2 = self._weights(x2, fold=False)  # the slot's progress is already folded in
-        self.x, self.wt = x2, wt2
+            mask2 = w.slot_start_masks()
+        self.x, self.wt, self.mask = x2, wt2, mask2
         return rows
 
-    def _store_n_step(self, x, actions, reward, x2, done, wt, wt2, mask2, flown) -> None:
+    def _store_n_step(self, x, actions, reward, x2, done, wt, wt2, mask2, flown, mask) -> None:
         """Keep each environment's episode; when it ends, store its n-step transitions.
 
         Transition t gets y = sum_{k<n} gamma^k r_{t+k} + gamma^n Q(x_{t+n}) (each head), cut at
@@ -475,19 +619,19 @@ class Learner:
         """
         n, g = self.cfg.n_step, self.cfg.gamma
         for b in range(self.B):
-            self._traj[b].append((x[b], actions[b], reward[b], x2[b], wt[b], wt2[b], mask2[b], flown[b]))
+            self._traj[b].append((x[b], actions[b], reward[b], x2[b], wt[b], wt2[b], mask2[b], flown[b], mask[b]))
             if not done[b]:
                 continue
             tr = self._traj[b]
             L = len(tr)
-            obs, act, rew, nxt, w, w2, mk, fl = (np.stack(v) for v in zip(*tr, strict=True))
+            obs, act, rew, nxt, w, w2, mk, fl, m0 = (np.stack(v) for v in zip(*tr, strict=True))
             disc = g ** np.arange(n)
             ret = np.zeros_like(rew)
             for k in range(min(n, L)):  # ret[t] = sum_k gamma^k rew[t + k], within the episode
                 ret[: L - k] += disc[k] * rew[k:]
             j = np.minimum(np.arange(L) + n - 1, L - 1)  # the last transition inside the window
             term = (np.arange(L) + n - 1 >= L - 1).astype(np.float32)
-            self.replay.add(obs, act, ret, nxt[j], term, w, w2[j], mk[j], fl)
+            self.replay.add(obs, act, ret, nxt[j], term, w, w2[j], mk[j], fl, m0)
             self._traj[b] = []
 
 
@@ -501,6 +645,7 @@ class TrainResult:
     slots: int = 0
     best: HdwdrlAgent | None = None  # the agent at its best greedy evaluation
     best_episode: int = 0
+    teacher: str = "none"  # the planner that taught it (Config.teacher "auto" resolved)
 
 
 def _eval_key(e: dict[str, float]) -> tuple[float, float]:
@@ -545,8 +690,10 @@ def train(
 
     seed_everything(cfg.seed)
     torch.set_num_threads(1)  # small networks: threads cost more than they give, and break bit-reproducibility
+    t0 = time.perf_counter()  # the teacher's episodes and pre-training count as training time
     learner = Learner(mission, cfg)
-    result = TrainResult(agent=learner.agent)
+    learner.pretrain(progress)
+    result = TrainResult(agent=learner.agent, teacher=learner.teacher_name)
     writer = csv_file = csv_writer = None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -556,7 +703,11 @@ def train(
         csv_file = open(out_dir / "episodes.csv", "w", newline="")  # noqa: SIM115 - closed below
         (out_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
     best_eval: dict[str, float] = {}
-    t0 = time.perf_counter()
+    if learner.teacher is not None and cfg.eval_every:
+        # The pre-trained policy is a candidate too: training must improve on what it learnt.
+        best_eval = greedy_evaluation(learner.agent, mission, cfg.eval_episodes, cfg.eval_seed)
+        result.evaluations.append({"episode": 0, **best_eval})
+        result.best, result.best_episode = copy.deepcopy(learner.agent), 0
     bar = tqdm(total=cfg.episodes, desc=cfg.method, unit="ep", disable=not progress)
     try:
         for k, finished in _episodes(learner, cfg.episodes):

@@ -250,6 +250,7 @@ def test_n_step_transitions_by_hand(small) -> None:
             np.zeros((1, M, 2)),
             np.ones((1, M, 4), bool),
             np.ones((1, M)),
+            np.ones((1, M, 4), bool),
         )
     f = ln.replay.fields
     stored = ln.replay.data[0, :4]
