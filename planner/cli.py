@@ -78,6 +78,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         # The numpy policy: importing torch would be most of the run's time (policies/policy.py).
         from policies import checkpoint
         from policies.policy import LearnedPlanner
+
         path = args.policy or checkpoint.shipped(mission, args.method)
         if args.policy is None and not checkpoint.paths(path)[0].exists():
             raise CliError(f"no shipped {args.method} policy for mission '{mission.mission.name}'; give --policy PATH")
@@ -114,12 +115,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
             eval_every=args.eval_every,
             eval_episodes=args.eval_episodes,
             train_until=args.train_until,
+            teacher=args.teacher,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
     out = Path(args.out)
     res = train(mission, cfg, out_dir=out, progress=sys.stderr.isatty() or args.progress)
-    meta = {"trained_episodes": args.episodes, "seed": args.seed}
+    meta = {"trained_episodes": args.episodes, "seed": args.seed, "teacher": res.teacher}
     pt = checkpoint.save(out / "policy.pt", res.agent, mission, meta)
     if res.best is not None:
         checkpoint.save(out / "best.pt", res.best, mission, {**meta, "selected_at_episode": res.best_episode})
@@ -128,6 +130,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         f"trained {args.method} on {mission.mission.name}: {args.episodes} episodes, {res.slots} slots in "
         f"{res.wall_s:.1f} s ({res.slots / res.wall_s:.0f} slots/s)"
     )
+    if res.teacher != "none":
+        print(f"  taught by the {res.teacher} planner (pre-trained on its episodes, then kept as a margin loss)")
     if res.evaluations:
         e = res.evaluations[-1]
         print(
@@ -438,7 +442,7 @@ def _cmd_export_plan(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from policies.methods import METHODS
+    from policies.methods import METHODS, TEACHER_CANDIDATES
     from policies.reference import PLANNERS
 
     p = _Parser(prog="planner", description="HDWDRL multi-UAV coverage + communication planner")
@@ -484,6 +488,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["termination", "completion"],
         default="termination",
         help="end training episodes at the paper's termination (default) or at T (docs/PAPER.md)",
+    )
+    tr.add_argument(
+        "--teacher",
+        choices=["auto", "none", *TEACHER_CANDIDATES],
+        default="auto",
+        help="reference planner to learn from first (default auto: the mission's best reference planner; "
+        "none: the paper's learner, as in planner compare); docs/PAPER.md",
     )
     tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
     tr.set_defaults(func=_cmd_train)

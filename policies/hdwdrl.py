@@ -46,6 +46,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from policies.config import Config
+from policies.methods import TEACHER_CANDIDATES
 from policies.observation import GLOBAL_CONTEXT_DIM, EpisodeTracker, global_context, local_state_dim, local_states
 from policies.policy import LearnedPlanner, PolicyMixin
 from policies.reference import make_planner
@@ -267,10 +268,6 @@ def episode_return(mission: Mission, coverage: float, comm: float, completion_sl
         return -completion_slot / budget
     short = max(0.0, mission.task.rho_c - coverage) + max(0.0, mission.task.rho_r - comm)
     return -(max(slots, budget) / budget) - short
-
-
-#: Reference planners a teacher is chosen from (``teacher = "auto"``); random never teaches.
-TEACHER_CANDIDATES = ("lawnmower", "greedy", "coverage", "comm")
 
 
 def best_reference(mission: Mission, seed: int, episodes: int = 16) -> str:

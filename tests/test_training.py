@@ -13,6 +13,7 @@ from conftest import MISSIONS, ROOT, variant
 from policies import checkpoint
 from policies.errors import CheckpointError
 from policies.hdwdrl import Config, LearnedPlanner, train
+from policies.methods import TEACHER_CANDIDATES
 from policies.reference import make_planner
 from policies.rollout import run_episodes
 from sim_bridge.world import World
@@ -22,9 +23,7 @@ from sim_bridge.world import World
 def trained(small):
     """hdwdrl on small.toml for 40 episodes (a few seconds), epsilon annealed over 1500 slots, in the
     paper's loop (one environment, one update per slot: 40 episodes are too few for 8 at once)."""
-    cfg = Config.from_mission(
-        small, "hdwdrl", seed=0, episodes=40, eval_every=0, epsilon_decay_slots=1500, n_envs=1
-    )
+    cfg = Config.from_mission(small, "hdwdrl", seed=0, episodes=40, eval_every=0, epsilon_decay_slots=1500, n_envs=1)
     return train(small, cfg, progress=False)
 
 
@@ -119,6 +118,9 @@ def test_train_and_evaluate_from_the_command_line(tmp_path) -> None:
         "3",
     )
     assert p.returncode == 0, p.stderr
+    # by default it learns from the mission's best reference planner first, and says which
+    assert "taught by the " in p.stdout
+    assert json.loads((out / "policy.json").read_text())["teacher"] in TEACHER_CANDIDATES
     assert (out / "policy.pt").exists() and (out / "policy.json").exists()
     rows = (out / "episodes.csv").read_text().splitlines()
     assert len(rows) == 4 and "epsilon" in rows[0] and "alpha" in rows[0] and "loss_q" in rows[0]
