@@ -66,30 +66,48 @@ def _probability(text: str) -> float:
     return v
 
 
+def _method(text: str) -> str:
+    """An argparse type for ``--method``: a registered planner name or MODULE:NAME / FILE.py:NAME."""
+    from policies.planning import planner_names
+
+    names = planner_names()
+    if text in names or ":" in text:
+        return text
+    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(names)}, or MODULE:NAME)")
+
+
+def _add_planner_args(p: argparse.ArgumentParser, default: str) -> None:
+    """``--method`` / ``--policy``, the same on every command that flies a planner."""
+    from policies.planning import planner_names
+
+    p.add_argument(
+        "--method",
+        type=_method,
+        metavar="NAME",
+        help=f"planner: {', '.join(planner_names())} (a learned method flies its shipped policy unless --policy "
+        f"is given), or your own as MODULE:NAME or FILE.py:NAME (docs/PLANNERS.md); default: {default}",
+    )
+    p.add_argument("--policy", metavar="FILE", help="checkpoint (.pt) written by planner train, for this mission")
+
+
+def _planner(args: argparse.Namespace, mission):
+    """The planner a command flies, from its ``--method`` / ``--policy``; one-line errors."""
+    from policies.planning import PlannerError, make_planner
+
+    try:
+        return make_planner(mission, args.method, args.policy, seed=args.seed)
+    except PlannerError as exc:
+        raise CliError(str(exc)) from None
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from planner.evaluate import format_summary, run_episodes, summarise
-    from policies.methods import METHODS
-    from policies.reference import PLANNERS, make_planner
 
     mission = load_mission(args.mission)
     if args.method is None and args.policy is None:
         raise CliError("give --method or --policy")
-    if args.policy is not None or args.method in METHODS:
-        # The numpy policy: importing torch would be most of the run's time (policies/policy.py).
-        from policies import checkpoint
-        from policies.policy import LearnedPlanner
-        path = args.policy or checkpoint.shipped(mission, args.method)
-        if args.policy is None and not checkpoint.paths(path)[0].exists():
-            raise CliError(f"no shipped {args.method} policy for mission '{mission.mission.name}'; give --policy PATH")
-        agent, info = checkpoint.load_policy(path, mission)
-        if args.method is not None and args.method != info["method"]:
-            raise CliError(f"{path} is a {info['method']} policy, not {args.method}")
-        planner = LearnedPlanner(agent, mission)
-        name = info["method"]
-    elif args.method in PLANNERS:
-        planner, name = make_planner(args.method, seed=args.seed), args.method
-    else:  # argparse's choices make this unreachable; kept as the one place that says so
-        raise CliError(f"unknown method {args.method!r}")
+    planner, info = _planner(args, mission)
+    name = info["method"]
     results = run_episodes(
         mission, planner, args.episodes, args.seed, progress=not args.json and sys.stderr.isatty(), full=args.full
     )
@@ -344,12 +362,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from planner.service import PlannerService, ServiceOptions
     from planner.store import Store, StoreError
-    from policies import checkpoint
     from sim_bridge.bus import Keys, open_session
 
     _setup_logging(args.verbose)
     mission = load_mission(args.mission)
-    agent, _ = checkpoint.load_policy(args.policy or checkpoint.shipped(mission), mission)
+    planner, _ = _planner(args, mission)
     conns = args.vehicles or [f"udpout:127.0.0.1:{14580 + i}" for i in range(mission.uav.count)]
     sysids = args.sysids or list(range(1, len(conns) + 1))
     if len(sysids) != len(conns):
@@ -377,7 +394,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout)
     with open_session(listen=args.zenoh_listen, connect=args.zenoh_connect, config_file=args.zenoh_config) as session:
-        service = PlannerService(mission, agent, session, dict(zip(sysids, conns, strict=True)), store, opts,
+        service = PlannerService(mission, planner, session, dict(zip(sysids, conns, strict=True)), store, opts,
                                  keys=Keys(mission.mission.name), stop=stop)  # fmt: skip
         try:
             service.start()
@@ -402,7 +419,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     db = out / f"{mission.mission.name}-demo.sqlite"
     for suffix in ("", "-wal", "-shm"):
         Path(str(db) + suffix).unlink(missing_ok=True)
-    summary, png = run_demo(mission, args.mission, args.policy, args.speedup, args.seed, args.base_port,
+    planner, _ = _planner(args, mission)
+    summary, png = run_demo(mission, args.mission, planner, args.speedup, args.seed, args.base_port,
                             args.zenoh_port, str(db), out / f"{mission.mission.name}-flight.png",
                             threading.Event())  # fmt: skip
     print(summary.text())
@@ -414,6 +432,8 @@ def _cmd_export_plan(args: argparse.Namespace) -> int:
     from planner.export import routes_from_db, routes_from_rollout, write_plans
 
     mission = load_mission(args.mission)
+    if args.db and (args.method or args.policy):
+        raise CliError("--db exports the routes flown; --method/--policy plan new ones: give one of them")
     if args.db:
         if not Path(args.db).exists():
             raise CliError(f"{args.db}: no such database")
@@ -425,11 +445,7 @@ def _cmd_export_plan(args: argparse.Namespace) -> int:
         except StoreError as exc:
             raise CliError(str(exc)) from None
     else:
-        from policies import checkpoint
-        from policies.policy import LearnedPlanner
-
-        agent, _ = checkpoint.load_policy(args.policy or checkpoint.shipped(mission), mission)
-        routes = routes_from_rollout(mission, LearnedPlanner(agent, mission), args.seed)
+        routes = routes_from_rollout(mission, _planner(args, mission)[0], args.seed)
     if not routes:
         raise CliError("no route to export")
     for p in write_plans(mission, routes, args.out):
@@ -439,19 +455,13 @@ def _cmd_export_plan(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from policies.methods import METHODS
-    from policies.reference import PLANNERS
 
     p = _Parser(prog="planner", description="HDWDRL multi-UAV coverage + communication planner")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     ev = sub.add_parser("evaluate", help="run episodes of a mission and report C(T), R(T), T")
     ev.add_argument("--mission", required=True, help="mission TOML file")
-    ev.add_argument(
-        "--method",
-        choices=sorted(PLANNERS) + list(METHODS),
-        help="reference planner, or learned method (its shipped policy unless --policy is given)",
-    )
-    ev.add_argument("--policy", help="checkpoint (.pt) written by planner train")
+    _add_planner_args(ev, "none, give --method or --policy")
     ev.add_argument("--episodes", type=_positive_int, default=100)
     ev.add_argument("--seed", type=_seed, default=0)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
@@ -519,7 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sv = sub.add_parser("serve", help="run the planner service against MAVLink vehicles and zenoh")
     sv.add_argument("--mission", required=True)
-    sv.add_argument("--policy", help="checkpoint (default: the shipped policy of the mission)")
+    _add_planner_args(sv, "the mission's shipped hdwdrl policy")
+    sv.add_argument("--seed", type=_seed, default=0, help="seed of a planner that draws (random)")
     sv.add_argument("--vehicles", nargs="+", help="pymavlink connection per UAV (default udpout:127.0.0.1:14580+i)")
     sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default 1..M)")
     sv.add_argument("--zenoh-connect", nargs="*", default=["tcp/127.0.0.1:7447"])
@@ -539,7 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser("demo", help="simulator + bridge + service on a mission, to the end, with a flight plot")
     dm.add_argument("--mission", default="missions/paper-default.toml")
-    dm.add_argument("--policy")
+    _add_planner_args(dm, "the mission's shipped hdwdrl policy")
     dm.add_argument("--speedup", type=_positive_float, default=50.0)
     dm.add_argument("--seed", type=_seed, default=0)
     dm.add_argument("--base-port", type=_positive_int, default=14580)
@@ -551,7 +562,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser("export-plan", help="routes per UAV as QGroundControl .plan files")
     ex.add_argument("--mission", required=True)
     ex.add_argument("--db", help="a service database: export the routes flown")
-    ex.add_argument("--policy", help="without --db: export the routes the policy plans (world model rollout)")
+    _add_planner_args(ex, "the mission's shipped hdwdrl policy; without --db: the routes it plans in the world model")
     ex.add_argument("--seed", type=_seed, default=0)
     ex.add_argument("--out", default="runs/plans")
     ex.set_defaults(func=_cmd_export_plan)

@@ -2,9 +2,10 @@
 
 The simulator (``planner sim``: software UAVs, GU/channel simulator, telemetry bridge) runs as
 a separate process, as it would on a real deployment; the planner service runs here, talks to
-it only over zenoh and MAVLink, flies the mission to the end with the shipped policy, prints
-the summary and draws the flight. Everything it started is stopped before it returns: the
-simulator process (SIGINT, then SIGKILL if it hangs), every zenoh session and socket.
+it only over zenoh and MAVLink, flies the mission to the end with the chosen planner (the
+shipped policy by default), prints the summary and draws the flight. Everything it started
+is stopped before it returns: the simulator process (SIGINT, then SIGKILL if it hangs),
+every zenoh session and socket.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 
 from planner.service import PlannerService, ServiceOptions, Summary
 from planner.store import Store
-from policies import checkpoint
+from policies.planning import Planner
 from sim_bridge.bus import Keys, open_session
 from sim_bridge.mission import Mission
 
@@ -91,7 +92,7 @@ def plot_flight(service: PlannerService, path: Path) -> Path:
 def run_demo(
     mission: Mission,
     mission_path: str,
-    policy: str | None,
+    planner: Planner,
     speedup: float,
     seed: int,
     base_port: int,
@@ -100,7 +101,7 @@ def run_demo(
     png: Path,
     stop: threading.Event | None = None,
 ) -> tuple[Summary, Path]:
-    agent, _ = checkpoint.load_policy(policy or checkpoint.shipped(mission), mission)
+    """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator."""
     keys = Keys(mission.mission.name)
     proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port)
     try:
@@ -108,7 +109,7 @@ def run_demo(
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
             store = Store(db, mission)
             opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0)
-            service = PlannerService(mission, agent, session, vehicles, store, opts, keys=keys, stop=stop)
+            service = PlannerService(mission, planner, session, vehicles, store, opts, keys=keys, stop=stop)
             try:
                 service.start()
                 summary = service.run()

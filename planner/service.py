@@ -28,6 +28,7 @@ from planner.intake import Intake
 from planner.mavlink_out import VehicleLink
 from planner.state import MissionState
 from planner.store import Store
+from policies.planning import Planner
 from policies.policy import PolicyMixin
 from sim_bridge.bus import Keys, Plan, Status, encode
 from sim_bridge.mission import Mission
@@ -87,7 +88,7 @@ class PlannerService:
     def __init__(
         self,
         mission: Mission,
-        agent: PolicyMixin,
+        planner: Planner | PolicyMixin,
         session,
         vehicles: dict[int, str],
         store: Store,
@@ -100,7 +101,7 @@ class PlannerService:
         self.keys = keys or Keys(mission.mission.name)
         self.session = session
         self.state = MissionState(mission, list(vehicles))
-        self.decider = Decider(mission, agent)
+        self.decider = Decider(mission, planner)  # any planner; a trained agent flies greedily
         self.store = store
         self.links = {s: VehicleLink(conn, s) for s, conn in vehicles.items()}
         self.intake = Intake(session, self.keys)

@@ -17,9 +17,10 @@ import numpy as np
 
 from policies.config import Config
 from policies.observation import global_context, local_states
+from policies.planning import Planner, PlanningView
 from policies.weighting import DynamicWeights, fuse, mixing_coefficient
 from sim_bridge.mission import Mission
-from sim_bridge.world import Chooser, World
+from sim_bridge.world import Chooser
 
 
 class PolicyMixin:
@@ -165,10 +166,12 @@ class NumpyPolicy(PolicyMixin):
         return float(1.0 / (1.0 + np.exp(-z)))
 
 
-class LearnedPlanner:
-    """A trained agent as a planner: ``act(world)`` is the greedy policy, batched over B.
+class LearnedPlanner(Planner):
+    """A trained agent as a planner: ``act(view)`` is the greedy policy, batched over B.
 
-    ``agent`` is a :class:`NumpyPolicy` or a torch :class:`~policies.hdwdrl.HdwdrlAgent`.
+    ``agent`` is a :class:`NumpyPolicy` or a torch :class:`~policies.hdwdrl.HdwdrlAgent`. The
+    same object flies offline (``view`` a World) and in service (a FleetView), so what the
+    policy sees in training is what it sees in flight; ``weights`` keeps the last w_t.
     """
 
     def __init__(self, agent: PolicyMixin, mission: Mission, name: str | None = None) -> None:
@@ -178,12 +181,16 @@ class LearnedPlanner:
         self.alpha = agent.episode_alpha(np.asarray(agent.episode_state, np.float32))
         self._dyn = DynamicWeights(1, agent.cfg.ema_alpha)
 
-    def reset(self, world: World) -> None:
-        self._dyn = DynamicWeights(world.B, self.agent.cfg.ema_alpha)
+    def reset(self, view: PlanningView) -> None:
+        self._dyn = DynamicWeights(view.B, self.agent.cfg.ema_alpha)
 
-    def act(self, world: World) -> np.ndarray:
-        s = world.state
+    def act(self, view: PlanningView) -> np.ndarray:
+        s = view.state
         x = local_states(s, self.mission)
-        dyn = self._dyn.weights(s.coverage, s.comm_ratio) if self.agent.cfg.method == "dynamic" else None
-        w = self.agent.weights(x, s.coverage, s.comm_ratio, self.alpha, dyn)
-        return self.agent.decide(world.decide, x, w)
+        # R(t) is in [0, 1] in the world model; the service's estimate from user reports is
+        # clipped to the same range so the policy never sees a value it was not trained on.
+        cov, comm = s.coverage, np.clip(s.comm_ratio, 0.0, 1.0)
+        dyn = self._dyn.weights(cov, comm) if self.agent.cfg.method == "dynamic" else None
+        w = self.agent.weights(x, cov, comm, self.alpha, dyn)
+        self.weights = w
+        return self.agent.decide(view.decide, x, w)

@@ -1,8 +1,10 @@
 """Non-learning reference planners: what a planner engineer would try before any RL.
 
-All of them act on a batched :class:`~sim_bridge.world.World` through the same
-priority-ordered, masked decision as the learned policy (``World.decide``), so none can
-cause a collision and all are compared on equal terms.
+All of them implement the planner protocol (:class:`~policies.planning.Planner`): they read
+a :class:`~policies.planning.PlanningView` (the batched world model offline, the fleet as the
+service sees it in flight) and decide through the same priority-ordered, masked decision as
+the learned policy (``view.decide``), so none can cause a collision and all are compared on
+equal terms, offline and in ``planner serve``.
 
 * ``random``: a uniformly random legal move.
 * ``lawnmower``: the grid's boustrophedon (serpentine) path, split into M contiguous
@@ -23,20 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.actions import MOVES
+from policies.planning import Planner, move_toward
 from sim_bridge.world import World, large_scale_gain, qos_radius_m, rate_bps
-
-
-class Planner:
-    """A policy over a batched world: ``act(world) -> (B, M)`` actions."""
-
-    name = "planner"
-
-    def reset(self, world: World) -> None:
-        """Called once after ``world.reset()``."""
-
-    def act(self, world: World) -> np.ndarray:
-        raise NotImplementedError
 
 
 class RandomPlanner(Planner):
@@ -92,10 +82,7 @@ class _TargetPlanner(Planner):
 
     def _toward(self, world: World, m: int, mask: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The legal move that brings UAV m closest (Manhattan) to ``target`` (B,) flat cells."""
-        tr, tc = np.divmod(target, world.W)
-        nxt = world.state.cell[:, m, None, :] + MOVES[None]  # (B, 4, 2)
-        dist = np.abs(nxt[..., 0] - tr[:, None]) + np.abs(nxt[..., 1] - tc[:, None])
-        return np.where(mask, -dist, -np.inf).argmax(axis=1)
+        return move_toward(world, m, mask, np.stack(np.divmod(target, world.W), axis=-1))
 
     def _serve_targets(self, world: World, m: int, data: np.ndarray, taken: np.ndarray) -> np.ndarray:
         """Cell of the not-yet-taken user cell with the most data left (B,)."""
@@ -258,12 +245,14 @@ class CommPlanner(_TargetPlanner):
         return world.decide(choose)
 
 
+#: The reference half of the one registry of planner names (policies.planning.planner_names).
 PLANNERS: dict[str, type[Planner]] = {
     p.name: p for p in (RandomPlanner, LawnmowerPlanner, GreedyPlanner, CoveragePlanner, CommPlanner)
 }
 
 
 def make_planner(name: str, seed: int | None = None) -> Planner:
+    """A fresh reference planner by name (``random`` draws from ``seed``)."""
     if name not in PLANNERS:
         raise KeyError(name)
     cls = PLANNERS[name]
