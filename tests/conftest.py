@@ -34,3 +34,17 @@ def paper() -> Mission:
 @pytest.fixture(scope="session")
 def small() -> Mission:
     return variant("small")
+
+
+@pytest.fixture
+def sim_small(request):
+    """`planner sim` on the small mission in its own process; stopped (SIGINT) afterwards.
+
+    Parametrise indirectly with (base MAVLink port, zenoh port, seed) to run beside another one."""
+    from planner.demo import start_simulator, stop_process
+
+    base, zport, seed = request.param if hasattr(request, "param") else (25400, 27610, 0)
+    proc = start_simulator(str(MISSIONS / "small.toml"), 50, seed, base, zport)
+    yield base, zport, seed
+    out = stop_process(proc)
+    assert proc.returncode == 0, out[-2000:]

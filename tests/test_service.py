@@ -12,7 +12,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 from conftest import MISSIONS, ROOT
 
 from planner.demo import start_simulator, stop_process
@@ -41,16 +40,6 @@ def finish(proc: subprocess.Popen, timeout: float = 120) -> dict:
     out, err = proc.communicate(timeout=timeout)
     assert proc.returncode in (0, 1), err[-3000:]
     return json.loads(out.strip().splitlines()[-1])
-
-
-@pytest.fixture
-def sim_small(request):
-    """`planner sim` on the small mission in its own process; stopped (SIGINT) afterwards."""
-    base, zport, seed = request.param if hasattr(request, "param") else (25400, 27610, 0)
-    proc = start_simulator(SMALL, 50, seed, base, zport)
-    yield base, zport, seed
-    out = stop_process(proc)
-    assert proc.returncode == 0, out[-2000:]
 
 
 def test_small_mission_end_to_end(sim_small, tmp_path) -> None:

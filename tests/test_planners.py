@@ -1,0 +1,144 @@
+"""The planner protocol: one interface for reference, learned and user planners, on every command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import MISSIONS, ROOT
+from test_service import finish, serve
+
+from planner.decide import Decider
+from policies import checkpoint
+from policies.planning import PlannerError, make_planner, planner_names
+from policies.reference import PLANNERS
+from sim_bridge.world import World
+
+SMALL = str(MISSIONS / "small.toml")
+EXAMPLE = "examples/custom_planner.py:NearestCell"
+PAPER_POLICY = str(checkpoint.SHIPPED_DIR / "paper-default-hdwdrl.pt")
+
+
+def planner(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "planner.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
+
+
+def test_one_registry_of_names() -> None:
+    """`--method` accepts every reference planner and every learned method, from one list."""
+    from policies.methods import METHODS
+
+    assert planner_names() == [*sorted(PLANNERS), *METHODS]
+
+
+@pytest.mark.parametrize("name", ["lawnmower", "greedy", "comm", "random"])
+def test_reference_planner_decides_the_same_in_service_and_offline(paper, name: str) -> None:
+    """The service's decision stage, fed the world's own state, picks the moves the same
+    reference planner picks offline, slot by slot."""
+    offline, _ = make_planner(paper, name, seed=4)
+    served, _ = make_planner(paper, name, seed=4)
+    decider = Decider(paper, served)
+    w = World(paper, 1, seed=7)
+    offline.reset(w)
+    for _ in range(25):
+        if w.done[0]:
+            break
+        can_fly = w.active & ~w.done[:, None]
+        d = decider.decide(w.state, can_fly, w.state.departed & can_fly)
+        acts = offline.act(w)
+        legal = d.actions >= 0
+        assert np.array_equal(d.actions[legal], acts[0][legal])
+        assert np.allclose(d.weights, 0.5)  # no task weighting of its own: neutral weights published
+        w.step(acts)
+        assert np.array_equal(d.cells[legal], w.state.cell[0][legal])
+
+
+def test_custom_planner_example_runs() -> None:
+    """`python examples/custom_planner.py MISSION EPISODES` evaluates the 20-line planner beside the lawnmower."""
+    p = subprocess.run([sys.executable, "examples/custom_planner.py", SMALL, "10"], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "method nearest-cell, 10 episodes" in p.stdout and "method lawnmower, 10 episodes" in p.stdout
+    assert p.stdout.count("collisions          0") == 2
+
+
+def test_custom_planner_in_evaluate() -> None:
+    """`planner evaluate --method FILE.py:NAME` flies a user's planner and names it in the result."""
+    p = planner("evaluate", "--mission", SMALL, "--method", EXAMPLE, "--episodes", "10", "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["method"] == "nearest-cell" and out["episodes"] == 10 and out["collisions"] == 0
+    assert out["success_rate"] > 0.5
+
+
+@pytest.mark.parametrize("sim_small", [(25800, 27810, 0)], indirect=True)
+def test_serve_flies_a_reference_planner(sim_small, tmp_path) -> None:
+    """`planner serve --method lawnmower` flies the lawnmower against the simulator to both thresholds."""
+    base, zport, _ = sim_small
+    s = finish(serve(SMALL, base, zport, tmp_path / "m.sqlite", "--method", "lawnmower"))
+    assert s["success"] and s["coverage"] >= 0.8 and s["communication"] >= 0.98
+
+
+@pytest.mark.parametrize("sim_small", [(25850, 27815, 0)], indirect=True)
+def test_serve_flies_the_custom_planner_example(sim_small, tmp_path) -> None:
+    """`planner serve --method examples/custom_planner.py:NearestCell` flies a user's planner in service."""
+    base, zport, _ = sim_small
+    s = finish(serve(SMALL, base, zport, tmp_path / "m.sqlite", "--method", EXAMPLE))
+    assert s["success"] and s["coverage"] >= 0.8 and s["lost_vehicles"] == []
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["evaluate"],
+        ["serve", "--db", "{tmp}/x.sqlite"],
+        ["demo", "--out", "{tmp}/demo"],
+        ["export-plan", "--out", "{tmp}/plans"],
+    ],
+)
+def test_policy_for_another_mission_is_refused(command: list[str], tmp_path) -> None:
+    """A checkpoint trained on another mission: one line naming the mission it belongs to, exit 2,
+    on every command that flies a planner."""
+    args = [a.format(tmp=tmp_path) for a in command]
+    p = planner(*args, "--mission", SMALL, "--policy", PAPER_POLICY)
+    assert p.returncode == 2, p.stdout + p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "trained on mission 'paper-default'" in lines[0]
+
+
+@pytest.mark.parametrize(
+    ("method", "expect"),
+    [
+        ("magic", "invalid choice: 'magic'"),
+        ("nosuch_module_xyz:Planner", "cannot load planner"),
+        ("examples/custom_planner.py:Nope", "has no 'Nope'"),
+        ("examples/missing.py:X", "no such file"),
+    ],
+)
+@pytest.mark.parametrize("command", ["evaluate", "serve", "export-plan"])
+def test_bad_method_is_one_line(command: str, method: str, expect: str) -> None:
+    """An unknown planner name or a custom planner that does not load: one line, exit 2."""
+    p = planner(command, "--mission", SMALL, "--method", method)
+    assert p.returncode == 2, p.stdout + p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0], p.stderr
+
+
+def test_reference_planner_refuses_a_policy(small) -> None:
+    """`--method lawnmower --policy FILE` is a contradiction, refused rather than ignored."""
+    with pytest.raises(PlannerError, match="takes no --policy"):
+        make_planner(small, "lawnmower", checkpoint.shipped(small))
+
+
+def test_export_plan_of_a_reference_planner(tmp_path) -> None:
+    """`planner export-plan --method lawnmower` writes one QGroundControl plan per UAV of its rollout."""
+    p = planner("export-plan", "--mission", SMALL, "--method", "lawnmower", "--out", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    plans = sorted(tmp_path.glob("small-uav*.plan"))
+    assert len(plans) == 2
+    items = json.loads(plans[0].read_text())["mission"]["items"]
+    assert len(items) >= 4  # take-off, waypoints, return
