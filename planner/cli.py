@@ -348,11 +348,23 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def _setup_logging(verbose: bool) -> None:
+def _setup_logging(args: argparse.Namespace) -> None:
+    """The service's log on stderr, with levels: INFO (a status line per slot) by default,
+    ``-q`` warnings only, ``-v`` debug (also the libraries' INFO)."""
     import logging
 
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-    logging.getLogger("planner").setLevel(logging.INFO)
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    logging.getLogger("planner").setLevel(level)
+
+
+def _add_log_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+    g.add_argument("-v", "--verbose", action="store_true", help="log debug detail (every vehicle's move)")
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -364,7 +376,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from planner.store import Store, StoreError
     from sim_bridge.bus import Keys, open_session
 
-    _setup_logging(args.verbose)
+    _setup_logging(args)
     mission = load_mission(args.mission)
     planner, _ = _planner(args, mission)
     conns = args.vehicles or [f"udpout:127.0.0.1:{14580 + i}" for i in range(mission.uav.count)]
@@ -413,7 +425,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     from planner.demo import run_demo
 
-    _setup_logging(args.verbose)
+    _setup_logging(args)
     mission = load_mission(args.mission)
     out = Path(args.out)
     db = out / f"{mission.mission.name}-demo.sqlite"
@@ -545,7 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--slot-timeout", type=_positive_float, default=120.0, help="give up after this long without a slot"
     )
     sv.add_argument("--json", action="store_true")
-    sv.add_argument("-v", "--verbose", action="store_true")
+    _add_log_args(sv)
     sv.set_defaults(func=_cmd_serve)
 
     dm = sub.add_parser("demo", help="simulator + bridge + service on a mission, to the end, with a flight plot")
@@ -556,7 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--base-port", type=_positive_int, default=14580)
     dm.add_argument("--zenoh-port", type=_positive_int, default=7447)
     dm.add_argument("--out", default="runs/demo")
-    dm.add_argument("-v", "--verbose", action="store_true")
+    _add_log_args(dm)
     dm.set_defaults(func=_cmd_demo)
 
     ex = sub.add_parser("export-plan", help="routes per UAV as QGroundControl .plan files")

@@ -292,6 +292,22 @@ class PlannerService:
             self._plan_pubs[s].put(encode(plan))
         return d
 
+    def _log_slot(self, slot: int, d: Decision) -> None:
+        """The operator's one line per slot (INFO): progress, fleet, users, decision time; the
+        per-vehicle moves at DEBUG."""
+        st = self.state
+        up = [u for u in st.uavs.values() if u.alive and not u.lost]
+        lost = sorted(s for s, u in st.uavs.items() if u.lost)
+        users_left = int((st.gu_present & (st.gu_data > 0)).sum())
+        log.info(
+            "slot %3d  C %.3f  R %.3f  airborne %d/%d  lost %s  users left %d  decision %.2f ms",
+            slot, st.coverage, float(np.clip(st.comm_ratio, 0, 1)), sum(u.airborne for u in up), len(st.uavs),
+            ",".join(map(str, lost)) or "-", users_left, d.latency_s * 1e3,
+        )  # fmt: skip
+        if log.isEnabledFor(logging.DEBUG):
+            for m, s in enumerate(st.sysids):
+                log.debug("slot %d: vehicle %d move %d -> cell %s", slot, s, d.actions[m], tuple(d.cells[m]))
+
     def _publish_status(self, slot: int) -> None:
         st = self.state
         status = Status(
@@ -336,7 +352,8 @@ class PlannerService:
                 self._pump()
             elif opt.sync == "sim":
                 if not self._wait(self._slot_ready, opt.slot_timeout_s):
-                    log.warning("no slot from the simulator: stopping")
+                    if not self.stop_event.is_set():  # an operator's stop is not a simulator fault
+                        log.warning("no slot from the simulator: stopping")
                     break
                 slot = self.sim_status.slot
             else:
@@ -353,10 +370,13 @@ class PlannerService:
                 break
             triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
             d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
+            self._log_slot(slot, d)
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot
-        self._send_home([s for s, u in self.state.uavs.items() if u.alive and not u.lost], "mission complete")
+        why = "stopped by the operator" if self.stop_event.is_set() else "mission complete" if (
+            self.completion_slot >= 0) else "mission ended"  # fmt: skip
+        self._send_home([s for s, u in self.state.uavs.items() if u.alive and not u.lost], why)
         self._publish_status(slot)
         return self.summary(slot)
 

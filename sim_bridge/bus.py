@@ -24,6 +24,7 @@ service (the planner imports it, and nothing else of ``sim_bridge`` but the worl
 from __future__ import annotations
 
 import json
+import re
 import threading
 from collections import Counter
 from collections.abc import Sequence
@@ -60,10 +61,27 @@ def session_config(
     return cfg
 
 
+class ZenohError(RuntimeError):
+    """A session that cannot open (endpoint in use, bad endpoint, bad config file), in one line."""
+
+
+def _one_line(exc: Exception) -> str:
+    """zenoh's error text without its Rust source locations."""
+    text = re.sub(r" at /\S+?\.rs:\d+\.?", "", str(exc)).strip()
+    busy = re.search(r"bound to (\S+?):? \[.*Address already in use", text)
+    if busy:
+        return f"zenoh endpoint {busy.group(1)} is already in use (another simulator or planner?)"
+    return f"cannot open a zenoh session: {text.splitlines()[0] if text else exc.__class__.__name__}"
+
+
 def open_session(
     listen: Sequence[str] = (), connect: Sequence[str] = (), mode: str = "peer", config_file: str | None = None
 ) -> zenoh.Session:
-    return zenoh.open(session_config(listen, connect, mode, config_file))
+    """An open session; use it as a context manager. Raises :class:`ZenohError` when it cannot open."""
+    try:
+        return zenoh.open(session_config(listen, connect, mode, config_file))
+    except zenoh.ZError as exc:
+        raise ZenohError(_one_line(exc)) from None
 
 
 class Keys:
