@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from policies.errors import CheckpointError
-from sim_bridge.mission import MissionError, load_mission
+from sim_bridge.mission import MissionError, load_mission, resolve_mission_path
 
 
 class CliError(Exception):
@@ -100,6 +100,42 @@ def _planner(args: argparse.Namespace, mission):
         raise CliError(str(exc)) from None
 
 
+DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
+
+
+def _zenoh_endpoints(args: argparse.Namespace) -> list[str]:
+    """The mission's zenoh endpoint (``--zenoh``; ``sim`` listens on it, ``serve`` connects to it),
+    from the one flag every command shares, or from a deprecated alias (with a warning)."""
+    if args.zenoh is not None:
+        return [args.zenoh]
+    legacy = getattr(args, "zenoh_legacy", None)
+    if legacy is not None:
+        flag = {"sim": "--zenoh-listen", "serve": "--zenoh-connect"}[args.command]
+        print(f"planner: warning: {flag} is deprecated; use --zenoh ENDPOINT", file=sys.stderr)
+        return list(legacy)
+    return [] if args.zenoh_config else [DEFAULT_ZENOH]
+
+
+def _demo_endpoint(args: argparse.Namespace) -> str:
+    """``demo`` runs both sides, so it needs one concrete endpoint (``--zenoh``, or the old ``--zenoh-port``)."""
+    if args.zenoh is None and args.zenoh_port is not None:
+        print("planner: warning: --zenoh-port is deprecated; use --zenoh ENDPOINT", file=sys.stderr)
+        return f"tcp/127.0.0.1:{args.zenoh_port}"
+    return args.zenoh or DEFAULT_ZENOH
+
+
+def _stop_on_signals():
+    """An Event set by Ctrl-C (SIGINT) or a service manager's SIGTERM: long-running commands stop
+    cleanly (vehicles sent home, sessions closed) and exit 130."""
+    import signal
+    import threading
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    return stop
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from planner.evaluate import format_summary, run_episodes, summarise
 
@@ -142,6 +178,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if res.best is not None:
         checkpoint.save(out / "best.pt", res.best, mission, {**meta, "selected_at_episode": res.best_episode})
     last = res.episodes[-1]
+    if args.json:
+        print(json.dumps({
+            "mission": mission.mission.name, "method": args.method, "episodes": args.episodes, "seed": args.seed,
+            "slots": res.slots, "wall_s": res.wall_s, "checkpoint": str(pt),
+            "best": str(out / "best.pt") if res.best is not None else None, "best_episode": res.best_episode,
+            "last_evaluation": res.evaluations[-1] if res.evaluations else None, "last_episode": last,
+        }, default=float))  # fmt: skip
+        return 0
     print(
         f"trained {args.method} on {mission.mission.name}: {args.episodes} episodes, {res.slots} slots in "
         f"{res.wall_s:.1f} s ({res.slots / res.wall_s:.0f} slots/s)"
@@ -179,6 +223,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         progress=sys.stderr.isatty(),
     )
+    if args.json:
+        print(json.dumps(summary, default=float))
+        return 0
     print(format_table(summary), end="")
     print(
         f"written: {Path(args.out) / 'compare.md'}, {Path(args.out) / 'curves.png'}, {Path(args.out) / 'compare.json'}"
@@ -303,27 +350,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    import signal
-    import threading
     import time
 
+    from sim_bridge.bus import ZenohError
     from sim_bridge.simulator import SimulatedWorld
 
     mission = load_mission(args.mission)
-    stop = threading.Event()
-
-    def on_signal(signum, frame):  # Ctrl-C or a service manager's SIGTERM: stop cleanly
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = _stop_on_signals()
     world = SimulatedWorld(
         mission,
         speedup=args.speedup,
         seed=args.seed,
         base_port=args.base_port,
         base_client_port=args.base_client_port,
-        zenoh_listen=tuple(args.zenoh_listen),
+        zenoh_listen=tuple(_zenoh_endpoints(args)),
         zenoh_connect=tuple(args.zenoh_connect),
         zenoh_config=args.zenoh_config,
         drop_rate=args.drop_rate,
@@ -332,9 +372,12 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         world.start()
     except OSError as exc:
         raise CliError(f"cannot start the simulator: {exc.strerror or exc}") from None
+    except ZenohError as exc:
+        raise CliError(str(exc)) from None
     try:
+        zenoh = " ".join(_zenoh_endpoints(args)) or args.zenoh_config
         print(f"simulating {mission.mission.name}: {mission.uav.count} UAVs, {mission.users.count} users, "
-              f"speedup {args.speedup:g}, zenoh {', '.join(args.zenoh_listen) or 'config'}", flush=True)  # fmt: skip
+              f"speedup {args.speedup:g}, zenoh {zenoh}", flush=True)  # fmt: skip
         for v in world.fleet:
             print(f"  UAV {v.sysid}: MAVSDK {v.connection_url}  (or udpout://127.0.0.1:{v.port})", flush=True)
         t0 = time.monotonic()
@@ -345,7 +388,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     finally:
         world.stop()
     print("simulator stopped", flush=True)
-    return 0
+    return 130 if stop.is_set() else 0
 
 
 def _setup_logging(args: argparse.Namespace) -> None:
@@ -368,13 +411,11 @@ def _add_log_args(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    import signal
-    import threading
     from dataclasses import asdict
 
     from planner.service import PlannerService, ServiceOptions
     from planner.store import Store, StoreError
-    from sim_bridge.bus import Keys, open_session
+    from sim_bridge.bus import Keys, ZenohError, open_session
 
     _setup_logging(args)
     mission = load_mission(args.mission)
@@ -401,11 +442,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         if done is not None:
             raise CliError(f"{db}: that mission was completed at slot {done}; --fresh to fly it again")
         raise CliError(f"{db} holds a mission flown to slot {last}: --resume to continue it, --fresh to start over")
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout)
-    with open_session(listen=args.zenoh_listen, connect=args.zenoh_connect, config_file=args.zenoh_config) as session:
+    try:
+        session = open_session(connect=_zenoh_endpoints(args), listen=args.zenoh_listen, config_file=args.zenoh_config)
+    except ZenohError as exc:
+        store.close()
+        raise CliError(str(exc)) from None
+    stop = _stop_on_signals()
+    with session:
         service = PlannerService(mission, planner, session, dict(zip(sysids, conns, strict=True)), store, opts,
                                  keys=Keys(mission.mission.name), stop=stop)  # fmt: skip
         try:
@@ -417,11 +461,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             service.close()
             store.close()
     print(json.dumps(asdict(summary)) if args.json else summary.text(), flush=True)
-    return 0 if summary.success else 1
+    return 130 if stop.is_set() else 0 if summary.success else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    import threading
+    from dataclasses import asdict
 
     from planner.demo import run_demo
 
@@ -429,15 +473,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     mission = load_mission(args.mission)
     out = Path(args.out)
     db = out / f"{mission.mission.name}-demo.sqlite"
+    planner, _ = _planner(args, mission)
     for suffix in ("", "-wal", "-shm"):
         Path(str(db) + suffix).unlink(missing_ok=True)
-    planner, _ = _planner(args, mission)
-    summary, png = run_demo(mission, args.mission, planner, args.speedup, args.seed, args.base_port,
-                            args.zenoh_port, str(db), out / f"{mission.mission.name}-flight.png",
-                            threading.Event())  # fmt: skip
-    print(summary.text())
-    print(f"flight plot: {png}; mission database: {db}")
-    return 0 if summary.success else 1
+    stop = _stop_on_signals()
+    try:
+        summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
+                                _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
+                                stop)  # fmt: skip
+    except RuntimeError as exc:  # the simulator did not start: its own one-line reason
+        raise CliError(str(exc)) from None
+    if args.json:
+        print(json.dumps({**asdict(summary), "flight_plot": str(png), "database": str(db)}), flush=True)
+    else:
+        print(summary.text())
+        print(f"flight plot: {png}; mission database: {db}")
+        print(f"as QGroundControl plans: planner export-plan --mission {args.mission} --db {db}")
+    return 130 if stop.is_set() else 0 if summary.success else 1
 
 
 def _cmd_export_plan(args: argparse.Namespace) -> int:
@@ -460,23 +512,98 @@ def _cmd_export_plan(args: argparse.Namespace) -> int:
         routes = routes_from_rollout(mission, _planner(args, mission)[0], args.seed)
     if not routes:
         raise CliError("no route to export")
-    for p in write_plans(mission, routes, args.out):
-        print(p)
+    files = write_plans(mission, routes, args.out)
+    if args.json:
+        print(json.dumps({"mission": mission.mission.name, "plans": [str(p) for p in files]}))
+    else:
+        for p in files:
+            print(p)
     return 0
+
+
+class _Help(argparse.HelpFormatter):
+    """Help that shows each flag's default (argparse's ArgumentDefaultsHelpFormatter, minus the
+    meaningless 'default: None' and 'default: False')."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        d = action.default
+        if "%(default)" in text or d is None or d is False or d == argparse.SUPPRESS or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _port(text: str) -> int:
+    v = _positive_int(text)
+    if v > 65535:
+        raise argparse.ArgumentTypeError(f"not a port (1..65535): {v}")
+    return v
+
+
+#: Flags shared by several commands: one definition each, so each is validated the same way
+#: everywhere (tests/test_cli_conventions.py checks that no command defines its own).
+_SHARED: dict[str, dict] = {
+    "--mission": {"metavar": "FILE", "help": "mission TOML file, or the name of a shipped one (e.g. paper-default)"},
+    "--seed": {"type": _seed, "default": 0, "help": "random seed (episodes, users, fading)"},
+    "--episodes": {"type": _positive_int, "help": "episodes"},
+    "--eval-every": {"type": _nonneg_int, "help": "greedy evaluation period in training episodes (0: never)"},
+    "--json": {"action": "store_true", "help": "print one JSON object on stdout (for scripts) instead of text"},
+    "--out": {"metavar": "PATH", "help": "output folder"},
+    "--speedup": {"type": _positive_float, "help": "time warp (simulated seconds per wall-clock second)"},
+    "--base-port": {
+        "type": _port,
+        "default": 14580,
+        "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1",
+    },
+    "--zenoh": {
+        "metavar": "ENDPOINT",
+        "help": f"the mission's zenoh endpoint: sim listens on it, serve connects to it, "
+        f"demo does both (default {DEFAULT_ZENOH}, or the --zenoh-config file's endpoints)",
+    },
+    "--zenoh-config": {
+        "metavar": "FILE",
+        "help": "a zenoh JSON5 configuration file (router, TLS, ...) instead of "
+        "the embedded defaults (peer mode, multicast scouting off)",
+    },
+}
+
+
+def _add(p: argparse.ArgumentParser, flag: str, **override) -> None:
+    """Add a shared flag; ``override`` may change its default, help or required, never its type."""
+    assert "type" not in override, "a shared flag keeps its validation"
+    p.add_argument(flag, **{**_SHARED[flag], **override})
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hdwdrl-planner")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown"
 
 
 def build_parser() -> argparse.ArgumentParser:
     from policies.methods import METHODS
 
-    p = _Parser(prog="planner", description="HDWDRL multi-UAV coverage + communication planner")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = _Parser(
+        prog="planner",
+        description="HDWDRL multi-UAV coverage + communication planner",
+        formatter_class=_Help,
+        epilog="exit status: 0 success, 1 mission not achieved, 2 usage or input error, 130 interrupted (Ctrl-C)",
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
 
-    ev = sub.add_parser("evaluate", help="run episodes of a mission and report C(T), R(T), T")
-    ev.add_argument("--mission", required=True, help="mission TOML file")
+    def command(name: str, text: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=text, description=text, formatter_class=_Help)
+
+    ev = command("evaluate", "run episodes of a mission with a planner and report C(T), R(T), T")
+    _add(ev, "--mission", required=True)
     _add_planner_args(ev, "none, give --method or --policy")
-    ev.add_argument("--episodes", type=_positive_int, default=100)
-    ev.add_argument("--seed", type=_seed, default=0)
-    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    _add(ev, "--episodes", default=100)
+    _add(ev, "--seed")
+    _add(ev, "--json")
     ev.add_argument(
         "--full",
         action="store_true",
@@ -484,131 +611,158 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.set_defaults(func=_cmd_evaluate)
 
-    tr = sub.add_parser("train", help="train a policy offline on a mission")
-    tr.add_argument("--mission", required=True)
-    tr.add_argument("--method", required=True, choices=list(METHODS))
+    tr = command("train", "train a policy offline on a mission")
+    _add(tr, "--mission", required=True)
+    tr.add_argument("--method", required=True, choices=list(METHODS), help="learned method")
+    _add(tr, "--episodes", default=2500, help="training episodes (2500: a policy to fly; planner compare uses 300)")
+    _add(tr, "--seed")
+    _add(tr, "--out", required=True, help="output folder: checkpoints, episodes.csv, TensorBoard")
+    _add(tr, "--eval-every", default=50)
     tr.add_argument(
-        "--episodes",
+        "--eval-episodes",
         type=_positive_int,
-        default=2500,
-        help="training episodes (default 2500, a policy to fly; the paper's comparison uses 300: planner compare)",
-    )
-    tr.add_argument("--seed", type=_seed, default=0)
-    tr.add_argument("--out", required=True, help="output folder: checkpoint, episodes.csv, TensorBoard")
-    tr.add_argument(
-        "--eval-every", type=_nonneg_int, default=50, help="greedy evaluation period in episodes (0: never)"
-    )
-    tr.add_argument(
-        "--eval-episodes", type=_positive_int, default=50, help="episodes per greedy evaluation (it chooses best.pt)"
+        default=50,
+        help="episodes per greedy evaluation (the best one is best.pt)",
     )
     tr.add_argument(
         "--train-until",
         choices=["termination", "completion"],
         default="termination",
-        help="end training episodes at the paper's termination (default) or at T (docs/PAPER.md)",
+        help="end training episodes at the paper's termination or at T (docs/PAPER.md)",
     )
     tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
+    _add(tr, "--json")
     tr.set_defaults(func=_cmd_train)
 
-    cp = sub.add_parser("compare", help="train every method on several seeds and compare (the paper's Fig. 2)")
-    cp.add_argument("--mission", required=True)
-    cp.add_argument("--seeds", type=_positive_int, default=5)
-    cp.add_argument("--episodes", type=_positive_int, default=300)
+    cp = command("compare", "train every method on several seeds and compare (the paper's Fig. 2)")
+    _add(cp, "--mission", required=True)
+    cp.add_argument("--seeds", type=_positive_int, default=5, help="training seeds per method")
+    _add(cp, "--episodes", default=300, help="training episodes per run")
     cp.add_argument(
         "--methods",
         nargs="+",
         metavar="METHOD[key=value,...]",
-        help=f"methods ({', '.join(METHODS)}), each optionally with overrides, e.g. 'static[static_weight_cov=0.1]'"
-        " or 'hdwdrl[delta_0=0.15]' (default: the five methods as configured)",
+        help=f"methods ({', '.join(METHODS)}), each optionally with overrides, e.g. "
+        "'static[static_weight_cov=0.1]' or 'hdwdrl[delta_0=0.15]' (default: all five as configured)",
     )
     cp.add_argument("--jobs", type=_positive_int, default=2, help="training processes in parallel")
-    cp.add_argument("--eval-every", type=_positive_int, default=10)
-    cp.add_argument("--out", default="runs/compare")
+    _add(cp, "--eval-every", default=10)
+    _add(cp, "--out", default="runs/compare")
+    _add(cp, "--json")
     cp.set_defaults(func=_cmd_compare)
 
-    sm = sub.add_parser("sim", help="run the simulated world: MAVLink UAVs, GU/channel simulator, telemetry bridge")
-    sm.add_argument("--mission", required=True)
-    sm.add_argument("--speedup", type=_positive_float, default=1.0, help="time warp of flight and energy")
-    sm.add_argument("--seed", type=_seed, default=0)
-    sm.add_argument("--base-port", type=_positive_int, default=14580, help="UDP port of UAV 1 (PX4 SITL: 14580)")
-    sm.add_argument("--base-client-port", type=_positive_int, default=14540, help="where UAV 1 sends (MAVSDK: 14540)")
-    sm.add_argument("--zenoh-listen", nargs="*", default=["tcp/127.0.0.1:7447"], help="zenoh endpoints to listen on")
-    sm.add_argument("--zenoh-connect", nargs="*", default=[], help="zenoh endpoints (router) to connect to")
-    sm.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file instead of the embedded defaults")
+    sm = command("sim", "run the simulated world: MAVLink UAVs, GU/channel simulator, telemetry bridge")
+    _add(sm, "--mission", required=True)
+    _add(sm, "--speedup", default=1.0)
+    _add(sm, "--seed")
+    _add(sm, "--base-port")
+    sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
+    _add(sm, "--zenoh")
+    _add(sm, "--zenoh-config")
+    sm.add_argument(
+        "--zenoh-listen", dest="zenoh_legacy", nargs="*", metavar="ENDPOINT", help="deprecated: use --zenoh"
+    )
+    sm.add_argument(
+        "--zenoh-connect",
+        nargs="*",
+        metavar="ENDPOINT",
+        default=[],
+        help="also connect to these zenoh endpoints (a router; deprecated: use --zenoh-config)",
+    )
     sm.add_argument("--drop-rate", type=_probability, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
-    sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
+    sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds (default: at Ctrl-C)")
     sm.set_defaults(func=_cmd_sim)
 
-    sv = sub.add_parser("serve", help="run the planner service against MAVLink vehicles and zenoh")
-    sv.add_argument("--mission", required=True)
+    sv = command("serve", "run the planner service against MAVLink vehicles and zenoh")
+    _add(sv, "--mission", required=True)
     _add_planner_args(sv, "the mission's shipped hdwdrl policy")
-    sv.add_argument("--seed", type=_seed, default=0, help="seed of a planner that draws (random)")
-    sv.add_argument("--vehicles", nargs="+", help="pymavlink connection per UAV (default udpout:127.0.0.1:14580+i)")
-    sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default 1..M)")
-    sv.add_argument("--zenoh-connect", nargs="*", default=["tcp/127.0.0.1:7447"])
-    sv.add_argument("--zenoh-listen", nargs="*", default=[])
-    sv.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file instead of the embedded defaults")
-    sv.add_argument("--db", help="SQLite file (default runs/<mission>.sqlite)")
+    _add(sv, "--seed", help="seed of a planner that draws (random)")
+    sv.add_argument(
+        "--vehicles", nargs="+", metavar="URL", help="pymavlink connection per UAV (default: udpout:127.0.0.1:14580+i)"
+    )
+    sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default: 1..M)")
+    _add(sv, "--zenoh")
+    _add(sv, "--zenoh-config")
+    sv.add_argument(
+        "--zenoh-connect", dest="zenoh_legacy", nargs="*", metavar="ENDPOINT", help="deprecated: use --zenoh"
+    )
+    sv.add_argument(
+        "--zenoh-listen",
+        nargs="*",
+        metavar="ENDPOINT",
+        default=[],
+        help="also listen on these zenoh endpoints (deprecated: use --zenoh-config)",
+    )
+    sv.add_argument("--db", metavar="FILE", help="SQLite file of the mission (default: runs/<mission>.sqlite)")
     sv.add_argument("--fresh", action="store_true", help="delete the database first")
     sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")
     sv.add_argument("--sync", choices=["sim", "timer"], default="sim", help="slot clock: the simulator's or our own")
-    sv.add_argument("--speedup", type=_positive_float, default=1.0, help="time warp of the own slot clock")
+    _add(sv, "--speedup", default=1.0, help="time warp of the own slot clock (--sync timer)")
     sv.add_argument(
-        "--slot-timeout", type=_positive_float, default=120.0, help="give up after this long without a slot"
+        "--slot-timeout",
+        type=_positive_float,
+        default=120.0,
+        help="give up after this many seconds without a slot from the simulator",
     )
-    sv.add_argument("--json", action="store_true")
+    _add(sv, "--json")
     _add_log_args(sv)
     sv.set_defaults(func=_cmd_serve)
 
-    dm = sub.add_parser("demo", help="simulator + bridge + service on a mission, to the end, with a flight plot")
-    dm.add_argument("--mission", default="missions/paper-default.toml")
+    dm = command("demo", "simulator + bridge + service on a mission, to the end, with a flight plot")
+    _add(dm, "--mission", default="paper-default")
     _add_planner_args(dm, "the mission's shipped hdwdrl policy")
-    dm.add_argument("--speedup", type=_positive_float, default=50.0)
-    dm.add_argument("--seed", type=_seed, default=0)
-    dm.add_argument("--base-port", type=_positive_int, default=14580)
-    dm.add_argument("--zenoh-port", type=_positive_int, default=7447)
-    dm.add_argument("--out", default="runs/demo")
+    _add(dm, "--speedup", default=50.0)
+    _add(dm, "--seed")
+    _add(dm, "--base-port")
+    _add(dm, "--zenoh")
+    dm.add_argument("--zenoh-port", type=_port, help="deprecated: use --zenoh tcp/127.0.0.1:PORT")
+    _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
+    _add(dm, "--json")
     _add_log_args(dm)
     dm.set_defaults(func=_cmd_demo)
 
-    ex = sub.add_parser("export-plan", help="routes per UAV as QGroundControl .plan files")
-    ex.add_argument("--mission", required=True)
-    ex.add_argument("--db", help="a service database: export the routes flown")
+    ex = command("export-plan", "routes per UAV as QGroundControl .plan files")
+    _add(ex, "--mission", required=True)
+    ex.add_argument("--db", metavar="FILE", help="a service database: export the routes flown")
     _add_planner_args(ex, "the mission's shipped hdwdrl policy; without --db: the routes it plans in the world model")
-    ex.add_argument("--seed", type=_seed, default=0)
-    ex.add_argument("--out", default="runs/plans")
+    _add(ex, "--seed", help="seed of the world-model episode planned (without --db)")
+    _add(ex, "--out", default="runs/plans")
+    _add(ex, "--json")
     ex.set_defaults(func=_cmd_export_plan)
 
-    bd = sub.add_parser("bound", help="lower bound on the completion time T of a mission")
-    bd.add_argument("--mission", required=True)
-    bd.add_argument("--json", action="store_true")
+    bd = command("bound", "lower bound on the completion time T of a mission")
+    _add(bd, "--mission", required=True)
+    _add(bd, "--json")
     bd.set_defaults(func=_cmd_bound)
 
-    op = sub.add_parser(
-        "optimum", help="exact coverage optimum (fewest slots to C >= rho_c) by CP-SAT, replayed in the World"
-    )
-    op.add_argument("--mission", required=True)
+    op = command("optimum", "exact coverage optimum (fewest slots to C >= rho_c) by CP-SAT, replayed in the World")
+    _add(op, "--mission", required=True)
     op.add_argument("--time-limit", type=_positive_float, default=600.0, help="seconds for all solves together")
     op.add_argument("--workers", type=_positive_int, default=2, help="CP-SAT search workers")
-    op.add_argument("--json", action="store_true", help="print one JSON object (routes included)")
-    op.add_argument("--out", help="write the result with the routes as JSON here")
+    _add(op, "--json", help="print one JSON object (routes included)")
+    op.add_argument("--out", metavar="FILE", help="write the result with the routes as JSON here")
     op.set_defaults(func=_cmd_optimum)
 
-    be = sub.add_parser("bench", help="speed benchmarks")
+    be = command("bench", "speed benchmarks")
     be.add_argument(
         "what",
         choices=["env", "sim", "upload", "decide", "train", "evaluate"],
         help="world model, simulated world, MAVSDK upload, decision, training, evaluation",
     )
-    be.add_argument("--episodes", type=_positive_int, default=None, help="training episodes (bench train)")
+    _add(be, "--episodes", help="training episodes (bench train; default: its own)")
     be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
-    be.add_argument("--mission", default="missions/paper-default.toml")
-    be.add_argument("--envs", type=_positive_int, default=256)
-    be.add_argument("--seconds", type=_positive_float, default=2.0)
-    be.add_argument("--repeats", type=_positive_int, default=5)
-    be.add_argument("--speedups", type=_positive_float, nargs="+", default=[1, 10, 50, 100, 200, 500, 1000],
-                    help="time warps to try (bench sim)")  # fmt: skip
-    be.add_argument("--json", action="store_true")
+    _add(be, "--mission", default="paper-default")
+    be.add_argument("--envs", type=_positive_int, default=256, help="batched environments (bench env)")
+    be.add_argument("--seconds", type=_positive_float, default=2.0, help="measuring time per point")
+    be.add_argument("--repeats", type=_positive_int, default=5, help="repetitions (the median is reported)")
+    be.add_argument(
+        "--speedups",
+        type=_positive_float,
+        nargs="+",
+        default=[1, 10, 50, 100, 200, 500, 1000],
+        help="time warps to try (bench sim)",
+    )
+    _add(be, "--json")
     be.set_defaults(func=_cmd_bench)
     return p
 
@@ -616,6 +770,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if hasattr(args, "mission"):
+        args.mission = resolve_mission_path(args.mission)
     try:
         return int(args.func(args) or 0)
     except (MissionError, CliError, CheckpointError) as exc:

@@ -29,11 +29,17 @@ from sim_bridge.mission import Mission
 log = logging.getLogger("planner")
 
 
-def start_simulator(mission_path: str, speedup: float, seed: int, base_port: int, zenoh_port: int,
+def _endpoint(zenoh: int | str) -> str:
+    """A zenoh endpoint from an endpoint, or from a loopback TCP port."""
+    return f"tcp/127.0.0.1:{zenoh}" if isinstance(zenoh, int) else zenoh
+
+
+def start_simulator(mission_path: str, speedup: float, seed: int, base_port: int, zenoh: int | str,
                     extra: list[str] | None = None) -> subprocess.Popen:  # fmt: skip
+    """``planner sim`` in its own process, listening on ``zenoh`` (an endpoint, or a loopback port)."""
     cmd = [sys.executable, "-m", "planner.cli", "sim", "--mission", str(mission_path), "--speedup", f"{speedup:g}",
            "--seed", str(seed), "--base-port", str(base_port), "--base-client-port", str(base_port + 1000),
-           "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", *(extra or [])]  # fmt: skip
+           "--zenoh", _endpoint(zenoh), *(extra or [])]  # fmt: skip
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
@@ -47,6 +53,27 @@ def stop_process(proc: subprocess.Popen, timeout: float = 10.0) -> str:
         proc.kill()
         out, _ = proc.communicate()
     return out or ""
+
+
+def _wait_started(proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Block until the simulator reports it is up (its "simulating ..." line); if it exits first
+    (a port in use, a bad mission), raise RuntimeError with its one-line reason."""
+    import selectors
+    import time
+
+    deadline, seen = time.monotonic() + timeout, []
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        while sel.select(max(deadline - time.monotonic(), 0)):
+            line = proc.stdout.readline()
+            if line.startswith("simulating"):
+                return
+            if not line:  # it exited
+                proc.wait()
+                errors = [x for x in seen if "error" in x] or seen[-1:] or [f"exit status {proc.returncode}"]
+                raise RuntimeError(f"the simulator did not start: {errors[-1].removeprefix('planner: error: ')}")
+            seen.append(line.strip())
+    raise RuntimeError(f"the simulator did not start within {timeout:.0f} s")
 
 
 def plot_flight(service: PlannerService, path: Path) -> Path:
@@ -96,16 +123,17 @@ def run_demo(
     speedup: float,
     seed: int,
     base_port: int,
-    zenoh_port: int,
+    zenoh: int | str,
     db: str,
     png: Path,
     stop: threading.Event | None = None,
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator."""
     keys = Keys(mission.mission.name)
-    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port)
+    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh)
     try:
-        with open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"]) as session:
+        _wait_started(proc)
+        with open_session(connect=[_endpoint(zenoh)]) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
             store = Store(db, mission)
             opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0)
@@ -120,6 +148,6 @@ def run_demo(
                 store.close()
     finally:
         out = stop_process(proc)
-        if proc.returncode not in (0, -signal.SIGINT):
+        if proc.returncode not in (0, 130, 2, -signal.SIGINT):
             log.warning("simulator exited with %s:\n%s", proc.returncode, out[-2000:])
     return summary, png

@@ -299,13 +299,44 @@ def _format_error(path: str, err: ValidationError) -> str:
     return f"{path}: {where}{msg}{more}"
 
 
+def shipped_missions_dir() -> Path:
+    """Where the shipped mission files are: package data of an installed wheel
+    (``sim_bridge.missions``), else the source tree's ``missions/``."""
+    try:
+        from importlib.resources import files
+
+        d = Path(str(files("sim_bridge.missions")))
+        if d.is_dir():
+            return d
+    except (ModuleNotFoundError, TypeError):
+        pass
+    return Path(__file__).resolve().parents[1] / "missions"
+
+
+def shipped_missions() -> list[str]:
+    return sorted(p.stem for p in shipped_missions_dir().glob("*.toml"))
+
+
+def resolve_mission_path(text: str | Path) -> str:
+    """A mission argument as a path: an existing file as given; else a shipped mission by name
+    (``paper-default``) or by its source-tree path (``missions/paper-default.toml``, which then
+    works outside the repository too); anything else unchanged (loading it reports the error)."""
+    p = Path(text)
+    if p.exists():
+        return str(text)
+    name = p.stem if p.suffix == ".toml" and p.parent.name in ("", "missions") else p.name
+    shipped = shipped_missions_dir() / f"{name}.toml"
+    return str(shipped) if shipped.is_file() and name == p.stem else str(text)
+
+
 def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission file; every failure is a one-line MissionError."""
     p = Path(path)
     try:
         raw = p.read_bytes()
     except OSError as exc:
-        raise MissionError(f"{p}: cannot read mission file ({exc.strerror or exc})") from None
+        hint = f"; shipped missions: {', '.join(shipped_missions())}" if isinstance(exc, FileNotFoundError) else ""
+        raise MissionError(f"{p}: cannot read mission file ({exc.strerror or exc}){hint}") from None
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

@@ -47,4 +47,4 @@ def sim_small(request):
     proc = start_simulator(str(MISSIONS / "small.toml"), 50, seed, base, zport)
     yield base, zport, seed
     out = stop_process(proc)
-    assert proc.returncode == 0, out[-2000:]
+    assert proc.returncode == 130, out[-2000:]  # stopped by SIGINT, as by Ctrl-C

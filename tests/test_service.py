@@ -30,7 +30,7 @@ PAPER = str(MISSIONS / "paper-default.toml")
 def serve(mission: str, base_port: int, zport: int, db, *extra: str, timeout: float = 120) -> subprocess.Popen:
     n = 2 if mission == SMALL else 6
     cmd = [sys.executable, "-m", "planner.cli", "serve", "--mission", mission, "--json", "--db", str(db),
-           "--zenoh-connect", f"tcp/127.0.0.1:{zport}", "--slot-timeout", "30",
+           "--zenoh", f"tcp/127.0.0.1:{zport}", "--slot-timeout", "30",
            "--vehicles", *[f"udpout:127.0.0.1:{base_port + i}" for i in range(n)], *extra]  # fmt: skip
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
@@ -59,7 +59,7 @@ def test_small_mission_end_to_end(sim_small, tmp_path) -> None:
 def test_paper_mission_demo(tmp_path) -> None:
     """`planner demo` flies the paper's mission with the shipped policy to both thresholds and
     leaves nothing running."""
-    cmd = [sys.executable, "-m", "planner.cli", "demo", "--base-port", "25450", "--zenoh-port", "27620",
+    cmd = [sys.executable, "-m", "planner.cli", "demo", "--base-port", "25450", "--zenoh", "tcp/127.0.0.1:27620",
            "--out", str(tmp_path)]  # fmt: skip
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]

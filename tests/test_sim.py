@@ -70,7 +70,8 @@ def test_bridge_republishes_a_vehicle_and_notices_its_loss(small) -> None:
 
 def test_planner_sim_runs_and_stops_on_ctrl_c(small) -> None:
     """`planner sim` serves MAVLink and zenoh, prints a status line a second, and Ctrl-C ends it
-    cleanly (exit 0, ports free again)."""
+    cleanly (exit 130, the convention for Ctrl-C; ports free again). The deprecated
+    `--zenoh-listen` still works, with a warning."""
     cmd = [sys.executable, "-m", "planner.cli", "sim", "--mission", str(MISSIONS / "small.toml"), "--speedup", "20",
            "--base-port", "25020", "--base-client-port", "25030", "--zenoh-listen", "tcp/127.0.0.1:27520"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -104,7 +105,8 @@ def test_planner_sim_runs_and_stops_on_ctrl_c(small) -> None:
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=15)
-    assert proc.returncode == 0, out
+    assert proc.returncode == 130, out
+    assert "--zenoh-listen is deprecated" in out
     assert "simulator stopped" in out and out.count(" slot ") >= 1
     # ports are free again
     import socket
