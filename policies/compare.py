@@ -100,11 +100,17 @@ def first_meeting(evaluations: list[dict[str, float]], threshold: float = MEETS)
     return None
 
 
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
 def _ms(values: list[float]) -> str:
+    """Mean +- std over seeds ("n/a" when none has a value; the value alone for one seed)."""
     v = np.array([x for x in values if x is not None and not math.isnan(x)], float)
     if v.size == 0:
         return "n/a"
-    return f"{v.mean():.3f} +- {v.std():.3f}" if v.mean() < 2 else f"{v.mean():.1f} +- {v.std():.1f}"
+    digits = 3 if v.mean() < 2 else 1
+    return f"{v.mean():.{digits}f}" if v.size == 1 else f"{v.mean():.{digits}f} +- {v.std():.{digits}f}"
 
 
 def plot_curves(
@@ -148,6 +154,13 @@ def plot_curves(
     plt.close(fig)
 
 
+def _ignore_sigint() -> None:
+    """Workers leave Ctrl-C to the parent (which stops them), instead of each printing a traceback."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def compare(
     mission_path: str,
     out_dir: Path,
@@ -172,10 +185,17 @@ def compare(
     ]
     runs: list[dict[str, Any]] = []
     jobs = max(1, min(jobs, len(tasks), os.cpu_count() or 1))
-    with ProcessPoolExecutor(jobs) as pool:
+    pool = ProcessPoolExecutor(jobs, initializer=_ignore_sigint)
+    try:
         futures = [pool.submit(_train_one, t) for t in tasks]
         for f in tqdm(as_completed(futures), total=len(futures), desc="runs", disable=not progress):
             runs.append(f.result())
+    except KeyboardInterrupt:  # Ctrl-C: stop the workers now rather than after their runs
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
     runs.sort(key=lambda r: (methods.index(r["method"]), r["seed"]))
     bound = mission_bound(mission).completion_slots
     table = []
@@ -210,9 +230,10 @@ def _folder(spec: str) -> str:
 
 def format_table(s: dict[str, Any]) -> str:
     lines = [
-        f"Mission `{s['mission']}`, {s['seeds']} seeds x {s['episodes']} episodes; lower bound T >= "
-        f"{s['lower_bound_slots']} slots. 'Meets' = first training episode whose greedy policy succeeds in "
-        f">= {MEETS:.0%} of its evaluation episodes (never: counted as missing). Final = greedy policy after "
+        f"Mission `{s['mission']}`, {_plural(s['seeds'], 'seed')} x {_plural(s['episodes'], 'episode')}; "
+        f"lower bound T >= {s['lower_bound_slots']} slots. 'Meets' = first training episode whose greedy policy "
+        f"succeeds in >= {MEETS:.0%} of its evaluation episodes (never: counted as missing). Final = greedy policy "
+        "after "
         f"training on {FINAL_EPISODES} held-out episodes (seed {FINAL_SEED}).",
         "",
         "| method | meets at episode | runs that meet | final success | final C(T) | final R(T) | final T (slots) |",
@@ -228,7 +249,7 @@ def format_table(s: dict[str, Any]) -> str:
     for name, r in s["reference"].items():
         lines.append(
             f"| {name} (reference) | - | - | {r['success_rate']:.3f} | {r['coverage']:.3f} | "
-            f"{r['communication']:.3f} | {r['completion_slot']:.1f} |"
+            f"{r['communication']:.3f} | {_ms([r['completion_slot']])} |"
         )
     lines.append(f"| lower bound | - | - | - | - | - | {s['lower_bound_slots']} |")
     return "\n".join(lines) + "\n"

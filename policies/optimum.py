@@ -210,6 +210,27 @@ def build_model(mission: Mission, T: int, symmetry: bool = True, need: int | Non
     return _Model(model=m, T=T, x=x, g=g, hd=hd, cov=cov)
 
 
+def _interruptible_solve(solver, model) -> int:
+    """``solver.Solve(model)`` that Ctrl-C stops at once: CP-SAT's own SIGINT catching would end
+    only this solve and let the search go on to the next T, and a Python handler cannot run while
+    the main thread is inside the solver; so the solve runs on a thread and the main thread,
+    waiting, takes the KeyboardInterrupt, stops the search and re-raises it."""
+    import threading
+
+    solver.parameters.catch_sigint_signal = False
+    out: list[int] = []
+    t = threading.Thread(target=lambda: out.append(solver.Solve(model)), name="cp-sat", daemon=True)
+    t.start()
+    try:
+        while t.is_alive():
+            t.join(0.1)
+    except KeyboardInterrupt:
+        solver.StopSearch()
+        t.join()
+        raise
+    return out[0]
+
+
 def _extract(solver, mm: _Model, M: int) -> list[list[tuple[int, int]]]:
     return [[next(c for c, v in mm.x[u][t].items() if solver.Value(v)) for t in range(mm.T + 1)] for u in range(M)]
 
@@ -372,7 +393,7 @@ def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmet
         solver.parameters.max_time_in_seconds = max(limit - (time.perf_counter() - t0), 0.01)
         solver.parameters.num_workers = workers
         solver.parameters.linearization_level = 2  # the LP with all constraints: refutes T = 15 on paper-default
-        st = solver.Solve(mm.model)
+        st = _interruptible_solve(solver, mm.model)
         res.attempts.append(
             {"slots": slots, "status": solver.StatusName(st), "wall_s": round(time.perf_counter() - t0, 3)}
         )

@@ -130,6 +130,7 @@ def _guidance_reference(state, mission) -> np.ndarray:
                 inside = 0 <= tr < H and 0 <= tc < W
                 nearest = min((abs(tr - i) + abs(tc - j) for i, j in gaps), default=big)
                 out[b, m, k] = (nearest if inside else big) / big
+
             def nearest_uav(i: int, j: int, b: int = b) -> int:
                 return min(abs(r2 - i) + abs(c2 - j) for r2, c2 in state.cell[b])
 

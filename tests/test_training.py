@@ -22,9 +22,7 @@ from sim_bridge.world import World
 def trained(small):
     """hdwdrl on small.toml for 40 episodes (a few seconds), epsilon annealed over 1500 slots, in the
     paper's loop (one environment, one update per slot: 40 episodes are too few for 8 at once)."""
-    cfg = Config.from_mission(
-        small, "hdwdrl", seed=0, episodes=40, eval_every=0, epsilon_decay_slots=1500, n_envs=1
-    )
+    cfg = Config.from_mission(small, "hdwdrl", seed=0, episodes=40, eval_every=0, epsilon_decay_slots=1500, n_envs=1)
     return train(small, cfg, progress=False)
 
 
