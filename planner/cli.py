@@ -155,6 +155,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from policies.methods import METHODS
+
+    if args.method not in METHODS:  # before torch is imported: a usage error should be instant
+        raise CliError(f"--method {args.method} is not a learned method; train one of {', '.join(METHODS)}")
     from policies import checkpoint
     from policies.hdwdrl import Config, train
 
@@ -613,7 +617,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = command("train", "train a policy offline on a mission")
     _add(tr, "--mission", required=True)
-    tr.add_argument("--method", required=True, choices=list(METHODS), help="learned method")
+    tr.add_argument(
+        "--method", required=True, type=_method, metavar="NAME", help=f"learned method: {', '.join(METHODS)}"
+    )
     _add(tr, "--episodes", default=2500, help="training episodes (2500: a policy to fly; planner compare uses 300)")
     _add(tr, "--seed")
     _add(tr, "--out", required=True, help="output folder: checkpoints, episodes.csv, TensorBoard")

@@ -1,0 +1,272 @@
+"""Speed benchmarks (``planner bench env``): numbers for docs/BENCHMARKS.md, not for tests.
+
+Each figure is the median of several timed repeats, since this machine is noisy.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+
+from sim_bridge.mission import Mission
+from sim_bridge.world import World
+
+
+def _rate(world: World, actions: np.ndarray, seconds: float) -> float:
+    """World slots per second stepping pre-drawn random actions, resetting finished envs."""
+    n = 0
+    k = len(actions)
+    t0 = time.perf_counter()
+    while (elapsed := time.perf_counter() - t0) < seconds:
+        world.step(actions[n % k])
+        n += 1
+        if world.done.any():
+            world.reset(envs=world.done)
+    return n / elapsed
+
+
+def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: int = 5) -> dict[str, Any]:
+    rng = np.random.default_rng(0)
+    m = mission.uav.count
+    single = World(mission, 1, seed=0)
+    batched = World(mission, envs, seed=0)
+    a1 = rng.integers(0, 4, (512, 1, m))
+    ab = rng.integers(0, 4, (64, envs, m))
+    _rate(single, a1, 0.2)  # warm-up
+    _rate(batched, ab, 0.2)
+    singles = [_rate(single, a1, seconds) for _ in range(repeats)]
+    batches = [_rate(batched, ab, seconds) * envs * m for _ in range(repeats)]
+    return {
+        "mission": mission.mission.name,
+        "uavs": m,
+        "users": mission.users.count,
+        "single_slots_per_s": statistics.median(singles),
+        "single_slots_per_s_all": singles,
+        "envs": envs,
+        "batched_uav_steps_per_s": statistics.median(batches),
+        "batched_uav_steps_per_s_all": batches,
+    }
+
+
+def bench_sim(mission: Mission, speedups: tuple[float, ...] = (1, 10, 50, 100, 200), seconds: float = 5.0,
+              base_port: int = 26000) -> list[dict[str, Any]]:  # fmt: skip
+    """CPU use of the simulated world, and whether telemetry and slots keep their rates.
+
+    For each speedup: start the world, take the fleet off and send it across the grid, then
+    count, over ``seconds`` of wall time, this process's CPU time, the telemetry samples the
+    bridge publishes per vehicle (PX4's 10 Hz is the target) and the slots closed (target
+    ``speedup / t_slot`` per second).
+    """
+    from planner.mavlink_out import VehicleLink
+    from sim_bridge.bus import open_session
+    from sim_bridge.mission import mission_from_dict, mission_to_dict
+    from sim_bridge.simulator import SimulatedWorld
+
+    # A budget 1000 times the paper's, so that neither the batteries nor the world's 85-slot
+    # energy horizon end the run at high time warps: the load is measured in steady state.
+    d = mission_to_dict(mission)
+    d["uav"]["energy_budget_j"] *= 1000
+    mission = mission_from_dict(d)
+    out = []
+    for k, speedup in enumerate(speedups):
+        port = base_port + 200 * k
+        zport = 27700 + k
+        world = SimulatedWorld(mission, speedup=speedup, base_port=port, base_client_port=port + 100,
+                               zenoh_listen=(f"tcp/127.0.0.1:{zport}",), start_timeout_s=5.0)  # fmt: skip
+        counts: dict[str, int] = {}
+        with world, open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as s:
+
+            def count(sample, counts=counts) -> None:
+                key = str(sample.key_expr).split("/")[-1]
+                counts[key] = counts.get(key, 0) + 1
+
+            sub = s.declare_subscriber(world.keys.telemetry(), count)
+            links = [VehicleLink(f"udpout:127.0.0.1:{v.port}", v.sysid).start() for v in world.fleet]
+            amsl = mission.mission.origin.altitude_m + mission.uav.altitude_m
+            for link in links:
+                link.arm()
+                link.takeoff(amsl)
+            world.clock_started.wait(30.0)
+            far = world.gu.frame.to_wgs84(mission.area.width_m - 50, mission.area.height_m - 50, mission.uav.altitude_m)
+            for link in links:
+                link.goto(*far)
+            time.sleep(0.5)
+            counts.clear()
+            slots0, cpu0, t0 = world.slots_closed, time.process_time(), time.perf_counter()
+            time.sleep(seconds)
+            wall = time.perf_counter() - t0
+            cpu = time.process_time() - cpu0
+            slots = world.slots_closed - slots0
+            n = counts.get("telemetry", 0)
+            sub.undeclare()
+            for link in links:
+                link.stop()
+        per_vehicle_hz = n / wall / mission.uav.count
+        expected_slots = wall * speedup / mission.slot.total_s
+        out.append({
+            "speedup": speedup,
+            "cpu_percent_of_one_core": 100 * cpu / wall,
+            "telemetry_hz_per_vehicle": per_vehicle_hz,
+            "slots_per_s": slots / wall,
+            "slots_expected_per_s": expected_slots / wall,
+            "holds": per_vehicle_hz >= 9.5 and slots >= 0.95 * expected_slots - 1,
+        })  # fmt: skip
+    return out
+
+
+def bench_upload(mission: Mission, items: int = 100, repeats: int = 10, port: int = 26900) -> dict[str, Any]:
+    """MAVSDK (the C++ library's ctypes binding) uploading and downloading ``items`` on loopback."""
+    import mavsdk
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.mission_raw import MissionItem, MissionRaw
+
+    from sim_bridge.geo import Grid
+    from sim_bridge.vehicle import SoftwareUav
+
+    grid = Grid.from_mission(mission)
+    cells = [(k // grid.cols % grid.rows, k % grid.cols) for k in range(items)]
+    plan = []
+    for seq, (r, c) in enumerate(cells):
+        lat, lon, _ = grid.cell_center_wgs84(r, c)
+        plan.append(MissionItem(seq=seq, frame=6, command=16, current=int(seq == 0), autocontinue=1, param1=0.0,
+                                param2=1.0, param3=0.0, param4=float("nan"), x=round(lat * 1e7), y=round(lon * 1e7),
+                                z=mission.uav.altitude_m, mission_type=0))  # fmt: skip
+    mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.WARN)  # keep stdout clean
+    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    uav = SoftwareUav(mission, 1, port=port, client=("127.0.0.1", port + 1))
+    try:
+        sdk.add_any_connection(uav.connection_url)
+        uav.start()
+        system = sdk.first_autopilot(5.0)
+        if system is None:
+            raise RuntimeError("MAVSDK did not discover the vehicle")
+        raw = MissionRaw(system)
+        up, down = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            raw.upload_mission(plan)
+            up.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            got = raw.download_mission()
+            down.append(time.perf_counter() - t0)
+            if len(got) != items:
+                raise RuntimeError(f"downloaded {len(got)} items, uploaded {items}")
+    finally:
+        sdk.destroy()
+        uav.stop()
+    return {"items": items, "repeats": repeats, "upload_ms_median": 1e3 * statistics.median(up),
+            "upload_ms_max": 1e3 * max(up), "download_ms_median": 1e3 * statistics.median(down)}  # fmt: skip
+
+
+def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, share: bool = False) -> dict[str, Any]:
+    """Decision latency of one slot: observation + weights + policy + masking + waypoints + the
+    MAVLink encoding of every guided target, on a fleet of ``uavs`` (a scaled copy of the
+    mission with an untrained agent when it is not the shipped policy's fleet)."""
+    import torch
+
+    from planner.decide import Decider
+    from policies import checkpoint
+    from policies.hdwdrl import Config, HdwdrlAgent
+    from policies.observation import local_state_dim
+    from policies.policy import NumpyPolicy
+    from sim_bridge.mission import mission_from_dict, mission_to_dict
+
+    torch.set_num_threads(1)
+    if uavs != mission.uav.count:
+        d = mission_to_dict(mission)
+        side = int(np.ceil(np.sqrt(max(4 * uavs, 100))))  # 4 cells per UAV, at least the paper's 10x10
+        d["area"].update(width_m=side * d["area"]["cell_m"], height_m=side * d["area"]["cell_m"])
+        d["uav"]["count"] = uavs
+        d["users"]["count"] = max(mission.users.count, 4 * uavs)
+        mission = mission_from_dict(d)
+        cfg = Config.from_mission(mission, "hdwdrl", share_parameters=share)
+        net = HdwdrlAgent(cfg, uavs, local_state_dim(mission))
+        # the service flies the numpy policy (policies/policy.py), so that is what is timed
+        agent = NumpyPolicy(cfg, uavs, local_state_dim(mission), {k: v.numpy() for k, v in net.state_dict().items()})
+        policy = "untrained, " + ("one module shared by all UAVs" if share else "one module per UAV")
+    else:
+        agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+        policy = "shipped, one module per UAV"
+    decider = Decider(mission, agent)
+    world = World(mission, 1, seed=seed)
+    rng = np.random.default_rng(seed)
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink.dialects.v20 import common as mav
+
+    enc = mav.MAVLink(None, srcSystem=190, srcComponent=mav.MAV_COMP_ID_MISSIONPLANNER)
+    lat = []
+    for _ in range(slots):
+        if world.done[0]:
+            world.reset()
+        can_fly = world.active & ~world.done[:, None]
+        t0 = time.perf_counter()
+        d = decider.decide(world.state, can_fly, world.state.departed & can_fly)
+        for m in range(uavs):
+            if d.actions[m] >= 0:
+                w = d.waypoints[m]
+                enc.command_int_encode(m + 1, 1, mav.MAV_FRAME_GLOBAL, mav.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0,
+                                       float("nan"), round(w[0] * 1e7), round(w[1] * 1e7), w[2]).pack(enc)  # fmt: skip
+        lat.append(time.perf_counter() - t0)
+        world.step(rng.integers(0, 4, (1, uavs)))
+    ms = np.array(lat) * 1e3
+    return {"uavs": uavs, "users": mission.users.count, "grid": f"{mission.area.rows}x{mission.area.cols}",
+            "policy": policy, "slots": slots, "p50_ms": float(np.percentile(ms, 50)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}  # fmt: skip
+
+
+def bench_train(mission: Mission, episodes: int | None = None, seed: int = 0, test_episodes: int = 100,
+                test_seed: int = 2026, progress: bool = False) -> list[dict[str, Any]]:  # fmt: skip
+    """Training wall time and the quality it buys: the paper's loop against the default learner.
+
+    Both train ``hdwdrl`` for the same episodes and seed, one after the other in this process,
+    and the policy each ends with (its last, not its best) is tested greedily on
+    ``test_episodes`` held-out episodes. "paper loop" is one environment and one update per
+    slot, episodes to the paper's termination (the learner of version 0.1, with today's
+    observation); "default" is the learner's defaults.
+    """
+    import torch
+
+    from policies.hdwdrl import Config, LearnedPlanner, train
+    from policies.rollout import run_episodes
+
+    torch.set_num_threads(1)
+    rows = []
+    paper_loop = {"n_envs": 1, "updates_per_step": 1, "train_until": "termination"}
+    for label, overrides in (("paper loop", paper_loop), ("default", {})):
+        kw = {"episodes": episodes} if episodes else {}
+        cfg = Config.from_mission(mission, "hdwdrl", seed=seed, eval_every=0, **kw, **overrides)
+        res = train(mission, cfg, progress=progress)
+        test = run_episodes(mission, LearnedPlanner(res.agent, mission), test_episodes, test_seed).means()
+        rows.append({"learner": label, "episodes": cfg.episodes, "n_envs": cfg.n_envs,
+                     "updates_per_step": cfg.updates_per_step, "wall_s": res.wall_s, "slots": res.slots,
+                     "slots_per_s": res.slots / res.wall_s, "test_success": test["success_rate"],
+                     "test_T": test["completion_slot"]})  # fmt: skip
+    rows[1]["speedup"] = rows[0]["wall_s"] / rows[1]["wall_s"]
+    return rows
+
+
+def bench_evaluate(mission_file: str, methods: tuple[str, ...] = ("lawnmower", "hdwdrl"), episodes: int = 100,
+                   seed: int = 2026, repeats: int = 3) -> list[dict[str, Any]]:  # fmt: skip
+    """Wall time of ``planner evaluate`` as a user runs it (a fresh process: imports included),
+    stopping each episode at T (the default) and flying on to the paper's termination (--full)."""
+    import subprocess
+    import sys
+
+    rows = []
+    for method in methods:
+        for full in (True, False):
+            cmd = [sys.executable, "-m", "planner.cli", "evaluate", "--mission", mission_file,
+                   "--method", method, "--episodes", str(episodes), "--seed", str(seed), "--json"]  # fmt: skip
+            if full:
+                cmd.append("--full")
+            walls = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                subprocess.run(cmd, check=True, capture_output=True)
+                walls.append(time.perf_counter() - t0)
+            rows.append({"method": method, "full": full, "wall_s_median": statistics.median(walls), "walls": walls})
+    return rows

@@ -1,0 +1,790 @@
+"""The ``planner`` command line: one sub-command per use of the project.
+
+Every user error (a broken mission file, an unknown method, a bad number) ends in one line
+on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from policies.errors import CheckpointError
+from sim_bridge.mission import MissionError, load_mission, resolve_mission_path
+
+
+class CliError(Exception):
+    """A user error found after parsing; printed as one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse prints the usage block before an error; an operator wants just the error."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _number(kind: type, low: float, strict: bool):
+    """An argparse type: a number of ``kind`` above ``low`` (or at least ``low``), one-line errors."""
+    word = "an integer" if kind is int else "a number"
+    rule = "must be positive" if strict else "must not be negative"
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {word}: {text!r}") from None
+        if not (v > low if strict else v >= low):
+            raise argparse.ArgumentTypeError(f"{rule}, got {v}")
+        return v
+
+    return parse
+
+
+_positive_int = _number(int, 0, strict=True)
+_nonneg_int = _number(int, 0, strict=False)
+_positive_float = _number(float, 0.0, strict=True)
+
+
+def _seed(text: str) -> int:
+    v = _nonneg_int(text)
+    if v >= 2**32:
+        raise argparse.ArgumentTypeError(f"must be below 2**32, got {v}")
+    return v
+
+
+def _probability(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {v}")
+    return v
+
+
+def _method(text: str) -> str:
+    """An argparse type for ``--method``: a registered planner name or MODULE:NAME / FILE.py:NAME."""
+    from policies.planning import planner_names
+
+    names = planner_names()
+    if text in names or ":" in text:
+        return text
+    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(names)}, or MODULE:NAME)")
+
+
+def _add_planner_args(p: argparse.ArgumentParser, default: str) -> None:
+    """``--method`` / ``--policy``, the same on every command that flies a planner."""
+    from policies.planning import planner_names
+
+    p.add_argument(
+        "--method",
+        type=_method,
+        metavar="NAME",
+        help=f"planner: {', '.join(planner_names())} (a learned method flies its shipped policy unless --policy "
+        f"is given), or your own as MODULE:NAME or FILE.py:NAME (docs/PLANNERS.md); default: {default}",
+    )
+    p.add_argument("--policy", metavar="FILE", help="checkpoint (.pt) written by planner train, for this mission")
+
+
+def _planner(args: argparse.Namespace, mission):
+    """The planner a command flies, from its ``--method`` / ``--policy``; one-line errors."""
+    from policies.planning import PlannerError, make_planner
+
+    try:
+        return make_planner(mission, args.method, args.policy, seed=args.seed)
+    except PlannerError as exc:
+        raise CliError(str(exc)) from None
+
+
+DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
+
+
+def _zenoh_endpoints(args: argparse.Namespace) -> list[str]:
+    """The mission's zenoh endpoint (``--zenoh``; ``sim`` listens on it, ``serve`` connects to it),
+    from the one flag every command shares, or from a deprecated alias (with a warning)."""
+    if args.zenoh is not None:
+        return [args.zenoh]
+    legacy = getattr(args, "zenoh_legacy", None)
+    if legacy is not None:
+        flag = {"sim": "--zenoh-listen", "serve": "--zenoh-connect"}[args.command]
+        print(f"planner: warning: {flag} is deprecated; use --zenoh ENDPOINT", file=sys.stderr)
+        return list(legacy)
+    return [] if args.zenoh_config else [DEFAULT_ZENOH]
+
+
+def _demo_endpoint(args: argparse.Namespace) -> str:
+    """``demo`` runs both sides, so it needs one concrete endpoint (``--zenoh``, or the old ``--zenoh-port``)."""
+    if args.zenoh is None and args.zenoh_port is not None:
+        print("planner: warning: --zenoh-port is deprecated; use --zenoh ENDPOINT", file=sys.stderr)
+        return f"tcp/127.0.0.1:{args.zenoh_port}"
+    return args.zenoh or DEFAULT_ZENOH
+
+
+def _stop_on_signals():
+    """An Event set by Ctrl-C (SIGINT) or a service manager's SIGTERM: long-running commands stop
+    cleanly (vehicles sent home, sessions closed) and exit 130."""
+    import signal
+    import threading
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    return stop
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from planner.evaluate import format_summary, run_episodes, summarise
+
+    mission = load_mission(args.mission)
+    if args.method is None and args.policy is None:
+        raise CliError("give --method or --policy")
+    planner, info = _planner(args, mission)
+    name = info["method"]
+    results = run_episodes(
+        mission, planner, args.episodes, args.seed, progress=not args.json and sys.stderr.isatty(), full=args.full
+    )
+    summary = summarise(mission, name, args.seed, results)
+    if args.policy is not None:
+        summary["policy"] = str(args.policy)
+    print(json.dumps(summary) if args.json else format_summary(summary))
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from policies.methods import METHODS
+
+    if args.method not in METHODS:  # before torch is imported: a usage error should be instant
+        raise CliError(f"--method {args.method} is not a learned method; train one of {', '.join(METHODS)}")
+    from policies import checkpoint
+    from policies.hdwdrl import Config, train
+
+    mission = load_mission(args.mission)
+    try:
+        cfg = Config.from_mission(
+            mission,
+            args.method,
+            seed=args.seed,
+            episodes=args.episodes,
+            eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes,
+            train_until=args.train_until,
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    out = Path(args.out)
+    res = train(mission, cfg, out_dir=out, progress=sys.stderr.isatty() or args.progress)
+    meta = {"trained_episodes": args.episodes, "seed": args.seed}
+    pt = checkpoint.save(out / "policy.pt", res.agent, mission, meta)
+    if res.best is not None:
+        checkpoint.save(out / "best.pt", res.best, mission, {**meta, "selected_at_episode": res.best_episode})
+    last = res.episodes[-1]
+    if args.json:
+        print(json.dumps({
+            "mission": mission.mission.name, "method": args.method, "episodes": args.episodes, "seed": args.seed,
+            "slots": res.slots, "wall_s": res.wall_s, "checkpoint": str(pt),
+            "best": str(out / "best.pt") if res.best is not None else None, "best_episode": res.best_episode,
+            "last_evaluation": res.evaluations[-1] if res.evaluations else None, "last_episode": last,
+        }, default=float))  # fmt: skip
+        return 0
+    print(
+        f"trained {args.method} on {mission.mission.name}: {args.episodes} episodes, {res.slots} slots in "
+        f"{res.wall_s:.1f} s ({res.slots / res.wall_s:.0f} slots/s)"
+    )
+    if res.evaluations:
+        e = res.evaluations[-1]
+        print(
+            f"  greedy evaluation: success {e['success_rate']:.0%}, C(T) {e['coverage']:.3f}, "
+            f"R(T) {e['communication']:.3f}, T {e['completion_slot']:.1f}"
+        )
+    print(f"  last episode: C(T) {last['coverage']:.3f}, R(T) {last['communication']:.3f}, T {last['completion_slot']}")
+    print(f"  checkpoint {pt} (+ .json), log {out / 'episodes.csv'}, TensorBoard {out / 'tb'}")
+    if res.best is not None:
+        print(f"  best greedy evaluation at episode {res.best_episode}: {out / 'best.pt'} (the one to fly)")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from policies.compare import compare, format_table, parse_variant
+    from policies.methods import METHODS
+
+    methods = tuple(args.methods or METHODS)
+    for spec in methods:
+        try:
+            parse_variant(spec)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+    summary = compare(
+        args.mission,
+        Path(args.out),
+        seeds=args.seeds,
+        episodes=args.episodes,
+        methods=methods,
+        jobs=args.jobs,
+        eval_every=args.eval_every,
+        progress=sys.stderr.isatty(),
+    )
+    if args.json:
+        print(json.dumps(summary, default=float))
+        return 0
+    print(format_table(summary), end="")
+    print(
+        f"written: {Path(args.out) / 'compare.md'}, {Path(args.out) / 'curves.png'}, {Path(args.out) / 'compare.json'}"
+    )
+    return 0
+
+
+def _cmd_bound(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from policies.bound import mission_bound
+
+    mission = load_mission(args.mission)
+    b = mission_bound(mission)
+    if args.json:
+        print(json.dumps({"mission": mission.mission.name, **asdict(b)}))
+        return 0
+    scope = "per UAV" if mission.channel.subchannel_scope == "uav" else "for the fleet"
+    print(f"mission {mission.mission.name}: T >= {b.completion_slots} slots (provable)")
+    print(f"  coverage  C >= {mission.task.rho_c:g}: >= {b.coverage_slots} slots (C = 1: >= {b.full_coverage_slots})")
+    print(
+        f"  communication R >= {mission.task.rho_r:g}: >= {b.communication_slots} slots "
+        f"(users served at least once, {mission.channel.subchannels} sub-channels {scope})"
+    )
+    print(
+        f"  estimate at mean channel gain (not a bound, fading can beat it): T ~ {b.completion_slots_estimate} "
+        f"slots; R >= {mission.task.rho_r:g} ~ {b.communication_slots_estimate} slots, "
+        f"{b.service_slots_estimate} slots of service per user at the best mean rate"
+    )
+    print(f"  energy budget: {b.energy_slots} slots")
+    return 0
+
+
+def _cmd_optimum(args: argparse.Namespace) -> int:
+    from policies.optimum import OptimumUnavailable, format_result, solve
+
+    mission = load_mission(args.mission)
+    try:
+        res = solve(mission, time_limit_s=args.time_limit, workers=args.workers)
+    except OptimumUnavailable as exc:
+        raise CliError(str(exc)) from None
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res.to_json()) + "\n")
+    print(json.dumps(res.to_json()) if args.json else format_result(res, args.out))
+    # 0: a plan was found and the World replays it exactly; 1: none found in time, or no valid replay
+    return 0 if res.replay is not None and res.replay["ok"] else 1
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from planner.bench import bench_env, bench_sim, bench_upload
+
+    mission = load_mission(args.mission)
+    if args.what == "sim":
+        rows = bench_sim(mission, speedups=tuple(args.speedups), seconds=args.seconds)
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        print(f"mission {mission.mission.name}: simulated world, {args.seconds:g} s per speedup")
+        print("  speedup   CPU (% of a core)   telemetry Hz/vehicle   slots/s (expected)   holds")
+        for r in rows:
+            hold = "yes" if r["holds"] else "NO"
+            print(f"  {r['speedup']:7g}   {r['cpu_percent_of_one_core']:17.1f}   {r['telemetry_hz_per_vehicle']:20.1f}"
+                  f"   {r['slots_per_s']:6.2f} ({r['slots_expected_per_s']:.2f})      {hold}")  # fmt: skip
+        return 0
+    if args.what == "decide":
+        from planner.bench import bench_decide
+
+        rows = [bench_decide(mission, n) for n in args.uavs]
+        rows += [bench_decide(mission, n, share=True) for n in args.uavs if n != mission.uav.count]
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        for r in rows:
+            print(f"{r['uavs']:4d} UAVs, {r['users']} users, {r['grid']} grid ({r['policy']}): decision "
+                  f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms")  # fmt: skip
+        return 0
+    if args.what == "train":
+        from planner.bench import bench_train
+
+        rows = bench_train(mission, episodes=args.episodes, progress=sys.stderr.isatty())
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        for r in rows:
+            print(f"{r['learner']:>10}: {r['episodes']} episodes ({r['n_envs']} envs, {r['updates_per_step']} "
+                  f"update(s)/slot) in {r['wall_s']:.1f} s, {r['slots_per_s']:.0f} slots/s; last policy on "
+                  f"100 held-out episodes: success {r['test_success']:.0%}, T {r['test_T']:.2f}")  # fmt: skip
+        print(f"  wall-time ratio: {rows[1]['speedup']:.2f}x")
+        return 0
+    if args.what == "evaluate":
+        from planner.bench import bench_evaluate
+
+        rows = bench_evaluate(args.mission, repeats=args.repeats)
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        for r in rows:
+            mode = "to the paper's termination (--full)" if r["full"] else "to T (default)"
+            print(f"planner evaluate --method {r['method']}, 100 episodes, {mode}: {r['wall_s_median']:.2f} s")
+        return 0
+    if args.what == "upload":
+        r = bench_upload(mission)
+        if args.json:
+            print(json.dumps(r))
+            return 0
+        print(
+            f"MAVSDK mission_raw, {r['items']} items on loopback, {r['repeats']} runs: upload median "
+            f"{r['upload_ms_median']:.1f} ms (max {r['upload_ms_max']:.1f}), "
+            f"download median {r['download_ms_median']:.1f} ms"
+        )
+        return 0
+    r = bench_env(mission, envs=args.envs, seconds=args.seconds, repeats=args.repeats)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    print(f"mission {r['mission']} ({r['uavs']} UAVs, {r['users']} users), median of {args.repeats}")
+    print(f"  single environment : {r['single_slots_per_s']:,.0f} slots/s")
+    print(f"  {r['envs']} environments   : {r['batched_uav_steps_per_s']:,.0f} UAV-steps/s")
+    return 0
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    import time
+
+    from sim_bridge.bus import ZenohError
+    from sim_bridge.simulator import SimulatedWorld
+
+    mission = load_mission(args.mission)
+    stop = _stop_on_signals()
+    world = SimulatedWorld(
+        mission,
+        speedup=args.speedup,
+        seed=args.seed,
+        base_port=args.base_port,
+        base_client_port=args.base_client_port,
+        zenoh_listen=tuple(_zenoh_endpoints(args)),
+        zenoh_connect=tuple(args.zenoh_connect),
+        zenoh_config=args.zenoh_config,
+        drop_rate=args.drop_rate,
+    )
+    try:
+        world.start()
+    except OSError as exc:
+        raise CliError(f"cannot start the simulator: {exc.strerror or exc}") from None
+    except ZenohError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        zenoh = " ".join(_zenoh_endpoints(args)) or args.zenoh_config
+        print(f"simulating {mission.mission.name}: {mission.uav.count} UAVs, {mission.users.count} users, "
+              f"speedup {args.speedup:g}, zenoh {zenoh}", flush=True)  # fmt: skip
+        for v in world.fleet:
+            print(f"  UAV {v.sysid}: MAVSDK {v.connection_url}  (or udpout://127.0.0.1:{v.port})", flush=True)
+        t0 = time.monotonic()
+        while not stop.wait(1.0):
+            print(f"t {time.monotonic() - t0:6.1f} s  {world.status_line()}", flush=True)
+            if args.duration and time.monotonic() - t0 >= args.duration:
+                break
+    finally:
+        world.stop()
+    print("simulator stopped", flush=True)
+    return 130 if stop.is_set() else 0
+
+
+def _setup_logging(args: argparse.Namespace) -> None:
+    """The service's log on stderr, with levels: INFO (a status line per slot) by default,
+    ``-q`` warnings only, ``-v`` debug (also the libraries' INFO)."""
+    import logging
+
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    logging.getLogger("planner").setLevel(level)
+
+
+def _add_log_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+    g.add_argument("-v", "--verbose", action="store_true", help="log debug detail (every vehicle's move)")
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from planner.service import PlannerService, ServiceOptions
+    from planner.store import Store, StoreError
+    from sim_bridge.bus import Keys, ZenohError, open_session
+
+    _setup_logging(args)
+    mission = load_mission(args.mission)
+    planner, _ = _planner(args, mission)
+    conns = args.vehicles or [f"udpout:127.0.0.1:{14580 + i}" for i in range(mission.uav.count)]
+    sysids = args.sysids or list(range(1, len(conns) + 1))
+    if len(sysids) != len(conns):
+        raise CliError(f"{len(conns)} --vehicles but {len(sysids)} --sysids")
+    if len(set(sysids)) != len(sysids) or max(sysids) > 255:
+        raise CliError(f"--sysids must be distinct MAVLink system ids (1..255), got {sysids}")
+    if len(conns) != mission.uav.count:
+        raise CliError(f"mission '{mission.mission.name}' has {mission.uav.count} UAVs, {len(conns)} vehicles given")
+    db = Path(args.db or f"runs/{mission.mission.name}.sqlite")
+    if args.fresh:
+        for suffix in ("", "-wal", "-shm"):
+            Path(str(db) + suffix).unlink(missing_ok=True)
+    try:
+        store = Store(db, mission)
+    except StoreError as exc:
+        raise CliError(f"{exc}; use another --db or --fresh") from None
+    last, done = store.last_slot, store.completed_slot
+    if done is not None or (last >= 0 and not args.resume):
+        store.close()
+        if done is not None:
+            raise CliError(f"{db}: that mission was completed at slot {done}; --fresh to fly it again")
+        raise CliError(f"{db} holds a mission flown to slot {last}: --resume to continue it, --fresh to start over")
+    opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout)
+    try:
+        session = open_session(connect=_zenoh_endpoints(args), listen=args.zenoh_listen, config_file=args.zenoh_config)
+    except ZenohError as exc:
+        store.close()
+        raise CliError(str(exc)) from None
+    stop = _stop_on_signals()
+    with session:
+        service = PlannerService(mission, planner, session, dict(zip(sysids, conns, strict=True)), store, opts,
+                                 keys=Keys(mission.mission.name), stop=stop)  # fmt: skip
+        try:
+            service.start()
+            summary = service.run()
+            if not stop.is_set():
+                service.wait_landed()
+        finally:
+            service.close()
+            store.close()
+    print(json.dumps(asdict(summary)) if args.json else summary.text(), flush=True)
+    return 130 if stop.is_set() else 0 if summary.success else 1
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from planner.demo import run_demo
+
+    _setup_logging(args)
+    mission = load_mission(args.mission)
+    out = Path(args.out)
+    db = out / f"{mission.mission.name}-demo.sqlite"
+    planner, _ = _planner(args, mission)
+    for suffix in ("", "-wal", "-shm"):
+        Path(str(db) + suffix).unlink(missing_ok=True)
+    stop = _stop_on_signals()
+    try:
+        summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
+                                _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
+                                stop)  # fmt: skip
+    except RuntimeError as exc:  # the simulator did not start: its own one-line reason
+        raise CliError(str(exc)) from None
+    if args.json:
+        print(json.dumps({**asdict(summary), "flight_plot": str(png), "database": str(db)}), flush=True)
+    else:
+        print(summary.text())
+        print(f"flight plot: {png}; mission database: {db}")
+        print(f"as QGroundControl plans: planner export-plan --mission {args.mission} --db {db}")
+    return 130 if stop.is_set() else 0 if summary.success else 1
+
+
+def _cmd_export_plan(args: argparse.Namespace) -> int:
+    from planner.export import routes_from_db, routes_from_rollout, write_plans
+
+    mission = load_mission(args.mission)
+    if args.db and (args.method or args.policy):
+        raise CliError("--db exports the routes flown; --method/--policy plan new ones: give one of them")
+    if args.db:
+        if not Path(args.db).exists():
+            raise CliError(f"{args.db}: no such database")
+        from planner.store import Store, StoreError
+
+        try:
+            Store(args.db, mission, read_only=True).close()  # refuses another mission's database
+            routes = routes_from_db(args.db)
+        except StoreError as exc:
+            raise CliError(str(exc)) from None
+    else:
+        routes = routes_from_rollout(mission, _planner(args, mission)[0], args.seed)
+    if not routes:
+        raise CliError("no route to export")
+    files = write_plans(mission, routes, args.out)
+    if args.json:
+        print(json.dumps({"mission": mission.mission.name, "plans": [str(p) for p in files]}))
+    else:
+        for p in files:
+            print(p)
+    return 0
+
+
+class _Help(argparse.HelpFormatter):
+    """Help that shows each flag's default (argparse's ArgumentDefaultsHelpFormatter, minus the
+    meaningless 'default: None' and 'default: False')."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        d = action.default
+        if "%(default)" in text or d is None or d is False or d == argparse.SUPPRESS or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def _port(text: str) -> int:
+    v = _positive_int(text)
+    if v > 65535:
+        raise argparse.ArgumentTypeError(f"not a port (1..65535): {v}")
+    return v
+
+
+#: Flags shared by several commands: one definition each, so each is validated the same way
+#: everywhere (tests/test_cli_conventions.py checks that no command defines its own).
+_SHARED: dict[str, dict] = {
+    "--mission": {"metavar": "FILE", "help": "mission TOML file, or the name of a shipped one (e.g. paper-default)"},
+    "--seed": {"type": _seed, "default": 0, "help": "random seed (episodes, users, fading)"},
+    "--episodes": {"type": _positive_int, "help": "episodes"},
+    "--eval-every": {"type": _nonneg_int, "help": "greedy evaluation period in training episodes (0: never)"},
+    "--json": {"action": "store_true", "help": "print one JSON object on stdout (for scripts) instead of text"},
+    "--out": {"metavar": "PATH", "help": "output folder"},
+    "--speedup": {"type": _positive_float, "help": "time warp (simulated seconds per wall-clock second)"},
+    "--base-port": {
+        "type": _port,
+        "default": 14580,
+        "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1",
+    },
+    "--zenoh": {
+        "metavar": "ENDPOINT",
+        "help": f"the mission's zenoh endpoint: sim listens on it, serve connects to it, "
+        f"demo does both (default {DEFAULT_ZENOH}, or the --zenoh-config file's endpoints)",
+    },
+    "--zenoh-config": {
+        "metavar": "FILE",
+        "help": "a zenoh JSON5 configuration file (router, TLS, ...) instead of "
+        "the embedded defaults (peer mode, multicast scouting off)",
+    },
+}
+
+
+def _add(p: argparse.ArgumentParser, flag: str, **override) -> None:
+    """Add a shared flag; ``override`` may change its default, help or required, never its type."""
+    assert "type" not in override, "a shared flag keeps its validation"
+    p.add_argument(flag, **{**_SHARED[flag], **override})
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hdwdrl-planner")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from policies.methods import METHODS
+
+    p = _Parser(
+        prog="planner",
+        description="HDWDRL multi-UAV coverage + communication planner",
+        formatter_class=_Help,
+        epilog="exit status: 0 success, 1 mission not achieved, 2 usage or input error, 130 interrupted (Ctrl-C)",
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
+
+    def command(name: str, text: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=text, description=text, formatter_class=_Help)
+
+    ev = command("evaluate", "run episodes of a mission with a planner and report C(T), R(T), T")
+    _add(ev, "--mission", required=True)
+    _add_planner_args(ev, "none, give --method or --policy")
+    _add(ev, "--episodes", default=100)
+    _add(ev, "--seed")
+    _add(ev, "--json")
+    ev.add_argument(
+        "--full",
+        action="store_true",
+        help="run every episode to the paper's termination (not just to T) and report C, R at the end too",
+    )
+    ev.set_defaults(func=_cmd_evaluate)
+
+    tr = command("train", "train a policy offline on a mission")
+    _add(tr, "--mission", required=True)
+    tr.add_argument("--method", required=True, type=_method, metavar="NAME", help=f"learned method: {', '.join(METHODS)}")
+    _add(tr, "--episodes", default=2500, help="training episodes (2500: a policy to fly; planner compare uses 300)")
+    _add(tr, "--seed")
+    _add(tr, "--out", required=True, help="output folder: checkpoints, episodes.csv, TensorBoard")
+    _add(tr, "--eval-every", default=50)
+    tr.add_argument(
+        "--eval-episodes",
+        type=_positive_int,
+        default=50,
+        help="episodes per greedy evaluation (the best one is best.pt)",
+    )
+    tr.add_argument(
+        "--train-until",
+        choices=["termination", "completion"],
+        default="termination",
+        help="end training episodes at the paper's termination or at T (docs/PAPER.md)",
+    )
+    tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
+    _add(tr, "--json")
+    tr.set_defaults(func=_cmd_train)
+
+    cp = command("compare", "train every method on several seeds and compare (the paper's Fig. 2)")
+    _add(cp, "--mission", required=True)
+    cp.add_argument("--seeds", type=_positive_int, default=5, help="training seeds per method")
+    _add(cp, "--episodes", default=300, help="training episodes per run")
+    cp.add_argument(
+        "--methods",
+        nargs="+",
+        metavar="METHOD[key=value,...]",
+        help=f"methods ({', '.join(METHODS)}), each optionally with overrides, e.g. "
+        "'static[static_weight_cov=0.1]' or 'hdwdrl[delta_0=0.15]' (default: all five as configured)",
+    )
+    cp.add_argument("--jobs", type=_positive_int, default=2, help="training processes in parallel")
+    _add(cp, "--eval-every", default=10)
+    _add(cp, "--out", default="runs/compare")
+    _add(cp, "--json")
+    cp.set_defaults(func=_cmd_compare)
+
+    sm = command("sim", "run the simulated world: MAVLink UAVs, GU/channel simulator, telemetry bridge")
+    _add(sm, "--mission", required=True)
+    _add(sm, "--speedup", default=1.0)
+    _add(sm, "--seed")
+    _add(sm, "--base-port")
+    sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
+    _add(sm, "--zenoh")
+    _add(sm, "--zenoh-config")
+    sm.add_argument(
+        "--zenoh-listen", dest="zenoh_legacy", nargs="*", metavar="ENDPOINT", help="deprecated: use --zenoh"
+    )
+    sm.add_argument(
+        "--zenoh-connect",
+        nargs="*",
+        metavar="ENDPOINT",
+        default=[],
+        help="also connect to these zenoh endpoints (a router; deprecated: use --zenoh-config)",
+    )
+    sm.add_argument("--drop-rate", type=_probability, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
+    sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds (default: at Ctrl-C)")
+    sm.set_defaults(func=_cmd_sim)
+
+    sv = command("serve", "run the planner service against MAVLink vehicles and zenoh")
+    _add(sv, "--mission", required=True)
+    _add_planner_args(sv, "the mission's shipped hdwdrl policy")
+    _add(sv, "--seed", help="seed of a planner that draws (random)")
+    sv.add_argument(
+        "--vehicles", nargs="+", metavar="URL", help="pymavlink connection per UAV (default: udpout:127.0.0.1:14580+i)"
+    )
+    sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default: 1..M)")
+    _add(sv, "--zenoh")
+    _add(sv, "--zenoh-config")
+    sv.add_argument(
+        "--zenoh-connect", dest="zenoh_legacy", nargs="*", metavar="ENDPOINT", help="deprecated: use --zenoh"
+    )
+    sv.add_argument(
+        "--zenoh-listen",
+        nargs="*",
+        metavar="ENDPOINT",
+        default=[],
+        help="also listen on these zenoh endpoints (deprecated: use --zenoh-config)",
+    )
+    sv.add_argument("--db", metavar="FILE", help="SQLite file of the mission (default: runs/<mission>.sqlite)")
+    sv.add_argument("--fresh", action="store_true", help="delete the database first")
+    sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")
+    sv.add_argument("--sync", choices=["sim", "timer"], default="sim", help="slot clock: the simulator's or our own")
+    _add(sv, "--speedup", default=1.0, help="time warp of the own slot clock (--sync timer)")
+    sv.add_argument(
+        "--slot-timeout",
+        type=_positive_float,
+        default=120.0,
+        help="give up after this many seconds without a slot from the simulator",
+    )
+    _add(sv, "--json")
+    _add_log_args(sv)
+    sv.set_defaults(func=_cmd_serve)
+
+    dm = command("demo", "simulator + bridge + service on a mission, to the end, with a flight plot")
+    _add(dm, "--mission", default="paper-default")
+    _add_planner_args(dm, "the mission's shipped hdwdrl policy")
+    _add(dm, "--speedup", default=50.0)
+    _add(dm, "--seed")
+    _add(dm, "--base-port")
+    _add(dm, "--zenoh")
+    dm.add_argument("--zenoh-port", type=_port, help="deprecated: use --zenoh tcp/127.0.0.1:PORT")
+    _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
+    _add(dm, "--json")
+    _add_log_args(dm)
+    dm.set_defaults(func=_cmd_demo)
+
+    ex = command("export-plan", "routes per UAV as QGroundControl .plan files")
+    _add(ex, "--mission", required=True)
+    ex.add_argument("--db", metavar="FILE", help="a service database: export the routes flown")
+    _add_planner_args(ex, "the mission's shipped hdwdrl policy; without --db: the routes it plans in the world model")
+    _add(ex, "--seed", help="seed of the world-model episode planned (without --db)")
+    _add(ex, "--out", default="runs/plans")
+    _add(ex, "--json")
+    ex.set_defaults(func=_cmd_export_plan)
+
+    bd = command("bound", "lower bound on the completion time T of a mission")
+    _add(bd, "--mission", required=True)
+    _add(bd, "--json")
+    bd.set_defaults(func=_cmd_bound)
+
+    op = command("optimum", "exact coverage optimum (fewest slots to C >= rho_c) by CP-SAT, replayed in the World")
+    _add(op, "--mission", required=True)
+    op.add_argument("--time-limit", type=_positive_float, default=600.0, help="seconds for all solves together")
+    op.add_argument("--workers", type=_positive_int, default=2, help="CP-SAT search workers")
+    _add(op, "--json", help="print one JSON object (routes included)")
+    op.add_argument("--out", metavar="FILE", help="write the result with the routes as JSON here")
+    op.set_defaults(func=_cmd_optimum)
+
+    be = command("bench", "speed benchmarks")
+    be.add_argument(
+        "what",
+        choices=["env", "sim", "upload", "decide", "train", "evaluate"],
+        help="world model, simulated world, MAVSDK upload, decision, training, evaluation",
+    )
+    _add(be, "--episodes", help="training episodes (bench train; default: its own)")
+    be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
+    _add(be, "--mission", default="paper-default")
+    be.add_argument("--envs", type=_positive_int, default=256, help="batched environments (bench env)")
+    be.add_argument("--seconds", type=_positive_float, default=2.0, help="measuring time per point")
+    be.add_argument("--repeats", type=_positive_int, default=5, help="repetitions (the median is reported)")
+    be.add_argument(
+        "--speedups",
+        type=_positive_float,
+        nargs="+",
+        default=[1, 10, 50, 100, 200, 500, 1000],
+        help="time warps to try (bench sim)",
+    )
+    _add(be, "--json")
+    be.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if hasattr(args, "mission"):
+        args.mission = resolve_mission_path(args.mission)
+    try:
+        return int(args.func(args) or 0)
+    except (MissionError, CliError, CheckpointError) as exc:
+        print(f"planner: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("planner: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

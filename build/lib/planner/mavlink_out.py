@@ -1,0 +1,270 @@
+"""The MAVLink output stage: the planner's command link to each vehicle.
+
+One :class:`VehicleLink` per vehicle owns a pymavlink connection and one thread, which does all
+sending and receiving (pymavlink connections are not thread-safe). The decision loop only
+enqueues: :meth:`VehicleLink.goto` replaces any guided target not yet sent, so a late ACK never
+delays the next slot. Every command is checked by its COMMAND_ACK and re-sent on silence
+(``retries`` times, ``ack_timeout_s`` apart: MAVSDK's command sender uses 0.5 s and 3 retries); outcomes are counted.
+
+Guided targets are DO_REPOSITION as COMMAND_INT in the global frame (AMSL), PX4's guided
+"go to" that MAVSDK's ``goto_location`` also uses. A vehicle that refuses DO_REPOSITION as
+unsupported (MAVSDK's server plugins, some autopilots) is steered by mission upload instead:
+each target becomes a one-waypoint mission (MISSION_COUNT / MISSION_REQUEST_INT /
+MISSION_ITEM_INT / MISSION_ACK, with retries) followed by MISSION_START.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
+from pymavlink import mavutil
+
+log = logging.getLogger(__name__)
+mav = mavutil.mavlink
+PLANNER_SYSID = 190
+PX4_TAKEOFF = (2 << 24) | (4 << 16)  # AUTO.TAKEOFF custom mode
+
+
+@dataclass
+class _Cmd:
+    name: str
+    command: int
+    params: tuple[float, ...]
+    as_int: bool = False  # COMMAND_INT with x, y as degE7 (params[4], params[5])
+    frame: int = mav.MAV_FRAME_GLOBAL
+    done: threading.Event | None = None
+    result: int | None = None
+    stamp: float | None = None
+
+
+class VehicleLink:
+    def __init__(
+        self,
+        connection: str,
+        target_sysid: int,
+        source_system: int = PLANNER_SYSID,
+        ack_timeout_s: float = 0.5,
+        retries: int = 3,
+    ) -> None:
+        self.connection = connection
+        self.target = target_sysid
+        self.source_system = source_system
+        self.ack_timeout_s = ack_timeout_s
+        self.retries = retries
+        self.stats: Counter[str] = Counter()
+        self._queue: queue.Queue[_Cmd | None] = queue.Queue()  # None: a guided target is pending
+        self._pending_goto: _Cmd | None = None
+        self._goto_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._conn = None
+        self.latencies: list[float] = []  # input arrival -> first transmission of a guided target (s)
+        self.steering = "reposition"  # or "mission" once the vehicle refused DO_REPOSITION
+
+    # -- lifecycle
+    def start(self) -> VehicleLink:
+        self._conn = mavutil.mavlink_connection(
+            self.connection, source_system=self.source_system, source_component=mav.MAV_COMP_ID_MISSIONPLANNER
+        )
+        self._conn.mav.robust_parsing = True
+        self._thread = threading.Thread(target=self._run, name=f"link {self.target}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=3.0)
+        if self._conn is not None:
+            self._conn.close()
+
+    # -- commands (thread-safe)
+    def command(self, name: str, command: int, *params: float, wait: bool = True, timeout: float = 5.0) -> int | None:
+        """Send a COMMAND_LONG; with ``wait``, block for its result (None if never acknowledged)."""
+        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        cmd = _Cmd(name, command, p, done=threading.Event() if wait else None)
+        self._queue.put(cmd)
+        if cmd.done is None:
+            return None
+        cmd.done.wait(timeout)
+        return cmd.result
+
+    def arm(self) -> int | None:
+        return self.command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    def takeoff(self, rel_alt_m: float) -> int | None:
+        return self.command(
+            "takeoff", mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), rel_alt_m
+        )
+
+    def rtl(self, wait: bool = False) -> int | None:
+        return self.command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, wait=wait)
+
+    def goto(self, lat: float, lon: float, alt_amsl: float, stamp: float | None = None) -> None:
+        """Guided target (DO_REPOSITION); replaces a target not yet sent. Never blocks.
+
+        ``stamp`` (monotonic seconds) is when the input that caused it arrived: the time from
+        there to the command on the wire is kept in ``latencies``.
+        """
+        cmd = _Cmd(
+            "goto",
+            mav.MAV_CMD_DO_REPOSITION,
+            (-1.0, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, float("nan"), lat, lon, alt_amsl),
+            as_int=True,
+            stamp=stamp,
+        )
+        with self._goto_lock:
+            if self._pending_goto is not None:
+                self.stats["goto_superseded"] += 1
+            self._pending_goto = cmd
+        self._queue.put(None)  # wake the link thread now
+
+    # -- the link thread
+    def _send(self, cmd: _Cmd) -> None:
+        c = self._conn
+        try:  # drop late ACKs of earlier commands first, so none is taken for this one's
+            while c.recv_msg() is not None:
+                pass
+        except Exception:
+            self.stats["bad_frames"] += 1
+        if cmd.as_int:
+            p = cmd.params
+            c.mav.command_int_send(
+                self.target, 1, cmd.frame, cmd.command, 0, 0, p[0], p[1], p[2], p[3],
+                round(p[4] * 1e7), round(p[5] * 1e7), p[6],
+            )  # fmt: skip
+        else:
+            c.mav.command_long_send(self.target, 1, cmd.command, 0, *cmd.params)
+
+    def _await_ack(self, cmd: _Cmd) -> int | None:
+        deadline = time.monotonic() + self.ack_timeout_s
+        while not self._stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            try:
+                msg = self._conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=min(left, 0.05))
+            except Exception:  # garbage on the link: counted, never fatal
+                self.stats["bad_frames"] += 1
+                continue
+            if msg is None or msg.get_srcSystem() != self.target or msg.command != cmd.command:
+                continue
+            if msg.result == mav.MAV_RESULT_IN_PROGRESS:
+                deadline = time.monotonic() + self.ack_timeout_s
+                continue
+            return int(msg.result)
+        return None
+
+    def _upload_waypoint(self, lat: float, lon: float, alt_amsl: float) -> int | None:
+        """A one-item mission by the MAVLink mission protocol; returns the MAV_MISSION_RESULT."""
+        c = self._conn
+        item = c.mav.mission_item_int_encode(
+            self.target, 1, 0, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_WAYPOINT, 1, 1,
+            0, 0, 0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_amsl, mav.MAV_MISSION_TYPE_MISSION,
+        )  # fmt: skip
+        for attempt in range(self.retries + 1):
+            if self._stop.is_set():
+                return None
+            if attempt:
+                self.stats["retries"] += 1
+            c.mav.mission_count_send(self.target, 1, 1, mav.MAV_MISSION_TYPE_MISSION)
+            deadline = time.monotonic() + self.ack_timeout_s
+            while time.monotonic() < deadline and not self._stop.is_set():
+                try:
+                    msg = c.recv_match(blocking=True, timeout=0.05)
+                except Exception:
+                    self.stats["bad_frames"] += 1
+                    continue
+                if msg is None or msg.get_srcSystem() != self.target:
+                    continue
+                if msg.get_type() not in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
+                    continue
+                if msg.get_type() == "MISSION_ACK":
+                    return int(msg.type)
+                if msg.seq == 0:
+                    c.mav.send(item)
+                    deadline = time.monotonic() + self.ack_timeout_s
+        return None
+
+    def _goto_by_mission(self, cmd: _Cmd) -> int | None:
+        p = cmd.params
+        result = self._upload_waypoint(p[4], p[5], p[6])
+        if result != mav.MAV_MISSION_ACCEPTED:
+            return None if result is None else mav.MAV_RESULT_FAILED
+        start = _Cmd("mission_start", mav.MAV_CMD_MISSION_START, (0.0,) * 7)
+        if self.stats["mission_start_no_ack"] and not self.stats["mission_start_ok"]:
+            self._send(start)  # it never answers: send once, do not spend the retries every slot
+        else:
+            self._execute(start)
+        return mav.MAV_RESULT_ACCEPTED
+
+    def _execute(self, cmd: _Cmd) -> None:
+        if cmd.name == "goto" and self.steering == "mission":
+            if cmd.stamp is not None:
+                self.latencies.append(time.monotonic() - cmd.stamp)
+            self._finish(cmd, self._goto_by_mission(cmd))
+            return
+        result = None
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.stats["retries"] += 1
+            self._send(cmd)
+            if attempt == 0 and cmd.stamp is not None:
+                self.latencies.append(time.monotonic() - cmd.stamp)
+            result = self._await_ack(cmd)
+            if result is not None:
+                break
+        # UNSUPPORTED, or silence from a vehicle that acknowledges other commands but never a
+        # DO_REPOSITION (MAVSDK's server plugins do not answer it): steer by missions instead.
+        answers_others = any(k.endswith(("_ok", "_refused")) and not k.startswith("goto") for k in self.stats)
+        never_repositioned = not (self.stats["goto_ok"] or self.stats["goto_refused"])
+        if cmd.name == "goto" and (
+            result == mav.MAV_RESULT_UNSUPPORTED or (result is None and answers_others and never_repositioned)
+        ):
+            log.info("vehicle %d does not take DO_REPOSITION: steering by mission upload", self.target)
+            self.steering = "mission"
+            result = self._goto_by_mission(cmd)
+        self._finish(cmd, result)
+
+    def _finish(self, cmd: _Cmd, result: int | None) -> None:
+        cmd.result = result
+        if result is None:
+            self.stats[f"{cmd.name}_no_ack"] += 1
+            if self.stats[f"{cmd.name}_no_ack"] == 1:  # once per kind; the counter keeps the rest
+                log.warning("vehicle %d: %s never acknowledged", self.target, cmd.name)
+        elif result == mav.MAV_RESULT_ACCEPTED:
+            self.stats[f"{cmd.name}_ok"] += 1
+        else:
+            self.stats[f"{cmd.name}_refused"] += 1
+        if cmd.done is not None:
+            cmd.done.set()
+
+    def _run(self) -> None:
+        last_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now - last_hb >= 1.0:  # a GCS heartbeat: PX4 and our vehicles learn the link
+                self._conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                last_hb = now
+            with self._goto_lock:
+                cmd, self._pending_goto = self._pending_goto, None
+            if cmd is None:
+                try:
+                    cmd = self._queue.get(timeout=0.05)
+                except queue.Empty:
+                    try:  # drain what the vehicle streams at us
+                        while self._conn.recv_msg() is not None:
+                            pass
+                    except Exception:
+                        self.stats["bad_frames"] += 1
+                    continue
+                if cmd is None:
+                    continue  # the wake-up of goto(): take the pending target at the top
+            self._execute(cmd)

@@ -1,0 +1,419 @@
+"""``planner serve``: the mission loop, stage by stage.
+
+intake (zenoh) -> state -> observation -> policy -> action -> waypoint -> MAVLink, once per
+slot. The loop owns all state; zenoh callbacks only queue (``planner.intake``), command links
+send on their own threads (``planner.mavlink_out``), and each slot is persisted in one
+SQLite transaction (``planner.store``) so a restarted planner resumes where it stopped.
+
+Slot clock: with ``sync="sim"`` the planner decides right after the simulator closes a slot
+(its Status message), so decisions line up with the world's slots at any time warp; with
+``sync="timer"`` (real vehicles) it keeps its own clock of ``t_slot / speedup``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import resource
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from planner.decide import Decider, Decision
+from planner.intake import Intake
+from planner.mavlink_out import VehicleLink
+from planner.state import MissionState
+from planner.store import Store
+from policies.planning import Planner
+from policies.policy import PolicyMixin
+from sim_bridge.bus import Keys, Plan, Status, encode
+from sim_bridge.mission import Mission
+
+log = logging.getLogger("planner")
+DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
+
+
+@dataclass
+class ServiceOptions:
+    speedup: float = 1.0
+    sync: Literal["sim", "timer"] = "sim"
+    telemetry_timeout_s: float = 3.0
+    preflight_timeout_s: float = 60.0
+    slot_timeout_s: float | None = None  # sync=sim: give up waiting for the simulator after this
+    max_slots: int | None = None  # default: the energy budget's slots
+    land_timeout_s: float = 60.0
+
+
+@dataclass
+class Summary:
+    mission: str
+    slots: int
+    completion_slot: int  # T, -1 when the thresholds were not met
+    coverage: float  # C(T) (or at the end)
+    communication: float  # R(T) (or at the end)
+    success: bool
+    energy_used_j: dict[int, float] = field(default_factory=dict)
+    lost_vehicles: list[int] = field(default_factory=list)
+    refused_inputs: dict[str, int] = field(default_factory=dict)
+    command_stats: dict[str, int] = field(default_factory=dict)
+    decision_latency_ms_p50: float = 0.0
+    decision_latency_ms_p99: float = 0.0
+    end_to_end_ms_p50: float = 0.0  # simulator's slot message on zenoh -> guided target on the wire
+    end_to_end_ms_p99: float = 0.0
+    max_rss_mb: float = 0.0
+
+    def text(self) -> str:
+        t = f"T = {self.completion_slot} slots" if self.success else "thresholds NOT met"
+        lines = [
+            f"mission {self.mission}: {t}; C(T) = {self.coverage:.3f}, R(T) = {self.communication:.3f}, "
+            f"{self.slots} slots flown",
+            "energy used per UAV (kJ): "
+            + ", ".join(f"{s}: {e / 1e3:.1f}" for s, e in sorted(self.energy_used_j.items())),
+            f"decision latency p50 {self.decision_latency_ms_p50:.2f} ms, p99 {self.decision_latency_ms_p99:.2f} ms; "
+            f"zenoh input to MAVLink command p50 {self.end_to_end_ms_p50:.2f} ms, p99 {self.end_to_end_ms_p99:.2f} ms; "
+            f"memory {self.max_rss_mb:.0f} MB",
+        ]
+        if self.lost_vehicles:
+            lines.append(f"lost vehicles: {self.lost_vehicles}")
+        if self.refused_inputs:
+            lines.append("refused inputs: " + ", ".join(f"{k} {v}" for k, v in sorted(self.refused_inputs.items())))
+        return "\n".join(lines)
+
+
+class PlannerService:
+    def __init__(
+        self,
+        mission: Mission,
+        planner: Planner | PolicyMixin,
+        session,
+        vehicles: dict[int, str],
+        store: Store,
+        options: ServiceOptions | None = None,
+        keys: Keys | None = None,
+        stop: threading.Event | None = None,
+    ) -> None:
+        self.mission = mission
+        self.opt = options or ServiceOptions()
+        self.keys = keys or Keys(mission.mission.name)
+        self.session = session
+        self.state = MissionState(mission, list(vehicles))
+        self.decider = Decider(mission, planner)  # any planner; a trained agent flies greedily
+        self.store = store
+        self.links = {s: VehicleLink(conn, s) for s, conn in vehicles.items()}
+        self.intake = Intake(session, self.keys)
+        self.stop_event = stop or threading.Event()
+        self.rtl: set[int] = set()
+        self.sim_status: Status | None = None
+        self.completion_slot = -1
+        self.at_completion = (math.nan, math.nan)
+        self.latencies: list[float] = []
+        self._logged: set[str] = set()
+        self._plan_pubs: dict[int, object] = {}
+        self._status_pub = None
+        self.last_slot = -1
+        self.tracks: dict[int, list[tuple[float, float]]] = {s: [] for s in vehicles}  # commanded cell centres
+
+    # ------------------------------------------------------------------ helpers
+    def _once(self, kind: str, text: str) -> None:
+        if kind not in self._logged:
+            self._logged.add(kind)
+            log.warning(text)
+
+    def _pump(self) -> None:
+        """Apply everything queued by the intake to the state (in this thread)."""
+        st = self.state
+        for kind, msg in self.intake.drain():
+            try:
+                self._apply(kind, msg)
+            except Exception as exc:  # a message that validated but still cannot be used: count, carry on
+                self.intake.decoder.errors["unusable"] += 1
+                self._once("unusable", f"refusing an input ({kind}): {exc.__class__.__name__}: {exc}")
+        for kind, n in list(self.intake.decoder.errors.items()) + list(st.refused.items()):
+            if n:
+                self._once(kind, f"refusing inputs ({kind}): {self.intake.decoder.first.get(kind, kind)}")
+        for s in st.mark_stale(self.opt.telemetry_timeout_s):
+            log.warning("vehicle %d lost (no telemetry for %.1f s)", s, self.opt.telemetry_timeout_s)
+            self.store.event("vehicle_silent", str(s))
+
+    def _apply(self, kind: str, msg) -> None:
+        """One decoded input into the state (the loop's thread)."""
+        st = self.state
+        if kind == "telemetry":
+            st.apply_telemetry(msg)
+        elif kind == "capture":
+            st.apply_capture(msg)
+        elif kind == "gu":
+            st.apply_gu(msg)
+        elif kind == "status":
+            # The simulator's slot only moves forward, a few at a time (more while we restart):
+            # a status far ahead is not believed, so one bad message cannot end the mission.
+            last = self.sim_status.slot if self.sim_status is not None else max(self.last_slot, 0)
+            if msg.source == "simulator" and last <= msg.slot <= last + 1000:
+                self.sim_status = msg
+            elif msg.source == "simulator":
+                st.refused["implausible_slot"] += 1
+        elif kind == "uav_down":
+            if msg in st.uavs and not st.uavs[msg].lost:
+                st.vehicle_gone(msg)
+                log.warning("vehicle %d lost (liveliness ended): re-planning with the others", msg)
+                self.store.event("vehicle_lost", str(msg))
+        elif kind == "uav_up":
+            st.vehicle_back(msg)
+        elif kind == "gu_down":
+            st.gu_gone(msg)
+            self.store.event("gu_gone", str(msg))
+
+    def _wait(self, pred, timeout: float | None, poll: float = 0.005) -> bool:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self.stop_event.is_set():
+            self._pump()
+            if pred():
+                return True
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            self.intake.wake.wait(poll)  # set by the intake when a slot message arrives
+            self.intake.wake.clear()
+        return False
+
+    # ------------------------------------------------------------------ phases
+    def start(self) -> None:
+        # The decision is a few hundred microseconds of numpy calls, each of which may release
+        # the GIL; with the default 5 ms switch interval, every release could hand the
+        # interpreter to a zenoh or link thread for 5 ms. A short interval keeps the slot's
+        # decision within the paper's t_d = 10 ms. (The numpy policy runs on this thread only.)
+        sys.setswitchinterval(2e-4)
+        self.intake.start()
+        for link in self.links.values():
+            link.start()
+        self._status_pub = self.session.declare_publisher(self.keys.status)
+        self._plan_pubs = {s: self.session.declare_publisher(self.keys.plan(s)) for s in self.links}
+        last, rtl = self.store.restore(self.state)
+        self.rtl |= rtl
+        self.last_slot = last
+        if last >= 0:
+            log.info("resuming from slot %d (%d cells captured)", last, int(self.state.captured.sum()))
+
+    def close(self) -> None:
+        for link in self.links.values():
+            link.stop()
+        self.intake.stop()
+        for p in [*self._plan_pubs.values(), self._status_pub]:
+            if p is not None:
+                p.undeclare()
+        self._plan_pubs, self._status_pub = {}, None
+
+    def preflight(self) -> None:
+        """Wait for every vehicle's telemetry, then arm and take off those still on the ground."""
+        st = self.state
+        if not self._wait(lambda: all(u.alive for u in st.uavs.values()), self.opt.preflight_timeout_s):
+            missing = [s for s, u in st.uavs.items() if not u.alive]
+            log.warning("no telemetry from vehicles %s: starting without them", missing)
+            for s in missing:
+                st.vehicle_gone(s)
+        h = self.mission.uav.altitude_m
+        ground = [s for s, u in st.uavs.items() if u.alive and not u.lost and not u.airborne and s not in self.rtl]
+        amsl = self.mission.mission.origin.altitude_m + h
+        threads = [threading.Thread(target=self._launch, args=(s, amsl)) for s in ground]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        self._wait(
+            lambda: all(
+                u.rel_alt >= 0.9 * h for u in st.uavs.values() if u.alive and not u.lost and u.sysid not in self.rtl
+            ),
+            self.opt.preflight_timeout_s,
+        )
+
+    def _launch(self, sysid: int, alt: float) -> None:
+        link = self.links[sysid]
+        if link.arm() != 0:
+            log.warning("vehicle %d refused or did not answer arming", sysid)
+        if link.takeoff(alt) != 0:
+            log.warning("vehicle %d refused or did not answer take-off", sysid)
+
+    def _energy_left(self, sysid: int) -> float:
+        pct = self.state.uavs[sysid].battery_pct
+        return self.mission.uav.energy_budget_j * (pct / 100 if pct >= 0 else 1.0)
+
+    def _needs_home(self, sysid: int) -> bool:
+        """Energy would not cover the way back (plus one slot of margin)."""
+        u, m = self.state.uavs[sysid], self.mission
+        r0, c0 = m.uav.initial_cell
+        hx, hy = (c0 + 0.5) * m.area.cell_m, (r0 + 0.5) * m.area.cell_m
+        dist = math.hypot(u.x - hx, u.y - hy) if math.isfinite(u.x) else 0.0
+        need = (
+            dist / m.uav.speed_mps + m.uav.altitude_m / DESCENT_MPS
+        ) * m.uav.propulsion_power_w + 2 * m.energy_per_slot_j
+        return self._energy_left(sysid) < need
+
+    def _send_home(self, sysids, why: str) -> None:
+        for s in sysids:
+            if s not in self.rtl:
+                self.rtl.add(s)
+                self.links[s].rtl()
+                log.info("vehicle %d: return to launch (%s)", s, why)
+                self.store.event("rtl", f"{s} {why}")
+
+    def _slot_ready(self) -> bool:
+        return self.sim_status is not None and self.sim_status.slot > self.last_slot
+
+    def step(self, slot: int, stamp: float | None = None) -> Decision:
+        """One decision: state -> observation -> policy -> masked actions -> waypoints -> MAVLink."""
+        st = self.state
+        for s in st.sysids:
+            if s not in self.rtl and st.uavs[s].alive and not st.uavs[s].lost and self._needs_home(s):
+                self._send_home([s], "energy for the way back")
+        fs, can_fly, blocking = st.fleet_state()
+        homeward = np.array([s in self.rtl for s in st.sysids])[None]
+        can_fly = can_fly & ~homeward
+        d = self.decider.decide(fs, can_fly, blocking)
+        self.latencies.append(d.latency_s)
+        for m, s in enumerate(st.sysids):
+            if can_fly[0, m] and d.actions[m] >= 0:
+                lat, lon, alt = d.waypoints[m]
+                self.links[s].goto(float(lat), float(lon), float(alt), stamp=stamp)
+            if can_fly[0, m]:
+                st.commanded[s] = (int(d.cells[m, 0]), int(d.cells[m, 1]))
+                L = self.mission.area.cell_m
+                if not self.tracks[s]:
+                    r0, c0 = fs.cell[0, m]
+                    self.tracks[s].append(((c0 + 0.5) * L, (r0 + 0.5) * L))
+                self.tracks[s].append(((d.cells[m, 1] + 0.5) * L, (d.cells[m, 0] + 0.5) * L))
+            r, c = d.cells[m]
+            lat, lon, alt = d.waypoints[m]
+            plan = Plan(sysid=s, slot=slot, action=int(d.actions[m]), row=int(r), col=int(c), lat=float(lat),
+                        lon=float(lon), alt_m=float(alt), w_cov=float(np.clip(d.weights[m, 0], 0, 1)),
+                        w_comm=float(np.clip(d.weights[m, 1], 0, 1)))  # fmt: skip
+            self._plan_pubs[s].put(encode(plan))
+        return d
+
+    def _log_slot(self, slot: int, d: Decision) -> None:
+        """The operator's one line per slot (INFO): progress, fleet, users, decision time; the
+        per-vehicle moves at DEBUG."""
+        st = self.state
+        up = [u for u in st.uavs.values() if u.alive and not u.lost]
+        lost = sorted(s for s, u in st.uavs.items() if u.lost)
+        users_left = int((st.gu_present & (st.gu_data > 0)).sum())
+        log.info(
+            "slot %3d  C %.3f  R %.3f  airborne %d/%d  lost %s  users left %d  decision %.2f ms",
+            slot, st.coverage, float(np.clip(st.comm_ratio, 0, 1)), sum(u.airborne for u in up), len(st.uavs),
+            ",".join(map(str, lost)) or "-", users_left, d.latency_s * 1e3,
+        )  # fmt: skip
+        if log.isEnabledFor(logging.DEBUG):
+            for m, s in enumerate(st.sysids):
+                log.debug("slot %d: vehicle %d move %d -> cell %s", slot, s, d.actions[m], tuple(d.cells[m]))
+
+    def _publish_status(self, slot: int) -> None:
+        st = self.state
+        status = Status(
+            source="planner",
+            slot=max(slot, 0),
+            coverage=st.coverage,
+            communication=float(np.clip(st.comm_ratio, 0, 1)),
+            completion_slot=self.completion_slot,
+            uavs=sum(1 for u in st.uavs.values() if u.alive and not u.lost),
+            users=int(st.gu_present.sum()),
+        )
+        self._status_pub.put(encode(status))
+
+    def _check_completion(self, slot: int) -> bool:
+        """Both thresholds met? The simulator's truth when it reports one, else our estimate
+        (captures and user reports can arrive a little after the slot they belong to)."""
+        st, task = self.state, self.mission.task
+        sim = self.sim_status if self.opt.sync == "sim" else None
+        if sim is not None and sim.completion_slot >= 0:
+            met, at, cov, comm = True, sim.completion_slot, sim.coverage, sim.communication
+        else:
+            met = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
+            at, cov, comm = slot, st.coverage, st.comm_ratio
+        if met and self.completion_slot < 0:
+            self.completion_slot = at
+            self.at_completion = (cov, comm)
+            log.info("slot %d: both thresholds met (C %.3f, R %.3f)", at, cov, comm)
+        return met
+
+    def run(self) -> Summary:
+        """The whole mission: preflight, one decision per slot until done, RTL, summary."""
+        opt = self.opt
+        self.preflight()
+        max_slots = opt.max_slots or self.mission.slots_per_budget
+        period = self.mission.slot.total_s / opt.speedup
+        next_tick = time.monotonic()
+        slot = self.last_slot
+        first = self.last_slot < 0  # a fresh mission: the first decision starts slot 1 at once
+        while not self.stop_event.is_set():
+            if opt.sync == "sim" and first:
+                slot, first = 0, False
+                self._pump()
+            elif opt.sync == "sim":
+                if not self._wait(self._slot_ready, opt.slot_timeout_s):
+                    if not self.stop_event.is_set():  # an operator's stop is not a simulator fault
+                        log.warning("no slot from the simulator: stopping")
+                    break
+                slot = self.sim_status.slot
+            else:
+                next_tick += period
+                self._wait(lambda t=next_tick: time.monotonic() >= t, None, poll=0.002)
+                slot += 1
+            if self._check_completion(slot):
+                self.store.save_slot(slot, self.state, None, self.rtl)
+                self.store.mark_completed(self.completion_slot)
+                break
+            active = [s for s, u in self.state.uavs.items() if u.alive and not u.lost and s not in self.rtl]
+            if not active or slot >= max_slots:
+                log.warning("stopping at slot %d: %s", slot, "no vehicle left" if not active else "slot limit")
+                break
+            triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
+            d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
+            self._log_slot(slot, d)
+            self.store.save_slot(slot, self.state, d, self.rtl)
+            self._publish_status(slot)
+            self.last_slot = slot
+        why = "stopped by the operator" if self.stop_event.is_set() else "mission complete" if (
+            self.completion_slot >= 0) else "mission ended"  # fmt: skip
+        self._send_home([s for s, u in self.state.uavs.items() if u.alive and not u.lost], why)
+        self._publish_status(slot)
+        return self.summary(slot)
+
+    def wait_landed(self) -> bool:
+        st = self.state
+        return self._wait(
+            lambda: all(u.landed == "on_ground" for u in st.uavs.values() if u.alive and not u.lost),
+            self.opt.land_timeout_s,
+        )
+
+    def summary(self, slots: int) -> Summary:
+        st = self.state
+        ok = self.completion_slot >= 0
+        cov, comm = self.at_completion if ok else (st.coverage, st.comm_ratio)
+        lat = np.array(self.latencies) * 1e3 if self.latencies else np.zeros(1)
+        stats: dict[str, int] = {}
+        for link in self.links.values():
+            for k, v in link.stats.items():
+                stats[k] = stats.get(k, 0) + v
+        refused = dict(self.intake.decoder.errors) | dict(st.refused)
+        e2e = np.array([x for link in self.links.values() for x in link.latencies]) * 1e3
+        if e2e.size == 0:
+            e2e = np.zeros(1)
+        return Summary(
+            mission=self.mission.mission.name,
+            slots=max(slots, 0),
+            completion_slot=self.completion_slot,
+            coverage=float(cov),
+            communication=float(min(max(comm, 0.0), 1.0)),
+            success=ok,
+            energy_used_j={s: self.mission.uav.energy_budget_j - self._energy_left(s) for s in st.sysids},
+            lost_vehicles=sorted(s for s, u in st.uavs.items() if u.lost),
+            refused_inputs=refused,
+            command_stats=stats,
+            decision_latency_ms_p50=float(np.percentile(lat, 50)),
+            decision_latency_ms_p99=float(np.percentile(lat, 99)),
+            end_to_end_ms_p50=float(np.percentile(e2e, 50)),
+            end_to_end_ms_p99=float(np.percentile(e2e, 99)),
+            max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        )

@@ -1,0 +1,241 @@
+"""The service's picture of the mission, built only from what arrives over zenoh.
+
+:class:`MissionState` turns validated telemetry, camera captures and GU reports into the
+same :class:`~sim_bridge.world.FleetState` the training environment produces, so the
+observation builder sees in service exactly what it saw in training. It also keeps what the
+policy does not see but the operator needs: which vehicles and users are alive, energy, and
+counters of every input it refused (unknown system id, a position outside the area, a GU
+report older than the last one).
+
+UAV index m (the policy's priority order) is the m-th system id of the fleet, sorted.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge.bus import Capture, GuReport, Telemetry
+from sim_bridge.geo import Grid
+from sim_bridge.mission import Mission
+from sim_bridge.world import FleetState
+
+#: How far outside the area a vehicle may report itself before the sample is refused (m).
+AREA_MARGIN_M = 500.0
+
+
+@dataclass
+class UavTrack:
+    sysid: int
+    index: int
+    x: float = math.nan
+    y: float = math.nan
+    rel_alt: float = math.nan
+    lat: float = math.nan
+    lon: float = math.nan
+    cell: tuple[int, int] | None = None
+    armed: bool = False
+    mode: str = "unknown"
+    landed: str = "unknown"
+    battery_pct: float = -1.0
+    seen: float = 0.0  # monotonic time of the last telemetry
+    alive: bool = False
+    lost: bool = False  # its liveliness ended: left the mission
+    departed: bool = False
+
+    @property
+    def airborne(self) -> bool:
+        return self.landed in ("in_air", "takeoff", "landing") or (math.isfinite(self.rel_alt) and self.rel_alt > 5.0)
+
+
+class MissionState:
+    def __init__(self, mission: Mission, sysids: list[int]) -> None:
+        self.mission = mission
+        self.grid = Grid.from_mission(mission)
+        self.sysids = sorted(sysids)
+        self.uavs = {s: UavTrack(s, i) for i, s in enumerate(self.sysids)}
+        H, W, N = mission.area.rows, mission.area.cols, mission.users.count
+        self.captured = np.zeros((H, W), bool)
+        r0, c0 = mission.uav.initial_cell
+        self.captured[r0, c0] = True  # as in the model: photographed at take-off
+        self.launch = (r0, c0)
+        self.gu_pos = np.zeros((N, 2))
+        self.gu_data = np.full(N, mission.users.initial_data_mbit * 1e6)
+        self.gu_assoc = np.full(N, -1, np.int64)
+        self.gu_gain = np.zeros(N)
+        self.gu_slot = np.full(N, -1, np.int64)
+        self.gu_present = np.ones(N, bool)
+        self.gu_reported = np.zeros(N, bool)
+        self.sim_slot = -1
+        self.refused: Counter[str] = Counter()
+        self.captures_seen: set[tuple[int, int]] = set()
+        self.commanded: dict[int, tuple[int, int]] = {}  # last target cell sent to each vehicle
+        self._lock = threading.RLock()
+
+    # ------------------------------------------------------------------ inputs
+    def apply_telemetry(self, t: Telemetry) -> bool:
+        u = self.uavs.get(t.sysid)
+        if u is None:
+            self.refused["unknown_sysid"] += 1
+            return False
+        x, y, _ = self.grid.frame.to_local(t.lat, t.lon, t.alt_m)
+        a = self.mission.area
+        if not (-AREA_MARGIN_M <= x <= a.width_m + AREA_MARGIN_M and -AREA_MARGIN_M <= y <= a.height_m + AREA_MARGIN_M):
+            self.refused["out_of_area"] += 1
+            return False
+        with self._lock:
+            u.x, u.y, u.rel_alt, u.lat, u.lon = float(x), float(y), t.rel_alt_m, t.lat, t.lon
+            u.cell = self.grid.cell_of_local(float(x), float(y))
+            u.armed, u.mode, u.landed, u.battery_pct = t.armed, t.mode, t.landed, t.battery_pct
+            u.seen = time.monotonic()
+            u.alive = True
+            if u.cell is not None and u.cell != self.launch and u.airborne:
+                u.departed = True
+        return True
+
+    def apply_capture(self, c: Capture) -> bool:
+        """Mark the cell photographed; a repeated (vehicle, image) is ignored, so none counts twice."""
+        if c.sysid not in self.uavs:
+            self.refused["unknown_sysid"] += 1
+            return False
+        cell = self.grid.cell_of_wgs84(c.lat, c.lon)
+        if cell is None:
+            self.refused["capture_outside"] += 1
+            return False
+        with self._lock:
+            key = (c.sysid, c.image_index)
+            if key in self.captures_seen:
+                return False
+            self.captures_seen.add(key)
+            self.captured[cell] = True
+        return True
+
+    def apply_gu(self, r: GuReport) -> bool:
+        n = r.gu
+        if n >= len(self.gu_data):
+            self.refused["unknown_gu"] += 1
+            return False
+        a = self.mission.area
+        if r.x_m > a.width_m or r.y_m > a.height_m or r.data_bits > self.mission.users.initial_data_mbit * 1e6:
+            self.refused["gu_out_of_range"] += 1
+            return False
+        with self._lock:
+            if r.slot < self.gu_slot[n]:
+                self.refused["stale_gu"] += 1
+                return False
+            self.gu_slot[n] = r.slot
+            self.gu_pos[n] = (r.x_m, r.y_m)
+            self.gu_data[n] = min(self.gu_data[n], r.data_bits)  # queues only drain
+            m = self.sysids.index(r.serving_sysid) if r.serving_sysid in self.uavs else -1
+            self.gu_assoc[n] = m
+            self.gu_gain[n] = r.gain
+            self.gu_reported[n] = True
+            self.gu_present[n] = True
+            self.sim_slot = max(self.sim_slot, r.slot)
+        return True
+
+    def gu_gone(self, n: int) -> None:
+        with self._lock:
+            if 0 <= n < len(self.gu_present):
+                self.gu_present[n] = False
+
+    def vehicle_gone(self, sysid: int) -> None:
+        with self._lock:
+            if sysid in self.uavs:
+                self.uavs[sysid].lost = True
+
+    def vehicle_back(self, sysid: int) -> None:
+        with self._lock:
+            if sysid in self.uavs:
+                self.uavs[sysid].lost = False
+
+    def mark_stale(self, timeout_s: float) -> list[int]:
+        """Vehicles with no telemetry for ``timeout_s`` become lost; returns the newly lost."""
+        now, out = time.monotonic(), []
+        with self._lock:
+            for u in self.uavs.values():
+                if u.alive and not u.lost and now - u.seen > timeout_s:
+                    u.lost = True
+                    out.append(u.sysid)
+        return out
+
+    # ------------------------------------------------------------------ outputs
+    @property
+    def coverage(self) -> float:
+        return float(self.captured.mean())
+
+    @property
+    def comm_ratio(self) -> float:
+        d0 = self.mission.users.initial_data_mbit * 1e6
+        present = self.gu_present
+        if not present.any():
+            return 1.0
+        return float(1.0 - self.gu_data[present].sum() / (d0 * present.sum()))
+
+    def flying(self) -> np.ndarray:
+        """(M,) the policy may command this UAV: alive, not lost, airborne, over the grid."""
+        return np.array([u.alive and not u.lost and u.airborne and u.cell is not None for u in self._ordered()])
+
+    def _ordered(self) -> list[UavTrack]:
+        return [self.uavs[s] for s in self.sysids]
+
+    def expected_cell(self, u: UavTrack) -> tuple[int, int] | None:
+        """Where the vehicle is at the slot boundary: its commanded cell while its telemetry is
+        on the way there (within 1.5 cells of the target centre), else its reported cell.
+
+        Telemetry is sampled at 10 Hz of wall time, so under a time warp the last sample can be
+        most of a slot old; the model, like any slotted planner, plans from the cell each UAV
+        was sent to, and telemetry tells when a vehicle did not get there.
+        """
+        target = self.commanded.get(u.sysid)
+        if target is None or not math.isfinite(u.x):
+            return u.cell
+        L = self.mission.area.cell_m
+        tx, ty = (target[1] + 0.5) * L, (target[0] + 0.5) * L
+        return target if math.hypot(u.x - tx, u.y - ty) <= 1.5 * L else u.cell
+
+    def fleet_state(self) -> tuple[FleetState, np.ndarray, np.ndarray]:
+        """(FleetState with B = 1, can_fly (1, M), blocking (1, M)) for the decision stage.
+
+        A lost vehicle keeps blocking the last cell it reported: it may still be flying there.
+        Users that left are removed from the policy's view (no position, no data). A cell a
+        vehicle is arriving at counts as photographed in this view (it will be within the slot).
+        """
+        with self._lock:
+            uavs = self._ordered()
+            M = len(uavs)
+            cells = [self.expected_cell(u) for u in uavs]
+            cell = np.array([c if c is not None else self.launch for c in cells], np.int64).reshape(1, M, 2)
+            can_fly = self.flying()[None]
+            departed = np.array(
+                [u.departed or (c is not None and c != self.launch) for u, c in zip(uavs, cells, strict=True)]
+            )[None]
+            blocking = departed & np.array([c is not None for c in cells])[None]
+            captured = self.captured.copy()
+            for u, c in zip(uavs, cells, strict=True):
+                if c is not None and c == self.commanded.get(u.sysid) and u.alive and not u.lost:
+                    captured[c] = True
+            energy = np.array(
+                [self.mission.uav.energy_budget_j * (u.battery_pct / 100 if u.battery_pct >= 0 else 1.0) for u in uavs]
+            )[None]
+            present = self.gu_present
+            assoc = np.where(present, self.gu_assoc, -1)
+            fs = FleetState(
+                cell=cell,
+                departed=departed,
+                energy_j=energy,
+                captured=captured[None],
+                gu_pos=self.gu_pos[None].copy(),
+                gu_data=np.where(present, self.gu_data, 0.0)[None],
+                assoc=assoc[None],
+                gain=np.where(present, self.gu_gain, 0.0)[None],
+                data0_total=self.mission.users.initial_data_mbit * 1e6 * self.mission.users.count,
+                t=np.array([max(self.sim_slot, 0)]),
+                present=present[None].copy(),
+            )
+        return fs, can_fly, blocking

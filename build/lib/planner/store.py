@@ -1,0 +1,179 @@
+"""Persistence of a running mission in SQLite, so a restarted planner resumes where it stopped.
+
+Every slot is written in one transaction: the decisions, the coverage map, the captures seen
+(by vehicle and image index, so a capture replayed after a restart is not counted twice), the
+users' last reports and the vehicles' state. On start, :meth:`Store.restore` loads all of it
+back into a :class:`~planner.state.MissionState`. The database is the embedded default; its
+path is configurable (``:memory:`` for throw-away runs).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from planner.decide import Decision
+from planner.state import MissionState
+from sim_bridge.mission import Mission, mission_to_dict
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS slots (
+    slot INTEGER PRIMARY KEY, wall_time REAL NOT NULL, coverage REAL NOT NULL,
+    communication REAL NOT NULL, latency_s REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS decisions (
+    slot INTEGER NOT NULL, sysid INTEGER NOT NULL, action INTEGER NOT NULL, row INTEGER NOT NULL,
+    col INTEGER NOT NULL, lat REAL NOT NULL, lon REAL NOT NULL, alt REAL NOT NULL,
+    w_cov REAL NOT NULL, w_comm REAL NOT NULL, PRIMARY KEY (slot, sysid));
+CREATE TABLE IF NOT EXISTS coverage (row INTEGER NOT NULL, col INTEGER NOT NULL, PRIMARY KEY (row, col));
+CREATE TABLE IF NOT EXISTS captures (sysid INTEGER NOT NULL, image_index INTEGER NOT NULL,
+    PRIMARY KEY (sysid, image_index));
+CREATE TABLE IF NOT EXISTS users (
+    gu INTEGER PRIMARY KEY, slot INTEGER NOT NULL, x REAL NOT NULL, y REAL NOT NULL,
+    data_bits REAL NOT NULL, assoc INTEGER NOT NULL, gain REAL NOT NULL, present INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS vehicles (
+    sysid INTEGER PRIMARY KEY, departed INTEGER NOT NULL, lost INTEGER NOT NULL, rtl INTEGER NOT NULL,
+    target_row INTEGER, target_col INTEGER);
+CREATE TABLE IF NOT EXISTS events (wall_time REAL NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL);
+"""
+
+
+class StoreError(RuntimeError):
+    """A database that belongs to another mission; one line."""
+
+
+class Store:
+    def __init__(self, path: str | Path, mission: Mission, read_only: bool = False) -> None:
+        self.path = str(path)
+        try:
+            if read_only:
+                self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+            else:
+                if self.path != ":memory:":
+                    Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+                self.db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+                self.db.execute("PRAGMA journal_mode=WAL")
+                self.db.execute("PRAGMA synchronous=NORMAL")
+                self.db.executescript(SCHEMA)
+            row = self.db.execute("SELECT value FROM meta WHERE key = 'mission'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: not a planner database ({exc})") from None
+        self._lock = threading.Lock()
+        here = json.dumps(mission_to_dict(mission), sort_keys=True)
+        if row is None and not read_only:
+            self.db.execute("INSERT INTO meta VALUES ('mission', ?)", (here,))
+        elif row is None:
+            raise StoreError(f"{self.path}: not a planner database (no mission recorded)")
+        elif row[0] != here:
+            name = json.loads(row[0])["mission"]["name"]
+            raise StoreError(f"{self.path}: holds mission '{name}', not this one")
+
+    @property
+    def completed_slot(self) -> int | None:
+        """The slot at which this database's mission met both thresholds, if it did."""
+        row = self.db.execute("SELECT value FROM meta WHERE key = 'completed'").fetchone()
+        return None if row is None else int(row[0])
+
+    def mark_completed(self, slot: int) -> None:
+        with self._lock:
+            self.db.execute("INSERT OR REPLACE INTO meta VALUES ('completed', ?)", (str(int(slot)),))
+
+    def close(self) -> None:
+        self.db.close()
+
+    @property
+    def last_slot(self) -> int:
+        row = self.db.execute("SELECT MAX(slot) FROM slots").fetchone()
+        return -1 if row[0] is None else int(row[0])
+
+    def event(self, kind: str, detail: str) -> None:
+        with self._lock:
+            self.db.execute("INSERT INTO events VALUES (?, ?, ?)", (time.time(), kind, detail))
+
+    def save_slot(self, slot: int, state: MissionState, decision: Decision | None, rtl: set[int]) -> None:
+        """One transaction: everything a restart needs to continue from this slot."""
+        with self._lock, state._lock:
+            cur = self.db.cursor()
+            cur.execute("BEGIN")
+            try:
+                lat = decision.latency_s if decision is not None else 0.0
+                cur.execute(
+                    "INSERT OR REPLACE INTO slots VALUES (?, ?, ?, ?, ?)",
+                    (slot, time.time(), state.coverage, state.comm_ratio, lat),
+                )
+                if decision is not None:
+                    rows = [
+                        (
+                            slot,
+                            s,
+                            int(decision.actions[m]),
+                            int(decision.cells[m, 0]),
+                            int(decision.cells[m, 1]),
+                            *map(float, decision.waypoints[m]),
+                            *map(float, decision.weights[m]),
+                        )
+                        for m, s in enumerate(state.sysids)
+                    ]
+                    cur.executemany("INSERT OR REPLACE INTO decisions VALUES (?,?,?,?,?,?,?,?,?,?)", rows)
+                r, c = np.nonzero(state.captured)
+                cur.executemany(
+                    "INSERT OR IGNORE INTO coverage VALUES (?, ?)", zip(r.tolist(), c.tolist(), strict=True)
+                )
+                cur.executemany("INSERT OR IGNORE INTO captures VALUES (?, ?)", sorted(state.captures_seen))
+                users = [
+                    (
+                        n,
+                        int(state.gu_slot[n]),
+                        float(state.gu_pos[n, 0]),
+                        float(state.gu_pos[n, 1]),
+                        float(state.gu_data[n]),
+                        int(state.gu_assoc[n]),
+                        float(state.gu_gain[n]),
+                        int(state.gu_present[n]),
+                    )
+                    for n in range(len(state.gu_data))
+                ]
+                cur.executemany("INSERT OR REPLACE INTO users VALUES (?,?,?,?,?,?,?,?)", users)
+                vehicles = [
+                    (s, int(u.departed), int(u.lost), int(s in rtl), *state.commanded.get(s, (None, None)))
+                    for s, u in state.uavs.items()
+                ]
+                cur.executemany("INSERT OR REPLACE INTO vehicles VALUES (?,?,?,?,?,?)", vehicles)
+                cur.execute("COMMIT")
+            except BaseException:
+                cur.execute("ROLLBACK")
+                raise
+
+    def restore(self, state: MissionState) -> tuple[int, set[int]]:
+        """Load a previous run into ``state``; returns (last slot, vehicles already sent home)."""
+        with state._lock:
+            for r, c in self.db.execute("SELECT row, col FROM coverage"):
+                state.captured[r, c] = True
+            state.captures_seen |= {(s, i) for s, i in self.db.execute("SELECT sysid, image_index FROM captures")}
+            for n, slot, x, y, data, assoc, gain, present in self.db.execute("SELECT * FROM users"):
+                if n < len(state.gu_data):
+                    state.gu_slot[n], state.gu_pos[n] = slot, (x, y)
+                    state.gu_data[n] = min(state.gu_data[n], data)
+                    state.gu_assoc[n], state.gu_gain[n], state.gu_present[n] = assoc, gain, bool(present)
+                    state.gu_reported[n] = slot >= 0
+            rtl = set()
+            rows = self.db.execute("SELECT sysid, departed, rtl, target_row, target_col FROM vehicles")
+            for s, departed, home, tr, tc in rows:  # liveness is re-learnt live
+                if s in state.uavs:
+                    state.uavs[s].departed = bool(departed)
+                    if tr is not None:
+                        state.commanded[s] = (int(tr), int(tc))  # plan on from where it was sent
+                    if home:
+                        rtl.add(s)
+        return self.last_slot, rtl
+
+    def decisions(self) -> list[tuple]:
+        return self.db.execute("SELECT * FROM decisions ORDER BY slot, sysid").fetchall()
+
+    def slots(self) -> list[tuple]:
+        return self.db.execute("SELECT * FROM slots ORDER BY slot").fetchall()

@@ -1,0 +1,95 @@
+"""Every hyper-parameter of one training run, in one dataclass (CleanRL style).
+
+Torch-free, so that a checkpoint's configuration can be read, and a trained policy flown,
+without importing torch (policies/policy.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from policies.methods import METHODS
+from sim_bridge.mission import Mission
+
+
+@dataclass
+class Config:
+    """All hyper-parameters of one training run (the mission's [training] plus the method)."""
+
+    method: str
+    seed: int
+    episodes: int
+    gamma: float
+    softmax_tau: float
+    ema_alpha: float
+    lr_actor_critic: float
+    lr_step_weight: float
+    lr_dqn: float
+    replay_size: int
+    target_update_steps: int
+    batch_size: int
+    hidden: int
+    epsilon_start: float
+    epsilon_end: float
+    epsilon_decay_slots: int
+    delta_0: float
+    delta_beta: float
+    delta_min: float
+    delta_max: float
+    lambda_reward: float
+    lambda_deficit: float
+    lambda_episode: float
+    static_weight_cov: float
+    # Open choices (docs/PAPER.md), not in the mission because they are not the paper's.
+    # Increment rewards x H*W: a new cell is worth 1, so is 1/HW of the data. The literal "ratio"
+    # rewards (C(t), R(t) in [0, 1] every slot) are left unscaled: x H*W they make Q ~ 1000.
+    reward_scale: float = 100.0
+    learning_starts: int = 256  # transitions per UAV before the first update
+    alpha_noise: float = 0.1  # exploration of the episode-level actor
+    ac_updates: int = 20  # actor-critic gradient steps after each episode
+    ac_hidden: int = 32  # width of the episode-level actor's and critic's hidden layers
+    alpha_bounds: tuple[float, float] = (0.01, 0.99)  # exploration keeps alpha_k inside these
+    huber_delta: float = 1.0
+    grad_clip: float = 10.0
+    share_parameters: bool = False  # one decision module for all UAVs (not the paper's)
+    n_envs: int = 8  # environments stepped together by the learner (1: the paper's loop)
+    updates_per_step: int = 1  # DQN updates after each (batched) slot
+    # "termination": episodes run to the paper's termination (default: better at the paper's 300
+    # episodes, which then hold more slots to learn from); "completion": they end at T, and
+    # the slot that completes both thresholds pays each head what is left of its task, split
+    # over the UAVs (docs/PAPER.md), so that finishing sooner is always worth more.
+    train_until: str = "termination"
+    n_step: int = 1  # n-step returns; above 1, an episode's transitions enter the replay when it ends
+    eval_every: int = 10  # greedy evaluation period (episodes); 0 disables
+    eval_episodes: int = 10
+    eval_seed: int = 1_000_003  # never a training seed
+
+    @classmethod
+    def from_mission(cls, mission: Mission, method: str, seed: int = 0, **overrides: Any) -> Config:
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        t = mission.training
+        base = {f.name: getattr(t, f.name) for f in dataclasses.fields(cls) if hasattr(t, f.name)}
+        scale = float(mission.area.rows * mission.area.cols) if mission.task.reward == "increment" else 1.0
+        base.update(method=method, seed=seed, reward_scale=scale)
+        base.update(overrides)
+        cfg = cls(**base)
+        for name in ("lr_actor_critic", "lr_step_weight", "lr_dqn", "batch_size", "episodes", "n_envs"):
+            if not getattr(cfg, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(cfg, name)}")
+        return cfg
+
+    # which parts the method has
+    @property
+    def uses_eac(self) -> bool:
+        return self.method in ("hdwdrl", "hdwdrl-no-sws")
+
+    @property
+    def uses_step_net(self) -> bool:
+        return self.method in ("hdwdrl", "hdwdrl-no-eac")
+
+    @property
+    def conditions_on_weight(self) -> bool:
+        return self.method == "dynamic"

@@ -1,0 +1,604 @@
+"""HDWDRL (paper section III) and the baselines it is compared with, in one learner.
+
+Read top to bottom, CleanRL style: the networks, the agent, the learner that trains it, and
+the training loop. Three torch-free pieces live beside it, because the flying policy needs
+them without torch: every hyper-parameter in one dataclass (:class:`Config`,
+policies/config.py, from the mission's ``[training]`` table: section IV and Table II; the
+few the paper leaves open are marked there and discussed in docs/PAPER.md), the weighting
+(episode level, step level, fusion: policies/weighting.py), and how weights and Q-values
+become moves (policies/policy.py).
+
+The methods differ only where the paper says they differ:
+
+=================  ======================  =====================  ==========================
+method             episode weight w_ep      step weight w_st        fused weight w_t
+=================  ======================  =====================  ==========================
+``hdwdrl``         actor-critic alpha_k     net, self-supervised   (1-delta) w_ep + delta w_st
+``hdwdrl-no-eac``  fixed [0.5, 0.5]         net, self-supervised   (1-delta) w_ep + delta w_st
+``hdwdrl-no-sws``  actor-critic alpha_k     none                   w_ep
+``static``         fixed [w, 1-w]           none                   w_ep
+``dynamic``        none                     state+history rule     w_st, and Q sees w (Envelope)
+=================  ======================  =====================  ==========================
+
+All use the same multi-head Q-network (one head per task, each with its own Bellman
+target, eq. 8-9), the same replay, epsilon schedule and priority-ordered masked choice.
+Each UAV has its own decision module (its own Q and step-level networks), as the paper
+says; the M modules are stored as one batched ensemble so they train in one pass.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import itertools
+import json
+import math
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from policies.config import Config
+from policies.observation import GLOBAL_CONTEXT_DIM, EpisodeTracker, global_context, local_state_dim, local_states
+from policies.policy import LearnedPlanner, PolicyMixin
+from policies.rollout import run_episodes
+from policies.weighting import DynamicWeights, step_target
+from sim_bridge.mission import Mission
+from sim_bridge.world import N_ACTIONS, World
+
+
+# =============================================================================== networks
+class EnsembleLinear(nn.Module):
+    """K independent linear layers applied to K batches at once: (K, n, i) -> (K, n, o)."""
+
+    def __init__(self, k: int, i: int, o: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(i)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(k, i, o).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(k, 1, o).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+def _mlp(k: int, sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in itertools.pairwise(sizes):
+        layers += [EnsembleLinear(k, a, b), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])  # no activation after the last layer
+
+
+class MultiHeadQ(nn.Module):
+    """Shared backbone, one value head per task: Q(x) -> (K, n, 2 heads, 4 actions)."""
+
+    def __init__(self, k: int, obs_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.backbone = nn.Sequential(_mlp(k, [obs_dim, hidden, hidden]), nn.ReLU())
+        self.heads = nn.ModuleList([_mlp(k, [hidden, hidden // 2, N_ACTIONS]) for _ in range(2)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.backbone(x)
+        return torch.stack([head(h) for head in self.heads], dim=2)
+
+
+class StepWeightNet(nn.Module):
+    """f_xi: two ReLU layers on [x_t, g_t], temperature-scaled softmax -> w_t^st (K, n, 2)."""
+
+    def __init__(self, k: int, in_dim: int, hidden: int, tau: float) -> None:
+        super().__init__()
+        self.net = _mlp(k, [in_dim, hidden, hidden, 2])
+        self.tau = tau
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self.net(x) / self.tau, dim=-1)
+
+
+class EpisodeActor(nn.Module):
+    """f_phi: MLP with ReLU hidden layers and a sigmoid output, alpha_k = f_phi(s_k^ep)."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(4, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
+        )
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.net(s)).squeeze(-1)
+
+
+class EpisodeCritic(nn.Module):
+    """V_psi(s_k^ep, alpha_k): the value of running an episode with weight alpha_k."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(5, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
+        )
+
+    def forward(self, s: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([s, alpha.unsqueeze(-1)], dim=-1)).squeeze(-1)
+
+
+# =============================================================================== the agent
+class HdwdrlAgent(PolicyMixin, nn.Module):
+    """Everything a trained policy needs to act: Q ensemble, step-level net, episode actor.
+
+    How weights and Q-values become moves is :class:`~policies.policy.PolicyMixin`, shared
+    with the numpy policy that the evaluator and the service fly.
+    """
+
+    def __init__(self, cfg: Config, n_agents: int, obs_dim: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.n_agents = n_agents
+        self.obs_dim = obs_dim
+        k = 1 if cfg.share_parameters else n_agents
+        q_in = obs_dim + (2 if cfg.conditions_on_weight else 0)
+        self.q = MultiHeadQ(k, q_in, cfg.hidden)
+        self.step_net = (
+            StepWeightNet(k, obs_dim + GLOBAL_CONTEXT_DIM, cfg.hidden, cfg.softmax_tau) if cfg.uses_step_net else None
+        )
+        self.actor = EpisodeActor(cfg.ac_hidden) if cfg.uses_eac else None
+        self.critic = EpisodeCritic(cfg.ac_hidden) if cfg.uses_eac else None
+        # The last episode state of training: a deployed policy starts from it.
+        self.register_buffer("episode_state", torch.tensor([0.0, 0.0, 0.5, 0.5]))
+
+    @property
+    def has_step_net(self) -> bool:
+        return self.step_net is not None
+
+    # -- layout helpers: (B, M, D) numpy <-> (K, B*, D) torch ensemble batches
+    def _to_ens(self, x: np.ndarray) -> torch.Tensor:
+        t = torch.as_tensor(x, dtype=torch.float32).transpose(0, 1)  # (M, B, D)
+        if self.cfg.share_parameters:
+            t = t.reshape(1, -1, t.shape[-1])
+        return t
+
+    def _from_ens(self, t: torch.Tensor, b: int) -> torch.Tensor:
+        if self.cfg.share_parameters:
+            t = t.reshape(self.n_agents, b, *t.shape[2:])
+        return t.transpose(0, 1)  # (B, M, ...)
+
+    def episode_alpha(self, s_ep: np.ndarray, noise: float = 0.0, rng: np.random.Generator | None = None) -> float:
+        """alpha_k from the actor; fixed by the method when it has no episode level."""
+        if self.actor is None:
+            return self._fixed_alpha()
+        with torch.no_grad():
+            a = float(self.actor(torch.as_tensor(s_ep, dtype=torch.float32)))
+        if noise > 0 and rng is not None:
+            a = float(np.clip(a + noise * rng.standard_normal(), *self.cfg.alpha_bounds))
+        return a
+
+    def step_weights(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(B, M, 2) w_t^st from the step-level net for local states x (B, M, D) and g (B, 7)."""
+        b = x.shape[0]
+        inp = np.concatenate([x, np.broadcast_to(g[:, None, :], (b, self.n_agents, g.shape[-1]))], axis=-1)
+        with torch.no_grad():
+            return self._from_ens(self.step_net(self._to_ens(inp)), b).numpy().astype(np.float64)
+
+    def q_values(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(B, M, 2, 4) task-specific Q-values."""
+        b = x.shape[0]
+        inp = np.concatenate([x, w], axis=-1) if self.cfg.conditions_on_weight else x
+        with torch.no_grad():
+            return self._from_ens(self.q(self._to_ens(inp)), b).numpy()
+
+
+# =============================================================================== the learner
+class Replay:
+    """One ring buffer per UAV, every field packed in one (M, capacity, F) float32 array.
+
+    Sampling is then one gather per update instead of one per field; the fields are views
+    (slices) of the gathered block.
+    """
+
+    def __init__(self, m: int, capacity: int, obs_dim: int) -> None:
+        self.m, self.capacity, self.d = m, capacity, obs_dim
+        d = obs_dim
+        names = [("obs", d), ("next_obs", d), ("reward", 2), ("w", 2), ("next_w", 2)]
+        names += [("next_mask", N_ACTIONS), ("action", 1), ("done", 1), ("flown", 1)]
+        self.fields: dict[str, slice] = {}
+        at = 0
+        for name, width in names:
+            self.fields[name] = slice(at, at + width)
+            at += width
+        self.data = np.zeros((m, capacity, at), np.float32)
+        self.pos = 0
+        self.size = 0
+
+    def add(self, obs, action, reward, next_obs, done, w, next_w, next_mask, flown) -> None:
+        """Store B transitions per UAV; arguments are (B, M, ...) arrays (B = environments)."""
+        b = obs.shape[0]
+        idx = (self.pos + np.arange(b)) % self.capacity
+        f = self.fields
+        rows = np.empty((b, self.m, self.data.shape[-1]), np.float32)
+        rows[..., f["obs"]] = obs
+        rows[..., f["next_obs"]] = next_obs
+        rows[..., f["reward"]] = reward
+        rows[..., f["w"]] = w
+        rows[..., f["next_w"]] = next_w
+        rows[..., f["next_mask"]] = next_mask
+        rows[..., f["action"]] = action[..., None]
+        rows[..., f["done"]] = np.broadcast_to(np.asarray(done, np.float32).reshape(b, 1, 1), (b, self.m, 1))
+        rows[..., f["flown"]] = flown[..., None]
+        self.data[:, idx] = rows.transpose(1, 0, 2)
+        self.pos = int((self.pos + b) % self.capacity)
+        self.size = min(self.size + b, self.capacity)
+
+    def sample(self, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        idx = rng.integers(0, self.size, (self.m, n))
+        block = torch.from_numpy(self.data[np.arange(self.m)[:, None], idx])  # (M, n, F): one gather
+        out = {k: block[..., sl] for k, sl in self.fields.items()}
+        out["action"] = out["action"][..., 0].long()
+        out["next_mask"] = out["next_mask"] > 0.5
+        for k in ("done", "flown"):
+            out[k] = out[k][..., 0]
+        return out
+
+
+def epsilon_at(cfg: Config, slot: int) -> float:
+    """The paper's linear schedule eps_t = 1 - t / 7500 (1 - 0.0025), held at its end value."""
+    frac = min(slot / cfg.epsilon_decay_slots, 1.0)
+    return cfg.epsilon_start - frac * (cfg.epsilon_start - cfg.epsilon_end)
+
+
+def episode_return(mission: Mission, coverage: float, comm: float, completion_slot: int, slots: int) -> float:
+    """The episode-level critic's target: minus the completion time as a share of the budget.
+
+    A failed episode counts as the whole budget plus its shortfalls, so alpha is pushed toward
+    the weight that completes both tasks soonest (the objective P1).
+    """
+    budget = mission.slots_per_budget
+    if completion_slot > 0:
+        return -completion_slot / budget
+    short = max(0.0, mission.task.rho_c - coverage) + max(0.0, mission.task.rho_r - comm)
+    return -(max(slots, budget) / budget) - short
+
+
+class Learner:
+    """Trains an HdwdrlAgent online on ``cfg.n_envs`` environments stepped together.
+
+    Every slot, all environments act with the same networks (batched), every transition goes
+    to the replay, and ``cfg.updates_per_step`` DQN updates follow. An environment whose
+    episode ends is reset at once and starts its next episode with a fresh episode weight
+    alpha_k, so episodes overlap; the episode-level actor-critic and the EMA state s_k^ep are
+    updated once per finished episode, in the order they finish. With ``n_envs = 1`` this is
+    the paper's loop: one episode after another, one update per slot.
+    """
+
+    def __init__(self, mission: Mission, cfg: Config) -> None:
+        self.mission, self.cfg = mission, cfg
+        self.M = mission.uav.count
+        self.B = cfg.n_envs
+        self.obs_dim = local_state_dim(mission)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.agent = HdwdrlAgent(cfg, self.M, self.obs_dim)
+        q_in = self.obs_dim + (2 if cfg.conditions_on_weight else 0)
+        self.target_q = MultiHeadQ(1 if cfg.share_parameters else self.M, q_in, cfg.hidden)
+        self.target_q.load_state_dict(self.agent.q.state_dict())
+        for p in self.target_q.parameters():
+            p.requires_grad_(False)
+        self.q_opt = torch.optim.Adam(self.agent.q.parameters(), lr=cfg.lr_dqn, fused=True)
+        self.step_opt = (
+            torch.optim.Adam(self.agent.step_net.parameters(), lr=cfg.lr_step_weight, fused=True)
+            if self.agent.step_net
+            else None
+        )
+        if self.agent.actor is not None:
+            self.actor_opt = torch.optim.Adam(self.agent.actor.parameters(), lr=cfg.lr_actor_critic, fused=True)
+            self.critic_opt = torch.optim.Adam(self.agent.critic.parameters(), lr=cfg.lr_actor_critic, fused=True)
+        self.replay = Replay(self.M, cfg.replay_size, self.obs_dim)
+        if cfg.train_until not in ("termination", "completion"):
+            raise ValueError(f"train_until must be 'termination' or 'completion', got {cfg.train_until!r}")
+        self.world = World(mission, self.B, seed=cfg.seed, stop_at_completion=cfg.train_until == "completion")
+        self.tracker = EpisodeTracker(cfg.ema_alpha)
+        self.dyn = DynamicWeights(self.B, cfg.ema_alpha)
+        self.episode_buffer: list[tuple[np.ndarray, float, float]] = []
+        self.slots = 0  # environment slots, summed over environments (the epsilon schedule's clock)
+        self.updates = 0
+        # per-environment episode bookkeeping
+        self.s_ep = np.zeros((self.B, 4), np.float32)
+        self.alpha = np.zeros(self.B)
+        self._w_cov = np.zeros(self.B)
+        self._traj: list[list[tuple]] = [[] for _ in range(self.B)]  # n-step: each episode so far
+        self._q_losses: list[float] = []
+        self._step_losses: list[float] = []
+        self._start(np.ones(self.B, bool))
+        self.x = local_states(self.world.state, mission)
+        self.wt = self._weights(self.x)
+
+    # -- one DQN update, both heads with their own Bellman targets
+    def _q_update(self) -> float:
+        cfg, b = self.cfg, self.replay.sample(self.cfg.batch_size, self.rng)
+        share = cfg.share_parameters
+
+        def ens(t: torch.Tensor) -> torch.Tensor:  # (M, n, ...) -> ensemble layout
+            return t.reshape(1, -1, *t.shape[2:]) if share else t
+
+        def back(t: torch.Tensor) -> torch.Tensor:
+            return t.reshape(self.M, -1, *t.shape[2:]) if share else t
+
+        obs, nxt = b["obs"], b["next_obs"]
+        if cfg.conditions_on_weight:
+            obs, nxt = torch.cat([obs, b["w"]], -1), torch.cat([nxt, b["next_w"]], -1)
+        q = back(self.agent.q(ens(obs)))  # (M, n, 2, 4)
+        q_a = q.gather(3, b["action"][:, :, None, None].expand(-1, -1, 2, 1)).squeeze(3)
+        with torch.no_grad():
+            # a* = the action the fused-weight policy would take in x' (eq. 8-9: Q under pi).
+            q_next = back(self.agent.q(ens(nxt)))
+            scal = torch.einsum("mnh,mnha->mna", b["next_w"], q_next).masked_fill(~b["next_mask"], -1e9)
+            a_star = scal.argmax(-1)
+            q_tgt = back(self.target_q(ens(nxt))).gather(3, a_star[:, :, None, None].expand(-1, -1, 2, 1)).squeeze(3)
+            y = b["reward"] + cfg.gamma**cfg.n_step * (1 - b["done"])[..., None] * q_tgt
+        # A UAV with no legal move held its cell whatever it "chose": that sample teaches nothing
+        # about the action stored, so it is left out of the loss.
+        per = F.smooth_l1_loss(q_a, y, beta=cfg.huber_delta, reduction="none").sum(-1)  # (M, n), both heads
+        flown = b["flown"]
+        loss = (per * flown).sum() / flown.sum().clamp(min=1.0)
+        self.q_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.agent.q.parameters(), cfg.grad_clip, foreach=True)
+        self.q_opt.step()
+        self.updates += 1
+        if self.updates % cfg.target_update_steps == 0:
+            self.target_q.load_state_dict(self.agent.q.state_dict())
+        return float(loss.detach())
+
+    def _step_update(self, x: np.ndarray, g: np.ndarray, target: np.ndarray) -> float:
+        """L_xi = ||w_st - w_target||^2 on this slot's samples (online, self-supervised)."""
+        inp = np.concatenate([x, np.broadcast_to(g[:, None, :], (x.shape[0], self.M, g.shape[-1]))], axis=-1)
+        w_st = self.agent._from_ens(self.agent.step_net(self.agent._to_ens(inp)), x.shape[0])
+        loss = ((w_st - torch.as_tensor(target, dtype=torch.float32)) ** 2).sum(-1).mean()
+        self.step_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.step_opt.step()
+        return float(loss.detach())
+
+    def _episode_update(self, s_ep: np.ndarray, alpha: float, ret: float) -> tuple[float, float]:
+        """Critic regresses the episode return; the actor climbs V(s, f_phi(s))."""
+        self.episode_buffer.append((s_ep, alpha, ret))
+        s = torch.as_tensor(np.array([e[0] for e in self.episode_buffer]), dtype=torch.float32)
+        a = torch.as_tensor([e[1] for e in self.episode_buffer], dtype=torch.float32)
+        r = torch.as_tensor([e[2] for e in self.episode_buffer], dtype=torch.float32)
+        c_loss = a_loss = torch.tensor(0.0)
+        for _ in range(self.cfg.ac_updates):
+            c_loss = F.mse_loss(self.agent.critic(s, a), r)
+            self.critic_opt.zero_grad(set_to_none=True)
+            c_loss.backward()
+            self.critic_opt.step()
+            a_loss = -self.agent.critic(s, self.agent.actor(s)).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            a_loss.backward()
+            self.actor_opt.step()
+        return float(c_loss.detach()), float(a_loss.detach())
+
+    def _weights(self, x: np.ndarray, fold: bool = True) -> np.ndarray:
+        st = self.world.state
+        dyn = self.dyn.weights(st.coverage, st.comm_ratio, fold) if self.cfg.method == "dynamic" else None
+        return self.agent.weights(x, st.coverage, st.comm_ratio, self.alpha, dyn)
+
+    def _start(self, envs: np.ndarray) -> None:
+        """New episodes in ``envs``: the world, the dynamic baseline's history, alpha_k from s_k^ep."""
+        self.world.reset(envs=envs)
+        self.dyn.reset(envs)
+        for b in np.nonzero(envs)[0]:
+            self.s_ep[b] = self.tracker.state()
+            self.alpha[b] = self.agent.episode_alpha(self.s_ep[b], self.cfg.alpha_noise, self.rng)
+        self._w_cov[envs] = 0.0
+
+    def _finish(self, b: int) -> dict[str, float]:
+        """Close environment b's episode: episode-level update, EMA state, the episode's row."""
+        w = self.world
+        done_t = int(w.completion_slot[b])
+        cov_t = float(w.at_completion[b, 0]) if done_t > 0 else float(w.state.coverage[b])
+        comm_t = float(w.at_completion[b, 1]) if done_t > 0 else float(w.state.comm_ratio[b])
+        slots = int(w.state.t[b])
+        ret = episode_return(self.mission, cov_t, comm_t, done_t, slots)
+        c_loss = a_loss = float("nan")
+        if self.agent.actor is not None:
+            c_loss, a_loss = self._episode_update(self.s_ep[b], float(self.alpha[b]), ret)
+        self.tracker.update(cov_t, comm_t, float(self.alpha[b]))
+        self.agent.episode_state.copy_(torch.as_tensor(self.tracker.state()))
+        row = {
+            "coverage": cov_t,
+            "communication": comm_t,
+            "completion_slot": done_t,
+            "success": float(done_t > 0),
+            "slots": slots,
+            "epsilon": epsilon_at(self.cfg, self.slots),
+            "alpha": float(self.alpha[b]),
+            "w_cov_mean": float(self._w_cov[b] / max(slots, 1)),
+            "loss_q": float(np.mean(self._q_losses)) if self._q_losses else float("nan"),
+            "loss_step": float(np.mean(self._step_losses)) if self._step_losses else float("nan"),
+            "loss_critic": c_loss,
+            "loss_actor": a_loss,
+            "episode_return": ret,
+        }
+        return row
+
+    def step(self) -> list[dict[str, float]]:
+        """One slot in every environment: act, store, learn. Returns the rows of finished episodes."""
+        cfg, w, st = self.cfg, self.world, self.world.state
+        x, wt = self.x, self.wt
+        eps = epsilon_at(cfg, self.slots)
+        cov0, comm0 = st.coverage.copy(), st.comm_ratio.copy()
+        actions = self.agent.decide(w.decide, x, wt, eps, self.rng)
+        res = w.step(actions)
+        self.slots += self.B
+        self._w_cov += wt[:, :, 0].mean(axis=1)
+        reward = res.reward * cfg.reward_scale  # (B, M, 2)
+        if cfg.train_until == "completion" and self.mission.task.reward == "increment":
+            done_now = res.done & (w.completion_slot == st.t)  # completed in this very slot
+            if done_now.any():
+                left = np.stack([1 - st.coverage, 1 - st.comm_ratio], -1).clip(0) * (cfg.reward_scale / self.M)
+                reward = reward + np.where(done_now[:, None, None], left[:, None, :], 0.0)
+        x2 = local_states(st, self.mission)
+        wt2 = self._weights(x2)
+        mask2 = w.slot_start_masks()
+        flown = (~res.hovered).astype(np.float32)
+        if cfg.n_step == 1:
+            self.replay.add(x, actions, reward, x2, res.done.astype(np.float32), wt, wt2, mask2, flown)
+        else:
+            self._store_n_step(x, actions, reward, x2, res.done, wt, wt2, mask2, flown)
+        if self.agent.step_net is not None:
+            w_ep = np.stack([self.alpha, 1 - self.alpha], -1)[:, None, :]
+            tgt = step_target(cfg, reward, cov0[:, None], comm0[:, None], w_ep)
+            self._step_losses.append(self._step_update(x, global_context(cov0, comm0, self.alpha), tgt))
+        if self.replay.size >= cfg.learning_starts:
+            for _ in range(cfg.updates_per_step):
+                self._q_losses.append(self._q_update())
+        rows = []
+        if res.done.any():
+            for b in np.nonzero(res.done)[0]:
+                rows.append(self._finish(int(b)))
+            self._q_losses, self._step_losses = [], []
+            self._start(res.done)
+            x2 = local_states(st, self.mission)
+            wt2 = self._weights(x2, fold=False)  # the slot's progress is already folded in
+        self.x, self.wt = x2, wt2
+        return rows
+
+    def _store_n_step(self, x, actions, reward, x2, done, wt, wt2, mask2, flown) -> None:
+        """Keep each environment's episode; when it ends, store its n-step transitions.
+
+        Transition t gets y = sum_{k<n} gamma^k r_{t+k} + gamma^n Q(x_{t+n}) (each head), cut at
+        the episode's end, where it is terminal. The replay keeps its layout: the stored reward
+        is the n-step sum and the Bellman update discounts the stored next state by gamma^n.
+        """
+        n, g = self.cfg.n_step, self.cfg.gamma
+        for b in range(self.B):
+            self._traj[b].append((x[b], actions[b], reward[b], x2[b], wt[b], wt2[b], mask2[b], flown[b]))
+            if not done[b]:
+                continue
+            tr = self._traj[b]
+            L = len(tr)
+            obs, act, rew, nxt, w, w2, mk, fl = (np.stack(v) for v in zip(*tr, strict=True))
+            disc = g ** np.arange(n)
+            ret = np.zeros_like(rew)
+            for k in range(min(n, L)):  # ret[t] = sum_k gamma^k rew[t + k], within the episode
+                ret[: L - k] += disc[k] * rew[k:]
+            j = np.minimum(np.arange(L) + n - 1, L - 1)  # the last transition inside the window
+            term = (np.arange(L) + n - 1 >= L - 1).astype(np.float32)
+            self.replay.add(obs, act, ret, nxt[j], term, w, w2[j], mk[j], fl)
+            self._traj[b] = []
+
+
+# =============================================================================== training loop
+@dataclass
+class TrainResult:
+    agent: HdwdrlAgent  # after the last episode
+    episodes: list[dict[str, float]] = field(default_factory=list)
+    evaluations: list[dict[str, float]] = field(default_factory=list)
+    wall_s: float = 0.0
+    slots: int = 0
+    best: HdwdrlAgent | None = None  # the agent at its best greedy evaluation
+    best_episode: int = 0
+
+
+def _eval_key(e: dict[str, float]) -> tuple[float, float]:
+    """Order greedy evaluations: more successes first, then a shorter mean T."""
+    t = e["completion_slot"]
+    return (e["success_rate"], -t if math.isfinite(t) else -math.inf)
+
+
+def greedy_evaluation(agent: HdwdrlAgent, mission: Mission, episodes: int, seed: int) -> dict[str, float]:
+    """Greedy (epsilon = 0) batched episodes on seeds the training never sees."""
+    m = run_episodes(mission, LearnedPlanner(agent, mission), episodes, seed).means()
+    del m["collisions"]
+    return m
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _episodes(learner: Learner, n: int):
+    """(k, row) for the first n episodes to finish, k = 1..n, in the order they finish."""
+    k = 0
+    while k < n:
+        for row in learner.step():
+            k += 1
+            yield k, row
+            if k == n:
+                return
+
+
+def train(
+    mission: Mission,
+    cfg: Config,
+    out_dir: Path | None = None,
+    progress: bool = True,
+    on_episode: Callable[[int, dict[str, float]], None] | None = None,
+) -> TrainResult:
+    """Train one method for ``cfg.episodes`` episodes; write CSV, TensorBoard and checkpoints."""
+    from tqdm import tqdm
+
+    seed_everything(cfg.seed)
+    torch.set_num_threads(1)  # small networks: threads cost more than they give, and break bit-reproducibility
+    learner = Learner(mission, cfg)
+    result = TrainResult(agent=learner.agent)
+    writer = csv_file = csv_writer = None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out_dir / "tb"))
+        csv_file = open(out_dir / "episodes.csv", "w", newline="")  # noqa: SIM115 - closed below
+        (out_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    best_eval: dict[str, float] = {}
+    t0 = time.perf_counter()
+    bar = tqdm(total=cfg.episodes, desc=cfg.method, unit="ep", disable=not progress)
+    try:
+        for k, finished in _episodes(learner, cfg.episodes):
+            bar.update(1)
+            row = {"episode": k, **finished}
+            if cfg.eval_every and (k % cfg.eval_every == 0 or k == cfg.episodes):
+                ev = greedy_evaluation(learner.agent, mission, cfg.eval_episodes, cfg.eval_seed)
+                result.evaluations.append({"episode": k, **ev})
+                if result.best is None or _eval_key(ev) > _eval_key(best_eval):
+                    best_eval = ev
+                    result.best = copy.deepcopy(learner.agent)
+                    result.best_episode = k
+                row.update({f"eval_{key}": v for key, v in ev.items()})
+            row["wall_s"] = time.perf_counter() - t0
+            result.episodes.append(row)
+            if csv_file is not None:
+                if csv_writer is None:
+                    keys = list(row) + [
+                        f"eval_{k2}" for k2 in ("success_rate", "coverage", "communication", "completion_slot")
+                    ]
+                    csv_writer = csv.DictWriter(csv_file, fieldnames=list(dict.fromkeys(keys)), restval="")
+                    csv_writer.writeheader()
+                csv_writer.writerow(row)
+                csv_file.flush()
+            if writer is not None:
+                for key, v in row.items():
+                    if key != "episode" and isinstance(v, int | float) and math.isfinite(v):
+                        writer.add_scalar(key, v, k)
+            bar.set_postfix(
+                C=f"{row['coverage']:.2f}",
+                R=f"{row['communication']:.2f}",
+                T=row["completion_slot"],
+                eps=f"{row['epsilon']:.2f}",
+            )
+            if on_episode is not None:
+                on_episode(k, row)
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+        if csv_file is not None:
+            csv_file.close()
+    result.wall_s = time.perf_counter() - t0
+    result.slots = learner.slots
+    return result

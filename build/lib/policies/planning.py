@@ -1,0 +1,213 @@
+"""The planner protocol: fleet state and legal-move masks in, one move per UAV out.
+
+Every planner of the project — the reference planners (``policies.reference``), the learned
+policies (``policies.policy.LearnedPlanner``) and a user's own — implements :class:`Planner`
+and sees the mission through a :class:`PlanningView`. Two things provide that view: the
+batched world model (:class:`~sim_bridge.world.World`, B episodes at once, what ``planner
+evaluate`` and training run) and :class:`FleetView` (B = 1, the fleet as the service knows it
+from telemetry, what ``planner serve`` and ``planner demo`` fly). So a planner written once
+runs offline and in service unchanged; docs/PLANNERS.md is the user's guide.
+
+:func:`make_planner` is the one place a name (``--method``) or a checkpoint (``--policy``)
+becomes a planner, for every command.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from sim_bridge.mission import Mission
+from sim_bridge.world import MOVES, Chooser, FleetState, decide_sequential
+
+
+@runtime_checkable
+class PlanningView(Protocol):
+    """What a planner may read: the mission, its sizes, the fleet state, and the masked decision.
+
+    ``state`` holds B environments (B = 1 in service); ``decide(choose)`` calls
+    ``choose(m, mask)`` for UAV m = 0..M-1 in priority order with the (B, 4) bool mask of its
+    legal moves (on the grid, no collision with the UAVs decided before it) and returns the
+    (B, M) moves. Deciding through it is what makes every planner collision-free.
+    """
+
+    mission: Mission
+    state: FleetState
+    B: int  # environments
+    M: int  # UAVs
+    N: int  # users
+    H: int  # grid rows
+    W: int  # grid columns
+    cell_m: float
+    capacity: int  # sub-channels (per UAV, or for the fleet: mission.channel.subchannel_scope)
+
+    def decide(self, choose: Chooser) -> np.ndarray: ...
+
+
+class Planner:
+    """Base class of every planner: ``reset(view)`` once per mission, ``act(view)`` once per slot.
+
+    ``act`` returns the (B, M) int moves (0 north, 1 south, 2 east, 3 west), normally the
+    result of ``view.decide(choose)``; a move the mask forbids is not flown (the UAV holds).
+    ``weights``, when a planner sets it in ``act``, is the (B, M, 2) task weighting
+    [w_cov, w_comm] it used; the service publishes it with each plan.
+    """
+
+    name = "planner"
+    weights: np.ndarray | None = None
+
+    def reset(self, view: PlanningView) -> None:
+        """Called once before the first ``act`` (after ``World.reset()``, or at service start)."""
+
+    def act(self, view: PlanningView) -> np.ndarray:
+        raise NotImplementedError
+
+
+class FleetView:
+    """A :class:`PlanningView` of one fleet (B = 1) from the service's fleet state.
+
+    ``can_fly`` (1, M): the planner may command the UAV this slot; ``blocking`` (1, M): it
+    occupies its cell in the air. ``masks`` records the mask each UAV was given, so the
+    service can tell a flown move from a refused one.
+    """
+
+    def __init__(self, mission: Mission, state: FleetState, can_fly: np.ndarray, blocking: np.ndarray) -> None:
+        self.mission, self.state = mission, state
+        self.can_fly, self.blocking = can_fly, blocking
+        self.B, self.M = state.cell.shape[:2]
+        self.N = state.gu_pos.shape[1]
+        self.H, self.W = mission.area.rows, mission.area.cols
+        self.cell_m = mission.area.cell_m
+        self.capacity = mission.channel.subchannels
+        self.masks = np.zeros((self.B, self.M, len(MOVES)), bool)
+
+    def decide(self, choose: Chooser) -> np.ndarray:
+        def recording(m: int, mask: np.ndarray) -> np.ndarray:
+            self.masks[:, m] = mask
+            return choose(m, mask)
+
+        return decide_sequential(
+            self.state.cell, self.blocking, self.can_fly, (self.H, self.W), recording, self.mission.uav.initial_cell
+        )
+
+
+def move_toward(view: PlanningView, m: int, mask: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(B,) the legal move that brings UAV m closest (Manhattan) to ``target`` (B, 2) cells (row, col).
+
+    The helper most planners need inside ``choose``; where no move is legal the answer is
+    ignored (the UAV holds).
+    """
+    nxt = view.state.cell[:, m, None, :] + MOVES[None]  # (B, 4, 2)
+    dist = np.abs(nxt - np.asarray(target)[:, None, :]).sum(-1)
+    return np.where(mask, -dist, -np.inf).argmax(axis=1)
+
+
+class PlannerError(ValueError):
+    """A ``--method`` or ``--policy`` that names no usable planner; the CLI prints it as one line."""
+
+
+def planner_names() -> list[str]:
+    """Every name ``--method`` accepts: the reference planners, then the learned methods."""
+    from policies.methods import METHODS
+    from policies.reference import PLANNERS
+
+    return [*sorted(PLANNERS), *METHODS]
+
+
+def _load_custom(spec: str) -> Any:
+    """``package.module:Name`` or ``path/to/file.py:Name`` -> the object it names."""
+    where, _, attr = spec.rpartition(":")
+    try:
+        if where.endswith(".py"):
+            path = Path(where)
+            if not path.is_file():
+                raise PlannerError(f"{where}: no such file")
+            mod_name = f"_planner_{path.stem}"
+            loader = importlib.util.spec_from_file_location(mod_name, path)
+            module = importlib.util.module_from_spec(loader)  # type: ignore[arg-type]
+            sys.modules[mod_name] = module
+            loader.loader.exec_module(module)  # type: ignore[union-attr]
+        else:
+            module = importlib.import_module(where)
+    except PlannerError:
+        raise
+    except Exception as exc:  # the user's code: any error is theirs, reported in one line
+        raise PlannerError(f"cannot load planner {spec!r}: {exc.__class__.__name__}: {exc}") from None
+    if not hasattr(module, attr):
+        raise PlannerError(f"{where} has no {attr!r}")
+    return getattr(module, attr)
+
+
+def as_planner(obj: Any, mission: Mission) -> Planner:
+    """A planner from a planner, or from a trained agent (numpy or torch), which flies greedily."""
+    if hasattr(obj, "act"):
+        return obj
+    from policies.policy import LearnedPlanner, PolicyMixin
+
+    if isinstance(obj, PolicyMixin):
+        return LearnedPlanner(obj, mission)
+    raise TypeError(f"not a planner: {obj!r}")
+
+
+def make_planner(
+    mission: Mission, method: str | None = None, policy: str | Path | None = None, seed: int = 0
+) -> tuple[Planner, dict[str, Any]]:
+    """The planner a command flies, and what it is: ``{"method": ..., "policy": path or None}``.
+
+    ``method``: a reference planner, a learned method (its shipped checkpoint for ``mission``
+    unless ``policy`` is given) or ``MODULE:NAME`` / ``FILE.py:NAME`` naming a planner class,
+    factory or instance (a class or factory is called with ``mission`` and ``seed`` if it
+    takes them). ``policy``: a checkpoint; it must have been trained for ``mission``
+    (:class:`~policies.errors.CheckpointError` otherwise). No argument: the mission's shipped
+    HDWDRL policy.
+    """
+    from policies.methods import METHODS
+    from policies.reference import PLANNERS
+    from policies.reference import make_planner as make_reference
+
+    if method is not None and ":" in method:
+        if policy is not None:
+            raise PlannerError("give --method MODULE:NAME or --policy, not both")
+        obj = _load_custom(method)
+        if isinstance(obj, type) or (callable(obj) and not hasattr(obj, "act")):
+            obj = _call_factory(obj, mission, seed)
+        if not hasattr(obj, "act"):
+            raise PlannerError(f"{method!r} is not a planner (it has no act(view) method)")
+        return obj, {"method": getattr(obj, "name", method), "policy": None}
+    if method in PLANNERS:
+        if policy is not None:
+            raise PlannerError(f"--method {method} is a reference planner; it takes no --policy")
+        return make_reference(method, seed=seed), {"method": method, "policy": None}
+    if method is not None and method not in METHODS:
+        raise PlannerError(f"unknown method {method!r}; choose from {', '.join(planner_names())} or MODULE:NAME")
+    # The numpy policy: importing torch would be most of a command's time (policies/policy.py).
+    from policies import checkpoint
+    from policies.policy import LearnedPlanner
+
+    path = policy or checkpoint.shipped(mission, method or "hdwdrl")
+    if policy is None and not checkpoint.paths(path)[0].exists():
+        raise PlannerError(f"no shipped {method} policy for mission '{mission.mission.name}'; give --policy PATH")
+    agent, info = checkpoint.load_policy(path, mission)
+    if method is not None and method != info["method"]:
+        raise PlannerError(f"{path} is a {info['method']} policy, not {method}")
+    return LearnedPlanner(agent, mission), {"method": info["method"], "policy": str(path)}
+
+
+def _call_factory(factory: Any, mission: Mission, seed: int) -> Any:
+    """Call a user's planner class or factory with the arguments it declares (mission, seed)."""
+    import inspect
+
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        params = {}
+    kwargs = {k: v for k, v in (("mission", mission), ("seed", seed)) if k in params}
+    try:
+        return factory(**kwargs)
+    except Exception as exc:
+        raise PlannerError(f"cannot create planner {factory!r}: {exc.__class__.__name__}: {exc}") from None

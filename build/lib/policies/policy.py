@@ -1,0 +1,196 @@
+"""A trained HDWDRL policy as it acts: fused weights, scalarised Q, priority-ordered choice.
+
+Two implementations share :class:`PolicyMixin`, the part that turns Q-values and step
+weights into moves: :class:`~policies.hdwdrl.HdwdrlAgent` (torch, what the learner trains)
+and :class:`NumpyPolicy` (numpy, what ``planner evaluate`` and ``planner serve`` fly). The
+numpy one exists because a policy this small costs far less to run than torch costs to
+import (about 1 s) and to call (tens of microseconds per operator), and a service that
+decides every slot should not carry torch's threads; it is built from the same weights and
+agrees with the torch forward pass to float32 rounding (tests/test_policy.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from policies.config import Config
+from policies.observation import global_context, local_states
+from policies.planning import Planner, PlanningView
+from policies.weighting import DynamicWeights, fuse, mixing_coefficient
+from sim_bridge.mission import Mission
+from sim_bridge.world import Chooser
+
+
+class PolicyMixin:
+    """Weights and moves from ``q_values``, ``step_weights`` and ``episode_alpha``.
+
+    A subclass provides ``cfg``, ``n_agents``, ``has_step_net`` and those three methods.
+    """
+
+    cfg: Config
+    n_agents: int
+    has_step_net: bool
+
+    def q_values(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def step_weights(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _fixed_alpha(self) -> float:
+        """alpha_k of a method without an episode level."""
+        return self.cfg.static_weight_cov if self.cfg.method == "static" else 0.5
+
+    def weights(
+        self,
+        x: np.ndarray,
+        coverage: np.ndarray,
+        comm: np.ndarray,
+        alpha: float | np.ndarray,
+        dyn: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(B, M, 2) fused weights w_t = [w_cov, w_comm] for every UAV in every environment."""
+        b = x.shape[0]
+        a = np.asarray(alpha, np.float64).reshape(-1, 1)  # one alpha_k, or one per environment
+        w_ep = np.broadcast_to(np.concatenate([a, 1 - a], -1)[:, None, :], (b, self.n_agents, 2))
+        if self.cfg.method == "dynamic":
+            return np.broadcast_to(dyn[:, None, :], (b, self.n_agents, 2)).copy()
+        if not self.has_step_net:
+            return w_ep.copy()
+        w_st = self.step_weights(x, global_context(coverage, comm, alpha))
+        return fuse(w_ep, w_st, mixing_coefficient(self.cfg, coverage, comm)[:, None])
+
+    def decide(
+        self,
+        decide_fn: Callable[[Chooser], np.ndarray],
+        x: np.ndarray,
+        w: np.ndarray,
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
+        """Priority-ordered epsilon-greedy choice on the scalarised Q = <w_t, Q_heads>.
+
+        ``decide_fn(choose)`` runs the priority order with masks: ``World.decide`` in training,
+        :func:`~policies.actions.decide_sequential` on the service's fleet state.
+        """
+        q = self.q_values(x, w)
+        scalar = np.einsum("bmh,bmha->bma", w, q)
+
+        def choose(m: int, mask: np.ndarray) -> np.ndarray:
+            s = np.where(mask, scalar[:, m], -np.inf)
+            a = s.argmax(axis=1)
+            if epsilon > 0 and rng is not None:
+                explore = rng.random(len(a)) < epsilon
+                if explore.any():
+                    rand = np.where(mask, rng.random(mask.shape), -1.0).argmax(axis=1)
+                    a = np.where(explore, rand, a)
+            return a
+
+        return decide_fn(choose)
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0.0, out=x)
+
+
+class NumpyPolicy(PolicyMixin):
+    """The greedy policy of a trained agent in numpy, built from its state dict.
+
+    Layers follow the torch modules of policies/hdwdrl.py: an ensemble layer is
+    ``x (K, n, i) @ W (K, i, o) + b (K, 1, o)``; the Q backbone has two ReLU layers, each head
+    a ReLU layer and a linear one; the step-level net two ReLU layers, a linear one and a
+    softmax at temperature tau; the episode actor a plain MLP with a sigmoid.
+    """
+
+    def __init__(self, cfg: Config, n_agents: int, obs_dim: int, state: dict[str, np.ndarray]) -> None:
+        self.cfg, self.n_agents, self.obs_dim = cfg, n_agents, obs_dim
+        f32 = {k: np.ascontiguousarray(v, np.float32) for k, v in state.items()}
+        self._backbone = [(f32[f"q.backbone.0.{i}.weight"], f32[f"q.backbone.0.{i}.bias"]) for i in (0, 2)]
+        self._heads = [
+            [(f32[f"q.heads.{h}.{i}.weight"], f32[f"q.heads.{h}.{i}.bias"]) for i in (0, 2)] for h in range(2)
+        ]
+        self.has_step_net = "step_net.net.0.weight" in f32
+        self._step = [(f32[f"step_net.net.{i}.weight"], f32[f"step_net.net.{i}.bias"]) for i in (0, 2, 4)] if (
+            self.has_step_net
+        ) else []  # fmt: skip
+        self._actor = [(f32[f"actor.net.{i}.weight"], f32[f"actor.net.{i}.bias"]) for i in (0, 2, 4)] if (
+            "actor.net.0.weight" in f32
+        ) else []  # fmt: skip
+        self.episode_state = np.asarray(state["episode_state"], np.float32)
+
+    # -- (B, M, D) <-> (K, n, D) ensemble batches, as HdwdrlAgent._to_ens / _from_ens
+    def _to_ens(self, x: np.ndarray) -> np.ndarray:
+        t = np.ascontiguousarray(np.asarray(x, np.float32).transpose(1, 0, 2))
+        return t.reshape(1, -1, t.shape[-1]) if self.cfg.share_parameters else t
+
+    def _from_ens(self, t: np.ndarray, b: int) -> np.ndarray:
+        if self.cfg.share_parameters:
+            t = t.reshape(self.n_agents, b, *t.shape[2:])
+        return t.swapaxes(0, 1)
+
+    @staticmethod
+    def _layer(x: np.ndarray, wb: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        return np.matmul(x, wb[0]) + wb[1]
+
+    def q_values(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(B, M, 2, 4) task-specific Q-values."""
+        b = x.shape[0]
+        inp = np.concatenate([x, w], axis=-1) if self.cfg.conditions_on_weight else x
+        h = self._to_ens(inp)
+        for wb in self._backbone:
+            h = _relu(self._layer(h, wb))
+        heads = [self._layer(_relu(self._layer(h, first)), last) for first, last in self._heads]
+        return self._from_ens(np.stack(heads, axis=2), b)
+
+    def step_weights(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(B, M, 2) w_t^st from the step-level net for local states x (B, M, D) and g (B, 7)."""
+        b = x.shape[0]
+        inp = np.concatenate([x, np.broadcast_to(g[:, None, :], (b, self.n_agents, g.shape[-1]))], axis=-1)
+        h = self._to_ens(inp)
+        for wb in self._step[:-1]:
+            h = _relu(self._layer(h, wb))
+        z = self._layer(h, self._step[-1]) / np.float32(self.cfg.softmax_tau)
+        z = np.exp(z - z.max(axis=-1, keepdims=True))
+        return self._from_ens(z / z.sum(axis=-1, keepdims=True), b).astype(np.float64)
+
+    def episode_alpha(self, s_ep: np.ndarray) -> float:
+        """alpha_k = f_phi(s_ep); fixed by the method when it has no episode level."""
+        if not self._actor:
+            return self._fixed_alpha()
+        h = np.asarray(s_ep, np.float32)
+        for wb in self._actor[:-1]:
+            h = np.maximum(h @ wb[0].T + wb[1], 0.0)
+        z = float((h @ self._actor[-1][0].T + self._actor[-1][1])[0])
+        return float(1.0 / (1.0 + np.exp(-z)))
+
+
+class LearnedPlanner(Planner):
+    """A trained agent as a planner: ``act(view)`` is the greedy policy, batched over B.
+
+    ``agent`` is a :class:`NumpyPolicy` or a torch :class:`~policies.hdwdrl.HdwdrlAgent`. The
+    same object flies offline (``view`` a World) and in service (a FleetView), so what the
+    policy sees in training is what it sees in flight; ``weights`` keeps the last w_t.
+    """
+
+    def __init__(self, agent: PolicyMixin, mission: Mission, name: str | None = None) -> None:
+        self.agent = agent
+        self.mission = mission
+        self.name = name or agent.cfg.method
+        self.alpha = agent.episode_alpha(np.asarray(agent.episode_state, np.float32))
+        self._dyn = DynamicWeights(1, agent.cfg.ema_alpha)
+
+    def reset(self, view: PlanningView) -> None:
+        self._dyn = DynamicWeights(view.B, self.agent.cfg.ema_alpha)
+
+    def act(self, view: PlanningView) -> np.ndarray:
+        s = view.state
+        x = local_states(s, self.mission)
+        # R(t) is in [0, 1] in the world model; the service's estimate from user reports is
+        # clipped to the same range so the policy never sees a value it was not trained on.
+        cov, comm = s.coverage, np.clip(s.comm_ratio, 0.0, 1.0)
+        dyn = self._dyn.weights(cov, comm) if self.agent.cfg.method == "dynamic" else None
+        w = self.agent.weights(x, cov, comm, self.alpha, dyn)
+        self.weights = w
+        return self.agent.decide(view.decide, x, w)

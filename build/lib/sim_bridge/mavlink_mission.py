@@ -1,0 +1,426 @@
+"""The vehicle side of the MAVLink mission protocol (https://mavlink.io/en/services/mission.html).
+
+Modelled on PX4's ``MavlinkMissionManager`` where the protocol leaves room:
+
+* Upload: MISSION_COUNT -> MISSION_REQUEST_INT(0..n-1) -> MISSION_ITEM_INT each -> MISSION_ACK.
+  The vehicle drives the transfer, so on a lossy link it is the vehicle that re-sends its
+  request (every ``retry_s``, PX4's 250 ms) and gives up after ``timeout_s`` of silence
+  (PX4's 5 s). The new mission replaces the old one only once the last item arrived, so a
+  failed upload leaves the previous mission flyable. Items are validated as they arrive and
+  the first bad one ends the transfer with the matching MAV_MISSION_RESULT.
+* Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then MISSION_ITEM_INT per request; it keeps
+  no state on the vehicle, so a lost final ACK or a client that wanders off blocks nothing.
+* Only one upload at a time: a second client's MISSION_COUNT, or a MISSION_CLEAR_ALL from
+  anyone, during an upload gets MAV_MISSION_DENIED and the running upload continues.
+* Mission types: only MAV_MISSION_TYPE_MISSION is stored. Fence and rally plans are always
+  empty: their download answers count 0, their clear and an empty upload are accepted and a
+  non-empty upload gets MAV_MISSION_UNSUPPORTED (so MAVSDK / QGC never stall on them).
+
+The final ACCEPTED of an upload is the one message the client never asks for again (MAVSDK's
+client does not re-send the last item on timeout), so on a link configured as lossy the
+vehicle repeats it ``final_ack_repeats`` times, 50 ms apart, until the client's next mission
+message shows it has moved on (a late copy would otherwise end its next upload early); a
+duplicate of the last item after the transfer is answered with the ACK again, as PX4 does,
+for clients that do re-send.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import astuple, dataclass
+
+from sim_bridge.mavlink_link import Sender, mavlink2
+
+m2 = mavlink2
+
+#: Frames a positional item may use (MISSION_ITEM_INT carries lat/lon as degE7 in all of them).
+GLOBAL_FRAMES = {
+    m2.MAV_FRAME_GLOBAL,
+    m2.MAV_FRAME_GLOBAL_INT,
+    m2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+}
+RELATIVE_FRAMES = {m2.MAV_FRAME_GLOBAL_RELATIVE_ALT, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+#: Navigation commands the vehicle flies; their frame must be one of GLOBAL_FRAMES.
+NAV_COMMANDS = {
+    m2.MAV_CMD_NAV_WAYPOINT,
+    m2.MAV_CMD_NAV_LOITER_UNLIM,
+    m2.MAV_CMD_NAV_LOITER_TIME,
+    m2.MAV_CMD_NAV_LAND,
+    m2.MAV_CMD_NAV_TAKEOFF,
+}
+#: Commands without a position; any global frame or MAV_FRAME_MISSION is fine for them.
+DO_COMMANDS = {
+    m2.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    m2.MAV_CMD_DO_JUMP,
+    m2.MAV_CMD_DO_CHANGE_SPEED,
+    m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST,
+    m2.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL,
+    m2.MAV_CMD_DO_DIGICAM_CONTROL,
+    m2.MAV_CMD_DO_MOUNT_CONTROL,
+    m2.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+    m2.MAV_CMD_IMAGE_START_CAPTURE,
+    m2.MAV_CMD_IMAGE_STOP_CAPTURE,
+    m2.MAV_CMD_VIDEO_START_CAPTURE,
+    m2.MAV_CMD_VIDEO_STOP_CAPTURE,
+}
+SUPPORTED_COMMANDS = NAV_COMMANDS | DO_COMMANDS
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One stored item, field for field a MISSION_ITEM_INT (x, y: degE7 in global frames)."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+    mission_type: int = m2.MAV_MISSION_TYPE_MISSION
+
+    @classmethod
+    def from_msg(cls, msg: mavlink2.MAVLink_message) -> MissionItem:
+        """From MISSION_ITEM_INT, or from the deprecated float MISSION_ITEM (converted to degE7)."""
+        if msg.get_type() == "MISSION_ITEM":
+            scale = 1e7 if msg.frame in GLOBAL_FRAMES else 1e4  # degE7, or local metres * 1e4
+            finite = math.isfinite(msg.x) and math.isfinite(msg.y)
+            x, y = (round(msg.x * scale), round(msg.y * scale)) if finite else (0, 0)
+        else:
+            x, y = msg.x, msg.y
+        return cls(
+            msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue,
+            msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z, msg.mission_type,
+        )  # fmt: skip
+
+    @property
+    def is_nav(self) -> bool:
+        return self.command in NAV_COMMANDS
+
+    @property
+    def lat_deg(self) -> float:
+        return self.x * 1e-7
+
+    @property
+    def lon_deg(self) -> float:
+        return self.y * 1e-7
+
+    @property
+    def has_position(self) -> bool:
+        """PX4 reads lat = lon = 0 on a nav item as "here" (e.g. a takeoff without coordinates)."""
+        return self.frame in GLOBAL_FRAMES and not (self.x == 0 and self.y == 0)
+
+    def validate(self) -> int:
+        """MAV_MISSION_ACCEPTED or the MAV_MISSION_RESULT explaining what is wrong with this item."""
+        if self.command not in SUPPORTED_COMMANDS:
+            return m2.MAV_MISSION_UNSUPPORTED
+        if self.is_nav:
+            if self.frame not in GLOBAL_FRAMES:
+                return m2.MAV_MISSION_UNSUPPORTED_FRAME
+            if self.has_position:
+                if not -900_000_000 <= self.x <= 900_000_000:
+                    return m2.MAV_MISSION_INVALID_PARAM5_X
+                if not -1_800_000_000 <= self.y <= 1_800_000_000:
+                    return m2.MAV_MISSION_INVALID_PARAM6_Y
+            if not math.isfinite(self.z) and self.command != m2.MAV_CMD_NAV_LAND:
+                return m2.MAV_MISSION_INVALID_PARAM7
+        elif self.frame not in GLOBAL_FRAMES and self.frame != m2.MAV_FRAME_MISSION:
+            return m2.MAV_MISSION_UNSUPPORTED_FRAME
+        if self.command == m2.MAV_CMD_NAV_LOITER_TIME and not (self.param1 >= 0):
+            return m2.MAV_MISSION_INVALID_PARAM1
+        if self.command == m2.MAV_CMD_DO_JUMP and not (self.param1 >= 0):
+            return m2.MAV_MISSION_INVALID_PARAM1
+        return m2.MAV_MISSION_ACCEPTED
+
+    def to_msg(self, target: Sender, current: bool) -> mavlink2.MAVLink_mission_item_int_message:
+        return m2.MAVLink_mission_item_int_message(
+            target.sysid, target.compid, self.seq, self.frame, self.command, int(current), self.autocontinue,
+            self.param1, self.param2, self.param3, self.param4, self.x, self.y, self.z, self.mission_type,
+        )  # fmt: skip
+
+
+def mission_id(items: tuple[MissionItem, ...]) -> int:
+    """A stable 32-bit id of a plan (PX4 uses a CRC32 too); 0 means "no mission"."""
+    if not items:
+        return 0
+    crc = 0
+    for it in items:
+        crc = zlib.crc32(repr(astuple(it)[1:]).encode(), crc)  # seq-independent fields, ``current`` included
+    return crc or 1
+
+
+@dataclass
+class _Upload:
+    partner: Sender
+    mission_type: int
+    count: int
+    items: list[MissionItem]
+    last_activity: float
+    last_request: float
+
+    @property
+    def next_seq(self) -> int:
+        return len(self.items)
+
+
+@dataclass
+class _Finished:
+    """The last completed upload, to re-ACK a duplicate of its final item."""
+
+    partner: Sender
+    mission_type: int
+    last_seq: int
+    at: float
+
+
+@dataclass
+class MissionStats:
+    uploads_ok: int = 0
+    uploads_failed: int = 0
+    downloads: int = 0
+    denied: int = 0
+    request_resends: int = 0
+    rejected_messages: int = 0  # mission messages that got an error ACK
+
+
+class MissionServer:
+    """Mission storage and transfer protocol of one vehicle.
+
+    ``send(msg, address)`` transmits a reply; ``on_change(items)`` tells the vehicle a new plan
+    is in force (after a complete upload or a clear); ``get_current()`` is the vehicle's
+    current item, reported in downloads as PX4 does. Not thread-safe: called from the
+    vehicle's worker under its lock. Protocol timers run on the wall clock (they exist for
+    links and clients, which live in real time), whatever the simulation's time warp.
+    """
+
+    HANDLED = frozenset(
+        {
+            "MISSION_COUNT",
+            "MISSION_ITEM_INT",
+            "MISSION_ITEM",
+            "MISSION_REQUEST_LIST",
+            "MISSION_REQUEST_INT",
+            "MISSION_REQUEST",
+            "MISSION_ACK",
+            "MISSION_CLEAR_ALL",
+        }
+    )
+
+    def __init__(
+        self,
+        sysid: int,
+        send: Callable[[mavlink2.MAVLink_message, tuple[str, int]], None],
+        on_change: Callable[[tuple[MissionItem, ...]], None],
+        get_current: Callable[[], int],
+        *,
+        max_items: int = 500,
+        retry_s: float = 0.25,
+        timeout_s: float = 5.0,
+        final_ack_repeats: int = 0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.sysid = sysid
+        self._send = send
+        self._on_change = on_change
+        self._get_current = get_current
+        self.max_items = max_items
+        self.retry_s = retry_s
+        self.timeout_s = timeout_s
+        self.final_ack_repeats = final_ack_repeats
+        self._clock = clock
+        self.items: tuple[MissionItem, ...] = ()
+        self.stats = MissionStats()
+        self._upload: _Upload | None = None
+        self._finished: _Finished | None = None
+        self._pending_acks: list[tuple[float, Sender, int]] = []  # (due, partner, mission_type)
+        self.last_error: str = ""
+
+    @property
+    def uploading(self) -> bool:
+        return self._upload is not None
+
+    # ------------------------------------------------------------------ replies
+    def _ack(self, to: Sender, result: int, mission_type: int) -> None:
+        if result != m2.MAV_MISSION_ACCEPTED:
+            self.stats.rejected_messages += 1
+        self._send(m2.MAVLink_mission_ack_message(to.sysid, to.compid, result, mission_type), to.address)
+
+    def _request(self, up: _Upload) -> None:
+        p = up.partner
+        self._send(m2.MAVLink_mission_request_int_message(p.sysid, p.compid, up.next_seq, up.mission_type), p.address)
+        up.last_request = self._clock()
+
+    def _fail(self, result: int, why: str) -> None:
+        up = self._upload
+        assert up is not None
+        self._upload = None
+        self.stats.uploads_failed += 1
+        self.last_error = why
+        self._ack(up.partner, result, up.mission_type)
+
+    # ------------------------------------------------------------------ entry points
+    def handle(self, msg: mavlink2.MAVLink_message, sender: Sender) -> bool:
+        """Process one mission-protocol message; False if it is not one (or not addressed to us)."""
+        kind = msg.get_type()
+        if kind not in self.HANDLED:
+            return False
+        if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, m2.MAV_COMP_ID_AUTOPILOT1):
+            return False
+        if self._pending_acks:
+            # The client has moved on, so it has its ACK: a late copy could end its next transfer early.
+            self._pending_acks = [a for a in self._pending_acks if a[1].key != sender.key]
+        getattr(self, "_on_" + kind.lower())(msg, sender)
+        return True
+
+    def poll(self) -> None:
+        """Timers: re-send a lost request, abandon a silent upload, repeat final ACKs."""
+        now = self._clock()
+        up = self._upload
+        if up is not None:
+            if now - up.last_activity > self.timeout_s:
+                self._upload = None
+                self.stats.uploads_failed += 1
+                self.last_error = f"upload from {up.partner.address} timed out at item {up.next_seq}/{up.count}"
+            elif now - up.last_request >= self.retry_s:
+                self.stats.request_resends += 1
+                self._request(up)
+        if self._pending_acks:
+            due = [a for a in self._pending_acks if a[0] <= now]
+            self._pending_acks = [a for a in self._pending_acks if a[0] > now]
+            for _, partner, mtype in due:
+                self._ack(partner, m2.MAV_MISSION_ACCEPTED, mtype)
+
+    # ------------------------------------------------------------------ upload
+    def _on_mission_count(self, msg, sender: Sender) -> None:
+        mtype = msg.mission_type
+        up = self._upload
+        if up is not None:
+            if up.partner.key != sender.key:
+                self.stats.denied += 1
+                self._ack(sender, m2.MAV_MISSION_DENIED, mtype)
+                return
+            if msg.count == up.count and mtype == up.mission_type:
+                # The partner did not hear our first request and re-sent its count.
+                up.last_activity = self._clock()
+                if up.next_seq == 0:
+                    self._request(up)
+                return
+            self._upload = None  # the same client starts over with a different plan
+        if mtype not in (m2.MAV_MISSION_TYPE_MISSION, m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
+            self._ack(sender, m2.MAV_MISSION_UNSUPPORTED, mtype)
+            return
+        if mtype != m2.MAV_MISSION_TYPE_MISSION:
+            # No fence / rally storage: an empty plan is what we already have.
+            self._ack(sender, m2.MAV_MISSION_ACCEPTED if msg.count == 0 else m2.MAV_MISSION_UNSUPPORTED, mtype)
+            return
+        if msg.count > self.max_items:
+            self.last_error = f"{msg.count} items exceed the {self.max_items} this vehicle stores"
+            self._ack(sender, m2.MAV_MISSION_NO_SPACE, mtype)
+            return
+        if msg.count == 0:
+            self._commit((), sender, mtype)
+            return
+        now = self._clock()
+        self._upload = _Upload(sender, mtype, msg.count, [], now, now)
+        self._request(self._upload)
+
+    def _on_mission_item_int(self, msg, sender: Sender) -> None:
+        up = self._upload
+        if up is None or up.partner.key != sender.key:
+            fin = self._finished
+            if (
+                fin is not None
+                and fin.partner.key == sender.key
+                and msg.seq == fin.last_seq
+                and self._clock() - fin.at < self.timeout_s
+            ):
+                self._ack(sender, m2.MAV_MISSION_ACCEPTED, fin.mission_type)  # our final ACK was lost
+            elif up is None:
+                self._ack(sender, m2.MAV_MISSION_ERROR, msg.mission_type)  # no upload in progress
+            return  # an item from a third party during someone's upload: not theirs to send
+        up.last_activity = self._clock()
+        if msg.seq < up.next_seq:
+            return  # a duplicate of an item we already hold; the retry timer asks for the next one
+        if msg.seq > up.next_seq:
+            self._fail(m2.MAV_MISSION_INVALID_SEQUENCE, f"item {msg.seq} arrived, {up.next_seq} was requested")
+            return
+        if msg.mission_type != up.mission_type:
+            why = f"item {msg.seq} of mission type {msg.mission_type} in a type {up.mission_type} upload"
+            self._fail(m2.MAV_MISSION_ERROR, why)
+            return
+        item = MissionItem.from_msg(msg)
+        result = item.validate()
+        if result != m2.MAV_MISSION_ACCEPTED:
+            self._fail(result, f"item {msg.seq} (command {item.command}, frame {item.frame}) rejected: result {result}")
+            return
+        up.items.append(item)
+        if up.next_seq < up.count:
+            self._request(up)
+            return
+        self._upload = None
+        self._commit(tuple(up.items), sender, up.mission_type, last_seq=up.count - 1)
+
+    _on_mission_item = _on_mission_item_int
+
+    def _commit(self, items: tuple[MissionItem, ...], sender: Sender, mtype: int, last_seq: int = -1) -> None:
+        self.items = items
+        self.stats.uploads_ok += 1
+        self._finished = _Finished(sender, mtype, last_seq, self._clock()) if last_seq >= 0 else None
+        self._on_change(items)
+        self._ack(sender, m2.MAV_MISSION_ACCEPTED, mtype)
+        now = self._clock()
+        for k in range(self.final_ack_repeats):
+            self._pending_acks.append((now + 0.05 * (k + 1), sender, mtype))
+
+    # ------------------------------------------------------------------ download
+    def _on_mission_request_list(self, msg, sender: Sender) -> None:
+        mtype = msg.mission_type
+        count = len(self.items) if mtype == m2.MAV_MISSION_TYPE_MISSION else 0
+        if mtype not in (m2.MAV_MISSION_TYPE_MISSION, m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
+            self._ack(sender, m2.MAV_MISSION_UNSUPPORTED, mtype)
+            return
+        self.stats.downloads += 1
+        self._send(m2.MAVLink_mission_count_message(sender.sysid, sender.compid, count, mtype), sender.address)
+
+    def _on_mission_request_int(self, msg, sender: Sender) -> None:
+        if msg.mission_type != m2.MAV_MISSION_TYPE_MISSION or not 0 <= msg.seq < len(self.items):
+            self._ack(sender, m2.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)
+            return
+        item = self.items[msg.seq]
+        self._send(item.to_msg(sender, current=msg.seq == self._get_current()), sender.address)
+
+    _on_mission_request = _on_mission_request_int  # the deprecated request gets the INT item, per the spec
+
+    def _on_mission_ack(self, msg, sender: Sender) -> None:
+        up = self._upload
+        if up is not None and up.partner.key == sender.key and msg.type != m2.MAV_MISSION_ACCEPTED:
+            self._upload = None  # the client cancelled (MAV_MISSION_OPERATION_CANCELLED) or failed
+            self.stats.uploads_failed += 1
+            self.last_error = f"upload cancelled by the client (result {msg.type})"
+        # An ACK ending a download needs nothing: downloads keep no state here.
+
+    # ------------------------------------------------------------------ clear
+    def _on_mission_clear_all(self, msg, sender: Sender) -> None:
+        mtype = msg.mission_type
+        if self._upload is not None:
+            self.stats.denied += 1
+            self._ack(sender, m2.MAV_MISSION_DENIED, mtype)
+            return
+        if mtype in (m2.MAV_MISSION_TYPE_MISSION, m2.MAV_MISSION_TYPE_ALL):
+            self.items = ()
+            self._finished = None
+            self._on_change(())
+            self._ack(sender, m2.MAV_MISSION_ACCEPTED, mtype)
+        elif mtype in (m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
+            self._ack(sender, m2.MAV_MISSION_ACCEPTED, mtype)
+        else:
+            self._ack(sender, m2.MAV_MISSION_UNSUPPORTED, mtype)

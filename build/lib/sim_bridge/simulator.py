@@ -1,0 +1,175 @@
+"""The whole simulated world in one object: software UAVs, GU/channel simulator, telemetry bridge.
+
+``planner sim`` runs one :class:`SimulatedWorld` in the foreground. The vehicles speak MAVLink
+on PX4 SITL's ports; the telemetry bridge reads them over MAVLink like any other vehicle and
+republishes on zenoh; the GU/channel simulator closes a slot every ``t_slot / speedup`` wall
+seconds, publishing every user's report and the true C(t), R(t). Its first slot begins with
+the planner's first plan on zenoh once the fleet is in the air (so that slot 1 is the first
+slot flown, as in the model), or ``start_timeout_s`` after take-off when no planner speaks.
+Captures reach the GU simulator straight from the vehicles' cameras (coverage truth).
+
+With ``clock=False`` no slot closes by itself: tests call :meth:`SimulatedWorld.close_slot`
+to move in lockstep with their own commands.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from sim_bridge.bus import Keys, open_session
+from sim_bridge.gu_sim import GuChannelSim
+from sim_bridge.mission import Mission
+from sim_bridge.telemetry_bridge import TelemetryBridge
+from sim_bridge.vehicle import PX4_SITL_CLIENT_PORT, PX4_SITL_VEHICLE_PORT, Capture, Fleet
+
+log = logging.getLogger(__name__)
+DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class SimulatedWorld:
+    def __init__(
+        self,
+        mission: Mission,
+        *,
+        speedup: float = 1.0,
+        seed: int = 0,
+        base_port: int = PX4_SITL_VEHICLE_PORT,
+        base_client_port: int = PX4_SITL_CLIENT_PORT,
+        zenoh_listen: tuple[str, ...] = (DEFAULT_ZENOH_ENDPOINT,),
+        zenoh_connect: tuple[str, ...] = (),
+        zenoh_config: str | None = None,
+        drop_rate: float = 0.0,
+        clock: bool = True,
+        start_timeout_s: float = 60.0,
+        prefix: str = "hdw",
+    ) -> None:
+        self.mission = mission
+        self.speedup = speedup
+        self.keys = Keys(mission.mission.name, prefix)
+        self.clock = clock
+        self.start_timeout_s = start_timeout_s
+        self.fleet = Fleet(
+            mission,
+            base_port=base_port,
+            base_client_port=base_client_port,
+            speedup=speedup,
+            drop_rate=drop_rate,
+            seed=seed,
+            on_capture=self._on_capture,
+        )
+        self._zenoh = (zenoh_listen, zenoh_connect, zenoh_config)
+        self.seed = seed
+        self.session = None
+        self.gu: GuChannelSim | None = None
+        self.bridge: TelemetryBridge | None = None
+        self._stop = threading.Event()
+        self._clock_thread: threading.Thread | None = None
+        self._pending_captures: list[Capture] = []
+        self._cap_lock = threading.Lock()
+        self.slots_closed = 0
+        self.clock_started = threading.Event()
+        self.first_plan = threading.Event()
+        self._plan_sub = None
+
+    # -- lifecycle
+    def start(self) -> SimulatedWorld:
+        listen, connect, cfg = self._zenoh
+        self.session = open_session(listen=listen, connect=connect, config_file=cfg)
+        try:
+            self.gu = GuChannelSim(self.mission, self.positions, seed=self.seed, session=self.session, keys=self.keys)
+            # Setting an Event is all this callback does (never block in a zenoh callback).
+            self._plan_sub = self.session.declare_subscriber(self.keys.plan(), lambda sample: self.first_plan.set())
+            self.fleet.start()
+            conns = [f"udpout:127.0.0.1:{v.port}" for v in self.fleet]
+            self.bridge = TelemetryBridge(self.session, self.keys, conns).start()
+            if self.clock:
+                self._clock_thread = threading.Thread(target=self._run_clock, name="slot clock", daemon=True)
+                self._clock_thread.start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._clock_thread is not None:
+            self._clock_thread.join(timeout=5.0)
+        if self.bridge is not None:
+            self.bridge.stop()
+        if self._plan_sub is not None:
+            self._plan_sub.undeclare()
+            self._plan_sub = None
+        self.fleet.stop()
+        if self.gu is not None:
+            self.gu.close()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> SimulatedWorld:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- the world's view of the vehicles
+    def _on_capture(self, cap: Capture) -> None:
+        # Called on a vehicle thread under its lock: only queue, the slot clock applies it.
+        with self._cap_lock:
+            self._pending_captures.append(cap)
+
+    def positions(self) -> tuple[np.ndarray, np.ndarray]:
+        h = self.mission.uav.altitude_m
+        states = [v.state() for v in self.fleet]
+        xyz = np.array([(s.x_m, s.y_m, s.z_m) for s in states])
+        airborne = np.array([s.in_air and s.z_m >= 0.9 * h for s in states])
+        return xyz, airborne
+
+    def close_slot(self) -> dict:
+        """Apply the captures since the last slot, then close the slot at the vehicles' cells."""
+        with self._cap_lock:
+            caps, self._pending_captures = self._pending_captures, []
+        L = self.mission.area.cell_m
+        for c in caps:
+            self.gu.capture((c.col + 0.5) * L, (c.row + 0.5) * L)
+        self.slots_closed += 1
+        return self.gu.step_slot()
+
+    def _run_clock(self) -> None:
+        """Start with the first plan once the fleet is up (or a timeout after take-off), then tick."""
+        up_since = None
+        while not self._stop.is_set():
+            _, airborne = self.positions()
+            if airborne.any() and up_since is None:
+                up_since = time.monotonic()
+            if airborne.all() and self.first_plan.is_set():
+                break
+            if up_since is not None and time.monotonic() - up_since > self.start_timeout_s:
+                break
+            time.sleep(0.002)
+        if self._stop.is_set():
+            return
+        self.clock_started.set()
+        period = self.mission.slot.total_s / self.speedup
+        nxt = time.monotonic() + period
+        while not self._stop.is_set() and not self.gu.done:
+            delay = nxt - time.monotonic()
+            if delay > 0 and self._stop.wait(delay):
+                break
+            self.close_slot()
+            nxt += period
+
+    def status_line(self) -> str:
+        _, airborne = self.positions()
+        w = self.gu.world
+        return (
+            f"slot {int(w.state.t[0]):3d}  C {w.state.coverage[0]:.3f}  R {max(0.0, w.state.comm_ratio[0]):.3f}  "
+            f"airborne {int(airborne.sum())}/{len(airborne)}  captures {len(self.fleet.captures)}  "
+            f"bridge {len(self.bridge.alive())} alive, {self.bridge.published} msgs"
+            + ("  (waiting for take-off)" if self.clock and not self.clock_started.is_set() else "")
+            + ("  (world finished)" if self.gu.done else "")
+        )

@@ -1,0 +1,249 @@
+"""MAVLink -> zenoh telemetry bridge, for any MAVLink vehicle (ours, PX4 SITL or a real one).
+
+For each connection the bridge runs one reader thread (pymavlink). It tracks every autopilot
+it hears (by system id) and republishes, over zenoh:
+
+* ``Telemetry`` on ``<prefix>/uav/<sysid>/telemetry`` at each GLOBAL_POSITION_INT (the
+  vehicle's own rate, 10 Hz for PX4), combining the last HEARTBEAT (mode, armed),
+  EXTENDED_SYS_STATE (landed state), SYS_STATUS / BATTERY_STATUS (battery) and
+  MISSION_CURRENT / MISSION_ITEM_REACHED (progress);
+* ``Capture`` on ``<prefix>/uav/<sysid>/capture`` for each CAMERA_IMAGE_CAPTURED;
+* a liveliness token ``<prefix>/alive/uav/<sysid>`` from the first HEARTBEAT until heartbeats
+  stop for ``heartbeat_timeout_s``, so subscribers learn at once that a vehicle is lost.
+
+Malformed frames are counted (``bad_frames``) and skipped. Publishing happens on the reader
+threads, never inside a zenoh callback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
+from pymavlink import mavutil
+
+from sim_bridge.bus import Capture, Keys, Telemetry, encode
+
+log = logging.getLogger(__name__)
+mav = mavutil.mavlink
+
+# PX4 custom main modes (px4_custom_mode.h) and AUTO sub-modes, for readable mode names.
+_PX4_MAIN = {
+    1: "manual",
+    2: "altctl",
+    3: "posctl",
+    4: "auto",
+    5: "acro",
+    6: "offboard",
+    7: "stabilized",
+    8: "rattitude",
+}
+_PX4_AUTO = {1: "ready", 2: "takeoff", 3: "hold", 4: "mission", 5: "rtl", 6: "land", 8: "follow", 9: "precland"}
+_LANDED = {
+    mav.MAV_LANDED_STATE_ON_GROUND: "on_ground",
+    mav.MAV_LANDED_STATE_IN_AIR: "in_air",
+    mav.MAV_LANDED_STATE_TAKEOFF: "takeoff",
+    mav.MAV_LANDED_STATE_LANDING: "landing",
+}
+
+
+def px4_mode_name(base_mode: int, custom_mode: int) -> str:
+    if not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return "unknown"
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    name = _PX4_MAIN.get(main, f"main{main}")
+    return _PX4_AUTO.get(sub, f"auto{sub}") if main == 4 else name
+
+
+@dataclass
+class VehicleTrack:
+    sysid: int
+    last_heartbeat: float = 0.0
+    mode: str = "unknown"
+    armed: bool = False
+    landed: str = "unknown"
+    battery_pct: float = -1.0
+    mission_seq: int = -1
+    mission_reached: int = -1
+    captures: int = 0
+    token: object | None = field(default=None, repr=False)
+    lost: bool = False
+
+
+class TelemetryBridge:
+    """Republishes the vehicles behind ``connections`` (pymavlink connection strings)."""
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        connections: list[str],
+        heartbeat_timeout_s: float = 3.0,
+        source_system: int = 250,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.connections = list(connections)
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.source_system = source_system
+        self.vehicles: dict[int, VehicleTrack] = {}
+        self.bad_frames = 0
+        self.published = 0
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self._publishers: dict[str, object] = {}
+
+    # -- lifecycle
+    def start(self) -> TelemetryBridge:
+        for conn in self.connections:
+            t = threading.Thread(target=self._run, args=(conn,), name=f"bridge {conn}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=3.0)
+        with self._lock:
+            for v in self.vehicles.values():
+                self._drop_token(v)
+            for p in self._publishers.values():
+                p.undeclare()
+            self._publishers.clear()
+
+    def __enter__(self) -> TelemetryBridge:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def alive(self) -> list[int]:
+        with self._lock:
+            return sorted(s for s, v in self.vehicles.items() if not v.lost)
+
+    # -- internals
+    def _publisher(self, key: str):
+        p = self._publishers.get(key)
+        if p is None:
+            p = self._publishers[key] = self.session.declare_publisher(key)
+        return p
+
+    def _drop_token(self, v: VehicleTrack) -> None:
+        if v.token is not None:
+            v.token.undeclare()
+            v.token = None
+
+    def _run(self, conn_str: str) -> None:
+        conn = mavutil.mavlink_connection(
+            conn_str, source_system=self.source_system, source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER
+        )
+        conn.mav.robust_parsing = True  # bad frames come back as BAD_DATA, never as exceptions
+        last_hb_out = 0.0
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if now - last_hb_out >= 1.0:  # udpout peers learn our address from this
+                    with contextlib.suppress(OSError):
+                        conn.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                    last_hb_out = now
+                try:
+                    msg = conn.recv_match(blocking=True, timeout=0.1)
+                except Exception:  # a garbled datagram can trip pymavlink's parser in odd ways
+                    msg = None
+                    self.bad_frames += 1
+                if msg is not None:
+                    self._handle(msg)
+                self._check_lost()
+        finally:
+            conn.close()
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.bad_frames += 1
+            return
+        sysid = msg.get_srcSystem()
+        if sysid == self.source_system:
+            return
+        # The autopilot speaks for the vehicle; a camera is a component of its own (100 on PX4).
+        if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1 and kind != "CAMERA_IMAGE_CAPTURED":
+            return
+        with self._lock:
+            v = self.vehicles.get(sysid)
+            if v is None:
+                if kind != "HEARTBEAT" or msg.autopilot == mav.MAV_AUTOPILOT_INVALID:
+                    return  # only an autopilot's heartbeat introduces a vehicle
+                v = self.vehicles[sysid] = VehicleTrack(sysid)
+            if kind == "HEARTBEAT":
+                v.last_heartbeat = time.monotonic()
+                v.mode = px4_mode_name(msg.base_mode, msg.custom_mode)
+                v.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                if v.token is None:
+                    v.token = self.session.liveliness().declare_token(self.keys.alive_uav(sysid))
+                    v.lost = False
+            elif kind == "EXTENDED_SYS_STATE":
+                v.landed = _LANDED.get(msg.landed_state, "unknown")
+            elif kind in ("SYS_STATUS", "BATTERY_STATUS"):
+                if msg.battery_remaining >= 0:
+                    v.battery_pct = float(msg.battery_remaining)
+            elif kind == "MISSION_CURRENT":
+                v.mission_seq = int(msg.seq)
+            elif kind == "MISSION_ITEM_REACHED":
+                v.mission_reached = int(msg.seq)
+            elif kind == "CAMERA_IMAGE_CAPTURED":
+                if msg.capture_result != 1:  # a failed photo covers nothing
+                    return
+                v.captures += 1
+                # A camera that does not number its images (-1) gets numbers of our own, far from its.
+                index = int(msg.image_index) if msg.image_index >= 0 else 2**30 + v.captures
+                try:
+                    cap = Capture(sysid=sysid, image_index=index, lat=msg.lat / 1e7, lon=msg.lon / 1e7,
+                                  alt_m=msg.alt / 1e3, time_s=time.time())  # fmt: skip
+                except ValueError:  # "unknown" positions (INT32_MAX) and the like: counted, skipped
+                    self.bad_frames += 1
+                    return
+                self._publisher(self.keys.capture(sysid)).put(encode(cap))
+                self.published += 1
+            elif kind == "GLOBAL_POSITION_INT":
+                try:
+                    tel = Telemetry(
+                        sysid=sysid,
+                        time_s=time.time(),
+                        lat=msg.lat / 1e7,
+                        lon=msg.lon / 1e7,
+                        alt_m=msg.alt / 1e3,
+                        rel_alt_m=msg.relative_alt / 1e3,
+                        vx=msg.vx / 100,
+                        vy=msg.vy / 100,
+                        vz=msg.vz / 100,
+                        heading_deg=(msg.hdg / 100) % 360 if msg.hdg != 65535 else 0.0,
+                        battery_pct=v.battery_pct,
+                        mode=v.mode,
+                        armed=v.armed,
+                        landed=v.landed,
+                        mission_seq=v.mission_seq,
+                        mission_reached=v.mission_reached,
+                        captures=v.captures,
+                    )
+                except ValueError:  # out-of-range values from a confused vehicle: skip the sample
+                    self.bad_frames += 1
+                    return
+                self._publisher(self.keys.telemetry(sysid)).put(encode(tel))
+                self.published += 1
+
+    def _check_lost(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            for v in self.vehicles.values():
+                if not v.lost and now - v.last_heartbeat > self.heartbeat_timeout_s:
+                    v.lost = True
+                    self._drop_token(v)
+                    log.warning("vehicle %d lost: no heartbeat for %.1f s", v.sysid, self.heartbeat_timeout_s)
