@@ -7,6 +7,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import sqlite3
@@ -141,8 +142,14 @@ def test_mission_by_name_outside_the_repository(tmp_path) -> None:
 
 def test_wheel_carries_the_missions(tmp_path) -> None:
     """The built wheel contains every mission file (package data sim_bridge/missions)."""
+    src = tmp_path / "src"  # a copy: building in the checkout would leave build/ behind
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    for name in ("planner", "policies", "sim_bridge", "missions"):
+        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
     p = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                        str(tmp_path), str(ROOT)], capture_output=True, text=True, timeout=300)  # fmt: skip
+                        str(tmp_path), str(src)], capture_output=True, text=True, timeout=300)  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]
     (wheel,) = tmp_path.glob("hdwdrl_planner-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
