@@ -30,6 +30,10 @@ from sim_bridge.mission import Mission
 MOVES = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.int64)
 MOVE_NAMES = ("north", "south", "east", "west")
 N_ACTIONS = len(MOVES)
+#: Not one of the paper's moves: "stay in this cell", for APIs that must offer a live agent a
+#: legal action when no move is legal (policies/env.py). ``World.step`` takes the four moves only.
+HOLD = N_ACTIONS
+_MOVES_OR_HOLD = np.vstack([MOVES, np.zeros((1, 2), np.int64)])
 
 
 # --------------------------------------------------------------------------- physics
@@ -435,7 +439,10 @@ class World:
         """
         s = self.state
         cur = s.cell
-        tgt = cur + MOVES[actions]  # (B, M, 2)
+        # A HOLD targets the UAV's own cell. No other UAV may enter it this slot (an occupied cell
+        # is refused to everyone, the launch cell is closed while UAVs wait there), so a hold is
+        # always granted; the caller must not count it as a move.
+        tgt = cur + _MOVES_OR_HOLD[actions]  # (B, M, 2)
         inb = _on_grid(tgt, (self.H, self.W))
         can = inb & can_fly
         cur_flat = self._flat(cur)

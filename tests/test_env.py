@@ -43,9 +43,38 @@ def test_parallel_env_episode(small) -> None:
 def test_slot_start_mask_at_the_launch_corner(paper) -> None:
     env = CoverageCommEnv(paper, seed=0)
     _, infos = env.reset()
-    # north and east lead into the grid; south and west off it
+    # north and east lead into the grid; south and west off it; no hold while a move is legal
     for a in env.agents:
-        assert infos[a]["action_mask"].tolist() == [1, 0, 1, 0]
+        assert infos[a]["action_mask"].tolist() == [1, 0, 1, 0, 0]
+
+
+def test_a_live_agent_always_has_a_legal_action(paper) -> None:
+    """Random legal play over whole episodes: every live agent's mask allows something; the hold
+    (action 4) is offered only when no move is, keeps the UAV in its cell, and no two airborne
+    UAVs ever share a cell."""
+    env = CoverageCommEnv(paper, seed=0)
+    rng = np.random.default_rng(0)
+    holds = 0
+    for ep in range(5):
+        _, infos = env.reset(seed=ep)
+        while env.agents:
+            acts = {}
+            for a in env.agents:
+                mask = infos[a]["action_mask"]
+                assert mask.any(), (a, env.world.state.t[0])
+                assert mask[4] == (not mask[:4].any())
+                acts[a] = int(rng.choice(np.flatnonzero(mask)))
+            before = env.world.state.cell[0].copy()
+            _, _, _, _, infos = env.step(acts)
+            s = env.world.state
+            for a, act in acts.items():
+                if act == 4:
+                    holds += 1
+                    m = int(a.split("_")[1])
+                    assert (s.cell[0, m] == before[m]).all()
+            air = s.cell[0][s.departed[0]]
+            assert len({tuple(c) for c in air}) == len(air)
+    assert holds > 0  # the case happened and was exercised
 
 
 def test_vector_env_autoreset(small) -> None:
@@ -63,3 +92,38 @@ def test_vector_env_autoreset(small) -> None:
             assert (env.world.state.t[done] == 0).all()
     assert finals, "no episode finished in 200 slots"
     assert all(((f["slots"] > 0) & (f["slots"] <= 85)).all() for f in finals)
+
+
+def test_global_state_for_centralised_critics(small) -> None:
+    """`env.state()` is the global state in `env.state_space`: it changes as the mission goes on."""
+    env = CoverageCommEnv(small, seed=0)
+    env.reset(seed=1)
+    s0 = env.state()
+    assert env.state_space.contains(s0)
+    env.step(dict.fromkeys(env.agents, 0))
+    s1 = env.state()
+    assert env.state_space.contains(s1) and not np.array_equal(s0, s1)
+    H, W = small.area.rows, small.area.cols
+    assert s1[: H * W].sum() > s0[: H * W].sum()  # a cell more photographed
+
+
+def test_render_returns_an_rgb_picture(small) -> None:
+    """`render_mode="rgb_array"`: `render()` returns an image with the UAVs drawn where they are."""
+    from policies.env import parallel_env
+
+    env = parallel_env("small", seed=0, render_mode="rgb_array")
+    env.reset()
+    before = env.render()
+    assert before.dtype == np.uint8 and before.shape == (small.area.rows * 16, small.area.cols * 16, 3)
+    env.step(dict.fromkeys(env.agents, 0))
+    assert not np.array_equal(before, env.render())
+    assert CoverageCommEnv(small).render() is None  # no render mode: nothing drawn
+
+
+def test_parallel_env_factory_passes_pettingzoo_api_test() -> None:
+    """`policies.env.parallel_env(name)` builds the environment like PettingZoo's own factories."""
+    from policies.env import parallel_env
+
+    env = parallel_env("small", seed=0)
+    parallel_api_test(env, num_cycles=100)
+    assert env.metadata["name"] == "hdwdrl_coverage_comm_v0"

@@ -113,3 +113,11 @@ def test_every_line_of_using_it_runs_as_written(repo_like: Path) -> None:
             os.killpg(sim.pid, signal.SIGKILL)
     assert ran == len(lines) >= 15
     assert len(list((cwd / "runs/plans").glob("paper-default-uav*.plan"))) == 6
+
+
+def test_python_example_runs_as_written(repo_like: Path) -> None:
+    """The README's PettingZoo snippet runs as written, from the repository root."""
+    code = re.search(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S).group(1)
+    p = subprocess.run([str(ROOT / ".venv/bin/python"), "-c", code], cwd=repo_like, capture_output=True, text=True,
+                       timeout=120)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
