@@ -142,3 +142,16 @@ def test_export_plan_of_a_reference_planner(tmp_path) -> None:
     assert len(plans) == 2
     items = json.loads(plans[0].read_text())["mission"]["items"]
     assert len(items) >= 4  # take-off, waypoints, return
+
+
+def test_the_guide_example_is_a_working_planner(small) -> None:
+    """The planner written out in docs/PLANNERS.md runs as shown: collision-free, every UAV east."""
+    import re
+
+    from policies.rollout import run_episodes
+
+    code = re.search(r"```python\n(.*?)```", (ROOT / "docs/PLANNERS.md").read_text(), re.S).group(1)
+    space: dict = {}
+    exec(code, space)
+    r = run_episodes(small, space["GoEast"](), 3, seed=0, full=True)
+    assert r.collisions.sum() == 0 and (r.episode_slots > 0).all()
