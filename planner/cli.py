@@ -578,6 +578,17 @@ def _add(p: argparse.ArgumentParser, flag: str, **override) -> None:
     p.add_argument(flag, **{**_SHARED[flag], **override})
 
 
+def _add_zenoh_args(p: argparse.ArgumentParser, legacy: str, extra: str) -> None:
+    """``--zenoh`` and ``--zenoh-config``, plus the command's two old flags: ``legacy`` (now an
+    alias of ``--zenoh``) and ``extra`` (the other direction's endpoints, kept for old scripts)."""
+    _add(p, "--zenoh")
+    _add(p, "--zenoh-config")
+    p.add_argument(legacy, dest="zenoh_legacy", nargs="*", metavar="ENDPOINT", help="deprecated: use --zenoh")
+    verb = "listen on" if extra == "--zenoh-listen" else "connect to"
+    p.add_argument(extra, nargs="*", metavar="ENDPOINT", default=[],
+                   help=f"also {verb} these zenoh endpoints (deprecated: use --zenoh-config)")  # fmt: skip
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -663,18 +674,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add(sm, "--seed")
     _add(sm, "--base-port")
     sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
-    _add(sm, "--zenoh")
-    _add(sm, "--zenoh-config")
-    sm.add_argument(
-        "--zenoh-listen", dest="zenoh_legacy", nargs="*", metavar="ENDPOINT", help="deprecated: use --zenoh"
-    )
-    sm.add_argument(
-        "--zenoh-connect",
-        nargs="*",
-        metavar="ENDPOINT",
-        default=[],
-        help="also connect to these zenoh endpoints (a router; deprecated: use --zenoh-config)",
-    )
+    _add_zenoh_args(sm, legacy="--zenoh-listen", extra="--zenoh-connect")
     sm.add_argument("--drop-rate", type=_probability, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
     sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds (default: at Ctrl-C)")
     sm.set_defaults(func=_cmd_sim)
@@ -687,18 +687,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--vehicles", nargs="+", metavar="URL", help="pymavlink connection per UAV (default: udpout:127.0.0.1:14580+i)"
     )
     sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default: 1..M)")
-    _add(sv, "--zenoh")
-    _add(sv, "--zenoh-config")
-    sv.add_argument(
-        "--zenoh-connect", dest="zenoh_legacy", nargs="*", metavar="ENDPOINT", help="deprecated: use --zenoh"
-    )
-    sv.add_argument(
-        "--zenoh-listen",
-        nargs="*",
-        metavar="ENDPOINT",
-        default=[],
-        help="also listen on these zenoh endpoints (deprecated: use --zenoh-config)",
-    )
+    _add_zenoh_args(sv, legacy="--zenoh-connect", extra="--zenoh-listen")
     sv.add_argument("--db", metavar="FILE", help="SQLite file of the mission (default: runs/<mission>.sqlite)")
     sv.add_argument("--fresh", action="store_true", help="delete the database first")
     sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")

@@ -48,3 +48,20 @@ def sim_small(request):
     yield base, zport, seed
     out = stop_process(proc)
     assert proc.returncode == 130, out[-2000:]  # stopped by SIGINT, as by Ctrl-C
+
+
+def wait_for_slot(db, slot: int, timeout: float = 60.0) -> bool:
+    """Wait until the service's database ``db`` holds ``slot`` (it may not exist yet)."""
+    import sqlite3
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with sqlite3.connect(db) as c:
+                if (c.execute("SELECT MAX(slot) FROM slots").fetchone()[0] or 0) >= slot:
+                    return True
+        except sqlite3.OperationalError:  # not created yet
+            pass
+        time.sleep(0.05)
+    return False

@@ -10,14 +10,12 @@ import re
 import shutil
 import signal
 import socket
-import sqlite3
 import subprocess
 import sys
-import time
 import zipfile
 
 import pytest
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, wait_for_slot
 from test_service import serve
 
 from planner.cli import build_parser
@@ -190,15 +188,7 @@ def test_serve_stops_on_ctrl_c_with_130(sim_small, tmp_path) -> None:
     db = tmp_path / "m.sqlite"
     proc = serve(SMALL, base, zport, db)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                with sqlite3.connect(db) as c:
-                    if (c.execute("SELECT MAX(slot) FROM slots").fetchone()[0] or 0) >= 2:
-                        break
-            except sqlite3.OperationalError:  # not created yet
-                pass
-            time.sleep(0.05)
+        assert wait_for_slot(db, 2)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:

@@ -12,7 +12,7 @@ import threading
 import time
 
 import numpy as np
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, wait_for_slot
 
 from planner.demo import start_simulator, stop_process
 from planner.service import PlannerService, ServiceOptions
@@ -103,15 +103,7 @@ def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> 
     db = tmp_path / "m.sqlite"
     proc = serve(SMALL, base, zport, db)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            time.sleep(0.05)
-            try:
-                with sqlite3.connect(db) as c:
-                    if (c.execute("SELECT MAX(slot) FROM slots").fetchone()[0] or 0) >= 4:
-                        break
-            except sqlite3.OperationalError:
-                pass
+        wait_for_slot(db, 4)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
