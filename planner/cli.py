@@ -271,6 +271,14 @@ def _cmd_optimum(args: argparse.Namespace) -> int:
         res = solve(mission, time_limit_s=args.time_limit, workers=args.workers)
     except OptimumUnavailable as exc:
         raise CliError(str(exc)) from None
+    except KeyboardInterrupt:
+        # After an interrupted search, CP-SAT's native threads abort the interpreter's normal
+        # teardown ("terminate called without an active exception", SIGABRT): leave at once.
+        import os
+
+        print("planner: interrupted", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(130)
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)

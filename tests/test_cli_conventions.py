@@ -197,3 +197,15 @@ def test_serve_stops_on_ctrl_c_with_130(sim_small, tmp_path) -> None:
     assert proc.returncode == 130, err[-2000:]
     assert "return to launch (stopped by the operator)" in err
     assert "no slot from the simulator" not in err and "mission complete" not in err
+
+
+def test_demo_json_with_a_reference_planner(tmp_path) -> None:
+    """`planner demo --method greedy --json` flies the greedy planner end to end and prints one
+    JSON object: the summary, where the flight plot and the database are."""
+    p = planner("demo", "--mission", "small", "--method", "greedy", "--base-port", "26200",
+                "--zenoh", "tcp/127.0.0.1:28020", "--out", str(tmp_path), "--json", "-q", timeout=240)  # fmt: skip
+    assert p.returncode == 0, p.stdout + p.stderr[-2000:]
+    out = json.loads(p.stdout)
+    assert out["success"] and out["mission"] == "small"
+    assert os.path.getsize(out["flight_plot"]) > 10_000 and os.path.exists(out["database"])
+    assert " INFO " not in p.stderr  # -q

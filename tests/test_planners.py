@@ -75,7 +75,7 @@ def test_custom_planner_in_evaluate() -> None:
     assert out["success_rate"] > 0.5
 
 
-@pytest.mark.parametrize("sim_small", [(25800, 27810, 0)], indirect=True)
+@pytest.mark.parametrize("sim_small", [(26300, 28030, 0)], indirect=True)
 def test_serve_flies_a_reference_planner(sim_small, tmp_path) -> None:
     """`planner serve --method lawnmower` flies the lawnmower against the simulator to both thresholds."""
     base, zport, _ = sim_small
@@ -83,7 +83,7 @@ def test_serve_flies_a_reference_planner(sim_small, tmp_path) -> None:
     assert s["success"] and s["coverage"] >= 0.8 and s["communication"] >= 0.98
 
 
-@pytest.mark.parametrize("sim_small", [(25850, 27815, 0)], indirect=True)
+@pytest.mark.parametrize("sim_small", [(26350, 28035, 0)], indirect=True)
 def test_serve_flies_the_custom_planner_example(sim_small, tmp_path) -> None:
     """`planner serve --method examples/custom_planner.py:NearestCell` flies a user's planner in service."""
     base, zport, _ = sim_small

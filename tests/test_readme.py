@@ -68,7 +68,7 @@ def test_every_line_of_using_it_runs_as_written(repo_like: Path) -> None:
     pre = _run(prefix, "$P train --mission $M --method hdwdrl --episodes 20 --eval-every 10 --eval-episodes 5 "
                "--out runs/hdwdrl", cwd)  # fmt: skip
     assert pre.returncode == 0 and (cwd / "runs/hdwdrl/best.pt").exists(), pre.stderr[-2000:]
-    demo = _run(prefix, "$P demo --base-port 25900 --zenoh tcp/127.0.0.1:27900", cwd)
+    demo = _run(prefix, "$P demo --base-port 26400 --zenoh tcp/127.0.0.1:28040", cwd)
     assert demo.returncode == 0, demo.stderr[-2000:]
     assert "export-plan --mission" in demo.stdout  # the demo says how to export what it flew
     ran = 0
