@@ -162,10 +162,12 @@ def bench_upload(mission: Mission, items: int = 100, repeats: int = 10, port: in
             "upload_ms_max": 1e3 * max(up), "download_ms_median": 1e3 * statistics.median(down)}  # fmt: skip
 
 
-def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, share: bool = False) -> dict[str, Any]:
+def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, share: bool = False,
+                 method: str | None = None) -> dict[str, Any]:  # fmt: skip
     """Decision latency of one slot: observation + weights + policy + masking + waypoints + the
     MAVLink encoding of every guided target, on a fleet of ``uavs`` (a scaled copy of the
-    mission with an untrained agent when it is not the shipped policy's fleet)."""
+    mission with an untrained agent when it is not the shipped policy's fleet). ``method``: time
+    that planner instead (any ``--method``, on the mission's own fleet), as the service runs it."""
     import torch
 
     from planner.decide import Decider
@@ -188,6 +190,11 @@ def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, s
         # the service flies the numpy policy (policies/policy.py), so that is what is timed
         agent = NumpyPolicy(cfg, uavs, local_state_dim(mission), {k: v.numpy() for k, v in net.state_dict().items()})
         policy = "untrained, " + ("one module shared by all UAVs" if share else "one module per UAV")
+    elif method is not None:
+        from policies.planning import make_planner
+
+        agent, info = make_planner(mission, method, seed=seed)
+        policy = f"planner {info['method']}"
     else:
         agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
         policy = "shipped, one module per UAV"

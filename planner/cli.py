@@ -307,8 +307,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "decide":
         from planner.bench import bench_decide
 
-        rows = [bench_decide(mission, n) for n in args.uavs]
-        rows += [bench_decide(mission, n, share=True) for n in args.uavs if n != mission.uav.count]
+        if args.method is not None:  # one planner on the mission's own fleet
+            rows = [bench_decide(mission, mission.uav.count, method=args.method)]
+        else:
+            rows = [bench_decide(mission, n) for n in args.uavs]
+            rows += [bench_decide(mission, n, share=True) for n in args.uavs if n != mission.uav.count]
         if args.json:
             print(json.dumps(rows))
             return 0
@@ -754,6 +757,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add(be, "--episodes", help="training episodes (bench train; default: its own)")
     be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
+    be.add_argument("--method", type=_method, metavar="NAME",
+                    help="bench decide: time this planner on the mission's fleet (default: the shipped policy, "
+                    "and scaled fleets)")  # fmt: skip
     _add(be, "--mission", default="paper-default")
     be.add_argument("--envs", type=_positive_int, default=256, help="batched environments (bench env)")
     be.add_argument("--seconds", type=_positive_float, default=2.0, help="measuring time per point")
