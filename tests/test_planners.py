@@ -155,3 +155,11 @@ def test_the_guide_example_is_a_working_planner(small) -> None:
     exec(code, space)
     r = run_episodes(small, space["GoEast"](), 3, seed=0, full=True)
     assert r.collisions.sum() == 0 and (r.episode_slots > 0).all()
+
+
+def test_bench_decide_times_any_planner() -> None:
+    """`planner bench decide --method lawnmower --json` times that planner's decisions in the service's stage."""
+    p = planner("bench", "decide", "--method", "lawnmower", "--json")
+    assert p.returncode == 0, p.stderr
+    (row,) = json.loads(p.stdout)
+    assert row["policy"] == "planner lawnmower" and row["uavs"] == 6 and 0 < row["p50_ms"] < 100
