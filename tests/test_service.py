@@ -12,8 +12,7 @@ import threading
 import time
 
 import numpy as np
-import pytest
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, wait_for_slot
 
 from planner.demo import start_simulator, stop_process
 from planner.service import PlannerService, ServiceOptions
@@ -31,7 +30,7 @@ PAPER = str(MISSIONS / "paper-default.toml")
 def serve(mission: str, base_port: int, zport: int, db, *extra: str, timeout: float = 120) -> subprocess.Popen:
     n = 2 if mission == SMALL else 6
     cmd = [sys.executable, "-m", "planner.cli", "serve", "--mission", mission, "--json", "--db", str(db),
-           "--zenoh-connect", f"tcp/127.0.0.1:{zport}", "--slot-timeout", "30",
+           "--zenoh", f"tcp/127.0.0.1:{zport}", "--slot-timeout", "30",
            "--vehicles", *[f"udpout:127.0.0.1:{base_port + i}" for i in range(n)], *extra]  # fmt: skip
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
@@ -41,16 +40,6 @@ def finish(proc: subprocess.Popen, timeout: float = 120) -> dict:
     out, err = proc.communicate(timeout=timeout)
     assert proc.returncode in (0, 1), err[-3000:]
     return json.loads(out.strip().splitlines()[-1])
-
-
-@pytest.fixture
-def sim_small(request):
-    """`planner sim` on the small mission in its own process; stopped (SIGINT) afterwards."""
-    base, zport, seed = request.param if hasattr(request, "param") else (25400, 27610, 0)
-    proc = start_simulator(SMALL, 50, seed, base, zport)
-    yield base, zport, seed
-    out = stop_process(proc)
-    assert proc.returncode == 0, out[-2000:]
 
 
 def test_small_mission_end_to_end(sim_small, tmp_path) -> None:
@@ -70,7 +59,7 @@ def test_small_mission_end_to_end(sim_small, tmp_path) -> None:
 def test_paper_mission_demo(tmp_path) -> None:
     """`planner demo` flies the paper's mission with the shipped policy to both thresholds and
     leaves nothing running."""
-    cmd = [sys.executable, "-m", "planner.cli", "demo", "--base-port", "25450", "--zenoh-port", "27620",
+    cmd = [sys.executable, "-m", "planner.cli", "demo", "--base-port", "25450", "--zenoh", "tcp/127.0.0.1:27620",
            "--out", str(tmp_path)]  # fmt: skip
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
@@ -114,15 +103,7 @@ def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> 
     db = tmp_path / "m.sqlite"
     proc = serve(SMALL, base, zport, db)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            time.sleep(0.05)
-            try:
-                with sqlite3.connect(db) as c:
-                    if (c.execute("SELECT MAX(slot) FROM slots").fetchone()[0] or 0) >= 4:
-                        break
-            except sqlite3.OperationalError:
-                pass
+        wait_for_slot(db, 4)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
