@@ -229,6 +229,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         eval_every=args.eval_every,
         progress=sys.stderr.isatty(),
+        backend=args.backend,
+        ray_address=args.ray_address,
     )
     if args.json:
         print(json.dumps(summary, default=float))
@@ -237,6 +239,26 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     print(
         f"written: {Path(args.out) / 'compare.md'}, {Path(args.out) / 'curves.png'}, {Path(args.out) / 'compare.json'}"
     )
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from policies.sweep import SweepError, format_summary, load_sweep, ray_available, sweep
+
+    try:
+        load_sweep(args.config)  # every mistake in the file before any run starts
+        if args.backend == "ray" and not ray_available():
+            raise SweepError("Ray is not installed: pip install '.[ray]' (or --backend pool)")
+    except SweepError as exc:
+        raise CliError(str(exc)) from None
+    out = Path(args.out)
+    summary = sweep(args.config, out, jobs=args.jobs, backend=args.backend, ray_address=args.ray_address,
+                    progress=sys.stderr.isatty())  # fmt: skip
+    if args.json:
+        print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, default=float))
+        return 0
+    print(format_summary(summary), end="")
+    print(f"written: {out / 'summary.md'}, {out / 'summary.json'}, one folder per run under {out}")
     return 0
 
 
@@ -603,6 +625,18 @@ def _add_zenoh_args(p: argparse.ArgumentParser, legacy: str, extra: str) -> None
                    help=f"also {verb} these zenoh endpoints (deprecated: use --zenoh-config)")  # fmt: skip
 
 
+def _add_executor_args(p: argparse.ArgumentParser) -> None:
+    """Where training runs go: --jobs, --backend, --ray-address (compare and sweep)."""
+    p.add_argument("--jobs", type=_positive_int, default=2, help="runs in parallel (local Ray CPUs or processes)")
+    p.add_argument(
+        "--backend",
+        choices=["auto", "ray", "pool"],
+        default="auto",
+        help="auto: Ray when installed (pip install '.[ray]'), else a process pool; the results are the same",
+    )
+    p.add_argument("--ray-address", metavar="ADDR", help="a running Ray cluster (ray://head:10001)")
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -683,11 +717,18 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"methods ({', '.join(METHODS)}), each optionally with overrides, e.g. "
         "'static[static_weight_cov=0.1]' or 'hdwdrl[delta_0=0.15]' (default: all five as configured)",
     )
-    cp.add_argument("--jobs", type=_positive_int, default=2, help="training processes in parallel")
+    _add_executor_args(cp)
     _add(cp, "--eval-every", default=10)
     _add(cp, "--out", default="runs/compare")
     _add(cp, "--json")
     cp.set_defaults(func=_cmd_compare)
+
+    sw = command("sweep", "train missions x methods x seeds x hyper-parameters from one TOML file (docs/RESULTS.md)")
+    sw.add_argument("--config", required=True, metavar="FILE", help="sweep TOML (policies/sweep.py)")
+    _add_executor_args(sw)
+    _add(sw, "--out", default="runs/sweep")
+    _add(sw, "--json")
+    sw.set_defaults(func=_cmd_sweep)
 
     sm = command("sim", "run the simulated world: MAVLink UAVs, GU/channel simulator, telemetry bridge")
     _add(sm, "--mission", required=True)

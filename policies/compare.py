@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -68,13 +66,17 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
     return name, over
 
 
-def _train_one(args: tuple[str, str, int, int, str, int]) -> dict[str, Any]:
-    mission_path, spec, seed, episodes, out, eval_every = args
+def _train_one(args: tuple) -> dict[str, Any]:
+    """One run: (mission path, method spec, seed, episodes, out folder, eval_every[, overrides]).
+
+    ``overrides`` (a sweep's grid point) apply on top of the spec's own."""
+    mission_path, spec, seed, episodes, out, eval_every, *extra = args
     import torch
 
     torch.set_num_threads(1)
     mission = load_mission(mission_path)
     method, over = parse_variant(spec)
+    over = {**over, **(extra[0] if extra else {})}
     cfg = Config.from_mission(mission, method, seed=seed, episodes=episodes, eval_every=eval_every, **over)
     res = train(mission, cfg, out_dir=Path(out), progress=False)
     checkpoint.save(Path(out) / "policy.pt", res.agent, mission, {"trained_episodes": episodes, "seed": seed})
@@ -154,13 +156,6 @@ def plot_curves(
     plt.close(fig)
 
 
-def _ignore_sigint() -> None:
-    """Workers leave Ctrl-C to the parent (which stops them), instead of each printing a traceback."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def compare(
     mission_path: str,
     out_dir: Path,
@@ -170,8 +165,11 @@ def compare(
     jobs: int = 2,
     eval_every: int = 10,
     progress: bool = True,
+    backend: str = "auto",
+    ray_address: str | None = None,
 ) -> dict[str, Any]:
-    from tqdm import tqdm
+    """Train every (method, seed) on Ray or a process pool (:func:`policies.sweep.execute`)."""
+    from policies.sweep import execute
 
     mission = load_mission(mission_path)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -183,20 +181,7 @@ def compare(
         for m in methods
         for s in range(seeds)
     ]
-    runs: list[dict[str, Any]] = []
-    jobs = max(1, min(jobs, len(tasks), os.cpu_count() or 1))
-    pool = ProcessPoolExecutor(jobs, initializer=_ignore_sigint)
-    try:
-        futures = [pool.submit(_train_one, t) for t in tasks]
-        for f in tqdm(as_completed(futures), total=len(futures), desc="runs", disable=not progress):
-            runs.append(f.result())
-    except KeyboardInterrupt:  # Ctrl-C: stop the workers now rather than after their runs
-        for proc in list(getattr(pool, "_processes", {}).values()):
-            proc.terminate()
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-    runs.sort(key=lambda r: (methods.index(r["method"]), r["seed"]))
+    runs = execute(_train_one, tasks, jobs=jobs, backend=backend, ray_address=ray_address, progress=progress)
     bound = mission_bound(mission).completion_slots
     table = []
     for m in methods:

@@ -96,6 +96,8 @@ class Config:
         for name in ("lr_actor_critic", "lr_step_weight", "lr_dqn", "batch_size", "episodes", "n_envs"):
             if not getattr(cfg, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(cfg, name)}")
+        if cfg.reward_credit not in ("own", "team"):
+            raise ValueError(f"reward_credit must be 'own' or 'team', got {cfg.reward_credit!r}")
         if cfg.teacher != "none":
             if cfg.teacher != "auto" and cfg.teacher not in PLANNERS:
                 raise ValueError(f"unknown teacher {cfg.teacher!r}; choose auto, none or one of {', '.join(PLANNERS)}")

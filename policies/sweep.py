@@ -1,0 +1,287 @@
+"""Sweeps: missions x methods x seeds x hyper-parameters from one TOML file, on Ray or a process pool.
+
+``planner sweep --config sweep.toml --out runs/sweep`` trains every combination and writes one
+run folder: a sub-folder per run (``episodes.csv``, TensorBoard, ``policy.pt``), ``summary.json``
+(every run's evaluations and final figures) and ``summary.md`` (final T and success, mean +- std
+over seeds, per mission, method and grid point). The sweep file::
+
+    [sweep]
+    missions = ["missions/paper-default.toml", "missions/clustered.toml"]  # relative to the file
+    methods = ["hdwdrl", "static[static_weight_cov=0.1]"]                  # planner compare's specs
+    seeds = [0, 1, 2]                                                       # or a count: seeds = 3
+    episodes = 300
+    eval_every = 10
+
+    [grid]                      # optional: every Config field, each a list of values to cross
+    teacher = ["none", "auto"]
+    gamma = [0.9, 0.97]
+
+Where the runs go (:func:`execute`, also behind ``planner compare``): on Ray when it is installed
+(``pip install '.[ray]'``), a local Ray with ``jobs`` CPUs or the cluster at ``ray_address``;
+otherwise the standard library's process pool. A run depends only on its mission, method,
+overrides and seed (training is seeded and single-threaded), so the figures are identical
+whichever executor ran them. On a cluster the mission files and the output folder must be on
+a file system every node sees (the workers write the checkpoints).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import itertools
+import json
+import os
+import tomllib
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies.config import Config
+from sim_bridge.mission import MissionError, load_mission
+
+BACKENDS = ("auto", "ray", "pool")
+#: Config fields a sweep must not set in [grid]: they are the sweep's own axes.
+_AXES = {"method", "seed", "episodes", "eval_every"}
+
+
+class SweepError(ValueError):
+    """A sweep file that cannot be run; the message is one line naming the file and the key."""
+
+
+def ray_available() -> bool:
+    return importlib.util.find_spec("ray") is not None
+
+
+def execute(
+    fn: Callable[[Any], dict[str, Any]],
+    tasks: Sequence[Any],
+    jobs: int = 2,
+    backend: str = "auto",
+    ray_address: str | None = None,
+    progress: bool = True,
+    desc: str = "runs",
+) -> list[dict[str, Any]]:
+    """``[fn(t) for t in tasks]`` on Ray or a process pool, in the order of ``tasks``.
+
+    ``backend``: "ray", "pool", or "auto" (Ray if installed, else the pool; a ``ray_address``
+    asks for Ray). ``fn`` must be a module-level function (both executors pickle it).
+    """
+    from tqdm import tqdm
+
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "auto":
+        backend = "ray" if (ray_address or ray_available()) else "pool"
+    if backend == "ray" and not ray_available():
+        raise ValueError("Ray is not installed: pip install '.[ray]' (or --backend pool)")
+    results: list[dict[str, Any] | None] = [None] * len(tasks)
+    bar = tqdm(total=len(tasks), desc=f"{desc} ({backend})", disable=not progress)
+    if backend == "ray":
+        import ray
+
+        started = not ray.is_initialized()
+        if started:
+            kw: dict[str, Any] = {"address": ray_address} if ray_address else {"num_cpus": max(1, jobs)}
+            ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **kw)
+        remote = ray.remote(num_cpus=1)(fn)
+        index = {remote.remote(t): k for k, t in enumerate(tasks)}
+        pending = list(index)
+        try:
+            while pending:
+                # a bounded wait: Ctrl-C reaches Python between two waits, not after the last run
+                done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+                for ref in done:
+                    results[index[ref]] = ray.get(ref)
+                    bar.update(1)
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+        finally:
+            bar.close()
+            if started:
+                ray.shutdown()
+    else:
+        jobs = max(1, min(jobs, len(tasks), os.cpu_count() or 1))
+        pool = ProcessPoolExecutor(jobs, initializer=_ignore_sigint)
+        try:
+            futures = {pool.submit(fn, t): k for k, t in enumerate(tasks)}
+            for f in as_completed(futures):
+                results[futures[f]] = f.result()
+                bar.update(1)
+        except KeyboardInterrupt:  # Ctrl-C: stop the workers now rather than after their runs
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        finally:
+            bar.close()
+        pool.shutdown()
+    return [r for r in results if r is not None]
+
+
+def _ignore_sigint() -> None:
+    """Workers leave Ctrl-C to the parent (which stops them), instead of each printing a traceback."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+# --------------------------------------------------------------------------- the sweep file
+def _grid_types() -> dict[str, type]:
+    """The Config fields a grid may set, with their types (from the annotations; tuples excluded)."""
+    kinds = {"int": int, "float": float, "str": str, "bool": bool}
+    return {f.name: kinds[str(f.type)] for f in dataclasses.fields(Config) if str(f.type) in kinds}
+
+
+def load_sweep(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The sweep file's settings and its runs (one dict per mission x method x grid point x seed).
+
+    Everything is checked before any training starts: missions load, method specs parse,
+    grid keys are Config fields with values of the field's type.
+    """
+    from policies.compare import parse_variant
+
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SweepError(f"{path}: no such file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SweepError(f"{path}: not TOML ({exc})") from None
+    sw = doc.get("sweep")
+    if not isinstance(sw, dict):
+        raise SweepError(f"{path}: missing [sweep] table")
+    unknown = set(doc) - {"sweep", "grid"} or set(sw) - {"missions", "methods", "seeds", "episodes", "eval_every"}
+    if unknown:
+        raise SweepError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}")
+
+    def need_list(key: str, kind: type) -> list:
+        v = sw.get(key)
+        if not isinstance(v, list) or not v or not all(isinstance(x, kind) for x in v):
+            raise SweepError(f"{path}: [sweep] {key} must be a non-empty list of {kind.__name__}")
+        return v
+
+    missions = [m if Path(m).is_absolute() else str((path.parent / m).resolve()) for m in need_list("missions", str)]
+    for m in missions:
+        try:
+            load_mission(m)
+        except MissionError as exc:
+            raise SweepError(f"{path}: [sweep] missions: {exc}") from None
+    methods = need_list("methods", str)
+    for spec in methods:
+        try:
+            parse_variant(spec)
+        except ValueError as exc:
+            raise SweepError(f"{path}: [sweep] methods: {exc}") from None
+    seeds = sw.get("seeds", 3)
+    if isinstance(seeds, int) and not isinstance(seeds, bool) and seeds > 0:
+        seeds = list(range(seeds))
+    elif not (isinstance(seeds, list) and seeds and all(isinstance(s, int) and s >= 0 for s in seeds)):
+        raise SweepError(f"{path}: [sweep] seeds must be a positive count or a list of seeds >= 0")
+    settings = {"episodes": sw.get("episodes", 300), "eval_every": sw.get("eval_every", 10)}
+    if not (isinstance(settings["episodes"], int) and settings["episodes"] > 0):
+        raise SweepError(f"{path}: [sweep] episodes must be a positive integer")
+    if not (isinstance(settings["eval_every"], int) and settings["eval_every"] >= 0):
+        raise SweepError(f"{path}: [sweep] eval_every must be an integer >= 0")
+    grid = doc.get("grid", {})
+    types = _grid_types()
+    for key, values in grid.items():
+        if key not in types or key in _AXES:
+            raise SweepError(f"{path}: [grid] {key} is not a training setting (see policies/config.py)")
+        kind = float if types[key] is float else types[key]
+        ok = (
+            isinstance(values, list)
+            and values
+            and all(
+                isinstance(v, kind) or (kind is float and isinstance(v, int) and not isinstance(v, bool))
+                for v in values
+            )
+        )
+        if not ok:
+            raise SweepError(f"{path}: [grid] {key} must be a non-empty list of {kind.__name__}")
+    points = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grid.values())] or [{}]
+    runs = [
+        {"mission": m, "method": spec, "grid": point, "seed": s, **settings}
+        for m in missions
+        for spec in methods
+        for point in points
+        for s in seeds
+    ]
+    for r in runs[: len(missions) * len(methods) * len(points)]:  # one per combination: bad values refuse here
+        try:
+            name, over = parse_variant(r["method"])
+            Config.from_mission(load_mission(r["mission"]), name, seed=0, **{**over, **r["grid"]})
+        except ValueError as exc:
+            raise SweepError(f"{path}: {r['method']} with {r['grid']}: {exc}") from None
+    return {"file": str(path), "seeds": seeds, **settings, "grid": grid}, runs
+
+
+def run_label(run: dict[str, Any]) -> str:
+    """``mission/method/key=value,...`` (grid point), the summary's row name."""
+    point = ",".join(f"{k}={v}" for k, v in run["grid"].items())
+    return f"{Path(run['mission']).stem}/{run['method']}" + (f"/{point}" if point else "")
+
+
+def _train_run(task: tuple[dict[str, Any], str]) -> dict[str, Any]:
+    """One sweep run (module level: Ray and the pool pickle it)."""
+    from policies.compare import _train_one
+
+    run, out = task
+    res = _train_one((run["mission"], run["method"], run["seed"], run["episodes"], out, run["eval_every"], run["grid"]))
+    return {**run, "label": run_label(run), "folder": out, **{k: res[k] for k in ("wall_s", "evaluations", "final")}}
+
+
+def sweep(
+    path: str | Path,
+    out_dir: Path,
+    jobs: int = 2,
+    backend: str = "auto",
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run a sweep file; write ``summary.json`` and ``summary.md`` into ``out_dir``; return the summary."""
+    from policies.compare import _folder
+
+    settings, runs = load_sweep(path)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tasks = [(r, str(out_dir.resolve() / _folder(run_label(r).replace("/", "__")) / f"seed{r['seed']}")) for r in runs]
+    results = execute(_train_run, tasks, jobs=jobs, backend=backend, ray_address=ray_address, progress=progress)
+    table = []
+    for label in dict.fromkeys(r["label"] for r in results):
+        mine = [r for r in results if r["label"] == label]
+        t = np.array([r["final"]["completion_slot"] for r in mine], float)
+        ok = t[np.isfinite(t)]
+        table.append(
+            {
+                "label": label,
+                "seeds": [r["seed"] for r in mine],
+                "success_rate": float(np.mean([r["final"]["success_rate"] for r in mine])),
+                "T_mean": float(ok.mean()) if ok.size else None,
+                "T_std": float(ok.std()) if ok.size else None,
+                "T_per_seed": [float(x) for x in t],
+                "wall_s": float(np.mean([r["wall_s"] for r in mine])),
+            }
+        )
+    summary = {**settings, "runs": results, "table": table}
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    (out_dir / "summary.md").write_text(format_summary(summary))
+    return summary
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    lines = [
+        f"Sweep `{s['file']}`: {s['episodes']} episodes per run, seeds {s['seeds']}; final = the policy after "
+        "training on 100 held-out episodes (seed 2026), mean +- std over seeds.",
+        "",
+        "| run | success | T (slots) | T per seed | wall (s) |",
+        "|---|---|---|---|---|",
+    ]
+    for row in s["table"]:
+        t = "never" if row["T_mean"] is None else f"{row['T_mean']:.2f} +- {row['T_std']:.2f}"
+        per = " ".join("-" if not np.isfinite(x) else f"{x:.2f}" for x in row["T_per_seed"])
+        lines.append(f"| {row['label']} | {row['success_rate']:.3f} | {t} | {per} | {row['wall_s']:.0f} |")
+    return "\n".join(lines) + "\n"
