@@ -1,12 +1,12 @@
 """Software multicopters that a MAVLink client accepts as PX4 vehicles.
 
-:class:`SoftwareUav` is one quadrotor: a point-mass flight model (the paper's 20 m/s at 50 m,
-a few m/s vertically), the paper's energy model, a downward camera that photographs each grid
-cell whose centre it reaches, and a MAVLink 2 endpoint that behaves like PX4 SITL closely
-enough for MAVSDK, QGroundControl, MAVProxy and plain pymavlink: PX4 identity and custom
-modes, the telemetry streams, commands with ACKs, the full mission protocol
-(:mod:`sim_bridge.mavlink_mission`) and a small parameter set. :class:`Fleet` runs one per
-UAV of a :class:`~sim_bridge.mission.Mission`.
+:class:`SoftwareUav` is one quadrotor, in two layers as PX4 SITL separates its simulator from
+the flight stack: the airframe (:class:`sim_bridge.airframe.Airframe`: point-mass flight, the
+paper's energy model, the downward camera, the battery failsafe trigger) and, here, the
+autopilot personality on top of it, PX4's: identity and custom modes, parameters, command
+semantics, the telemetry streams, the full mission protocol (:mod:`sim_bridge.mavlink_mission`)
+and the ports, close enough to PX4 SITL for MAVSDK, QGroundControl, MAVProxy and plain
+pymavlink. :class:`Fleet` runs one per UAV of a :class:`~sim_bridge.mission.Mission`.
 
 Networking is PX4 SITL's offboard link: vehicle with system id ``s`` (instance ``s - 1``)
 listens on UDP ``14580 + s - 1`` and sends to ``127.0.0.1:14540 + s - 1``, so MAVSDK connects
@@ -40,10 +40,12 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from sim_bridge.geo import Grid, LocalFrame
+from sim_bridge.airframe import Airframe, Capture
 from sim_bridge.mavlink_link import Address, MavlinkLink, Received, Sender, mavlink2
 from sim_bridge.mavlink_mission import GLOBAL_FRAMES, RELATIVE_FRAMES, MissionItem, MissionServer, mission_id
 from sim_bridge.mission import Mission
+
+__all__ = ["Capture", "Fleet", "FlightMode", "SoftwareUav", "UavState"]
 
 log = logging.getLogger(__name__)
 m2 = mavlink2
@@ -110,21 +112,6 @@ class Param:
 
 
 @dataclass(frozen=True)
-class Capture:
-    """One photograph: which cell, where and when (simulated seconds since start)."""
-
-    index: int
-    sysid: int
-    row: int
-    col: int
-    lat_deg: float
-    lon_deg: float
-    alt_m: float  # AMSL
-    sim_time_s: float
-    wall_time: float  # time.time() at capture
-
-
-@dataclass(frozen=True)
 class UavState:
     """A consistent snapshot of one vehicle, for the Python side (tests, planner demos)."""
 
@@ -152,7 +139,7 @@ class UavState:
 _Stream = tuple[float | None, float]  # (interval_s or None when off, next due on the wall clock)
 
 
-class SoftwareUav:
+class SoftwareUav(Airframe):
     """One software quadrotor speaking PX4's MAVLink on UDP (see the module docstring).
 
     Args:
@@ -204,16 +191,14 @@ class SoftwareUav:
             raise ValueError(f"drop_rate must be in [0, 1), got {drop_rate}")
         if not tick_hz > 0:
             raise ValueError(f"tick_hz must be positive, got {tick_hz}")
-        self.mission = mission
-        self.sysid = sysid
+        super().__init__(
+            mission, sysid, mission.uav.initial_cell if home_cell is None else home_cell,
+            capture_radius_m=capture_radius_m, capture_alt_tol_m=capture_alt_tol_m,
+        )  # fmt: skip
         self.instance = sysid - 1
-        self.grid = Grid.from_mission(mission)
-        self.frame: LocalFrame = self.grid.frame
         self.speedup = float(speedup)
         self.drop_rate = drop_rate
         self.tick_s = 1.0 / tick_hz
-        self.capture_radius_m = capture_radius_m
-        self.capture_alt_tol_m = capture_alt_tol_m
         self.on_capture = on_capture
         self.bind: Address = (host, PX4_SITL_VEHICLE_PORT + self.instance if port is None else port)
         self.client: Address | None = None
@@ -239,21 +224,9 @@ class SoftwareUav:
             final_ack_repeats=(2 if drop_rate > 0 else 0) if final_ack_repeats is None else final_ack_repeats,
         )
 
-        r, c = mission.uav.initial_cell if home_cell is None else home_cell
-        if not self.grid.contains(r, c):
-            raise ValueError(f"home_cell {(r, c)} is outside the {self.grid.rows}x{self.grid.cols} grid")
-        hx, hy = self.grid.cell_center_local(r, c)
-        self.home: tuple[float, float, float] = (hx, hy, 0.0)
-        # Kinematic state (local frame, simulated time)
-        self.sim_time = 0.0
-        self.x, self.y, self.z = hx, hy, 0.0
-        self.vx = self.vy = self.vz = 0.0
-        self.heading_rad = 0.0  # 0 = north, clockwise
+        self.home: tuple[float, float, float] = (self.x, self.y, 0.0)
         self.armed = False
-        self.on_ground = True
         self.mode = FlightMode.HOLD
-        self.energy_used_j = 0.0
-        self.cruise_speed = mission.uav.speed_mps
         self._taking_off = False
         self._landing = False
         self._takeoff_z = mission.uav.altitude_m
@@ -262,7 +235,6 @@ class SoftwareUav:
         self._landed_at: float | None = None  # simulated time of the last touchdown
         self._armed_wall = 0.0
         self._flew_since_arm = False
-        self._battery_failsafe = False
         self._offboard_sp: tuple[float, float, float] | None = None
         self._offboard_sp_wall = -math.inf
         # Mission execution
@@ -274,10 +246,6 @@ class SoftwareUav:
         self._mission_takeoff_z: float | None = None
         self._jumps: dict[int, int] = {}
         self.reached: list[int] = []  # MISSION_ITEM_REACHED sent, in order (cleared on a new mission)
-        # Camera
-        self.captures: list[Capture] = []
-        self.captured_cells: set[tuple[int, int]] = set()
-        self._in_disc: tuple[int, int] | None = None
         # Streams: msgid -> (interval_s | None, next due on the wall clock)
         self._default_intervals: dict[int, float] = {
             m2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -454,12 +422,6 @@ class SoftwareUav:
                 self.grid.cell_of_local(self.x, self.y), len(self.mission_server.items), self.current_seq,
                 self.mission_state, len(self.captures),
             )  # fmt: skip
-
-    @property
-    def battery_fraction(self) -> float:
-        """Energy left over the budget, in [0, 1] (the paper's model: power x airborne time)."""
-        budget = self.mission.uav.energy_budget_j
-        return max(0.0, budget - self.energy_used_j) / budget
 
     @property
     def landed_state(self) -> int:
@@ -1026,32 +988,6 @@ class SoftwareUav:
         self._next_item()
 
     # ================================================================== flight model
-    def _advance(self, dt: float) -> None:
-        """Move simulated time on by ``dt``, possibly through several behaviours (waypoint, wait, ...)."""
-        power = self.mission.uav.propulsion_power_w
-        remaining = dt
-        for _ in range(256):  # a bound against zero-duration loops (e.g. DO_JUMP between DO items)
-            if remaining <= 1e-12:
-                break
-            airborne = not self.on_ground
-            used = self._step(remaining)
-            if airborne or not self.on_ground:
-                self.energy_used_j += power * used
-                self._flew_since_arm = True
-            self.sim_time += used
-            remaining -= used
-            self._check_battery()
-        else:
-            if not self.on_ground:
-                self.energy_used_j += power * remaining
-            self.sim_time += remaining
-
-    def _check_battery(self) -> None:
-        if self.battery_fraction <= 0 and not self.on_ground and not self._battery_failsafe:
-            self._battery_failsafe = True
-            self._status(m2.MAV_SEVERITY_EMERGENCY, "battery empty: landing")
-            self._set_mode(FlightMode.LAND)
-
     def _step(self, dt: float) -> float:
         """One behaviour for up to ``dt`` simulated seconds; returns the time it used (0 = state change)."""
         if self.on_ground:
@@ -1144,92 +1080,25 @@ class SoftwareUav:
             return used
         return self._descend(dt)
 
-    def _hover(self, dt: float) -> float:
-        self.vx = self.vy = self.vz = 0.0
-        return dt
+    # ================================================================== what the airframe asks of the autopilot
+    def _climb_rate(self) -> float:
+        return self._p("MPC_Z_VEL_MAX_UP")
 
-    def _fly_to(self, tx: float, ty: float, tz: float, dt: float, down_rate: float | None = None) -> tuple[bool, float]:
-        """Straight-line flight: horizontal at cruise speed, vertical at the climb / descent rate,
-        both at once; returns (arrived, time used). Arrival is exact, so waypoints are hit dead on."""
-        dx, dy, dz = tx - self.x, ty - self.y, tz - self.z
-        dh = math.hypot(dx, dy)
-        speed = max(self.cruise_speed, 1e-3)
-        rate = self._p("MPC_Z_VEL_MAX_UP") if dz > 0 else (down_rate or self._p("MPC_Z_VEL_MAX_DN"))
-        need = max(dh / speed, abs(dz) / rate)
-        if need <= dt:
-            self._move_to(tx, ty, tz, need)
-            return True, need
-        fh = min(1.0, speed * dt / dh) if dh > 0 else 0.0
-        fv = min(1.0, rate * dt / abs(dz)) if dz != 0 else 0.0
-        self._move_to(self.x + dx * fh, self.y + dy * fh, self.z + dz * fv, dt)
-        return False, dt
+    def _descent_rate(self) -> float:
+        return self._p("MPC_Z_VEL_MAX_DN")
 
-    def _move_to(self, nx: float, ny: float, nz: float, used: float) -> None:
-        x0, y0 = self.x, self.y
-        if used > 0:
-            self.vx, self.vy, self.vz = (nx - x0) / used, (ny - y0) / used, (nz - self.z) / used
-        if math.hypot(nx - x0, ny - y0) > 1e-6:
-            self.heading_rad = math.atan2(nx - x0, ny - y0)
-        self.x, self.y, self.z = nx, ny, nz
-        self._check_captures(x0, y0, nx, ny)
+    def _on_battery_empty(self) -> None:
+        self._status(m2.MAV_SEVERITY_EMERGENCY, "battery empty: landing")
+        self._set_mode(FlightMode.LAND)
 
-    # ================================================================== camera
-    def _camera_ready(self) -> bool:
-        return not self.on_ground and abs(self.z - self.mission.uav.altitude_m) <= self.capture_alt_tol_m
-
-    def _check_captures(self, x0: float, y0: float, x1: float, y1: float) -> None:
-        """Photograph every cell whose centre the segment passes within ``capture_radius_m`` of.
-
-        Edge-triggered: hovering over a centre takes one photo; leaving and coming back takes another.
-        Checking the segment, not its end point, keeps this exact however large the time warp.
-        """
-        if not self._camera_ready():
-            self._in_disc = None
-            return
-        r, cell = self.capture_radius_m, self.grid.cell_m
-        sx, sy = x1 - x0, y1 - y0
-        seg2 = sx * sx + sy * sy
-        hits: list[tuple[float, int, int]] = []
-        c_lo, c_hi = math.floor((min(x0, x1) - r) / cell - 0.5), math.floor((max(x0, x1) + r) / cell - 0.5) + 1
-        r_lo, r_hi = math.floor((min(y0, y1) - r) / cell - 0.5), math.floor((max(y0, y1) + r) / cell - 0.5) + 1
-        for row in range(max(r_lo, 0), min(r_hi, self.grid.rows - 1) + 1):
-            for col in range(max(c_lo, 0), min(c_hi, self.grid.cols - 1) + 1):
-                cx, cy = (col + 0.5) * cell, (row + 0.5) * cell
-                t = 0.0 if seg2 == 0 else max(0.0, min(1.0, ((cx - x0) * sx + (cy - y0) * sy) / seg2))
-                if math.hypot(x0 + t * sx - cx, y0 + t * sy - cy) <= r:
-                    hits.append((t, row, col))
-        for _, row, col in sorted(hits):
-            if (row, col) != self._in_disc:
-                self._capture(row, col)
-        end = self.grid.cell_of_local(x1, y1)
-        if end is not None:
-            cx, cy = self.grid.cell_center_local(*end)
-            end = end if math.hypot(x1 - cx, y1 - cy) <= r else None
-        self._in_disc = end
-
-    def _capture_here(self) -> None:
-        """A commanded photo (IMAGE_START_CAPTURE): of the cell below, wherever in it we are."""
-        cell = self.grid.cell_of_local(self.x, self.y)
-        if cell is not None and not self.on_ground:
-            self._capture(*cell)
-
-    def _capture(self, row: int, col: int) -> None:
-        lat, lon, alt = self.frame.to_wgs84(self.x, self.y, self.z)
-        cap = Capture(len(self.captures), self.sysid, row, col, lat, lon, alt, self.sim_time, time.time())
-        self.captures.append(cap)
-        self.captured_cells.add((row, col))
+    def _photo_taken(self, cap: Capture) -> None:
         self._send_to(
             self._enc.camera_image_captured_encode(
-                self._boot_ms(), int(cap.wall_time * 1e6), 0, round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
-                round((self.z - self.home[2]) * 1000), [1.0, 0.0, 0.0, 0.0], cap.index, 1, b"",
+                self._boot_ms(), int(cap.wall_time * 1e6), 0, round(cap.lat_deg * 1e7), round(cap.lon_deg * 1e7),
+                round(cap.alt_m * 1000), round((self.z - self.home[2]) * 1000), [1.0, 0.0, 0.0, 0.0], cap.index, 1, b"",
             ),
             None,
         )  # fmt: skip
-        if self.on_capture is not None:
-            try:
-                self.on_capture(cap)
-            except Exception:
-                log.exception("uav %d: on_capture callback failed", self.sysid)
 
     # ================================================================== wall-clock timers and streams
     def _wall_timers(self, now: float) -> None:
@@ -1300,15 +1169,6 @@ class SoftwareUav:
         | m2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | m2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
         | m2.MAV_SYS_STATUS_AHRS | m2.MAV_SYS_STATUS_SENSOR_BATTERY
     )  # fmt: skip
-
-    def _battery_electrics(self) -> tuple[float, float]:
-        """(volts, amps) of a 4S pack: linear 16.8 V full -> 14.0 V empty; current = power / voltage."""
-        volts = 14.0 + 2.8 * self.battery_fraction
-        amps = self.mission.uav.propulsion_power_w / volts if not self.on_ground else 0.2
-        return volts, amps
-
-    def _battery_percent(self) -> int:
-        return max(0, min(100, math.ceil(100.0 * self.battery_fraction - 1e-9)))  # 0 only when empty
 
     def _msg_sys_status(self):
         volts, amps = self._battery_electrics()

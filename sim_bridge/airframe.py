@@ -1,0 +1,228 @@
+"""The airframe of a software multicopter: point-mass flight, energy, camera, battery failsafe.
+
+This is the part of a vehicle that physics decides, whatever autopilot flies it (PX4 SITL
+separates its simulator from the flight stack the same way). :class:`Airframe` knows where the
+vehicle is, how fast it may move, how much energy it has spent (the paper's model: constant
+propulsion power while airborne) and which grid cells its downward camera has photographed. It
+knows nothing of MAVLink, modes or parameters: an autopilot personality
+(:class:`sim_bridge.vehicle.SoftwareUav` for PX4) subclasses it, decides where to fly
+(:meth:`Airframe._step`), and supplies the few numbers and reactions physics needs from it
+(climb / descent rates, what to do with a photo and with an empty battery).
+
+All quantities are in the mission's local frame (x east, y north, z up from the origin's
+altitude, metres) and in *simulated* seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from sim_bridge.geo import Grid, LocalFrame
+from sim_bridge.mission import Mission
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Capture:
+    """One photograph: which cell, where and when (simulated seconds since start)."""
+
+    index: int
+    sysid: int
+    row: int
+    col: int
+    lat_deg: float
+    lon_deg: float
+    alt_m: float  # AMSL
+    sim_time_s: float
+    wall_time: float  # time.time() at capture
+
+
+class Airframe:
+    """Point-mass quadrotor over a mission's grid (see the module docstring).
+
+    Args:
+        mission: speeds, altitude, energy model and grid.
+        sysid: the vehicle's number (named in captures and log lines).
+        home_cell: (row, col) where it stands at start.
+        capture_radius_m: horizontal distance to a cell centre that counts as "reached".
+        capture_alt_tol_m: how close to ``mission.uav.altitude_m`` the camera must be.
+        auto_capture: photograph every cell centre passed (the old behaviour); False = only
+            when the autopilot triggers the camera (:meth:`_capture_here`), as real ones do.
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        sysid: int,
+        home_cell: tuple[int, int],
+        *,
+        capture_radius_m: float = 1.0,
+        capture_alt_tol_m: float = 0.25,
+        auto_capture: bool = True,
+    ) -> None:
+        self.mission = mission
+        self.sysid = sysid
+        self.grid = Grid.from_mission(mission)
+        self.frame: LocalFrame = self.grid.frame
+        self.capture_radius_m = capture_radius_m
+        self.capture_alt_tol_m = capture_alt_tol_m
+        self.auto_capture = auto_capture
+        self.on_capture: Callable[[Capture], None] | None = None  # called for every photo (coverage truth)
+        r, c = home_cell
+        if not self.grid.contains(r, c):
+            raise ValueError(f"home_cell {(r, c)} is outside the {self.grid.rows}x{self.grid.cols} grid")
+        hx, hy = self.grid.cell_center_local(r, c)
+        self.sim_time = 0.0
+        self.x, self.y, self.z = hx, hy, 0.0
+        self.vx = self.vy = self.vz = 0.0
+        self.heading_rad = 0.0  # 0 = north, clockwise
+        self.on_ground = True
+        self.energy_used_j = 0.0
+        self.cruise_speed = mission.uav.speed_mps
+        self._battery_failsafe = False
+        self.captures: list[Capture] = []
+        self.captured_cells: set[tuple[int, int]] = set()
+        self._in_disc: tuple[int, int] | None = None
+
+    # ------------------------------------------------------------------ what the autopilot supplies
+    def _step(self, dt: float) -> float:
+        """Fly the autopilot's current behaviour for up to ``dt``; returns the simulated time used."""
+        raise NotImplementedError
+
+    def _climb_rate(self) -> float:
+        return 3.0
+
+    def _descent_rate(self) -> float:
+        return 1.5
+
+    def _photo_taken(self, cap: Capture) -> None:
+        """A photo exists: the autopilot reports it (CAMERA_IMAGE_CAPTURED on MAVLink)."""
+
+    def _on_battery_empty(self) -> None:
+        """The battery failsafe fired in the air (once per flight): the autopilot lands."""
+
+    @property
+    def battery_fraction(self) -> float:
+        """Energy left over the budget, in [0, 1] (the paper's model: power x airborne time)."""
+        budget = self.mission.uav.energy_budget_j
+        return max(0.0, budget - self.energy_used_j) / budget
+
+    def _advance(self, dt: float) -> None:
+        """Move simulated time on by ``dt``, possibly through several behaviours (waypoint, wait, ...)."""
+        power = self.mission.uav.propulsion_power_w
+        remaining = dt
+        for _ in range(256):  # a bound against zero-duration loops (e.g. DO_JUMP between DO items)
+            if remaining <= 1e-12:
+                break
+            airborne = not self.on_ground
+            used = self._step(remaining)
+            if airborne or not self.on_ground:
+                self.energy_used_j += power * used
+                self._flew_since_arm = True
+            self.sim_time += used
+            remaining -= used
+            self._check_battery()
+        else:
+            if not self.on_ground:
+                self.energy_used_j += power * remaining
+            self.sim_time += remaining
+
+    def _check_battery(self) -> None:
+        if self.battery_fraction <= 0 and not self.on_ground and not self._battery_failsafe:
+            self._battery_failsafe = True
+            self._on_battery_empty()
+
+    def _hover(self, dt: float) -> float:
+        self.vx = self.vy = self.vz = 0.0
+        return dt
+
+    def _fly_to(self, tx: float, ty: float, tz: float, dt: float, down_rate: float | None = None) -> tuple[bool, float]:
+        """Straight-line flight: horizontal at cruise speed, vertical at the climb / descent rate,
+        both at once; returns (arrived, time used). Arrival is exact, so waypoints are hit dead on."""
+        dx, dy, dz = tx - self.x, ty - self.y, tz - self.z
+        dh = math.hypot(dx, dy)
+        speed = max(self.cruise_speed, 1e-3)
+        rate = self._climb_rate() if dz > 0 else (down_rate or self._descent_rate())
+        need = max(dh / speed, abs(dz) / rate)
+        if need <= dt:
+            self._move_to(tx, ty, tz, need)
+            return True, need
+        fh = min(1.0, speed * dt / dh) if dh > 0 else 0.0
+        fv = min(1.0, rate * dt / abs(dz)) if dz != 0 else 0.0
+        self._move_to(self.x + dx * fh, self.y + dy * fh, self.z + dz * fv, dt)
+        return False, dt
+
+    def _move_to(self, nx: float, ny: float, nz: float, used: float) -> None:
+        x0, y0 = self.x, self.y
+        if used > 0:
+            self.vx, self.vy, self.vz = (nx - x0) / used, (ny - y0) / used, (nz - self.z) / used
+        if math.hypot(nx - x0, ny - y0) > 1e-6:
+            self.heading_rad = math.atan2(nx - x0, ny - y0)
+        self.x, self.y, self.z = nx, ny, nz
+        self._check_captures(x0, y0, nx, ny)
+
+    # ================================================================== camera
+    def _camera_ready(self) -> bool:
+        return not self.on_ground and abs(self.z - self.mission.uav.altitude_m) <= self.capture_alt_tol_m
+
+    def _check_captures(self, x0: float, y0: float, x1: float, y1: float) -> None:
+        """Photograph every cell whose centre the segment passes within ``capture_radius_m`` of.
+
+        Edge-triggered: hovering over a centre takes one photo; leaving and coming back takes another.
+        Checking the segment, not its end point, keeps this exact however large the time warp.
+        """
+        if not self._camera_ready():
+            self._in_disc = None
+            return
+        r, cell = self.capture_radius_m, self.grid.cell_m
+        sx, sy = x1 - x0, y1 - y0
+        seg2 = sx * sx + sy * sy
+        hits: list[tuple[float, int, int]] = []
+        c_lo, c_hi = math.floor((min(x0, x1) - r) / cell - 0.5), math.floor((max(x0, x1) + r) / cell - 0.5) + 1
+        r_lo, r_hi = math.floor((min(y0, y1) - r) / cell - 0.5), math.floor((max(y0, y1) + r) / cell - 0.5) + 1
+        for row in range(max(r_lo, 0), min(r_hi, self.grid.rows - 1) + 1):
+            for col in range(max(c_lo, 0), min(c_hi, self.grid.cols - 1) + 1):
+                cx, cy = (col + 0.5) * cell, (row + 0.5) * cell
+                t = 0.0 if seg2 == 0 else max(0.0, min(1.0, ((cx - x0) * sx + (cy - y0) * sy) / seg2))
+                if math.hypot(x0 + t * sx - cx, y0 + t * sy - cy) <= r:
+                    hits.append((t, row, col))
+        for _, row, col in sorted(hits):
+            if (row, col) != self._in_disc:
+                self._capture(row, col)
+        end = self.grid.cell_of_local(x1, y1)
+        if end is not None:
+            cx, cy = self.grid.cell_center_local(*end)
+            end = end if math.hypot(x1 - cx, y1 - cy) <= r else None
+        self._in_disc = end
+
+    def _capture_here(self) -> None:
+        """A commanded photo (IMAGE_START_CAPTURE): of the cell below, wherever in it we are."""
+        cell = self.grid.cell_of_local(self.x, self.y)
+        if cell is not None and not self.on_ground:
+            self._capture(*cell)
+
+    def _capture(self, row: int, col: int) -> None:
+        lat, lon, alt = self.frame.to_wgs84(self.x, self.y, self.z)
+        cap = Capture(len(self.captures), self.sysid, row, col, lat, lon, alt, self.sim_time, time.time())
+        self.captures.append(cap)
+        self.captured_cells.add((row, col))
+        self._photo_taken(cap)
+        if self.on_capture is not None:
+            try:
+                self.on_capture(cap)
+            except Exception:
+                log.exception("uav %d: on_capture callback failed", self.sysid)
+
+    def _battery_electrics(self) -> tuple[float, float]:
+        """(volts, amps) of a 4S pack: linear 16.8 V full -> 14.0 V empty; current = power / voltage."""
+        volts = 14.0 + 2.8 * self.battery_fraction
+        amps = self.mission.uav.propulsion_power_w / volts if not self.on_ground else 0.2
+        return volts, amps
+
+    def _battery_percent(self) -> int:
+        return max(0, min(100, math.ceil(100.0 * self.battery_fraction - 1e-9)))  # 0 only when empty
