@@ -309,6 +309,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         zenoh_connect=tuple(args.zenoh_connect),
         zenoh_config=args.zenoh_config,
         drop_rate=args.drop_rate,
+        strict=args.strict,
     )
     try:
         world.start()
@@ -509,6 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--speedup", type=_positive_float, default=1.0, help="time warp of flight and energy")
     sm.add_argument("--seed", type=_seed, default=0)
     sm.add_argument("--base-port", type=_positive_int, default=14580, help="UDP port of UAV 1 (PX4 SITL: 14580)")
+    sm.add_argument("--strict", action="store_true",
+                    help="vehicles behave as PX4 does (default cruise 5 m/s, ...; docs/AUTOPILOTS.md)")  # fmt: skip
     sm.add_argument("--base-client-port", type=_positive_int, default=14540, help="where UAV 1 sends (MAVSDK: 14540)")
     sm.add_argument("--zenoh-listen", nargs="*", default=["tcp/127.0.0.1:7447"], help="zenoh endpoints to listen on")
     sm.add_argument("--zenoh-connect", nargs="*", default=[], help="zenoh endpoints (router) to connect to")

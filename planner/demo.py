@@ -102,7 +102,7 @@ def run_demo(
 ) -> tuple[Summary, Path]:
     agent, _ = checkpoint.load_policy(policy or checkpoint.shipped(mission), mission)
     keys = Keys(mission.mission.name)
-    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port)
+    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port, ["--strict"])
     try:
         with open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"]) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}

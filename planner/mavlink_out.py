@@ -7,7 +7,9 @@ delays the next slot. Every command is checked by its COMMAND_ACK and re-sent on
 (``retries`` times, ``ack_timeout_s`` apart: MAVSDK's command sender uses 0.5 s and 3 retries); outcomes are counted.
 
 Guided targets are DO_REPOSITION as COMMAND_INT in the global frame (AMSL), PX4's guided
-"go to" that MAVSDK's ``goto_location`` also uses. A vehicle that refuses DO_REPOSITION as
+"go to" that MAVSDK's ``goto_location`` also uses, each carrying the mission's ground speed:
+PX4 flies a reposition without one at its default cruise (MPC_XY_CRUISE, 5 m/s), not at the
+20 m/s the slot timing needs. A vehicle that refuses DO_REPOSITION as
 unsupported (MAVSDK's server plugins, some autopilots) is steered by mission upload instead:
 each target becomes a one-waypoint mission (MISSION_COUNT / MISSION_REQUEST_INT /
 MISSION_ITEM_INT / MISSION_ACK, with retries) followed by MISSION_START.
@@ -52,8 +54,10 @@ class VehicleLink:
         source_system: int = PLANNER_SYSID,
         ack_timeout_s: float = 0.5,
         retries: int = 3,
+        speed_mps: float = -1.0,
     ) -> None:
         self.connection = connection
+        self.speed_mps = speed_mps  # ground speed of every guided target; -1 = the vehicle's default
         self.target = target_sysid
         self.source_system = source_system
         self.ack_timeout_s = ack_timeout_s
@@ -104,6 +108,10 @@ class VehicleLink:
             "takeoff", mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), rel_alt_m
         )
 
+    def set_speed(self, ground_speed_mps: float) -> int | None:
+        """DO_CHANGE_SPEED (ground speed): the cruise of whatever the vehicle flies next."""
+        return self.command("speed", mav.MAV_CMD_DO_CHANGE_SPEED, 1, ground_speed_mps, -1, 0)
+
     def rtl(self, wait: bool = False) -> int | None:
         return self.command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, wait=wait)
 
@@ -116,7 +124,7 @@ class VehicleLink:
         cmd = _Cmd(
             "goto",
             mav.MAV_CMD_DO_REPOSITION,
-            (-1.0, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, float("nan"), lat, lon, alt_amsl),
+            (self.speed_mps, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, float("nan"), lat, lon, alt_amsl),
             as_int=True,
             stamp=stamp,
         )

@@ -34,6 +34,7 @@ from sim_bridge.mission import Mission
 
 log = logging.getLogger("planner")
 DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
+SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
 
 
 @dataclass
@@ -102,7 +103,7 @@ class PlannerService:
         self.state = MissionState(mission, list(vehicles))
         self.decider = Decider(mission, agent)
         self.store = store
-        self.links = {s: VehicleLink(conn, s) for s, conn in vehicles.items()}
+        self.links = {s: VehicleLink(conn, s, speed_mps=mission.uav.speed_mps) for s, conn in vehicles.items()}
         self.intake = Intake(session, self.keys)
         self.stop_event = stop or threading.Event()
         self.rtl: set[int] = set()
@@ -234,6 +235,17 @@ class PlannerService:
             log.warning("vehicle %d refused or did not answer arming", sysid)
         if link.takeoff(alt) != 0:
             log.warning("vehicle %d refused or did not answer take-off", sysid)
+        if link.set_speed(self.mission.uav.speed_mps) != 0:  # every guided target carries it too
+            log.warning("vehicle %d refused or did not answer DO_CHANGE_SPEED", sysid)
+
+    def _check_speed(self) -> None:
+        """The slot timing needs the mission's speed: say so, once per vehicle, if one flies slower
+        (an autopilot that caps it, e.g. PX4's MPC_XY_VEL_MAX below the mission speed)."""
+        want = self.mission.uav.speed_mps
+        for s, u in self.state.uavs.items():
+            if u.alive and not u.lost and u.departed and u.max_speed < 0.8 * want:
+                self._once(f"slow {s}", f"vehicle {s} flies at most {u.max_speed:.1f} m/s, not the mission's "
+                           f"{want:g} m/s: check its speed limit (PX4 MPC_XY_VEL_MAX)")  # fmt: skip
 
     def _energy_left(self, sysid: int) -> float:
         pct = self.state.uavs[sysid].battery_pct
@@ -352,6 +364,8 @@ class PlannerService:
                 break
             triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
             d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
+            if slot == SPEED_CHECK_SLOT:
+                self._check_speed()
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot

@@ -24,7 +24,7 @@ from sim_bridge.bus import Keys, open_session
 from sim_bridge.gu_sim import GuChannelSim
 from sim_bridge.mission import Mission
 from sim_bridge.telemetry_bridge import TelemetryBridge
-from sim_bridge.vehicle import PX4_SITL_CLIENT_PORT, PX4_SITL_VEHICLE_PORT, Capture, Fleet
+from sim_bridge.vehicle import PX4_SITL_CLIENT_PORT, PX4_SITL_VEHICLE_PORT, Capture, Fleet, Strict
 
 log = logging.getLogger(__name__)
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -46,6 +46,7 @@ class SimulatedWorld:
         clock: bool = True,
         start_timeout_s: float = 60.0,
         prefix: str = "hdw",
+        strict: bool | Strict = False,
     ) -> None:
         self.mission = mission
         self.speedup = speedup
@@ -60,7 +61,14 @@ class SimulatedWorld:
             drop_rate=drop_rate,
             seed=seed,
             on_capture=self._on_capture,
+            strict=strict,
         )
+        if Strict.of(strict).autopilot_speed:
+            # What a user does to a real PX4 for this mission: allow the mission's speed (its
+            # default limit, 12 m/s, is below the paper's 20). The cruise stays at PX4's 5 m/s:
+            # setting the mission speed is the planner's job.
+            for v in self.fleet:
+                v.set_param("MPC_XY_VEL_MAX", max(v.param("MPC_XY_VEL_MAX"), mission.uav.speed_mps))
         self._zenoh = (zenoh_listen, zenoh_connect, zenoh_config)
         self.seed = seed
         self.session = None

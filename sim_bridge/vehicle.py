@@ -102,6 +102,33 @@ _POSITION_HOLD_MODES = {FlightMode.HOLD, FlightMode.POSCTL, FlightMode.ALTCTL, F
 
 
 @dataclass(frozen=True)
+class Strict:
+    """Which of a real autopilot's habits the vehicle keeps, each one switchable (``strict=True``: all).
+
+    Off, the vehicle is the forgiving test double it used to be (it flies the mission's speed by
+    itself, photographs every cell centre it passes, answers every client); on, it behaves as PX4
+    does, so that a service tested against it also works against PX4 SITL or a real vehicle.
+    """
+
+    #: Start at PX4's default cruise (MPC_XY_CRUISE 5 m/s), cap at MPC_XY_VEL_MAX (12 m/s), and
+    #: fly each DO_REPOSITION at its own speed (-1: the default cruise), as PX4's navigator does.
+    autopilot_speed: bool = True
+    #: Photograph only when commanded (IMAGE_START_CAPTURE to the camera, DO_SET_CAM_TRIGG_DIST).
+    photos_on_command: bool = True
+
+    @classmethod
+    def of(cls, strict: bool | Strict) -> Strict:
+        if isinstance(strict, Strict):
+            return strict
+        return cls() if strict else cls(autopilot_speed=False, photos_on_command=False)
+
+
+#: PX4's defaults (multicopter position control).
+PX4_XY_CRUISE_MPS = 5.0
+PX4_XY_VEL_MAX_MPS = 12.0
+
+
+@dataclass(frozen=True)
 class Param:
     name: str
     type: int  # MAV_PARAM_TYPE_INT32 or MAV_PARAM_TYPE_REAL32
@@ -161,6 +188,7 @@ class SoftwareUav(Airframe):
         on_capture: called (from the vehicle thread, under its lock) for every capture.
         final_ack_repeats: extra copies of an upload's final MISSION_ACK; None = 2 on a lossy
             link (drop_rate > 0), else 0.
+        strict: which real-autopilot behaviours are on (:class:`Strict`; True = all, False = none).
     """
 
     def __init__(
@@ -182,6 +210,7 @@ class SoftwareUav(Airframe):
         capture_alt_tol_m: float = 0.25,
         on_capture: Callable[[Capture], None] | None = None,
         final_ack_repeats: int | None = None,
+        strict: bool | Strict = False,
     ) -> None:
         if not 1 <= sysid <= 250:
             raise ValueError(f"sysid must be in 1..250, got {sysid}")
@@ -196,6 +225,7 @@ class SoftwareUav(Airframe):
             capture_radius_m=capture_radius_m, capture_alt_tol_m=capture_alt_tol_m,
         )  # fmt: skip
         self.instance = sysid - 1
+        self.strict = Strict.of(strict)
         self.speedup = float(speedup)
         self.drop_rate = drop_rate
         self.tick_s = 1.0 / tick_hz
@@ -214,6 +244,7 @@ class SoftwareUav(Airframe):
 
         self.params: dict[str, Param] = {p.name: p for p in self._param_table()}
         self._param_values: dict[str, float] = {p.name: p.default for p in self.params.values()}
+        self.cruise_speed = self._p("MPC_XY_CRUISE")
 
         self.mission_server = MissionServer(
             sysid,
@@ -460,12 +491,28 @@ class SoftwareUav(Airframe):
     # ================================================================== parameters
     def _param_table(self) -> list[Param]:
         u = self.mission.uav
+        strict_speed = self.strict.autopilot_speed
         f32, i32 = m2.MAV_PARAM_TYPE_REAL32, m2.MAV_PARAM_TYPE_INT32
         return [
             Param("MAV_SYS_ID", i32, self.sysid, 1, 250, "MAVLink system id (read-only here)"),
             Param("SYS_AUTOSTART", i32, 4001, 0, 9999999, "airframe: 4001 = PX4 SITL quadrotor x500"),
             Param("MIS_TAKEOFF_ALT", f32, u.altitude_m, 0.5, 500, "takeoff altitude above home, m"),
-            Param("MPC_XY_CRUISE", f32, u.speed_mps, 0.5, 50, "horizontal cruise speed, m/s"),
+            Param(
+                "MPC_XY_CRUISE",
+                f32,
+                PX4_XY_CRUISE_MPS if strict_speed else u.speed_mps,
+                0.5,
+                50,
+                "horizontal cruise speed, m/s",
+            ),
+            Param(
+                "MPC_XY_VEL_MAX",
+                f32,
+                PX4_XY_VEL_MAX_MPS if strict_speed else 50.0,
+                0.5,
+                50,
+                "horizontal speed limit: no command flies faster, m/s",
+            ),
             Param("MPC_Z_VEL_MAX_UP", f32, 3.0, 0.5, 10, "climb rate, m/s"),
             Param("MPC_Z_VEL_MAX_DN", f32, 1.5, 0.5, 5, "descent rate, m/s"),
             Param("MPC_LAND_SPEED", f32, 0.7, 0.2, 3, "descent rate of the last 10 m of a landing, m/s"),
@@ -478,6 +525,10 @@ class SoftwareUav(Airframe):
 
     def _p(self, name: str) -> float:
         return self._param_values[name]
+
+    def _speed_limited(self, speed: float) -> float:
+        """A commanded horizontal speed as PX4 flies it: never above MPC_XY_VEL_MAX."""
+        return min(speed, self._p("MPC_XY_VEL_MAX"))
 
     @staticmethod
     def _encode_param(value: float, ptype: int) -> float:
@@ -550,7 +601,9 @@ class SoftwareUav(Airframe):
 
     def _apply_param(self, name: str, value: float) -> None:
         if name == "MPC_XY_CRUISE":
-            self.cruise_speed = value
+            self.cruise_speed = self._speed_limited(value)
+        elif name == "MPC_XY_VEL_MAX":
+            self.cruise_speed = self._speed_limited(self.cruise_speed)
         elif name == "SIM_SPEEDUP":
             self.speedup = value
 
@@ -691,7 +744,7 @@ class SoftwareUav(Airframe):
         if cmd == c.MAV_CMD_DO_CHANGE_SPEED:
             if not (p[1] > 0):
                 return c.MAV_RESULT_DENIED if math.isfinite(p[1]) and p[1] != -1 else c.MAV_RESULT_ACCEPTED
-            self.cruise_speed = min(p[1], self.params["MPC_XY_CRUISE"].high)
+            self.cruise_speed = self._speed_limited(p[1])
             return c.MAV_RESULT_ACCEPTED
         if cmd == c.MAV_CMD_MISSION_START:
             if not self.mission_server.items:
@@ -779,7 +832,9 @@ class SoftwareUav(Airframe):
         z = self._alt_to_local(alt, frame)
         z = self.z if z is None else max(0.5, z)
         if math.isfinite(p[0]) and p[0] > 0:
-            self.cruise_speed = min(p[0], self.params["MPC_XY_CRUISE"].high)
+            self.cruise_speed = self._speed_limited(p[0])
+        elif self.strict.autopilot_speed:  # PX4: a reposition without a speed flies the default cruise
+            self.cruise_speed = self._speed_limited(self._p("MPC_XY_CRUISE"))
         if self.mode != FlightMode.HOLD:
             self._set_mode(FlightMode.HOLD)
         self._hold_target = (x, y, z)
@@ -977,7 +1032,7 @@ class SoftwareUav(Airframe):
                 self._finish_item()
             return 0.0
         if cmd == m2.MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0:
-            self.cruise_speed = min(item.param2, self.params["MPC_XY_CRUISE"].high)
+            self.cruise_speed = self._speed_limited(item.param2)
         elif cmd == m2.MAV_CMD_IMAGE_START_CAPTURE:
             self._capture_here()
         self._finish_item()  # other DO_* items (gimbal, trigger distance, video) need no flying
