@@ -71,6 +71,9 @@ class VehicleLink:
         self._conn = None
         self.latencies: list[float] = []  # input arrival -> first transmission of a guided target (s)
         self.steering = "reposition"  # or "mission" once the vehicle refused DO_REPOSITION
+        # What the vehicle says of itself, kept from whatever arrives (set on the link thread).
+        self.home_amsl_m: float | None = None  # HOME_POSITION altitude: heights are flown relative to it
+        self.home_seen = threading.Event()
 
     # -- lifecycle
     def start(self) -> VehicleLink:
@@ -78,6 +81,7 @@ class VehicleLink:
             self.connection, source_system=self.source_system, source_component=mav.MAV_COMP_ID_MISSIONPLANNER
         )
         self._conn.mav.robust_parsing = True
+        self._conn.message_hooks.append(self._observe)
         self._thread = threading.Thread(target=self._run, name=f"link {self.target}", daemon=True)
         self._thread.start()
         return self
@@ -88,6 +92,16 @@ class VehicleLink:
             self._thread.join(timeout=3.0)
         if self._conn is not None:
             self._conn.close()
+
+    def _observe(self, conn, msg) -> None:
+        """pymavlink calls this for every message it decodes, whichever wait consumed it."""
+        if msg.get_srcSystem() != self.target or msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1:
+            return
+        if msg.get_type() == "HOME_POSITION":
+            alt = msg.altitude / 1e3
+            if -1000.0 < alt < 10000.0:  # a home at an absurd altitude is no home
+                self.home_amsl_m = alt
+                self.home_seen.set()
 
     # -- commands (thread-safe)
     def command(self, name: str, command: int, *params: float, wait: bool = True, timeout: float = 5.0) -> int | None:
@@ -103,10 +117,15 @@ class VehicleLink:
     def arm(self) -> int | None:
         return self.command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
-    def takeoff(self, rel_alt_m: float) -> int | None:
+    def takeoff(self, alt_amsl_m: float) -> int | None:
+        """NAV_TAKEOFF to an altitude above mean sea level (PX4 reads param7 of COMMAND_LONG so)."""
         return self.command(
-            "takeoff", mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), rel_alt_m
+            "takeoff", mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), alt_amsl_m
         )
+
+    def request_home(self) -> int | None:
+        """REQUEST_MESSAGE HOME_POSITION: the answer lands in ``home_amsl_m``."""
+        return self.command("request_home", mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION, wait=False)
 
     def set_speed(self, ground_speed_mps: float) -> int | None:
         """DO_CHANGE_SPEED (ground speed): the cruise of whatever the vehicle flies next."""

@@ -116,6 +116,7 @@ class PlannerService:
         self._status_pub = None
         self.last_slot = -1
         self.tracks: dict[int, list[tuple[float, float]]] = {s: [] for s in vehicles}  # commanded cell centres
+        self.flight_amsl: dict[int, float] = {}  # per vehicle: its home altitude + the mission's height
 
     # ------------------------------------------------------------------ helpers
     def _once(self, kind: str, text: str) -> None:
@@ -215,9 +216,9 @@ class PlannerService:
             for s in missing:
                 st.vehicle_gone(s)
         h = self.mission.uav.altitude_m
+        self._read_homes()
         ground = [s for s, u in st.uavs.items() if u.alive and not u.lost and not u.airborne and s not in self.rtl]
-        amsl = self.mission.mission.origin.altitude_m + h
-        threads = [threading.Thread(target=self._launch, args=(s, amsl)) for s in ground]
+        threads = [threading.Thread(target=self._launch, args=(s, self.flight_amsl[s])) for s in ground]
         for t in threads:
             t.start()
         for t in threads:
@@ -228,6 +229,23 @@ class PlannerService:
             ),
             self.opt.preflight_timeout_s,
         )
+
+    def _read_homes(self, timeout_s: float = 3.0) -> None:
+        """Each vehicle's home altitude (HOME_POSITION): every height is commanded relative to it,
+        so a vehicle whose home is above or below the mission origin still flies at the mission's
+        height above its ground. A vehicle that reports none flies relative to the origin."""
+        origin = self.mission.mission.origin.altitude_m
+        for link in self.links.values():
+            if not link.home_seen.is_set():
+                link.request_home()
+        deadline = time.monotonic() + timeout_s
+        for s, link in self.links.items():
+            link.home_seen.wait(max(0.0, deadline - time.monotonic()))
+            home = link.home_amsl_m
+            if home is None:
+                log.warning("vehicle %d reports no HOME_POSITION: flying %g m above the mission origin's "
+                            "altitude (%g m)", s, self.mission.uav.altitude_m, origin)  # fmt: skip
+            self.flight_amsl[s] = (origin if home is None else home) + self.mission.uav.altitude_m
 
     def _launch(self, sysid: int, alt: float) -> None:
         link = self.links[sysid]
@@ -286,8 +304,9 @@ class PlannerService:
         self.latencies.append(d.latency_s)
         for m, s in enumerate(st.sysids):
             if can_fly[0, m] and d.actions[m] >= 0:
-                lat, lon, alt = d.waypoints[m]
-                self.links[s].goto(float(lat), float(lon), float(alt), stamp=stamp)
+                lat, lon, _ = d.waypoints[m]
+                alt = self.flight_amsl.get(s, float(d.waypoints[m][2]))  # the mission height over its home
+                self.links[s].goto(float(lat), float(lon), alt, stamp=stamp)
             if can_fly[0, m]:
                 st.commanded[s] = (int(d.cells[m, 0]), int(d.cells[m, 1]))
                 L = self.mission.area.cell_m

@@ -53,6 +53,8 @@ class Airframe:
         capture_alt_tol_m: how close to ``mission.uav.altitude_m`` the camera must be.
         auto_capture: photograph every cell centre passed (the old behaviour); False = only
             when the autopilot triggers the camera (:meth:`_capture_here`), as real ones do.
+        ground_alt_m: elevation of the ground under this vehicle above the mission origin (flat
+            terrain): it stands, lands and photographs relative to it.
     """
 
     def __init__(
@@ -64,6 +66,7 @@ class Airframe:
         capture_radius_m: float = 1.0,
         capture_alt_tol_m: float = 0.25,
         auto_capture: bool = True,
+        ground_alt_m: float = 0.0,
     ) -> None:
         self.mission = mission
         self.sysid = sysid
@@ -78,7 +81,10 @@ class Airframe:
             raise ValueError(f"home_cell {(r, c)} is outside the {self.grid.rows}x{self.grid.cols} grid")
         hx, hy = self.grid.cell_center_local(r, c)
         self.sim_time = 0.0
-        self.x, self.y, self.z = hx, hy, 0.0
+        if not math.isfinite(ground_alt_m):
+            raise ValueError(f"ground_alt_m must be finite, got {ground_alt_m}")
+        self.ground_z = float(ground_alt_m)
+        self.x, self.y, self.z = hx, hy, self.ground_z
         self.vx = self.vy = self.vz = 0.0
         self.heading_rad = 0.0  # 0 = north, clockwise
         self.on_ground = True
@@ -105,6 +111,11 @@ class Airframe:
 
     def _on_battery_empty(self) -> None:
         """The battery failsafe fired in the air (once per flight): the autopilot lands."""
+
+    @property
+    def agl(self) -> float:
+        """Height above the ground below (what the camera footprint depends on), m."""
+        return self.z - self.ground_z
 
     @property
     def battery_fraction(self) -> float:
@@ -168,7 +179,7 @@ class Airframe:
 
     # ================================================================== camera
     def _camera_ready(self) -> bool:
-        return not self.on_ground and abs(self.z - self.mission.uav.altitude_m) <= self.capture_alt_tol_m
+        return not self.on_ground and abs(self.agl - self.mission.uav.altitude_m) <= self.capture_alt_tol_m
 
     def _check_captures(self, x0: float, y0: float, x1: float, y1: float) -> None:
         """Photograph every cell whose centre the segment passes within ``capture_radius_m`` of.

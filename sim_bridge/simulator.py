@@ -47,6 +47,7 @@ class SimulatedWorld:
         start_timeout_s: float = 60.0,
         prefix: str = "hdw",
         strict: bool | Strict = False,
+        ground_alt_m: tuple[float, ...] | None = None,
     ) -> None:
         self.mission = mission
         self.speedup = speedup
@@ -62,6 +63,7 @@ class SimulatedWorld:
             seed=seed,
             on_capture=self._on_capture,
             strict=strict,
+            ground_alt_m=ground_alt_m,
         )
         if Strict.of(strict).autopilot_speed:
             # What a user does to a real PX4 for this mission: allow the mission's speed (its
@@ -133,8 +135,8 @@ class SimulatedWorld:
     def positions(self) -> tuple[np.ndarray, np.ndarray]:
         h = self.mission.uav.altitude_m
         states = [v.state() for v in self.fleet]
-        xyz = np.array([(s.x_m, s.y_m, s.z_m) for s in states])
-        airborne = np.array([s.in_air and s.z_m >= 0.9 * h for s in states])
+        xyz = np.array([(s.x_m, s.y_m, s.agl_m) for s in states])  # users are on each vehicle's ground
+        airborne = np.array([s.in_air and s.agl_m >= 0.9 * h for s in states])
         return xyz, airborne
 
     def close_slot(self) -> dict:

@@ -37,7 +37,7 @@ import select
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 from sim_bridge.airframe import Airframe, Capture
@@ -161,6 +161,7 @@ class UavState:
     mission_current: int
     mission_state: int
     captures: int
+    agl_m: float = 0.0  # above the ground below (its home's elevation)
 
 
 _Stream = tuple[float | None, float]  # (interval_s or None when off, next due on the wall clock)
@@ -189,6 +190,9 @@ class SoftwareUav(Airframe):
         final_ack_repeats: extra copies of an upload's final MISSION_ACK; None = 2 on a lossy
             link (drop_rate > 0), else 0.
         strict: which real-autopilot behaviours are on (:class:`Strict`; True = all, False = none).
+        ground_alt_m: elevation of the vehicle's home (and of the ground it flies over) above the
+            mission origin's altitude: what a vehicle launched from higher ground, or with its own
+            altitude reference, reports in HOME_POSITION.
     """
 
     def __init__(
@@ -211,6 +215,7 @@ class SoftwareUav(Airframe):
         on_capture: Callable[[Capture], None] | None = None,
         final_ack_repeats: int | None = None,
         strict: bool | Strict = False,
+        ground_alt_m: float = 0.0,
     ) -> None:
         if not 1 <= sysid <= 250:
             raise ValueError(f"sysid must be in 1..250, got {sysid}")
@@ -222,7 +227,7 @@ class SoftwareUav(Airframe):
             raise ValueError(f"tick_hz must be positive, got {tick_hz}")
         super().__init__(
             mission, sysid, mission.uav.initial_cell if home_cell is None else home_cell,
-            capture_radius_m=capture_radius_m, capture_alt_tol_m=capture_alt_tol_m,
+            capture_radius_m=capture_radius_m, capture_alt_tol_m=capture_alt_tol_m, ground_alt_m=ground_alt_m,
         )  # fmt: skip
         self.instance = sysid - 1
         self.strict = Strict.of(strict)
@@ -255,7 +260,7 @@ class SoftwareUav(Airframe):
             final_ack_repeats=(2 if drop_rate > 0 else 0) if final_ack_repeats is None else final_ack_repeats,
         )
 
-        self.home: tuple[float, float, float] = (self.x, self.y, 0.0)
+        self.home: tuple[float, float, float] = (self.x, self.y, self.ground_z)
         self.armed = False
         self.mode = FlightMode.HOLD
         self._taking_off = False
@@ -451,7 +456,7 @@ class SoftwareUav(Airframe):
                 self.sysid, self.sim_time, self.x, self.y, self.z, lat, lon, alt, self.armed, not self.on_ground,
                 self.landed_state, self.mode, self.energy_used_j, self.battery_fraction,
                 self.grid.cell_of_local(self.x, self.y), len(self.mission_server.items), self.current_seq,
-                self.mission_state, len(self.captures),
+                self.mission_state, len(self.captures), self.agl,
             )  # fmt: skip
 
     @property
@@ -701,7 +706,7 @@ class SoftwareUav(Airframe):
         if z is None or not (-90 <= msg.lat_int * 1e-7 <= 90 and -180 <= msg.lon_int * 1e-7 <= 180):
             return
         x, y, _ = self.frame.to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7)
-        self._offboard_sp = (x, y, max(0.0, z))
+        self._offboard_sp = (x, y, max(self.ground_z, z))
         self._offboard_sp_wall = time.monotonic()
 
     def _on_ping(self, msg, sender: Sender) -> None:
@@ -797,7 +802,7 @@ class SoftwareUav(Airframe):
                     self._status(m2.MAV_SEVERITY_WARNING, "disarming denied: not landed")
                     return m2.MAV_RESULT_DENIED
                 self._status(m2.MAV_SEVERITY_CRITICAL, "killed in the air")
-                self.z, self.on_ground = 0.0, True
+                self.z, self.on_ground = self.ground_z, True
                 self._taking_off = self._landing = False
             self._disarm("Disarmed")
             return m2.MAV_RESULT_ACCEPTED
@@ -813,7 +818,9 @@ class SoftwareUav(Airframe):
         if not self.armed:
             self._status(m2.MAV_SEVERITY_WARNING, "takeoff denied: disarmed")
             return m2.MAV_RESULT_DENIED
-        self._takeoff_z = max(self.z, self.home[2] + self._p("MIS_TAKEOFF_ALT")) if z is None else max(0.5, z)
+        self._takeoff_z = (
+            max(self.z, self.home[2] + self._p("MIS_TAKEOFF_ALT")) if z is None else max(self.ground_z + 0.5, z)
+        )
         return self._set_mode(FlightMode.TAKEOFF, keep_takeoff_alt=True)
 
     def _cmd_reposition(self, p: list[float], lat: float, lon: float, alt: float, frame: int) -> int:
@@ -830,7 +837,7 @@ class SoftwareUav(Airframe):
         else:
             x, y = self.x, self.y
         z = self._alt_to_local(alt, frame)
-        z = self.z if z is None else max(0.5, z)
+        z = self.z if z is None else max(self.ground_z + 0.5, z)
         if math.isfinite(p[0]) and p[0] > 0:
             self.cruise_speed = self._speed_limited(p[0])
         elif self.strict.autopilot_speed:  # PX4: a reposition without a speed flies the default cruise
@@ -842,13 +849,13 @@ class SoftwareUav(Airframe):
 
     def _cmd_set_home(self, p1: float, lat: float, lon: float, alt: float, frame: int) -> int:
         if p1 == 1:
-            self.home = (self.x, self.y, 0.0 if self.on_ground else self.home[2])
+            self.home = (self.x, self.y, self.ground_z if self.on_ground else self.home[2])
         else:
             if not (math.isfinite(lat) and math.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180):
                 return m2.MAV_RESULT_DENIED
             x, y, _ = self.frame.to_local(lat, lon)
             z = self._alt_to_local(alt, frame)
-            self.home = (x, y, 0.0 if z is None else z)
+            self.home = (x, y, self.ground_z if z is None else z)
         self._send_to(self._msg_home_position(), None)
         return m2.MAV_RESULT_ACCEPTED
 
@@ -963,7 +970,7 @@ class SoftwareUav(Airframe):
         else:
             x, y = self.x, self.y
         z = self._alt_to_local(item.z, item.frame)
-        return x, y, self.z if z is None else max(0.0, z)
+        return x, y, self.z if z is None else max(self.ground_z, z)
 
     def _step_mission(self, dt: float) -> float:
         items = self.mission_server.items
@@ -1104,7 +1111,7 @@ class SoftwareUav(Airframe):
     def _touch_down(self, at: float) -> None:
         self.on_ground = True
         self._landing = self._taking_off = False
-        self.z = 0.0
+        self.z = self.ground_z
         self.vx = self.vy = self.vz = 0.0
         self._landed_at = at
         self._status(m2.MAV_SEVERITY_INFO, "Landing detected")
@@ -1112,10 +1119,10 @@ class SoftwareUav(Airframe):
 
     def _descend(self, dt: float) -> float:
         self._landing = True
-        slow_below = 10.0  # PX4 slows to MPC_LAND_SPEED for the last metres
+        slow_below = self.ground_z + 10.0  # PX4 slows to MPC_LAND_SPEED for the last metres
         if self.z > slow_below + 1e-9:
             return self._fly_to(self.x, self.y, slow_below, dt)[1]
-        arrived, used = self._fly_to(self.x, self.y, 0.0, dt, down_rate=self._p("MPC_LAND_SPEED"))
+        arrived, used = self._fly_to(self.x, self.y, self.ground_z, dt, down_rate=self._p("MPC_LAND_SPEED"))
         if arrived:
             self._touch_down(self.sim_time + used)
         return used
@@ -1311,7 +1318,8 @@ class Fleet:
 
     Vehicle ``i`` (0-based, sysid ``i + 1``) listens on ``base_port + i`` and sends to
     ``(client_host, base_client_port + i)``; extra keyword arguments go to every
-    :class:`SoftwareUav`. ``seed`` seeds vehicle ``i`` with ``seed + i`` (independent losses).
+    :class:`SoftwareUav`. ``seed`` seeds vehicle ``i`` with ``seed + i`` (independent losses);
+    ``ground_alt_m[i]`` is vehicle ``i``'s home elevation above the mission origin (default 0).
     """
 
     def __init__(
@@ -1323,6 +1331,7 @@ class Fleet:
         base_client_port: int = PX4_SITL_CLIENT_PORT,
         client_host: str = "127.0.0.1",
         seed: int | None = None,
+        ground_alt_m: Sequence[float] | None = None,
         **uav_kwargs,
     ) -> None:
         n = mission.uav.count if count is None else count
@@ -1332,7 +1341,8 @@ class Fleet:
         self.vehicles = [
             SoftwareUav(
                 mission, i + 1, port=base_port + i, client=(client_host, base_client_port + i),
-                seed=None if seed is None else seed + i, **uav_kwargs,
+                seed=None if seed is None else seed + i,
+                ground_alt_m=0.0 if ground_alt_m is None else ground_alt_m[i], **uav_kwargs,
             )
             for i in range(n)
         ]  # fmt: skip

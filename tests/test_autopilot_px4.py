@@ -8,13 +8,19 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from planner.mavlink_out import VehicleLink  # noqa: E402
-from sim_bridge.vehicle import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, FlightMode, SoftwareUav  # noqa: E402
+from planner.mavlink_out import VehicleLink
+from planner.service import PlannerService, ServiceOptions
+from planner.store import Store
+from policies import checkpoint
+from sim_bridge.bus import Keys, open_session
+from sim_bridge.simulator import SimulatedWorld
+from sim_bridge.vehicle import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, FlightMode, SoftwareUav
 
 m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED
@@ -78,3 +84,41 @@ def test_strict_vehicle_never_flies_faster_than_its_speed_limit(small) -> None:
     uav.set_param("MPC_XY_VEL_MAX", 20.0)
     assert uav.command(m2.MAV_CMD_DO_CHANGE_SPEED, 1, 20.0, -1) == OK
     assert uav.cruise_speed == 20.0
+
+
+def _fly_service(mission, sim: SimulatedWorld, base_port: int, zport: int, tmp_path, timeout: float = 120):
+    """The planner service, in this process, flying ``sim``'s vehicles to the end; returns it and its summary."""
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+    with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+        vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
+        store = Store(tmp_path / "m.sqlite", mission)
+        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30),
+                             keys=Keys(mission.mission.name))  # fmt: skip
+        result: dict = {}
+        svc.start()
+        t = threading.Thread(target=lambda: result.update(s=svc.run()))
+        t.start()
+        try:
+            t.join(timeout=timeout)
+            svc.wait_landed()
+        finally:
+            svc.stop_event.set()
+            t.join(timeout=10)
+            svc.close()
+            store.close()
+    return svc, result["s"]
+
+
+def test_vehicle_with_a_higher_home_still_flies_the_mission_height_above_its_ground(small, tmp_path) -> None:
+    """UAV 2 stands on ground 30 m above the mission origin: the planner reads its HOME_POSITION
+    and flies it 50 m above that ground (80 m above the origin), where its photos cover a cell."""
+    base, zport = 26120, 27710
+    sim = SimulatedWorld(small, speedup=25, seed=1, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, ground_alt_m=(0.0, 30.0))  # fmt: skip
+    with sim:
+        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+    origin = small.mission.origin.altitude_m
+    assert svc.flight_amsl == {1: origin + 50.0, 2: origin + 80.0}
+    assert s.success
+    caps = [c for c in sim.fleet.captures if c.sysid == 2]
+    assert len(caps) >= 3 and all(abs(c.alt_m - (origin + 80.0)) < 0.5 for c in caps)
