@@ -44,6 +44,7 @@ class _Cmd:
     done: threading.Event | None = None
     result: int | None = None
     stamp: float | None = None
+    compid: int = mav.MAV_COMP_ID_AUTOPILOT1  # target component (the camera's for IMAGE_START_CAPTURE)
 
 
 class VehicleLink:
@@ -74,6 +75,11 @@ class VehicleLink:
         # What the vehicle says of itself, kept from whatever arrives (set on the link thread).
         self.home_amsl_m: float | None = None  # HOME_POSITION altitude: heights are flown relative to it
         self.home_seen = threading.Event()
+        # How the cells get photographed: "distance" (DO_SET_CAM_TRIGG_DIST, re-armed at each target
+        # so the trigger counts from the cell centre the vehicle is at), "single" (IMAGE_START_CAPTURE
+        # to the camera before each target), or "off".
+        self.camera = "off"
+        self.trigger_distance_m = 0.0
 
     # -- lifecycle
     def start(self) -> VehicleLink:
@@ -95,7 +101,17 @@ class VehicleLink:
 
     def _observe(self, conn, msg) -> None:
         """pymavlink calls this for every message it decodes, whichever wait consumed it."""
-        if msg.get_srcSystem() != self.target or msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1:
+        if msg.get_srcSystem() != self.target:
+            return
+        if msg.get_type() == "COMMAND_ACK" and msg.command == mav.MAV_CMD_IMAGE_START_CAPTURE:
+            if msg.result != mav.MAV_RESULT_ACCEPTED:
+                self.stats["capture_refused"] += 1
+                if self.stats["capture_refused"] == 1:
+                    log.warning(
+                        "vehicle %d: its camera refuses IMAGE_START_CAPTURE (result %d)", self.target, msg.result
+                    )
+            return
+        if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1:
             return
         if msg.get_type() == "HOME_POSITION":
             alt = msg.altitude / 1e3
@@ -126,6 +142,12 @@ class VehicleLink:
     def request_home(self) -> int | None:
         """REQUEST_MESSAGE HOME_POSITION: the answer lands in ``home_amsl_m``."""
         return self.command("request_home", mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION, wait=False)
+
+    def trigger_distance(self, distance_m: float, once: bool = True, wait: bool = True) -> int | None:
+        """DO_SET_CAM_TRIGG_DIST: a photo every ``distance_m`` of travel (0: off), one now if ``once``."""
+        return self.command(
+            "camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if once else 0, wait=wait
+        )
 
     def set_speed(self, ground_speed_mps: float) -> int | None:
         """DO_CHANGE_SPEED (ground speed): the cruise of whatever the vehicle flies next."""
@@ -168,7 +190,7 @@ class VehicleLink:
                 round(p[4] * 1e7), round(p[5] * 1e7), p[6],
             )  # fmt: skip
         else:
-            c.mav.command_long_send(self.target, 1, cmd.command, 0, *cmd.params)
+            c.mav.command_long_send(self.target, cmd.compid, cmd.command, 0, *cmd.params)
 
     def _await_ack(self, cmd: _Cmd) -> int | None:
         deadline = time.monotonic() + self.ack_timeout_s
@@ -232,7 +254,20 @@ class VehicleLink:
             self._execute(start)
         return mav.MAV_RESULT_ACCEPTED
 
+    def _before_target(self) -> None:
+        """The camera command that goes out just before each guided target (no wait for its ACK:
+        the vehicle handles them in order, so it applies before the vehicle leaves the cell)."""
+        if self.camera == "distance":
+            self._send(
+                _Cmd("camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, (self.trigger_distance_m,) + (0.0,) * 6)
+            )
+        elif self.camera == "single":
+            params = (0.0, 0.0, 1.0) + (0.0,) * 4
+            self._send(_Cmd("capture", mav.MAV_CMD_IMAGE_START_CAPTURE, params, compid=mav.MAV_COMP_ID_CAMERA))
+
     def _execute(self, cmd: _Cmd) -> None:
+        if cmd.name == "goto":
+            self._before_target()
         if cmd.name == "goto" and self.steering == "mission":
             if cmd.stamp is not None:
                 self.latencies.append(time.monotonic() - cmd.stamp)

@@ -34,6 +34,10 @@ from sim_bridge.mission import Mission
 
 log = logging.getLogger("planner")
 DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
+#: Distance triggering fires this much short of a full cell: targets travel as degE7, so a leg
+#: between neighbouring centres may be a centimetre short of the cell size (the photo is still
+#: well within the centre's footprint tolerance).
+TRIGGER_MARGIN_M = 0.5
 SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
 
 
@@ -255,6 +259,22 @@ class PlannerService:
             log.warning("vehicle %d refused or did not answer take-off", sysid)
         if link.set_speed(self.mission.uav.speed_mps) != 0:  # every guided target carries it too
             log.warning("vehicle %d refused or did not answer DO_CHANGE_SPEED", sysid)
+        self._start_camera(sysid)
+
+    def _start_camera(self, sysid: int) -> None:
+        """Real autopilots photograph only when told: distance triggering at the cell size puts a
+        photo on every cell centre the vehicle reaches; a vehicle without it gets IMAGE_START_CAPTURE
+        (to its camera component) before each target, i.e. at the cell it has just reached."""
+        link = self.links[sysid]
+        link.trigger_distance_m = self.mission.area.cell_m - TRIGGER_MARGIN_M
+        result = link.trigger_distance(link.trigger_distance_m)
+        if result == 0:
+            link.camera = "distance"
+        else:
+            link.camera = "single"
+            why = "unanswered" if result is None else f"result {result}"
+            log.warning("vehicle %d: no distance triggering (DO_SET_CAM_TRIGG_DIST %s): photographing each "
+                        "cell with IMAGE_START_CAPTURE", sysid, why)  # fmt: skip
 
     def _check_speed(self) -> None:
         """The slot timing needs the mission's speed: say so, once per vehicle, if one flies slower
@@ -284,6 +304,9 @@ class PlannerService:
         for s in sysids:
             if s not in self.rtl:
                 self.rtl.add(s)
+                if self.links[s].camera == "distance":  # no photos on the way home
+                    self.links[s].trigger_distance(0.0, once=False, wait=False)
+                self.links[s].camera = "off"
                 self.links[s].rtl()
                 log.info("vehicle %d: return to launch (%s)", s, why)
                 self.store.event("rtl", f"{s} {why}")

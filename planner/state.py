@@ -27,6 +27,8 @@ from sim_bridge.world import FleetState
 
 #: How far outside the area a vehicle may report itself before the sample is refused (m).
 AREA_MARGIN_M = 500.0
+#: A photo counts for a cell when taken this close to its centre (fraction of the cell size).
+CAPTURE_CENTRE_TOL = 0.1
 
 
 @dataclass
@@ -108,6 +110,11 @@ class MissionState:
         cell = self.grid.cell_of_wgs84(c.lat, c.lon)
         if cell is None:
             self.refused["capture_outside"] += 1
+            return False
+        x, y, _ = self.grid.frame.to_local(c.lat, c.lon)
+        cx, cy = self.grid.cell_center_local(*cell)
+        if math.hypot(x - cx, y - cy) > CAPTURE_CENTRE_TOL * self.grid.cell_m:
+            self.refused["capture_off_centre"] += 1  # the cell's footprint is one photo from its centre
             return False
         with self._lock:
             key = (c.sysid, c.image_index)

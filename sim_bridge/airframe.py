@@ -40,6 +40,7 @@ class Capture:
     alt_m: float  # AMSL
     sim_time_s: float
     wall_time: float  # time.time() at capture
+    covers: bool = True  # taken over the cell's centre at the mission height: the cell counts as photographed
 
 
 class Airframe:
@@ -94,6 +95,8 @@ class Airframe:
         self.captures: list[Capture] = []
         self.captured_cells: set[tuple[int, int]] = set()
         self._in_disc: tuple[int, int] | None = None
+        self.trigger_distance_m = 0.0  # distance triggering (DO_SET_CAM_TRIGG_DIST); 0 = off
+        self._last_shot_xy: tuple[float, float] | None = None  # where the trigger last fired
 
     # ------------------------------------------------------------------ what the autopilot supplies
     def _step(self, dt: float) -> float:
@@ -175,7 +178,10 @@ class Airframe:
         if math.hypot(nx - x0, ny - y0) > 1e-6:
             self.heading_rad = math.atan2(nx - x0, ny - y0)
         self.x, self.y, self.z = nx, ny, nz
-        self._check_captures(x0, y0, nx, ny)
+        if self.auto_capture:
+            self._check_captures(x0, y0, nx, ny)
+        if self.trigger_distance_m > 0:
+            self._check_distance_trigger(x0, y0, nx, ny)
 
     # ================================================================== camera
     def _camera_ready(self) -> bool:
@@ -211,17 +217,61 @@ class Airframe:
             end = end if math.hypot(x1 - cx, y1 - cy) <= r else None
         self._in_disc = end
 
-    def _capture_here(self) -> None:
-        """A commanded photo (IMAGE_START_CAPTURE): of the cell below, wherever in it we are."""
-        cell = self.grid.cell_of_local(self.x, self.y)
-        if cell is not None and not self.on_ground:
-            self._capture(*cell)
+    def _check_distance_trigger(self, x0: float, y0: float, x1: float, y1: float) -> None:
+        """Distance triggering as PX4's camera_trigger does it: a photo each time the vehicle is
+        ``trigger_distance_m`` (horizontally) from where the last one was taken. Solved on the
+        segment, so the photo is taken at the exact point whatever the time warp; with the grid's
+        cell size and moves between neighbouring centres, every photo is over a centre."""
+        if self.on_ground:
+            return
+        d = self.trigger_distance_m - 1e-6  # a leg of exactly one cell triggers at its end
+        sx, sy = x1 - x0, y1 - y0
+        a = sx * sx + sy * sy
+        t0 = 0.0
+        for _ in range(64):  # bounded: at most a few photos per tick
+            if self._last_shot_xy is None:
+                self._last_shot_xy = (x0, y0)
+            lx, ly = self._last_shot_xy
+            px, py = x0 + t0 * sx - lx, y0 + t0 * sy - ly
+            c = px * px + py * py - d * d
+            if c >= 0:
+                t = t0
+            elif a == 0:
+                return
+            else:
+                b = 2 * (sx * px + sy * py)
+                t = t0 + (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)
+                if t > 1.0:
+                    return
+            self._capture_at(x0 + t * sx, y0 + t * sy)
+            t0 = t
 
-    def _capture(self, row: int, col: int) -> None:
-        lat, lon, alt = self.frame.to_wgs84(self.x, self.y, self.z)
-        cap = Capture(len(self.captures), self.sysid, row, col, lat, lon, alt, self.sim_time, time.time())
+    def _capture_here(self) -> None:
+        """A commanded photo (IMAGE_START_CAPTURE, a trigger): of the cell below, wherever in it we are.
+
+        With ``auto_capture`` off (a real camera) it covers the cell only when taken over its centre
+        at the mission height, as the automatic photos do; otherwise it is reported but covers nothing.
+        """
+        self._capture_at(self.x, self.y)
+
+    def _capture_at(self, x: float, y: float) -> None:
+        self._last_shot_xy = (x, y)
+        cell = self.grid.cell_of_local(x, y)
+        if cell is None or self.on_ground:
+            return
+        covers = True
+        if not self.auto_capture:
+            cx, cy = self.grid.cell_center_local(*cell)
+            covers = self._camera_ready() and math.hypot(x - cx, y - cy) <= self.capture_radius_m
+        self._capture(*cell, at=(x, y), covers=covers)
+
+    def _capture(self, row: int, col: int, at: tuple[float, float] | None = None, covers: bool = True) -> None:
+        x, y = (self.x, self.y) if at is None else at
+        lat, lon, alt = self.frame.to_wgs84(x, y, self.z)
+        cap = Capture(len(self.captures), self.sysid, row, col, lat, lon, alt, self.sim_time, time.time(), covers)
         self.captures.append(cap)
-        self.captured_cells.add((row, col))
+        if covers:
+            self.captured_cells.add((row, col))
         self._photo_taken(cap)
         if self.on_capture is not None:
             try:

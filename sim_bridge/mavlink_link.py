@@ -228,12 +228,21 @@ class MavlinkLink:
             del self._peers[addr]
 
     # ------------------------------------------------------------------ send
-    def send(self, msg: mavlink2.MAVLink_message, to: Address | None = None) -> None:
-        """Send to one address (a reply) or, with ``to=None``, to the client and every peer."""
+    def send(self, msg: mavlink2.MAVLink_message, to: Address | None = None, compid: int | None = None) -> None:
+        """Send to one address (a reply) or, with ``to=None``, to the client and every peer.
+
+        ``compid`` sends as another component of the same vehicle (its camera, say)."""
         targets = self._peers.values() if to is None else [self._peers.get(to) or self._add_peer(to)]
         for peer in list(targets):
             enc = peer.encoder
-            buf = msg.pack(enc)
+            if compid is not None and compid != self.compid:
+                enc.srcComponent = compid
+                try:
+                    buf = msg.pack(enc, force_mavlink1=False)
+                finally:
+                    enc.srcComponent = self.compid
+            else:
+                buf = msg.pack(enc)
             enc.seq = (enc.seq + 1) % 256
             self.stats.tx_messages += 1
             if self.drop_rate and self._rng.random() < self.drop_rate:

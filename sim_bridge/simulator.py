@@ -129,6 +129,8 @@ class SimulatedWorld:
     # -- the world's view of the vehicles
     def _on_capture(self, cap: Capture) -> None:
         # Called on a vehicle thread under its lock: only queue, the slot clock applies it.
+        if not cap.covers:  # off the centre or the height: the camera model says no cell
+            return
         with self._cap_lock:
             self._pending_captures.append(cap)
 

@@ -55,6 +55,8 @@ PX4_SITL_VEHICLE_PORT = 14580
 #: ... and sends to 127.0.0.1 here + i (where MAVSDK listens by default).
 PX4_SITL_CLIENT_PORT = 14540
 COMPID = m2.MAV_COMP_ID_AUTOPILOT1
+#: The camera's own MAVLink component (strict vehicles): IMAGE_START_CAPTURE goes to it.
+CAMERA_COMPID = m2.MAV_COMP_ID_CAMERA
 FORCE_MAGIC = 21196  # param2 of COMPONENT_ARM_DISARM that forces a disarm in the air (PX4 / MAVSDK kill)
 INT32_MAX = 2**31 - 1
 _BOOT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
@@ -228,9 +230,11 @@ class SoftwareUav(Airframe):
         super().__init__(
             mission, sysid, mission.uav.initial_cell if home_cell is None else home_cell,
             capture_radius_m=capture_radius_m, capture_alt_tol_m=capture_alt_tol_m, ground_alt_m=ground_alt_m,
+            auto_capture=not Strict.of(strict).photos_on_command,
         )  # fmt: skip
         self.instance = sysid - 1
         self.strict = Strict.of(strict)
+        self._shutter_compid = COMPID  # who reports the photo being taken: the autopilot or the camera
         self.speedup = float(speedup)
         self.drop_rate = drop_rate
         self.tick_s = 1.0 / tick_hz
@@ -310,6 +314,7 @@ class SoftwareUav(Airframe):
             m2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
         }
         self._boot_wall = time.monotonic()
+        self._camera_hb_due = 0.0
         self._after_ack: list[Callable[[], None]] = []  # replies that must follow a COMMAND_ACK
         self._handlers: dict[str, Callable[[mavlink2.MAVLink_message, Sender], None]] = {
             "COMMAND_LONG": self._on_command_long,
@@ -639,6 +644,9 @@ class SoftwareUav(Airframe):
             log.exception("uav %d: handling %s failed", self.sysid, msg.get_type())
 
     def _on_command_long(self, msg, sender: Sender) -> None:
+        if msg.target_component == CAMERA_COMPID and self.strict.photos_on_command:
+            self._camera_command(msg, sender)
+            return
         if msg.target_component not in (0, COMPID):
             return
         params = [msg.param1, msg.param2, msg.param3, msg.param4]
@@ -662,6 +670,31 @@ class SoftwareUav(Airframe):
             result = self._command_safely(msg.command, params, lat, lon, msg.z, frame, sender)
         self._ack(msg.command, result, sender)
         self._flush_after_ack()
+
+    def _camera_command(self, msg, sender: Sender) -> None:
+        """The camera component (MAVLink camera protocol): single photos on IMAGE_START_CAPTURE."""
+        single = msg.command == m2.MAV_CMD_IMAGE_START_CAPTURE and _as_int(msg.param3, 0) == 1
+        result = m2.MAV_RESULT_ACCEPTED if single else m2.MAV_RESULT_UNSUPPORTED  # no interval / burst capture
+        ack = self._enc.command_ack_encode(msg.command, result, 0, 0, sender.sysid, sender.compid)
+        if self._link is not None:
+            self._link.send(ack, sender.address, compid=CAMERA_COMPID)
+        if single:  # the ACK first, then the photo and its CAMERA_IMAGE_CAPTURED, as a camera answers
+            self._shutter_compid = CAMERA_COMPID
+            try:
+                self._capture_here()
+            finally:
+                self._shutter_compid = COMPID
+
+    def _cmd_trigger_distance(self, distance_m: float, once: float) -> int:
+        """DO_SET_CAM_TRIGG_DIST: a photo every ``distance_m`` from the last one (0: off); ``once``
+        = 1 also takes one now. The distance counts from here, as PX4 does on enabling."""
+        if not (math.isfinite(distance_m) and distance_m >= 0):
+            return m2.MAV_RESULT_DENIED
+        self.trigger_distance_m = float(distance_m)
+        self._last_shot_xy = (self.x, self.y)
+        if once == 1:
+            self._capture_here()
+        return m2.MAV_RESULT_ACCEPTED
 
     def _command_safely(self, cmd: int, *args) -> int:
         """Every command gets an ACK, even one that trips a bug: MAV_RESULT_FAILED, and it is counted."""
@@ -778,6 +811,8 @@ class SoftwareUav(Airframe):
         if cmd == c.MAV_CMD_IMAGE_START_CAPTURE:
             self._capture_here()
             return c.MAV_RESULT_ACCEPTED
+        if cmd == c.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+            return self._cmd_trigger_distance(p[0], p[2])
         return c.MAV_RESULT_UNSUPPORTED
 
     def _cmd_arm(self, p1: float, p2: float) -> int:
@@ -1042,6 +1077,8 @@ class SoftwareUav(Airframe):
             self.cruise_speed = self._speed_limited(item.param2)
         elif cmd == m2.MAV_CMD_IMAGE_START_CAPTURE:
             self._capture_here()
+        elif cmd == m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+            self._cmd_trigger_distance(item.param1, item.param3)
         self._finish_item()  # other DO_* items (gimbal, trigger distance, video) need no flying
         return 0.0
 
@@ -1154,16 +1191,23 @@ class SoftwareUav(Airframe):
         self._set_mode(FlightMode.LAND)
 
     def _photo_taken(self, cap: Capture) -> None:
-        self._send_to(
+        if self._link is None:
+            return
+        self._link.send(
             self._enc.camera_image_captured_encode(
                 self._boot_ms(), int(cap.wall_time * 1e6), 0, round(cap.lat_deg * 1e7), round(cap.lon_deg * 1e7),
                 round(cap.alt_m * 1000), round((self.z - self.home[2]) * 1000), [1.0, 0.0, 0.0, 0.0], cap.index, 1, b"",
             ),
             None,
+            compid=self._shutter_compid,
         )  # fmt: skip
 
     # ================================================================== wall-clock timers and streams
     def _wall_timers(self, now: float) -> None:
+        if self.strict.photos_on_command and now >= self._camera_hb_due and self._link is not None:
+            hb = self._enc.heartbeat_encode(m2.MAV_TYPE_CAMERA, m2.MAV_AUTOPILOT_INVALID, 0, 0, m2.MAV_STATE_ACTIVE, 3)
+            self._link.send(hb, None, compid=CAMERA_COMPID)  # the camera announces itself, as a MAVLink camera does
+            self._camera_hb_due = now + 1.0
         if (
             self.armed
             and self.on_ground

@@ -122,3 +122,80 @@ def test_vehicle_with_a_higher_home_still_flies_the_mission_height_above_its_gro
     assert s.success
     caps = [c for c in sim.fleet.captures if c.sysid == 2]
     assert len(caps) >= 3 and all(abs(c.alt_m - (origin + 80.0)) < 0.5 for c in caps)
+
+
+class _Gcs:
+    """A plain pymavlink ground station on one vehicle's port."""
+
+    def __init__(self, port: int) -> None:
+        self.c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=245, source_component=190)
+        self.c.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def command(self, cmd: int, *p: float, compid: int = 1) -> None:
+        p = tuple(p) + (0.0,) * (7 - len(p))
+        self.c.mav.command_long_send(1, compid, cmd, 0, *p)
+
+    def recv(self, kind: str, timeout: float, cond=lambda m: True):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = self.c.recv_match(type=kind, blocking=True, timeout=0.05)
+            if m is not None and cond(m):
+                return m
+        return None
+
+    def close(self) -> None:
+        self.c.close()
+
+
+def test_strict_vehicle_photographs_only_when_commanded(small) -> None:
+    """Flying over cell centres takes no picture by itself; IMAGE_START_CAPTURE to the camera
+    (component 100) takes one, answered by the camera; DO_SET_CAM_TRIGG_DIST at the cell size
+    then photographs each centre the vehicle reaches."""
+    uav = SoftwareUav(small, 1, port=26130, client=("127.0.0.1", 26131), speedup=10, strict=True)
+    uav.set_param("MPC_XY_VEL_MAX", 20.0)
+    with uav:
+        link = VehicleLink("udpout:127.0.0.1:26130", 1, speed_mps=20.0).start()
+        gcs = _Gcs(26130)
+        try:
+            assert gcs.recv("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 100 and m.type == m2.MAV_TYPE_CAMERA)
+            _airborne(uav, link, small.uav.altitude_m)
+            alt = uav.frame.alt0_m + small.uav.altitude_m
+            lat, lon, _ = uav.grid.cell_center_wgs84(0, 1)
+            link.goto(lat, lon, alt)
+            assert _wait(lambda: uav.state().cell == (0, 1) and math.hypot(uav.vx, uav.vy) == 0, 10.0)
+            assert uav.captures == []  # over two centres at 50 m, and no photo
+            gcs.command(m2.MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 1, 0, compid=100)
+            ack = gcs.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_IMAGE_START_CAPTURE)
+            assert ack is not None and ack.result == OK and ack.get_srcComponent() == 100
+            cap = gcs.recv("CAMERA_IMAGE_CAPTURED", 3.0)
+            assert cap is not None and cap.get_srcComponent() == 100 and cap.capture_result == 1
+            assert [(c.row, c.col, c.covers) for c in uav.captures] == [(0, 1, True)]
+            assert link.trigger_distance(100.0, once=False) == OK
+            for cell in ((0, 2), (1, 2)):
+                lat, lon, _ = uav.grid.cell_center_wgs84(*cell)
+                link.goto(lat, lon, alt)
+                assert _wait(lambda c=cell: uav.state().cell == c and math.hypot(uav.vx, uav.vy) == 0, 10.0)
+            assert [(c.row, c.col, c.covers) for c in uav.captures][1:] == [(0, 2, True), (1, 2, True)]
+        finally:
+            gcs.close()
+            link.stop()
+
+
+def test_planner_commands_the_photos_of_a_strict_fleet(small, tmp_path) -> None:
+    """Against vehicles that photograph only on command, the planner arms distance triggering:
+    the mission still reaches both thresholds, and every photo that covers a cell was taken over
+    its centre."""
+    base, zport = 26140, 27720
+    sim = SimulatedWorld(small, speedup=25, seed=2, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True)  # fmt: skip
+    with sim:
+        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+    assert s.success and s.coverage >= 0.8
+    assert all(link.stats["camera_trigger_ok"] >= 1 for link in svc.links.values())
+    covering = [c for c in sim.fleet.captures if c.covers]
+    photographed = sim.fleet.captured_cells | {small.uav.initial_cell}  # the model counts the launch cell
+    assert len(photographed) >= 0.8 * small.area.rows * small.area.cols
+    for c in covering:
+        x, y, _ = sim.fleet[0].frame.to_local(c.lat_deg, c.lon_deg)
+        cx, cy = sim.fleet[0].grid.cell_center_local(c.row, c.col)
+        assert math.hypot(x - cx, y - cy) < 1.0
