@@ -11,6 +11,10 @@ station or MAVSDK listening with ``udpin://`` discovers it) and answers whoever 
 * every address that sent at least one valid frame becomes a *peer*; broadcasts (telemetry
   streams) go to the configured client and to all peers, replies go to the requester only,
   so several clients (planner, bridge, a person's MAVSDK script) share one vehicle;
+* or, with ``one_client`` (what PX4's UDP links do, ``set_client_source_initialized`` in its
+  receiver), the first address that sends a valid frame becomes the link's only partner, for
+  good: everything, replies included, goes to it; others are still heard (their commands
+  act) but never answered, so a second client on the same port gets nothing back;
 * an optional, seeded packet loss (``drop_rate``) applies to both directions, for testing
   that clients and the mission protocol survive a lossy radio.
 
@@ -53,6 +57,7 @@ class LinkStats:
     tx_messages: int = 0
     tx_dropped: int = 0  # simulated loss, outbound
     tx_errors: int = 0  # sendto failures (no route, buffer full): the datagram is lost like on a radio
+    unanswered_messages: int = 0  # one_client: heard from an address other than the partner
 
 
 @dataclass
@@ -126,6 +131,7 @@ class MavlinkLink:
         max_peers: int = 16,
         peer_timeout_s: float = 10.0,
         clock=time.monotonic,
+        one_client: bool = False,
     ) -> None:
         if not 0.0 <= drop_rate < 1.0:
             raise ValueError(f"drop_rate must be in [0, 1), got {drop_rate}")
@@ -136,6 +142,8 @@ class MavlinkLink:
         self.max_peers = max_peers
         self.peer_timeout_s = peer_timeout_s
         self.stats = LinkStats()
+        self.one_client = one_client
+        self.partner: Address | None = None  # one_client: the address the link locked onto
         self._decoder = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._decoder.robust_parsing = True
         self._peers: dict[Address, Peer] = {}
@@ -163,6 +171,10 @@ class MavlinkLink:
 
     def peer(self, address: Address) -> Peer | None:
         return self._peers.get(address)
+
+    def heard(self, address: Address) -> bool:
+        """Did this link receive from ``address`` (so a reply to it belongs here)?"""
+        return address in self._peers or address == self.partner
 
     def close(self) -> None:
         self._sock.close()
@@ -204,7 +216,14 @@ class MavlinkLink:
                 continue
             hdr = msg.get_header()
             got.append(Received(msg, addr, hdr.srcSystem, hdr.srcComponent))
-        if got:
+        if got and self.one_client:
+            self.stats.rx_messages += len(got)
+            if self.partner is None:  # lock on, forgetting the configured client
+                self.partner = addr
+                self._peers = {addr: Peer(addr, self._encoder(), self._clock(), static=True)}
+            elif addr != self.partner:
+                self.stats.unanswered_messages += len(got)
+        elif got:
             self.stats.rx_messages += len(got)
             peer = self._peers.get(addr)
             if peer is None:
@@ -232,7 +251,9 @@ class MavlinkLink:
         """Send to one address (a reply) or, with ``to=None``, to the client and every peer.
 
         ``compid`` sends as another component of the same vehicle (its camera, say)."""
-        targets = self._peers.values() if to is None else [self._peers.get(to) or self._add_peer(to)]
+        # A one-client link talks to its partner only, replies included.
+        broadcast = to is None or self.one_client
+        targets = self._peers.values() if broadcast else [self._peers.get(to) or self._add_peer(to)]
         for peer in list(targets):
             enc = peer.encoder
             if compid is not None and compid != self.compid:

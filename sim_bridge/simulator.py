@@ -24,7 +24,15 @@ from sim_bridge.bus import Keys, open_session
 from sim_bridge.gu_sim import GuChannelSim
 from sim_bridge.mission import Mission
 from sim_bridge.telemetry_bridge import TelemetryBridge
-from sim_bridge.vehicle import PX4_SITL_CLIENT_PORT, PX4_SITL_VEHICLE_PORT, Capture, Fleet, Strict
+from sim_bridge.vehicle import (
+    PX4_SITL_CLIENT_PORT,
+    PX4_SITL_GCS_PORT,
+    PX4_SITL_ONBOARD_PORT,
+    PX4_SITL_VEHICLE_PORT,
+    Capture,
+    Fleet,
+    Strict,
+)
 
 log = logging.getLogger(__name__)
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -64,6 +72,7 @@ class SimulatedWorld:
             on_capture=self._on_capture,
             strict=strict,
             ground_alt_m=ground_alt_m,
+            **self._instance_ports(strict, base_port),
         )
         if Strict.of(strict).autopilot_speed:
             # What a user does to a real PX4 for this mission: allow the mission's speed (its
@@ -85,6 +94,22 @@ class SimulatedWorld:
         self.first_plan = threading.Event()
         self._plan_sub = None
 
+    @staticmethod
+    def _instance_ports(strict: bool | Strict, base_port: int) -> dict[str, int]:
+        """Strict vehicles have PX4 SITL's three MAVLink instances, at PX4's offsets from the API
+        port (14580 -> GCS 18570, onboard 14280): one client each, so each user gets its own."""
+        if not Strict.of(strict).one_client_per_port:
+            return {}
+        gcs = base_port + PX4_SITL_GCS_PORT - PX4_SITL_VEHICLE_PORT
+        onboard = base_port + PX4_SITL_ONBOARD_PORT - PX4_SITL_VEHICLE_PORT
+        return {"base_gcs_port": gcs, "base_onboard_port": onboard}
+
+    @property
+    def bridge_ports(self) -> list[int]:
+        """Where the telemetry bridge talks to each vehicle: its onboard link when it has one (a
+        strict vehicle answers one client per port, and the API port is the planner's)."""
+        return [v.instances[-1][0][1] if len(v.instances) > 2 else v.port for v in self.fleet]
+
     # -- lifecycle
     def start(self) -> SimulatedWorld:
         listen, connect, cfg = self._zenoh
@@ -94,7 +119,7 @@ class SimulatedWorld:
             # Setting an Event is all this callback does (never block in a zenoh callback).
             self._plan_sub = self.session.declare_subscriber(self.keys.plan(), lambda sample: self.first_plan.set())
             self.fleet.start()
-            conns = [f"udpout:127.0.0.1:{v.port}" for v in self.fleet]
+            conns = [f"udpout:127.0.0.1:{port}" for port in self.bridge_ports]
             self.bridge = TelemetryBridge(self.session, self.keys, conns).start()
             if self.clock:
                 self._clock_thread = threading.Thread(target=self._run_clock, name="slot clock", daemon=True)

@@ -54,6 +54,12 @@ m2 = mavlink2
 PX4_SITL_VEHICLE_PORT = 14580
 #: ... and sends to 127.0.0.1 here + i (where MAVSDK listens by default).
 PX4_SITL_CLIENT_PORT = 14540
+#: PX4 SITL's GCS link: instance i listens here + i and streams to 127.0.0.1:14550 (QGroundControl).
+PX4_SITL_GCS_PORT = 18570
+PX4_SITL_GCS_CLIENT_PORT = 14550
+#: PX4 SITL's onboard (companion computer) link: listens here + i, sends to 14030 + i.
+PX4_SITL_ONBOARD_PORT = 14280
+PX4_SITL_ONBOARD_CLIENT_PORT = 14030
 COMPID = m2.MAV_COMP_ID_AUTOPILOT1
 #: The camera's own MAVLink component (strict vehicles): IMAGE_START_CAPTURE goes to it.
 CAMERA_COMPID = m2.MAV_COMP_ID_CAMERA
@@ -117,12 +123,14 @@ class Strict:
     autopilot_speed: bool = True
     #: Photograph only when commanded (IMAGE_START_CAPTURE to the camera, DO_SET_CAM_TRIGG_DIST).
     photos_on_command: bool = True
+    #: Each MAVLink port locks onto the first client that talks to it and answers no other.
+    one_client_per_port: bool = True
 
     @classmethod
     def of(cls, strict: bool | Strict) -> Strict:
         if isinstance(strict, Strict):
             return strict
-        return cls() if strict else cls(autopilot_speed=False, photos_on_command=False)
+        return cls() if strict else cls(autopilot_speed=False, photos_on_command=False, one_client_per_port=False)
 
 
 #: PX4's defaults (multicopter position control).
@@ -192,6 +200,10 @@ class SoftwareUav(Airframe):
         final_ack_repeats: extra copies of an upload's final MISSION_ACK; None = 2 on a lossy
             link (drop_rate > 0), else 0.
         strict: which real-autopilot behaviours are on (:class:`Strict`; True = all, False = none).
+        gcs_port: also listen here, PX4 SITL's GCS link (18570 + instance), streaming to
+            127.0.0.1:14550 where QGroundControl listens; None = no GCS link.
+        onboard_port: also listen here, PX4 SITL's onboard link (14280 + instance, sending to
+            14030 + instance) for a companion computer (our telemetry bridge); None = none.
         ground_alt_m: elevation of the vehicle's home (and of the ground it flies over) above the
             mission origin's altitude: what a vehicle launched from higher ground, or with its own
             altitude reference, reports in HOME_POSITION.
@@ -218,6 +230,8 @@ class SoftwareUav(Airframe):
         final_ack_repeats: int | None = None,
         strict: bool | Strict = False,
         ground_alt_m: float = 0.0,
+        gcs_port: int | None = None,
+        onboard_port: int | None = None,
     ) -> None:
         if not 1 <= sysid <= 250:
             raise ValueError(f"sysid must be in 1..250, got {sysid}")
@@ -247,7 +261,14 @@ class SoftwareUav(Airframe):
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._link: MavlinkLink | None = None
+        self._link: MavlinkLink | None = None  # the API link (port / client)
+        self._links: list[MavlinkLink] = []  # every instance: API first, then GCS and onboard
+        self._rx_link: MavlinkLink | None = None  # the link whose message is being handled
+        self.instances: list[tuple[Address, Address | None]] = [(self.bind, self.client)]
+        if gcs_port is not None:
+            self.instances.append(((host, gcs_port), ("127.0.0.1", PX4_SITL_GCS_CLIENT_PORT)))
+        if onboard_port is not None:
+            self.instances.append(((host, onboard_port), ("127.0.0.1", PX4_SITL_ONBOARD_CLIENT_PORT + self.instance)))
         self._enc = m2.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)  # message factory only
         self.handler_errors = 0  # messages whose handling raised (a bug, logged; the vehicle carries on)
 
@@ -335,14 +356,21 @@ class SoftwareUav(Airframe):
         with self._lock:
             if self._thread is not None:
                 raise RuntimeError(f"vehicle {self.sysid} is already running")
-            try:
-                self._link = MavlinkLink(
-                    self.sysid, COMPID, self.bind, self.client, drop_rate=self.drop_rate, rng=self._rng
-                )
-            except OSError as exc:  # say which vehicle and which port: "address in use" alone helps nobody
-                raise OSError(
-                    exc.errno, f"vehicle {self.sysid} cannot listen on {self.bind[0]}:{self.bind[1]}: {exc.strerror}"
-                ) from None
+            self._links = []
+            for bind, client in self.instances:
+                try:
+                    self._links.append(
+                        MavlinkLink(self.sysid, COMPID, bind, client, drop_rate=self.drop_rate, rng=self._rng,
+                                    one_client=self.strict.one_client_per_port)
+                    )  # fmt: skip
+                except OSError as exc:  # say which vehicle and which port: "address in use" alone helps nobody
+                    for link in self._links:
+                        link.close()
+                    self._links = []
+                    raise OSError(
+                        exc.errno, f"vehicle {self.sysid} cannot listen on {bind[0]}:{bind[1]}: {exc.strerror}"
+                    ) from None
+            self._link = self._links[0]
             self._boot_wall = time.monotonic()
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name=f"uav-{self.sysid}", daemon=True)
@@ -360,8 +388,8 @@ class SoftwareUav(Airframe):
             raise RuntimeError(f"vehicle {self.sysid} thread did not stop within {timeout} s")
         with self._lock:
             self._thread = None
-            if self._link is not None:
-                self._link.close()
+            for link in self._links:
+                link.close()
 
     def __enter__(self) -> SoftwareUav:
         return self.start()
@@ -396,20 +424,24 @@ class SoftwareUav(Airframe):
         return 0 if self._link is None else self._link.stats.malformed
 
     def _run(self) -> None:
-        link = self._link
-        assert link is not None
+        by_fd = {link.fileno(): link for link in self._links}
         next_tick = time.monotonic()
         last_phys = next_tick
         while not self._stop.is_set():
             wait = max(0.0, next_tick - time.monotonic())
             try:
-                ready, _, _ = select.select([link.fileno()], [], [], wait)
+                ready, _, _ = select.select(list(by_fd), [], [], wait)
             except (OSError, ValueError):  # socket closed under us: only during shutdown
                 break
-            if ready:
+            for fd in ready:
+                link = by_fd[fd]
                 with self._lock:
-                    for rx in link.receive():
-                        self._dispatch(rx)
+                    self._rx_link = link
+                    try:
+                        for rx in link.receive():
+                            self._dispatch(rx)
+                    finally:
+                        self._rx_link = None
             now = time.monotonic()
             if now >= next_tick:
                 with self._lock:
@@ -618,9 +650,15 @@ class SoftwareUav(Airframe):
             self.speedup = value
 
     # ================================================================== messages in
-    def _send_to(self, msg: mavlink2.MAVLink_message, address: Address | None) -> None:
-        if self._link is not None:
-            self._link.send(msg, address)
+    def _send_to(self, msg: mavlink2.MAVLink_message, address: Address | None, compid: int | None = None) -> None:
+        """Broadcast (``address`` None) on every instance; a reply on the instance it belongs to."""
+        if address is None:
+            for link in self._links:
+                link.send(msg, None, compid)
+            return
+        link = next((k for k in self._links if k.heard(address)), self._rx_link or self._link)
+        if link is not None:
+            link.send(msg, address, compid)
 
     def _status(self, severity: int, text: str) -> None:
         log.info("uav %d: %s", self.sysid, text)
@@ -676,8 +714,7 @@ class SoftwareUav(Airframe):
         single = msg.command == m2.MAV_CMD_IMAGE_START_CAPTURE and _as_int(msg.param3, 0) == 1
         result = m2.MAV_RESULT_ACCEPTED if single else m2.MAV_RESULT_UNSUPPORTED  # no interval / burst capture
         ack = self._enc.command_ack_encode(msg.command, result, 0, 0, sender.sysid, sender.compid)
-        if self._link is not None:
-            self._link.send(ack, sender.address, compid=CAMERA_COMPID)
+        self._send_to(ack, sender.address, compid=CAMERA_COMPID)
         if single:  # the ACK first, then the photo and its CAMERA_IMAGE_CAPTURED, as a camera answers
             self._shutter_compid = CAMERA_COMPID
             try:
@@ -1191,9 +1228,7 @@ class SoftwareUav(Airframe):
         self._set_mode(FlightMode.LAND)
 
     def _photo_taken(self, cap: Capture) -> None:
-        if self._link is None:
-            return
-        self._link.send(
+        self._send_to(
             self._enc.camera_image_captured_encode(
                 self._boot_ms(), int(cap.wall_time * 1e6), 0, round(cap.lat_deg * 1e7), round(cap.lon_deg * 1e7),
                 round(cap.alt_m * 1000), round((self.z - self.home[2]) * 1000), [1.0, 0.0, 0.0, 0.0], cap.index, 1, b"",
@@ -1204,9 +1239,9 @@ class SoftwareUav(Airframe):
 
     # ================================================================== wall-clock timers and streams
     def _wall_timers(self, now: float) -> None:
-        if self.strict.photos_on_command and now >= self._camera_hb_due and self._link is not None:
+        if self.strict.photos_on_command and now >= self._camera_hb_due:
             hb = self._enc.heartbeat_encode(m2.MAV_TYPE_CAMERA, m2.MAV_AUTOPILOT_INVALID, 0, 0, m2.MAV_STATE_ACTIVE, 3)
-            self._link.send(hb, None, compid=CAMERA_COMPID)  # the camera announces itself, as a MAVLink camera does
+            self._send_to(hb, None, compid=CAMERA_COMPID)  # the camera announces itself, as a MAVLink camera does
             self._camera_hb_due = now + 1.0
         if (
             self.armed
@@ -1363,7 +1398,9 @@ class Fleet:
     Vehicle ``i`` (0-based, sysid ``i + 1``) listens on ``base_port + i`` and sends to
     ``(client_host, base_client_port + i)``; extra keyword arguments go to every
     :class:`SoftwareUav`. ``seed`` seeds vehicle ``i`` with ``seed + i`` (independent losses);
-    ``ground_alt_m[i]`` is vehicle ``i``'s home elevation above the mission origin (default 0).
+    ``ground_alt_m[i]`` is vehicle ``i``'s home elevation above the mission origin (default 0);
+    ``base_gcs_port`` / ``base_onboard_port`` add PX4 SITL's GCS and onboard links (18570 + i,
+    14280 + i there).
     """
 
     def __init__(
@@ -1376,6 +1413,8 @@ class Fleet:
         client_host: str = "127.0.0.1",
         seed: int | None = None,
         ground_alt_m: Sequence[float] | None = None,
+        base_gcs_port: int | None = None,
+        base_onboard_port: int | None = None,
         **uav_kwargs,
     ) -> None:
         n = mission.uav.count if count is None else count
@@ -1386,7 +1425,9 @@ class Fleet:
             SoftwareUav(
                 mission, i + 1, port=base_port + i, client=(client_host, base_client_port + i),
                 seed=None if seed is None else seed + i,
-                ground_alt_m=0.0 if ground_alt_m is None else ground_alt_m[i], **uav_kwargs,
+                ground_alt_m=0.0 if ground_alt_m is None else ground_alt_m[i],
+                gcs_port=None if base_gcs_port is None else base_gcs_port + i,
+                onboard_port=None if base_onboard_port is None else base_onboard_port + i, **uav_kwargs,
             )
             for i in range(n)
         ]  # fmt: skip

@@ -56,16 +56,13 @@ def test_strict_vehicle_cruises_at_px4_default_until_the_planner_sets_the_missio
     assert uav.param("MPC_XY_CRUISE") == PX4_XY_CRUISE_MPS and uav.cruise_speed == PX4_XY_CRUISE_MPS
     uav.set_param("MPC_XY_VEL_MAX", small.uav.speed_mps)  # the user's set-up for this mission
     with uav:
-        plain = VehicleLink("udpout:127.0.0.1:26100", 1).start()  # speed -1: the vehicle's default
+        planner = VehicleLink("udpout:127.0.0.1:26100", 1).start()  # speed -1: the vehicle's default
         try:
-            _airborne(uav, plain, small.uav.altitude_m)
+            _airborne(uav, planner, small.uav.altitude_m)
             lat, lon, _ = uav.grid.cell_center_wgs84(3, 3)
-            plain.goto(lat, lon, uav.frame.alt0_m + small.uav.altitude_m)
+            planner.goto(lat, lon, uav.frame.alt0_m + small.uav.altitude_m)
             assert abs(_ground_speed_on_the_way(uav) - PX4_XY_CRUISE_MPS) < 1e-6
-        finally:
-            plain.stop()
-        planner = VehicleLink("udpout:127.0.0.1:26100", 1, speed_mps=small.uav.speed_mps).start()
-        try:
+            planner.speed_mps = small.uav.speed_mps  # what the service does
             assert planner.set_speed(small.uav.speed_mps) == OK
             lat, lon, _ = uav.grid.cell_center_wgs84(4, 4)
             planner.goto(lat, lon, uav.frame.alt0_m + small.uav.altitude_m)
@@ -151,11 +148,11 @@ def test_strict_vehicle_photographs_only_when_commanded(small) -> None:
     """Flying over cell centres takes no picture by itself; IMAGE_START_CAPTURE to the camera
     (component 100) takes one, answered by the camera; DO_SET_CAM_TRIGG_DIST at the cell size
     then photographs each centre the vehicle reaches."""
-    uav = SoftwareUav(small, 1, port=26130, client=("127.0.0.1", 26131), speedup=10, strict=True)
+    uav = SoftwareUav(small, 1, port=26130, client=("127.0.0.1", 26131), speedup=10, strict=True, gcs_port=26132)
     uav.set_param("MPC_XY_VEL_MAX", 20.0)
     with uav:
         link = VehicleLink("udpout:127.0.0.1:26130", 1, speed_mps=20.0).start()
-        gcs = _Gcs(26130)
+        gcs = _Gcs(26132)  # the GCS link: the API link answers the planner only
         try:
             assert gcs.recv("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 100 and m.type == m2.MAV_TYPE_CAMERA)
             _airborne(uav, link, small.uav.altitude_m)
@@ -199,3 +196,24 @@ def test_planner_commands_the_photos_of_a_strict_fleet(small, tmp_path) -> None:
         x, y, _ = sim.fleet[0].frame.to_local(c.lat_deg, c.lon_deg)
         cx, cy = sim.fleet[0].grid.cell_center_local(c.row, c.col)
         assert math.hypot(x - cx, y - cy) < 1.0
+
+
+def test_each_port_answers_its_first_client_only(small) -> None:
+    """As PX4 SITL: the API port (14580 + i) serves the first client that talks to it; a second
+    client there is heard but never answered, while the GCS port (18570 + i) and the onboard port
+    (14280 + i) each serve a client of their own."""
+    uav = SoftwareUav(small, 1, port=26150, client=("127.0.0.1", 26151), strict=True, gcs_port=26152,
+                      onboard_port=26153)  # fmt: skip
+    with uav:
+        first, second, gcs, onboard = _Gcs(26150), _Gcs(26150), _Gcs(26152), _Gcs(26153)
+        try:
+            assert first.recv("HEARTBEAT", 3.0, lambda m: m.autopilot == m2.MAV_AUTOPILOT_PX4)
+            for peer in (first, second, gcs, onboard):
+                peer.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            for peer in (first, gcs, onboard):
+                assert peer.recv("AUTOPILOT_VERSION", 3.0) is not None
+            assert second.recv("HEARTBEAT", 1.0) is None  # nothing at all comes back to it
+            assert uav.link_stats.unanswered_messages >= 1
+        finally:
+            for peer in (first, second, gcs, onboard):
+                peer.close()
