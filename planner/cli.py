@@ -331,6 +331,22 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bridge(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from sim_bridge.bus import Keys
+    from sim_bridge.telemetry_bridge import run_bridge
+
+    _setup_logging(args.verbose)
+    mission = load_mission(args.mission)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    return run_bridge(Keys(mission.mission.name), args.vehicles, stop, listen=args.zenoh_listen,
+                      connect=args.zenoh_connect, config_file=args.zenoh_config)  # fmt: skip
+
+
 def _setup_logging(verbose: bool) -> None:
     import logging
 
@@ -539,6 +555,20 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--json", action="store_true")
     sv.add_argument("-v", "--verbose", action="store_true")
     sv.set_defaults(func=_cmd_serve)
+
+    br = sub.add_parser("bridge", help="republish MAVLink vehicles (any: PX4 SITL, real ones) on zenoh")
+    br.add_argument("--mission", required=True, help="mission file (its name is the zenoh key prefix)")
+    br.add_argument(
+        "--vehicles",
+        nargs="+",
+        required=True,
+        help="pymavlink connection per vehicle, not the planner's (PX4 SITL: udpout:127.0.0.1:14280+i)",
+    )
+    br.add_argument("--zenoh-connect", nargs="*", default=["tcp/127.0.0.1:7447"])
+    br.add_argument("--zenoh-listen", nargs="*", default=[])
+    br.add_argument("--zenoh-config", help="a zenoh JSON5 configuration file instead of the embedded defaults")
+    br.add_argument("-v", "--verbose", action="store_true")
+    br.set_defaults(func=_cmd_bridge)
 
     dm = sub.add_parser("demo", help="simulator + bridge + service on a mission, to the end, with a flight plot")
     dm.add_argument("--mission", default="missions/paper-default.toml")

@@ -247,3 +247,34 @@ class TelemetryBridge:
                     v.lost = True
                     self._drop_token(v)
                     log.warning("vehicle %d lost: no heartbeat for %.1f s", v.sysid, self.heartbeat_timeout_s)
+
+
+def run_bridge(
+    keys: Keys,
+    connections: list[str],
+    stop: threading.Event,
+    *,
+    listen: list[str] | tuple[str, ...] = (),
+    connect: list[str] | tuple[str, ...] = (),
+    config_file: str | None = None,
+    report_every_s: float = 5.0,
+    out=print,
+) -> int:
+    """``planner bridge``: republish any MAVLink vehicles on zenoh until ``stop`` is set.
+
+    For vehicles that ``planner sim`` did not start (PX4 SITL, a real fleet): give it a link the
+    planner does not use (a vehicle's PX4 onboard instance, 14280 + i in SITL, or a router's
+    extra endpoint), since a PX4 UDP port answers one client only.
+    """
+    from sim_bridge.bus import open_session
+
+    with open_session(listen=list(listen), connect=list(connect), config_file=config_file) as session:
+        bridge = TelemetryBridge(session, keys, connections).start()
+        try:
+            out(f"bridging {len(connections)} MAVLink connection(s) to zenoh under {keys.telemetry()}", flush=True)
+            while not stop.wait(report_every_s):
+                out(f"bridge: vehicles alive {bridge.alive()}, {bridge.published} messages, "
+                    f"{bridge.bad_frames} bad frames", flush=True)  # fmt: skip
+        finally:
+            bridge.stop()
+    return 0

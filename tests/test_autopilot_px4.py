@@ -8,8 +8,13 @@ from __future__ import annotations
 
 import math
 import os
+import signal
+import subprocess
+import sys
 import threading
 import time
+
+from conftest import MISSIONS, ROOT
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
@@ -18,7 +23,7 @@ from planner.mavlink_out import VehicleLink
 from planner.service import PlannerService, ServiceOptions
 from planner.store import Store
 from policies import checkpoint
-from sim_bridge.bus import Keys, open_session
+from sim_bridge.bus import Decoder, Keys, Telemetry, open_session
 from sim_bridge.simulator import SimulatedWorld
 from sim_bridge.vehicle import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, FlightMode, SoftwareUav
 
@@ -217,3 +222,34 @@ def test_each_port_answers_its_first_client_only(small) -> None:
         finally:
             for peer in (first, second, gcs, onboard):
                 peer.close()
+
+
+def test_standalone_bridge_and_planner_share_a_strict_vehicle_on_separate_ports(small) -> None:
+    """`planner bridge` on a vehicle's onboard port republishes it on zenoh while the planner
+    commands it on the API port: the telemetry shows it armed by the planner; Ctrl-C stops the
+    bridge cleanly."""
+    zport = 27740
+    uav = SoftwareUav(small, 1, port=26160, client=("127.0.0.1", 26161), strict=True, onboard_port=26162)
+    got: list[Telemetry] = []
+    dec = Decoder()
+    cmd = [sys.executable, "-m", "planner.cli", "bridge", "--mission", str(MISSIONS / "small.toml"), "--vehicles",
+           "udpout:127.0.0.1:26162", "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--zenoh-connect"]  # fmt: skip
+    with uav:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+                sub = session.declare_subscriber(
+                    Keys("small").telemetry(), lambda s: got.append(dec.decode(s.payload.to_bytes(), Telemetry))
+                )
+                assert _wait(lambda: len(got) >= 3, 30.0)
+                link = VehicleLink("udpout:127.0.0.1:26160", 1).start()
+                try:
+                    assert link.arm() == OK
+                    assert _wait(lambda: got[-1] is not None and got[-1].armed, 5.0)
+                finally:
+                    link.stop()
+                sub.undeclare()
+        finally:
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0, out
