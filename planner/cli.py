@@ -310,6 +310,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         zenoh_config=args.zenoh_config,
         drop_rate=args.drop_rate,
         strict=args.strict,
+        launch_spacing_m=args.launch_spacing,
     )
     try:
         world.start()
@@ -327,6 +328,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                 break
     finally:
         world.stop()
+    print(world.separation.text(), flush=True)
     print("simulator stopped", flush=True)
     return 0
 
@@ -528,6 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--base-port", type=_positive_int, default=14580, help="UDP port of UAV 1 (PX4 SITL: 14580)")
     sm.add_argument("--strict", action="store_true",
                     help="vehicles behave as PX4 does (default cruise 5 m/s, ...; docs/AUTOPILOTS.md)")  # fmt: skip
+    sm.add_argument("--launch-spacing", type=float, default=0.0,
+                    help="launch spots this far apart in the launch cell, m (0: all on its centre)")  # fmt: skip
     sm.add_argument("--base-client-port", type=_positive_int, default=14540, help="where UAV 1 sends (MAVSDK: 14540)")
     sm.add_argument("--zenoh-listen", nargs="*", default=["tcp/127.0.0.1:7447"], help="zenoh endpoints to listen on")
     sm.add_argument("--zenoh-connect", nargs="*", default=[], help="zenoh endpoints (router) to connect to")

@@ -102,7 +102,8 @@ def run_demo(
 ) -> tuple[Summary, Path]:
     agent, _ = checkpoint.load_policy(policy or checkpoint.shipped(mission), mission)
     keys = Keys(mission.mission.name)
-    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port, ["--strict"])
+    # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
+    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port, ["--strict", "--launch-spacing", "30"])
     try:
         with open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"]) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
@@ -121,4 +122,5 @@ def run_demo(
         out = stop_process(proc)
         if proc.returncode not in (0, -signal.SIGINT):
             log.warning("simulator exited with %s:\n%s", proc.returncode, out[-2000:])
+    summary.separation = next((line for line in out.splitlines() if line.startswith("minimum separation")), "")
     return summary, png

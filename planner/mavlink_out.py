@@ -45,6 +45,9 @@ class _Cmd:
     result: int | None = None
     stamp: float | None = None
     compid: int = mav.MAV_COMP_ID_AUTOPILOT1  # target component (the camera's for IMAGE_START_CAPTURE)
+    param_id: str | None = None  # a PARAM_SET of this parameter (params[0] the value), not a command
+    trigger_m: float | None = None  # goto: the distance trigger for this leg (None: the link's default)
+    capture_here: bool = False  # goto, "single" camera: photograph where the vehicle is before it leaves
 
 
 class VehicleLink:
@@ -149,6 +152,32 @@ class VehicleLink:
             "camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if once else 0, wait=wait
         )
 
+    def set_param(self, name: str, value: float, timeout: float = 5.0) -> int | None:
+        """PARAM_SET (a float parameter), confirmed by the PARAM_VALUE the vehicle answers with:
+        MAV_RESULT_ACCEPTED when it reports the new value, FAILED when it keeps another."""
+        cmd = _Cmd(f"param {name}", 0, (float(value),) + (0.0,) * 6, param_id=name, done=threading.Event())
+        self._queue.put(cmd)
+        cmd.done.wait(timeout)
+        return cmd.result
+
+    def _param_set(self, cmd: _Cmd) -> int | None:
+        c, value = self._conn, cmd.params[0]
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.stats["retries"] += 1
+            c.mav.param_set_send(self.target, 1, cmd.param_id.encode(), value, mav.MAV_PARAM_TYPE_REAL32)
+            deadline = time.monotonic() + self.ack_timeout_s
+            while time.monotonic() < deadline and not self._stop.is_set():
+                try:
+                    msg = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.05)
+                except Exception:
+                    self.stats["bad_frames"] += 1
+                    continue
+                if msg is not None and msg.get_srcSystem() == self.target and msg.param_id == cmd.param_id:
+                    ok = abs(msg.param_value - value) <= 1e-3 * max(1.0, abs(value))
+                    return mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED
+        return None
+
     def set_speed(self, ground_speed_mps: float) -> int | None:
         """DO_CHANGE_SPEED (ground speed): the cruise of whatever the vehicle flies next."""
         return self.command("speed", mav.MAV_CMD_DO_CHANGE_SPEED, 1, ground_speed_mps, -1, 0)
@@ -156,7 +185,15 @@ class VehicleLink:
     def rtl(self, wait: bool = False) -> int | None:
         return self.command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, wait=wait)
 
-    def goto(self, lat: float, lon: float, alt_amsl: float, stamp: float | None = None) -> None:
+    def goto(
+        self,
+        lat: float,
+        lon: float,
+        alt_amsl: float,
+        stamp: float | None = None,
+        trigger_m: float | None = None,
+        capture_here: bool = False,
+    ) -> None:
         """Guided target (DO_REPOSITION); replaces a target not yet sent. Never blocks.
 
         ``stamp`` (monotonic seconds) is when the input that caused it arrived: the time from
@@ -168,6 +205,8 @@ class VehicleLink:
             (self.speed_mps, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, float("nan"), lat, lon, alt_amsl),
             as_int=True,
             stamp=stamp,
+            trigger_m=trigger_m,
+            capture_here=capture_here,
         )
         with self._goto_lock:
             if self._pending_goto is not None:
@@ -254,20 +293,22 @@ class VehicleLink:
             self._execute(start)
         return mav.MAV_RESULT_ACCEPTED
 
-    def _before_target(self) -> None:
+    def _before_target(self, goto: _Cmd) -> None:
         """The camera command that goes out just before each guided target (no wait for its ACK:
         the vehicle handles them in order, so it applies before the vehicle leaves the cell)."""
         if self.camera == "distance":
-            self._send(
-                _Cmd("camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, (self.trigger_distance_m,) + (0.0,) * 6)
-            )
-        elif self.camera == "single":
+            dist = self.trigger_distance_m if goto.trigger_m is None else goto.trigger_m
+            self._send(_Cmd("camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, (dist,) + (0.0,) * 6))
+        elif self.camera == "single" and goto.capture_here:
             params = (0.0, 0.0, 1.0) + (0.0,) * 4
             self._send(_Cmd("capture", mav.MAV_CMD_IMAGE_START_CAPTURE, params, compid=mav.MAV_COMP_ID_CAMERA))
 
     def _execute(self, cmd: _Cmd) -> None:
+        if cmd.param_id is not None:
+            self._finish(cmd, self._param_set(cmd))
+            return
         if cmd.name == "goto":
-            self._before_target()
+            self._before_target(cmd)
         if cmd.name == "goto" and self.steering == "mission":
             if cmd.stamp is not None:
                 self.latencies.append(time.monotonic() - cmd.stamp)

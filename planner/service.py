@@ -23,6 +23,7 @@ from typing import Literal
 
 import numpy as np
 
+from planner import airspace
 from planner.decide import Decider, Decision
 from planner.intake import Intake
 from planner.mavlink_out import VehicleLink
@@ -39,6 +40,7 @@ DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
 #: well within the centre's footprint tolerance).
 TRIGGER_MARGIN_M = 0.5
 SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
+STAGGER_TIMEOUT_S = 30.0  # take-off of the next UAV at the latest this long after the previous one
 
 
 @dataclass
@@ -69,6 +71,7 @@ class Summary:
     end_to_end_ms_p50: float = 0.0  # simulator's slot message on zenoh -> guided target on the wire
     end_to_end_ms_p99: float = 0.0
     max_rss_mb: float = 0.0
+    separation: str = ""  # the simulator's minimum separation line, where one measured it (demo)
 
     def text(self) -> str:
         t = f"T = {self.completion_slot} slots" if self.success else "thresholds NOT met"
@@ -85,6 +88,8 @@ class Summary:
             lines.append(f"lost vehicles: {self.lost_vehicles}")
         if self.refused_inputs:
             lines.append("refused inputs: " + ", ".join(f"{k} {v}" for k, v in sorted(self.refused_inputs.items())))
+        if self.separation:
+            lines.append(self.separation)
         return "\n".join(lines)
 
 
@@ -121,6 +126,8 @@ class PlannerService:
         self.last_slot = -1
         self.tracks: dict[int, list[tuple[float, float]]] = {s: [] for s in vehicles}  # commanded cell centres
         self.flight_amsl: dict[int, float] = {}  # per vehicle: its home altitude + the mission's height
+        self.points: dict[int, tuple[float, float]] = {}  # last target per vehicle (local x, y)
+        self._at_centre: dict[int, bool] = {}  # ... and whether it was a cell centre at the mission height
 
     # ------------------------------------------------------------------ helpers
     def _once(self, kind: str, text: str) -> None:
@@ -222,15 +229,20 @@ class PlannerService:
         h = self.mission.uav.altitude_m
         self._read_homes()
         ground = [s for s, u in st.uavs.items() if u.alive and not u.lost and not u.airborne and s not in self.rtl]
-        threads = [threading.Thread(target=self._launch, args=(s, self.flight_amsl[s])) for s in ground]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        for k, s in enumerate(ground):  # staggered: the next one waits until this one has climbed
+            # Each waits over its launch spot on its own layer until its first target (the lowest
+            # layer is the mission height): movers leaving the launch cell pass the others apart.
+            self._launch(s, self.flight_amsl[s] + airspace.launch_layer(st.uavs[s].index))
+            if k + 1 < len(ground):
+                u = st.uavs[s]
+                self._wait(lambda u=u: u.rel_alt >= airspace.STAGGER_ALT_M or not u.alive, STAGGER_TIMEOUT_S)
+        launched = set(ground)  # these climb to their launch layer; the others were up already
+
+        def up(u) -> bool:
+            return u.rel_alt >= (h + airspace.launch_layer(u.index) - 1.0 if u.sysid in launched else 0.9 * h)
+
         self._wait(
-            lambda: all(
-                u.rel_alt >= 0.9 * h for u in st.uavs.values() if u.alive and not u.lost and u.sysid not in self.rtl
-            ),
+            lambda: all(up(u) for u in st.uavs.values() if u.alive and not u.lost and u.sysid not in self.rtl),
             self.opt.preflight_timeout_s,
         )
 
@@ -260,6 +272,10 @@ class PlannerService:
         if link.set_speed(self.mission.uav.speed_mps) != 0:  # every guided target carries it too
             log.warning("vehicle %d refused or did not answer DO_CHANGE_SPEED", sysid)
         self._start_camera(sysid)
+        # Its own return altitude, so that the fleet comes home in layers (PX4's RTL climbs first).
+        layer = airspace.return_layer(self.state.uavs[sysid].index, self.mission.uav.altitude_m)
+        if link.set_param("RTL_RETURN_ALT", layer) != 0:
+            log.warning("vehicle %d did not take RTL_RETURN_ALT %g m: it returns at its own altitude", sysid, layer)
 
     def _start_camera(self, sysid: int) -> None:
         """Real autopilots photograph only when told: distance triggering at the cell size puts a
@@ -325,11 +341,8 @@ class PlannerService:
         can_fly = can_fly & ~homeward
         d = self.decider.decide(fs, can_fly, blocking)
         self.latencies.append(d.latency_s)
+        self._send_targets(d, can_fly, stamp)
         for m, s in enumerate(st.sysids):
-            if can_fly[0, m] and d.actions[m] >= 0:
-                lat, lon, _ = d.waypoints[m]
-                alt = self.flight_amsl.get(s, float(d.waypoints[m][2]))  # the mission height over its home
-                self.links[s].goto(float(lat), float(lon), alt, stamp=stamp)
             if can_fly[0, m]:
                 st.commanded[s] = (int(d.cells[m, 0]), int(d.cells[m, 1]))
                 L = self.mission.area.cell_m
@@ -344,6 +357,37 @@ class PlannerService:
                         w_comm=float(np.clip(d.weights[m, 1], 0, 1)))  # fmt: skip
             self._plan_pubs[s].put(encode(plan))
         return d
+
+    def _send_targets(self, d: Decision, can_fly: np.ndarray, stamp: float | None) -> None:
+        """The slot's guided targets, separated (``planner.airspace``): the first UAV into a cell
+        flies to its centre at the mission height over its home, later ones to a waiting point or
+        a layer up; the camera trigger is set to the leg so that the photo falls on the centre."""
+        st, L = self.state, self.mission.area.cell_m
+        moves = []
+        for m, s in enumerate(st.sysids):
+            u = st.uavs[s]
+            if not u.alive or u.lost or s in self.rtl:
+                continue
+            start = self.points.get(s, (u.x, u.y))
+            if not all(math.isfinite(v) for v in start):
+                continue
+            goes = bool(can_fly[0, m] and d.actions[m] >= 0)
+            moves.append(airspace.Move(s, start, (int(d.cells[m, 0]), int(d.cells[m, 1])) if goes else None))
+        points = airspace.assign(moves, L, self.mission.uav.speed_mps)
+        for mv in moves:
+            p = points.get(mv.sysid)
+            if p is None:
+                continue
+            s = mv.sysid
+            lat, lon, _ = st.grid.frame.to_wgs84(p.x, p.y, 0.0)
+            alt = self.flight_amsl.get(s, self.mission.mission.origin.altitude_m + self.mission.uav.altitude_m)
+            photo = p.centre and p.extra_alt_m == 0
+            leg = math.dist(mv.start, (p.x, p.y))
+            trigger = max(leg - TRIGGER_MARGIN_M, 0.0) if photo else 0.0
+            self.links[s].goto(float(lat), float(lon), alt + p.extra_alt_m, stamp=stamp, trigger_m=trigger,
+                               capture_here=self._at_centre.get(s, False))  # fmt: skip
+            self.points[s] = (p.x, p.y)
+            self._at_centre[s] = photo
 
     def _publish_status(self, slot: int) -> None:
         st = self.state

@@ -56,6 +56,8 @@ class Airframe:
             when the autopilot triggers the camera (:meth:`_capture_here`), as real ones do.
         ground_alt_m: elevation of the ground under this vehicle above the mission origin (flat
             terrain): it stands, lands and photographs relative to it.
+        home_offset_m: (east, north) of its launch spot from the home cell's centre: real aircraft
+            of one fleet stand apart on the ground, not all on one point.
     """
 
     def __init__(
@@ -68,6 +70,7 @@ class Airframe:
         capture_alt_tol_m: float = 0.25,
         auto_capture: bool = True,
         ground_alt_m: float = 0.0,
+        home_offset_m: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         self.mission = mission
         self.sysid = sysid
@@ -81,6 +84,9 @@ class Airframe:
         if not self.grid.contains(r, c):
             raise ValueError(f"home_cell {(r, c)} is outside the {self.grid.rows}x{self.grid.cols} grid")
         hx, hy = self.grid.cell_center_local(r, c)
+        hx, hy = hx + home_offset_m[0], hy + home_offset_m[1]
+        if self.grid.cell_of_local(hx, hy) != (r, c):
+            raise ValueError(f"home_offset_m {home_offset_m} leaves the home cell {(r, c)}")
         self.sim_time = 0.0
         if not math.isfinite(ground_alt_m):
             raise ValueError(f"ground_alt_m must be finite, got {ground_alt_m}")

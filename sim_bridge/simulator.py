@@ -15,8 +15,10 @@ to move in lockstep with their own commands.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,6 +38,91 @@ from sim_bridge.vehicle import (
 
 log = logging.getLogger(__name__)
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+#: The separation floor between airborne vehicles: apart by this much horizontally ...
+SEPARATION_HORIZONTAL_M = 20.0
+#: ... or by this much vertically, at all times.
+SEPARATION_VERTICAL_M = 5.0
+
+
+@dataclass
+class Separation:
+    """The closest two airborne vehicles came over a flight (from positions sampled on the wall
+    clock, linear in between, which is exact for the straight legs the vehicles fly)."""
+
+    min_3d_m: float = math.inf
+    horizontal_m: float = math.inf  # of the closest pair, at that moment
+    vertical_m: float = math.inf
+    pair: tuple[int, int] = (0, 0)
+    violations: int = 0  # sample intervals in which some pair was inside both limits
+    samples: int = 0
+    first_breaches: list[str] = field(default_factory=list)  # the first few, for a pilot to look at
+
+    def text(self) -> str:
+        if not math.isfinite(self.min_3d_m):
+            return "minimum separation: never two vehicles airborne"
+        floor = f"{SEPARATION_HORIZONTAL_M:g} m / {SEPARATION_VERTICAL_M:g} m"
+        return (f"minimum separation {self.min_3d_m:.1f} m (UAVs {self.pair[0]} and {self.pair[1]}: "
+                f"{self.horizontal_m:.1f} m horizontal, {self.vertical_m:.1f} m vertical); "
+                f"{self.violations} breaches of {floor}")  # fmt: skip
+
+
+class SeparationMonitor:
+    """Samples every vehicle's position and keeps the :class:`Separation` of the airborne ones."""
+
+    def __init__(self, fleet: Fleet, period_s: float = 0.005) -> None:
+        self.fleet = fleet
+        self.period_s = period_s
+        self.result = Separation()
+        self._last: dict[int, tuple[float, float, float]] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> SeparationMonitor:
+        self._thread = threading.Thread(target=self._run, name="separation", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=3.0)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.sample()
+
+    def sample(self) -> None:
+        now = {}
+        for v in self.fleet:
+            s = v.state()
+            if s.in_air:
+                now[s.sysid] = (s.x_m, s.y_m, s.z_m)
+        ids = sorted(now)
+        r = self.result
+        r.samples += 1
+        breach = False
+        for i, a in enumerate(ids):
+            for b in ids[i + 1 :]:
+                p1 = np.subtract(now[a], now[b])
+                p0 = np.subtract(self._last[a], self._last[b]) if a in self._last and b in self._last else p1
+                d = p1 - p0  # relative motion over the interval, taken as linear
+                dd = float(d @ d)
+                t = 0.0 if dd == 0 else float(np.clip(-(p0 @ d) / dd, 0.0, 1.0))
+                closest = p0 + t * d
+                dist = float(np.linalg.norm(closest))
+                h, vert = float(np.hypot(closest[0], closest[1])), abs(float(closest[2]))
+                if dist < r.min_3d_m:
+                    r.min_3d_m, r.horizontal_m, r.vertical_m, r.pair = dist, h, vert, (a, b)
+                if h < SEPARATION_HORIZONTAL_M and vert < SEPARATION_VERTICAL_M:
+                    breach = True
+                    if len(r.first_breaches) < 10:
+                        r.first_breaches.append(
+                            f"UAVs {a} and {b} {h:.1f} m apart horizontally, {vert:.1f} m vertically at "
+                            f"({now[a][0]:.0f}, {now[a][1]:.0f}, {now[a][2]:.0f}) / "
+                            f"({now[b][0]:.0f}, {now[b][1]:.0f}, {now[b][2]:.0f})"
+                        )
+        r.violations += breach
+        self._last = now
 
 
 class SimulatedWorld:
@@ -56,6 +143,7 @@ class SimulatedWorld:
         prefix: str = "hdw",
         strict: bool | Strict = False,
         ground_alt_m: tuple[float, ...] | None = None,
+        launch_spacing_m: float = 0.0,
     ) -> None:
         self.mission = mission
         self.speedup = speedup
@@ -72,6 +160,7 @@ class SimulatedWorld:
             on_capture=self._on_capture,
             strict=strict,
             ground_alt_m=ground_alt_m,
+            launch_spacing_m=launch_spacing_m,
             **self._instance_ports(strict, base_port),
         )
         if Strict.of(strict).autopilot_speed:
@@ -93,6 +182,7 @@ class SimulatedWorld:
         self.clock_started = threading.Event()
         self.first_plan = threading.Event()
         self._plan_sub = None
+        self.monitor = SeparationMonitor(self.fleet)
 
     @staticmethod
     def _instance_ports(strict: bool | Strict, base_port: int) -> dict[str, int]:
@@ -119,6 +209,7 @@ class SimulatedWorld:
             # Setting an Event is all this callback does (never block in a zenoh callback).
             self._plan_sub = self.session.declare_subscriber(self.keys.plan(), lambda sample: self.first_plan.set())
             self.fleet.start()
+            self.monitor.start()
             conns = [f"udpout:127.0.0.1:{port}" for port in self.bridge_ports]
             self.bridge = TelemetryBridge(self.session, self.keys, conns).start()
             if self.clock:
@@ -133,6 +224,7 @@ class SimulatedWorld:
         self._stop.set()
         if self._clock_thread is not None:
             self._clock_thread.join(timeout=5.0)
+        self.monitor.stop()
         if self.bridge is not None:
             self.bridge.stop()
         if self._plan_sub is not None:
@@ -150,6 +242,10 @@ class SimulatedWorld:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    @property
+    def separation(self) -> Separation:
+        return self.monitor.result
 
     # -- the world's view of the vehicles
     def _on_capture(self, cap: Capture) -> None:

@@ -204,6 +204,7 @@ class SoftwareUav(Airframe):
             127.0.0.1:14550 where QGroundControl listens; None = no GCS link.
         onboard_port: also listen here, PX4 SITL's onboard link (14280 + instance, sending to
             14030 + instance) for a companion computer (our telemetry bridge); None = none.
+        home_offset_m: its launch spot, (east, north) metres from the home cell's centre.
         ground_alt_m: elevation of the vehicle's home (and of the ground it flies over) above the
             mission origin's altitude: what a vehicle launched from higher ground, or with its own
             altitude reference, reports in HOME_POSITION.
@@ -232,6 +233,7 @@ class SoftwareUav(Airframe):
         ground_alt_m: float = 0.0,
         gcs_port: int | None = None,
         onboard_port: int | None = None,
+        home_offset_m: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         if not 1 <= sysid <= 250:
             raise ValueError(f"sysid must be in 1..250, got {sysid}")
@@ -244,7 +246,7 @@ class SoftwareUav(Airframe):
         super().__init__(
             mission, sysid, mission.uav.initial_cell if home_cell is None else home_cell,
             capture_radius_m=capture_radius_m, capture_alt_tol_m=capture_alt_tol_m, ground_alt_m=ground_alt_m,
-            auto_capture=not Strict.of(strict).photos_on_command,
+            auto_capture=not Strict.of(strict).photos_on_command, home_offset_m=home_offset_m,
         )  # fmt: skip
         self.instance = sysid - 1
         self.strict = Strict.of(strict)
@@ -1392,6 +1394,19 @@ def _cms(v: float) -> int:
     return max(-32768, min(32767, round(v * 100)))
 
 
+def launch_spots(n: int, spacing_m: float) -> list[tuple[float, float]]:
+    """``n`` launch spots ``spacing_m`` apart on a grid (as square as it goes) centred on the launch
+    cell's centre: the first spot nearest the centre; all on the centre when the spacing is 0."""
+    if spacing_m <= 0:
+        return [(0.0, 0.0)] * n
+    cols = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    spots = [
+        ((c - (cols - 1) / 2) * spacing_m, (r - (rows - 1) / 2) * spacing_m) for r in range(rows) for c in range(cols)
+    ]
+    return sorted(spots, key=lambda p: (math.hypot(*p), p))[:n]
+
+
 class Fleet:
     """The software UAVs of a mission: sysids 1..N on PX4 SITL's ports (or ``base_port`` / ``base_client_port``).
 
@@ -1400,7 +1415,8 @@ class Fleet:
     :class:`SoftwareUav`. ``seed`` seeds vehicle ``i`` with ``seed + i`` (independent losses);
     ``ground_alt_m[i]`` is vehicle ``i``'s home elevation above the mission origin (default 0);
     ``base_gcs_port`` / ``base_onboard_port`` add PX4 SITL's GCS and onboard links (18570 + i,
-    14280 + i there).
+    14280 + i there); ``launch_spacing_m`` > 0 stands the vehicles that far apart on a grid in the
+    launch cell (:func:`launch_spots`) instead of all on its centre.
     """
 
     def __init__(
@@ -1415,6 +1431,7 @@ class Fleet:
         ground_alt_m: Sequence[float] | None = None,
         base_gcs_port: int | None = None,
         base_onboard_port: int | None = None,
+        launch_spacing_m: float = 0.0,
         **uav_kwargs,
     ) -> None:
         n = mission.uav.count if count is None else count
@@ -1427,7 +1444,8 @@ class Fleet:
                 seed=None if seed is None else seed + i,
                 ground_alt_m=0.0 if ground_alt_m is None else ground_alt_m[i],
                 gcs_port=None if base_gcs_port is None else base_gcs_port + i,
-                onboard_port=None if base_onboard_port is None else base_onboard_port + i, **uav_kwargs,
+                onboard_port=None if base_onboard_port is None else base_onboard_port + i,
+                home_offset_m=launch_spots(n, launch_spacing_m)[i], **uav_kwargs,
             )
             for i in range(n)
         ]  # fmt: skip

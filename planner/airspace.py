@@ -1,0 +1,181 @@
+"""Separation between the fleet's aircraft: where in a cell each one waits, and at which height.
+
+The policy moves UAVs between cells and may send several to one cell, or two through each
+other (a swap). Real aircraft need separation, so the service turns each cell into a few
+*queue slots*: the first UAV into a cell takes its centre (the point the camera model needs, at
+the mission height), the next ones wait at points 0.3 cell from it on the diagonals. A leg that
+would still pass another aircraft closer than the horizontal floor is flown a layer higher (a
+climb of ``LAYER_M`` is quick, and the descent back fits in one slot's flight). Returning, each
+UAV has its own layer above the mission height. The floor itself is the simulator's
+(``sim_bridge.simulator.SEPARATION_*``): 20 m horizontally or 5 m vertically.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+#: One layer: above the 5 m vertical floor, and small enough that PX4's default descent
+#: (MPC_Z_VEL_MAX_DN 1.5 m/s) comes back to the mission height within one slot's 5 s of flight.
+LAYER_M = 6.0
+#: Queue slots sit this fraction of a cell from its centre, on the diagonals.
+SLOT_OFFSET = 0.3
+#: Legs that pass closer than this (horizontally) are separated vertically.
+HORIZONTAL_FLOOR_M = 20.0
+#: Launch layers are wider: a UAV that leaves the launch cell descends to the mission height
+#: while it passes the others still waiting there (PX4 descends at 1.5 m/s).
+LAUNCH_LAYER_M = 10.0
+#: Climb rate assumed for a layer change (PX4's MPC_Z_VEL_MAX_UP default 3 m/s).
+CLIMB_MPS = 3.0
+#: Launch: the next UAV takes off once the previous one is this high (m above its home).
+STAGGER_ALT_M = 10.0
+
+
+@dataclass(frozen=True)
+class Move:
+    """One UAV's slot: where it is (local x, y) and the cell it goes to (None: it stays)."""
+
+    sysid: int
+    start: tuple[float, float]
+    target: tuple[int, int] | None
+
+
+@dataclass(frozen=True)
+class Point:
+    """Where one UAV is sent: local x, y and the height above the mission height (0: at it)."""
+
+    x: float
+    y: float
+    extra_alt_m: float = 0.0
+    centre: bool = True  # the cell's centre (where its photo is taken)
+
+
+def queue_slots(cell_m: float) -> list[tuple[float, float]]:
+    """Offsets from a cell's centre: the centre first, then the four diagonal waiting points."""
+    d = SLOT_OFFSET * cell_m
+    return [(0.0, 0.0), (d, d), (-d, d), (d, -d), (-d, -d)]
+
+
+def _first_close(a0, a1, b0, b1, speed: float, floor: float = HORIZONTAL_FLOOR_M) -> float | None:
+    """When two aircraft that start their legs together at the same speed first come closer than
+    ``floor`` horizontally (seconds), None if never (exact: the relative motion is linear until
+    the shorter leg ends, then linear again)."""
+    ta, tb = math.dist(a0, a1) / speed, math.dist(b0, b1) / speed
+
+    def velocity(p0, p1, t_leg):
+        return (0.0, 0.0) if t_leg == 0 else ((p1[0] - p0[0]) / t_leg, (p1[1] - p0[1]) / t_leg)
+
+    va, vb = velocity(a0, a1, ta), velocity(b0, b1, tb)
+    rx, ry = a0[0] - b0[0], a0[1] - b0[1]
+    if math.hypot(rx, ry) < floor:
+        return 0.0
+    t_prev = 0.0
+    for t_end in sorted({ta, tb}):
+        dt = t_end - t_prev
+        ux = (va[0] if t_prev < ta else 0.0) - (vb[0] if t_prev < tb else 0.0)
+        uy = (va[1] if t_prev < ta else 0.0) - (vb[1] if t_prev < tb else 0.0)
+        # |r + u t| = floor: a u.u t^2 + 2 r.u t + r.r - floor^2 = 0, the first root in [0, dt]
+        a, b, c = ux * ux + uy * uy, 2 * (rx * ux + ry * uy), rx * rx + ry * ry - floor * floor
+        disc = b * b - 4 * a * c
+        if a > 0 and disc >= 0:
+            t = (-b - math.sqrt(disc)) / (2 * a)
+            if 0 <= t <= dt:
+                return t_prev + t
+        rx, ry, t_prev = rx + ux * dt, ry + uy * dt, t_end
+    return None
+
+
+def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Point]:
+    """Points for every UAV that moves (those that stay keep theirs and block them).
+
+    In the order given (the policy's priority order): the first free queue slot of the target
+    cell; with every slot taken, the centre a layer up per extra UAV. Then any two legs that would
+    pass closer than :data:`HORIZONTAL_FLOOR_M` get the later UAV a layer higher.
+    """
+    slots = queue_slots(cell_m)
+
+    def cell_of(p: tuple[float, float]) -> tuple[int, int]:
+        return math.floor(p[1] / cell_m), math.floor(p[0] / cell_m)
+
+    def slot_point(cell: tuple[int, int], k: int) -> tuple[float, float]:
+        cx, cy = (cell[1] + 0.5) * cell_m, (cell[0] + 0.5) * cell_m
+        return cx + slots[k][0], cy + slots[k][1]
+
+    taken: dict[tuple[int, int], set[int]] = {}
+    for m in moves:
+        if m.target is None:  # it stays: its slot is taken
+            cell = cell_of(m.start)
+            k = min(range(len(slots)), key=lambda i: math.dist(slot_point(cell, i), m.start))
+            taken.setdefault(cell, set()).add(k)
+    out: dict[int, Point] = {}
+    stacked: dict[tuple[int, int], int] = {}
+    for m in moves:
+        if m.target is None:
+            continue
+        used = taken.setdefault(m.target, set())
+        free = [k for k in range(len(slots)) if k not in used]
+        if free:
+            used.add(free[0])
+            x, y = slot_point(m.target, free[0])
+            out[m.sysid] = Point(x, y, 0.0, centre=free[0] == 0)
+        else:
+            stacked[m.target] = stacked.get(m.target, 0) + 1
+            x, y = slot_point(m.target, 0)
+            out[m.sysid] = Point(x, y, LAYER_M * stacked[m.target], centre=False)
+    starts = {m.sysid: m.start for m in moves}
+    order = [m.sysid for m in moves]
+    targets = {m.sysid: m.target for m in moves}
+
+    def end(s: int) -> tuple[float, float]:
+        return (out[s].x, out[s].y) if s in out else starts[s]
+
+    def conflicts(b: int, pb: Point) -> list[tuple[int, float]]:
+        """Earlier legs that ``b``'s leg to ``pb`` passes too close, vertically unseparated."""
+        found = []
+        for a in order[: order.index(b)]:
+            pa = out.get(a, Point(*starts[a]))
+            if abs(pb.extra_alt_m - pa.extra_alt_m) >= LAYER_M:
+                continue
+            t = _first_close(starts[a], end(a), starts[b], (pb.x, pb.y), speed_mps)
+            if t is not None:
+                found.append((a, t))
+        return found
+
+    for b in order:
+        if b not in out or not conflicts(b, out[b]):
+            continue
+        pb = out[b]
+        # A waiting point of the same cell that is clear of the others, if b is only waiting.
+        if not pb.centre and targets[b] is not None:
+            used = taken[targets[b]]
+            for k in range(1, len(slots)):
+                if k in used:
+                    continue
+                x, y = slot_point(targets[b], k)
+                alt = Point(x, y, pb.extra_alt_m, centre=False)
+                if not conflicts(b, alt):
+                    used.discard(next(i for i in used if slot_point(targets[b], i) == (pb.x, pb.y)))
+                    used.add(k)
+                    out[b] = pb = alt
+                    break
+        # Otherwise a layer up, if the climb is done before the legs come close ...
+        found = conflicts(b, pb)
+        if min(t for _, t in found) >= LAYER_M / CLIMB_MPS:
+            while found := conflicts(b, pb):
+                pb = Point(pb.x, pb.y, max(out.get(a, Point(0, 0)).extra_alt_m for a, _ in found) + LAYER_M, pb.centre)
+            out[b] = pb
+        elif not conflicts(b, Point(*starts[b], pb.extra_alt_m)):
+            del out[b]  # ... else it holds where it is for this slot (no target sent)
+        else:  # nothing clears it: the highest layer of the two, the best there is
+            out[b] = Point(pb.x, pb.y, max(out.get(a, Point(0, 0)).extra_alt_m for a, _ in found) + LAYER_M, pb.centre)
+    return out
+
+
+def launch_layer(index: int) -> float:
+    """UAV ``index``'s waiting height over its launch spot, above the mission height (m)."""
+    return LAUNCH_LAYER_M * index
+
+
+def return_layer(index: int, altitude_m: float) -> float:
+    """UAV ``index``'s return altitude above its home: one layer each, above the mission height."""
+    return altitude_m + LAYER_M * (index + 1)
