@@ -253,3 +253,30 @@ def test_standalone_bridge_and_planner_share_a_strict_vehicle_on_separate_ports(
             proc.send_signal(signal.SIGINT)
             out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out
+
+
+def test_fleet_keeps_separation_from_launch_to_landing(paper, tmp_path) -> None:
+    """Six strict vehicles launched 30 m apart fly the paper's mission to both thresholds and
+    land, and no two airborne ever come within 20 m horizontally and 5 m vertically at once."""
+    base, zport = 26180, 27750
+    sim = SimulatedWorld(paper, speedup=50, seed=0, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
+    with sim:
+        _, s = _fly_service(paper, sim, base, zport, tmp_path)
+        assert _wait(lambda: all(not v.state().in_air for v in sim.fleet), 30.0)  # all down again
+    sep = sim.separation
+    assert s.success, s.text()
+    assert sep.violations == 0, sep.first_breaches
+    assert sep.samples > 100 and math.isfinite(sep.min_3d_m)
+
+
+def test_queue_slots_and_layers_keep_two_uavs_apart() -> None:
+    """Two UAVs sent to one cell: the first gets the centre, the second a waiting point 42 m
+    away; two UAVs swapping cells pass each other a layer apart."""
+    from planner.airspace import LAYER_M, Move, assign
+
+    same = assign([Move(1, (50.0, 50.0), (1, 1)), Move(2, (250.0, 150.0), (1, 1))], 100.0, 20.0)
+    assert (same[1].x, same[1].y, same[1].centre) == (150.0, 150.0, True)
+    assert not same[2].centre and math.dist((same[2].x, same[2].y), (150.0, 150.0)) > 40
+    swap = assign([Move(1, (150.0, 50.0), (0, 2)), Move(2, (250.0, 50.0), (0, 1))], 100.0, 20.0)
+    assert abs(swap[2].extra_alt_m - swap[1].extra_alt_m) >= LAYER_M
