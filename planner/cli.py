@@ -320,7 +320,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         print(f"simulating {mission.mission.name}: {mission.uav.count} UAVs, {mission.users.count} users, "
               f"speedup {args.speedup:g}, zenoh {', '.join(args.zenoh_listen) or 'config'}", flush=True)  # fmt: skip
         for v in world.fleet:
-            print(f"  UAV {v.sysid}: MAVSDK {v.connection_url}  (or udpout://127.0.0.1:{v.port})", flush=True)
+            print(f"  UAV {v.sysid}: {v.connection_help()}", flush=True)
         t0 = time.monotonic()
         while not stop.wait(1.0):
             print(f"t {time.monotonic() - t0:6.1f} s  {world.status_line()}", flush=True)

@@ -415,6 +415,21 @@ class SoftwareUav(Airframe):
             raise RuntimeError("this vehicle sends to no client address; connect with udpout:// to its port")
         return f"udpin://{self.client[0]}:{self.client[1]}"
 
+    def connection_help(self) -> str:
+        """The connection strings that reach this vehicle, one per client kind (pymavlink and
+        MAVProxy write ``udpout:host:port``; MAVSDK writes URLs; ``udp:`` in pymavlink *listens*)."""
+        text = f"pymavlink/MAVProxy/planner udpout:127.0.0.1:{self.port}"
+        if self.client is not None:
+            text += f", MAVSDK udpin://0.0.0.0:{self.client[1]}"
+        for (_, port), client in self.instances[1:]:
+            if client is not None and client[1] == PX4_SITL_GCS_CLIENT_PORT:
+                text += f"; GCS link {port} -> QGroundControl on UDP {client[1]}"
+            else:
+                text += f"; onboard link udpout:127.0.0.1:{port} (planner sim's bridge)"
+        if self.strict.one_client_per_port:
+            text += " (one client per port)"
+        return text
+
     @property
     def link_stats(self):
         """Counters of the MAVLink link (``malformed``, drops, ...); None before the first start."""

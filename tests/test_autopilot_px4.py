@@ -280,3 +280,36 @@ def test_queue_slots_and_layers_keep_two_uavs_apart() -> None:
     assert not same[2].centre and math.dist((same[2].x, same[2].y), (150.0, 150.0)) > 40
     swap = assign([Move(1, (150.0, 50.0), (0, 2)), Move(2, (250.0, 50.0), (0, 1))], 100.0, 20.0)
     assert abs(swap[2].extra_alt_m - swap[1].extra_alt_m) >= LAYER_M
+
+
+def test_connection_strings_printed_by_planner_sim_reach_the_vehicle(small) -> None:
+    """The string `planner sim --strict` prints for pymavlink / MAVProxy gets a PX4 heartbeat and
+    answers a parameter read, as a user pasting it would see."""
+    cmd = [sys.executable, "-m", "planner.cli", "sim", "--mission", str(MISSIONS / "small.toml"), "--strict",
+           "--base-port", "26300", "--base-client-port", "26340", "--zenoh-listen", "tcp/127.0.0.1:27770",
+           "--duration", "30"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = ""
+        for line in proc.stdout:
+            if line.strip().startswith("UAV 1:"):
+                break
+        conn = line.split("pymavlink/MAVProxy/planner ")[1].split(",")[0]
+        assert conn == "udpout:127.0.0.1:26300"
+        c = mavutil.mavlink_connection(conn, source_system=255)
+        try:
+            c.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            hb = None
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and (hb is None or hb.get_srcComponent() != 1):  # not the camera's
+                hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            assert hb is not None and hb.autopilot == m2.MAV_AUTOPILOT_PX4
+            c.mav.param_request_read_send(1, 1, b"MPC_XY_CRUISE", -1)
+            pv = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=5)
+            assert pv is not None and pv.param_id == "MPC_XY_CRUISE" and pv.param_value == PX4_XY_CRUISE_MPS
+        finally:
+            c.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0, out
