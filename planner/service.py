@@ -26,7 +26,7 @@ import numpy as np
 from planner import airspace
 from planner.decide import Decider, Decision
 from planner.intake import Intake
-from planner.mavlink_out import VehicleLink
+from planner.mavlink_out import VehicleLink, mav
 from planner.state import MissionState
 from planner.store import Store
 from policies.policy import PolicyMixin
@@ -128,6 +128,7 @@ class PlannerService:
         self.flight_amsl: dict[int, float] = {}  # per vehicle: its home altitude + the mission's height
         self.points: dict[int, tuple[float, float]] = {}  # last target per vehicle (local x, y)
         self._at_centre: dict[int, bool] = {}  # ... and whether it was a cell centre at the mission height
+        self._homecoming: list[int] = []  # UAVs still to send home at the end, in landing order
 
     # ------------------------------------------------------------------ helpers
     def _once(self, kind: str, text: str) -> None:
@@ -210,6 +211,11 @@ class PlannerService:
             log.info("resuming from slot %d (%d cells captured)", last, int(self.state.captured.sum()))
 
     def close(self) -> None:
+        for s in self._homecoming:  # stopping before all came home: the rest return at once
+            if s not in self.rtl:
+                self.rtl.add(s)
+                self.links[s].command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, timeout=1.0)
+        self._homecoming = []
         for link in self.links.values():
             link.stop()
         self.intake.stop()
@@ -326,6 +332,26 @@ class PlannerService:
                 self.links[s].rtl()
                 log.info("vehicle %d: return to launch (%s)", s, why)
                 self.store.event("rtl", f"{s} {why}")
+
+    def _come_home(self, sysids: list[int]) -> None:
+        """The end of the mission: home one at a time, the lowest return layer first, the next one
+        once the previous has landed. Each lands through the layers of those that wait, all above
+        it or still at work at the mission height, so no landing descends through a UAV flying home."""
+        self._homecoming = sorted(sysids, key=lambda s: self.state.uavs[s].index)
+        self._next_home()
+
+    def _next_home(self) -> bool:
+        """Send the next UAV home when the one before is down; True when all are on their way."""
+        while self._homecoming:
+            s = self._homecoming[0]
+            u = self.state.uavs[s]
+            if s not in self.rtl:
+                self._send_home([s], "mission complete")
+                return False
+            if u.landed != "on_ground" and u.alive and not u.lost:
+                return False
+            self._homecoming.pop(0)
+        return True
 
     def _slot_ready(self) -> bool:
         return self.sim_status is not None and self.sim_status.slot > self.last_slot
@@ -455,15 +481,17 @@ class PlannerService:
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot
-        self._send_home([s for s, u in self.state.uavs.items() if u.alive and not u.lost], "mission complete")
+        self._come_home([s for s, u in self.state.uavs.items() if u.alive and not u.lost])
         self._publish_status(slot)
         return self.summary(slot)
 
     def wait_landed(self) -> bool:
         st = self.state
         return self._wait(
-            lambda: all(u.landed == "on_ground" for u in st.uavs.values() if u.alive and not u.lost),
-            self.opt.land_timeout_s,
+            lambda: (
+                self._next_home() and all(u.landed == "on_ground" for u in st.uavs.values() if u.alive and not u.lost)
+            ),
+            self.opt.land_timeout_s * max(1, len(self._homecoming)),
         )
 
     def summary(self, slots: int) -> Summary:

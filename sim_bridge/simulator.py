@@ -63,7 +63,8 @@ class Separation:
         floor = f"{SEPARATION_HORIZONTAL_M:g} m / {SEPARATION_VERTICAL_M:g} m"
         return (f"minimum separation {self.min_3d_m:.1f} m (UAVs {self.pair[0]} and {self.pair[1]}: "
                 f"{self.horizontal_m:.1f} m horizontal, {self.vertical_m:.1f} m vertical); "
-                f"{self.violations} breaches of {floor}")  # fmt: skip
+                f"{self.violations} breaches of {floor}"
+                + (f" (first: {self.first_breaches[0]})" if self.first_breaches else ""))  # fmt: skip
 
 
 class SeparationMonitor:
