@@ -75,21 +75,10 @@ class SeparationMonitor:
         self.period_s = period_s
         self.result = Separation()
         self._last: dict[int, tuple[float, float, float]] = {}
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
-    def start(self) -> SeparationMonitor:
-        self._thread = threading.Thread(target=self._run, name="separation", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=3.0)
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.period_s):
+    def run(self, stop: threading.Event) -> None:
+        """Sample until ``stop`` is set (the world runs this on a thread of its own)."""
+        while not stop.wait(self.period_s):
             self.sample()
 
     def sample(self) -> None:
@@ -169,7 +158,8 @@ class SimulatedWorld:
             # default limit, 12 m/s, is below the paper's 20). The cruise stays at PX4's 5 m/s:
             # setting the mission speed is the planner's job.
             for v in self.fleet:
-                v.set_param("MPC_XY_VEL_MAX", max(v.param("MPC_XY_VEL_MAX"), mission.uav.speed_mps))
+                if "MPC_XY_VEL_MAX" in v.params:  # PX4's; ArduCopter has no such cap
+                    v.set_param("MPC_XY_VEL_MAX", max(v.param("MPC_XY_VEL_MAX"), mission.uav.speed_mps))
         self._zenoh = (zenoh_listen, zenoh_connect, zenoh_config)
         self.seed = seed
         self.session = None
@@ -184,6 +174,7 @@ class SimulatedWorld:
         self.first_plan = threading.Event()
         self._plan_sub = None
         self.monitor = SeparationMonitor(self.fleet)
+        self._monitor_thread: threading.Thread | None = None
 
     @staticmethod
     def _instance_ports(strict: bool | Strict, base_port: int) -> dict[str, int]:
@@ -210,7 +201,8 @@ class SimulatedWorld:
             # Setting an Event is all this callback does (never block in a zenoh callback).
             self._plan_sub = self.session.declare_subscriber(self.keys.plan(), lambda sample: self.first_plan.set())
             self.fleet.start()
-            self.monitor.start()
+            self._monitor_thread = threading.Thread(target=self.monitor.run, args=(self._stop,), daemon=True)
+            self._monitor_thread.start()
             conns = [f"udpout:127.0.0.1:{port}" for port in self.bridge_ports]
             self.bridge = TelemetryBridge(self.session, self.keys, conns).start()
             if self.clock:
@@ -225,7 +217,8 @@ class SimulatedWorld:
         self._stop.set()
         if self._clock_thread is not None:
             self._clock_thread.join(timeout=5.0)
-        self.monitor.stop()
+        if self._monitor_thread is not None:
+            self._monitor_thread.join(timeout=5.0)
         if self.bridge is not None:
             self.bridge.stop()
         if self._plan_sub is not None:

@@ -1301,8 +1301,12 @@ class SoftwareUav(Airframe):
             status = m2.MAV_STATE_CRITICAL
         else:
             status = m2.MAV_STATE_ACTIVE if self.armed else m2.MAV_STATE_STANDBY
-        mode = self.mode.custom_mode
-        return self._enc.heartbeat_encode(m2.MAV_TYPE_QUADROTOR, m2.MAV_AUTOPILOT_PX4, base, mode, status, 3)
+        autopilot, mode = self._identity()
+        return self._enc.heartbeat_encode(m2.MAV_TYPE_QUADROTOR, autopilot, base, mode, status, 3)
+
+    def _identity(self) -> tuple[int, int]:
+        """(HEARTBEAT autopilot, custom_mode): PX4's, main mode << 16 | sub mode << 24."""
+        return m2.MAV_AUTOPILOT_PX4, self.mode.custom_mode
 
     def _msg_global_position(self):
         lat, lon, alt = self.frame.to_wgs84(self.x, self.y, self.z)

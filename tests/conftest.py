@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import time
 import tomllib
 from pathlib import Path
 
@@ -11,6 +12,18 @@ import pytest
 from sim_bridge.mission import Mission, mission_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def wait_until(pred, timeout: float, poll: float = 0.02) -> bool:
+    """Poll ``pred`` until it holds or ``timeout`` passes (tests wait on events, not on luck)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return pred()
+
+
 MISSIONS = ROOT / "missions"
 
 

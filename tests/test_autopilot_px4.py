@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, wait_until
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
@@ -31,13 +31,8 @@ m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED
 
 
-def _wait(pred, timeout: float, poll: float = 0.01) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return pred()
+def _wait(pred, timeout: float) -> bool:
+    return wait_until(pred, timeout, poll=0.01)
 
 
 def _airborne(uav: SoftwareUav, link: VehicleLink, rel_alt: float) -> None:

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, wait_until
 
 from planner.mavlink_out import VehicleLink
 from policies.reference import make_planner
@@ -22,14 +22,7 @@ from sim_bridge.telemetry_bridge import TelemetryBridge
 from sim_bridge.vehicle import SoftwareUav
 from sim_bridge.world import World
 
-
-def _wait(pred, timeout: float, poll: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return pred()
+_wait = wait_until
 
 
 def test_bridge_republishes_a_vehicle_and_notices_its_loss(small) -> None:
