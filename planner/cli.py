@@ -311,6 +311,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         drop_rate=args.drop_rate,
         strict=args.strict,
         launch_spacing_m=args.launch_spacing,
+        autopilot=args.autopilot,
     )
     try:
         world.start()
@@ -423,7 +424,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         Path(str(db) + suffix).unlink(missing_ok=True)
     summary, png = run_demo(mission, args.mission, args.policy, args.speedup, args.seed, args.base_port,
                             args.zenoh_port, str(db), out / f"{mission.mission.name}-flight.png",
-                            threading.Event())  # fmt: skip
+                            threading.Event(), autopilot=args.autopilot)  # fmt: skip
     print(summary.text())
     print(f"flight plot: {png}; mission database: {db}")
     return 0 if summary.success else 1
@@ -532,6 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="vehicles behave as PX4 does (default cruise 5 m/s, ...; docs/AUTOPILOTS.md)")  # fmt: skip
     sm.add_argument("--launch-spacing", type=float, default=0.0,
                     help="launch spots this far apart in the launch cell, m (0: all on its centre)")  # fmt: skip
+    sm.add_argument("--autopilot", choices=["px4", "ardupilot", "mixed"], default="px4",
+                    help="the vehicles' autopilot personality (mixed: alternating)")  # fmt: skip
     sm.add_argument("--base-client-port", type=_positive_int, default=14540, help="where UAV 1 sends (MAVSDK: 14540)")
     sm.add_argument("--zenoh-listen", nargs="*", default=["tcp/127.0.0.1:7447"], help="zenoh endpoints to listen on")
     sm.add_argument("--zenoh-connect", nargs="*", default=[], help="zenoh endpoints (router) to connect to")
@@ -582,6 +585,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--base-port", type=_positive_int, default=14580)
     dm.add_argument("--zenoh-port", type=_positive_int, default=7447)
     dm.add_argument("--out", default="runs/demo")
+    dm.add_argument("--autopilot", choices=["px4", "ardupilot", "mixed"], default="px4",
+                    help="the simulated vehicles' autopilot (mixed: alternating PX4 and ArduCopter)")  # fmt: skip
     dm.add_argument("-v", "--verbose", action="store_true")
     dm.set_defaults(func=_cmd_demo)
 

@@ -99,11 +99,13 @@ def run_demo(
     db: str,
     png: Path,
     stop: threading.Event | None = None,
+    autopilot: str = "px4",
 ) -> tuple[Summary, Path]:
     agent, _ = checkpoint.load_policy(policy or checkpoint.shipped(mission), mission)
     keys = Keys(mission.mission.name)
     # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
-    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port, ["--strict", "--launch-spacing", "30"])
+    extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot]
+    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh_port, extra)
     try:
         with open_session(connect=[f"tcp/127.0.0.1:{zenoh_port}"]) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}

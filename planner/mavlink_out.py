@@ -34,6 +34,25 @@ PLANNER_SYSID = 190
 PX4_TAKEOFF = (2 << 24) | (4 << 16)  # AUTO.TAKEOFF custom mode
 
 
+@dataclass(frozen=True)
+class Dialect:
+    """How the service flies one autopilot: the one place that knows what differs between them."""
+
+    name: str
+    #: DO_SET_MODE params (base mode, custom mode, sub mode) that allow take-off and go-to; None
+    #: where no mode change is needed (PX4: NAV_TAKEOFF and DO_REPOSITION switch modes themselves).
+    guided_mode: tuple[float, float, float] | None
+    #: NAV_TAKEOFF's altitude (COMMAND_LONG param7): above home (ArduCopter) or AMSL (PX4).
+    takeoff_above_home: bool
+    #: The return altitude parameter above home and its unit per metre.
+    return_alt_param: tuple[str, float]
+
+
+PX4 = Dialect("px4", None, False, ("RTL_RETURN_ALT", 1.0))
+ARDUCOPTER = Dialect("arducopter", (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 0.0), True, ("RTL_ALT", 100.0))
+DIALECTS = {mav.MAV_AUTOPILOT_PX4: PX4, mav.MAV_AUTOPILOT_ARDUPILOTMEGA: ARDUCOPTER}
+
+
 @dataclass
 class _Cmd:
     name: str
@@ -78,6 +97,8 @@ class VehicleLink:
         # What the vehicle says of itself, kept from whatever arrives (set on the link thread).
         self.home_amsl_m: float | None = None  # HOME_POSITION altitude: heights are flown relative to it
         self.home_seen = threading.Event()
+        self.autopilot: int | None = None  # HEARTBEAT autopilot field: picks the dialect
+        self.identified = threading.Event()  # set at the first autopilot HEARTBEAT
         # How the cells get photographed: "distance" (DO_SET_CAM_TRIGG_DIST, re-armed at each target
         # so the trigger counts from the cell centre the vehicle is at), "single" (IMAGE_START_CAPTURE
         # to the camera before each target), or "off".
@@ -116,11 +137,26 @@ class VehicleLink:
             return
         if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1:
             return
-        if msg.get_type() == "HOME_POSITION":
+        if msg.get_type() == "HEARTBEAT" and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
+            self.autopilot = int(msg.autopilot)
+            self.identified.set()
+        elif msg.get_type() == "HOME_POSITION":
             alt = msg.altitude / 1e3
             if -1000.0 < alt < 10000.0:  # a home at an absurd altitude is no home
                 self.home_amsl_m = alt
                 self.home_seen.set()
+
+    @property
+    def dialect(self) -> Dialect:
+        """The vehicle's autopilot dialect from its HEARTBEAT; PX4's until one is heard, or for an
+        autopilot this service does not know (said once)."""
+        d = DIALECTS.get(self.autopilot) if self.autopilot is not None else PX4
+        if d is None:
+            if not self.stats["unknown_autopilot"]:
+                log.warning("vehicle %d: autopilot %d unknown, flying it as PX4", self.target, self.autopilot)
+            self.stats["unknown_autopilot"] = 1
+            return PX4
+        return d
 
     # -- commands (thread-safe)
     def command(self, name: str, command: int, *params: float, wait: bool = True, timeout: float = 5.0) -> int | None:

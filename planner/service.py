@@ -262,6 +262,7 @@ class PlannerService:
                 link.request_home()
         deadline = time.monotonic() + timeout_s
         for s, link in self.links.items():
+            link.identified.wait(max(0.0, deadline - time.monotonic()))  # its dialect, from the HEARTBEAT
             link.home_seen.wait(max(0.0, deadline - time.monotonic()))
             home = link.home_amsl_m
             if home is None:
@@ -270,18 +271,29 @@ class PlannerService:
             self.flight_amsl[s] = (origin if home is None else home) + self.mission.uav.altitude_m
 
     def _launch(self, sysid: int, alt: float) -> None:
+        """Arm and take off to ``alt`` (AMSL) the way the vehicle's autopilot wants it (its dialect,
+        from the HEARTBEAT: ArduCopter takes off in GUIDED, to an altitude above home)."""
         link = self.links[sysid]
+        dialect = link.dialect
+        log.info("vehicle %d: %s", sysid, dialect.name)
+        if (
+            dialect.guided_mode is not None
+            and link.command("guided", mav.MAV_CMD_DO_SET_MODE, *dialect.guided_mode) != 0
+        ):
+            log.warning("vehicle %d did not enter its guided mode: it may refuse take-off and targets", sysid)
         if link.arm() != 0:
             log.warning("vehicle %d refused or did not answer arming", sysid)
-        if link.takeoff(alt) != 0:
+        home = self.flight_amsl[sysid] - self.mission.uav.altitude_m
+        if link.takeoff(alt - home if dialect.takeoff_above_home else alt) != 0:
             log.warning("vehicle %d refused or did not answer take-off", sysid)
         if link.set_speed(self.mission.uav.speed_mps) != 0:  # every guided target carries it too
             log.warning("vehicle %d refused or did not answer DO_CHANGE_SPEED", sysid)
         self._start_camera(sysid)
         # Its own return altitude, so that the fleet comes home in layers (PX4's RTL climbs first).
         layer = airspace.return_layer(self.state.uavs[sysid].index, self.mission.uav.altitude_m)
-        if link.set_param("RTL_RETURN_ALT", layer) != 0:
-            log.warning("vehicle %d did not take RTL_RETURN_ALT %g m: it returns at its own altitude", sysid, layer)
+        name, unit = dialect.return_alt_param
+        if link.set_param(name, layer * unit) != 0:
+            log.warning("vehicle %d did not take %s %g: it returns at its own altitude", sysid, name, layer * unit)
 
     def _start_camera(self, sysid: int) -> None:
         """Real autopilots photograph only when told: distance triggering at the cell size puts a

@@ -115,6 +115,15 @@ class SeparationMonitor:
         self._last = now
 
 
+def fleet_autopilots(kind: str, n: int) -> list[str]:
+    """The personality of each of ``n`` vehicles: all "px4", all "ardupilot", or "mixed" (alternating)."""
+    if kind == "mixed":
+        return ["px4" if i % 2 == 0 else "ardupilot" for i in range(n)]
+    if kind not in ("px4", "ardupilot"):
+        raise ValueError(f"autopilot must be px4, ardupilot or mixed, got {kind!r}")
+    return [kind] * n
+
+
 class SimulatedWorld:
     def __init__(
         self,
@@ -134,6 +143,7 @@ class SimulatedWorld:
         strict: bool | Strict = False,
         ground_alt_m: tuple[float, ...] | None = None,
         launch_spacing_m: float = 0.0,
+        autopilot: str = "px4",
     ) -> None:
         self.mission = mission
         self.speedup = speedup
@@ -151,6 +161,7 @@ class SimulatedWorld:
             strict=strict,
             ground_alt_m=ground_alt_m,
             launch_spacing_m=launch_spacing_m,
+            autopilots=fleet_autopilots(autopilot, mission.uav.count),
             **self._instance_ports(strict, base_port),
         )
         if Strict.of(strict).autopilot_speed:

@@ -52,6 +52,17 @@ _LANDED = {
 }
 
 
+#: ArduCopter's custom modes (ArduCopter/mode.h), the ones a planner meets.
+_COPTER = {0: "stabilize", 2: "alt_hold", 3: "auto", 4: "guided", 5: "loiter", 6: "rtl", 9: "land", 17: "brake"}
+
+
+def mode_name(autopilot: int, base_mode: int, custom_mode: int) -> str:
+    """A readable mode name in the vehicle's own dialect (PX4's or ArduCopter's numbers)."""
+    if autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return _COPTER.get(custom_mode, f"mode{custom_mode}")
+    return px4_mode_name(base_mode, custom_mode)
+
+
 def px4_mode_name(base_mode: int, custom_mode: int) -> str:
     if not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
         return "unknown"
@@ -184,7 +195,7 @@ class TelemetryBridge:
                 v = self.vehicles[sysid] = VehicleTrack(sysid)
             if kind == "HEARTBEAT":
                 v.last_heartbeat = time.monotonic()
-                v.mode = px4_mode_name(msg.base_mode, msg.custom_mode)
+                v.mode = mode_name(msg.autopilot, msg.base_mode, msg.custom_mode)
                 v.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 if v.token is None:
                     v.token = self.session.liveliness().declare_token(self.keys.alive_uav(sysid))

@@ -1435,7 +1435,8 @@ class Fleet:
     ``ground_alt_m[i]`` is vehicle ``i``'s home elevation above the mission origin (default 0);
     ``base_gcs_port`` / ``base_onboard_port`` add PX4 SITL's GCS and onboard links (18570 + i,
     14280 + i there); ``launch_spacing_m`` > 0 stands the vehicles that far apart on a grid in the
-    launch cell (:func:`launch_spots`) instead of all on its centre.
+    launch cell (:func:`launch_spots`) instead of all on its centre; ``autopilots[i]`` picks vehicle
+    ``i``'s personality, "px4" (default) or "ardupilot" (:mod:`sim_bridge.ardupilot`).
     """
 
     def __init__(
@@ -1451,14 +1452,21 @@ class Fleet:
         base_gcs_port: int | None = None,
         base_onboard_port: int | None = None,
         launch_spacing_m: float = 0.0,
+        autopilots: Sequence[str] | None = None,
         **uav_kwargs,
     ) -> None:
+        from sim_bridge.ardupilot import ArduCopterUav  # the personalities over one airframe
+
         n = mission.uav.count if count is None else count
         if n < 1:
             raise ValueError("a fleet needs at least one vehicle")
+        kinds = {"px4": SoftwareUav, "ardupilot": ArduCopterUav}
+        names = list(autopilots) if autopilots is not None else ["px4"] * n
+        if len(names) != n or any(a not in kinds for a in names):
+            raise ValueError(f"autopilots must name {n} of {sorted(kinds)}, got {names}")
         self.mission = mission
         self.vehicles = [
-            SoftwareUav(
+            kinds[names[i]](
                 mission, i + 1, port=base_port + i, client=(client_host, base_client_port + i),
                 seed=None if seed is None else seed + i,
                 ground_alt_m=0.0 if ground_alt_m is None else ground_alt_m[i],

@@ -308,3 +308,57 @@ def test_connection_strings_printed_by_planner_sim_reach_the_vehicle(small) -> N
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out
+
+
+def test_arducopter_takes_off_in_guided_to_an_altitude_above_home(small) -> None:
+    """An ArduCopter personality: HEARTBEAT autopilot 3 in LOITER; NAV_TAKEOFF is refused outside
+    GUIDED; in GUIDED its altitude is above home (20 m up from ground 30 m above the origin); a
+    SET_POSITION_TARGET_GLOBAL_INT is a guided go-to; RTL_ALT reads in centimetres."""
+    from sim_bridge.ardupilot import GUIDED, LOITER, ArduCopterUav
+
+    uav = ArduCopterUav(small, 1, port=26190, client=("127.0.0.1", 26191), strict=True, ground_alt_m=30.0, speedup=10)
+    with uav:
+        gcs = _Gcs(26190)
+        try:
+            hb = gcs.recv("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 1)
+            assert hb.autopilot == m2.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == LOITER
+            gcs.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            assert gcs.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_COMPONENT_ARM_DISARM).result == OK
+            gcs.command(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 20.0)
+            ack = gcs.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_NAV_TAKEOFF)
+            assert ack.result == m2.MAV_RESULT_FAILED  # not in GUIDED
+            gcs.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+            assert gcs.recv("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 1 and m.custom_mode == GUIDED)
+            gcs.command(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 20.0)
+            assert gcs.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_NAV_TAKEOFF).result == OK
+            assert gcs.recv("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt >= 19_900) is not None
+            assert abs(uav.state().agl_m - 20.0) < 0.2 and uav.copter_mode == GUIDED
+            lat, lon, _ = uav.grid.cell_center_wgs84(1, 0)
+            gcs.c.mav.set_position_target_global_int_send(
+                0, 1, 1, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, round(lat * 1e7), round(lon * 1e7),
+                20.0, 0, 0, 0, 0, 0, 0, 0, 0,
+            )  # fmt: skip
+            assert _wait(lambda: uav.state().cell == (1, 0), 60.0)
+            gcs.c.mav.param_request_read_send(1, 1, b"RTL_ALT", -1)
+            pv = gcs.recv("PARAM_VALUE", 3.0, lambda m: m.param_id == "RTL_ALT")
+            assert pv is not None and pv.param_value == small.uav.altitude_m * 100
+        finally:
+            gcs.close()
+
+
+def test_planner_flies_a_mixed_px4_and_arducopter_fleet(small, tmp_path) -> None:
+    """One PX4 and one ArduCopter vehicle: the planner tells them apart by their HEARTBEAT, puts
+    the ArduCopter in GUIDED for take-off, sets each one's return altitude in its own parameter,
+    and the mission reaches both thresholds."""
+    base, zport = 26210, 27780
+    sim = SimulatedWorld(small, speedup=25, seed=3, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, autopilot="mixed",
+                         launch_spacing_m=30.0)  # fmt: skip
+    with sim:
+        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+        px4, copter = sim.fleet[0], sim.fleet[1]
+        assert svc.links[1].dialect.name == "px4" and svc.links[2].dialect.name == "arducopter"
+        assert svc.links[2].stats["guided_ok"] == 1 and svc.links[1].stats["guided_ok"] == 0
+        assert px4.param("RTL_RETURN_ALT") == 56.0 and copter.param("RTL_ALT") == 6200.0
+    assert s.success, s.text()
+    assert sim.separation.violations == 0, sim.separation.first_breaches

@@ -1,0 +1,153 @@
+"""The ArduCopter personality over the same airframe: what an ArduPilot multicopter does differently.
+
+:class:`ArduCopterUav` is a :class:`~sim_bridge.vehicle.SoftwareUav` that identifies itself as
+ArduPilot (HEARTBEAT autopilot 3), uses ArduCopter's custom mode numbers (GUIDED 4, LOITER 5,
+AUTO 3, RTL 6, LAND 9, ...), ArduCopter's parameter names and units (WPNAV_SPEED and RTL_ALT in
+centimetres, plain floats on the wire), and its guided semantics: NAV_TAKEOFF only in GUIDED, with
+the altitude of a COMMAND_LONG above home; SET_POSITION_TARGET_GLOBAL_INT is a guided go-to
+(no setpoint stream needed). Everything physical (flight, energy, camera) is the airframe's, and
+the PX4-shaped internals of the base class stay as they are: ArduCopter's parameters are
+translated onto them, so both personalities fly alike.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+from sim_bridge.mavlink_link import Sender, mavlink2
+from sim_bridge.vehicle import PX4_XY_CRUISE_MPS, FlightMode, Param, SoftwareUav
+
+m2 = mavlink2
+
+#: ArduCopter custom modes (ArduCopter/mode.h) and the behaviour of ours that flies each.
+COPTER_MODES: dict[int, FlightMode] = {
+    0: FlightMode.POSCTL,  # STABILIZE: with no pilot input, it holds
+    2: FlightMode.ALTCTL,  # ALT_HOLD
+    3: FlightMode.MISSION,  # AUTO
+    4: FlightMode.HOLD,  # GUIDED: holds, flies go-to targets
+    5: FlightMode.HOLD,  # LOITER
+    6: FlightMode.RTL,
+    9: FlightMode.LAND,
+    17: FlightMode.HOLD,  # BRAKE
+}
+GUIDED, LOITER, AUTO, RTL, LAND = 4, 5, 3, 6, 9
+_BEHAVIOUR_MODE = {FlightMode.MISSION: AUTO, FlightMode.RTL: RTL, FlightMode.LAND: LAND, FlightMode.TAKEOFF: GUIDED}
+
+#: PX4-named internals of the base class -> (ArduCopter parameter, scale to the base's unit).
+_PARAM_MAP: dict[str, tuple[str, float]] = {
+    "MIS_TAKEOFF_ALT": ("PILOT_TKOFF_ALT", 0.01),
+    "MPC_XY_CRUISE": ("WPNAV_SPEED", 0.01),
+    "MPC_XY_VEL_MAX": ("SIM_XY_VEL_MAX", 1.0),
+    "MPC_Z_VEL_MAX_UP": ("WPNAV_SPEED_UP", 0.01),
+    "MPC_Z_VEL_MAX_DN": ("WPNAV_SPEED_DN", 0.01),
+    "MPC_LAND_SPEED": ("LAND_SPEED", 0.01),
+    "RTL_RETURN_ALT": ("RTL_ALT", 0.01),
+    "COM_DISARM_LAND": ("DISARM_DELAY", 1.0),
+    "COM_DISARM_PRFLT": ("SIM_DISARM_PRFLT", 1.0),
+    "COM_OF_LOSS_T": ("SIM_GUID_TIMEOUT", 1.0),
+}
+
+
+class ArduCopterUav(SoftwareUav):
+    """A software quadrotor that a MAVLink client takes for ArduCopter (see the module docstring)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.copter_mode = LOITER
+        super().__init__(*args, **kwargs)
+
+    # -- identity and modes
+    def _identity(self) -> tuple[int, int]:
+        return m2.MAV_AUTOPILOT_ARDUPILOTMEGA, self.copter_mode
+
+    def _set_mode(self, mode: FlightMode, keep_takeoff_alt: bool = False) -> int:
+        result = super()._set_mode(mode, keep_takeoff_alt)
+        if result == m2.MAV_RESULT_ACCEPTED:
+            if mode in _BEHAVIOUR_MODE:
+                self.copter_mode = _BEHAVIOUR_MODE[mode]
+            elif COPTER_MODES.get(self.copter_mode) != mode:  # e.g. take-off complete: stays GUIDED
+                self.copter_mode = next(k for k, v in COPTER_MODES.items() if v == mode)
+        return result
+
+    def _set_copter_mode(self, number: int) -> int:
+        mode = COPTER_MODES.get(number)
+        if mode is None:
+            self._status(m2.MAV_SEVERITY_WARNING, f"mode {number} not available")
+            return m2.MAV_RESULT_DENIED
+        result = super()._set_mode(mode)
+        if result == m2.MAV_RESULT_ACCEPTED:
+            self.copter_mode = number
+        return result
+
+    def _set_mode_px4(self, main: int, sub: int) -> int:  # DO_SET_MODE: param2 is the mode number
+        return self._set_copter_mode(main)
+
+    def _on_set_mode(self, msg, sender: Sender) -> None:
+        result = self._set_copter_mode(msg.custom_mode)
+        self._ack(m2.MAV_CMD_DO_SET_MODE, result, sender)
+
+    # -- command semantics
+    def _command(self, cmd: int, p, lat: float, lon: float, alt: float, frame: int, sender) -> int:
+        if cmd == m2.MAV_CMD_NAV_TAKEOFF:
+            if self.copter_mode != GUIDED:
+                self._status(m2.MAV_SEVERITY_WARNING, "takeoff denied: not in GUIDED")
+                return m2.MAV_RESULT_FAILED
+            if frame == m2.MAV_FRAME_GLOBAL:  # a COMMAND_LONG: ArduCopter reads the altitude above home
+                frame = m2.MAV_FRAME_GLOBAL_RELATIVE_ALT
+            result = self._cmd_takeoff(self._alt_to_local(alt, frame))
+            self.copter_mode = GUIDED
+            return result
+        return super()._command(cmd, p, lat, lon, alt, frame, sender)
+
+    def _on_set_position_target_global_int(self, msg, sender: Sender) -> None:
+        """In GUIDED, a position target is a go-to, held until the next one (no stream needed)."""
+        if self.copter_mode != GUIDED or msg.type_mask & 0b111:
+            return
+        z = self._alt_to_local(msg.alt, msg.coordinate_frame)
+        if z is None or not (-90 <= msg.lat_int * 1e-7 <= 90 and -180 <= msg.lon_int * 1e-7 <= 180):
+            return
+        x, y, _ = self.frame.to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7)
+        self._hold_target = (x, y, max(self.ground_z, z))
+
+    # -- parameters: ArduCopter's names and units on the wire, the base's internals underneath
+    def _param_table(self) -> list[Param]:
+        f32 = m2.MAV_PARAM_TYPE_REAL32
+        base = {p.name: p for p in super()._param_table()}
+        out = [Param("SYSID_THISMAV", f32, self.sysid, 1, 250, "MAVLink system id (read-only here)"),
+               Param("FRAME_CLASS", f32, 1, 0, 20, "1 = quad")]  # fmt: skip
+        for px4, (name, scale) in _PARAM_MAP.items():
+            p = base[px4]
+            default = p.default
+            if px4 == "MPC_XY_CRUISE" and self.strict.autopilot_speed:
+                default = PX4_XY_CRUISE_MPS  # ArduCopter's WPNAV_SPEED default is 5 m/s as well
+            elif px4 == "MPC_XY_VEL_MAX":
+                default = p.high  # no separate speed limit to raise, unlike PX4's MPC_XY_VEL_MAX
+            out.append(Param(name, f32, default / scale, p.low / scale, p.high / scale, p.doc))
+        out.append(Param("SIM_SPEEDUP", f32, self.speedup, 0.01, 10000, "time warp of flight and energy"))
+        return out
+
+    def _p(self, name: str) -> float:
+        if name in _PARAM_MAP:
+            ap, scale = _PARAM_MAP[name]
+            return self._param_values[ap] * scale
+        return self._param_values[name]
+
+    def _apply_param(self, name: str, value: float) -> None:
+        if name == "WPNAV_SPEED":
+            self.cruise_speed = self._speed_limited(value * 0.01)
+        elif name == "SIM_SPEEDUP":
+            self.speedup = value
+
+    def _set_param(self, name: str, value: float) -> str | None:
+        if name == "SYSID_THISMAV" and value != self.sysid:
+            return "SYSID_THISMAV is fixed in the simulator"
+        return super()._set_param(name, value)
+
+    @staticmethod
+    def _encode_param(value: float, ptype: int) -> float:
+        """ArduPilot sends every parameter as a plain float (no bytewise integers)."""
+        return float(struct.unpack("<f", struct.pack("<f", value))[0]) if math.isfinite(value) else value
+
+    @staticmethod
+    def _decode_param(raw: float, ptype: int) -> float:
+        return float(raw)
