@@ -16,7 +16,7 @@ import math
 import struct
 
 from sim_bridge.mavlink_link import Sender, mavlink2
-from sim_bridge.vehicle import PX4_XY_CRUISE_MPS, FlightMode, Param, SoftwareUav
+from sim_bridge.vehicle import FlightMode, Param, SoftwareUav
 
 m2 = mavlink2
 
@@ -32,6 +32,8 @@ COPTER_MODES: dict[int, FlightMode] = {
     17: FlightMode.HOLD,  # BRAKE
 }
 GUIDED, LOITER, AUTO, RTL, LAND = 4, 5, 3, 6, 9
+#: ArduCopter's default waypoint / guided speed (WPNAV_SPEED 1000 cm/s): below the mission's 20.
+COPTER_WPNAV_SPEED_MPS = 10.0
 _BEHAVIOUR_MODE = {FlightMode.MISSION: AUTO, FlightMode.RTL: RTL, FlightMode.LAND: LAND, FlightMode.TAKEOFF: GUIDED}
 
 #: PX4-named internals of the base class -> (ArduCopter parameter, scale to the base's unit).
@@ -119,7 +121,7 @@ class ArduCopterUav(SoftwareUav):
             p = base[px4]
             default = p.default
             if px4 == "MPC_XY_CRUISE" and self.strict.autopilot_speed:
-                default = PX4_XY_CRUISE_MPS  # ArduCopter's WPNAV_SPEED default is 5 m/s as well
+                default = COPTER_WPNAV_SPEED_MPS
             elif px4 == "MPC_XY_VEL_MAX":
                 default = p.high  # no separate speed limit to raise, unlike PX4's MPC_XY_VEL_MAX
             out.append(Param(name, f32, default / scale, p.low / scale, p.high / scale, p.doc))

@@ -362,3 +362,16 @@ def test_planner_flies_a_mixed_px4_and_arducopter_fleet(small, tmp_path) -> None
         assert px4.param("RTL_RETURN_ALT") == 56.0 and copter.param("RTL_ALT") == 6200.0
     assert s.success, s.text()
     assert sim.separation.violations == 0, sim.separation.first_breaches
+
+
+def test_strict_fleet_on_a_lossy_link_still_completes(small, tmp_path) -> None:
+    """5 % of MAVLink packets lost both ways, strict vehicles: retries and the per-leg camera
+    trigger still get the small mission to both thresholds, with the separation kept."""
+    base, zport = 26230, 27790
+    sim = SimulatedWorld(small, speedup=10, seed=4, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, drop_rate=0.05,
+                         launch_spacing_m=30.0)  # fmt: skip
+    with sim:
+        _, s = _fly_service(small, sim, base, zport, tmp_path, timeout=240)
+    assert s.success, s.text()
+    assert sim.separation.violations == 0, sim.separation.first_breaches
