@@ -103,13 +103,8 @@ class ArduCopterUav(SoftwareUav):
 
     def _on_set_position_target_global_int(self, msg, sender: Sender) -> None:
         """In GUIDED, a position target is a go-to, held until the next one (no stream needed)."""
-        if self.copter_mode != GUIDED or msg.type_mask & 0b111:
-            return
-        z = self._alt_to_local(msg.alt, msg.coordinate_frame)
-        if z is None or not (-90 <= msg.lat_int * 1e-7 <= 90 and -180 <= msg.lon_int * 1e-7 <= 180):
-            return
-        x, y, _ = self.frame.to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7)
-        self._hold_target = (x, y, max(self.ground_z, z))
+        if self.copter_mode == GUIDED and (target := self._position_target(msg)) is not None:
+            self._hold_target = target
 
     # -- parameters: ArduCopter's names and units on the wire, the base's internals underneath
     def _param_table(self) -> list[Param]:

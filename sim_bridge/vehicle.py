@@ -787,14 +787,20 @@ class SoftwareUav(Airframe):
         """Position setpoints, followed in OFFBOARD mode (as PX4); they must keep coming (COM_OF_LOSS_T)."""
         if msg.target_component not in (0, COMPID):
             return
-        if msg.type_mask & 0b111:  # position ignored: velocity / acceleration setpoints are not modelled
-            return
+        if (target := self._position_target(msg)) is not None:
+            self._offboard_sp = target
+            self._offboard_sp_wall = time.monotonic()
+
+    def _position_target(self, msg) -> tuple[float, float, float] | None:
+        """A SET_POSITION_TARGET_GLOBAL_INT's position in the local frame (None: none usable;
+        velocity / acceleration setpoints are not modelled)."""
+        if msg.type_mask & 0b111:
+            return None
         z = self._alt_to_local(msg.alt, msg.coordinate_frame)
         if z is None or not (-90 <= msg.lat_int * 1e-7 <= 90 and -180 <= msg.lon_int * 1e-7 <= 180):
-            return
+            return None
         x, y, _ = self.frame.to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7)
-        self._offboard_sp = (x, y, max(self.ground_z, z))
-        self._offboard_sp_wall = time.monotonic()
+        return x, y, max(self.ground_z, z)
 
     def _on_ping(self, msg, sender: Sender) -> None:
         if msg.target_system == 0 and msg.target_component == 0:  # a request (a reply would carry our id)
