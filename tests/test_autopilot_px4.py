@@ -375,3 +375,18 @@ def test_strict_fleet_on_a_lossy_link_still_completes(small, tmp_path) -> None:
         _, s = _fly_service(small, sim, base, zport, tmp_path, timeout=240)
     assert s.success, s.text()
     assert sim.separation.violations == 0, sim.separation.first_breaches
+
+
+def test_vehicles_without_distance_triggering_are_photographed_by_command(small, tmp_path, monkeypatch, caplog) -> None:
+    """Vehicles that refuse DO_SET_CAM_TRIGG_DIST: one log line each, then the planner sends
+    IMAGE_START_CAPTURE to their cameras at every cell reached, and the mission still completes."""
+    monkeypatch.setattr(SoftwareUav, "_cmd_trigger_distance", lambda self, d, once: m2.MAV_RESULT_UNSUPPORTED)
+    base, zport = 26250, 27800
+    sim = SimulatedWorld(small, speedup=25, seed=5, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
+    with caplog.at_level("WARNING", logger="planner"), sim:
+        _, s = _fly_service(small, sim, base, zport, tmp_path)
+    assert s.success, s.text()
+    lines = [r.getMessage() for r in caplog.records if "no distance triggering" in r.getMessage()]
+    assert sorted(int(t.split()[1].rstrip(":")) for t in lines) == [1, 2]  # once per vehicle
+    assert sum(c.covers for c in sim.fleet.captures) >= 5  # no trigger: each photo was a commanded one
