@@ -46,6 +46,7 @@ def _number(kind: type, low: float, strict: bool):
 
 _positive_int = _number(int, 0, strict=True)
 _nonneg_int = _number(int, 0, strict=False)
+_nonneg_float = _number(float, 0.0, strict=False)
 _positive_float = _number(float, 0.0, strict=True)
 
 
@@ -110,7 +111,7 @@ def _zenoh_endpoints(args: argparse.Namespace) -> list[str]:
         return [args.zenoh]
     legacy = getattr(args, "zenoh_legacy", None)
     if legacy is not None:
-        flag = {"sim": "--zenoh-listen", "serve": "--zenoh-connect"}[args.command]
+        flag = {"sim": "--zenoh-listen", "serve": "--zenoh-connect", "bridge": "--zenoh-connect"}[args.command]
         print(f"planner: warning: {flag} is deprecated; use --zenoh ENDPOINT", file=sys.stderr)
         return list(legacy)
     return [] if args.zenoh_config else [DEFAULT_ZENOH]
@@ -407,6 +408,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         zenoh_connect=tuple(args.zenoh_connect),
         zenoh_config=args.zenoh_config,
         drop_rate=args.drop_rate,
+        strict=args.strict,
+        launch_spacing_m=args.launch_spacing,
+        autopilot=args.autopilot,
     )
     try:
         world.start()
@@ -419,7 +423,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         print(f"simulating {mission.mission.name}: {mission.uav.count} UAVs, {mission.users.count} users, "
               f"speedup {args.speedup:g}, zenoh {zenoh}", flush=True)  # fmt: skip
         for v in world.fleet:
-            print(f"  UAV {v.sysid}: MAVSDK {v.connection_url}  (or udpout://127.0.0.1:{v.port})", flush=True)
+            print(f"  UAV {v.sysid}: {v.connection_help()}", flush=True)
         t0 = time.monotonic()
         while not stop.wait(1.0):
             print(f"t {time.monotonic() - t0:6.1f} s  {world.status_line()}", flush=True)
@@ -427,8 +431,21 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                 break
     finally:
         world.stop()
+    print(world.separation.text(), flush=True)
     print("simulator stopped", flush=True)
     return 130 if stop.is_set() else 0
+
+
+def _cmd_bridge(args: argparse.Namespace) -> int:
+    from sim_bridge.bus import Keys
+    from sim_bridge.telemetry_bridge import run_bridge
+
+    _setup_logging(args)
+    mission = load_mission(args.mission)
+    stop = _stop_on_signals()
+    rc = run_bridge(Keys(mission.mission.name), args.vehicles, stop, listen=args.zenoh_listen,
+                    connect=_zenoh_endpoints(args), config_file=args.zenoh_config)  # fmt: skip
+    return 130 if stop.is_set() else rc
 
 
 def _setup_logging(args: argparse.Namespace) -> None:
@@ -520,7 +537,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     try:
         summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
-                                stop)  # fmt: skip
+                                stop, autopilot=args.autopilot)  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
         raise CliError(str(exc)) from None
     if args.json:
@@ -594,6 +611,11 @@ _SHARED: dict[str, dict] = {
         "type": _port,
         "default": 14580,
         "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1",
+    },
+    "--autopilot": {
+        "choices": ["px4", "ardupilot", "mixed"],
+        "default": "px4",
+        "help": "the simulated vehicles' autopilot personality (mixed: alternating PX4 and ArduCopter)",
     },
     "--zenoh": {
         "metavar": "ENDPOINT",
@@ -735,6 +757,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add(sm, "--speedup", default=1.0)
     _add(sm, "--seed")
     _add(sm, "--base-port")
+    sm.add_argument("--strict", action="store_true",
+                    help="vehicles behave as PX4 does (default cruise 5 m/s, ...; docs/AUTOPILOTS.md)")  # fmt: skip
+    sm.add_argument("--launch-spacing", type=_nonneg_float, default=0.0,
+                    help="launch spots this far apart in the launch cell, m (0: all on its centre)")  # fmt: skip
+    _add(sm, "--autopilot")
     sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
     _add_zenoh_args(sm, legacy="--zenoh-listen", extra="--zenoh-connect")
     sm.add_argument("--drop-rate", type=_probability, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
@@ -765,6 +792,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_log_args(sv)
     sv.set_defaults(func=_cmd_serve)
 
+    br = command("bridge", "republish MAVLink vehicles (any: PX4 SITL, real ones) on zenoh")
+    _add(br, "--mission", required=True, help="mission file or shipped name (its name is the zenoh key prefix)")
+    br.add_argument(
+        "--vehicles",
+        nargs="+",
+        required=True,
+        metavar="URL",
+        help="pymavlink connection per vehicle, not the planner's (PX4 SITL: udpout:127.0.0.1:14280+i)",
+    )
+    _add_zenoh_args(br, legacy="--zenoh-connect", extra="--zenoh-listen")
+    _add_log_args(br)
+    br.set_defaults(func=_cmd_bridge)
+
     dm = command("demo", "simulator + bridge + service on a mission, to the end, with a flight plot")
     _add(dm, "--mission", default="paper-default")
     _add_planner_args(dm, "the mission's shipped hdwdrl policy")
@@ -773,6 +813,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add(dm, "--base-port")
     _add(dm, "--zenoh")
     dm.add_argument("--zenoh-port", type=_port, help="deprecated: use --zenoh tcp/127.0.0.1:PORT")
+    _add(dm, "--autopilot")
     _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
     _add(dm, "--json")
     _add_log_args(dm)

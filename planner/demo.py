@@ -127,10 +127,13 @@ def run_demo(
     db: str,
     png: Path,
     stop: threading.Event | None = None,
+    autopilot: str = "px4",
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator."""
     keys = Keys(mission.mission.name)
-    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh)
+    # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
+    extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot]
+    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh, extra)
     try:
         _wait_started(proc)
         with open_session(connect=[_endpoint(zenoh)]) as session:
@@ -150,4 +153,5 @@ def run_demo(
         out = stop_process(proc)
         if proc.returncode not in (0, 130, 2, -signal.SIGINT):
             log.warning("simulator exited with %s:\n%s", proc.returncode, out[-2000:])
+    summary.separation = next((line for line in out.splitlines() if line.startswith("minimum separation")), "")
     return summary, png

@@ -7,7 +7,9 @@ delays the next slot. Every command is checked by its COMMAND_ACK and re-sent on
 (``retries`` times, ``ack_timeout_s`` apart: MAVSDK's command sender uses 0.5 s and 3 retries); outcomes are counted.
 
 Guided targets are DO_REPOSITION as COMMAND_INT in the global frame (AMSL), PX4's guided
-"go to" that MAVSDK's ``goto_location`` also uses. A vehicle that refuses DO_REPOSITION as
+"go to" that MAVSDK's ``goto_location`` also uses, each carrying the mission's ground speed:
+PX4 flies a reposition without one at its default cruise (MPC_XY_CRUISE, 5 m/s), not at the
+20 m/s the slot timing needs. A vehicle that refuses DO_REPOSITION as
 unsupported (MAVSDK's server plugins, some autopilots) is steered by mission upload instead:
 each target becomes a one-waypoint mission (MISSION_COUNT / MISSION_REQUEST_INT /
 MISSION_ITEM_INT / MISSION_ACK, with retries) followed by MISSION_START.
@@ -32,6 +34,25 @@ PLANNER_SYSID = 190
 PX4_TAKEOFF = (2 << 24) | (4 << 16)  # AUTO.TAKEOFF custom mode
 
 
+@dataclass(frozen=True)
+class Dialect:
+    """How the service flies one autopilot: the one place that knows what differs between them."""
+
+    name: str
+    #: DO_SET_MODE params (base mode, custom mode, sub mode) that allow take-off and go-to; None
+    #: where no mode change is needed (PX4: NAV_TAKEOFF and DO_REPOSITION switch modes themselves).
+    guided_mode: tuple[float, float, float] | None
+    #: NAV_TAKEOFF's altitude (COMMAND_LONG param7): above home (ArduCopter) or AMSL (PX4).
+    takeoff_above_home: bool
+    #: The return altitude parameter above home and its unit per metre.
+    return_alt_param: tuple[str, float]
+
+
+PX4 = Dialect("px4", None, False, ("RTL_RETURN_ALT", 1.0))
+ARDUCOPTER = Dialect("arducopter", (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 0.0), True, ("RTL_ALT", 100.0))
+DIALECTS = {mav.MAV_AUTOPILOT_PX4: PX4, mav.MAV_AUTOPILOT_ARDUPILOTMEGA: ARDUCOPTER}
+
+
 @dataclass
 class _Cmd:
     name: str
@@ -42,6 +63,10 @@ class _Cmd:
     done: threading.Event | None = None
     result: int | None = None
     stamp: float | None = None
+    compid: int = mav.MAV_COMP_ID_AUTOPILOT1  # target component (the camera's for IMAGE_START_CAPTURE)
+    param_id: str | None = None  # a PARAM_SET of this parameter (params[0] the value), not a command
+    trigger_m: float | None = None  # goto: the distance trigger for this leg (None: the link's default)
+    capture_here: bool = False  # goto, "single" camera: photograph where the vehicle is before it leaves
 
 
 class VehicleLink:
@@ -52,8 +77,10 @@ class VehicleLink:
         source_system: int = PLANNER_SYSID,
         ack_timeout_s: float = 0.5,
         retries: int = 3,
+        speed_mps: float = -1.0,
     ) -> None:
         self.connection = connection
+        self.speed_mps = speed_mps  # ground speed of every guided target; -1 = the vehicle's default
         self.target = target_sysid
         self.source_system = source_system
         self.ack_timeout_s = ack_timeout_s
@@ -67,6 +94,16 @@ class VehicleLink:
         self._conn = None
         self.latencies: list[float] = []  # input arrival -> first transmission of a guided target (s)
         self.steering = "reposition"  # or "mission" once the vehicle refused DO_REPOSITION
+        # What the vehicle says of itself, kept from whatever arrives (set on the link thread).
+        self.home_amsl_m: float | None = None  # HOME_POSITION altitude: heights are flown relative to it
+        self.home_seen = threading.Event()
+        self.autopilot: int | None = None  # HEARTBEAT autopilot field: picks the dialect
+        self.identified = threading.Event()  # set at the first autopilot HEARTBEAT
+        # How the cells get photographed: "distance" (DO_SET_CAM_TRIGG_DIST, re-armed at each target
+        # so the trigger counts from the cell centre the vehicle is at), "single" (IMAGE_START_CAPTURE
+        # to the camera before each target), or "off".
+        self.camera = "off"
+        self.trigger_distance_m = 0.0
 
     # -- lifecycle
     def start(self) -> VehicleLink:
@@ -74,6 +111,7 @@ class VehicleLink:
             self.connection, source_system=self.source_system, source_component=mav.MAV_COMP_ID_MISSIONPLANNER
         )
         self._conn.mav.robust_parsing = True
+        self._conn.message_hooks.append(self._observe)
         self._thread = threading.Thread(target=self._run, name=f"link {self.target}", daemon=True)
         self._thread.start()
         return self
@@ -84,6 +122,41 @@ class VehicleLink:
             self._thread.join(timeout=3.0)
         if self._conn is not None:
             self._conn.close()
+
+    def _observe(self, conn, msg) -> None:
+        """pymavlink calls this for every message it decodes, whichever wait consumed it."""
+        if msg.get_srcSystem() != self.target:
+            return
+        if msg.get_type() == "COMMAND_ACK" and msg.command == mav.MAV_CMD_IMAGE_START_CAPTURE:
+            if msg.result != mav.MAV_RESULT_ACCEPTED:
+                self.stats["capture_refused"] += 1
+                if self.stats["capture_refused"] == 1:
+                    log.warning(
+                        "vehicle %d: its camera refuses IMAGE_START_CAPTURE (result %d)", self.target, msg.result
+                    )
+            return
+        if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1:
+            return
+        if msg.get_type() == "HEARTBEAT" and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
+            self.autopilot = int(msg.autopilot)
+            self.identified.set()
+        elif msg.get_type() == "HOME_POSITION":
+            alt = msg.altitude / 1e3
+            if -1000.0 < alt < 10000.0:  # a home at an absurd altitude is no home
+                self.home_amsl_m = alt
+                self.home_seen.set()
+
+    @property
+    def dialect(self) -> Dialect:
+        """The vehicle's autopilot dialect from its HEARTBEAT; PX4's until one is heard, or for an
+        autopilot this service does not know (said once)."""
+        d = DIALECTS.get(self.autopilot) if self.autopilot is not None else PX4
+        if d is None:
+            if not self.stats["unknown_autopilot"]:
+                log.warning("vehicle %d: autopilot %d unknown, flying it as PX4", self.target, self.autopilot)
+            self.stats["unknown_autopilot"] = 1
+            return PX4
+        return d
 
     # -- commands (thread-safe)
     def command(self, name: str, command: int, *params: float, wait: bool = True, timeout: float = 5.0) -> int | None:
@@ -99,15 +172,64 @@ class VehicleLink:
     def arm(self) -> int | None:
         return self.command("arm", mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
-    def takeoff(self, rel_alt_m: float) -> int | None:
+    def takeoff(self, alt_amsl_m: float) -> int | None:
+        """NAV_TAKEOFF to an altitude above mean sea level (PX4 reads param7 of COMMAND_LONG so)."""
         return self.command(
-            "takeoff", mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), rel_alt_m
+            "takeoff", mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), alt_amsl_m
         )
+
+    def request_home(self) -> int | None:
+        """REQUEST_MESSAGE HOME_POSITION: the answer lands in ``home_amsl_m``."""
+        return self.command("request_home", mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION, wait=False)
+
+    def trigger_distance(self, distance_m: float, once: bool = True, wait: bool = True) -> int | None:
+        """DO_SET_CAM_TRIGG_DIST: a photo every ``distance_m`` of travel (0: off), one now if ``once``."""
+        return self.command(
+            "camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if once else 0, wait=wait
+        )
+
+    def set_param(self, name: str, value: float, timeout: float = 5.0) -> int | None:
+        """PARAM_SET (a float parameter), confirmed by the PARAM_VALUE the vehicle answers with:
+        MAV_RESULT_ACCEPTED when it reports the new value, FAILED when it keeps another."""
+        cmd = _Cmd(f"param {name}", 0, (float(value),) + (0.0,) * 6, param_id=name, done=threading.Event())
+        self._queue.put(cmd)
+        cmd.done.wait(timeout)
+        return cmd.result
+
+    def _param_set(self, cmd: _Cmd) -> int | None:
+        c, value = self._conn, cmd.params[0]
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.stats["retries"] += 1
+            c.mav.param_set_send(self.target, 1, cmd.param_id.encode(), value, mav.MAV_PARAM_TYPE_REAL32)
+            deadline = time.monotonic() + self.ack_timeout_s
+            while time.monotonic() < deadline and not self._stop.is_set():
+                try:
+                    msg = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.05)
+                except Exception:
+                    self.stats["bad_frames"] += 1
+                    continue
+                if msg is not None and msg.get_srcSystem() == self.target and msg.param_id == cmd.param_id:
+                    ok = abs(msg.param_value - value) <= 1e-3 * max(1.0, abs(value))
+                    return mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED
+        return None
+
+    def set_speed(self, ground_speed_mps: float) -> int | None:
+        """DO_CHANGE_SPEED (ground speed): the cruise of whatever the vehicle flies next."""
+        return self.command("speed", mav.MAV_CMD_DO_CHANGE_SPEED, 1, ground_speed_mps, -1, 0)
 
     def rtl(self, wait: bool = False) -> int | None:
         return self.command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, wait=wait)
 
-    def goto(self, lat: float, lon: float, alt_amsl: float, stamp: float | None = None) -> None:
+    def goto(
+        self,
+        lat: float,
+        lon: float,
+        alt_amsl: float,
+        stamp: float | None = None,
+        trigger_m: float | None = None,
+        capture_here: bool = False,
+    ) -> None:
         """Guided target (DO_REPOSITION); replaces a target not yet sent. Never blocks.
 
         ``stamp`` (monotonic seconds) is when the input that caused it arrived: the time from
@@ -116,9 +238,11 @@ class VehicleLink:
         cmd = _Cmd(
             "goto",
             mav.MAV_CMD_DO_REPOSITION,
-            (-1.0, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, float("nan"), lat, lon, alt_amsl),
+            (self.speed_mps, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, float("nan"), lat, lon, alt_amsl),
             as_int=True,
             stamp=stamp,
+            trigger_m=trigger_m,
+            capture_here=capture_here,
         )
         with self._goto_lock:
             if self._pending_goto is not None:
@@ -141,7 +265,7 @@ class VehicleLink:
                 round(p[4] * 1e7), round(p[5] * 1e7), p[6],
             )  # fmt: skip
         else:
-            c.mav.command_long_send(self.target, 1, cmd.command, 0, *cmd.params)
+            c.mav.command_long_send(self.target, cmd.compid, cmd.command, 0, *cmd.params)
 
     def _await_ack(self, cmd: _Cmd) -> int | None:
         deadline = time.monotonic() + self.ack_timeout_s
@@ -205,7 +329,22 @@ class VehicleLink:
             self._execute(start)
         return mav.MAV_RESULT_ACCEPTED
 
+    def _before_target(self, goto: _Cmd) -> None:
+        """The camera command that goes out just before each guided target (no wait for its ACK:
+        the vehicle handles them in order, so it applies before the vehicle leaves the cell)."""
+        if self.camera == "distance":
+            dist = self.trigger_distance_m if goto.trigger_m is None else goto.trigger_m
+            self._send(_Cmd("camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, (dist,) + (0.0,) * 6))
+        elif self.camera == "single" and goto.capture_here:
+            params = (0.0, 0.0, 1.0) + (0.0,) * 4
+            self._send(_Cmd("capture", mav.MAV_CMD_IMAGE_START_CAPTURE, params, compid=mav.MAV_COMP_ID_CAMERA))
+
     def _execute(self, cmd: _Cmd) -> None:
+        if cmd.param_id is not None:
+            self._finish(cmd, self._param_set(cmd))
+            return
+        if cmd.name == "goto":
+            self._before_target(cmd)
         if cmd.name == "goto" and self.steering == "mission":
             if cmd.stamp is not None:
                 self.latencies.append(time.monotonic() - cmd.stamp)

@@ -23,9 +23,10 @@ from typing import Literal
 
 import numpy as np
 
+from planner import airspace
 from planner.decide import Decider, Decision
 from planner.intake import Intake
-from planner.mavlink_out import VehicleLink
+from planner.mavlink_out import VehicleLink, mav
 from planner.state import MissionState
 from planner.store import Store
 from policies.planning import Planner
@@ -35,6 +36,12 @@ from sim_bridge.mission import Mission
 
 log = logging.getLogger("planner")
 DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
+#: Distance triggering fires this much short of a full cell: targets travel as degE7, so a leg
+#: between neighbouring centres may be a centimetre short of the cell size (the photo is still
+#: well within the centre's footprint tolerance).
+TRIGGER_MARGIN_M = 0.5
+SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
+STAGGER_TIMEOUT_S = 30.0  # take-off of the next UAV at the latest this long after the previous one
 
 
 @dataclass
@@ -65,6 +72,7 @@ class Summary:
     end_to_end_ms_p50: float = 0.0  # simulator's slot message on zenoh -> guided target on the wire
     end_to_end_ms_p99: float = 0.0
     max_rss_mb: float = 0.0
+    separation: str = ""  # the simulator's minimum separation line, where one measured it (demo)
 
     def text(self) -> str:
         t = f"T = {self.completion_slot} slots" if self.success else "thresholds NOT met"
@@ -81,6 +89,8 @@ class Summary:
             lines.append(f"lost vehicles: {self.lost_vehicles}")
         if self.refused_inputs:
             lines.append("refused inputs: " + ", ".join(f"{k} {v}" for k, v in sorted(self.refused_inputs.items())))
+        if self.separation:
+            lines.append(self.separation)
         return "\n".join(lines)
 
 
@@ -103,7 +113,7 @@ class PlannerService:
         self.state = MissionState(mission, list(vehicles))
         self.decider = Decider(mission, planner)  # any planner; a trained agent flies greedily
         self.store = store
-        self.links = {s: VehicleLink(conn, s) for s, conn in vehicles.items()}
+        self.links = {s: VehicleLink(conn, s, speed_mps=mission.uav.speed_mps) for s, conn in vehicles.items()}
         self.intake = Intake(session, self.keys)
         self.stop_event = stop or threading.Event()
         self.rtl: set[int] = set()
@@ -116,6 +126,11 @@ class PlannerService:
         self._status_pub = None
         self.last_slot = -1
         self.tracks: dict[int, list[tuple[float, float]]] = {s: [] for s in vehicles}  # commanded cell centres
+        self.flight_amsl: dict[int, float] = {}  # per vehicle: its home altitude + the mission's height
+        self.points: dict[int, tuple[float, float]] = {}  # last target per vehicle (local x, y)
+        self._at_centre: dict[int, bool] = {}  # ... and whether it was a cell centre at the mission height
+        self._homecoming: list[int] = []  # UAVs still to send home at the end, in landing order
+        self._home_why = "mission complete"
 
     # ------------------------------------------------------------------ helpers
     def _once(self, kind: str, text: str) -> None:
@@ -198,6 +213,11 @@ class PlannerService:
             log.info("resuming from slot %d (%d cells captured)", last, int(self.state.captured.sum()))
 
     def close(self) -> None:
+        for s in self._homecoming:  # stopping before all came home: the rest return at once
+            if s not in self.rtl:
+                self.rtl.add(s)
+                self.links[s].command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, timeout=1.0)
+        self._homecoming = []
         for link in self.links.values():
             link.stop()
         self.intake.stop()
@@ -215,26 +235,91 @@ class PlannerService:
             for s in missing:
                 st.vehicle_gone(s)
         h = self.mission.uav.altitude_m
+        self._read_homes()
         ground = [s for s, u in st.uavs.items() if u.alive and not u.lost and not u.airborne and s not in self.rtl]
-        amsl = self.mission.mission.origin.altitude_m + h
-        threads = [threading.Thread(target=self._launch, args=(s, amsl)) for s in ground]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        for k, s in enumerate(ground):  # staggered: the next one waits until this one has climbed
+            # Each waits over its launch spot on its own layer until its first target (the lowest
+            # layer is the mission height): movers leaving the launch cell pass the others apart.
+            self._launch(s, self.flight_amsl[s] + airspace.launch_layer(st.uavs[s].index))
+            if k + 1 < len(ground):
+                u = st.uavs[s]
+                self._wait(lambda u=u: u.rel_alt >= airspace.STAGGER_ALT_M or not u.alive, STAGGER_TIMEOUT_S)
+        launched = set(ground)  # these climb to their launch layer; the others were up already
+
+        def up(u) -> bool:
+            return u.rel_alt >= (h + airspace.launch_layer(u.index) - 1.0 if u.sysid in launched else 0.9 * h)
+
         self._wait(
-            lambda: all(
-                u.rel_alt >= 0.9 * h for u in st.uavs.values() if u.alive and not u.lost and u.sysid not in self.rtl
-            ),
+            lambda: all(up(u) for u in st.uavs.values() if u.alive and not u.lost and u.sysid not in self.rtl),
             self.opt.preflight_timeout_s,
         )
 
+    def _read_homes(self, timeout_s: float = 3.0) -> None:
+        """Each vehicle's home altitude (HOME_POSITION): every height is commanded relative to it,
+        so a vehicle whose home is above or below the mission origin still flies at the mission's
+        height above its ground. A vehicle that reports none flies relative to the origin."""
+        origin = self.mission.mission.origin.altitude_m
+        for link in self.links.values():
+            if not link.home_seen.is_set():
+                link.request_home()
+        deadline = time.monotonic() + timeout_s
+        for s, link in self.links.items():
+            link.identified.wait(max(0.0, deadline - time.monotonic()))  # its dialect, from the HEARTBEAT
+            link.home_seen.wait(max(0.0, deadline - time.monotonic()))
+            home = link.home_amsl_m
+            if home is None:
+                log.warning("vehicle %d reports no HOME_POSITION: flying %g m above the mission origin's "
+                            "altitude (%g m)", s, self.mission.uav.altitude_m, origin)  # fmt: skip
+            self.flight_amsl[s] = (origin if home is None else home) + self.mission.uav.altitude_m
+
     def _launch(self, sysid: int, alt: float) -> None:
+        """Arm and take off to ``alt`` (AMSL) the way the vehicle's autopilot wants it (its dialect,
+        from the HEARTBEAT: ArduCopter takes off in GUIDED, to an altitude above home)."""
         link = self.links[sysid]
+        dialect = link.dialect
+        log.info("vehicle %d: %s", sysid, dialect.name)
+        if (
+            dialect.guided_mode is not None
+            and link.command("guided", mav.MAV_CMD_DO_SET_MODE, *dialect.guided_mode) != 0
+        ):
+            log.warning("vehicle %d did not enter its guided mode: it may refuse take-off and targets", sysid)
         if link.arm() != 0:
             log.warning("vehicle %d refused or did not answer arming", sysid)
-        if link.takeoff(alt) != 0:
+        home = self.flight_amsl[sysid] - self.mission.uav.altitude_m
+        if link.takeoff(alt - home if dialect.takeoff_above_home else alt) != 0:
             log.warning("vehicle %d refused or did not answer take-off", sysid)
+        if link.set_speed(self.mission.uav.speed_mps) != 0:  # every guided target carries it too
+            log.warning("vehicle %d refused or did not answer DO_CHANGE_SPEED", sysid)
+        self._start_camera(sysid)
+        # Its own return altitude, so that the fleet comes home in layers (PX4's RTL climbs first).
+        layer = airspace.return_layer(self.state.uavs[sysid].index, self.mission.uav.altitude_m)
+        name, unit = dialect.return_alt_param
+        if link.set_param(name, layer * unit) != 0:
+            log.warning("vehicle %d did not take %s %g: it returns at its own altitude", sysid, name, layer * unit)
+
+    def _start_camera(self, sysid: int) -> None:
+        """Real autopilots photograph only when told: distance triggering at the cell size puts a
+        photo on every cell centre the vehicle reaches; a vehicle without it gets IMAGE_START_CAPTURE
+        (to its camera component) before each target, i.e. at the cell it has just reached."""
+        link = self.links[sysid]
+        link.trigger_distance_m = self.mission.area.cell_m - TRIGGER_MARGIN_M
+        result = link.trigger_distance(link.trigger_distance_m)
+        if result == 0:
+            link.camera = "distance"
+        else:
+            link.camera = "single"
+            why = "unanswered" if result is None else f"result {result}"
+            log.warning("vehicle %d: no distance triggering (DO_SET_CAM_TRIGG_DIST %s): photographing each "
+                        "cell with IMAGE_START_CAPTURE", sysid, why)  # fmt: skip
+
+    def _check_speed(self) -> None:
+        """The slot timing needs the mission's speed: say so, once per vehicle, if one flies slower
+        (an autopilot that caps it, e.g. PX4's MPC_XY_VEL_MAX below the mission speed)."""
+        want = self.mission.uav.speed_mps
+        for s, u in self.state.uavs.items():
+            if u.alive and not u.lost and u.departed and u.max_speed < 0.8 * want:
+                self._once(f"slow {s}", f"vehicle {s} flies at most {u.max_speed:.1f} m/s, not the mission's "
+                           f"{want:g} m/s: check its speed limit (PX4 MPC_XY_VEL_MAX)")  # fmt: skip
 
     def _energy_left(self, sysid: int) -> float:
         pct = self.state.uavs[sysid].battery_pct
@@ -255,9 +340,33 @@ class PlannerService:
         for s in sysids:
             if s not in self.rtl:
                 self.rtl.add(s)
+                if self.links[s].camera == "distance":  # no photos on the way home
+                    self.links[s].trigger_distance(0.0, once=False, wait=False)
+                self.links[s].camera = "off"
                 self.links[s].rtl()
                 log.info("vehicle %d: return to launch (%s)", s, why)
                 self.store.event("rtl", f"{s} {why}")
+
+    def _come_home(self, sysids: list[int], why: str = "mission complete") -> None:
+        """The end of the mission: home one at a time, the lowest return layer first, the next one
+        once the previous has landed. Each lands through the layers of those that wait, all above
+        it or still at work at the mission height, so no landing descends through a UAV flying home."""
+        self._homecoming = sorted(sysids, key=lambda s: self.state.uavs[s].index)
+        self._home_why = why
+        self._next_home()
+
+    def _next_home(self) -> bool:
+        """Send the next UAV home when the one before is down; True when all are on their way."""
+        while self._homecoming:
+            s = self._homecoming[0]
+            u = self.state.uavs[s]
+            if s not in self.rtl:
+                self._send_home([s], self._home_why)
+                return False
+            if u.landed != "on_ground" and u.alive and not u.lost:
+                return False
+            self._homecoming.pop(0)
+        return True
 
     def _slot_ready(self) -> bool:
         return self.sim_status is not None and self.sim_status.slot > self.last_slot
@@ -273,10 +382,8 @@ class PlannerService:
         can_fly = can_fly & ~homeward
         d = self.decider.decide(fs, can_fly, blocking)
         self.latencies.append(d.latency_s)
+        self._send_targets(d, can_fly, stamp)
         for m, s in enumerate(st.sysids):
-            if can_fly[0, m] and d.actions[m] >= 0:
-                lat, lon, alt = d.waypoints[m]
-                self.links[s].goto(float(lat), float(lon), float(alt), stamp=stamp)
             if can_fly[0, m]:
                 st.commanded[s] = (int(d.cells[m, 0]), int(d.cells[m, 1]))
                 L = self.mission.area.cell_m
@@ -307,6 +414,37 @@ class PlannerService:
         if log.isEnabledFor(logging.DEBUG):
             for m, s in enumerate(st.sysids):
                 log.debug("slot %d: vehicle %d move %d -> cell %s", slot, s, d.actions[m], tuple(d.cells[m]))
+
+    def _send_targets(self, d: Decision, can_fly: np.ndarray, stamp: float | None) -> None:
+        """The slot's guided targets, separated (``planner.airspace``): the first UAV into a cell
+        flies to its centre at the mission height over its home, later ones to a waiting point or
+        a layer up; the camera trigger is set to the leg so that the photo falls on the centre."""
+        st, L = self.state, self.mission.area.cell_m
+        moves = []
+        for m, s in enumerate(st.sysids):
+            u = st.uavs[s]
+            if not u.alive or u.lost or s in self.rtl:
+                continue
+            start = self.points.get(s, (u.x, u.y))
+            if not all(math.isfinite(v) for v in start):
+                continue
+            goes = bool(can_fly[0, m] and d.actions[m] >= 0)
+            moves.append(airspace.Move(s, start, (int(d.cells[m, 0]), int(d.cells[m, 1])) if goes else None))
+        points = airspace.assign(moves, L, self.mission.uav.speed_mps)
+        for mv in moves:
+            p = points.get(mv.sysid)
+            if p is None:
+                continue
+            s = mv.sysid
+            lat, lon, _ = st.grid.frame.to_wgs84(p.x, p.y, 0.0)
+            alt = self.flight_amsl.get(s, self.mission.mission.origin.altitude_m + self.mission.uav.altitude_m)
+            photo = p.centre and p.extra_alt_m == 0
+            leg = math.dist(mv.start, (p.x, p.y))
+            trigger = max(leg - TRIGGER_MARGIN_M, 0.0) if photo else 0.0
+            self.links[s].goto(float(lat), float(lon), alt + p.extra_alt_m, stamp=stamp, trigger_m=trigger,
+                               capture_here=self._at_centre.get(s, False))  # fmt: skip
+            self.points[s] = (p.x, p.y)
+            self._at_centre[s] = photo
 
     def _publish_status(self, slot: int) -> None:
         st = self.state
@@ -371,20 +509,24 @@ class PlannerService:
             triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
             d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
             self._log_slot(slot, d)
+            if slot == SPEED_CHECK_SLOT:
+                self._check_speed()
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot
         why = "stopped by the operator" if self.stop_event.is_set() else "mission complete" if (
             self.completion_slot >= 0) else "mission ended"  # fmt: skip
-        self._send_home([s for s, u in self.state.uavs.items() if u.alive and not u.lost], why)
+        self._come_home([s for s, u in self.state.uavs.items() if u.alive and not u.lost], why)
         self._publish_status(slot)
         return self.summary(slot)
 
     def wait_landed(self) -> bool:
         st = self.state
         return self._wait(
-            lambda: all(u.landed == "on_ground" for u in st.uavs.values() if u.alive and not u.lost),
-            self.opt.land_timeout_s,
+            lambda: (
+                self._next_home() and all(u.landed == "on_ground" for u in st.uavs.values() if u.alive and not u.lost)
+            ),
+            self.opt.land_timeout_s * max(1, len(self._homecoming)),
         )
 
     def summary(self, slots: int) -> Summary:

@@ -27,6 +27,8 @@ from sim_bridge.world import FleetState
 
 #: How far outside the area a vehicle may report itself before the sample is refused (m).
 AREA_MARGIN_M = 500.0
+#: A photo counts for a cell when taken this close to its centre (fraction of the cell size).
+CAPTURE_CENTRE_TOL = 0.1
 
 
 @dataclass
@@ -43,6 +45,7 @@ class UavTrack:
     mode: str = "unknown"
     landed: str = "unknown"
     battery_pct: float = -1.0
+    max_speed: float = 0.0  # highest horizontal ground speed reported, m/s (did the speed command take?)
     seen: float = 0.0  # monotonic time of the last telemetry
     alive: bool = False
     lost: bool = False  # its liveliness ended: left the mission
@@ -92,6 +95,7 @@ class MissionState:
             u.x, u.y, u.rel_alt, u.lat, u.lon = float(x), float(y), t.rel_alt_m, t.lat, t.lon
             u.cell = self.grid.cell_of_local(float(x), float(y))
             u.armed, u.mode, u.landed, u.battery_pct = t.armed, t.mode, t.landed, t.battery_pct
+            u.max_speed = max(u.max_speed, math.hypot(t.vx, t.vy))
             u.seen = time.monotonic()
             u.alive = True
             if u.cell is not None and u.cell != self.launch and u.airborne:
@@ -106,6 +110,11 @@ class MissionState:
         cell = self.grid.cell_of_wgs84(c.lat, c.lon)
         if cell is None:
             self.refused["capture_outside"] += 1
+            return False
+        x, y, _ = self.grid.frame.to_local(c.lat, c.lon)
+        cx, cy = self.grid.cell_center_local(*cell)
+        if math.hypot(x - cx, y - cy) > CAPTURE_CENTRE_TOL * self.grid.cell_m:
+            self.refused["capture_off_centre"] += 1  # the cell's footprint is one photo from its centre
             return False
         with self._lock:
             key = (c.sysid, c.image_index)

@@ -15,8 +15,10 @@ to move in lockstep with their own commands.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,10 +26,102 @@ from sim_bridge.bus import Keys, open_session
 from sim_bridge.gu_sim import GuChannelSim
 from sim_bridge.mission import Mission
 from sim_bridge.telemetry_bridge import TelemetryBridge
-from sim_bridge.vehicle import PX4_SITL_CLIENT_PORT, PX4_SITL_VEHICLE_PORT, Capture, Fleet
+from sim_bridge.vehicle import (
+    PX4_SITL_CLIENT_PORT,
+    PX4_SITL_GCS_PORT,
+    PX4_SITL_ONBOARD_PORT,
+    PX4_SITL_VEHICLE_PORT,
+    Capture,
+    Fleet,
+    Strict,
+)
 
 log = logging.getLogger(__name__)
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+#: The separation floor between airborne vehicles: apart by this much horizontally ...
+SEPARATION_HORIZONTAL_M = 20.0
+#: ... or by this much vertically, at all times.
+SEPARATION_VERTICAL_M = 5.0
+
+
+@dataclass
+class Separation:
+    """The closest two airborne vehicles came over a flight (from positions sampled on the wall
+    clock, linear in between, which is exact for the straight legs the vehicles fly)."""
+
+    min_3d_m: float = math.inf
+    horizontal_m: float = math.inf  # of the closest pair, at that moment
+    vertical_m: float = math.inf
+    pair: tuple[int, int] = (0, 0)
+    violations: int = 0  # sample intervals in which some pair was inside both limits
+    samples: int = 0
+    first_breaches: list[str] = field(default_factory=list)  # the first few, for a pilot to look at
+
+    def text(self) -> str:
+        if not math.isfinite(self.min_3d_m):
+            return "minimum separation: never two vehicles airborne"
+        floor = f"{SEPARATION_HORIZONTAL_M:g} m / {SEPARATION_VERTICAL_M:g} m"
+        return (f"minimum separation {self.min_3d_m:.1f} m (UAVs {self.pair[0]} and {self.pair[1]}: "
+                f"{self.horizontal_m:.1f} m horizontal, {self.vertical_m:.1f} m vertical); "
+                f"{self.violations} breaches of {floor}"
+                + (f" (first: {self.first_breaches[0]})" if self.first_breaches else ""))  # fmt: skip
+
+
+class SeparationMonitor:
+    """Samples every vehicle's position and keeps the :class:`Separation` of the airborne ones."""
+
+    def __init__(self, fleet: Fleet, period_s: float = 0.005) -> None:
+        self.fleet = fleet
+        self.period_s = period_s
+        self.result = Separation()
+        self._last: dict[int, tuple[float, float, float]] = {}
+
+    def run(self, stop: threading.Event) -> None:
+        """Sample until ``stop`` is set (the world runs this on a thread of its own)."""
+        while not stop.wait(self.period_s):
+            self.sample()
+
+    def sample(self) -> None:
+        now = {}
+        for v in self.fleet:
+            s = v.state()
+            if s.in_air:
+                now[s.sysid] = (s.x_m, s.y_m, s.z_m)
+        ids = sorted(now)
+        r = self.result
+        r.samples += 1
+        breach = False
+        for i, a in enumerate(ids):
+            for b in ids[i + 1 :]:
+                p1 = np.subtract(now[a], now[b])
+                p0 = np.subtract(self._last[a], self._last[b]) if a in self._last and b in self._last else p1
+                d = p1 - p0  # relative motion over the interval, taken as linear
+                dd = float(d @ d)
+                t = 0.0 if dd == 0 else float(np.clip(-(p0 @ d) / dd, 0.0, 1.0))
+                closest = p0 + t * d
+                dist = float(np.linalg.norm(closest))
+                h, vert = float(np.hypot(closest[0], closest[1])), abs(float(closest[2]))
+                if dist < r.min_3d_m:
+                    r.min_3d_m, r.horizontal_m, r.vertical_m, r.pair = dist, h, vert, (a, b)
+                if h < SEPARATION_HORIZONTAL_M and vert < SEPARATION_VERTICAL_M:
+                    breach = True
+                    if len(r.first_breaches) < 10:
+                        r.first_breaches.append(
+                            f"UAVs {a} and {b} {h:.1f} m apart horizontally, {vert:.1f} m vertically at "
+                            f"({now[a][0]:.0f}, {now[a][1]:.0f}, {now[a][2]:.0f}) / "
+                            f"({now[b][0]:.0f}, {now[b][1]:.0f}, {now[b][2]:.0f})"
+                        )
+        r.violations += breach
+        self._last = now
+
+
+def fleet_autopilots(kind: str, n: int) -> list[str]:
+    """The personality of each of ``n`` vehicles: all "px4", all "ardupilot", or "mixed" (alternating)."""
+    if kind == "mixed":
+        return ["px4" if i % 2 == 0 else "ardupilot" for i in range(n)]
+    if kind not in ("px4", "ardupilot"):
+        raise ValueError(f"autopilot must be px4, ardupilot or mixed, got {kind!r}")
+    return [kind] * n
 
 
 class SimulatedWorld:
@@ -46,6 +140,10 @@ class SimulatedWorld:
         clock: bool = True,
         start_timeout_s: float = 60.0,
         prefix: str = "hdw",
+        strict: bool | Strict = False,
+        ground_alt_m: tuple[float, ...] | None = None,
+        launch_spacing_m: float = 0.0,
+        autopilot: str = "px4",
     ) -> None:
         self.mission = mission
         self.speedup = speedup
@@ -60,7 +158,19 @@ class SimulatedWorld:
             drop_rate=drop_rate,
             seed=seed,
             on_capture=self._on_capture,
+            strict=strict,
+            ground_alt_m=ground_alt_m,
+            launch_spacing_m=launch_spacing_m,
+            autopilots=fleet_autopilots(autopilot, mission.uav.count),
+            **self._instance_ports(strict, base_port),
         )
+        if Strict.of(strict).autopilot_speed:
+            # What a user does to a real PX4 for this mission: allow the mission's speed (its
+            # default limit, 12 m/s, is below the paper's 20). The cruise stays at PX4's 5 m/s:
+            # setting the mission speed is the planner's job.
+            for v in self.fleet:
+                if "MPC_XY_VEL_MAX" in v.params:  # PX4's; ArduCopter has no such cap
+                    v.set_param("MPC_XY_VEL_MAX", max(v.param("MPC_XY_VEL_MAX"), mission.uav.speed_mps))
         self._zenoh = (zenoh_listen, zenoh_connect, zenoh_config)
         self.seed = seed
         self.session = None
@@ -74,6 +184,24 @@ class SimulatedWorld:
         self.clock_started = threading.Event()
         self.first_plan = threading.Event()
         self._plan_sub = None
+        self.monitor = SeparationMonitor(self.fleet)
+        self._monitor_thread: threading.Thread | None = None
+
+    @staticmethod
+    def _instance_ports(strict: bool | Strict, base_port: int) -> dict[str, int]:
+        """Strict vehicles have PX4 SITL's three MAVLink instances, at PX4's offsets from the API
+        port (14580 -> GCS 18570, onboard 14280): one client each, so each user gets its own."""
+        if not Strict.of(strict).one_client_per_port:
+            return {}
+        gcs = base_port + PX4_SITL_GCS_PORT - PX4_SITL_VEHICLE_PORT
+        onboard = base_port + PX4_SITL_ONBOARD_PORT - PX4_SITL_VEHICLE_PORT
+        return {"base_gcs_port": gcs, "base_onboard_port": onboard}
+
+    @property
+    def bridge_ports(self) -> list[int]:
+        """Where the telemetry bridge talks to each vehicle: its onboard link when it has one (a
+        strict vehicle answers one client per port, and the API port is the planner's)."""
+        return [v.instances[-1][0][1] if len(v.instances) > 2 else v.port for v in self.fleet]
 
     # -- lifecycle
     def start(self) -> SimulatedWorld:
@@ -84,7 +212,9 @@ class SimulatedWorld:
             # Setting an Event is all this callback does (never block in a zenoh callback).
             self._plan_sub = self.session.declare_subscriber(self.keys.plan(), lambda sample: self.first_plan.set())
             self.fleet.start()
-            conns = [f"udpout:127.0.0.1:{v.port}" for v in self.fleet]
+            self._monitor_thread = threading.Thread(target=self.monitor.run, args=(self._stop,), daemon=True)
+            self._monitor_thread.start()
+            conns = [f"udpout:127.0.0.1:{port}" for port in self.bridge_ports]
             self.bridge = TelemetryBridge(self.session, self.keys, conns).start()
             if self.clock:
                 self._clock_thread = threading.Thread(target=self._run_clock, name="slot clock", daemon=True)
@@ -98,6 +228,8 @@ class SimulatedWorld:
         self._stop.set()
         if self._clock_thread is not None:
             self._clock_thread.join(timeout=5.0)
+        if self._monitor_thread is not None:
+            self._monitor_thread.join(timeout=5.0)
         if self.bridge is not None:
             self.bridge.stop()
         if self._plan_sub is not None:
@@ -116,17 +248,23 @@ class SimulatedWorld:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    @property
+    def separation(self) -> Separation:
+        return self.monitor.result
+
     # -- the world's view of the vehicles
     def _on_capture(self, cap: Capture) -> None:
         # Called on a vehicle thread under its lock: only queue, the slot clock applies it.
+        if not cap.covers:  # off the centre or the height: the camera model says no cell
+            return
         with self._cap_lock:
             self._pending_captures.append(cap)
 
     def positions(self) -> tuple[np.ndarray, np.ndarray]:
         h = self.mission.uav.altitude_m
         states = [v.state() for v in self.fleet]
-        xyz = np.array([(s.x_m, s.y_m, s.z_m) for s in states])
-        airborne = np.array([s.in_air and s.z_m >= 0.9 * h for s in states])
+        xyz = np.array([(s.x_m, s.y_m, s.agl_m) for s in states])  # users are on each vehicle's ground
+        airborne = np.array([s.in_air and s.agl_m >= 0.9 * h for s in states])
         return xyz, airborne
 
     def close_slot(self) -> dict:

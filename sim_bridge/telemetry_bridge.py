@@ -52,6 +52,17 @@ _LANDED = {
 }
 
 
+#: ArduCopter's custom modes (ArduCopter/mode.h), the ones a planner meets.
+_COPTER = {0: "stabilize", 2: "alt_hold", 3: "auto", 4: "guided", 5: "loiter", 6: "rtl", 9: "land", 17: "brake"}
+
+
+def mode_name(autopilot: int, base_mode: int, custom_mode: int) -> str:
+    """A readable mode name in the vehicle's own dialect (PX4's or ArduCopter's numbers)."""
+    if autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return _COPTER.get(custom_mode, f"mode{custom_mode}")
+    return px4_mode_name(base_mode, custom_mode)
+
+
 def px4_mode_name(base_mode: int, custom_mode: int) -> str:
     if not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
         return "unknown"
@@ -184,7 +195,7 @@ class TelemetryBridge:
                 v = self.vehicles[sysid] = VehicleTrack(sysid)
             if kind == "HEARTBEAT":
                 v.last_heartbeat = time.monotonic()
-                v.mode = px4_mode_name(msg.base_mode, msg.custom_mode)
+                v.mode = mode_name(msg.autopilot, msg.base_mode, msg.custom_mode)
                 v.armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                 if v.token is None:
                     v.token = self.session.liveliness().declare_token(self.keys.alive_uav(sysid))
@@ -247,3 +258,34 @@ class TelemetryBridge:
                     v.lost = True
                     self._drop_token(v)
                     log.warning("vehicle %d lost: no heartbeat for %.1f s", v.sysid, self.heartbeat_timeout_s)
+
+
+def run_bridge(
+    keys: Keys,
+    connections: list[str],
+    stop: threading.Event,
+    *,
+    listen: list[str] | tuple[str, ...] = (),
+    connect: list[str] | tuple[str, ...] = (),
+    config_file: str | None = None,
+    report_every_s: float = 5.0,
+    out=print,
+) -> int:
+    """``planner bridge``: republish any MAVLink vehicles on zenoh until ``stop`` is set.
+
+    For vehicles that ``planner sim`` did not start (PX4 SITL, a real fleet): give it a link the
+    planner does not use (a vehicle's PX4 onboard instance, 14280 + i in SITL, or a router's
+    extra endpoint), since a PX4 UDP port answers one client only.
+    """
+    from sim_bridge.bus import open_session
+
+    with open_session(listen=list(listen), connect=list(connect), config_file=config_file) as session:
+        bridge = TelemetryBridge(session, keys, connections).start()
+        try:
+            out(f"bridging {len(connections)} MAVLink connection(s) to zenoh under {keys.telemetry()}", flush=True)
+            while not stop.wait(report_every_s):
+                out(f"bridge: vehicles alive {bridge.alive()}, {bridge.published} messages, "
+                    f"{bridge.bad_frames} bad frames", flush=True)  # fmt: skip
+        finally:
+            bridge.stop()
+    return 0

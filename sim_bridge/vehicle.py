@@ -1,12 +1,12 @@
 """Software multicopters that a MAVLink client accepts as PX4 vehicles.
 
-:class:`SoftwareUav` is one quadrotor: a point-mass flight model (the paper's 20 m/s at 50 m,
-a few m/s vertically), the paper's energy model, a downward camera that photographs each grid
-cell whose centre it reaches, and a MAVLink 2 endpoint that behaves like PX4 SITL closely
-enough for MAVSDK, QGroundControl, MAVProxy and plain pymavlink: PX4 identity and custom
-modes, the telemetry streams, commands with ACKs, the full mission protocol
-(:mod:`sim_bridge.mavlink_mission`) and a small parameter set. :class:`Fleet` runs one per
-UAV of a :class:`~sim_bridge.mission.Mission`.
+:class:`SoftwareUav` is one quadrotor, in two layers as PX4 SITL separates its simulator from
+the flight stack: the airframe (:class:`sim_bridge.airframe.Airframe`: point-mass flight, the
+paper's energy model, the downward camera, the battery failsafe trigger) and, here, the
+autopilot personality on top of it, PX4's: identity and custom modes, parameters, command
+semantics, the telemetry streams, the full mission protocol (:mod:`sim_bridge.mavlink_mission`)
+and the ports, close enough to PX4 SITL for MAVSDK, QGroundControl, MAVProxy and plain
+pymavlink. :class:`Fleet` runs one per UAV of a :class:`~sim_bridge.mission.Mission`.
 
 Networking is PX4 SITL's offboard link: vehicle with system id ``s`` (instance ``s - 1``)
 listens on UDP ``14580 + s - 1`` and sends to ``127.0.0.1:14540 + s - 1``, so MAVSDK connects
@@ -37,13 +37,15 @@ import select
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
-from sim_bridge.geo import Grid, LocalFrame
+from sim_bridge.airframe import Airframe, Capture
 from sim_bridge.mavlink_link import Address, MavlinkLink, Received, Sender, mavlink2
 from sim_bridge.mavlink_mission import GLOBAL_FRAMES, RELATIVE_FRAMES, MissionItem, MissionServer, mission_id
 from sim_bridge.mission import Mission
+
+__all__ = ["Capture", "Fleet", "FlightMode", "SoftwareUav", "UavState"]
 
 log = logging.getLogger(__name__)
 m2 = mavlink2
@@ -52,7 +54,15 @@ m2 = mavlink2
 PX4_SITL_VEHICLE_PORT = 14580
 #: ... and sends to 127.0.0.1 here + i (where MAVSDK listens by default).
 PX4_SITL_CLIENT_PORT = 14540
+#: PX4 SITL's GCS link: instance i listens here + i and streams to 127.0.0.1:14550 (QGroundControl).
+PX4_SITL_GCS_PORT = 18570
+PX4_SITL_GCS_CLIENT_PORT = 14550
+#: PX4 SITL's onboard (companion computer) link: listens here + i, sends to 14030 + i.
+PX4_SITL_ONBOARD_PORT = 14280
+PX4_SITL_ONBOARD_CLIENT_PORT = 14030
 COMPID = m2.MAV_COMP_ID_AUTOPILOT1
+#: The camera's own MAVLink component (strict vehicles): IMAGE_START_CAPTURE goes to it.
+CAMERA_COMPID = m2.MAV_COMP_ID_CAMERA
 FORCE_MAGIC = 21196  # param2 of COMPONENT_ARM_DISARM that forces a disarm in the air (PX4 / MAVSDK kill)
 INT32_MAX = 2**31 - 1
 _BOOT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
@@ -100,6 +110,35 @@ _POSITION_HOLD_MODES = {FlightMode.HOLD, FlightMode.POSCTL, FlightMode.ALTCTL, F
 
 
 @dataclass(frozen=True)
+class Strict:
+    """Which of a real autopilot's habits the vehicle keeps, each one switchable (``strict=True``: all).
+
+    Off, the vehicle is the forgiving test double it used to be (it flies the mission's speed by
+    itself, photographs every cell centre it passes, answers every client); on, it behaves as PX4
+    does, so that a service tested against it also works against PX4 SITL or a real vehicle.
+    """
+
+    #: Start at PX4's default cruise (MPC_XY_CRUISE 5 m/s), cap at MPC_XY_VEL_MAX (12 m/s), and
+    #: fly each DO_REPOSITION at its own speed (-1: the default cruise), as PX4's navigator does.
+    autopilot_speed: bool = True
+    #: Photograph only when commanded (IMAGE_START_CAPTURE to the camera, DO_SET_CAM_TRIGG_DIST).
+    photos_on_command: bool = True
+    #: Each MAVLink port locks onto the first client that talks to it and answers no other.
+    one_client_per_port: bool = True
+
+    @classmethod
+    def of(cls, strict: bool | Strict) -> Strict:
+        if isinstance(strict, Strict):
+            return strict
+        return cls() if strict else cls(autopilot_speed=False, photos_on_command=False, one_client_per_port=False)
+
+
+#: PX4's defaults (multicopter position control).
+PX4_XY_CRUISE_MPS = 5.0
+PX4_XY_VEL_MAX_MPS = 12.0
+
+
+@dataclass(frozen=True)
 class Param:
     name: str
     type: int  # MAV_PARAM_TYPE_INT32 or MAV_PARAM_TYPE_REAL32
@@ -107,21 +146,6 @@ class Param:
     low: float
     high: float
     doc: str
-
-
-@dataclass(frozen=True)
-class Capture:
-    """One photograph: which cell, where and when (simulated seconds since start)."""
-
-    index: int
-    sysid: int
-    row: int
-    col: int
-    lat_deg: float
-    lon_deg: float
-    alt_m: float  # AMSL
-    sim_time_s: float
-    wall_time: float  # time.time() at capture
 
 
 @dataclass(frozen=True)
@@ -147,12 +171,13 @@ class UavState:
     mission_current: int
     mission_state: int
     captures: int
+    agl_m: float = 0.0  # above the ground below (its home's elevation)
 
 
 _Stream = tuple[float | None, float]  # (interval_s or None when off, next due on the wall clock)
 
 
-class SoftwareUav:
+class SoftwareUav(Airframe):
     """One software quadrotor speaking PX4's MAVLink on UDP (see the module docstring).
 
     Args:
@@ -174,6 +199,15 @@ class SoftwareUav:
         on_capture: called (from the vehicle thread, under its lock) for every capture.
         final_ack_repeats: extra copies of an upload's final MISSION_ACK; None = 2 on a lossy
             link (drop_rate > 0), else 0.
+        strict: which real-autopilot behaviours are on (:class:`Strict`; True = all, False = none).
+        gcs_port: also listen here, PX4 SITL's GCS link (18570 + instance), streaming to
+            127.0.0.1:14550 where QGroundControl listens; None = no GCS link.
+        onboard_port: also listen here, PX4 SITL's onboard link (14280 + instance, sending to
+            14030 + instance) for a companion computer (our telemetry bridge); None = none.
+        home_offset_m: its launch spot, (east, north) metres from the home cell's centre.
+        ground_alt_m: elevation of the vehicle's home (and of the ground it flies over) above the
+            mission origin's altitude: what a vehicle launched from higher ground, or with its own
+            altitude reference, reports in HOME_POSITION.
     """
 
     def __init__(
@@ -195,6 +229,11 @@ class SoftwareUav:
         capture_alt_tol_m: float = 0.25,
         on_capture: Callable[[Capture], None] | None = None,
         final_ack_repeats: int | None = None,
+        strict: bool | Strict = False,
+        ground_alt_m: float = 0.0,
+        gcs_port: int | None = None,
+        onboard_port: int | None = None,
+        home_offset_m: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         if not 1 <= sysid <= 250:
             raise ValueError(f"sysid must be in 1..250, got {sysid}")
@@ -204,16 +243,17 @@ class SoftwareUav:
             raise ValueError(f"drop_rate must be in [0, 1), got {drop_rate}")
         if not tick_hz > 0:
             raise ValueError(f"tick_hz must be positive, got {tick_hz}")
-        self.mission = mission
-        self.sysid = sysid
+        super().__init__(
+            mission, sysid, mission.uav.initial_cell if home_cell is None else home_cell,
+            capture_radius_m=capture_radius_m, capture_alt_tol_m=capture_alt_tol_m, ground_alt_m=ground_alt_m,
+            auto_capture=not Strict.of(strict).photos_on_command, home_offset_m=home_offset_m,
+        )  # fmt: skip
         self.instance = sysid - 1
-        self.grid = Grid.from_mission(mission)
-        self.frame: LocalFrame = self.grid.frame
+        self.strict = Strict.of(strict)
+        self._shutter_compid = COMPID  # who reports the photo being taken: the autopilot or the camera
         self.speedup = float(speedup)
         self.drop_rate = drop_rate
         self.tick_s = 1.0 / tick_hz
-        self.capture_radius_m = capture_radius_m
-        self.capture_alt_tol_m = capture_alt_tol_m
         self.on_capture = on_capture
         self.bind: Address = (host, PX4_SITL_VEHICLE_PORT + self.instance if port is None else port)
         self.client: Address | None = None
@@ -223,12 +263,20 @@ class SoftwareUav:
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._link: MavlinkLink | None = None
+        self._link: MavlinkLink | None = None  # the API link (port / client)
+        self._links: list[MavlinkLink] = []  # every instance: API first, then GCS and onboard
+        self._rx_link: MavlinkLink | None = None  # the link whose message is being handled
+        self.instances: list[tuple[Address, Address | None]] = [(self.bind, self.client)]
+        if gcs_port is not None:
+            self.instances.append(((host, gcs_port), ("127.0.0.1", PX4_SITL_GCS_CLIENT_PORT)))
+        if onboard_port is not None:
+            self.instances.append(((host, onboard_port), ("127.0.0.1", PX4_SITL_ONBOARD_CLIENT_PORT + self.instance)))
         self._enc = m2.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)  # message factory only
         self.handler_errors = 0  # messages whose handling raised (a bug, logged; the vehicle carries on)
 
         self.params: dict[str, Param] = {p.name: p for p in self._param_table()}
         self._param_values: dict[str, float] = {p.name: p.default for p in self.params.values()}
+        self.cruise_speed = self._p("MPC_XY_CRUISE")
 
         self.mission_server = MissionServer(
             sysid,
@@ -239,21 +287,9 @@ class SoftwareUav:
             final_ack_repeats=(2 if drop_rate > 0 else 0) if final_ack_repeats is None else final_ack_repeats,
         )
 
-        r, c = mission.uav.initial_cell if home_cell is None else home_cell
-        if not self.grid.contains(r, c):
-            raise ValueError(f"home_cell {(r, c)} is outside the {self.grid.rows}x{self.grid.cols} grid")
-        hx, hy = self.grid.cell_center_local(r, c)
-        self.home: tuple[float, float, float] = (hx, hy, 0.0)
-        # Kinematic state (local frame, simulated time)
-        self.sim_time = 0.0
-        self.x, self.y, self.z = hx, hy, 0.0
-        self.vx = self.vy = self.vz = 0.0
-        self.heading_rad = 0.0  # 0 = north, clockwise
+        self.home: tuple[float, float, float] = (self.x, self.y, self.ground_z)
         self.armed = False
-        self.on_ground = True
         self.mode = FlightMode.HOLD
-        self.energy_used_j = 0.0
-        self.cruise_speed = mission.uav.speed_mps
         self._taking_off = False
         self._landing = False
         self._takeoff_z = mission.uav.altitude_m
@@ -262,7 +298,6 @@ class SoftwareUav:
         self._landed_at: float | None = None  # simulated time of the last touchdown
         self._armed_wall = 0.0
         self._flew_since_arm = False
-        self._battery_failsafe = False
         self._offboard_sp: tuple[float, float, float] | None = None
         self._offboard_sp_wall = -math.inf
         # Mission execution
@@ -274,10 +309,6 @@ class SoftwareUav:
         self._mission_takeoff_z: float | None = None
         self._jumps: dict[int, int] = {}
         self.reached: list[int] = []  # MISSION_ITEM_REACHED sent, in order (cleared on a new mission)
-        # Camera
-        self.captures: list[Capture] = []
-        self.captured_cells: set[tuple[int, int]] = set()
-        self._in_disc: tuple[int, int] | None = None
         # Streams: msgid -> (interval_s | None, next due on the wall clock)
         self._default_intervals: dict[int, float] = {
             m2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -306,6 +337,7 @@ class SoftwareUav:
             m2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
         }
         self._boot_wall = time.monotonic()
+        self._camera_hb_due = 0.0
         self._after_ack: list[Callable[[], None]] = []  # replies that must follow a COMMAND_ACK
         self._handlers: dict[str, Callable[[mavlink2.MAVLink_message, Sender], None]] = {
             "COMMAND_LONG": self._on_command_long,
@@ -326,14 +358,21 @@ class SoftwareUav:
         with self._lock:
             if self._thread is not None:
                 raise RuntimeError(f"vehicle {self.sysid} is already running")
-            try:
-                self._link = MavlinkLink(
-                    self.sysid, COMPID, self.bind, self.client, drop_rate=self.drop_rate, rng=self._rng
-                )
-            except OSError as exc:  # say which vehicle and which port: "address in use" alone helps nobody
-                raise OSError(
-                    exc.errno, f"vehicle {self.sysid} cannot listen on {self.bind[0]}:{self.bind[1]}: {exc.strerror}"
-                ) from None
+            self._links = []
+            for bind, client in self.instances:
+                try:
+                    self._links.append(
+                        MavlinkLink(self.sysid, COMPID, bind, client, drop_rate=self.drop_rate, rng=self._rng,
+                                    one_client=self.strict.one_client_per_port)
+                    )  # fmt: skip
+                except OSError as exc:  # say which vehicle and which port: "address in use" alone helps nobody
+                    for link in self._links:
+                        link.close()
+                    self._links = []
+                    raise OSError(
+                        exc.errno, f"vehicle {self.sysid} cannot listen on {bind[0]}:{bind[1]}: {exc.strerror}"
+                    ) from None
+            self._link = self._links[0]
             self._boot_wall = time.monotonic()
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name=f"uav-{self.sysid}", daemon=True)
@@ -351,8 +390,8 @@ class SoftwareUav:
             raise RuntimeError(f"vehicle {self.sysid} thread did not stop within {timeout} s")
         with self._lock:
             self._thread = None
-            if self._link is not None:
-                self._link.close()
+            for link in self._links:
+                link.close()
 
     def __enter__(self) -> SoftwareUav:
         return self.start()
@@ -376,6 +415,21 @@ class SoftwareUav:
             raise RuntimeError("this vehicle sends to no client address; connect with udpout:// to its port")
         return f"udpin://{self.client[0]}:{self.client[1]}"
 
+    def connection_help(self) -> str:
+        """The connection strings that reach this vehicle, one per client kind (pymavlink and
+        MAVProxy write ``udpout:host:port``; MAVSDK writes URLs; ``udp:`` in pymavlink *listens*)."""
+        text = f"pymavlink/MAVProxy/planner udpout:127.0.0.1:{self.port}"
+        if self.client is not None:
+            text += f", MAVSDK udpin://0.0.0.0:{self.client[1]}"
+        for (_, port), client in self.instances[1:]:
+            if client is not None and client[1] == PX4_SITL_GCS_CLIENT_PORT:
+                text += f"; GCS link {port} -> QGroundControl on UDP {client[1]}"
+            else:
+                text += f"; onboard link udpout:127.0.0.1:{port} (planner sim's bridge)"
+        if self.strict.one_client_per_port:
+            text += " (one client per port)"
+        return text
+
     @property
     def link_stats(self):
         """Counters of the MAVLink link (``malformed``, drops, ...); None before the first start."""
@@ -387,20 +441,24 @@ class SoftwareUav:
         return 0 if self._link is None else self._link.stats.malformed
 
     def _run(self) -> None:
-        link = self._link
-        assert link is not None
+        by_fd = {link.fileno(): link for link in self._links}
         next_tick = time.monotonic()
         last_phys = next_tick
         while not self._stop.is_set():
             wait = max(0.0, next_tick - time.monotonic())
             try:
-                ready, _, _ = select.select([link.fileno()], [], [], wait)
+                ready, _, _ = select.select(list(by_fd), [], [], wait)
             except (OSError, ValueError):  # socket closed under us: only during shutdown
                 break
-            if ready:
+            for fd in ready:
+                link = by_fd[fd]
                 with self._lock:
-                    for rx in link.receive():
-                        self._dispatch(rx)
+                    self._rx_link = link
+                    try:
+                        for rx in link.receive():
+                            self._dispatch(rx)
+                    finally:
+                        self._rx_link = None
             now = time.monotonic()
             if now >= next_tick:
                 with self._lock:
@@ -452,14 +510,8 @@ class SoftwareUav:
                 self.sysid, self.sim_time, self.x, self.y, self.z, lat, lon, alt, self.armed, not self.on_ground,
                 self.landed_state, self.mode, self.energy_used_j, self.battery_fraction,
                 self.grid.cell_of_local(self.x, self.y), len(self.mission_server.items), self.current_seq,
-                self.mission_state, len(self.captures),
+                self.mission_state, len(self.captures), self.agl,
             )  # fmt: skip
-
-    @property
-    def battery_fraction(self) -> float:
-        """Energy left over the budget, in [0, 1] (the paper's model: power x airborne time)."""
-        budget = self.mission.uav.energy_budget_j
-        return max(0.0, budget - self.energy_used_j) / budget
 
     @property
     def landed_state(self) -> int:
@@ -498,12 +550,28 @@ class SoftwareUav:
     # ================================================================== parameters
     def _param_table(self) -> list[Param]:
         u = self.mission.uav
+        strict_speed = self.strict.autopilot_speed
         f32, i32 = m2.MAV_PARAM_TYPE_REAL32, m2.MAV_PARAM_TYPE_INT32
         return [
             Param("MAV_SYS_ID", i32, self.sysid, 1, 250, "MAVLink system id (read-only here)"),
             Param("SYS_AUTOSTART", i32, 4001, 0, 9999999, "airframe: 4001 = PX4 SITL quadrotor x500"),
             Param("MIS_TAKEOFF_ALT", f32, u.altitude_m, 0.5, 500, "takeoff altitude above home, m"),
-            Param("MPC_XY_CRUISE", f32, u.speed_mps, 0.5, 50, "horizontal cruise speed, m/s"),
+            Param(
+                "MPC_XY_CRUISE",
+                f32,
+                PX4_XY_CRUISE_MPS if strict_speed else u.speed_mps,
+                0.5,
+                50,
+                "horizontal cruise speed, m/s",
+            ),
+            Param(
+                "MPC_XY_VEL_MAX",
+                f32,
+                PX4_XY_VEL_MAX_MPS if strict_speed else 50.0,
+                0.5,
+                50,
+                "horizontal speed limit: no command flies faster, m/s",
+            ),
             Param("MPC_Z_VEL_MAX_UP", f32, 3.0, 0.5, 10, "climb rate, m/s"),
             Param("MPC_Z_VEL_MAX_DN", f32, 1.5, 0.5, 5, "descent rate, m/s"),
             Param("MPC_LAND_SPEED", f32, 0.7, 0.2, 3, "descent rate of the last 10 m of a landing, m/s"),
@@ -516,6 +584,10 @@ class SoftwareUav:
 
     def _p(self, name: str) -> float:
         return self._param_values[name]
+
+    def _speed_limited(self, speed: float) -> float:
+        """A commanded horizontal speed as PX4 flies it: never above MPC_XY_VEL_MAX."""
+        return min(speed, self._p("MPC_XY_VEL_MAX"))
 
     @staticmethod
     def _encode_param(value: float, ptype: int) -> float:
@@ -588,14 +660,22 @@ class SoftwareUav:
 
     def _apply_param(self, name: str, value: float) -> None:
         if name == "MPC_XY_CRUISE":
-            self.cruise_speed = value
+            self.cruise_speed = self._speed_limited(value)
+        elif name == "MPC_XY_VEL_MAX":
+            self.cruise_speed = self._speed_limited(self.cruise_speed)
         elif name == "SIM_SPEEDUP":
             self.speedup = value
 
     # ================================================================== messages in
-    def _send_to(self, msg: mavlink2.MAVLink_message, address: Address | None) -> None:
-        if self._link is not None:
-            self._link.send(msg, address)
+    def _send_to(self, msg: mavlink2.MAVLink_message, address: Address | None, compid: int | None = None) -> None:
+        """Broadcast (``address`` None) on every instance; a reply on the instance it belongs to."""
+        if address is None:
+            for link in self._links:
+                link.send(msg, None, compid)
+            return
+        link = next((k for k in self._links if k.heard(address)), self._rx_link or self._link)
+        if link is not None:
+            link.send(msg, address, compid)
 
     def _status(self, severity: int, text: str) -> None:
         log.info("uav %d: %s", self.sysid, text)
@@ -619,6 +699,9 @@ class SoftwareUav:
             log.exception("uav %d: handling %s failed", self.sysid, msg.get_type())
 
     def _on_command_long(self, msg, sender: Sender) -> None:
+        if msg.target_component == CAMERA_COMPID and self.strict.photos_on_command:
+            self._camera_command(msg, sender)
+            return
         if msg.target_component not in (0, COMPID):
             return
         params = [msg.param1, msg.param2, msg.param3, msg.param4]
@@ -642,6 +725,30 @@ class SoftwareUav:
             result = self._command_safely(msg.command, params, lat, lon, msg.z, frame, sender)
         self._ack(msg.command, result, sender)
         self._flush_after_ack()
+
+    def _camera_command(self, msg, sender: Sender) -> None:
+        """The camera component (MAVLink camera protocol): single photos on IMAGE_START_CAPTURE."""
+        single = msg.command == m2.MAV_CMD_IMAGE_START_CAPTURE and _as_int(msg.param3, 0) == 1
+        result = m2.MAV_RESULT_ACCEPTED if single else m2.MAV_RESULT_UNSUPPORTED  # no interval / burst capture
+        ack = self._enc.command_ack_encode(msg.command, result, 0, 0, sender.sysid, sender.compid)
+        self._send_to(ack, sender.address, compid=CAMERA_COMPID)
+        if single:  # the ACK first, then the photo and its CAMERA_IMAGE_CAPTURED, as a camera answers
+            self._shutter_compid = CAMERA_COMPID
+            try:
+                self._capture_here()
+            finally:
+                self._shutter_compid = COMPID
+
+    def _cmd_trigger_distance(self, distance_m: float, once: float) -> int:
+        """DO_SET_CAM_TRIGG_DIST: a photo every ``distance_m`` from the last one (0: off); ``once``
+        = 1 also takes one now. The distance counts from here, as PX4 does on enabling."""
+        if not (math.isfinite(distance_m) and distance_m >= 0):
+            return m2.MAV_RESULT_DENIED
+        self.trigger_distance_m = float(distance_m)
+        self._last_shot_xy = (self.x, self.y)
+        if once == 1:
+            self._capture_here()
+        return m2.MAV_RESULT_ACCEPTED
 
     def _command_safely(self, cmd: int, *args) -> int:
         """Every command gets an ACK, even one that trips a bug: MAV_RESULT_FAILED, and it is counted."""
@@ -680,14 +787,20 @@ class SoftwareUav:
         """Position setpoints, followed in OFFBOARD mode (as PX4); they must keep coming (COM_OF_LOSS_T)."""
         if msg.target_component not in (0, COMPID):
             return
-        if msg.type_mask & 0b111:  # position ignored: velocity / acceleration setpoints are not modelled
-            return
+        if (target := self._position_target(msg)) is not None:
+            self._offboard_sp = target
+            self._offboard_sp_wall = time.monotonic()
+
+    def _position_target(self, msg) -> tuple[float, float, float] | None:
+        """A SET_POSITION_TARGET_GLOBAL_INT's position in the local frame (None: none usable;
+        velocity / acceleration setpoints are not modelled)."""
+        if msg.type_mask & 0b111:
+            return None
         z = self._alt_to_local(msg.alt, msg.coordinate_frame)
         if z is None or not (-90 <= msg.lat_int * 1e-7 <= 90 and -180 <= msg.lon_int * 1e-7 <= 180):
-            return
+            return None
         x, y, _ = self.frame.to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7)
-        self._offboard_sp = (x, y, max(0.0, z))
-        self._offboard_sp_wall = time.monotonic()
+        return x, y, max(self.ground_z, z)
 
     def _on_ping(self, msg, sender: Sender) -> None:
         if msg.target_system == 0 and msg.target_component == 0:  # a request (a reply would carry our id)
@@ -729,7 +842,7 @@ class SoftwareUav:
         if cmd == c.MAV_CMD_DO_CHANGE_SPEED:
             if not (p[1] > 0):
                 return c.MAV_RESULT_DENIED if math.isfinite(p[1]) and p[1] != -1 else c.MAV_RESULT_ACCEPTED
-            self.cruise_speed = min(p[1], self.params["MPC_XY_CRUISE"].high)
+            self.cruise_speed = self._speed_limited(p[1])
             return c.MAV_RESULT_ACCEPTED
         if cmd == c.MAV_CMD_MISSION_START:
             if not self.mission_server.items:
@@ -758,6 +871,8 @@ class SoftwareUav:
         if cmd == c.MAV_CMD_IMAGE_START_CAPTURE:
             self._capture_here()
             return c.MAV_RESULT_ACCEPTED
+        if cmd == c.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+            return self._cmd_trigger_distance(p[0], p[2])
         return c.MAV_RESULT_UNSUPPORTED
 
     def _cmd_arm(self, p1: float, p2: float) -> int:
@@ -782,7 +897,7 @@ class SoftwareUav:
                     self._status(m2.MAV_SEVERITY_WARNING, "disarming denied: not landed")
                     return m2.MAV_RESULT_DENIED
                 self._status(m2.MAV_SEVERITY_CRITICAL, "killed in the air")
-                self.z, self.on_ground = 0.0, True
+                self.z, self.on_ground = self.ground_z, True
                 self._taking_off = self._landing = False
             self._disarm("Disarmed")
             return m2.MAV_RESULT_ACCEPTED
@@ -798,7 +913,9 @@ class SoftwareUav:
         if not self.armed:
             self._status(m2.MAV_SEVERITY_WARNING, "takeoff denied: disarmed")
             return m2.MAV_RESULT_DENIED
-        self._takeoff_z = max(self.z, self.home[2] + self._p("MIS_TAKEOFF_ALT")) if z is None else max(0.5, z)
+        self._takeoff_z = (
+            max(self.z, self.home[2] + self._p("MIS_TAKEOFF_ALT")) if z is None else max(self.ground_z + 0.5, z)
+        )
         return self._set_mode(FlightMode.TAKEOFF, keep_takeoff_alt=True)
 
     def _cmd_reposition(self, p: list[float], lat: float, lon: float, alt: float, frame: int) -> int:
@@ -815,9 +932,11 @@ class SoftwareUav:
         else:
             x, y = self.x, self.y
         z = self._alt_to_local(alt, frame)
-        z = self.z if z is None else max(0.5, z)
+        z = self.z if z is None else max(self.ground_z + 0.5, z)
         if math.isfinite(p[0]) and p[0] > 0:
-            self.cruise_speed = min(p[0], self.params["MPC_XY_CRUISE"].high)
+            self.cruise_speed = self._speed_limited(p[0])
+        elif self.strict.autopilot_speed:  # PX4: a reposition without a speed flies the default cruise
+            self.cruise_speed = self._speed_limited(self._p("MPC_XY_CRUISE"))
         if self.mode != FlightMode.HOLD:
             self._set_mode(FlightMode.HOLD)
         self._hold_target = (x, y, z)
@@ -825,13 +944,13 @@ class SoftwareUav:
 
     def _cmd_set_home(self, p1: float, lat: float, lon: float, alt: float, frame: int) -> int:
         if p1 == 1:
-            self.home = (self.x, self.y, 0.0 if self.on_ground else self.home[2])
+            self.home = (self.x, self.y, self.ground_z if self.on_ground else self.home[2])
         else:
             if not (math.isfinite(lat) and math.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180):
                 return m2.MAV_RESULT_DENIED
             x, y, _ = self.frame.to_local(lat, lon)
             z = self._alt_to_local(alt, frame)
-            self.home = (x, y, 0.0 if z is None else z)
+            self.home = (x, y, self.ground_z if z is None else z)
         self._send_to(self._msg_home_position(), None)
         return m2.MAV_RESULT_ACCEPTED
 
@@ -946,7 +1065,7 @@ class SoftwareUav:
         else:
             x, y = self.x, self.y
         z = self._alt_to_local(item.z, item.frame)
-        return x, y, self.z if z is None else max(0.0, z)
+        return x, y, self.z if z is None else max(self.ground_z, z)
 
     def _step_mission(self, dt: float) -> float:
         items = self.mission_server.items
@@ -1015,9 +1134,11 @@ class SoftwareUav:
                 self._finish_item()
             return 0.0
         if cmd == m2.MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0:
-            self.cruise_speed = min(item.param2, self.params["MPC_XY_CRUISE"].high)
+            self.cruise_speed = self._speed_limited(item.param2)
         elif cmd == m2.MAV_CMD_IMAGE_START_CAPTURE:
             self._capture_here()
+        elif cmd == m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+            self._cmd_trigger_distance(item.param1, item.param3)
         self._finish_item()  # other DO_* items (gimbal, trigger distance, video) need no flying
         return 0.0
 
@@ -1026,32 +1147,6 @@ class SoftwareUav:
         self._next_item()
 
     # ================================================================== flight model
-    def _advance(self, dt: float) -> None:
-        """Move simulated time on by ``dt``, possibly through several behaviours (waypoint, wait, ...)."""
-        power = self.mission.uav.propulsion_power_w
-        remaining = dt
-        for _ in range(256):  # a bound against zero-duration loops (e.g. DO_JUMP between DO items)
-            if remaining <= 1e-12:
-                break
-            airborne = not self.on_ground
-            used = self._step(remaining)
-            if airborne or not self.on_ground:
-                self.energy_used_j += power * used
-                self._flew_since_arm = True
-            self.sim_time += used
-            remaining -= used
-            self._check_battery()
-        else:
-            if not self.on_ground:
-                self.energy_used_j += power * remaining
-            self.sim_time += remaining
-
-    def _check_battery(self) -> None:
-        if self.battery_fraction <= 0 and not self.on_ground and not self._battery_failsafe:
-            self._battery_failsafe = True
-            self._status(m2.MAV_SEVERITY_EMERGENCY, "battery empty: landing")
-            self._set_mode(FlightMode.LAND)
-
     def _step(self, dt: float) -> float:
         """One behaviour for up to ``dt`` simulated seconds; returns the time it used (0 = state change)."""
         if self.on_ground:
@@ -1113,7 +1208,7 @@ class SoftwareUav:
     def _touch_down(self, at: float) -> None:
         self.on_ground = True
         self._landing = self._taking_off = False
-        self.z = 0.0
+        self.z = self.ground_z
         self.vx = self.vy = self.vz = 0.0
         self._landed_at = at
         self._status(m2.MAV_SEVERITY_INFO, "Landing detected")
@@ -1121,10 +1216,10 @@ class SoftwareUav:
 
     def _descend(self, dt: float) -> float:
         self._landing = True
-        slow_below = 10.0  # PX4 slows to MPC_LAND_SPEED for the last metres
+        slow_below = self.ground_z + 10.0  # PX4 slows to MPC_LAND_SPEED for the last metres
         if self.z > slow_below + 1e-9:
             return self._fly_to(self.x, self.y, slow_below, dt)[1]
-        arrived, used = self._fly_to(self.x, self.y, 0.0, dt, down_rate=self._p("MPC_LAND_SPEED"))
+        arrived, used = self._fly_to(self.x, self.y, self.ground_z, dt, down_rate=self._p("MPC_LAND_SPEED"))
         if arrived:
             self._touch_down(self.sim_time + used)
         return used
@@ -1144,95 +1239,33 @@ class SoftwareUav:
             return used
         return self._descend(dt)
 
-    def _hover(self, dt: float) -> float:
-        self.vx = self.vy = self.vz = 0.0
-        return dt
+    # ================================================================== what the airframe asks of the autopilot
+    def _climb_rate(self) -> float:
+        return self._p("MPC_Z_VEL_MAX_UP")
 
-    def _fly_to(self, tx: float, ty: float, tz: float, dt: float, down_rate: float | None = None) -> tuple[bool, float]:
-        """Straight-line flight: horizontal at cruise speed, vertical at the climb / descent rate,
-        both at once; returns (arrived, time used). Arrival is exact, so waypoints are hit dead on."""
-        dx, dy, dz = tx - self.x, ty - self.y, tz - self.z
-        dh = math.hypot(dx, dy)
-        speed = max(self.cruise_speed, 1e-3)
-        rate = self._p("MPC_Z_VEL_MAX_UP") if dz > 0 else (down_rate or self._p("MPC_Z_VEL_MAX_DN"))
-        need = max(dh / speed, abs(dz) / rate)
-        if need <= dt:
-            self._move_to(tx, ty, tz, need)
-            return True, need
-        fh = min(1.0, speed * dt / dh) if dh > 0 else 0.0
-        fv = min(1.0, rate * dt / abs(dz)) if dz != 0 else 0.0
-        self._move_to(self.x + dx * fh, self.y + dy * fh, self.z + dz * fv, dt)
-        return False, dt
+    def _descent_rate(self) -> float:
+        return self._p("MPC_Z_VEL_MAX_DN")
 
-    def _move_to(self, nx: float, ny: float, nz: float, used: float) -> None:
-        x0, y0 = self.x, self.y
-        if used > 0:
-            self.vx, self.vy, self.vz = (nx - x0) / used, (ny - y0) / used, (nz - self.z) / used
-        if math.hypot(nx - x0, ny - y0) > 1e-6:
-            self.heading_rad = math.atan2(nx - x0, ny - y0)
-        self.x, self.y, self.z = nx, ny, nz
-        self._check_captures(x0, y0, nx, ny)
+    def _on_battery_empty(self) -> None:
+        self._status(m2.MAV_SEVERITY_EMERGENCY, "battery empty: landing")
+        self._set_mode(FlightMode.LAND)
 
-    # ================================================================== camera
-    def _camera_ready(self) -> bool:
-        return not self.on_ground and abs(self.z - self.mission.uav.altitude_m) <= self.capture_alt_tol_m
-
-    def _check_captures(self, x0: float, y0: float, x1: float, y1: float) -> None:
-        """Photograph every cell whose centre the segment passes within ``capture_radius_m`` of.
-
-        Edge-triggered: hovering over a centre takes one photo; leaving and coming back takes another.
-        Checking the segment, not its end point, keeps this exact however large the time warp.
-        """
-        if not self._camera_ready():
-            self._in_disc = None
-            return
-        r, cell = self.capture_radius_m, self.grid.cell_m
-        sx, sy = x1 - x0, y1 - y0
-        seg2 = sx * sx + sy * sy
-        hits: list[tuple[float, int, int]] = []
-        c_lo, c_hi = math.floor((min(x0, x1) - r) / cell - 0.5), math.floor((max(x0, x1) + r) / cell - 0.5) + 1
-        r_lo, r_hi = math.floor((min(y0, y1) - r) / cell - 0.5), math.floor((max(y0, y1) + r) / cell - 0.5) + 1
-        for row in range(max(r_lo, 0), min(r_hi, self.grid.rows - 1) + 1):
-            for col in range(max(c_lo, 0), min(c_hi, self.grid.cols - 1) + 1):
-                cx, cy = (col + 0.5) * cell, (row + 0.5) * cell
-                t = 0.0 if seg2 == 0 else max(0.0, min(1.0, ((cx - x0) * sx + (cy - y0) * sy) / seg2))
-                if math.hypot(x0 + t * sx - cx, y0 + t * sy - cy) <= r:
-                    hits.append((t, row, col))
-        for _, row, col in sorted(hits):
-            if (row, col) != self._in_disc:
-                self._capture(row, col)
-        end = self.grid.cell_of_local(x1, y1)
-        if end is not None:
-            cx, cy = self.grid.cell_center_local(*end)
-            end = end if math.hypot(x1 - cx, y1 - cy) <= r else None
-        self._in_disc = end
-
-    def _capture_here(self) -> None:
-        """A commanded photo (IMAGE_START_CAPTURE): of the cell below, wherever in it we are."""
-        cell = self.grid.cell_of_local(self.x, self.y)
-        if cell is not None and not self.on_ground:
-            self._capture(*cell)
-
-    def _capture(self, row: int, col: int) -> None:
-        lat, lon, alt = self.frame.to_wgs84(self.x, self.y, self.z)
-        cap = Capture(len(self.captures), self.sysid, row, col, lat, lon, alt, self.sim_time, time.time())
-        self.captures.append(cap)
-        self.captured_cells.add((row, col))
+    def _photo_taken(self, cap: Capture) -> None:
         self._send_to(
             self._enc.camera_image_captured_encode(
-                self._boot_ms(), int(cap.wall_time * 1e6), 0, round(lat * 1e7), round(lon * 1e7), round(alt * 1000),
-                round((self.z - self.home[2]) * 1000), [1.0, 0.0, 0.0, 0.0], cap.index, 1, b"",
+                self._boot_ms(), int(cap.wall_time * 1e6), 0, round(cap.lat_deg * 1e7), round(cap.lon_deg * 1e7),
+                round(cap.alt_m * 1000), round((self.z - self.home[2]) * 1000), [1.0, 0.0, 0.0, 0.0], cap.index, 1, b"",
             ),
             None,
+            compid=self._shutter_compid,
         )  # fmt: skip
-        if self.on_capture is not None:
-            try:
-                self.on_capture(cap)
-            except Exception:
-                log.exception("uav %d: on_capture callback failed", self.sysid)
 
     # ================================================================== wall-clock timers and streams
     def _wall_timers(self, now: float) -> None:
+        if self.strict.photos_on_command and now >= self._camera_hb_due:
+            hb = self._enc.heartbeat_encode(m2.MAV_TYPE_CAMERA, m2.MAV_AUTOPILOT_INVALID, 0, 0, m2.MAV_STATE_ACTIVE, 3)
+            self._send_to(hb, None, compid=CAMERA_COMPID)  # the camera announces itself, as a MAVLink camera does
+            self._camera_hb_due = now + 1.0
         if (
             self.armed
             and self.on_ground
@@ -1274,8 +1307,12 @@ class SoftwareUav:
             status = m2.MAV_STATE_CRITICAL
         else:
             status = m2.MAV_STATE_ACTIVE if self.armed else m2.MAV_STATE_STANDBY
-        mode = self.mode.custom_mode
-        return self._enc.heartbeat_encode(m2.MAV_TYPE_QUADROTOR, m2.MAV_AUTOPILOT_PX4, base, mode, status, 3)
+        autopilot, mode = self._identity()
+        return self._enc.heartbeat_encode(m2.MAV_TYPE_QUADROTOR, autopilot, base, mode, status, 3)
+
+    def _identity(self) -> tuple[int, int]:
+        """(HEARTBEAT autopilot, custom_mode): PX4's, main mode << 16 | sub mode << 24."""
+        return m2.MAV_AUTOPILOT_PX4, self.mode.custom_mode
 
     def _msg_global_position(self):
         lat, lon, alt = self.frame.to_wgs84(self.x, self.y, self.z)
@@ -1300,15 +1337,6 @@ class SoftwareUav:
         | m2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | m2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
         | m2.MAV_SYS_STATUS_AHRS | m2.MAV_SYS_STATUS_SENSOR_BATTERY
     )  # fmt: skip
-
-    def _battery_electrics(self) -> tuple[float, float]:
-        """(volts, amps) of a 4S pack: linear 16.8 V full -> 14.0 V empty; current = power / voltage."""
-        volts = 14.0 + 2.8 * self.battery_fraction
-        amps = self.mission.uav.propulsion_power_w / volts if not self.on_ground else 0.2
-        return volts, amps
-
-    def _battery_percent(self) -> int:
-        return max(0, min(100, math.ceil(100.0 * self.battery_fraction - 1e-9)))  # 0 only when empty
 
     def _msg_sys_status(self):
         volts, amps = self._battery_electrics()
@@ -1391,12 +1419,30 @@ def _cms(v: float) -> int:
     return max(-32768, min(32767, round(v * 100)))
 
 
+def launch_spots(n: int, spacing_m: float) -> list[tuple[float, float]]:
+    """``n`` launch spots ``spacing_m`` apart on a grid (as square as it goes) centred on the launch
+    cell's centre: the first spot nearest the centre; all on the centre when the spacing is 0."""
+    if spacing_m <= 0:
+        return [(0.0, 0.0)] * n
+    cols = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    spots = [
+        ((c - (cols - 1) / 2) * spacing_m, (r - (rows - 1) / 2) * spacing_m) for r in range(rows) for c in range(cols)
+    ]
+    return sorted(spots, key=lambda p: (math.hypot(*p), p))[:n]
+
+
 class Fleet:
     """The software UAVs of a mission: sysids 1..N on PX4 SITL's ports (or ``base_port`` / ``base_client_port``).
 
     Vehicle ``i`` (0-based, sysid ``i + 1``) listens on ``base_port + i`` and sends to
     ``(client_host, base_client_port + i)``; extra keyword arguments go to every
-    :class:`SoftwareUav`. ``seed`` seeds vehicle ``i`` with ``seed + i`` (independent losses).
+    :class:`SoftwareUav`. ``seed`` seeds vehicle ``i`` with ``seed + i`` (independent losses);
+    ``ground_alt_m[i]`` is vehicle ``i``'s home elevation above the mission origin (default 0);
+    ``base_gcs_port`` / ``base_onboard_port`` add PX4 SITL's GCS and onboard links (18570 + i,
+    14280 + i there); ``launch_spacing_m`` > 0 stands the vehicles that far apart on a grid in the
+    launch cell (:func:`launch_spots`) instead of all on its centre; ``autopilots[i]`` picks vehicle
+    ``i``'s personality, "px4" (default) or "ardupilot" (:mod:`sim_bridge.ardupilot`).
     """
 
     def __init__(
@@ -1408,16 +1454,31 @@ class Fleet:
         base_client_port: int = PX4_SITL_CLIENT_PORT,
         client_host: str = "127.0.0.1",
         seed: int | None = None,
+        ground_alt_m: Sequence[float] | None = None,
+        base_gcs_port: int | None = None,
+        base_onboard_port: int | None = None,
+        launch_spacing_m: float = 0.0,
+        autopilots: Sequence[str] | None = None,
         **uav_kwargs,
     ) -> None:
+        from sim_bridge.ardupilot import ArduCopterUav  # the personalities over one airframe
+
         n = mission.uav.count if count is None else count
         if n < 1:
             raise ValueError("a fleet needs at least one vehicle")
+        kinds = {"px4": SoftwareUav, "ardupilot": ArduCopterUav}
+        names = list(autopilots) if autopilots is not None else ["px4"] * n
+        if len(names) != n or any(a not in kinds for a in names):
+            raise ValueError(f"autopilots must name {n} of {sorted(kinds)}, got {names}")
         self.mission = mission
         self.vehicles = [
-            SoftwareUav(
+            kinds[names[i]](
                 mission, i + 1, port=base_port + i, client=(client_host, base_client_port + i),
-                seed=None if seed is None else seed + i, **uav_kwargs,
+                seed=None if seed is None else seed + i,
+                ground_alt_m=0.0 if ground_alt_m is None else ground_alt_m[i],
+                gcs_port=None if base_gcs_port is None else base_gcs_port + i,
+                onboard_port=None if base_onboard_port is None else base_onboard_port + i,
+                home_offset_m=launch_spots(n, launch_spacing_m)[i], **uav_kwargs,
             )
             for i in range(n)
         ]  # fmt: skip

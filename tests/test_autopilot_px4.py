@@ -1,0 +1,392 @@
+"""The strict software UAV behaves like PX4 where the service depends on it, and the service copes.
+
+Each test drives a strict vehicle (``SoftwareUav(strict=True)``) over real MAVLink on loopback,
+with the service's own command link (:class:`planner.mavlink_out.VehicleLink`) as the peer.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from conftest import MISSIONS, ROOT, wait_until
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+
+from planner.mavlink_out import VehicleLink
+from planner.service import PlannerService, ServiceOptions
+from planner.store import Store
+from policies import checkpoint
+from sim_bridge.bus import Decoder, Keys, Telemetry, open_session
+from sim_bridge.simulator import SimulatedWorld
+from sim_bridge.vehicle import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, FlightMode, SoftwareUav
+
+m2 = mavutil.mavlink
+OK = m2.MAV_RESULT_ACCEPTED
+
+
+def _wait(pred, timeout: float) -> bool:
+    return wait_until(pred, timeout, poll=0.01)
+
+
+def _airborne(uav: SoftwareUav, link: VehicleLink, rel_alt: float) -> None:
+    assert link.arm() == OK
+    assert link.takeoff(uav.frame.alt0_m + rel_alt) == OK
+    assert _wait(lambda: uav.state().mode == FlightMode.HOLD and uav.state().in_air and not uav._taking_off, 20.0)
+
+
+def _ground_speed_on_the_way(uav: SoftwareUav) -> float:
+    """The horizontal speed the airframe flies at, sampled while it travels."""
+    assert _wait(lambda: math.hypot(uav.vx, uav.vy) > 0.1, 10.0)
+    time.sleep(0.1)  # past the tick that took the command
+    with uav._lock:
+        return math.hypot(uav.vx, uav.vy)
+
+
+def test_strict_vehicle_cruises_at_px4_default_until_the_planner_sets_the_mission_speed(small) -> None:
+    """A pilot flying a fresh PX4 with a plain go-to sees 5 m/s; the planner's targets carry the
+    mission's 20 m/s (and it sends DO_CHANGE_SPEED), so its vehicles fly 20 m/s."""
+    uav = SoftwareUav(small, 1, port=26100, client=("127.0.0.1", 26101), speedup=10, strict=True)
+    assert uav.param("MPC_XY_CRUISE") == PX4_XY_CRUISE_MPS and uav.cruise_speed == PX4_XY_CRUISE_MPS
+    uav.set_param("MPC_XY_VEL_MAX", small.uav.speed_mps)  # the user's set-up for this mission
+    with uav:
+        planner = VehicleLink("udpout:127.0.0.1:26100", 1).start()  # speed -1: the vehicle's default
+        try:
+            _airborne(uav, planner, small.uav.altitude_m)
+            lat, lon, _ = uav.grid.cell_center_wgs84(3, 3)
+            planner.goto(lat, lon, uav.frame.alt0_m + small.uav.altitude_m)
+            assert abs(_ground_speed_on_the_way(uav) - PX4_XY_CRUISE_MPS) < 1e-6
+            planner.speed_mps = small.uav.speed_mps  # what the service does
+            assert planner.set_speed(small.uav.speed_mps) == OK
+            lat, lon, _ = uav.grid.cell_center_wgs84(4, 4)
+            planner.goto(lat, lon, uav.frame.alt0_m + small.uav.altitude_m)
+            assert _wait(lambda: planner.stats["goto_ok"] == 1, 5.0)
+            assert abs(_ground_speed_on_the_way(uav) - small.uav.speed_mps) < 1e-6
+        finally:
+            planner.stop()
+
+
+def test_strict_vehicle_never_flies_faster_than_its_speed_limit(small) -> None:
+    """As on PX4, a commanded speed above MPC_XY_VEL_MAX (12 m/s by default) is flown at the limit:
+    a user must raise the limit for the paper's 20 m/s (docs/AUTOPILOTS.md)."""
+    uav = SoftwareUav(small, 1, strict=True)
+    assert uav.command(m2.MAV_CMD_DO_CHANGE_SPEED, 1, 20.0, -1) == OK
+    assert uav.cruise_speed == PX4_XY_VEL_MAX_MPS
+    uav.set_param("MPC_XY_VEL_MAX", 20.0)
+    assert uav.command(m2.MAV_CMD_DO_CHANGE_SPEED, 1, 20.0, -1) == OK
+    assert uav.cruise_speed == 20.0
+
+
+def _fly_service(mission, sim: SimulatedWorld, base_port: int, zport: int, tmp_path, timeout: float = 120):
+    """The planner service, in this process, flying ``sim``'s vehicles to the end; returns it and its summary."""
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+    with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+        vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
+        store = Store(tmp_path / "m.sqlite", mission)
+        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30),
+                             keys=Keys(mission.mission.name))  # fmt: skip
+        result: dict = {}
+        svc.start()
+        t = threading.Thread(target=lambda: result.update(s=svc.run()))
+        t.start()
+        try:
+            t.join(timeout=timeout)
+            svc.wait_landed()
+        finally:
+            svc.stop_event.set()
+            t.join(timeout=10)
+            svc.close()
+            store.close()
+    return svc, result["s"]
+
+
+def test_vehicle_with_a_higher_home_still_flies_the_mission_height_above_its_ground(small, tmp_path) -> None:
+    """UAV 2 stands on ground 30 m above the mission origin: the planner reads its HOME_POSITION
+    and flies it 50 m above that ground (80 m above the origin), where its photos cover a cell."""
+    base, zport = 26120, 27710
+    sim = SimulatedWorld(small, speedup=25, seed=1, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, ground_alt_m=(0.0, 30.0))  # fmt: skip
+    with sim:
+        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+    origin = small.mission.origin.altitude_m
+    assert svc.flight_amsl == {1: origin + 50.0, 2: origin + 80.0}
+    assert s.success
+    caps = [c for c in sim.fleet.captures if c.sysid == 2]
+    assert len(caps) >= 3 and all(abs(c.alt_m - (origin + 80.0)) < 0.5 for c in caps)
+
+
+class _Gcs:
+    """A plain pymavlink ground station on one vehicle's port."""
+
+    def __init__(self, port: int) -> None:
+        self.c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=245, source_component=190)
+        self.c.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def command(self, cmd: int, *p: float, compid: int = 1) -> None:
+        p = tuple(p) + (0.0,) * (7 - len(p))
+        self.c.mav.command_long_send(1, compid, cmd, 0, *p)
+
+    def recv(self, kind: str, timeout: float, cond=lambda m: True):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = self.c.recv_match(type=kind, blocking=True, timeout=0.05)
+            if m is not None and cond(m):
+                return m
+        return None
+
+    def close(self) -> None:
+        self.c.close()
+
+
+def test_strict_vehicle_photographs_only_when_commanded(small) -> None:
+    """Flying over cell centres takes no picture by itself; IMAGE_START_CAPTURE to the camera
+    (component 100) takes one, answered by the camera; DO_SET_CAM_TRIGG_DIST at the cell size
+    then photographs each centre the vehicle reaches."""
+    uav = SoftwareUav(small, 1, port=26130, client=("127.0.0.1", 26131), speedup=10, strict=True, gcs_port=26132)
+    uav.set_param("MPC_XY_VEL_MAX", 20.0)
+    with uav:
+        link = VehicleLink("udpout:127.0.0.1:26130", 1, speed_mps=20.0).start()
+        gcs = _Gcs(26132)  # the GCS link: the API link answers the planner only
+        try:
+            assert gcs.recv("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 100 and m.type == m2.MAV_TYPE_CAMERA)
+            _airborne(uav, link, small.uav.altitude_m)
+            alt = uav.frame.alt0_m + small.uav.altitude_m
+            lat, lon, _ = uav.grid.cell_center_wgs84(0, 1)
+            link.goto(lat, lon, alt)
+            assert _wait(lambda: uav.state().cell == (0, 1) and math.hypot(uav.vx, uav.vy) == 0, 10.0)
+            assert uav.captures == []  # over two centres at 50 m, and no photo
+            gcs.command(m2.MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 1, 0, compid=100)
+            ack = gcs.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_IMAGE_START_CAPTURE)
+            assert ack is not None and ack.result == OK and ack.get_srcComponent() == 100
+            cap = gcs.recv("CAMERA_IMAGE_CAPTURED", 3.0)
+            assert cap is not None and cap.get_srcComponent() == 100 and cap.capture_result == 1
+            assert [(c.row, c.col, c.covers) for c in uav.captures] == [(0, 1, True)]
+            assert link.trigger_distance(100.0, once=False) == OK
+            for cell in ((0, 2), (1, 2)):
+                lat, lon, _ = uav.grid.cell_center_wgs84(*cell)
+                link.goto(lat, lon, alt)
+                assert _wait(lambda c=cell: uav.state().cell == c and math.hypot(uav.vx, uav.vy) == 0, 10.0)
+            assert [(c.row, c.col, c.covers) for c in uav.captures][1:] == [(0, 2, True), (1, 2, True)]
+        finally:
+            gcs.close()
+            link.stop()
+
+
+def test_planner_commands_the_photos_of_a_strict_fleet(small, tmp_path) -> None:
+    """Against vehicles that photograph only on command, the planner arms distance triggering:
+    the mission still reaches both thresholds, and every photo that covers a cell was taken over
+    its centre."""
+    base, zport = 26140, 27720
+    sim = SimulatedWorld(small, speedup=25, seed=2, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True)  # fmt: skip
+    with sim:
+        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+    assert s.success and s.coverage >= 0.8
+    assert all(link.stats["camera_trigger_ok"] >= 1 for link in svc.links.values())
+    covering = [c for c in sim.fleet.captures if c.covers]
+    photographed = sim.fleet.captured_cells | {small.uav.initial_cell}  # the model counts the launch cell
+    assert len(photographed) >= 0.8 * small.area.rows * small.area.cols
+    for c in covering:
+        x, y, _ = sim.fleet[0].frame.to_local(c.lat_deg, c.lon_deg)
+        cx, cy = sim.fleet[0].grid.cell_center_local(c.row, c.col)
+        assert math.hypot(x - cx, y - cy) < 1.0
+
+
+def test_each_port_answers_its_first_client_only(small) -> None:
+    """As PX4 SITL: the API port (14580 + i) serves the first client that talks to it; a second
+    client there is heard but never answered, while the GCS port (18570 + i) and the onboard port
+    (14280 + i) each serve a client of their own."""
+    uav = SoftwareUav(small, 1, port=26150, client=("127.0.0.1", 26151), strict=True, gcs_port=26152,
+                      onboard_port=26153)  # fmt: skip
+    with uav:
+        first, second, gcs, onboard = _Gcs(26150), _Gcs(26150), _Gcs(26152), _Gcs(26153)
+        try:
+            assert first.recv("HEARTBEAT", 3.0, lambda m: m.autopilot == m2.MAV_AUTOPILOT_PX4)
+            for peer in (first, second, gcs, onboard):
+                peer.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            for peer in (first, gcs, onboard):
+                assert peer.recv("AUTOPILOT_VERSION", 3.0) is not None
+            assert second.recv("HEARTBEAT", 1.0) is None  # nothing at all comes back to it
+            assert uav.link_stats.unanswered_messages >= 1
+        finally:
+            for peer in (first, second, gcs, onboard):
+                peer.close()
+
+
+def test_standalone_bridge_and_planner_share_a_strict_vehicle_on_separate_ports(small) -> None:
+    """`planner bridge` on a vehicle's onboard port republishes it on zenoh while the planner
+    commands it on the API port: the telemetry shows it armed by the planner; Ctrl-C stops the
+    bridge cleanly."""
+    zport = 27740
+    uav = SoftwareUav(small, 1, port=26160, client=("127.0.0.1", 26161), strict=True, onboard_port=26162)
+    got: list[Telemetry] = []
+    dec = Decoder()
+    cmd = [sys.executable, "-m", "planner.cli", "bridge", "--mission", str(MISSIONS / "small.toml"), "--vehicles",
+           "udpout:127.0.0.1:26162", "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--zenoh-connect"]  # fmt: skip
+    with uav:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+                sub = session.declare_subscriber(
+                    Keys("small").telemetry(), lambda s: got.append(dec.decode(s.payload.to_bytes(), Telemetry))
+                )
+                assert _wait(lambda: len(got) >= 3, 30.0)
+                link = VehicleLink("udpout:127.0.0.1:26160", 1).start()
+                try:
+                    assert link.arm() == OK
+                    assert _wait(lambda: got[-1] is not None and got[-1].armed, 5.0)
+                finally:
+                    link.stop()
+                sub.undeclare()
+        finally:
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 130 and "Traceback" not in out, out  # Ctrl-C: the CLI's 130, cleanly
+
+
+def test_fleet_keeps_separation_from_launch_to_landing(paper, tmp_path) -> None:
+    """Six strict vehicles launched 30 m apart fly the paper's mission to both thresholds and
+    land, and no two airborne ever come within 20 m horizontally and 5 m vertically at once."""
+    base, zport = 26180, 27750
+    sim = SimulatedWorld(paper, speedup=50, seed=0, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
+    with sim:
+        _, s = _fly_service(paper, sim, base, zport, tmp_path)
+        assert _wait(lambda: all(not v.state().in_air for v in sim.fleet), 30.0)  # all down again
+    sep = sim.separation
+    assert s.success, s.text()
+    assert sep.violations == 0, sep.first_breaches
+    assert sep.samples > 100 and math.isfinite(sep.min_3d_m)
+
+
+def test_queue_slots_and_layers_keep_two_uavs_apart() -> None:
+    """Two UAVs sent to one cell: the first gets the centre, the second a waiting point 42 m
+    away; two UAVs swapping cells pass each other a layer apart."""
+    from planner.airspace import LAYER_M, Move, assign
+
+    same = assign([Move(1, (50.0, 50.0), (1, 1)), Move(2, (250.0, 150.0), (1, 1))], 100.0, 20.0)
+    assert (same[1].x, same[1].y, same[1].centre) == (150.0, 150.0, True)
+    assert not same[2].centre and math.dist((same[2].x, same[2].y), (150.0, 150.0)) > 40
+    swap = assign([Move(1, (150.0, 50.0), (0, 2)), Move(2, (250.0, 50.0), (0, 1))], 100.0, 20.0)
+    assert abs(swap[2].extra_alt_m - swap[1].extra_alt_m) >= LAYER_M
+
+
+def test_connection_strings_printed_by_planner_sim_reach_the_vehicle(small) -> None:
+    """The string `planner sim --strict` prints for pymavlink / MAVProxy gets a PX4 heartbeat and
+    answers a parameter read, as a user pasting it would see."""
+    cmd = [sys.executable, "-m", "planner.cli", "sim", "--mission", str(MISSIONS / "small.toml"), "--strict",
+           "--base-port", "26300", "--base-client-port", "26340", "--zenoh-listen", "tcp/127.0.0.1:27770",
+           "--duration", "30"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = ""
+        for line in proc.stdout:
+            if line.strip().startswith("UAV 1:"):
+                break
+        conn = line.split("pymavlink/MAVProxy/planner ")[1].split(",")[0]
+        assert conn == "udpout:127.0.0.1:26300"
+        c = mavutil.mavlink_connection(conn, source_system=255)
+        try:
+            c.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            hb = None
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and (hb is None or hb.get_srcComponent() != 1):  # not the camera's
+                hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            assert hb is not None and hb.autopilot == m2.MAV_AUTOPILOT_PX4
+            c.mav.param_request_read_send(1, 1, b"MPC_XY_CRUISE", -1)
+            pv = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=5)
+            assert pv is not None and pv.param_id == "MPC_XY_CRUISE" and pv.param_value == PX4_XY_CRUISE_MPS
+        finally:
+            c.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0, out
+
+
+def test_arducopter_takes_off_in_guided_to_an_altitude_above_home(small) -> None:
+    """An ArduCopter personality: HEARTBEAT autopilot 3 in LOITER; NAV_TAKEOFF is refused outside
+    GUIDED; in GUIDED its altitude is above home (20 m up from ground 30 m above the origin); a
+    SET_POSITION_TARGET_GLOBAL_INT is a guided go-to; RTL_ALT reads in centimetres."""
+    from sim_bridge.ardupilot import GUIDED, LOITER, ArduCopterUav
+
+    uav = ArduCopterUav(small, 1, port=26190, client=("127.0.0.1", 26191), strict=True, ground_alt_m=30.0, speedup=10)
+    with uav:
+        gcs = _Gcs(26190)
+        try:
+            hb = gcs.recv("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 1)
+            assert hb.autopilot == m2.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == LOITER
+            gcs.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            assert gcs.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_COMPONENT_ARM_DISARM).result == OK
+            gcs.command(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 20.0)
+            ack = gcs.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_NAV_TAKEOFF)
+            assert ack.result == m2.MAV_RESULT_FAILED  # not in GUIDED
+            gcs.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+            assert gcs.recv("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 1 and m.custom_mode == GUIDED)
+            gcs.command(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 20.0)
+            assert gcs.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_NAV_TAKEOFF).result == OK
+            assert gcs.recv("GLOBAL_POSITION_INT", 20.0, lambda m: m.relative_alt >= 19_900) is not None
+            assert abs(uav.state().agl_m - 20.0) < 0.2 and uav.copter_mode == GUIDED
+            lat, lon, _ = uav.grid.cell_center_wgs84(1, 0)
+            gcs.c.mav.set_position_target_global_int_send(
+                0, 1, 1, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000, round(lat * 1e7), round(lon * 1e7),
+                20.0, 0, 0, 0, 0, 0, 0, 0, 0,
+            )  # fmt: skip
+            assert _wait(lambda: uav.state().cell == (1, 0), 60.0)
+            gcs.c.mav.param_request_read_send(1, 1, b"RTL_ALT", -1)
+            pv = gcs.recv("PARAM_VALUE", 3.0, lambda m: m.param_id == "RTL_ALT")
+            assert pv is not None and pv.param_value == small.uav.altitude_m * 100
+        finally:
+            gcs.close()
+
+
+def test_planner_flies_a_mixed_px4_and_arducopter_fleet(small, tmp_path) -> None:
+    """One PX4 and one ArduCopter vehicle: the planner tells them apart by their HEARTBEAT, puts
+    the ArduCopter in GUIDED for take-off, sets each one's return altitude in its own parameter,
+    and the mission reaches both thresholds."""
+    base, zport = 26210, 27780
+    sim = SimulatedWorld(small, speedup=25, seed=3, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, autopilot="mixed",
+                         launch_spacing_m=30.0)  # fmt: skip
+    with sim:
+        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+        px4, copter = sim.fleet[0], sim.fleet[1]
+        assert svc.links[1].dialect.name == "px4" and svc.links[2].dialect.name == "arducopter"
+        assert svc.links[2].stats["guided_ok"] == 1 and svc.links[1].stats["guided_ok"] == 0
+        assert px4.param("RTL_RETURN_ALT") == 56.0 and copter.param("RTL_ALT") == 6200.0
+    assert s.success, s.text()
+    assert sim.separation.violations == 0, sim.separation.first_breaches
+
+
+def test_strict_fleet_on_a_lossy_link_still_completes(small, tmp_path) -> None:
+    """5 % of MAVLink packets lost both ways, strict vehicles: retries and the per-leg camera
+    trigger still get the small mission to both thresholds, with the separation kept."""
+    base, zport = 26230, 27790
+    sim = SimulatedWorld(small, speedup=10, seed=4, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, drop_rate=0.05,
+                         launch_spacing_m=30.0)  # fmt: skip
+    with sim:
+        _, s = _fly_service(small, sim, base, zport, tmp_path, timeout=240)
+    assert s.success, s.text()
+    assert sim.separation.violations == 0, sim.separation.first_breaches
+
+
+def test_vehicles_without_distance_triggering_are_photographed_by_command(small, tmp_path, monkeypatch, caplog) -> None:
+    """Vehicles that refuse DO_SET_CAM_TRIGG_DIST: one log line each, then the planner sends
+    IMAGE_START_CAPTURE to their cameras at every cell reached, and the mission still completes."""
+    monkeypatch.setattr(SoftwareUav, "_cmd_trigger_distance", lambda self, d, once: m2.MAV_RESULT_UNSUPPORTED)
+    base, zport = 26250, 27800
+    sim = SimulatedWorld(small, speedup=25, seed=5, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
+    with caplog.at_level("WARNING", logger="planner"), sim:
+        _, s = _fly_service(small, sim, base, zport, tmp_path)
+    assert s.success, s.text()
+    lines = [r.getMessage() for r in caplog.records if "no distance triggering" in r.getMessage()]
+    assert sorted(int(t.split()[1].rstrip(":")) for t in lines) == [1, 2]  # once per vehicle
+    assert sum(c.covers for c in sim.fleet.captures) >= 5  # no trigger: each photo was a commanded one
