@@ -411,6 +411,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         strict=args.strict,
         launch_spacing_m=args.launch_spacing,
         autopilot=args.autopilot,
+        prefix=args.key_prefix,
     )
     try:
         world.start()
@@ -443,9 +444,27 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     _setup_logging(args)
     mission = load_mission(args.mission)
     stop = _stop_on_signals()
-    rc = run_bridge(Keys(mission.mission.name), args.vehicles, stop, listen=args.zenoh_listen,
+    rc = run_bridge(Keys(mission.mission.name, args.key_prefix), args.vehicles, stop, listen=args.zenoh_listen,
                     connect=_zenoh_endpoints(args), config_file=args.zenoh_config)  # fmt: skip
     return 130 if stop.is_set() else rc
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    from sim_bridge.bus import ZenohError, open_session
+
+    if not args.listen and not args.zenoh_config:
+        raise CliError("give --listen ENDPOINT (or a --zenoh-config file)")
+    stop = _stop_on_signals()
+    try:
+        session = open_session(listen=args.listen, connect=args.connect, mode="router", config_file=args.zenoh_config)
+    except ZenohError as exc:
+        raise CliError(str(exc)) from None
+    with session:
+        to = f"; connected to {', '.join(args.connect)}" if args.connect else ""
+        print(f"zenoh router {session.zid()} listening on {', '.join(args.listen) or 'its config'}{to}", flush=True)
+        while not stop.wait(0.5):
+            pass
+    return 130
 
 
 def _setup_logging(args: argparse.Namespace) -> None:
@@ -508,7 +527,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     with session:
         service = PlannerService(mission, planner, session, dict(zip(sysids, conns, strict=True)), store, opts,
-                                 keys=Keys(mission.mission.name), stop=stop)  # fmt: skip
+                                 keys=Keys(mission.mission.name, args.key_prefix), stop=stop)  # fmt: skip
         try:
             service.start()
             summary = service.run()
@@ -537,7 +556,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     try:
         summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
-                                stop, autopilot=args.autopilot)  # fmt: skip
+                                stop, autopilot=args.autopilot, key_prefix=args.key_prefix)  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
         raise CliError(str(exc)) from None
     if args.json:
@@ -590,6 +609,16 @@ class _Help(argparse.HelpFormatter):
         return f"{text} (default: %(default)s)"
 
 
+def _key_prefix(text: str) -> str:
+    """A zenoh key prefix: one or more '/'-separated chunks of letters, digits, '-' and '_' (no
+    wildcards), so that it can neither match nor be matched by another mission's keys."""
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*", text):
+        raise argparse.ArgumentTypeError(f"not a key prefix (chunks of letters, digits, - and _ joined by /): {text!r}")
+    return text
+
+
 def _port(text: str) -> int:
     v = _positive_int(text)
     if v > 65535:
@@ -616,6 +645,12 @@ _SHARED: dict[str, dict] = {
         "choices": ["px4", "ardupilot", "mixed"],
         "default": "px4",
         "help": "the simulated vehicles' autopilot personality (mixed: alternating PX4 and ArduCopter)",
+    },
+    "--key-prefix": {
+        "type": _key_prefix,
+        "default": "hdw",
+        "help": "zenoh key prefix of the mission's keys (PREFIX/MISSION/...): missions that share a zenoh "
+        "network need distinct prefixes or mission names",
     },
     "--zenoh": {
         "metavar": "ENDPOINT",
@@ -764,6 +799,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add(sm, "--autopilot")
     sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
     _add_zenoh_args(sm, legacy="--zenoh-listen", extra="--zenoh-connect")
+    _add(sm, "--key-prefix")
     sm.add_argument("--drop-rate", type=_probability, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
     sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds (default: at Ctrl-C)")
     sm.set_defaults(func=_cmd_sim)
@@ -777,6 +813,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default: 1..M)")
     _add_zenoh_args(sv, legacy="--zenoh-connect", extra="--zenoh-listen")
+    _add(sv, "--key-prefix")
     sv.add_argument("--db", metavar="FILE", help="SQLite file of the mission (default: runs/<mission>.sqlite)")
     sv.add_argument("--fresh", action="store_true", help="delete the database first")
     sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")
@@ -802,8 +839,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="pymavlink connection per vehicle, not the planner's (PX4 SITL: udpout:127.0.0.1:14280+i)",
     )
     _add_zenoh_args(br, legacy="--zenoh-connect", extra="--zenoh-listen")
+    _add(br, "--key-prefix")
     _add_log_args(br)
     br.set_defaults(func=_cmd_bridge)
+
+    rt = command("router", "a zenoh router: a site's hub; connected routers join sites (docs/DEPLOYMENT.md)")
+    rt.add_argument("--listen", nargs="*", default=[], metavar="ENDPOINT", help="endpoints to listen on")
+    rt.add_argument("--connect", nargs="*", default=[], metavar="ENDPOINT", help="other routers to connect to")
+    _add(rt, "--zenoh-config")
+    rt.set_defaults(func=_cmd_router)
 
     dm = command("demo", "simulator + bridge + service on a mission, to the end, with a flight plot")
     _add(dm, "--mission", default="paper-default")
@@ -813,6 +857,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add(dm, "--base-port")
     _add(dm, "--zenoh")
     dm.add_argument("--zenoh-port", type=_port, help="deprecated: use --zenoh tcp/127.0.0.1:PORT")
+    _add(dm, "--key-prefix")
     _add(dm, "--autopilot")
     _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
     _add(dm, "--json")

@@ -23,7 +23,7 @@ import numpy as np
 from planner.service import PlannerService, ServiceOptions, Summary
 from planner.store import Store
 from policies.planning import Planner
-from sim_bridge.bus import Keys, open_session
+from sim_bridge.bus import DEFAULT_PREFIX, Keys, open_session
 from sim_bridge.mission import Mission
 
 log = logging.getLogger("planner")
@@ -128,11 +128,12 @@ def run_demo(
     png: Path,
     stop: threading.Event | None = None,
     autopilot: str = "px4",
+    key_prefix: str = DEFAULT_PREFIX,
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator."""
-    keys = Keys(mission.mission.name)
+    keys = Keys(mission.mission.name, key_prefix)
     # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
-    extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot]
+    extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot, "--key-prefix", key_prefix]
     proc = start_simulator(mission_path, speedup, seed, base_port, zenoh, extra)
     try:
         _wait_started(proc)

@@ -1,0 +1,90 @@
+"""Across hosts through zenoh routers: two federated routers stand in for two sites.
+
+The simulator (or the vehicles' bridges) is a client of site A's router, the planner a client of
+site B's; the shipped deploy/*.json5 files are used as written, with only their loopback ports
+moved to free ones. Key prefixes keep two missions apart on one zenoh network.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import MISSIONS, ROOT
+
+from planner.demo import stop_process
+
+SMALL = str(MISSIONS / "small.toml")
+DEPLOY = ROOT / "deploy"
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+
+
+def _config(tmp_path: Path, name: str, port_a: int, port_b: int) -> str:
+    """A deploy/ file with the sites' ports 7501 / 7502 moved to ``port_a`` / ``port_b``."""
+    text = (DEPLOY / name).read_text().replace(":7501", f":{port_a}").replace(":7502", f":{port_b}")
+    out = tmp_path / name
+    out.write_text(text)
+    return str(out)
+
+
+def _planner(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "planner.cli", *args], cwd=ROOT, env=ENV, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+
+
+@pytest.fixture
+def two_sites(tmp_path):
+    """Routers of site A and site B (B connected to A), as `planner router` processes."""
+    a, b = 27951, 27952
+    routers = [_planner("router", "--zenoh-config", _config(tmp_path, f"router-site-{s}.json5", a, b)) for s in "ab"]
+    for r in routers:
+        line = r.stdout.readline()
+        assert line.startswith("zenoh router "), line
+    yield _config(tmp_path, "client-site-a.json5", a, b), _config(tmp_path, "client-site-b.json5", a, b)
+    for r in routers:
+        out = stop_process(r)
+        assert r.returncode == 130, out  # Ctrl-C: stopped cleanly
+
+
+def _fly(site_a: str, site_b: str, base: int, prefix: str, db: Path) -> tuple[subprocess.Popen, subprocess.Popen]:
+    sim = _planner("sim", "--mission", SMALL, "--speedup", "50", "--base-port", str(base), "--base-client-port",
+                   str(base + 40), "--zenoh-config", site_a, "--key-prefix", prefix)  # fmt: skip
+    serve = _planner("serve", "--mission", SMALL, "--json", "--db", str(db), "--zenoh-config", site_b,
+                     "--key-prefix", prefix, "--slot-timeout", "30", "--vehicles",
+                     *[f"udpout:127.0.0.1:{base + i}" for i in range(2)])  # fmt: skip
+    return sim, serve
+
+
+def _summary(serve: subprocess.Popen) -> dict:
+    out, _ = serve.communicate(timeout=180)
+    assert serve.returncode == 0, out[-3000:]
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_simulator_and_planner_at_two_sites_through_routers(two_sites, tmp_path) -> None:
+    """The simulator at site A and the planner at site B see each other only through the two
+    federated routers, and the mission reaches both thresholds."""
+    sim, serve = _fly(*two_sites, base=26500, prefix="hdw", db=tmp_path / "m.sqlite")
+    try:
+        s = _summary(serve)
+    finally:
+        stop_process(sim)
+    assert s["success"] and s["coverage"] >= 0.8 and s["communication"] >= 0.98 and s["lost_vehicles"] == []
+
+
+def test_two_missions_share_the_routers_without_crosstalk(two_sites, tmp_path) -> None:
+    """The same mission flown twice at once on one zenoh network, under two key prefixes: each
+    planner sees only its own fleet and users (same mission name, same system ids), and both
+    missions complete as they would alone."""
+    flights = [_fly(*two_sites, base=26600 + 100 * k, prefix=f"site{k}", db=tmp_path / f"{k}.sqlite") for k in (1, 2)]
+    try:
+        results = [_summary(serve) for _, serve in flights]
+    finally:
+        for sim, _ in flights:
+            stop_process(sim)
+    for s in results:
+        assert s["success"] and s["lost_vehicles"] == [] and 10 <= s["completion_slot"] <= 20
