@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from conftest import MISSIONS, ROOT
 
@@ -14,6 +15,9 @@ from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.mission_raw import MissionRaw  # noqa: E402
 
 from sim_bridge.geo import Grid  # noqa: E402
+
+jsonschema = pytest.importorskip("jsonschema")
+SCHEMA = json.loads((ROOT / "tests" / "qgc_plan.schema.json").read_text())
 from sim_bridge.vehicle import SoftwareUav  # noqa: E402
 
 
@@ -29,6 +33,9 @@ def test_exported_plan_is_accepted_by_mavsdk_and_flies_the_route(small, tmp_path
     assert plan["fileType"] == "Plan" and plan["mission"]["firmwareType"] == 12
     route = [it for it in plan["mission"]["items"] if it["command"] == 16]
     assert len(route) >= 5
+    plans = [json.loads(f.read_text()) for f in files]
+    for pl in plans:
+        jsonschema.validate(pl, SCHEMA)
     mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.WARN)
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     uav = SoftwareUav(small, 1, port=25900, client=("127.0.0.1", 25901))
@@ -75,3 +82,33 @@ def test_export_from_a_service_database(tmp_path) -> None:
         [*cmd, "--db", str(tmp_path / "none.sqlite")], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
     assert p.returncode == 2 and "no such database" in p.stderr
+
+
+def test_exported_plans_carry_what_a_pilot_needs(small, tmp_path) -> None:
+    """Each plan photographs every cell it visits, flies the mission speed from the start, waits at
+    its own launch layer, stays inside the survey area's fence, and tells QGC the real speed.
+
+    Checked against QGroundControl's plan format (tests/qgc_plan.schema.json) and by hand."""
+    from planner.airspace import launch_layer
+    from planner.export import qgc_plan
+
+    grid = Grid.from_mission(small)
+    route = [(0, 1), (0, 2), (1, 2)]
+    plans = [qgc_plan(small, route, index=k) for k in range(2)]
+    for k, plan in enumerate(plans):
+        jsonschema.validate(plan, SCHEMA)
+        items = plan["mission"]["items"]
+        cmds = [it["command"] for it in items]
+        assert cmds == [22, 178] + [16, 2000] * len(route) + [20]
+        assert items[1]["params"][:2] == [1, small.uav.speed_mps]  # ground speed, the mission's
+        assert all(it["params"][2] == 1 for it in items if it["command"] == 2000)  # one photo per cell
+        assert items[0]["Altitude"] == small.uav.altitude_m + launch_layer(k)
+        assert all(it["Altitude"] == small.uav.altitude_m for it in items if it["command"] == 16)
+        assert plan["mission"]["hoverSpeed"] == plan["mission"]["cruiseSpeed"] == small.uav.speed_mps
+        fence = plan["geoFence"]["polygons"][0]
+        assert fence["inclusion"]
+        # the fence is the survey area: its corners map back to the area's corners, within 1 cm
+        w, h = small.area.width_m, small.area.height_m
+        back = [grid.frame.to_local(lat, lon, small.mission.origin.altitude_m)[:2] for lat, lon in fence["polygon"]]
+        assert np.allclose(back, [(0, 0), (w, 0), (w, h), (0, h)], atol=0.01)
+    assert plans[0]["mission"]["items"][0]["Altitude"] != plans[1]["mission"]["items"][0]["Altitude"]
