@@ -65,6 +65,12 @@ class CoverageCommEnv(ParallelEnv):
         """MOMAland convention: the vector reward [coverage, communication]."""
         return self._rew_space
 
+    @property
+    def reward_spaces(self) -> dict[str, spaces.Box]:
+        """MOMAland's ``MOParallelEnv`` attribute: the reward space of every agent, so its
+        wrappers (``LinearizeReward``, ``NormalizeReward``, ``mo_parallel_to_aec``) accept the env."""
+        return {a: self._rew_space for a in self.possible_agents}
+
     def state(self) -> np.ndarray:
         """The global state, for centralised critics (MAPPO, QMIX): the capture map, every UAV's
         cell, take-off flag and energy left, every user's position, data left and presence,

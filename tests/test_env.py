@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from pettingzoo.test import parallel_api_test
 
 from policies.env import CoverageCommEnv, VectorEnv
@@ -127,3 +128,25 @@ def test_parallel_env_factory_passes_pettingzoo_api_test() -> None:
     env = parallel_env("small", seed=0)
     parallel_api_test(env, num_cycles=100)
     assert env.metadata["name"] == "hdwdrl_coverage_comm_v0"
+
+
+def test_momaland_accepts_the_environment(small) -> None:
+    """MOMAland's own API test passes on the environment converted to its AEC form, and its
+    reward wrappers work on it: LinearizeReward turns the vector reward into w . r per agent."""
+    pytest.importorskip("momaland")
+    from momaland.test.api_test import api_test
+    from momaland.utils.conversions import mo_parallel_to_aec
+    from momaland.utils.parallel_wrappers import LinearizeReward
+
+    env = CoverageCommEnv(small, seed=0)
+    assert set(env.reward_spaces) == set(env.possible_agents)
+    api_test(mo_parallel_to_aec(env), num_cycles=200)
+    weights = {a: np.array([0.25, 0.75]) for a in env.possible_agents}
+    vec, lin = CoverageCommEnv(small, seed=3), LinearizeReward(CoverageCommEnv(small, seed=3), weights)
+    (_, info), _ = vec.reset(seed=3), lin.reset(seed=3)
+    for _ in range(8):
+        acts = {a: int(np.flatnonzero(info[a]["action_mask"])[0]) for a in vec.agents}
+        _, r_vec, _, _, info = vec.step(acts)
+        _, r_lin, _, _, _ = lin.step(acts)
+        for a in acts:
+            assert r_lin[a] == pytest.approx(float(weights[a] @ r_vec[a]))
