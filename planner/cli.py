@@ -160,8 +160,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if args.method not in METHODS:  # before torch is imported: a usage error should be instant
         raise CliError(f"--method {args.method} is not a learned method; train one of {', '.join(METHODS)}")
-    from policies import checkpoint
-    from policies.hdwdrl import Config, train
+    from policies.hdwdrl import Config
+    from policies.sweep import VALIDATION_EPISODES as VALIDATION
 
     mission = load_mission(args.mission)
     try:
@@ -178,36 +178,46 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     out = Path(args.out)
-    res = train(mission, cfg, out_dir=out, progress=sys.stderr.isatty() or args.progress)
-    meta = {"trained_episodes": args.episodes, "seed": args.seed, "teacher": res.teacher}
-    pt = checkpoint.save(out / "policy.pt", res.agent, mission, meta)
-    if res.best is not None:
-        checkpoint.save(out / "best.pt", res.best, mission, {**meta, "selected_at_episode": res.best_episode})
-    last = res.episodes[-1]
+    over = {k: getattr(cfg, k) for k in ("episodes", "eval_every", "eval_episodes", "train_until", "teacher")}
+    if args.seeds > 1:
+        from policies.sweep import train_best_of
+
+        seeds = list(range(args.seed, args.seed + args.seeds))
+        run, runs = train_best_of(str(args.mission), args.method, over, seeds, out, jobs=args.jobs,
+                                  backend=args.backend, ray_address=args.ray_address,
+                                  progress=sys.stderr.isatty() or args.progress)  # fmt: skip
+    else:
+        from policies.hdwdrl import train_to_folder
+
+        run, runs = train_to_folder(mission, cfg, out, progress=sys.stderr.isatty() or args.progress), []
     if args.json:
-        print(json.dumps({
-            "mission": mission.mission.name, "method": args.method, "episodes": args.episodes, "seed": args.seed,
-            "slots": res.slots, "wall_s": res.wall_s, "checkpoint": str(pt), "teacher": res.teacher,
-            "best": str(out / "best.pt") if res.best is not None else None, "best_episode": res.best_episode,
-            "last_evaluation": res.evaluations[-1] if res.evaluations else None, "last_episode": last,
-        }, default=float))  # fmt: skip
+        print(json.dumps({**run, "seeds": [r["seed"] for r in runs] or [args.seed],
+                          "validation": {r["seed"]: r["validation"] for r in runs}}, default=float))  # fmt: skip
         return 0
+    for r in runs:
+        v = r["validation"]
+        mark = "  <- kept" if r["seed"] == run["seed"] else ""
+        print(f"seed {r['seed']}: validation ({VALIDATION} episodes) success {v['success_rate']:.0%}, "
+              f"T {v['completion_slot']:.2f}, in {r['wall_s']:.0f} s{mark}")  # fmt: skip
     print(
-        f"trained {args.method} on {mission.mission.name}: {args.episodes} episodes, {res.slots} slots in "
-        f"{res.wall_s:.1f} s ({res.slots / res.wall_s:.0f} slots/s)"
+        f"trained {args.method} on {mission.mission.name}: {args.episodes} episodes, {run['slots']} slots in "
+        f"{run['wall_s']:.1f} s ({run['slots'] / run['wall_s']:.0f} slots/s)"
+        + (f", seed {run['seed']}" if runs else "")
     )
-    if res.teacher != "none":
-        print(f"  taught by the {res.teacher} planner (pre-trained on its episodes, then kept as a margin loss)")
-    if res.evaluations:
-        e = res.evaluations[-1]
+    if run["teacher"] != "none":
+        print(f"  taught by the {run['teacher']} planner (pre-trained on its episodes, then kept as a margin loss)")
+    e = run["last_evaluation"]
+    if e:
         print(
             f"  greedy evaluation: success {e['success_rate']:.0%}, C(T) {e['coverage']:.3f}, "
             f"R(T) {e['communication']:.3f}, T {e['completion_slot']:.1f}"
         )
+    last = run["last_episode"]
     print(f"  last episode: C(T) {last['coverage']:.3f}, R(T) {last['communication']:.3f}, T {last['completion_slot']}")
-    print(f"  checkpoint {pt} (+ .json), log {out / 'episodes.csv'}, TensorBoard {out / 'tb'}")
-    if res.best is not None:
-        print(f"  best greedy evaluation at episode {res.best_episode}: {out / 'best.pt'} (the one to fly)")
+    where = f"{out}/seed<k>/, the kept seed's files copied to {out}" if runs else str(out)
+    print(f"  checkpoints policy.pt / best.pt (+ .npz, .json), episodes.csv, TensorBoard tb/: {where}")
+    if run["best"]:
+        print(f"  best greedy evaluation at episode {run['best_episode']}: {out / 'best.pt'} (the one to fly)")
     return 0
 
 
@@ -682,13 +692,13 @@ def _add_zenoh_args(p: argparse.ArgumentParser, legacy: str, extra: str) -> None
                    help=f"also {verb} these zenoh endpoints (deprecated: use --zenoh-config)")  # fmt: skip
 
 
-def _add_executor_args(p: argparse.ArgumentParser) -> None:
-    """Where training runs go: --jobs, --backend, --ray-address (compare and sweep)."""
+def _add_executor_args(p: argparse.ArgumentParser, backend: str = "auto") -> None:
+    """Where training runs go: --jobs, --backend, --ray-address (train's seeds, compare, sweep)."""
     p.add_argument("--jobs", type=_positive_int, default=2, help="runs in parallel (local Ray CPUs or processes)")
     p.add_argument(
         "--backend",
         choices=["auto", "ray", "pool"],
-        default="auto",
+        default=backend,
         help="auto: Ray when installed (pip install '.[ray]'), else a process pool; the results are the same",
     )
     p.add_argument("--ray-address", metavar="ADDR", help="a running Ray cluster (ray://head:10001)")
@@ -759,6 +769,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="reference planner to learn from first (default auto: the mission's best reference planner; "
         "none: the paper's learner, as in planner compare); docs/PAPER.md",
     )
+    tr.add_argument(
+        "--seeds",
+        type=_positive_int,
+        default=2,
+        help="independent runs, seeds SEED..SEED+N-1, trained in parallel; the one with the best T on validation "
+        "episodes of their own is kept (1: a single run)",
+    )
+    _add_executor_args(tr, backend="pool")  # two runs: not worth starting Ray for
     tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
     _add(tr, "--json")
     tr.set_defaults(func=_cmd_train)

@@ -750,3 +750,22 @@ def train(
     result.wall_s = time.perf_counter() - t0
     result.slots = learner.slots
     return result
+
+
+def train_to_folder(mission: Mission, cfg: Config, out: Path, progress: bool = False) -> dict:
+    """:func:`train`, then ``policy.pt`` (the last agent) and ``best.pt`` (the best evaluated one)
+    in ``out``; returns the run's summary (what ``planner train`` prints)."""
+    from policies import checkpoint
+
+    res = train(mission, cfg, out_dir=out, progress=progress)
+    meta = {"trained_episodes": cfg.episodes, "seed": cfg.seed, "teacher": res.teacher}
+    pt = checkpoint.save(out / "policy.pt", res.agent, mission, meta)
+    best = None
+    if res.best is not None:
+        best = checkpoint.save(out / "best.pt", res.best, mission, {**meta, "selected_at_episode": res.best_episode})
+    return {
+        "mission": mission.mission.name, "method": cfg.method, "episodes": cfg.episodes, "seed": cfg.seed,
+        "slots": res.slots, "wall_s": res.wall_s, "checkpoint": str(pt), "teacher": res.teacher,
+        "best": str(best) if best else None, "best_episode": res.best_episode,
+        "last_evaluation": res.evaluations[-1] if res.evaluations else None, "last_episode": res.episodes[-1],
+    }  # fmt: skip

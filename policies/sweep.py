@@ -285,3 +285,68 @@ def format_summary(s: dict[str, Any]) -> str:
         per = " ".join("-" if not np.isfinite(x) else f"{x:.2f}" for x in row["T_per_seed"])
         lines.append(f"| {row['label']} | {row['success_rate']:.3f} | {t} | {per} | {row['wall_s']:.0f} |")
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- best of several seeds
+#: Episodes that choose among training seeds: neither a training, an evaluation nor a test seed.
+VALIDATION_SEED = 7777
+VALIDATION_EPISODES = 100
+
+
+def _train_seed(task: tuple[str, str, dict[str, Any], int, str]) -> dict[str, Any]:
+    """One seed of ``train_best_of``: train into its folder, then validate its best checkpoint."""
+    import torch
+
+    from policies import checkpoint
+    from policies.hdwdrl import train_to_folder
+    from policies.policy import LearnedPlanner
+    from policies.rollout import run_episodes
+
+    torch.set_num_threads(1)
+    mission_path, method, over, seed, out = task
+    mission = load_mission(mission_path)
+    cfg = Config.from_mission(mission, method, seed=seed, **over)
+    run = train_to_folder(mission, cfg, Path(out))
+    agent, _ = checkpoint.load_policy(run["best"] or run["checkpoint"], mission)
+    run["validation"] = run_episodes(
+        mission, LearnedPlanner(agent, mission), VALIDATION_EPISODES, VALIDATION_SEED
+    ).means()
+    return run
+
+
+def _validation_key(run: dict[str, Any]) -> tuple[float, float]:
+    v = run["validation"]
+    t = v["completion_slot"]
+    return (v["success_rate"], -t if np.isfinite(t) else -np.inf)
+
+
+def train_best_of(
+    mission_path: str,
+    method: str,
+    overrides: dict[str, Any],
+    seeds: list[int],
+    out: Path,
+    jobs: int = 2,
+    backend: str = "auto",
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Train one policy per seed (in parallel), keep the one with the best validation T.
+
+    Each run goes to ``out/seed<k>``; the chosen run's ``best.*`` and ``policy.*`` files are
+    copied into ``out`` and ``out/seeds.json`` lists every run with its validation figures
+    (``VALIDATION_EPISODES`` episodes of ``VALIDATION_SEED``). Returns (chosen run, all runs).
+    """
+    import shutil
+
+    tasks = [(mission_path, method, overrides, s, str(out / f"seed{s}")) for s in seeds]
+    runs = execute(_train_seed, tasks, jobs=jobs, backend=backend, ray_address=ray_address, progress=progress,
+                   desc="seeds")  # fmt: skip
+    chosen = max(runs, key=_validation_key)
+    for name in ("best", "policy"):
+        for ext in (".pt", ".npz", ".json"):
+            src = out / f"seed{chosen['seed']}" / f"{name}{ext}"
+            if src.exists():
+                shutil.copyfile(src, out / f"{name}{ext}")
+    (out / "seeds.json").write_text(json.dumps({"chosen_seed": chosen["seed"], "runs": runs}, indent=1, default=float))
+    return chosen, runs

@@ -122,9 +122,15 @@ def test_train_and_evaluate_from_the_command_line(tmp_path) -> None:
     assert "taught by the " in p.stdout
     assert json.loads((out / "policy.json").read_text())["teacher"] in TEACHER_CANDIDATES
     assert (out / "policy.pt").exists() and (out / "policy.json").exists()
-    rows = (out / "episodes.csv").read_text().splitlines()
+    # two seeds by default (1 and 2), trained in parallel; the better on validation is kept
+    kept = json.loads((out / "seeds.json").read_text())
+    assert sorted(r["seed"] for r in kept["runs"]) == [1, 2] and f"seed {kept['chosen_seed']}: " in p.stdout
+    assert json.loads((out / "best.json").read_text())["seed"] == kept["chosen_seed"]
+    best_t = min(r["validation"]["completion_slot"] for r in kept["runs"])
+    assert next(r for r in kept["runs"] if r["seed"] == kept["chosen_seed"])["validation"]["completion_slot"] == best_t
+    rows = (out / "seed1" / "episodes.csv").read_text().splitlines()
     assert len(rows) == 4 and "epsilon" in rows[0] and "alpha" in rows[0] and "loss_q" in rows[0]
-    assert list((out / "tb").glob("events.out.tfevents.*"))
+    assert list((out / "seed2" / "tb").glob("events.out.tfevents.*"))
     p = _planner("evaluate", "--mission", small, "--policy", str(out / "policy.pt"), "--episodes", "4", "--json")
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
