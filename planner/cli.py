@@ -173,7 +173,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             eval_every=args.eval_every,
             eval_episodes=args.eval_episodes,
             train_until=args.train_until,
-            teacher=args.teacher,
+            teacher="auto" if args.teacher == "both" else args.teacher,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -183,7 +183,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         from policies.sweep import train_best_of
 
         seeds = list(range(args.seed, args.seed + args.seeds))
-        run, runs = train_best_of(str(args.mission), args.method, over, seeds, out, jobs=args.jobs,
+        # "both": every other run learns from scratch (the paper's learner) instead of from the teacher
+        teachers = ["auto" if k % 2 == 0 else "none" for k in range(args.seeds)] if args.teacher == "both" else None
+        overs = [{**over, "teacher": teachers[k]} if teachers else over for k in range(args.seeds)]
+        run, runs = train_best_of(str(args.mission), args.method, overs, seeds, out, jobs=args.jobs,
                                   backend=args.backend, ray_address=args.ray_address,
                                   progress=sys.stderr.isatty() or args.progress)  # fmt: skip
     else:
@@ -197,7 +200,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     for r in runs:
         v = r["validation"]
         mark = "  <- kept" if r["seed"] == run["seed"] else ""
-        print(f"seed {r['seed']}: validation ({VALIDATION} episodes) success {v['success_rate']:.0%}, "
+        how = f"teacher {r['teacher']}" if r["teacher"] != "none" else "no teacher"
+        print(f"seed {r['seed']} ({how}): validation ({VALIDATION} episodes) success {v['success_rate']:.0%}, "
               f"T {v['completion_slot']:.2f}, in {r['wall_s']:.0f} s{mark}")  # fmt: skip
     print(
         f"trained {args.method} on {mission.mission.name}: {args.episodes} episodes, {run['slots']} slots in "
@@ -764,10 +768,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--teacher",
-        choices=["auto", "none", *TEACHER_CANDIDATES],
-        default="auto",
-        help="reference planner to learn from first (default auto: the mission's best reference planner; "
-        "none: the paper's learner, as in planner compare); docs/PAPER.md",
+        choices=["both", "auto", "none", *TEACHER_CANDIDATES],
+        default="both",
+        help="reference planner to learn from first: auto, the mission's best one; none, the paper's learner "
+        "(as in planner compare); both: with --seeds, every other run without a teacher (docs/PAPER.md)",
     )
     tr.add_argument(
         "--seeds",

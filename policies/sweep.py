@@ -323,7 +323,7 @@ def _validation_key(run: dict[str, Any]) -> tuple[float, float]:
 def train_best_of(
     mission_path: str,
     method: str,
-    overrides: dict[str, Any],
+    overrides: list[dict[str, Any]],
     seeds: list[int],
     out: Path,
     jobs: int = 2,
@@ -333,13 +333,16 @@ def train_best_of(
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Train one policy per seed (in parallel), keep the one with the best validation T.
 
+    ``overrides[k]`` are the Config settings of the run with ``seeds[k]`` (runs may differ in
+    more than their seed, e.g. one with a teacher and one without).
+
     Each run goes to ``out/seed<k>``; the chosen run's ``best.*`` and ``policy.*`` files are
     copied into ``out`` and ``out/seeds.json`` lists every run with its validation figures
     (``VALIDATION_EPISODES`` episodes of ``VALIDATION_SEED``). Returns (chosen run, all runs).
     """
     import shutil
 
-    tasks = [(mission_path, method, overrides, s, str(out / f"seed{s}")) for s in seeds]
+    tasks = [(mission_path, method, over, s, str(out / f"seed{s}")) for over, s in zip(overrides, seeds, strict=True)]
     runs = execute(_train_seed, tasks, jobs=jobs, backend=backend, ray_address=ray_address, progress=progress,
                    desc="seeds")  # fmt: skip
     chosen = max(runs, key=_validation_key)

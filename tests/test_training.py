@@ -118,13 +118,16 @@ def test_train_and_evaluate_from_the_command_line(tmp_path) -> None:
         "3",
     )
     assert p.returncode == 0, p.stderr
-    # by default it learns from the mission's best reference planner first, and says which
-    assert "taught by the " in p.stdout
-    assert json.loads((out / "policy.json").read_text())["teacher"] in TEACHER_CANDIDATES
-    assert (out / "policy.pt").exists() and (out / "policy.json").exists()
-    # two seeds by default (1 and 2), trained in parallel; the better on validation is kept
+    # by default two seeds: the first learns from the mission's best reference planner (and says
+    # which), the second from scratch; the kept one's checkpoint records how it was trained
     kept = json.loads((out / "seeds.json").read_text())
-    assert sorted(r["seed"] for r in kept["runs"]) == [1, 2] and f"seed {kept['chosen_seed']}: " in p.stdout
+    teachers = {r["seed"]: r["teacher"] for r in kept["runs"]}
+    assert teachers[1] in TEACHER_CANDIDATES and teachers[2] == "none"
+    assert f"seed 1 (teacher {teachers[1]})" in p.stdout and "seed 2 (no teacher)" in p.stdout
+    assert json.loads((out / "policy.json").read_text())["teacher"] == teachers[kept["chosen_seed"]]
+    assert (out / "policy.pt").exists() and (out / "policy.json").exists()
+    # the two seeds (1 and 2) trained in parallel; the better on validation is kept
+    assert sorted(r["seed"] for r in kept["runs"]) == [1, 2] and "<- kept" in p.stdout
     assert json.loads((out / "best.json").read_text())["seed"] == kept["chosen_seed"]
     best_t = min(r["validation"]["completion_slot"] for r in kept["runs"])
     assert next(r for r in kept["runs"] if r["seed"] == kept["chosen_seed"])["validation"]["completion_slot"] == best_t
