@@ -532,7 +532,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         if done is not None:
             raise CliError(f"{db}: that mission was completed at slot {done}; --fresh to fly it again")
         raise CliError(f"{db} holds a mission flown to slot {last}: --resume to continue it, --fresh to start over")
-    opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout)
+    opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout,
+                          tlog_dir=str(db.parent), tlog_append=args.resume)  # fmt: skip
     try:
         session = open_session(connect=_zenoh_endpoints(args), listen=args.zenoh_listen, config_file=args.zenoh_config)
     except ZenohError as exc:

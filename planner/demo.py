@@ -140,7 +140,7 @@ def run_demo(
         with open_session(connect=[_endpoint(zenoh)]) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
             store = Store(db, mission)
-            opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0)
+            opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0, tlog_dir=str(Path(db).parent))
             service = PlannerService(mission, planner, session, vehicles, store, opts, keys=keys, stop=stop)
             try:
                 service.start()

@@ -20,10 +20,12 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import struct
 import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
+from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 from pymavlink import mavutil
@@ -78,8 +80,15 @@ class VehicleLink:
         ack_timeout_s: float = 0.5,
         retries: int = 3,
         speed_mps: float = -1.0,
+        tlog: str | Path | None = None,
+        tlog_append: bool = False,
     ) -> None:
         self.connection = connection
+        # A telemetry log of the link (both directions), readable by MAVExplorer and QGroundControl.
+        self.tlog = Path(tlog) if tlog is not None else None
+        self.tlog_append = tlog_append
+        self._tlog_lock = threading.Lock()
+        self._tlog_file = None
         self.speed_mps = speed_mps  # ground speed of every guided target; -1 = the vehicle's default
         self.target = target_sysid
         self.source_system = source_system
@@ -111,6 +120,11 @@ class VehicleLink:
             self.connection, source_system=self.source_system, source_component=mav.MAV_COMP_ID_MISSIONPLANNER
         )
         self._conn.mav.robust_parsing = True
+        if self.tlog is not None:
+            self.tlog.parent.mkdir(parents=True, exist_ok=True)
+            self._tlog_file = open(self.tlog, "ab" if self.tlog_append else "wb")  # noqa: SIM115 - closed in stop()
+            self._conn.message_hooks.append(lambda _conn, msg: self._log(msg))  # what arrives
+            self._conn.mav.set_send_callback(lambda msg, *_: self._log(msg))  # and what the planner sends
         self._conn.message_hooks.append(self._observe)
         self._thread = threading.Thread(target=self._run, name=f"link {self.target}", daemon=True)
         self._thread.start()
@@ -122,6 +136,19 @@ class VehicleLink:
             self._thread.join(timeout=3.0)
         if self._conn is not None:
             self._conn.close()
+            with self._tlog_lock:
+                if self._tlog_file is not None:
+                    self._tlog_file.close()
+
+    def _log(self, msg) -> None:
+        """One message into the tlog, in the format QGroundControl and MAVProxy write: 8-byte
+        big-endian microseconds since the epoch, then the MAVLink frame as it was on the wire."""
+        if msg.get_type() == "BAD_DATA":
+            return
+        with self._tlog_lock:
+            f = self._tlog_file
+            if f is not None and not f.closed:
+                f.write(struct.pack(">Q", int(time.time() * 1e6) & ~3) + bytes(msg.get_msgbuf()))
 
     def _observe(self, conn, msg) -> None:
         """pymavlink calls this for every message it decodes, whichever wait consumed it."""

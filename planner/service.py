@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -53,6 +54,8 @@ class ServiceOptions:
     slot_timeout_s: float | None = None  # sync=sim: give up waiting for the simulator after this
     max_slots: int | None = None  # default: the energy budget's slots
     land_timeout_s: float = 60.0
+    tlog_dir: str | None = None  # a <mission>-uav<sysid>.tlog per vehicle here (None: no flight logs)
+    tlog_append: bool = False  # a resumed mission adds to its logs
 
 
 @dataclass
@@ -113,7 +116,12 @@ class PlannerService:
         self.state = MissionState(mission, list(vehicles))
         self.decider = Decider(mission, planner)  # any planner; a trained agent flies greedily
         self.store = store
-        self.links = {s: VehicleLink(conn, s, speed_mps=mission.uav.speed_mps) for s, conn in vehicles.items()}
+        d = self.opt.tlog_dir
+        logs = {s: Path(d) / f"{mission.mission.name}-uav{s}.tlog" if d else None for s in vehicles}
+        self.links = {
+            s: VehicleLink(conn, s, speed_mps=mission.uav.speed_mps, tlog=logs[s], tlog_append=self.opt.tlog_append)
+            for s, conn in vehicles.items()
+        }
         self.intake = Intake(session, self.keys)
         self.stop_event = stop or threading.Event()
         self.rtl: set[int] = set()

@@ -12,6 +12,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from conftest import MISSIONS, ROOT, wait_for_slot
 
 from planner.demo import start_simulator, stop_process
@@ -178,3 +179,26 @@ def test_mission_that_does_not_match_the_policy_is_refused(tmp_path) -> None:
                        cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert p.returncode == 2
     assert len(p.stderr.strip().splitlines()) == 1 and "trained on mission 'paper-default'" in p.stderr
+
+
+@pytest.mark.parametrize("sim_small", [(26800, 28060, 0)], indirect=True)
+def test_served_mission_writes_a_flight_log_per_vehicle(sim_small, tmp_path) -> None:
+    """Next to its database the service leaves one .tlog per vehicle, as QGroundControl and
+    MAVProxy write them: pymavlink reads back the vehicle's heartbeats and positions and the
+    planner's own commands, in time order."""
+    from pymavlink import mavutil
+
+    base, zport, _ = sim_small
+    s = finish(serve(SMALL, base, zport, tmp_path / "m.sqlite"))
+    assert s["success"]
+    for sysid in (1, 2):
+        log = mavutil.mavlink_connection(str(tmp_path / f"small-uav{sysid}.tlog"))
+        seen: dict[tuple[str, int], int] = {}
+        stamps = []
+        while (m := log.recv_match()) is not None:
+            seen[(m.get_type(), m.get_srcSystem())] = seen.get((m.get_type(), m.get_srcSystem()), 0) + 1
+            stamps.append(m._timestamp)
+        assert seen.get(("HEARTBEAT", sysid), 0) >= 3 and seen.get(("GLOBAL_POSITION_INT", sysid), 0) >= 10
+        planner_sent = {t for (t, src), n in seen.items() if src != sysid}
+        assert {"HEARTBEAT", "COMMAND_LONG"} <= planner_sent or {"HEARTBEAT", "COMMAND_INT"} <= planner_sent
+        assert stamps == sorted(stamps) and stamps[-1] - stamps[0] > 1.0
