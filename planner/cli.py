@@ -125,6 +125,26 @@ def _demo_endpoint(args: argparse.Namespace) -> str:
     return args.zenoh or DEFAULT_ZENOH
 
 
+def _signing(args: argparse.Namespace) -> str | None:
+    """The MAVLink 2 signing passphrase: --signing-key, else the environment (so that it need not
+    appear on a command line other users can read), else None (no signing)."""
+    import os
+
+    from sim_bridge.mavlink_link import SIGNING_ENV
+
+    p = getattr(args, "signing_key", None) or os.environ.get(SIGNING_ENV) or None
+    if p is not None and len(p) < 8:
+        raise CliError("a signing passphrase needs at least 8 characters")
+    return p
+
+
+def _signing_key(args: argparse.Namespace) -> bytes | None:
+    from sim_bridge.mavlink_link import signing_key
+
+    p = _signing(args)
+    return None if p is None else signing_key(p)
+
+
 def _stop_on_signals():
     """An Event set by Ctrl-C (SIGINT) or a service manager's SIGTERM: long-running commands stop
     cleanly (vehicles sent home, sessions closed) and exit 130."""
@@ -426,6 +446,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         launch_spacing_m=args.launch_spacing,
         autopilot=args.autopilot,
         prefix=args.key_prefix,
+        signing_key=_signing_key(args),
     )
     try:
         world.start()
@@ -459,7 +480,8 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     mission = load_mission(args.mission)
     stop = _stop_on_signals()
     rc = run_bridge(Keys(mission.mission.name, args.key_prefix), args.vehicles, stop, listen=args.zenoh_listen,
-                    connect=_zenoh_endpoints(args), config_file=args.zenoh_config)  # fmt: skip
+                    connect=_zenoh_endpoints(args), config_file=args.zenoh_config,
+                    signing_key=_signing_key(args))  # fmt: skip
     return 130 if stop.is_set() else rc
 
 
@@ -533,7 +555,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             raise CliError(f"{db}: that mission was completed at slot {done}; --fresh to fly it again")
         raise CliError(f"{db} holds a mission flown to slot {last}: --resume to continue it, --fresh to start over")
     opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout,
-                          tlog_dir=str(db.parent), tlog_append=args.resume)  # fmt: skip
+                          tlog_dir=str(db.parent), tlog_append=args.resume,
+                          signing_key=_signing_key(args))  # fmt: skip
     try:
         session = open_session(connect=_zenoh_endpoints(args), listen=args.zenoh_listen, config_file=args.zenoh_config)
     except ZenohError as exc:
@@ -571,7 +594,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     try:
         summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
-                                stop, autopilot=args.autopilot, key_prefix=args.key_prefix)  # fmt: skip
+                                stop, autopilot=args.autopilot, key_prefix=args.key_prefix,
+                                signing=_signing(args))  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
         raise CliError(str(exc)) from None
     if args.json:
@@ -660,6 +684,12 @@ _SHARED: dict[str, dict] = {
         "choices": ["px4", "ardupilot", "mixed"],
         "default": "px4",
         "help": "the simulated vehicles' autopilot personality (mixed: alternating PX4 and ArduCopter)",
+    },
+    "--signing-key": {
+        "metavar": "PASSPHRASE",
+        "help": "MAVLink 2 signing: vehicles refuse (and count) unsigned or wrongly signed frames, the service "
+        "signs all it sends; the key is the passphrase's SHA-256 as MAVProxy's `signing setup` makes it "
+        "(default: $PLANNER_SIGNING_KEY, or no signing)",
     },
     "--key-prefix": {
         "type": _key_prefix,
@@ -823,6 +853,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
     _add_zenoh_args(sm, legacy="--zenoh-listen", extra="--zenoh-connect")
     _add(sm, "--key-prefix")
+    _add(sm, "--signing-key")
     sm.add_argument("--drop-rate", type=_probability, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
     sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds (default: at Ctrl-C)")
     sm.set_defaults(func=_cmd_sim)
@@ -837,6 +868,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default: 1..M)")
     _add_zenoh_args(sv, legacy="--zenoh-connect", extra="--zenoh-listen")
     _add(sv, "--key-prefix")
+    _add(sv, "--signing-key")
     sv.add_argument("--db", metavar="FILE", help="SQLite file of the mission (default: runs/<mission>.sqlite)")
     sv.add_argument("--fresh", action="store_true", help="delete the database first")
     sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")
@@ -863,6 +895,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_zenoh_args(br, legacy="--zenoh-connect", extra="--zenoh-listen")
     _add(br, "--key-prefix")
+    _add(br, "--signing-key")
     _add_log_args(br)
     br.set_defaults(func=_cmd_bridge)
 
@@ -881,6 +914,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add(dm, "--zenoh")
     dm.add_argument("--zenoh-port", type=_port, help="deprecated: use --zenoh tcp/127.0.0.1:PORT")
     _add(dm, "--key-prefix")
+    _add(dm, "--signing-key")
     _add(dm, "--autopilot")
     _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
     _add(dm, "--json")

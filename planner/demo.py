@@ -24,6 +24,7 @@ from planner.service import PlannerService, ServiceOptions, Summary
 from planner.store import Store
 from policies.planning import Planner
 from sim_bridge.bus import DEFAULT_PREFIX, Keys, open_session
+from sim_bridge.mavlink_link import SIGNING_ENV, signing_key
 from sim_bridge.mission import Mission
 
 log = logging.getLogger("planner")
@@ -35,12 +36,14 @@ def _endpoint(zenoh: int | str) -> str:
 
 
 def start_simulator(mission_path: str, speedup: float, seed: int, base_port: int, zenoh: int | str,
-                    extra: list[str] | None = None) -> subprocess.Popen:  # fmt: skip
+                    extra: list[str] | None = None, signing: str | None = None) -> subprocess.Popen:  # fmt: skip
     """``planner sim`` in its own process, listening on ``zenoh`` (an endpoint, or a loopback port)."""
     cmd = [sys.executable, "-m", "planner.cli", "sim", "--mission", str(mission_path), "--speedup", f"{speedup:g}",
            "--seed", str(seed), "--base-port", str(base_port), "--base-client-port", str(base_port + 1000),
            "--zenoh", _endpoint(zenoh), *(extra or [])]  # fmt: skip
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if signing is not None:  # the passphrase by environment, never on a command line others can read
+        env[SIGNING_ENV] = signing
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
 
@@ -129,18 +132,20 @@ def run_demo(
     stop: threading.Event | None = None,
     autopilot: str = "px4",
     key_prefix: str = DEFAULT_PREFIX,
+    signing: str | None = None,
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator."""
     keys = Keys(mission.mission.name, key_prefix)
     # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
     extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot, "--key-prefix", key_prefix]
-    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh, extra)
+    proc = start_simulator(mission_path, speedup, seed, base_port, zenoh, extra, signing=signing)
     try:
         _wait_started(proc)
         with open_session(connect=[_endpoint(zenoh)]) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
             store = Store(db, mission)
-            opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0, tlog_dir=str(Path(db).parent))
+            opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0, tlog_dir=str(Path(db).parent),
+                                  signing_key=None if signing is None else signing_key(signing))  # fmt: skip
             service = PlannerService(mission, planner, session, vehicles, store, opts, keys=keys, stop=stop)
             try:
                 service.start()

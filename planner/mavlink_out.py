@@ -30,6 +30,8 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 from pymavlink import mavutil
 
+from sim_bridge.mavlink_link import setup_signing
+
 log = logging.getLogger(__name__)
 mav = mavutil.mavlink
 PLANNER_SYSID = 190
@@ -82,11 +84,13 @@ class VehicleLink:
         speed_mps: float = -1.0,
         tlog: str | Path | None = None,
         tlog_append: bool = False,
+        signing_key: bytes | None = None,
     ) -> None:
         self.connection = connection
         # A telemetry log of the link (both directions), readable by MAVExplorer and QGroundControl.
         self.tlog = Path(tlog) if tlog is not None else None
         self.tlog_append = tlog_append
+        self.signing_key = signing_key  # MAVLink 2 signing: everything sent is signed with it
         self._tlog_lock = threading.Lock()
         self._tlog_file = None
         self.speed_mps = speed_mps  # ground speed of every guided target; -1 = the vehicle's default
@@ -120,6 +124,8 @@ class VehicleLink:
             self.connection, source_system=self.source_system, source_component=mav.MAV_COMP_ID_MISSIONPLANNER
         )
         self._conn.mav.robust_parsing = True
+        if self.signing_key is not None:  # frames not signed with the key arrive as BAD_DATA (counted)
+            setup_signing(self._conn.mav, self.signing_key, sign_outgoing=True)
         if self.tlog is not None:
             self.tlog.parent.mkdir(parents=True, exist_ok=True)
             self._tlog_file = open(self.tlog, "ab" if self.tlog_append else "wb")  # noqa: SIM115 - closed in stop()

@@ -56,6 +56,7 @@ class ServiceOptions:
     land_timeout_s: float = 60.0
     tlog_dir: str | None = None  # a <mission>-uav<sysid>.tlog per vehicle here (None: no flight logs)
     tlog_append: bool = False  # a resumed mission adds to its logs
+    signing_key: bytes | None = None  # MAVLink 2 signing of every command (sim_bridge.mavlink_link.signing_key)
 
 
 @dataclass
@@ -118,10 +119,8 @@ class PlannerService:
         self.store = store
         d = self.opt.tlog_dir
         logs = {s: Path(d) / f"{mission.mission.name}-uav{s}.tlog" if d else None for s in vehicles}
-        self.links = {
-            s: VehicleLink(conn, s, speed_mps=mission.uav.speed_mps, tlog=logs[s], tlog_append=self.opt.tlog_append)
-            for s, conn in vehicles.items()
-        }
+        link = dict(speed_mps=mission.uav.speed_mps, tlog_append=self.opt.tlog_append, signing_key=self.opt.signing_key)
+        self.links = {s: VehicleLink(conn, s, tlog=logs[s], **link) for s, conn in vehicles.items()}
         self.intake = Intake(session, self.keys)
         self.stop_event = stop or threading.Event()
         self.rtl: set[int] = set()

@@ -28,6 +28,7 @@ import os
 
 os.environ["MAVLINK20"] = "1"  # must precede any pymavlink import (mavutil reads it once)
 
+import hashlib
 import random
 import socket
 import time
@@ -43,6 +44,32 @@ _HEADER_V2 = 10
 _HEADER_V1 = 6
 _SIGNATURE_LEN = 13
 _MAX_DATAGRAMS_PER_POLL = 512  # bounds the work of one poll so a flood cannot starve the flight loop
+SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing counts time from 2015-01-01, in 10 us units
+#: Where `planner` commands read the signing passphrase when --signing-key is not given.
+SIGNING_ENV = "PLANNER_SIGNING_KEY"
+#: Messages a signing system still accepts unsigned: RADIO_STATUS, which radios inject themselves.
+UNSIGNED_ALLOWED = frozenset({109})
+
+
+def signing_key(passphrase: str) -> bytes:
+    """The 32-byte MAVLink 2 signing key of a passphrase: its SHA-256, as MAVProxy's
+    ``signing setup`` derives it, so a vehicle set up from MAVProxy and this project agree."""
+    return hashlib.sha256(passphrase.encode()).digest()
+
+
+def signing_timestamp() -> int:
+    """Now, in MAVLink 2 signing's units (10 us since 2015-01-01)."""
+    return int((time.time() - SIGNING_EPOCH_S) * 100_000)
+
+
+def setup_signing(mav: mavlink2.MAVLink, key: bytes, sign_outgoing: bool) -> None:
+    """Sign what ``mav`` packs (if ``sign_outgoing``) and refuse what it decodes unsigned or
+    wrongly signed (pymavlink raises "Invalid signature"), RADIO_STATUS excepted."""
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = sign_outgoing
+    mav.signing.timestamp = signing_timestamp()
+    mav.signing.link_id = 0
+    mav.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id in UNSIGNED_ALLOWED
 
 
 @dataclass
@@ -58,6 +85,7 @@ class LinkStats:
     tx_dropped: int = 0  # simulated loss, outbound
     tx_errors: int = 0  # sendto failures (no route, buffer full): the datagram is lost like on a radio
     unanswered_messages: int = 0  # one_client: heard from an address other than the partner
+    refused_unsigned: int = 0  # with a signing key: frames unsigned or wrongly signed, ignored
 
 
 @dataclass
@@ -132,6 +160,7 @@ class MavlinkLink:
         peer_timeout_s: float = 10.0,
         clock=time.monotonic,
         one_client: bool = False,
+        signing_key: bytes | None = None,
     ) -> None:
         if not 0.0 <= drop_rate < 1.0:
             raise ValueError(f"drop_rate must be in [0, 1), got {drop_rate}")
@@ -144,8 +173,11 @@ class MavlinkLink:
         self.stats = LinkStats()
         self.one_client = one_client
         self.partner: Address | None = None  # one_client: the address the link locked onto
+        self.signing_key = signing_key  # MAVLink 2 signing: sign every frame, refuse unsigned ones
         self._decoder = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._decoder.robust_parsing = True
+        if signing_key is not None:
+            setup_signing(self._decoder, signing_key, sign_outgoing=False)
         self._peers: dict[Address, Peer] = {}
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -160,7 +192,10 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------ plumbing
     def _encoder(self) -> mavlink2.MAVLink:
-        return mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        enc = mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        if self.signing_key is not None:
+            setup_signing(enc, self.signing_key, sign_outgoing=True)
+        return enc
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -205,8 +240,11 @@ class MavlinkLink:
         for frame in frames:
             try:
                 msg = self._decoder.decode(bytearray(frame))
-            except Exception:  # MAVError, struct / value errors from a hostile payload: all just bad input
-                self.stats.malformed += 1
+            except Exception as exc:  # MAVError, struct / value errors from a hostile payload: all just bad input
+                if self.signing_key is not None and "signature" in str(exc):
+                    self.stats.refused_unsigned += 1  # an unsigned or forged command: not obeyed, not answered
+                else:
+                    self.stats.malformed += 1
                 continue
             if isinstance(msg, mavlink2.MAVLink_bad_data):
                 self.stats.malformed += 1

@@ -144,8 +144,10 @@ class SimulatedWorld:
         ground_alt_m: tuple[float, ...] | None = None,
         launch_spacing_m: float = 0.0,
         autopilot: str = "px4",
+        signing_key: bytes | None = None,
     ) -> None:
         self.mission = mission
+        self.signing_key = signing_key  # vehicles and the telemetry bridge sign, and refuse unsigned frames
         self.speedup = speedup
         self.keys = Keys(mission.mission.name, prefix)
         self.clock = clock
@@ -162,6 +164,7 @@ class SimulatedWorld:
             ground_alt_m=ground_alt_m,
             launch_spacing_m=launch_spacing_m,
             autopilots=fleet_autopilots(autopilot, mission.uav.count),
+            signing_key=signing_key,
             **self._instance_ports(strict, base_port),
         )
         if Strict.of(strict).autopilot_speed:
@@ -215,7 +218,7 @@ class SimulatedWorld:
             self._monitor_thread = threading.Thread(target=self.monitor.run, args=(self._stop,), daemon=True)
             self._monitor_thread.start()
             conns = [f"udpout:127.0.0.1:{port}" for port in self.bridge_ports]
-            self.bridge = TelemetryBridge(self.session, self.keys, conns).start()
+            self.bridge = TelemetryBridge(self.session, self.keys, conns, signing_key=self.signing_key).start()
             if self.clock:
                 self._clock_thread = threading.Thread(target=self._run_clock, name="slot clock", daemon=True)
                 self._clock_thread.start()

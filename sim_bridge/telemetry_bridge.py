@@ -28,6 +28,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 from pymavlink import mavutil
 
 from sim_bridge.bus import Capture, Keys, Telemetry, encode
+from sim_bridge.mavlink_link import setup_signing
 
 log = logging.getLogger(__name__)
 mav = mavutil.mavlink
@@ -97,8 +98,10 @@ class TelemetryBridge:
         connections: list[str],
         heartbeat_timeout_s: float = 3.0,
         source_system: int = 250,
+        signing_key: bytes | None = None,
     ) -> None:
         self.session = session
+        self.signing_key = signing_key
         self.keys = keys
         self.connections = list(connections)
         self.heartbeat_timeout_s = heartbeat_timeout_s
@@ -157,6 +160,8 @@ class TelemetryBridge:
             conn_str, source_system=self.source_system, source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER
         )
         conn.mav.robust_parsing = True  # bad frames come back as BAD_DATA, never as exceptions
+        if self.signing_key is not None:  # sign our heartbeats; frames not signed with the key are BAD_DATA
+            setup_signing(conn.mav, self.signing_key, sign_outgoing=True)
         last_hb_out = 0.0
         try:
             while not self._stop.is_set():
@@ -270,6 +275,7 @@ def run_bridge(
     config_file: str | None = None,
     report_every_s: float = 5.0,
     out=print,
+    signing_key: bytes | None = None,
 ) -> int:
     """``planner bridge``: republish any MAVLink vehicles on zenoh until ``stop`` is set.
 
@@ -280,7 +286,7 @@ def run_bridge(
     from sim_bridge.bus import open_session
 
     with open_session(listen=list(listen), connect=list(connect), config_file=config_file) as session:
-        bridge = TelemetryBridge(session, keys, connections).start()
+        bridge = TelemetryBridge(session, keys, connections, signing_key=signing_key).start()
         try:
             out(f"bridging {len(connections)} MAVLink connection(s) to zenoh under {keys.telemetry()}", flush=True)
             while not stop.wait(report_every_s):

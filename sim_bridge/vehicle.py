@@ -234,6 +234,7 @@ class SoftwareUav(Airframe):
         gcs_port: int | None = None,
         onboard_port: int | None = None,
         home_offset_m: tuple[float, float] = (0.0, 0.0),
+        signing_key: bytes | None = None,
     ) -> None:
         if not 1 <= sysid <= 250:
             raise ValueError(f"sysid must be in 1..250, got {sysid}")
@@ -249,6 +250,7 @@ class SoftwareUav(Airframe):
             auto_capture=not Strict.of(strict).photos_on_command, home_offset_m=home_offset_m,
         )  # fmt: skip
         self.instance = sysid - 1
+        self.signing_key = signing_key  # MAVLink 2 signing on every port: unsigned commands are refused
         self.strict = Strict.of(strict)
         self._shutter_compid = COMPID  # who reports the photo being taken: the autopilot or the camera
         self.speedup = float(speedup)
@@ -363,7 +365,7 @@ class SoftwareUav(Airframe):
                 try:
                     self._links.append(
                         MavlinkLink(self.sysid, COMPID, bind, client, drop_rate=self.drop_rate, rng=self._rng,
-                                    one_client=self.strict.one_client_per_port)
+                                    one_client=self.strict.one_client_per_port, signing_key=self.signing_key)
                     )  # fmt: skip
                 except OSError as exc:  # say which vehicle and which port: "address in use" alone helps nobody
                     for link in self._links:
@@ -434,6 +436,11 @@ class SoftwareUav(Airframe):
     def link_stats(self):
         """Counters of the MAVLink link (``malformed``, drops, ...); None before the first start."""
         return None if self._link is None else self._link.stats
+
+    @property
+    def refused_unsigned(self) -> int:
+        """With a signing key: frames refused, on every port, for a missing or wrong signature."""
+        return sum(link.stats.refused_unsigned for link in self._links)
 
     @property
     def malformed_count(self) -> int:

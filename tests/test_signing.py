@@ -1,0 +1,83 @@
+"""MAVLink 2 message signing: with a key, a vehicle obeys only signed commands, and the service
+signs everything it sends (issue: real autopilots, point 8)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ["MAVLINK20"] = "1"
+
+import pytest
+from conftest import MISSIONS
+from pymavlink import mavutil
+
+from planner.demo import start_simulator, stop_process
+from planner.mavlink_out import VehicleLink
+from sim_bridge.mavlink_link import setup_signing, signing_key
+from sim_bridge.vehicle import SoftwareUav
+
+m2 = mavutil.mavlink
+KEY = signing_key("correct horse battery staple")
+OK = m2.MAV_RESULT_ACCEPTED
+
+
+def _arm_with(port: int, key: bytes | None) -> list:
+    """Arm the vehicle on ``port`` from a pymavlink client signing with ``key`` (None: unsigned);
+    return the COMMAND_ACKs that came back within 1.5 s."""
+    c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255)
+    try:
+        if key is not None:
+            setup_signing(c.mav, key, sign_outgoing=True)
+        acks = []
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            c.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            c.mav.command_long_send(1, 1, m2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            m = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.3)
+            if m is not None:
+                acks.append(m)
+        return acks
+    finally:
+        c.close()
+
+
+@pytest.mark.parametrize("client_key", [None, signing_key("a wrong passphrase")])
+def test_a_signing_vehicle_refuses_unsigned_and_wrongly_signed_commands(small, client_key) -> None:
+    """A ground station without the key (or with another one) cannot arm the vehicle: no answer,
+    the vehicle stays disarmed, and every refused frame is counted."""
+    uav = SoftwareUav(small, 1, port=26910, client=("127.0.0.1", 26911), signing_key=KEY).start()
+    try:
+        assert _arm_with(26910, client_key) == []
+        assert not uav.armed
+        assert uav.refused_unsigned >= 3
+    finally:
+        uav.stop()
+
+
+def test_the_service_link_signs_and_is_obeyed(small) -> None:
+    """The planner's link with the key arms the vehicle; the vehicle's own frames are signed, so
+    the link hears them (its heartbeat tells it the autopilot)."""
+    uav = SoftwareUav(small, 1, port=26920, client=("127.0.0.1", 26921), signing_key=KEY).start()
+    link = VehicleLink("udpout:127.0.0.1:26920", 1, signing_key=KEY).start()
+    try:
+        assert link.arm() == OK
+        assert uav.armed and uav.refused_unsigned == 0
+        assert link.identified.wait(5.0)
+    finally:
+        link.stop()
+        uav.stop()
+
+
+def test_signed_mission_end_to_end(tmp_path) -> None:
+    """`planner sim` and `planner serve` given the same passphrase (the simulator by its
+    environment variable, the service by --signing-key) fly the small mission to both thresholds."""
+    from test_service import SMALL, finish, serve
+
+    passphrase = "correct horse battery staple"
+    proc = start_simulator(str(MISSIONS / "small.toml"), 50, 0, 26930, 28090, signing=passphrase)
+    try:
+        s = finish(serve(SMALL, 26930, 28090, tmp_path / "m.sqlite", "--signing-key", passphrase))
+    finally:
+        out = stop_process(proc)
+    assert s["success"] and s["lost_vehicles"] == [], out[-2000:]
