@@ -145,6 +145,20 @@ def _signing_key(args: argparse.Namespace) -> bytes | None:
     return None if p is None else signing_key(p)
 
 
+def _live_view(args: argparse.Namespace):
+    """The browser view of --web PORT (None without it), started; a taken port is a usage error."""
+    if args.web is None:
+        return None
+    from planner.web import LiveView
+
+    try:
+        view = LiveView(args.web, args.web_host).__enter__()
+    except OSError as exc:
+        raise CliError(f"cannot serve the live view on {args.web_host}:{args.web}: {exc.strerror or exc}") from None
+    print(f"live view: {view.url}", file=sys.stderr, flush=True)
+    return view
+
+
 def _stop_on_signals():
     """An Event set by Ctrl-C (SIGINT) or a service manager's SIGTERM: long-running commands stop
     cleanly (vehicles sent home, sessions closed) and exit 130."""
@@ -566,6 +580,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     with session:
         service = PlannerService(mission, planner, session, dict(zip(sysids, conns, strict=True)), store, opts,
                                  keys=Keys(mission.mission.name, args.key_prefix), stop=stop)  # fmt: skip
+        view = _live_view(args)
+        service.web = view
         try:
             service.start()
             summary = service.run()
@@ -574,6 +590,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         finally:
             service.close()
             store.close()
+            if view is not None:
+                view.close()
     print(json.dumps(asdict(summary)) if args.json else summary.text(), flush=True)
     return 130 if stop.is_set() else 0 if summary.success else 1
 
@@ -591,13 +609,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     for suffix in ("", "-wal", "-shm"):
         Path(str(db) + suffix).unlink(missing_ok=True)
     stop = _stop_on_signals()
+    view = _live_view(args)
     try:
         summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
                                 stop, autopilot=args.autopilot, key_prefix=args.key_prefix,
-                                signing=_signing(args))  # fmt: skip
+                                signing=_signing(args), web=view)  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
         raise CliError(str(exc)) from None
+    finally:
+        if view is not None:
+            view.close()
     if args.json:
         print(json.dumps({**asdict(summary), "flight_plot": str(png), "database": str(db)}), flush=True)
     else:
@@ -691,6 +713,8 @@ _SHARED: dict[str, dict] = {
         "signs all it sends; the key is the passphrase's SHA-256 as MAVProxy's `signing setup` makes it "
         "(default: $PLANNER_SIGNING_KEY, or no signing)",
     },
+    "--web": {"type": _port, "metavar": "PORT", "help": "serve a live view of the mission in the browser on this port"},
+    "--web-host": {"default": "127.0.0.1", "help": "address of the live view (loopback: this machine only)"},
     "--key-prefix": {
         "type": _key_prefix,
         "default": "hdw",
@@ -869,6 +893,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_zenoh_args(sv, legacy="--zenoh-connect", extra="--zenoh-listen")
     _add(sv, "--key-prefix")
     _add(sv, "--signing-key")
+    _add(sv, "--web")
+    _add(sv, "--web-host")
     sv.add_argument("--db", metavar="FILE", help="SQLite file of the mission (default: runs/<mission>.sqlite)")
     sv.add_argument("--fresh", action="store_true", help="delete the database first")
     sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")
@@ -915,6 +941,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--zenoh-port", type=_port, help="deprecated: use --zenoh tcp/127.0.0.1:PORT")
     _add(dm, "--key-prefix")
     _add(dm, "--signing-key")
+    _add(dm, "--web")
+    _add(dm, "--web-host")
     _add(dm, "--autopilot")
     _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
     _add(dm, "--json")

@@ -133,6 +133,7 @@ def run_demo(
     autopilot: str = "px4",
     key_prefix: str = DEFAULT_PREFIX,
     signing: str | None = None,
+    web=None,
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator."""
     keys = Keys(mission.mission.name, key_prefix)
@@ -147,6 +148,7 @@ def run_demo(
             opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0, tlog_dir=str(Path(db).parent),
                                   signing_key=None if signing is None else signing_key(signing))  # fmt: skip
             service = PlannerService(mission, planner, session, vehicles, store, opts, keys=keys, stop=stop)
+            service.web = web  # a planner.web.LiveView, or None
             try:
                 service.start()
                 summary = service.run()

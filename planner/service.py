@@ -123,6 +123,7 @@ class PlannerService:
         self.links = {s: VehicleLink(conn, s, tlog=logs[s], **link) for s, conn in vehicles.items()}
         self.intake = Intake(session, self.keys)
         self.stop_event = stop or threading.Event()
+        self.web = None  # a planner.web.LiveView to publish each slot to (serve/demo --web)
         self.rtl: set[int] = set()
         self.sim_status: Status | None = None
         self.completion_slot = -1
@@ -516,6 +517,10 @@ class PlannerService:
             triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
             d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
             self._log_slot(slot, d)
+            if self.web is not None:
+                from planner.web import snapshot
+
+                self.web.publish(snapshot(self, slot, d))
             if slot == SPEED_CHECK_SLOT:
                 self._check_speed()
             self.store.save_slot(slot, self.state, d, self.rtl)
