@@ -79,8 +79,28 @@ def _wait_started(proc: subprocess.Popen, timeout: float = 60.0) -> None:
     raise RuntimeError(f"the simulator did not start within {timeout:.0f} s")
 
 
+def tlog_track(path: str | Path, sysid: int, grid) -> np.ndarray:
+    """(n, 4) wall time, x east, y north, height above the origin of vehicle ``sysid``, from the
+    GLOBAL_POSITION_INT frames of its flight log: the whole flight, take-off and return included."""
+    from pymavlink import mavutil
+
+    rows = []
+    log = mavutil.mavlink_connection(str(path))
+    try:
+        while (msg := log.recv_match(type="GLOBAL_POSITION_INT")) is not None:
+            if msg.get_srcSystem() == sysid:
+                x, y, z = grid.frame.to_local(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+                rows.append((msg._timestamp, float(x), float(y), float(z)))
+    finally:
+        log.close()
+    return np.array(rows, float).reshape(-1, 4)
+
+
 def plot_flight(service: PlannerService, path: Path) -> Path:
-    """UAV tracks over the final coverage map, with the users coloured by the data they still hold."""
+    """The flight: tracks flown (from the flight logs, so take-off and return are there), slot
+    cues along them, the final coverage and users; beside it C(t) and R(t) against the thresholds.
+
+    Falls back on the commanded cell centres for a vehicle without a flight log."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -88,31 +108,69 @@ def plot_flight(service: PlannerService, path: Path) -> Path:
 
     m, st = service.mission, service.state
     L, H, W = m.area.cell_m, m.area.rows, m.area.cols
-    fig, ax = plt.subplots(figsize=(7, 7))
+    for link in service.links.values():
+        link.flush_tlog()
+    slots = np.array([(r[0], r[1], r[2], r[3]) for r in service.store.slots()], float).reshape(-1, 4)
+    fig = plt.figure(figsize=(13, 6.6))
+    ax = fig.add_axes((0.05, 0.08, 0.48, 0.84))
+    cax = fig.add_axes((0.54, 0.08, 0.012, 0.84))  # the colour bar, apart from both panels
+    cr = fig.add_axes((0.68, 0.55, 0.30, 0.37))
     ax.imshow(st.captured, origin="lower", extent=(0, W * L, 0, H * L), cmap="Greens", vmin=0, vmax=1.6, alpha=0.8)
     for k in range(W + 1):
         ax.axvline(k * L, color="w", lw=0.5)
     for k in range(H + 1):
         ax.axhline(k * L, color="w", lw=0.5)
-    for s, track in service.tracks.items():
-        if track:
-            xy = np.array(track)
-            ax.plot(xy[:, 0], xy[:, 1], "-o", ms=3, lw=1.5, label=f"UAV {s}")
+    handles = []
+    for k, s in enumerate(st.sysids):
+        color = f"C{k % 10}"
+        log = service.links[s].tlog
+        track = tlog_track(log, s, st.grid) if log is not None and Path(log).exists() else np.zeros((0, 4))
+        if len(track) >= 2:
+            (h,) = ax.plot(track[:, 1], track[:, 2], "-", lw=1.3, color=color, label=f"UAV {s} (flown)")
+            if len(slots):  # where the UAV was at each slot's start; every 5th numbered
+                at = np.clip(np.searchsorted(track[:, 0], slots[:, 1]), 0, len(track) - 1)
+                ax.plot(track[at, 1], track[at, 2], "o", ms=2.5, color=color)
+                for slot, i in zip(slots[:, 0].astype(int), at, strict=True):
+                    if slot % 5 == 0:
+                        ax.annotate(str(slot), (track[i, 1], track[i, 2]), fontsize=6, color=color,
+                                    xytext=(3, 3), textcoords="offset points")  # fmt: skip
+        elif service.tracks[s]:
+            xy = np.array(service.tracks[s])
+            (h,) = ax.plot(xy[:, 0], xy[:, 1], "-o", ms=3, lw=1.5, color=color, label=f"UAV {s} (commanded)")
+        else:
+            continue
+        handles.append(h)
     present = st.gu_present & st.gu_reported
+    data0 = m.users.initial_data_mbit
     sc = ax.scatter(st.gu_pos[present, 0], st.gu_pos[present, 1], c=st.gu_data[present] / 1e6, cmap="autumn_r",
-                    vmin=0, vmax=m.users.initial_data_mbit, s=25, edgecolors="k", linewidths=0.5, zorder=5)  # fmt: skip
-    fig.colorbar(sc, ax=ax, fraction=0.046, pad=0.04, label="user data left (Mbit)")
+                    vmin=0, vmax=data0, s=25, edgecolors="k", linewidths=0.5, zorder=5)  # fmt: skip
+    bar = fig.colorbar(sc, cax=cax)
+    bar.set_ticks([0, data0 / 2, data0])
+    bar.set_ticklabels(["0 (all sent)", f"{data0 / 2:g}", f"{data0:g} (start)"])
+    bar.set_label("user data left at the end (Mbit)")
     r0, c0 = m.uav.initial_cell
-    ax.plot((c0 + 0.5) * L, (r0 + 0.5) * L, "k*", ms=14, label="launch")
-    s = service.summary(service.last_slot)
-    title = f"T = {s.completion_slot} slots" if s.success else "thresholds not met"
-    ax.set_title(f"{m.mission.name}: {title}, C = {s.coverage:.2f}, R = {s.communication:.3f}")
+    (launch,) = ax.plot((c0 + 0.5) * L, (r0 + 0.5) * L, "k*", ms=14, label="launch", zorder=6)
+    summ = service.summary(service.last_slot)
+    title = f"T = {summ.completion_slot} slots" if summ.success else "thresholds not met"
+    ax.set_title(f"{m.mission.name}: {title}, C = {summ.coverage:.2f}, R = {summ.communication:.3f}")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.set_xlim(0, W * L)
-    ax.set_ylim(0, H * L)
-    ax.legend(loc="upper left", fontsize=7, ncol=2)
-    fig.tight_layout()
+    ax.set_xlim(-0.5 * L, (W + 0.5) * L)
+    ax.set_ylim(-0.5 * L, (H + 0.5) * L)
+    ax.set_aspect("equal")
+    fig.legend(handles=[*handles, launch], loc="lower left", bbox_to_anchor=(0.68, 0.08), fontsize=8, ncol=2,
+               title="tracks (dots: slot starts, every 5th numbered)", title_fontsize=8)  # fmt: skip
+    if len(slots):
+        cr.plot(slots[:, 0], slots[:, 2], color="C0", label="C(t)")
+        cr.plot(slots[:, 0], slots[:, 3], color="C1", label="R(t)")
+    cr.axhline(m.task.rho_c, color="C0", ls="--", lw=0.8)
+    cr.axhline(m.task.rho_r, color="C1", ls="--", lw=0.8)
+    if summ.success:
+        cr.axvline(summ.completion_slot, color="k", ls=":", lw=0.8, label=f"T = {summ.completion_slot}")
+    cr.set_xlabel("slot")
+    cr.set_ylim(0, 1.02)
+    cr.set_title("coverage and communication (dashed: thresholds)", fontsize=9)
+    cr.legend(fontsize=7, loc="lower right")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)

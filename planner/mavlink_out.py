@@ -146,6 +146,12 @@ class VehicleLink:
                 if self._tlog_file is not None:
                     self._tlog_file.close()
 
+    def flush_tlog(self) -> None:
+        """Push the flight log to disk (to read it while the link is still up)."""
+        with self._tlog_lock:
+            if self._tlog_file is not None and not self._tlog_file.closed:
+                self._tlog_file.flush()
+
     def _log(self, msg) -> None:
         """One message into the tlog, in the format QGroundControl and MAVProxy write: 8-byte
         big-endian microseconds since the epoch, then the MAVLink frame as it was on the wire."""

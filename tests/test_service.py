@@ -202,3 +202,11 @@ def test_served_mission_writes_a_flight_log_per_vehicle(sim_small, tmp_path) -> 
         planner_sent = {t for (t, src), n in seen.items() if src != sysid}
         assert {"HEARTBEAT", "COMMAND_LONG"} <= planner_sent or {"HEARTBEAT", "COMMAND_INT"} <= planner_sent
         assert stamps == sorted(stamps) and stamps[-1] - stamps[0] > 1.0
+        # the flight plot's track: the whole flight, from the ground to mission height and back down
+        from planner.demo import tlog_track
+        from sim_bridge.geo import Grid
+        from sim_bridge.mission import load_mission
+
+        small = load_mission(SMALL)
+        track = tlog_track(tmp_path / f"small-uav{sysid}.tlog", sysid, Grid.from_mission(small))
+        assert track[0, 3] < 2.0 and track[:, 3].max() > small.uav.altitude_m - 2.0 and track[-1, 3] < 2.0
