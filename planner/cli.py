@@ -186,7 +186,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.policy is not None:
         summary["policy"] = str(args.policy)
     print(json.dumps(summary) if args.json else format_summary(summary))
-    return 0
+    return 0 if summary["success_rate"] == 1.0 else 1  # 1: the mission was missed in some episode
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

@@ -32,9 +32,20 @@ def test_evaluate_json() -> None:
 
 
 def test_evaluate_table() -> None:
-    p = planner("evaluate", "--mission", PAPER, "--method", "random", "--episodes", "5", "--seed", "3")
+    p = planner("evaluate", "--mission", PAPER, "--method", "lawnmower", "--episodes", "5", "--seed", "3")
     assert p.returncode == 0, p.stderr
     assert "success rate" in p.stdout and "lower bound on T" in p.stdout
+
+
+def test_evaluate_exit_status_says_whether_every_episode_succeeded() -> None:
+    """0 when the planner met both thresholds in every episode, 1 when it missed in some (the
+    random planner on the paper's mission, within its energy budget, in about one episode of five)."""
+    for method, seed in (("lawnmower", 3), ("random", 4)):
+        p = planner("evaluate", "--mission", PAPER, "--method", method, "--episodes", "10", "--seed", str(seed),
+                    "--json")  # fmt: skip
+        rate = json.loads(p.stdout)["success_rate"]
+        assert p.returncode == (0 if rate == 1.0 else 1), (method, rate, p.stderr)
+        assert (method == "lawnmower") == (rate == 1.0)
 
 
 def test_bound() -> None:

@@ -135,8 +135,8 @@ def test_train_and_evaluate_from_the_command_line(tmp_path) -> None:
     assert len(rows) == 4 and "epsilon" in rows[0] and "alpha" in rows[0] and "loss_q" in rows[0]
     assert list((out / "seed2" / "tb").glob("events.out.tfevents.*"))
     p = _planner("evaluate", "--mission", small, "--policy", str(out / "policy.pt"), "--episodes", "4", "--json")
-    assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout)
+    assert p.returncode == (0 if s["success_rate"] == 1.0 else 1), p.stderr
     assert s["method"] == "static" and s["episodes"] == 4 and s["collisions"] == 0
     # the same checkpoint against the paper's mission: refused, one line, nothing overwritten
     before = (out / "policy.pt").read_bytes()
