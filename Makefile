@@ -15,6 +15,8 @@ $(STAMP): pyproject.toml
 	# The CPU wheel first: a looser torch request would pull a multi-GB CUDA build.
 	$(BIN)/pip install --quiet torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install --quiet -e '.[dev]'
+	# MAVProxy for the ground-station test, without its GUI stack (OpenCV, VTK): its console needs none.
+	$(BIN)/pip install --quiet --no-deps MAVProxy==1.8.75 pynmeagps pyserial
 	touch $(STAMP)
 
 install: $(STAMP)
