@@ -307,7 +307,7 @@ def test_connection_strings_printed_by_planner_sim_reach_the_vehicle(small) -> N
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
-    assert proc.returncode == 0, out
+    assert proc.returncode == 130 and "Traceback" not in out, out  # Ctrl-C: the CLI's 130, cleanly
 
 
 def test_arducopter_takes_off_in_guided_to_an_altitude_above_home(small) -> None:
