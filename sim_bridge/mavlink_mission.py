@@ -11,7 +11,11 @@ Modelled on PX4's ``MavlinkMissionManager`` where the protocol leaves room:
 * Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then MISSION_ITEM_INT per request; it keeps
   no state on the vehicle, so a lost final ACK or a client that wanders off blocks nothing.
 * Only one upload at a time: a second client's MISSION_COUNT, or a MISSION_CLEAR_ALL from
-  anyone, during an upload gets MAV_MISSION_DENIED and the running upload continues.
+  anyone, during an upload gets MAV_MISSION_DENIED and the running upload continues. A new
+  MISSION_COUNT from the uploading client once items have arrived restarts the transfer from
+  item 0 (the client gave up and began again), so a stored mission is never spliced from two
+  uploads; before the first item, a repeated count only repeats the first request. Each item
+  must arrive within ``timeout_s`` of the last, or the transfer is abandoned.
 * Mission types: only MAV_MISSION_TYPE_MISSION is stored. Fence and rally plans are always
   empty: their download answers count 0, their clear and an empty upload are accepted and a
   non-empty upload gets MAV_MISSION_UNSUPPORTED (so MAVSDK / QGC never stall on them).
@@ -190,6 +194,7 @@ class MissionStats:
     denied: int = 0
     request_resends: int = 0
     rejected_messages: int = 0  # mission messages that got an error ACK
+    restarts: int = 0  # a new MISSION_COUNT from the partner during its upload: started over
 
 
 class MissionServer:
@@ -308,13 +313,17 @@ class MissionServer:
                 self.stats.denied += 1
                 self._ack(sender, m2.MAV_MISSION_DENIED, mtype)
                 return
-            if msg.count == up.count and mtype == up.mission_type:
+            if msg.count == up.count and mtype == up.mission_type and up.next_seq == 0:
                 # The partner did not hear our first request and re-sent its count.
                 up.last_activity = self._clock()
-                if up.next_seq == 0:
-                    self._request(up)
+                self._request(up)
                 return
-            self._upload = None  # the same client starts over with a different plan
+            # The same client starts over (a new plan, or the same size after it gave up on the
+            # old one): restart from item 0. Carrying on would splice two plans into one mission.
+            self._upload = None
+            self.stats.uploads_failed += 1
+            self.stats.restarts += 1
+            self.last_error = f"upload from {up.partner.address} restarted at item {up.next_seq}/{up.count}"
         if mtype not in (m2.MAV_MISSION_TYPE_MISSION, m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
             self._ack(sender, m2.MAV_MISSION_UNSUPPORTED, mtype)
             return

@@ -324,6 +324,32 @@ def test_second_uploader_is_denied_while_the_first_finishes(uav: SoftwareUav, gc
     assert len(uav.mission_items) == 2
 
 
+def test_abandoned_upload_then_one_of_the_same_size_stores_only_the_new(uav: SoftwareUav, gcs: RawPeer) -> None:
+    """A client gives up an upload after 3 of 5 items and starts again with another plan of the
+    same size: the vehicle restarts the transfer, and the mission it keeps is exactly the new
+    one, never 3 old items followed by 2 new ones."""
+    gcs.send(gcs.mav.mission_count_encode(1, 1, 5, 0))
+    for seq in range(3):  # old plan: columns 0..2, then the client wanders off
+        assert gcs.recv("MISSION_REQUEST_INT", 2.0, lambda m, s=seq: m.seq == s) is not None
+        gcs.send(gcs.mav.mission_item_int_encode(*item(seq, col=seq)))
+    assert gcs.recv("MISSION_REQUEST_INT", 2.0, lambda m: m.seq == 3) is not None
+    gcs.drain()
+    gcs.send(gcs.mav.mission_count_encode(1, 1, 5, 0))  # new plan: columns 5..9
+    seq = 0
+    while seq < 5:
+        req = gcs.recv("MISSION_REQUEST_INT", 2.0)
+        assert req is not None, f"no request after item {seq}"
+        seq = req.seq  # a request left over from the old transfer is answered from the new plan
+        gcs.send(gcs.mav.mission_item_int_encode(*item(req.seq, col=5 + req.seq)))
+        if req.seq == 4:
+            break
+    ack = gcs.recv("MISSION_ACK", 2.0, lambda m: m.type == m2.MAV_MISSION_ACCEPTED)
+    assert ack is not None
+    want = [round(GRID.cell_center_wgs84(0, 5 + k)[1] * 1e7) for k in range(5)]
+    assert [it.y for it in uav.mission_items] == want
+    assert uav.mission_server.stats.restarts == 1
+
+
 def test_clear_during_an_upload_is_denied(uav: SoftwareUav, gcs: RawPeer, other: RawPeer) -> None:
     upload(gcs, 2)
     gcs.send(gcs.mav.mission_count_encode(1, 1, 3, 0))
