@@ -53,6 +53,14 @@ class ServiceOptions:
     slot_timeout_s: float | None = None  # sync=sim: give up waiting for the simulator after this
     max_slots: int | None = None  # default: the energy budget's slots
     land_timeout_s: float = 60.0
+    #: With no vehicle's telemetry for this long (after telemetry_timeout_s), the mission is given
+    #: up: every vehicle is sent home and the service stops (a SIGSTOP of a few seconds is not).
+    fleet_giveup_s: float = 6.0
+    #: One vehicle silent this long is given up: sent home (best effort) and no longer planned for.
+    vehicle_giveup_s: float = 30.0
+    #: How the zenoh session was configured, for the operator when no telemetry arrives.
+    zenoh_endpoints: str = ""
+    no_telemetry_warn_s: float = 5.0
 
 
 @dataclass
@@ -64,7 +72,9 @@ class Summary:
     communication: float  # R(T) (or at the end)
     success: bool
     energy_used_j: dict[int, float] = field(default_factory=dict)
-    lost_vehicles: list[int] = field(default_factory=list)
+    lost_vehicles: list[int] = field(default_factory=list)  # silent at the end (link lost or gone)
+    users_left: int = 0  # users whose liveliness ended: counted with the data they held, never as served
+    disputed_completions: int = 0  # completion claims that disagreed with what this service saw
     refused_inputs: dict[str, int] = field(default_factory=dict)
     command_stats: dict[str, int] = field(default_factory=dict)
     decision_latency_ms_p50: float = 0.0
@@ -87,6 +97,8 @@ class Summary:
         ]
         if self.lost_vehicles:
             lines.append(f"lost vehicles: {self.lost_vehicles}")
+        if self.users_left:
+            lines.append(f"users that left (not served): {self.users_left}")
         if self.refused_inputs:
             lines.append("refused inputs: " + ", ".join(f"{k} {v}" for k, v in sorted(self.refused_inputs.items())))
         if self.separation:
@@ -131,6 +143,8 @@ class PlannerService:
         self._at_centre: dict[int, bool] = {}  # ... and whether it was a cell centre at the mission height
         self._homecoming: list[int] = []  # UAVs still to send home at the end, in landing order
         self._home_why = "mission complete"
+        self._none_reachable_since: float | None = None
+        self._disputed: set[int] = set()  # claimed completion slots already logged as disputed
 
     # ------------------------------------------------------------------ helpers
     def _once(self, kind: str, text: str) -> None:
@@ -148,11 +162,22 @@ class PlannerService:
                 self.intake.decoder.errors["unusable"] += 1
                 self._once("unusable", f"refusing an input ({kind}): {exc.__class__.__name__}: {exc}")
         for kind, n in list(self.intake.decoder.errors.items()) + list(st.refused.items()):
-            if n:
+            if n and kind != "completion_disputed":  # that one has its own line
                 self._once(kind, f"refusing inputs ({kind}): {self.intake.decoder.first.get(kind, kind)}")
         for s in st.mark_stale(self.opt.telemetry_timeout_s):
-            log.warning("vehicle %d lost (no telemetry for %.1f s)", s, self.opt.telemetry_timeout_s)
-            self.store.event("vehicle_silent", str(s))
+            log.warning("vehicle %d: link lost (no telemetry for %.1f s): planning around it", s,
+                        self.opt.telemetry_timeout_s)  # fmt: skip
+            self.store.event("link_lost", str(s))
+        for s in st.reinstated:
+            log.warning("vehicle %d: telemetry is back: reinstated", s)
+            self.store.event("link_back", str(s))
+        st.reinstated.clear()
+        now = time.monotonic()
+        for s, u in st.uavs.items():
+            if u.link_lost and s not in self.rtl and now - u.link_lost_since > self.opt.vehicle_giveup_s:
+                self._send_home([s], f"given up after {self.opt.vehicle_giveup_s:.0f} s without telemetry")
+        reachable = any(u.reachable for u in st.uavs.values())
+        self._none_reachable_since = None if reachable else (self._none_reachable_since or now)
 
     def _apply(self, kind: str, msg) -> None:
         """One decoded input into the state (the loop's thread)."""
@@ -166,15 +191,18 @@ class PlannerService:
         elif kind == "status":
             # The simulator's slot only moves forward, a few at a time (more while we restart):
             # a status far ahead is not believed, so one bad message cannot end the mission.
+            # Nor a slot ahead of the users' reports (published before each status): a forged
+            # status far ahead would otherwise stall the loop until the world caught up.
             last = self.sim_status.slot if self.sim_status is not None else max(self.last_slot, 0)
-            if msg.source == "simulator" and last <= msg.slot <= last + 1000:
+            reported = st.sim_slot + 1 if self.mission.users.count and st.sim_slot >= 0 else last + 1000
+            if msg.source == "simulator" and last <= msg.slot <= min(last + 1000, reported):
                 self.sim_status = msg
             elif msg.source == "simulator":
                 st.refused["implausible_slot"] += 1
         elif kind == "uav_down":
             if msg in st.uavs and not st.uavs[msg].lost:
                 st.vehicle_gone(msg)
-                log.warning("vehicle %d lost (liveliness ended): re-planning with the others", msg)
+                log.warning("vehicle %d: the bridge stopped hearing it (liveliness ended): planning around it", msg)
                 self.store.event("vehicle_lost", str(msg))
         elif kind == "uav_up":
             st.vehicle_back(msg)
@@ -229,14 +257,21 @@ class PlannerService:
     def preflight(self) -> None:
         """Wait for every vehicle's telemetry, then arm and take off those still on the ground."""
         st = self.state
-        if not self._wait(lambda: all(u.alive for u in st.uavs.values()), self.opt.preflight_timeout_s):
+        every = lambda: all(u.alive for u in st.uavs.values())  # noqa: E731
+        warn = min(self.opt.no_telemetry_warn_s, self.opt.preflight_timeout_s)
+        if not self._wait(every, warn) and not any(u.alive for u in st.uavs.values()):
+            peers = len(list(self.session.info.peers_zid())) + len(list(self.session.info.routers_zid()))
+            log.warning("no telemetry from any vehicle after %.0f s on zenoh %s (%d peers connected, key %s): "
+                        "is the simulator or a telemetry bridge running?", warn, self.opt.zenoh_endpoints or "config",
+                        peers, self.keys.telemetry())  # fmt: skip
+        if not self._wait(every, max(self.opt.preflight_timeout_s - warn, 0.0)):
             missing = [s for s, u in st.uavs.items() if not u.alive]
             log.warning("no telemetry from vehicles %s: starting without them", missing)
             for s in missing:
                 st.vehicle_gone(s)
         h = self.mission.uav.altitude_m
         self._read_homes()
-        ground = [s for s, u in st.uavs.items() if u.alive and not u.lost and not u.airborne and s not in self.rtl]
+        ground = [s for s, u in st.uavs.items() if u.reachable and not u.airborne and s not in self.rtl]
         for k, s in enumerate(ground):  # staggered: the next one waits until this one has climbed
             # Each waits over its launch spot on its own layer until its first target (the lowest
             # layer is the mission height): movers leaving the launch cell pass the others apart.
@@ -250,7 +285,7 @@ class PlannerService:
             return u.rel_alt >= (h + airspace.launch_layer(u.index) - 1.0 if u.sysid in launched else 0.9 * h)
 
         self._wait(
-            lambda: all(up(u) for u in st.uavs.values() if u.alive and not u.lost and u.sysid not in self.rtl),
+            lambda: all(up(u) for u in st.uavs.values() if u.reachable and u.sysid not in self.rtl),
             self.opt.preflight_timeout_s,
         )
 
@@ -363,7 +398,7 @@ class PlannerService:
             if s not in self.rtl:
                 self._send_home([s], self._home_why)
                 return False
-            if u.landed != "on_ground" and u.alive and not u.lost:
+            if u.landed != "on_ground" and u.reachable:
                 return False
             self._homecoming.pop(0)
         return True
@@ -375,7 +410,7 @@ class PlannerService:
         """One decision: state -> observation -> policy -> masked actions -> waypoints -> MAVLink."""
         st = self.state
         for s in st.sysids:
-            if s not in self.rtl and st.uavs[s].alive and not st.uavs[s].lost and self._needs_home(s):
+            if s not in self.rtl and st.uavs[s].reachable and self._needs_home(s):
                 self._send_home([s], "energy for the way back")
         fs, can_fly, blocking = st.fleet_state()
         homeward = np.array([s in self.rtl for s in st.sysids])[None]
@@ -454,21 +489,39 @@ class PlannerService:
             coverage=st.coverage,
             communication=float(np.clip(st.comm_ratio, 0, 1)),
             completion_slot=self.completion_slot,
-            uavs=sum(1 for u in st.uavs.values() if u.alive and not u.lost),
+            uavs=sum(1 for u in st.uavs.values() if u.reachable),
             users=int(st.gu_present.sum()),
         )
         self._status_pub.put(encode(status))
 
     def _check_completion(self, slot: int) -> bool:
         """Both thresholds met? The simulator's truth when it reports one, else our estimate
-        (captures and user reports can arrive a little after the slot they belong to)."""
+        (captures and user reports can arrive a little after the slot they belong to).
+
+        A claimed completion is never taken from one message: anyone on the zenoh network can
+        publish a Status. It is believed only when what this service has seen itself (the
+        captures, the users' reports) agrees, within the captures one slot can still have in
+        flight; a disagreement is logged once per claim and counted, and the mission goes on.
+        """
         st, task = self.state, self.mission.task
         sim = self.sim_status if self.opt.sync == "sim" else None
+        own_met = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
         if sim is not None and sim.completion_slot >= 0:
-            met, at, cov, comm = True, sim.completion_slot, sim.coverage, sim.communication
+            in_flight = len(st.sysids) / st.captured.size  # a slot's captures may trail its status
+            agree = st.coverage >= task.rho_c - in_flight - 1e-12 and st.comm_ratio >= task.rho_r - 1e-9
+            if not agree:
+                if sim.completion_slot not in self._disputed:
+                    self._disputed.add(sim.completion_slot)
+                    st.refused["completion_disputed"] += 1
+                    log.warning("status claims completion at slot %d (C %.3f, R %.3f) but this service saw "
+                                "C %.3f, R %.3f: not ending the mission", sim.completion_slot, sim.coverage,
+                                sim.communication, st.coverage, st.comm_ratio)  # fmt: skip
+                    self.store.event("completion_disputed", f"{sim.completion_slot} {st.coverage:.3f}")
+                met, at, cov, comm = False, slot, st.coverage, st.comm_ratio
+            else:
+                met, at, cov, comm = True, sim.completion_slot, sim.coverage, sim.communication
         else:
-            met = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
-            at, cov, comm = slot, st.coverage, st.comm_ratio
+            met, at, cov, comm = own_met, slot, st.coverage, st.comm_ratio
         if met and self.completion_slot < 0:
             self.completion_slot = at
             self.at_completion = (cov, comm)
@@ -489,22 +542,26 @@ class PlannerService:
                 slot, first = 0, False
                 self._pump()
             elif opt.sync == "sim":
-                if not self._wait(self._slot_ready, opt.slot_timeout_s):
+                if not self._wait(lambda: self._slot_ready() or self._fleet_gone(), opt.slot_timeout_s):
                     if not self.stop_event.is_set():  # an operator's stop is not a simulator fault
                         log.warning("no slot from the simulator: stopping")
                     break
+                if not self._slot_ready():
+                    break  # the fleet is gone (logged below)
                 slot = self.sim_status.slot
             else:
                 next_tick += period
-                self._wait(lambda t=next_tick: time.monotonic() >= t, None, poll=0.002)
+                self._wait(lambda t=next_tick: time.monotonic() >= t or self._fleet_gone(), None, poll=0.002)
                 slot += 1
+            if self._fleet_gone():
+                break
             if self._check_completion(slot):
                 self.store.save_slot(slot, self.state, None, self.rtl)
                 self.store.mark_completed(self.completion_slot)
                 break
-            active = [s for s, u in self.state.uavs.items() if u.alive and not u.lost and s not in self.rtl]
-            if not active or slot >= max_slots:
-                log.warning("stopping at slot %d: %s", slot, "no vehicle left" if not active else "slot limit")
+            flying = [s for s in self.state.sysids if s not in self.rtl]
+            if not flying or slot >= max_slots:
+                log.warning("stopping at slot %d: %s", slot, "no vehicle left" if not flying else "slot limit")
                 break
             triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
             d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
@@ -514,25 +571,36 @@ class PlannerService:
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot
+        if self._fleet_gone():
+            log.warning("stopping at slot %d: no telemetry from any vehicle for %.0f s: sending every vehicle home",
+                        slot, opt.telemetry_timeout_s + opt.fleet_giveup_s)  # fmt: skip
         why = "stopped by the operator" if self.stop_event.is_set() else "mission complete" if (
             self.completion_slot >= 0) else "mission ended"  # fmt: skip
-        self._come_home([s for s, u in self.state.uavs.items() if u.alive and not u.lost], why)
+        reachable = [s for s, u in self.state.uavs.items() if u.reachable]
+        # The silent ones too, at once: the MAVLink link may still reach a vehicle whose telemetry
+        # path (bridge, zenoh) is what failed; without telemetry they cannot be sequenced.
+        self._send_home([s for s in self.state.sysids if s not in reachable], why)
+        self._come_home(reachable, why)
         self._publish_status(slot)
         return self.summary(slot)
+
+    def _fleet_gone(self) -> bool:
+        """No vehicle's telemetry for telemetry_timeout_s + fleet_giveup_s: give the mission up."""
+        since = self._none_reachable_since
+        return since is not None and time.monotonic() - since > self.opt.fleet_giveup_s
 
     def wait_landed(self) -> bool:
         st = self.state
         return self._wait(
-            lambda: (
-                self._next_home() and all(u.landed == "on_ground" for u in st.uavs.values() if u.alive and not u.lost)
-            ),
+            lambda: self._next_home() and all(u.landed == "on_ground" for u in st.uavs.values() if u.reachable),
             self.opt.land_timeout_s * max(1, len(self._homecoming)),
         )
 
     def summary(self, slots: int) -> Summary:
         st = self.state
         ok = self.completion_slot >= 0
-        cov, comm = self.at_completion if ok else (st.coverage, st.comm_ratio)
+        # Unfinished: R over every user, those that left with the data they held (never as served).
+        cov, comm = self.at_completion if ok else (st.coverage, min(st.comm_ratio, st.comm_ratio_all))
         lat = np.array(self.latencies) * 1e3 if self.latencies else np.zeros(1)
         stats: dict[str, int] = {}
         for link in self.links.values():
@@ -550,7 +618,9 @@ class PlannerService:
             communication=float(min(max(comm, 0.0), 1.0)),
             success=ok,
             energy_used_j={s: self.mission.uav.energy_budget_j - self._energy_left(s) for s in st.sysids},
-            lost_vehicles=sorted(s for s, u in st.uavs.items() if u.lost),
+            lost_vehicles=sorted(s for s, u in st.uavs.items() if u.lost or u.link_lost or not u.alive),
+            users_left=int((~st.gu_present).sum()),
+            disputed_completions=int(st.refused.get("completion_disputed", 0)),
             refused_inputs=refused,
             command_stats=stats,
             decision_latency_ms_p50=float(np.percentile(lat, 50)),

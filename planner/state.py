@@ -48,8 +48,15 @@ class UavTrack:
     max_speed: float = 0.0  # highest horizontal ground speed reported, m/s (did the speed command take?)
     seen: float = 0.0  # monotonic time of the last telemetry
     alive: bool = False
-    lost: bool = False  # its liveliness ended: left the mission
+    lost: bool = False  # its liveliness ended (the bridge stopped hearing it)
+    link_lost: bool = False  # no telemetry for a while: planned around, reinstated when it returns
+    link_lost_since: float = 0.0  # monotonic time its link was lost
     departed: bool = False
+
+    @property
+    def reachable(self) -> bool:
+        """Telemetry flows: the policy may plan with it. A silent vehicle may still be flying."""
+        return self.alive and not self.lost and not self.link_lost
 
     @property
     def airborne(self) -> bool:
@@ -78,6 +85,7 @@ class MissionState:
         self.refused: Counter[str] = Counter()
         self.captures_seen: set[tuple[int, int]] = set()
         self.commanded: dict[int, tuple[int, int]] = {}  # last target cell sent to each vehicle
+        self.reinstated: list[int] = []  # vehicles whose telemetry came back, for the service to log
         self._lock = threading.RLock()
 
     # ------------------------------------------------------------------ inputs
@@ -92,6 +100,9 @@ class MissionState:
             self.refused["out_of_area"] += 1
             return False
         with self._lock:
+            if u.link_lost or u.lost:  # telemetry is back: the vehicle never left, its link did
+                u.link_lost = u.lost = False
+                self.reinstated.append(u.sysid)
             u.x, u.y, u.rel_alt, u.lat, u.lon = float(x), float(y), t.rel_alt_m, t.lat, t.lon
             u.cell = self.grid.cell_of_local(float(x), float(y))
             u.armed, u.mode, u.landed, u.battery_pct = t.armed, t.mode, t.landed, t.battery_pct
@@ -164,12 +175,13 @@ class MissionState:
                 self.uavs[sysid].lost = False
 
     def mark_stale(self, timeout_s: float) -> list[int]:
-        """Vehicles with no telemetry for ``timeout_s`` become lost; returns the newly lost."""
+        """Vehicles with no telemetry for ``timeout_s`` become 'link lost' (not lost: a radio
+        gap or a stalled bridge is not a vehicle gone); returns the newly link-lost."""
         now, out = time.monotonic(), []
         with self._lock:
             for u in self.uavs.values():
-                if u.alive and not u.lost and now - u.seen > timeout_s:
-                    u.lost = True
+                if u.alive and not u.link_lost and now - u.seen > timeout_s:
+                    u.link_lost, u.link_lost_since = True, now
                     out.append(u.sysid)
         return out
 
@@ -182,13 +194,19 @@ class MissionState:
     def comm_ratio(self) -> float:
         d0 = self.mission.users.initial_data_mbit * 1e6
         present = self.gu_present
-        if not present.any():
-            return 1.0
+        if not present.any():  # every user left: that is not every user served
+            return self.comm_ratio_all
         return float(1.0 - self.gu_data[present].sum() / (d0 * present.sum()))
 
+    @property
+    def comm_ratio_all(self) -> float:
+        """R over every user of the mission, those that left counted with the data they still held."""
+        d0 = self.mission.users.initial_data_mbit * 1e6
+        return float(1.0 - self.gu_data.sum() / (d0 * len(self.gu_data))) if len(self.gu_data) else 1.0
+
     def flying(self) -> np.ndarray:
-        """(M,) the policy may command this UAV: alive, not lost, airborne, over the grid."""
-        return np.array([u.alive and not u.lost and u.airborne and u.cell is not None for u in self._ordered()])
+        """(M,) the policy may command this UAV: its telemetry flows, airborne, over the grid."""
+        return np.array([u.reachable and u.airborne and u.cell is not None for u in self._ordered()])
 
     def _ordered(self) -> list[UavTrack]:
         return [self.uavs[s] for s in self.sysids]
@@ -227,7 +245,7 @@ class MissionState:
             blocking = departed & np.array([c is not None for c in cells])[None]
             captured = self.captured.copy()
             for u, c in zip(uavs, cells, strict=True):
-                if c is not None and c == self.commanded.get(u.sysid) and u.alive and not u.lost:
+                if c is not None and c == self.commanded.get(u.sysid) and u.reachable:
                     captured[c] = True
             energy = np.array(
                 [self.mission.uav.energy_budget_j * (u.battery_pct / 100 if u.battery_pct >= 0 else 1.0) for u in uavs]

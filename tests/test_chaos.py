@@ -1,0 +1,170 @@
+"""Faults and hostile peers on a served mission (issue 12): loopback only, every wait bounded.
+
+Each test runs `planner sim` in its own process (so it can be stopped, frozen or killed) and the
+planner service in this process (so the test can watch its state), on ports of its own.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import pytest
+from conftest import MISSIONS
+
+from planner.demo import start_simulator, stop_process
+from planner.service import PlannerService, ServiceOptions, Summary
+from planner.store import Store
+from policies import checkpoint
+from sim_bridge.bus import Keys, Status, encode, open_session
+from sim_bridge.mission import load_mission
+
+SMALL = str(MISSIONS / "small.toml")
+#: This module's ports: MAVLink 26100-26499 (+1000 for the vehicles' clients), zenoh 27700-27739.
+_BASE, _ZENOH = 26100, 27700
+
+
+@dataclass
+class Served:
+    svc: PlannerService
+    sim: object  # the simulator's Popen
+    thread: threading.Thread
+    result: dict = field(default_factory=dict)
+    finished_at: float = 0.0
+
+    def summary(self, timeout: float) -> Summary:
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "the service did not stop"
+        return self.result["s"]
+
+
+def wait_for(pred, timeout: float, poll: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return bool(pred())
+
+
+@contextmanager
+def served(tmp_path, k: int, seed: int = 0, speedup: float = 20, **opts) -> Iterator[Served]:
+    """The small mission: simulator process k, service in a thread of this process."""
+    mission = load_mission(SMALL)
+    base, zport = _BASE + 40 * k, _ZENOH + k
+    proc = start_simulator(SMALL, speedup, seed, base, zport)
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+    store = Store(tmp_path / f"m{k}.sqlite", mission)
+    try:
+        with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+            vehicles = {i + 1: f"udpout:127.0.0.1:{base + i}" for i in range(mission.uav.count)}
+            options = ServiceOptions(slot_timeout_s=30, **opts)
+            svc = PlannerService(mission, agent, session, vehicles, store, options, keys=Keys(mission.mission.name))
+            svc.start()
+            run = Served(svc, proc, threading.Thread(target=lambda: None))
+
+            def go() -> None:
+                try:
+                    run.result["s"] = svc.run()
+                finally:
+                    run.finished_at = time.monotonic()
+
+            run.thread = threading.Thread(target=go, daemon=True)
+            run.thread.start()
+            try:
+                yield run
+            finally:
+                svc.stop_event.set()
+                run.thread.join(timeout=15)
+                svc.close()
+    finally:
+        store.close()
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGCONT)
+        stop_process(proc)
+
+
+def test_a_forged_completion_does_not_end_the_mission(tmp_path, caplog) -> None:
+    """Someone on the zenoh network publishes a Status claiming completion while a third of the
+    area is photographed: the operator sees one warning line ('claims completion ... not ending
+    the mission'), the database is not marked completed, and the mission flies on to its real
+    completion."""
+    caplog.set_level(logging.WARNING, logger="planner")
+    with served(tmp_path, 0) as run:
+        svc = run.svc
+        assert wait_for(lambda: svc.last_slot >= 3 and svc.state.sim_slot >= 3, 90)
+        forged_at = svc.last_slot + 1
+        with open_session(connect=[f"tcp/127.0.0.1:{_ZENOH}"]) as rogue:
+
+            def forge() -> bool:  # until it is heard (a new session needs a moment to be routed)
+                slot = svc.last_slot + 1
+                rogue.put(svc.keys.status, encode(Status(source="simulator", slot=slot, coverage=1.0,
+                          communication=1.0, completion_slot=forged_at, uavs=2, users=10)))  # fmt: skip
+                return svc.state.refused["completion_disputed"] >= 1
+
+            assert wait_for(forge, 20, poll=0.05)
+            coverage = svc.state.coverage
+        assert svc.store.completed_slot is None
+        assert run.thread.is_alive() or run.result["s"].completion_slot != forged_at
+        s = run.summary(120)
+        completed = svc.store.completed_slot
+    assert coverage < 0.8
+    assert s.success and s.completion_slot > forged_at
+    assert s.coverage >= 0.8 and s.disputed_completions == 1
+    assert completed == s.completion_slot
+    lines = [r.getMessage() for r in caplog.records if "claims completion" in r.getMessage()]
+    assert len(lines) == 1 and "not ending the mission" in lines[0]
+
+
+def test_a_frozen_simulator_is_link_loss_not_vehicle_loss(tmp_path) -> None:
+    """The simulator (vehicles, bridge, users) is frozen for 4 s mid-mission (SIGSTOP): the
+    vehicles are shown 'link lost', the service waits instead of giving up, reinstates them when
+    their telemetry returns, and completes the mission with no vehicle lost."""
+    with served(tmp_path, 1) as run:
+        svc = run.svc
+        assert wait_for(lambda: svc.last_slot >= 3, 90)
+        os.kill(run.sim.pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        try:
+            assert wait_for(lambda: not svc.state.flying().any(), 10)  # planned around
+            assert wait_for(lambda: time.monotonic() - stopped >= 4.0, 5)
+            assert run.thread.is_alive()
+        finally:
+            os.kill(run.sim.pid, signal.SIGCONT)
+        assert wait_for(lambda: svc.state.flying().all(), 20)  # reinstated
+        s = run.summary(120)
+    assert s.success and s.coverage >= 0.8
+    assert s.lost_vehicles == []
+
+
+def test_when_the_simulator_dies_the_service_sends_all_home_and_stops_truthfully(tmp_path, caplog) -> None:
+    """The simulator is killed mid-mission: within 10 s the service gives up, commands RTL to
+    every vehicle, and its summary reports the users as left with R as it last saw it, never as
+    served (no R = 1.000 from an empty set of users)."""
+    caplog.set_level(logging.INFO, logger="planner")
+    with served(tmp_path, 2) as run:
+        svc = run.svc
+        assert wait_for(lambda: svc.last_slot >= 3, 90)
+        r_before = svc.state.comm_ratio
+        run.sim.kill()
+        killed = time.monotonic()
+        s = run.summary(30)
+        took = run.finished_at - killed
+    assert took < 10.0, took
+    assert not s.success
+    assert svc.rtl == set(svc.state.sysids)
+    assert s.users_left == svc.mission.users.count
+    assert s.communication <= r_before + 0.05 and s.communication < svc.mission.task.rho_r
+    assert s.lost_vehicles == sorted(svc.state.sysids)
+    assert sum("return to launch" in r.getMessage() for r in caplog.records) >= len(svc.state.sysids)
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-x", "-q"]))
