@@ -126,7 +126,7 @@ class PlannerService:
         self.decider = Decider(mission, planner)  # any planner; a trained agent flies greedily
         self.store = store
         self.links = {s: VehicleLink(conn, s, speed_mps=mission.uav.speed_mps) for s, conn in vehicles.items()}
-        self.intake = Intake(session, self.keys)
+        self.intake = Intake(session, self.keys, sysids=list(vehicles), users=mission.users.count)
         self.stop_event = stop or threading.Event()
         self.rtl: set[int] = set()
         self.sim_status: Status | None = None
@@ -164,6 +164,9 @@ class PlannerService:
         for kind, n in list(self.intake.decoder.errors.items()) + list(st.refused.items()):
             if n and kind != "completion_disputed":  # that one has its own line
                 self._once(kind, f"refusing inputs ({kind}): {self.intake.decoder.first.get(kind, kind)}")
+        for kind, n in list(self.intake.dropped.items()):
+            if n:
+                self._once(f"dropped_{kind}", f"dropping zenoh inputs ({kind}): a flood, or ids outside the mission")
         for s in st.mark_stale(self.opt.telemetry_timeout_s):
             log.warning("vehicle %d: link lost (no telemetry for %.1f s): planning around it", s,
                         self.opt.telemetry_timeout_s)  # fmt: skip
@@ -438,8 +441,8 @@ class PlannerService:
         """The operator's one line per slot (INFO): progress, fleet, users, decision time; the
         per-vehicle moves at DEBUG."""
         st = self.state
-        up = [u for u in st.uavs.values() if u.alive and not u.lost]
-        lost = sorted(s for s, u in st.uavs.items() if u.lost)
+        up = [u for u in st.uavs.values() if u.reachable]
+        lost = sorted(s for s, u in st.uavs.items() if u.alive and not u.reachable)
         users_left = int((st.gu_present & (st.gu_data > 0)).sum())
         log.info(
             "slot %3d  C %.3f  R %.3f  airborne %d/%d  lost %s  users left %d  decision %.2f ms",
@@ -607,6 +610,7 @@ class PlannerService:
             for k, v in link.stats.items():
                 stats[k] = stats.get(k, 0) + v
         refused = dict(self.intake.decoder.errors) | dict(st.refused)
+        refused |= {f"dropped_{k}": v for k, v in self.intake.dropped.items() if v}
         e2e = np.array([x for link in self.links.values() for x in link.latencies]) * 1e3
         if e2e.size == 0:
             e2e = np.zeros(1)

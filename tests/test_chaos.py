@@ -9,17 +9,20 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pytest
-from conftest import MISSIONS
+from conftest import MISSIONS, ROOT
 
 from planner.demo import start_simulator, stop_process
+from planner.intake import Intake
 from planner.service import PlannerService, ServiceOptions, Summary
 from planner.store import Store
 from policies import checkpoint
@@ -164,6 +167,72 @@ def test_when_the_simulator_dies_the_service_sends_all_home_and_stops_truthfully
     assert s.communication <= r_before + 0.05 and s.communication < svc.mission.task.rho_r
     assert s.lost_vehicles == sorted(svc.state.sysids)
     assert sum("return to launch" in r.getMessage() for r in caplog.records) >= len(svc.state.sysids)
+
+
+def test_a_flood_while_the_loop_is_busy_stays_bounded_and_counted() -> None:
+    """8,000 invalid messages on each of two keys arrive while the service's loop is not draining
+    (say, during a take-off): at most 256 wait per key, the older ones are dropped and counted, a
+    key naming a vehicle outside the mission is refused at the door, and the honest message sent
+    after the flood still gets through."""
+    keys = Keys("small")
+    endpoint = f"tcp/127.0.0.1:{_ZENOH + 30}"
+    with open_session(listen=[endpoint]) as a, open_session(connect=[endpoint]) as b:
+        intake = Intake(a, keys, sysids=[1, 2], users=10).start()
+        try:
+            pub, gu = b.declare_publisher(keys.status), b.declare_publisher(keys.gu_report(3))
+            stranger = b.declare_publisher(keys.telemetry(77))
+            assert wait_for(lambda: (pub.put(b"warm-up"), intake.received["status"] > 0)[1], 10)
+            warm = intake.received["status"]
+            for _ in range(8_000):
+                pub.put(b"\x00 not json")
+                gu.put(b"[[[")
+            for _ in range(100):
+                stranger.put(b"{}")
+            honest = Status(source="simulator", slot=1, coverage=0.1, communication=0.1, completion_slot=-1,
+                            uavs=2, users=10)  # fmt: skip
+            pub.put(encode(honest))
+            assert wait_for(lambda: intake.received["status"] >= warm + 8_001 and intake.received["gu"] >= 8_000, 30)
+            assert wait_for(lambda: intake.received["telemetry"] >= 100, 10)
+            assert intake.depth <= 2 * 256 and intake.max_depth <= 256
+            got = intake.drain()
+            for p in (pub, gu, stranger):
+                p.undeclare()
+        finally:
+            intake.stop()
+    assert ("status", honest) in got
+    assert intake.dropped["queue_full"] + intake.dropped["rate_limited"] >= 2 * (8_000 - 256)
+    assert intake.dropped["unknown_key"] == 100
+    assert intake.depth == 0
+
+
+def _rss_mb() -> float:
+    return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
+    """5,000 invalid zenoh messages per second through the whole mission (a hostile or broken
+    peer): every one is refused or dropped and counted, T stays within one slot of the same
+    mission without the flood, and memory stays within 100 MB of where it started."""
+    baseline = None
+    with served(tmp_path, 3, seed=1) as run:
+        baseline = run.summary(120)
+    assert baseline.success
+    with served(tmp_path, 4, seed=1) as run:
+        rss0 = _rss_mb()
+        flood = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
+                                  f"tcp/127.0.0.1:{_ZENOH + 4}", "--mission", "small", "--rate", "5000",
+                                  "--duration", "120"], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
+        try:
+            s = run.summary(120)
+            grown = _rss_mb() - rss0
+        finally:
+            flood.kill()
+            flood.wait(10)
+        refused = sum(s.refused_inputs.values())
+    print(f"T {baseline.completion_slot} -> {s.completion_slot}, {refused} refused, RSS +{grown:.0f} MB")
+    assert s.success and abs(s.completion_slot - baseline.completion_slot) <= 1
+    assert refused >= 1000 and run.svc.intake.max_depth <= 256
+    assert grown < 100
 
 
 if __name__ == "__main__":
