@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,6 +38,8 @@ def _number(kind: type, low: float, strict: bool):
             v = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"not {word}: {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
         if not (v > low if strict else v >= low):
             raise argparse.ArgumentTypeError(f"{rule}, got {v}")
         return v
@@ -48,6 +51,15 @@ _positive_int = _number(int, 0, strict=True)
 _nonneg_int = _number(int, 0, strict=False)
 _nonneg_float = _number(float, 0.0, strict=False)
 _positive_float = _number(float, 0.0, strict=True)
+
+
+def _speedup(text: str) -> float:
+    """A time warp the clocks can keep: finite, 0.001..10,000 (1e-300 would make a slot last
+    forever, inf every slot instantaneous)."""
+    v = _positive_float(text)
+    if not 1e-3 <= v <= 1e4:
+        raise argparse.ArgumentTypeError(f"must be within 0.001..10000, got {v:g}")
+    return v
 
 
 def _seed(text: str) -> int:
@@ -489,8 +501,8 @@ def _add_log_args(p: argparse.ArgumentParser) -> None:
 def _cmd_serve(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
-    from planner.service import PlannerService, ServiceOptions
-    from planner.store import Store, StoreError
+    from planner.service import PlannerService, ServiceError, ServiceOptions
+    from planner.store import DatabaseLock, Store, StoreError
     from sim_bridge.bus import Keys, ZenohError, open_session
 
     _setup_logging(args)
@@ -504,7 +516,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise CliError(f"--sysids must be distinct MAVLink system ids (1..255), got {sysids}")
     if len(conns) != mission.uav.count:
         raise CliError(f"mission '{mission.mission.name}' has {mission.uav.count} UAVs, {len(conns)} vehicles given")
+    from planner.mavlink_out import connection_error
+
+    for c in conns:
+        if (why := connection_error(c)) is not None:
+            raise CliError(f"--vehicles {c!r}: {why}")
     db = Path(args.db or f"runs/{mission.mission.name}.sqlite")
+    try:
+        lock = DatabaseLock(db).acquire()  # before --fresh: never delete a database another service flies
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
     if args.fresh:
         for suffix in ("", "-wal", "-shm"):
             Path(str(db) + suffix).unlink(missing_ok=True)
@@ -518,9 +539,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         if done is not None:
             raise CliError(f"{db}: that mission was completed at slot {done}; --fresh to fly it again")
         raise CliError(f"{db} holds a mission flown to slot {last}: --resume to continue it, --fresh to start over")
-    opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout)
+    endpoints = _zenoh_endpoints(args)
+    opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout,
+                          zenoh_endpoints=", ".join(endpoints) or str(args.zenoh_config))  # fmt: skip
     try:
-        session = open_session(connect=_zenoh_endpoints(args), listen=args.zenoh_listen, config_file=args.zenoh_config)
+        session = open_session(connect=endpoints, listen=args.zenoh_listen, config_file=args.zenoh_config)
     except ZenohError as exc:
         store.close()
         raise CliError(str(exc)) from None
@@ -533,9 +556,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             summary = service.run()
             if not stop.is_set():
                 service.wait_landed()
+        except ServiceError as exc:
+            raise CliError(str(exc)) from None
         finally:
             service.close()
             store.close()
+            lock.release()
     print(json.dumps(asdict(summary)) if args.json else summary.text(), flush=True)
     return 130 if stop.is_set() else 0 if summary.success else 1
 
@@ -635,7 +661,7 @@ _SHARED: dict[str, dict] = {
     "--eval-every": {"type": _nonneg_int, "help": "greedy evaluation period in training episodes (0: never)"},
     "--json": {"action": "store_true", "help": "print one JSON object on stdout (for scripts) instead of text"},
     "--out": {"metavar": "PATH", "help": "output folder"},
-    "--speedup": {"type": _positive_float, "help": "time warp (simulated seconds per wall-clock second)"},
+    "--speedup": {"type": _speedup, "help": "time warp (simulated seconds per wall-clock second)"},
     "--base-port": {
         "type": _port,
         "default": 14580,

@@ -407,3 +407,22 @@ class VehicleLink:
                 if cmd is None:
                     continue  # the wake-up of goto(): take the pending target at the top
             self._execute(cmd)
+
+
+_NET_SCHEMES = ("udpout", "udpin", "udp", "udpbcast", "tcp", "tcpin")
+
+
+def connection_error(url: str) -> str | None:
+    """Why a pymavlink connection string cannot work, or None. Checked before anything starts:
+    pymavlink itself takes an unknown string for a serial device (and needs pyserial to fail),
+    and a port above 65535 only fails inside its thread."""
+    scheme, _, rest = url.partition(":")
+    if scheme in _NET_SCHEMES:
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            return f"expected {scheme}:HOST:PORT with a port in 1..65535"
+        return None
+    if url.startswith("/dev/") or url.upper().startswith("COM"):
+        return None  # a serial device
+    kinds = ", ".join(s + ":HOST:PORT" for s in _NET_SCHEMES[:3])
+    return f"not a MAVLink connection ({kinds}, or a /dev/ serial device)"

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+import zenoh
 
 from planner import airspace
 from planner.decide import Decider, Decision
@@ -42,6 +43,10 @@ DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
 TRIGGER_MARGIN_M = 0.5
 SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
 STAGGER_TIMEOUT_S = 30.0  # take-off of the next UAV at the latest this long after the previous one
+
+
+class ServiceError(RuntimeError):
+    """The service cannot fly this mission (e.g. another planner already does); one line."""
 
 
 @dataclass
@@ -144,6 +149,7 @@ class PlannerService:
         self._homecoming: list[int] = []  # UAVs still to send home at the end, in landing order
         self._home_why = "mission complete"
         self._none_reachable_since: float | None = None
+        self._token = self._rival_sub = None  # the planner's liveliness token, and its watch on rivals
         self._disputed: set[int] = set()  # claimed completion slots already logged as disputed
 
     # ------------------------------------------------------------------ helpers
@@ -232,6 +238,7 @@ class PlannerService:
         # interpreter to a zenoh or link thread for 5 ms. A short interval keeps the slot's
         # decision within the paper's t_d = 10 ms. (The numpy policy runs on this thread only.)
         sys.setswitchinterval(2e-4)
+        self._claim_mission()
         self.intake.start()
         for link in self.links.values():
             link.start()
@@ -243,6 +250,33 @@ class PlannerService:
         if last >= 0:
             log.info("resuming from slot %d (%d cells captured)", last, int(self.state.captured.sum()))
 
+    def _claim_mission(self, settle_s: float = 0.3) -> None:
+        """One planner per mission on a zenoh network: refuse if another holds the planner token.
+
+        Tokens already declared arrive with the subscriber's history during its declaration;
+        ``settle_s`` covers a peer still being routed. A rival that appears later is logged (it
+        refuses itself on seeing ours).
+        """
+        live = self.session.liveliness()
+        mine = self.keys.alive_planner(str(self.session.info.zid()))
+        rivals: set[str] = set()
+        seen = threading.Event()
+
+        def cb(sample) -> None:  # only records (never block or publish in a zenoh callback)
+            key = str(sample.key_expr)
+            if key != mine:
+                (rivals.add if sample.kind == zenoh.SampleKind.PUT else rivals.discard)(key)
+                seen.set()
+
+        self._rival_sub = live.declare_subscriber(self.keys.alive_planner(), cb, history=True)
+        seen.wait(settle_s)
+        if rivals:
+            self._rival_sub.undeclare()
+            self._rival_sub = None
+            raise ServiceError(f"another planner already serves mission '{self.mission.mission.name}' on this "
+                               f"zenoh network ({sorted(rivals)[0]}); stop it first")  # fmt: skip
+        self._token = live.declare_token(mine)
+
     def close(self) -> None:
         for s in self._homecoming:  # stopping before all came home: the rest return at once
             if s not in self.rtl:
@@ -252,6 +286,10 @@ class PlannerService:
         for link in self.links.values():
             link.stop()
         self.intake.stop()
+        for h in (self._token, self._rival_sub):
+            if h is not None:
+                h.undeclare()
+        self._token = self._rival_sub = None
         for p in [*self._plan_pubs.values(), self._status_pub]:
             if p is not None:
                 p.undeclare()

@@ -9,7 +9,9 @@ path is configurable (``:memory:`` for throw-away runs).
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import sqlite3
 import threading
 import time
@@ -44,7 +46,54 @@ CREATE TABLE IF NOT EXISTS events (wall_time REAL NOT NULL, kind TEXT NOT NULL, 
 
 
 class StoreError(RuntimeError):
-    """A database that belongs to another mission; one line."""
+    """A database that belongs to another mission, is held by another service, or cannot be
+    opened; one line."""
+
+
+def _make_folder(db: str) -> None:
+    """The database's folder, or one line on why it cannot be there (a file in the path, no rights)."""
+    try:
+        Path(db).parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StoreError(f"{db}: cannot create the database there ({exc.strerror}: {exc.filename})") from None
+
+
+class DatabaseLock:
+    """An exclusive lock on ``<db>.lock`` while a service flies the database's mission.
+
+    flock, not a pid file: the kernel drops it when its process dies, even by kill -9, so a
+    crashed service never blocks its own ``--resume``. Taken before ``--fresh`` deletes anything,
+    so a second service can neither fly the same mission nor delete a live database.
+    """
+
+    def __init__(self, db: str | Path) -> None:
+        self.db = str(db)
+        self.path = Path(f"{db}.lock")
+        self._fd: int | None = None
+
+    def acquire(self) -> DatabaseLock:
+        if self.db == ":memory:":
+            return self
+        _make_folder(self.db)
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise StoreError(f"{self.db}: cannot create the database there ({exc.strerror})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise StoreError(f"{self.db} is in use by another planner service (pid {holder})") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock; the file stays (removing it would race)
+            self._fd = None
 
 
 class Store:
@@ -55,12 +104,14 @@ class Store:
                 self.db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
             else:
                 if self.path != ":memory:":
-                    Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+                    _make_folder(self.path)
                 self.db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
                 self.db.execute("PRAGMA journal_mode=WAL")
                 self.db.execute("PRAGMA synchronous=NORMAL")
                 self.db.executescript(SCHEMA)
             row = self.db.execute("SELECT value FROM meta WHERE key = 'mission'").fetchone()
+        except sqlite3.OperationalError as exc:  # a folder we may not write, a path that is a file
+            raise StoreError(f"{self.path}: cannot open the database ({exc})") from None
         except sqlite3.DatabaseError as exc:
             raise StoreError(f"{self.path}: not a planner database ({exc})") from None
         self._lock = threading.Lock()

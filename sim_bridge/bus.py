@@ -16,6 +16,7 @@ service (the planner imports it, and nothing else of ``sim_bridge`` but the worl
       <prefix>/status                    Status           (planner / simulator -> anyone)
       <prefix>/alive/uav/<sysid>         liveliness token of a vehicle (bridge)
       <prefix>/alive/gu/<id>             liveliness token of a ground user
+      <prefix>/alive/planner/<zid>       liveliness token of the planner service (one per mission)
 * **Payloads** are UTF-8 JSON objects with a ``"v"`` version field, validated by pydantic
   on receipt (:func:`decode`): unknown fields, wrong types, out-of-range values and other
   versions are refused and counted, never passed on.
@@ -111,6 +112,10 @@ class Keys:
 
     def alive_gu(self, gu: int | str = "*") -> str:
         return f"{self.root}/alive/gu/{gu}"
+
+    def alive_planner(self, zid: str = "*") -> str:
+        """The planner service's token (one service per mission), named by its zenoh session id."""
+        return f"{self.root}/alive/planner/{zid}"
 
     @staticmethod
     def last_id(key: str, index: int) -> int | None:

@@ -25,7 +25,10 @@ Count = Annotated[int, Field(gt=0)]
 
 MAX_CELLS = 10_000  # 100 x 100: arrays stay small enough for a laptop
 MAX_UAVS = 250  # MAVLink system ids
-MAX_USERS = 100_000
+#: Each user is a zenoh publisher and a liveliness token of the simulator; declaring them grows
+#: faster than linearly (8,000 take 2.5 s on two cores, 100,000 took over 20 minutes), so the
+#: validator stops here, where `planner sim` still starts within a couple of seconds.
+MAX_USERS = 5_000
 MIN_CENTRE_SHARE = 0.01  # hotspots drawn at a minimum distance need this much of the area
 
 
@@ -46,7 +49,9 @@ class Origin(_Strict):
 
 
 class MissionInfo(_Strict):
-    name: str
+    #: One chunk of every zenoh key of the mission (hdw/<name>/...): no '*', '$', '/', '#', '?',
+    #: space or empty name, which zenoh refuses as a key expression.
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}$")]
     description: str = ""
     origin: Origin
 

@@ -1,0 +1,168 @@
+"""`planner serve` and `planner sim` against operators' mistakes (issue 12): one service per
+mission, inputs that crashed or hung, signals, and a service with nobody to talk to.
+
+Everything runs on loopback; zenoh ports 27740-27769 are this module's.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from conftest import MISSIONS, ROOT
+
+from sim_bridge.bus import open_session
+
+SMALL = str(MISSIONS / "small.toml")
+_ZENOH = 27740
+
+
+def planner(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "planner.cli", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)  # fmt: skip
+
+
+def start(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "planner.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
+
+
+def wait_for(pred, timeout: float, poll: float = 0.05) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return bool(pred())
+
+
+def one_error_line(p: subprocess.CompletedProcess, *words: str) -> str:
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert len(lines) == 1 and lines[0].startswith("planner"), p.stderr[-2000:]
+    assert all(w in lines[0] for w in words), lines[0]
+    return lines[0]
+
+
+def serve_args(db: Path, zport: int, *extra: str) -> list[str]:
+    return ["serve", "--mission", SMALL, "--db", str(db), "--zenoh", f"tcp/127.0.0.1:{zport}",
+            "--vehicles", "udpout:127.0.0.1:26590", "udpout:127.0.0.1:26591", *extra]  # fmt: skip
+
+
+def stop(proc: subprocess.Popen) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    return proc.returncode, err
+
+
+def test_a_second_service_on_the_same_database_refuses_and_fresh_deletes_nothing(tmp_path) -> None:
+    """A second `planner serve` on a database another service is flying gets one line and exit 2,
+    with or without --fresh; the first one's database is still there."""
+    db = tmp_path / "m.sqlite"
+    with open_session(listen=[f"tcp/127.0.0.1:{_ZENOH}"]):
+        first = start(*serve_args(db, _ZENOH))  # no vehicles: it waits in preflight
+        try:
+            assert wait_for(lambda: db.exists() and Path(f"{db}.lock").exists(), 30)
+            time.sleep(0.5)
+            for extra in ((), ("--fresh",)):
+                p = planner(*serve_args(db, _ZENOH + 1, *extra))
+                one_error_line(p, "in use by another planner service", f"pid {first.pid}")
+            assert db.exists() and first.poll() is None
+        finally:
+            stop(first)
+
+
+def test_a_second_service_for_the_same_mission_on_the_zenoh_network_refuses(tmp_path) -> None:
+    """Two services for one mission on the same zenoh network, on different databases: the
+    second says in one line that another planner already serves the mission (exit 2)."""
+    with open_session(listen=[f"tcp/127.0.0.1:{_ZENOH + 2}"]) as hub:
+        first = start(*serve_args(tmp_path / "a.sqlite", _ZENOH + 2))
+        try:
+
+            def token() -> bool:
+                return any(r.ok for r in hub.liveliness().get("hdw/small/alive/planner/*", timeout=1.0))
+
+            assert wait_for(token, 30)
+            p = planner(*serve_args(tmp_path / "b.sqlite", _ZENOH + 2))
+            one_error_line(p, "another planner already serves mission 'small'")
+        finally:
+            stop(first)
+
+
+def test_with_no_peers_the_service_says_what_it_tried_within_10_s(tmp_path) -> None:
+    """Nothing on the zenoh endpoint: within 10 s the operator reads which endpoint was tried and
+    that no telemetry came; SIGTERM then stops the service within 2 s."""
+    proc = start(*serve_args(tmp_path / "m.sqlite", _ZENOH + 3))
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
+    reader.start()
+    try:
+        assert wait_for(lambda: any("no telemetry" in x for x in lines), 10), lines
+        said = next(x for x in lines if "no telemetry" in x)
+        assert f"tcp/127.0.0.1:{_ZENOH + 3}" in said, said
+        t1 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+        assert time.monotonic() - t1 < 2.0
+    finally:
+        stop(proc)
+
+
+def _mission_file(tmp_path: Path, old: str, new: str) -> str:
+    """small.toml with one line changed (text, so the file stays as an operator would edit it)."""
+    text = (MISSIONS / "small.toml").read_text()
+    assert old in text
+    path = tmp_path / "m.toml"
+    path.write_text(text.replace(old, new, 1))
+    return str(path)
+
+
+@pytest.mark.parametrize("name", ["bad*name", "", "a/b", "x y", "$weird"])
+def test_a_mission_name_that_is_not_a_key_is_refused(tmp_path, name: str) -> None:
+    """A mission name zenoh cannot carry in a key (``*``, ``/``, empty, ...) is refused by the
+    mission validator in one line, before anything starts."""
+    path = _mission_file(tmp_path, 'name = "small"', f"name = {name!r}".replace("'", '"'))
+    one_error_line(planner("bound", "--mission", path), "name")
+
+
+def test_a_mission_too_large_to_simulate_is_refused_within_seconds(tmp_path) -> None:
+    """100,000 users: the validator says so at once instead of `planner sim` spending minutes."""
+    path = _mission_file(tmp_path, "count = 10\n", "count = 100000\n")
+    t0 = time.monotonic()
+    one_error_line(planner("sim", "--mission", path, "--zenoh", f"tcp/127.0.0.1:{_ZENOH + 4}"), "users")
+    assert time.monotonic() - t0 < 10
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--db", "/etc/hostname/x.sqlite"], ["/etc/hostname/x.sqlite"]),
+        (["--vehicles", "udpout:127.0.0.1:70000", "udpout:127.0.0.1:1"], ["70000"]),
+        (["--vehicles", "notaconnection", "udpout:127.0.0.1:1"], ["notaconnection"]),
+        (["--speedup", "inf"], ["--speedup"]),
+        (["--speedup", "1e-300"], ["--speedup"]),
+    ],
+)
+def test_bad_serve_inputs_get_one_line(tmp_path, args: list[str], words: list[str]) -> None:
+    """Inputs that crashed or were accepted: an unwritable --db, a port above 65535, a connection
+    string that is not one, an infinite or vanishing --speedup: one line, exit 2."""
+    base = ["serve", "--mission", SMALL, "--zenoh", f"tcp/127.0.0.1:{_ZENOH + 5}"]
+    if "--db" not in args:
+        base += ["--db", str(tmp_path / "m.sqlite")]
+    one_error_line(planner(*base, *args), *words)
+
+
+def test_sim_speedup_must_be_finite_and_sensible() -> None:
+    for v in ("inf", "nan", "1e-300"):
+        one_error_line(planner("sim", "--mission", SMALL, "--speedup", v), "--speedup")
