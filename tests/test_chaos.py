@@ -28,6 +28,7 @@ from planner.store import Store
 from policies import checkpoint
 from sim_bridge.bus import Keys, Status, encode, open_session
 from sim_bridge.mission import load_mission
+from sim_bridge.zenoh_auth import write_local_auth
 
 SMALL = str(MISSIONS / "small.toml")
 #: This module's ports: MAVLink 26100-26499 (+1000 for the vehicles' clients), zenoh 27700-27739.
@@ -58,15 +59,17 @@ def wait_for(pred, timeout: float, poll: float = 0.02) -> bool:
 
 
 @contextmanager
-def served(tmp_path, k: int, seed: int = 0, speedup: float = 20, **opts) -> Iterator[Served]:
-    """The small mission: simulator process k, service in a thread of this process."""
+def served(tmp_path, k: int, seed: int = 0, speedup: float = 20, auth: dict | None = None, **opts) -> Iterator[Served]:
+    """The small mission: simulator process k, service in a thread of this process (with
+    ``auth``, the configs of :func:`~sim_bridge.zenoh_auth.write_local_auth` for both)."""
     mission = load_mission(SMALL)
     base, zport = _BASE + 40 * k, _ZENOH + k
-    proc = start_simulator(SMALL, speedup, seed, base, zport)
+    extra = ["--zenoh-config", str(auth["sim"])] if auth else []
+    proc = start_simulator(SMALL, speedup, seed, base, zport, extra)
     agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
     store = Store(tmp_path / f"m{k}.sqlite", mission)
     try:
-        with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+        with open_session(connect=[f"tcp/127.0.0.1:{zport}"], config_file=auth and str(auth["planner"])) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base + i}" for i in range(mission.uav.count)}
             options = ServiceOptions(slot_timeout_s=30, **opts)
             svc = PlannerService(mission, agent, session, vehicles, store, options, keys=Keys(mission.mission.name))
@@ -233,6 +236,37 @@ def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
     assert s.success and abs(s.completion_slot - baseline.completion_slot) <= 1
     assert refused >= 1000 and run.svc.intake.max_depth <= 256
     assert grown < 100
+
+
+def test_with_authentication_strangers_and_observers_cannot_publish(tmp_path) -> None:
+    """With the generated credentials and access control (sim_bridge.zenoh_auth), the mission
+    flies as before; a peer without credentials is refused at connection, and an authenticated
+    observer that publishes a forged completion and telemetry reaches nothing: the service
+    receives none of it and completes on the truth."""
+    endpoint = f"tcp/127.0.0.1:{_ZENOH + 5}"
+    auth = write_local_auth(tmp_path / "zenoh", endpoint, "small")
+    with served(tmp_path, 5, auth=auth) as run:
+        svc = run.svc
+        assert wait_for(lambda: svc.last_slot >= 2, 90)
+        with open_session(connect=[endpoint]) as stranger:
+            assert wait_for(lambda: len(list(stranger.info.peers_zid())) > 0, 1.0) is False
+        forged = Status(source="simulator", slot=svc.last_slot + 1, coverage=1.0, communication=1.0,
+                        completion_slot=svc.last_slot + 1, uavs=2, users=10)  # fmt: skip
+        with open_session(config_file=str(auth["observer"])) as observer:
+            assert wait_for(lambda: len(list(observer.info.peers_zid())) > 0, 10)
+            heard: list = []
+            sub = observer.declare_subscriber(svc.keys.telemetry(), lambda sample: heard.append(1))
+            before = dict(svc.intake.received)
+            for _ in range(50):
+                observer.put(svc.keys.status, encode(forged))
+                observer.put(svc.keys.telemetry(1), b"{}")
+                time.sleep(0.02)
+            assert wait_for(lambda: len(heard) > 0, 10)  # it does read the mission
+            sub.undeclare()
+        s = run.summary(120)
+    assert s.success and s.disputed_completions == 0
+    assert svc.intake.decoder.total == 0  # not one of the forged or invalid payloads arrived
+    assert svc.intake.received["telemetry"] >= before.get("telemetry", 0)
 
 
 if __name__ == "__main__":
