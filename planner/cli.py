@@ -582,7 +582,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     try:
         summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
-                                stop, autopilot=args.autopilot, key_prefix=args.key_prefix)  # fmt: skip
+                                stop, autopilot=args.autopilot, key_prefix=args.key_prefix,
+                                auth_dir=out / "zenoh-auth")  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
         raise CliError(str(exc)) from None
     if args.json:

@@ -25,6 +25,7 @@ from planner.store import Store
 from policies.planning import Planner
 from sim_bridge.bus import DEFAULT_PREFIX, Keys, open_session
 from sim_bridge.mission import Mission
+from sim_bridge.zenoh_auth import write_local_auth
 
 log = logging.getLogger("planner")
 
@@ -129,15 +130,22 @@ def run_demo(
     stop: threading.Event | None = None,
     autopilot: str = "px4",
     key_prefix: str = DEFAULT_PREFIX,
+    auth_dir: Path | None = None,
 ) -> tuple[Summary, Path]:
-    """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator."""
+    """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator.
+
+    With ``auth_dir``, zenoh is authenticated: credentials and access control generated there
+    (sim_bridge.zenoh_auth), so no other process on the machine can feed the planner."""
     keys = Keys(mission.mission.name, key_prefix)
     # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
     extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot, "--key-prefix", key_prefix]
+    auth = write_local_auth(auth_dir, _endpoint(zenoh), mission.mission.name, key_prefix) if auth_dir else None
+    if auth:
+        extra += ["--zenoh-config", str(auth["sim"])]
     proc = start_simulator(mission_path, speedup, seed, base_port, zenoh, extra)
     try:
         _wait_started(proc)
-        with open_session(connect=[_endpoint(zenoh)]) as session:
+        with open_session(connect=[_endpoint(zenoh)], config_file=auth and str(auth["planner"])) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
             store = Store(db, mission)
             opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0)

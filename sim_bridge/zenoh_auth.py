@@ -55,8 +55,8 @@ def _acl(prefix: str) -> dict:
 def write_local_auth(folder: str | Path, endpoint: str, mission: str, prefix: str = "hdw") -> dict[str, Path]:
     """Generate credentials and one config per role in ``folder``; returns {role: config path}.
 
-    Files already there are kept (the same credentials for every process of the mission), so
-    calling it from each process that needs it is safe.
+    The password file is kept once written (the same credentials for every process of the
+    mission); the configs are rewritten each time, so a new endpoint takes effect.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -81,9 +81,8 @@ def write_local_auth(folder: str | Path, endpoint: str, mission: str, prefix: st
             auth = {"user": role, "password": passwords[role]}
             cfg |= {"listen": {"endpoints": []}, "connect": {"endpoints": [endpoint]}}
         cfg["transport"] = {"auth": {"usrpwd": auth}}
-        if not path.exists():
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-            with os.fdopen(fd, "w") as f:
-                json.dump(cfg, f, indent=2)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            json.dump(cfg, f, indent=2)
         out[role] = path
     return out
