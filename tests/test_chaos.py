@@ -28,6 +28,7 @@ from planner.store import Store
 from policies import checkpoint
 from sim_bridge.bus import Keys, Status, encode, open_session
 from sim_bridge.mission import load_mission
+from sim_bridge.simulator import SimulatedWorld
 from sim_bridge.zenoh_auth import write_local_auth
 
 SMALL = str(MISSIONS / "small.toml")
@@ -267,6 +268,54 @@ def test_with_authentication_strangers_and_observers_cannot_publish(tmp_path) ->
     assert s.success and s.disputed_completions == 0
     assert svc.intake.decoder.total == 0  # not one of the forged or invalid payloads arrived
     assert svc.intake.received["telemetry"] >= before.get("telemetry", 0)
+
+
+def test_soak_loss_flood_and_a_cut_link_still_reach_both_thresholds(tmp_path) -> None:
+    """Everything at once on one served mission: 5 % MAVLink loss on every vehicle, 1,000 invalid
+    zenoh messages per second throughout, and vehicle 2's radio cut for 10 s mid-mission. The
+    operator sees vehicle 2 'link lost' then reinstated, and the mission reaches both thresholds.
+    (At 5x: the cut is 8.5 slots, most of the mission.)"""
+    mission = load_mission(SMALL)
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+    zport = _ZENOH + 6
+    sim = SimulatedWorld(mission, speedup=5, seed=2, base_port=_BASE + 300, base_client_port=_BASE + 350,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), drop_rate=0.05)  # fmt: skip
+    flood = None
+    with sim, open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+        vehicles = {i + 1: f"udpout:127.0.0.1:{_BASE + 300 + i}" for i in range(mission.uav.count)}
+        store = Store(tmp_path / "soak.sqlite", mission)
+        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30),
+                             keys=Keys(mission.mission.name))  # fmt: skip
+        svc.start()
+        result: dict = {}
+        t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
+        try:
+            flood = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
+                                      f"tcp/127.0.0.1:{zport}", "--mission", "small", "--rate", "1000",
+                                      "--duration", "300"], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
+            t.start()
+            assert wait_for(lambda: svc.last_slot >= 2, 90)
+            link = sim.fleet[1]._link  # fault injection: vehicle 2 hears and says nothing
+            link.drop_rate = 1.0
+            try:
+                assert wait_for(lambda: svc.state.uavs[2].link_lost, 10)
+                time.sleep(10)
+            finally:
+                link.drop_rate = 0.05
+            # Reinstated, unless vehicle 1 finished the mission alone in the meantime.
+            assert wait_for(lambda: svc.state.uavs[2].reachable or not t.is_alive(), 20)
+            t.join(timeout=180)
+        finally:
+            svc.stop_event.set()
+            t.join(timeout=15)
+            svc.close()
+            store.close()
+            if flood is not None:
+                flood.kill()
+                flood.wait(10)
+    s = result["s"]
+    assert s.success and s.coverage >= 0.8 and s.communication >= 0.98
+    assert sum(s.refused_inputs.values()) >= 1000
 
 
 if __name__ == "__main__":

@@ -166,3 +166,26 @@ def test_bad_serve_inputs_get_one_line(tmp_path, args: list[str], words: list[st
 def test_sim_speedup_must_be_finite_and_sensible() -> None:
     for v in ("inf", "nan", "1e-300"):
         one_error_line(planner("sim", "--mission", SMALL, "--speedup", v), "--speedup")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_sim_stops_within_2_s_of_a_signal(sig: int) -> None:
+    """Ctrl-C or a service manager's SIGTERM: `planner sim` closes its vehicles, users and
+    zenoh session and exits within 2 s."""
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "sim", "--mission", SMALL, "--speedup", "20",
+                             "--base-port", "26700", "--base-client-port", "26800",
+                             "--zenoh", f"tcp/127.0.0.1:{_ZENOH + 6 + (sig == signal.SIGTERM)}"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    try:
+        lines: list[str] = []
+        threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
+        assert wait_for(lambda: any(x.startswith("t ") for x in lines), 30), lines
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        proc.wait(timeout=10)
+        assert time.monotonic() - t0 < 2.0
+        assert proc.returncode in (0, 130)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
