@@ -305,11 +305,13 @@ class PlannerService:
             log.warning("no telemetry from any vehicle after %.0f s on zenoh %s (%d peers connected, key %s): "
                         "is the simulator or a telemetry bridge running?", warn, self.opt.zenoh_endpoints or "config",
                         peers, self.keys.telemetry())  # fmt: skip
-        if not self._wait(every, max(self.opt.preflight_timeout_s - warn, 0.0)):
+        if not self._wait(every, max(self.opt.preflight_timeout_s - warn, 0.0)) and not self.stop_event.is_set():
             missing = [s for s, u in st.uavs.items() if not u.alive]
             log.warning("no telemetry from vehicles %s: starting without them", missing)
             for s in missing:
                 st.vehicle_gone(s)
+        if self.stop_event.is_set():
+            return  # an operator's stop: nothing to launch (and no 3 s wait for home positions)
         h = self.mission.uav.altitude_m
         self._read_homes()
         ground = [s for s, u in st.uavs.items() if u.reachable and not u.airborne and s not in self.rtl]
@@ -612,7 +614,7 @@ class PlannerService:
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot
-        if self._fleet_gone():
+        if self._fleet_gone() and not self.stop_event.is_set():
             log.warning("stopping at slot %d: no telemetry from any vehicle for %.0f s: sending every vehicle home",
                         slot, opt.telemetry_timeout_s + opt.fleet_giveup_s)  # fmt: skip
         why = "stopped by the operator" if self.stop_event.is_set() else "mission complete" if (
@@ -620,7 +622,7 @@ class PlannerService:
         reachable = [s for s, u in self.state.uavs.items() if u.reachable]
         # The silent ones too, at once: the MAVLink link may still reach a vehicle whose telemetry
         # path (bridge, zenoh) is what failed; without telemetry they cannot be sequenced.
-        self._send_home([s for s in self.state.sysids if s not in reachable], why)
+        self._send_home([s for s in self.state.sysids if s not in reachable and self.state.uavs[s].alive], why)
         self._come_home(reachable, why)
         self._publish_status(slot)
         return self.summary(slot)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, wait_until
 
 from planner.demo import start_simulator, stop_process
 from planner.intake import Intake
@@ -50,13 +50,29 @@ class Served:
         return self.result["s"]
 
 
-def wait_for(pred, timeout: float, poll: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return bool(pred())
+@contextmanager
+def in_thread(mission, session, vehicles: dict[int, str], store: Store, sim, **opts) -> Iterator[Served]:
+    """The service with the shipped policy, its mission run in a thread; stopped and closed after."""
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+    options = ServiceOptions(slot_timeout_s=30, **opts)
+    svc = PlannerService(mission, agent, session, vehicles, store, options, keys=Keys(mission.mission.name))
+    svc.start()
+    run = Served(svc, sim, threading.Thread(target=lambda: None))
+
+    def go() -> None:
+        try:
+            run.result["s"] = svc.run()
+        finally:
+            run.finished_at = time.monotonic()
+
+    run.thread = threading.Thread(target=go, daemon=True)
+    run.thread.start()
+    try:
+        yield run
+    finally:
+        svc.stop_event.set()
+        run.thread.join(timeout=15)
+        svc.close()
 
 
 @contextmanager
@@ -67,30 +83,12 @@ def served(tmp_path, k: int, seed: int = 0, speedup: float = 20, auth: dict | No
     base, zport = _BASE + 40 * k, _ZENOH + k
     extra = ["--zenoh-config", str(auth["sim"])] if auth else []
     proc = start_simulator(SMALL, speedup, seed, base, zport, extra)
-    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
     store = Store(tmp_path / f"m{k}.sqlite", mission)
     try:
         with open_session(connect=[f"tcp/127.0.0.1:{zport}"], config_file=auth and str(auth["planner"])) as session:
             vehicles = {i + 1: f"udpout:127.0.0.1:{base + i}" for i in range(mission.uav.count)}
-            options = ServiceOptions(slot_timeout_s=30, **opts)
-            svc = PlannerService(mission, agent, session, vehicles, store, options, keys=Keys(mission.mission.name))
-            svc.start()
-            run = Served(svc, proc, threading.Thread(target=lambda: None))
-
-            def go() -> None:
-                try:
-                    run.result["s"] = svc.run()
-                finally:
-                    run.finished_at = time.monotonic()
-
-            run.thread = threading.Thread(target=go, daemon=True)
-            run.thread.start()
-            try:
+            with in_thread(mission, session, vehicles, store, proc, **opts) as run:
                 yield run
-            finally:
-                svc.stop_event.set()
-                run.thread.join(timeout=15)
-                svc.close()
     finally:
         store.close()
         if proc.poll() is None:
@@ -106,7 +104,7 @@ def test_a_forged_completion_does_not_end_the_mission(tmp_path, caplog) -> None:
     caplog.set_level(logging.WARNING, logger="planner")
     with served(tmp_path, 0) as run:
         svc = run.svc
-        assert wait_for(lambda: svc.last_slot >= 3 and svc.state.sim_slot >= 3, 90)
+        assert wait_until(lambda: svc.last_slot >= 3 and svc.state.sim_slot >= 3, 90)
         forged_at = svc.last_slot + 1
         with open_session(connect=[f"tcp/127.0.0.1:{_ZENOH}"]) as rogue:
 
@@ -116,7 +114,7 @@ def test_a_forged_completion_does_not_end_the_mission(tmp_path, caplog) -> None:
                           communication=1.0, completion_slot=forged_at, uavs=2, users=10)))  # fmt: skip
                 return svc.state.refused["completion_disputed"] >= 1
 
-            assert wait_for(forge, 20, poll=0.05)
+            assert wait_until(forge, 20, poll=0.05)
             coverage = svc.state.coverage
         assert svc.store.completed_slot is None
         assert run.thread.is_alive() or run.result["s"].completion_slot != forged_at
@@ -136,16 +134,16 @@ def test_a_frozen_simulator_is_link_loss_not_vehicle_loss(tmp_path) -> None:
     their telemetry returns, and completes the mission with no vehicle lost."""
     with served(tmp_path, 1) as run:
         svc = run.svc
-        assert wait_for(lambda: svc.last_slot >= 3, 90)
+        assert wait_until(lambda: svc.last_slot >= 3, 90)
         os.kill(run.sim.pid, signal.SIGSTOP)
         stopped = time.monotonic()
         try:
-            assert wait_for(lambda: not svc.state.flying().any(), 10)  # planned around
-            assert wait_for(lambda: time.monotonic() - stopped >= 4.0, 5)
+            assert wait_until(lambda: not svc.state.flying().any(), 10)  # planned around
+            assert wait_until(lambda: time.monotonic() - stopped >= 4.0, 5)
             assert run.thread.is_alive()
         finally:
             os.kill(run.sim.pid, signal.SIGCONT)
-        assert wait_for(lambda: svc.state.flying().all(), 20)  # reinstated
+        assert wait_until(lambda: svc.state.flying().all(), 20)  # reinstated
         s = run.summary(120)
     assert s.success and s.coverage >= 0.8
     assert s.lost_vehicles == []
@@ -158,7 +156,7 @@ def test_when_the_simulator_dies_the_service_sends_all_home_and_stops_truthfully
     caplog.set_level(logging.INFO, logger="planner")
     with served(tmp_path, 2) as run:
         svc = run.svc
-        assert wait_for(lambda: svc.last_slot >= 3, 90)
+        assert wait_until(lambda: svc.last_slot >= 3, 90)
         r_before = svc.state.comm_ratio
         run.sim.kill()
         killed = time.monotonic()
@@ -186,7 +184,7 @@ def test_a_flood_while_the_loop_is_busy_stays_bounded_and_counted() -> None:
         try:
             pub, gu = b.declare_publisher(keys.status), b.declare_publisher(keys.gu_report(3))
             stranger = b.declare_publisher(keys.telemetry(77))
-            assert wait_for(lambda: (pub.put(b"warm-up"), intake.received["status"] > 0)[1], 10)
+            assert wait_until(lambda: (pub.put(b"warm-up"), intake.received["status"] > 0)[1], 10)
             warm = intake.received["status"]
             for _ in range(8_000):
                 pub.put(b"\x00 not json")
@@ -196,8 +194,8 @@ def test_a_flood_while_the_loop_is_busy_stays_bounded_and_counted() -> None:
             honest = Status(source="simulator", slot=1, coverage=0.1, communication=0.1, completion_slot=-1,
                             uavs=2, users=10)  # fmt: skip
             pub.put(encode(honest))
-            assert wait_for(lambda: intake.received["status"] >= warm + 8_001 and intake.received["gu"] >= 8_000, 30)
-            assert wait_for(lambda: intake.received["telemetry"] >= 100, 10)
+            assert wait_until(lambda: intake.received["status"] >= warm + 8_001 and intake.received["gu"] >= 8_000, 30)
+            assert wait_until(lambda: intake.received["telemetry"] >= 100, 10)
             assert intake.depth <= 2 * 256 and intake.max_depth <= 256
             got = intake.drain()
             for p in (pub, gu, stranger):
@@ -248,13 +246,13 @@ def test_with_authentication_strangers_and_observers_cannot_publish(tmp_path) ->
     auth = write_local_auth(tmp_path / "zenoh", endpoint, "small")
     with served(tmp_path, 5, auth=auth) as run:
         svc = run.svc
-        assert wait_for(lambda: svc.last_slot >= 2, 90)
+        assert wait_until(lambda: svc.last_slot >= 2, 90)
         with open_session(connect=[endpoint]) as stranger:
-            assert wait_for(lambda: len(list(stranger.info.peers_zid())) > 0, 1.0) is False
+            assert wait_until(lambda: len(list(stranger.info.peers_zid())) > 0, 1.0) is False
         forged = Status(source="simulator", slot=svc.last_slot + 1, coverage=1.0, communication=1.0,
                         completion_slot=svc.last_slot + 1, uavs=2, users=10)  # fmt: skip
         with open_session(config_file=str(auth["observer"])) as observer:
-            assert wait_for(lambda: len(list(observer.info.peers_zid())) > 0, 10)
+            assert wait_until(lambda: len(list(observer.info.peers_zid())) > 0, 10)
             heard: list = []
             sub = observer.declare_subscriber(svc.keys.telemetry(), lambda sample: heard.append(1))
             before = dict(svc.intake.received)
@@ -262,7 +260,7 @@ def test_with_authentication_strangers_and_observers_cannot_publish(tmp_path) ->
                 observer.put(svc.keys.status, encode(forged))
                 observer.put(svc.keys.telemetry(1), b"{}")
                 time.sleep(0.02)
-            assert wait_for(lambda: len(heard) > 0, 10)  # it does read the mission
+            assert wait_until(lambda: len(heard) > 0, 10)  # it does read the mission
             sub.undeclare()
         s = run.summary(120)
     assert s.success and s.disputed_completions == 0
@@ -276,44 +274,33 @@ def test_soak_loss_flood_and_a_cut_link_still_reach_both_thresholds(tmp_path) ->
     operator sees vehicle 2 'link lost' then reinstated, and the mission reaches both thresholds.
     (At 5x: the cut is 8.5 slots, most of the mission.)"""
     mission = load_mission(SMALL)
-    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
     zport = _ZENOH + 6
     sim = SimulatedWorld(mission, speedup=5, seed=2, base_port=_BASE + 300, base_client_port=_BASE + 350,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), drop_rate=0.05)  # fmt: skip
-    flood = None
-    with sim, open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
-        vehicles = {i + 1: f"udpout:127.0.0.1:{_BASE + 300 + i}" for i in range(mission.uav.count)}
-        store = Store(tmp_path / "soak.sqlite", mission)
-        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30),
-                             keys=Keys(mission.mission.name))  # fmt: skip
-        svc.start()
-        result: dict = {}
-        t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
-        try:
-            flood = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
-                                      f"tcp/127.0.0.1:{zport}", "--mission", "small", "--rate", "1000",
-                                      "--duration", "300"], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
-            t.start()
-            assert wait_for(lambda: svc.last_slot >= 2, 90)
-            link = sim.fleet[1]._link  # fault injection: vehicle 2 hears and says nothing
-            link.drop_rate = 1.0
-            try:
-                assert wait_for(lambda: svc.state.uavs[2].link_lost, 10)
-                time.sleep(10)
-            finally:
-                link.drop_rate = 0.05
-            # Reinstated, unless vehicle 1 finished the mission alone in the meantime.
-            assert wait_for(lambda: svc.state.uavs[2].reachable or not t.is_alive(), 20)
-            t.join(timeout=180)
-        finally:
-            svc.stop_event.set()
-            t.join(timeout=15)
-            svc.close()
-            store.close()
-            if flood is not None:
-                flood.kill()
-                flood.wait(10)
-    s = result["s"]
+    flood = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
+                              f"tcp/127.0.0.1:{zport}", "--mission", "small", "--rate", "1000",
+                              "--duration", "300"], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
+    store = Store(tmp_path / "soak.sqlite", mission)
+    try:
+        with sim, open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+            vehicles = {i + 1: f"udpout:127.0.0.1:{_BASE + 300 + i}" for i in range(mission.uav.count)}
+            with in_thread(mission, session, vehicles, store, sim) as run:
+                svc = run.svc
+                assert wait_until(lambda: svc.last_slot >= 2, 90)
+                link = sim.fleet[1]._link  # fault injection: vehicle 2 hears and says nothing
+                link.drop_rate = 1.0
+                try:
+                    assert wait_until(lambda: svc.state.uavs[2].link_lost, 10)
+                    time.sleep(10)
+                finally:
+                    link.drop_rate = 0.05
+                # Reinstated, unless vehicle 1 finished the mission alone in the meantime.
+                assert wait_until(lambda: svc.state.uavs[2].reachable or not run.thread.is_alive(), 20)
+                s = run.summary(180)
+    finally:
+        store.close()
+        flood.kill()
+        flood.wait(10)
     assert s.success and s.coverage >= 0.8 and s.communication >= 0.98
     assert sum(s.refused_inputs.values()) >= 1000
 

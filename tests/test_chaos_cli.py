@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, wait_until
 
 from sim_bridge.bus import open_session
 
@@ -31,15 +31,6 @@ def planner(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 def start(*args: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "planner.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
-
-
-def wait_for(pred, timeout: float, poll: float = 0.05) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return bool(pred())
 
 
 def one_error_line(p: subprocess.CompletedProcess, *words: str) -> str:
@@ -73,7 +64,7 @@ def test_a_second_service_on_the_same_database_refuses_and_fresh_deletes_nothing
     with open_session(listen=[f"tcp/127.0.0.1:{_ZENOH}"]):
         first = start(*serve_args(db, _ZENOH))  # no vehicles: it waits in preflight
         try:
-            assert wait_for(lambda: db.exists() and Path(f"{db}.lock").exists(), 30)
+            assert wait_until(lambda: db.exists() and Path(f"{db}.lock").exists(), 30)
             time.sleep(0.5)
             for extra in ((), ("--fresh",)):
                 p = planner(*serve_args(db, _ZENOH + 1, *extra))
@@ -93,7 +84,7 @@ def test_a_second_service_for_the_same_mission_on_the_zenoh_network_refuses(tmp_
             def token() -> bool:
                 return any(r.ok for r in hub.liveliness().get("hdw/small/alive/planner/*", timeout=1.0))
 
-            assert wait_for(token, 30)
+            assert wait_until(token, 30)
             p = planner(*serve_args(tmp_path / "b.sqlite", _ZENOH + 2))
             one_error_line(p, "another planner already serves mission 'small'")
         finally:
@@ -108,7 +99,7 @@ def test_with_no_peers_the_service_says_what_it_tried_within_10_s(tmp_path) -> N
     reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
     reader.start()
     try:
-        assert wait_for(lambda: any("no telemetry" in x for x in lines), 10), lines
+        assert wait_until(lambda: any("no telemetry" in x for x in lines), 10), lines
         said = next(x for x in lines if "no telemetry" in x)
         assert f"tcp/127.0.0.1:{_ZENOH + 3}" in said, said
         t1 = time.monotonic()
@@ -179,7 +170,7 @@ def test_sim_stops_within_2_s_of_a_signal(sig: int) -> None:
     try:
         lines: list[str] = []
         threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
-        assert wait_for(lambda: any(x.startswith("t ") for x in lines), 30), lines
+        assert wait_until(lambda: any(x.startswith("t ") for x in lines), 30), lines
         t0 = time.monotonic()
         proc.send_signal(sig)
         proc.wait(timeout=10)
