@@ -429,7 +429,7 @@ class PlannerService:
         """The end of the mission: home one at a time, the lowest return layer first, the next one
         once the previous has landed. Each lands through the layers of those that wait, all above
         it or still at work at the mission height, so no landing descends through a UAV flying home."""
-        self._homecoming = sorted(sysids, key=lambda s: self.state.uavs[s].index)
+        self._homecoming = sorted(sysids, key=lambda s: (not self.state.uavs[s].reachable, self.state.uavs[s].index))
         self._home_why = why
         self._next_home()
 
@@ -440,7 +440,8 @@ class PlannerService:
             u = self.state.uavs[s]
             if s not in self.rtl:
                 self._send_home([s], self._home_why)
-                return False
+                if u.reachable:  # a silent one cannot be watched down: the next one goes on
+                    return False
             if u.landed != "on_ground" and u.reachable:
                 return False
             self._homecoming.pop(0)
@@ -619,11 +620,10 @@ class PlannerService:
                         slot, opt.telemetry_timeout_s + opt.fleet_giveup_s)  # fmt: skip
         why = "stopped by the operator" if self.stop_event.is_set() else "mission complete" if (
             self.completion_slot >= 0) else "mission ended"  # fmt: skip
-        reachable = [s for s, u in self.state.uavs.items() if u.reachable]
-        # The silent ones too, at once: the MAVLink link may still reach a vehicle whose telemetry
-        # path (bridge, zenoh) is what failed; without telemetry they cannot be sequenced.
-        self._send_home([s for s in self.state.sysids if s not in reachable and self.state.uavs[s].alive], why)
-        self._come_home(reachable, why)
+        # Every vehicle ever heard, the silent ones too (the MAVLink link may still reach a
+        # vehicle whose telemetry path, bridge or zenoh, is what failed): those we see first, in
+        # landing order; a silent one gets its RTL when its turn comes (it cannot be watched).
+        self._come_home([s for s, u in self.state.uavs.items() if u.alive], why)
         self._publish_status(slot)
         return self.summary(slot)
 
