@@ -32,8 +32,8 @@ from sim_bridge.simulator import SimulatedWorld
 from sim_bridge.zenoh_auth import write_local_auth
 
 SMALL = str(MISSIONS / "small.toml")
-#: This module's ports: MAVLink 26100-26499 (+1000 for the vehicles' clients), zenoh 27700-27739.
-_BASE, _ZENOH = 26100, 27700
+#: This module's ports: MAVLink 29100-29499 (+1000 for the vehicles' clients), zenoh 29700-29739.
+_BASE, _ZENOH = 29100, 29700
 
 
 @dataclass

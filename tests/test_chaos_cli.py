@@ -1,7 +1,7 @@
 """`planner serve` and `planner sim` against operators' mistakes (issue 12): one service per
 mission, inputs that crashed or hung, signals, and a service with nobody to talk to.
 
-Everything runs on loopback; zenoh ports 27740-27769 are this module's.
+Everything runs on loopback; zenoh ports 29740-29769 are this module's.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from conftest import MISSIONS, ROOT, wait_until
 from sim_bridge.bus import open_session
 
 SMALL = str(MISSIONS / "small.toml")
-_ZENOH = 27740
+_ZENOH = 29740
 
 
 def planner(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -43,7 +43,7 @@ def one_error_line(p: subprocess.CompletedProcess, *words: str) -> str:
 
 def serve_args(db: Path, zport: int, *extra: str) -> list[str]:
     return ["serve", "--mission", SMALL, "--db", str(db), "--zenoh", f"tcp/127.0.0.1:{zport}",
-            "--vehicles", "udpout:127.0.0.1:26590", "udpout:127.0.0.1:26591", *extra]  # fmt: skip
+            "--vehicles", "udpout:127.0.0.1:29590", "udpout:127.0.0.1:29591", *extra]  # fmt: skip
 
 
 def stop(proc: subprocess.Popen) -> tuple[int, str]:
@@ -164,7 +164,7 @@ def test_sim_stops_within_2_s_of_a_signal(sig: int) -> None:
     """Ctrl-C or a service manager's SIGTERM: `planner sim` closes its vehicles, users and
     zenoh session and exits within 2 s."""
     proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "sim", "--mission", SMALL, "--speedup", "20",
-                             "--base-port", "26700", "--base-client-port", "26800",
+                             "--base-port", "29800", "--base-client-port", "29850",
                              "--zenoh", f"tcp/127.0.0.1:{_ZENOH + 6 + (sig == signal.SIGTERM)}"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
     try:
