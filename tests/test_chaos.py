@@ -1,0 +1,309 @@
+"""Faults and hostile peers on a served mission (issue 12): loopback only, every wait bounded.
+
+Each test runs `planner sim` in its own process (so it can be stopped, frozen or killed) and the
+planner service in this process (so the test can watch its state), on ports of its own.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from conftest import MISSIONS, ROOT, wait_until
+
+from planner.demo import start_simulator, stop_process
+from planner.intake import Intake
+from planner.service import PlannerService, ServiceOptions, Summary
+from planner.store import Store
+from policies import checkpoint
+from sim_bridge.bus import Keys, Status, encode, open_session
+from sim_bridge.mission import load_mission
+from sim_bridge.simulator import SimulatedWorld
+from sim_bridge.zenoh_auth import write_local_auth
+
+SMALL = str(MISSIONS / "small.toml")
+#: This module's ports: MAVLink 29100-29499 (+1000 for the vehicles' clients), zenoh 29700-29739.
+_BASE, _ZENOH = 29100, 29700
+
+
+@dataclass
+class Served:
+    svc: PlannerService
+    sim: object  # the simulator's Popen
+    thread: threading.Thread
+    result: dict = field(default_factory=dict)
+    finished_at: float = 0.0
+
+    def summary(self, timeout: float) -> Summary:
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "the service did not stop"
+        return self.result["s"]
+
+
+@contextmanager
+def in_thread(mission, session, vehicles: dict[int, str], store: Store, sim, **opts) -> Iterator[Served]:
+    """The service with the shipped policy, its mission run in a thread; stopped and closed after."""
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+    options = ServiceOptions(slot_timeout_s=30, **opts)
+    svc = PlannerService(mission, agent, session, vehicles, store, options, keys=Keys(mission.mission.name))
+    svc.start()
+    run = Served(svc, sim, threading.Thread(target=lambda: None))
+
+    def go() -> None:
+        try:
+            run.result["s"] = svc.run()
+        finally:
+            run.finished_at = time.monotonic()
+
+    run.thread = threading.Thread(target=go, daemon=True)
+    run.thread.start()
+    try:
+        yield run
+    finally:
+        svc.stop_event.set()
+        run.thread.join(timeout=15)
+        svc.close()
+
+
+@contextmanager
+def served(tmp_path, k: int, seed: int = 0, speedup: float = 20, auth: dict | None = None, **opts) -> Iterator[Served]:
+    """The small mission: simulator process k, service in a thread of this process (with
+    ``auth``, the configs of :func:`~sim_bridge.zenoh_auth.write_local_auth` for both)."""
+    mission = load_mission(SMALL)
+    base, zport = _BASE + 40 * k, _ZENOH + k
+    extra = ["--zenoh-config", str(auth["sim"])] if auth else []
+    proc = start_simulator(SMALL, speedup, seed, base, zport, extra)
+    store = Store(tmp_path / f"m{k}.sqlite", mission)
+    try:
+        with open_session(connect=[f"tcp/127.0.0.1:{zport}"], config_file=auth and str(auth["planner"])) as session:
+            vehicles = {i + 1: f"udpout:127.0.0.1:{base + i}" for i in range(mission.uav.count)}
+            with in_thread(mission, session, vehicles, store, proc, **opts) as run:
+                yield run
+    finally:
+        store.close()
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGCONT)
+        stop_process(proc)
+
+
+def test_a_forged_completion_does_not_end_the_mission(tmp_path, caplog) -> None:
+    """Someone on the zenoh network publishes a Status claiming completion while a third of the
+    area is photographed: the operator sees one warning line ('claims completion ... not ending
+    the mission'), the database is not marked completed, and the mission flies on to its real
+    completion."""
+    caplog.set_level(logging.WARNING, logger="planner")
+    with served(tmp_path, 0) as run:
+        svc = run.svc
+        assert wait_until(lambda: svc.last_slot >= 3 and svc.state.sim_slot >= 3, 90)
+        forged_at = svc.last_slot + 1
+        with open_session(connect=[f"tcp/127.0.0.1:{_ZENOH}"]) as rogue:
+
+            def forge() -> bool:  # until it is heard (a new session needs a moment to be routed)
+                slot = svc.last_slot + 1
+                rogue.put(svc.keys.status, encode(Status(source="simulator", slot=slot, coverage=1.0,
+                          communication=1.0, completion_slot=forged_at, uavs=2, users=10)))  # fmt: skip
+                return svc.state.refused["completion_disputed"] >= 1
+
+            assert wait_until(forge, 20, poll=0.05)
+            coverage = svc.state.coverage
+        assert svc.store.completed_slot is None
+        assert run.thread.is_alive() or run.result["s"].completion_slot != forged_at
+        s = run.summary(120)
+        completed = svc.store.completed_slot
+    assert coverage < 0.8
+    assert s.success and s.completion_slot > forged_at
+    assert s.coverage >= 0.8 and s.disputed_completions == 1
+    assert completed == s.completion_slot
+    lines = [r.getMessage() for r in caplog.records if "claims completion" in r.getMessage()]
+    assert len(lines) == 1 and "not ending the mission" in lines[0]
+
+
+def test_a_frozen_simulator_is_link_loss_not_vehicle_loss(tmp_path) -> None:
+    """The simulator (vehicles, bridge, users) is frozen for 4 s mid-mission (SIGSTOP): the
+    vehicles are shown 'link lost', the service waits instead of giving up, reinstates them when
+    their telemetry returns, and completes the mission with no vehicle lost."""
+    with served(tmp_path, 1) as run:
+        svc = run.svc
+        assert wait_until(lambda: svc.last_slot >= 3, 90)
+        os.kill(run.sim.pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        try:
+            assert wait_until(lambda: not svc.state.flying().any(), 10)  # planned around
+            assert wait_until(lambda: time.monotonic() - stopped >= 4.0, 5)
+            assert run.thread.is_alive()
+        finally:
+            os.kill(run.sim.pid, signal.SIGCONT)
+        assert wait_until(lambda: svc.state.flying().all(), 20)  # reinstated
+        s = run.summary(120)
+    assert s.success and s.coverage >= 0.8
+    assert s.lost_vehicles == []
+
+
+def test_when_the_simulator_dies_the_service_sends_all_home_and_stops_truthfully(tmp_path, caplog) -> None:
+    """The simulator is killed mid-mission: within 10 s the service gives up, commands RTL to
+    every vehicle, and its summary reports the users as left with R as it last saw it, never as
+    served (no R = 1.000 from an empty set of users)."""
+    caplog.set_level(logging.INFO, logger="planner")
+    with served(tmp_path, 2) as run:
+        svc = run.svc
+        assert wait_until(lambda: svc.last_slot >= 3, 90)
+        r_before = svc.state.comm_ratio
+        run.sim.kill()
+        killed = time.monotonic()
+        s = run.summary(30)
+        took = run.finished_at - killed
+    print(f"simulator killed: service stopped after {took:.1f} s, R {r_before:.3f} -> {s.communication:.3f}")
+    assert took < 10.0, took
+    assert not s.success
+    assert svc.rtl == set(svc.state.sysids)
+    assert s.users_left == svc.mission.users.count
+    assert s.communication <= r_before + 0.05 and s.communication < svc.mission.task.rho_r
+    assert s.lost_vehicles == sorted(svc.state.sysids)
+    assert sum("return to launch" in r.getMessage() for r in caplog.records) >= len(svc.state.sysids)
+
+
+def test_a_flood_while_the_loop_is_busy_stays_bounded_and_counted() -> None:
+    """8,000 invalid messages on each of two keys arrive while the service's loop is not draining
+    (say, during a take-off): at most 256 wait per key, the older ones are dropped and counted, a
+    key naming a vehicle outside the mission is refused at the door, and the honest message sent
+    after the flood still gets through."""
+    keys = Keys("small")
+    endpoint = f"tcp/127.0.0.1:{_ZENOH + 30}"
+    with open_session(listen=[endpoint]) as a, open_session(connect=[endpoint]) as b:
+        intake = Intake(a, keys, sysids=[1, 2], users=10).start()
+        try:
+            pub, gu = b.declare_publisher(keys.status), b.declare_publisher(keys.gu_report(3))
+            stranger = b.declare_publisher(keys.telemetry(77))
+            assert wait_until(lambda: (pub.put(b"warm-up"), intake.received["status"] > 0)[1], 10)
+            warm = intake.received["status"]
+            for _ in range(8_000):
+                pub.put(b"\x00 not json")
+                gu.put(b"[[[")
+            for _ in range(100):
+                stranger.put(b"{}")
+            honest = Status(source="simulator", slot=1, coverage=0.1, communication=0.1, completion_slot=-1,
+                            uavs=2, users=10)  # fmt: skip
+            pub.put(encode(honest))
+            assert wait_until(lambda: intake.received["status"] >= warm + 8_001 and intake.received["gu"] >= 8_000, 30)
+            assert wait_until(lambda: intake.received["telemetry"] >= 100, 10)
+            assert intake.depth <= 2 * 256 and intake.max_depth <= 256
+            got = intake.drain()
+            for p in (pub, gu, stranger):
+                p.undeclare()
+        finally:
+            intake.stop()
+    assert ("status", honest) in got
+    assert intake.dropped["queue_full"] + intake.dropped["rate_limited"] >= 2 * (8_000 - 256)
+    assert intake.dropped["unknown_key"] == 100
+    assert intake.depth == 0
+
+
+def _rss_mb() -> float:
+    return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
+    """5,000 invalid zenoh messages per second through the whole mission (a hostile or broken
+    peer): every one is refused or dropped and counted, T stays within one slot of the same
+    mission without the flood, and memory stays within 100 MB of where it started."""
+    with served(tmp_path, 3, seed=1, speedup=10) as run:  # 10x: slack for a busy machine
+        baseline = run.summary(120)
+    assert baseline.success
+    with served(tmp_path, 4, seed=1, speedup=10) as run:
+        rss0 = _rss_mb()
+        flood = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
+                                  f"tcp/127.0.0.1:{_ZENOH + 4}", "--mission", "small", "--rate", "5000",
+                                  "--duration", "120"], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
+        try:
+            s = run.summary(120)
+            grown = _rss_mb() - rss0
+        finally:
+            flood.kill()
+            flood.wait(10)
+        refused = sum(s.refused_inputs.values())
+    print(f"T {baseline.completion_slot} -> {s.completion_slot}, {refused} refused, RSS +{grown:.0f} MB")
+    assert s.success and abs(s.completion_slot - baseline.completion_slot) <= 1
+    assert refused >= 1000 and run.svc.intake.max_depth <= 256
+    assert grown < 100
+
+
+def test_with_authentication_strangers_and_observers_cannot_publish(tmp_path) -> None:
+    """With the generated credentials and access control (sim_bridge.zenoh_auth), the mission
+    flies as before; a peer without credentials is refused at connection, and an authenticated
+    observer that publishes a forged completion and telemetry reaches nothing: the service
+    receives none of it and completes on the truth."""
+    endpoint = f"tcp/127.0.0.1:{_ZENOH + 5}"
+    auth = write_local_auth(tmp_path / "zenoh", endpoint, "small")
+    with served(tmp_path, 5, auth=auth) as run:
+        svc = run.svc
+        assert wait_until(lambda: svc.last_slot >= 2, 90)
+        with open_session(connect=[endpoint]) as stranger:
+            assert wait_until(lambda: len(list(stranger.info.peers_zid())) > 0, 1.0) is False
+        forged = Status(source="simulator", slot=svc.last_slot + 1, coverage=1.0, communication=1.0,
+                        completion_slot=svc.last_slot + 1, uavs=2, users=10)  # fmt: skip
+        with open_session(config_file=str(auth["observer"])) as observer:
+            assert wait_until(lambda: len(list(observer.info.peers_zid())) > 0, 10)
+            heard: list = []
+            sub = observer.declare_subscriber(svc.keys.telemetry(), lambda sample: heard.append(1))
+            before = dict(svc.intake.received)
+            for _ in range(50):
+                observer.put(svc.keys.status, encode(forged))
+                observer.put(svc.keys.telemetry(1), b"{}")
+                time.sleep(0.02)
+            assert wait_until(lambda: len(heard) > 0, 10)  # it does read the mission
+            sub.undeclare()
+        s = run.summary(120)
+    assert s.success and s.disputed_completions == 0
+    assert svc.intake.decoder.total == 0  # not one of the forged or invalid payloads arrived
+    assert svc.intake.received["telemetry"] >= before.get("telemetry", 0)
+
+
+def test_soak_loss_flood_and_a_cut_link_still_reach_both_thresholds(tmp_path) -> None:
+    """Everything at once on one served mission: 5 % MAVLink loss on every vehicle, 1,000 invalid
+    zenoh messages per second throughout, and vehicle 2's radio cut for 10 s mid-mission. The
+    operator sees vehicle 2 'link lost' then reinstated, and the mission reaches both thresholds.
+    (At 5x: the cut is 8.5 slots, most of the mission.)"""
+    mission = load_mission(SMALL)
+    zport = _ZENOH + 6
+    sim = SimulatedWorld(mission, speedup=5, seed=2, base_port=_BASE + 300, base_client_port=_BASE + 350,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), drop_rate=0.05)  # fmt: skip
+    flood = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
+                              f"tcp/127.0.0.1:{zport}", "--mission", "small", "--rate", "1000",
+                              "--duration", "300"], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
+    store = Store(tmp_path / "soak.sqlite", mission)
+    try:
+        with sim, open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+            vehicles = {i + 1: f"udpout:127.0.0.1:{_BASE + 300 + i}" for i in range(mission.uav.count)}
+            with in_thread(mission, session, vehicles, store, sim) as run:
+                svc = run.svc
+                assert wait_until(lambda: svc.last_slot >= 2, 90)
+                link = sim.fleet[1]._link  # fault injection: vehicle 2 hears and says nothing
+                link.drop_rate = 1.0
+                try:
+                    assert wait_until(lambda: svc.state.uavs[2].link_lost, 10)
+                    time.sleep(10)
+                finally:
+                    link.drop_rate = 0.05
+                # Reinstated, unless vehicle 1 finished the mission alone in the meantime.
+                assert wait_until(lambda: svc.state.uavs[2].reachable or not run.thread.is_alive(), 20)
+                s = run.summary(180)
+    finally:
+        store.close()
+        flood.kill()
+        flood.wait(10)
+    assert s.success and s.coverage >= 0.8 and s.communication >= 0.98
+    assert sum(s.refused_inputs.values()) >= 1000
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-x", "-q"]))
