@@ -19,8 +19,10 @@ in ``docs/PAPER.md``.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 
@@ -34,6 +36,18 @@ N_ACTIONS = len(MOVES)
 #: legal action when no move is legal (policies/env.py). ``World.step`` takes the four moves only.
 HOLD = N_ACTIONS
 _MOVES_OR_HOLD = np.vstack([MOVES, np.zeros((1, 2), np.int64)])
+
+
+def _load_kernels() -> ModuleType | None:
+    """sim_bridge._kernels when numba is installed (the ``fast`` extra) and not turned off
+    with ``HDWDRL_KERNEL=numpy``; None otherwise (the numpy reference path)."""
+    if os.environ.get("HDWDRL_KERNEL", "numba") == "numpy":
+        return None
+    try:
+        from sim_bridge import _kernels
+    except ImportError:
+        return None
+    return _kernels
 
 
 # --------------------------------------------------------------------------- physics
@@ -282,12 +296,22 @@ class World:
     """
 
     def __init__(
-        self, mission: Mission, n_envs: int = 1, seed: int | None = None, stop_at_completion: bool = False
+        self,
+        mission: Mission,
+        n_envs: int = 1,
+        seed: int | None = None,
+        stop_at_completion: bool = False,
+        kernel: str | None = None,
     ) -> None:
         """``stop_at_completion`` ends each episode at its completion slot T whatever the mission's
         ``task.termination`` says: an evaluation that only reports C(T), R(T) and T need not fly
         on to the paper's full termination. The random draws keep their shape, so every episode
-        that runs is the same as without it."""
+        that runs is the same as without it.
+
+        ``kernel``: "numba" runs the priority rule, the users' motion, the channel, the
+        association and the upload in compiled kernels over preallocated buffers (bit-identical
+        to numpy, tests/test_fast_world.py); "numpy" the reference code; None (default) numba
+        when it is installed, unless ``HDWDRL_KERNEL=numpy``."""
         if n_envs < 1:
             raise ValueError("n_envs must be at least 1")
         self.mission = mission
@@ -321,6 +345,32 @@ class World:
         self._bm_idx = np.broadcast_to(self._b_idx, (n_envs, self.M))
         self.rng = np.random.default_rng(seed)
         B, M, N, H, W = self.B, self.M, self.N, self.H, self.W
+        if kernel not in (None, "numba", "numpy"):
+            raise ValueError(f"kernel must be 'numba', 'numpy' or None, not {kernel!r}")
+        self._k = None if kernel == "numpy" else _load_kernels()
+        if kernel == "numba" and self._k is None:
+            raise ImportError("kernel='numba' needs numba: pip install 'hdwdrl-planner[fast]'")
+        if self._k is not None and self._kps_half != 1:
+            self._k = None  # the kernel's path loss is the paper's exponent 2 (no pow): stay exact
+        self.kernel = "numpy" if self._k is None else "numba"
+        if self._k is not None:  # per-slot buffers, allocated once
+            self._buf_new_cell = np.empty((B, M, 2), np.int64)
+            self._buf_ok = np.empty((B, M), bool)
+            self._buf_noise = np.empty((2, B, N))
+            self._buf_speed = np.empty((B, N))
+            self._buf_heading = np.empty((B, N))
+            self._buf_cos = np.empty((B, N))
+            self._buf_sin = np.empty((B, N))
+            self._buf_pos = np.empty((B, N, 2))
+            self._buf_out = np.empty((B, N, 2), bool)
+            self._buf_z = np.empty((2, B, M, N), np.float32)
+            self._buf_score = np.empty((B, M, N))
+            self._buf_assoc = np.empty((B, N), np.int64)
+            self._buf_g = np.empty((B, N))
+            self._buf_bits = np.empty((B, N))
+            self._buf_fly = np.empty((B, M), bool)
+            self._buf_block = np.empty((B, M), bool)
+            self._active_thr = self.e_slot * (1 - 1e-12)
         self.state = FleetState(
             cell=np.zeros((B, M, 2), np.int64),
             departed=np.zeros((B, M), bool),
@@ -439,6 +489,10 @@ class World:
         """
         s = self.state
         cur = s.cell
+        if self._k is not None:
+            self._k.resolve(actions, _MOVES_OR_HOLD, len(_MOVES_OR_HOLD), can_fly, s.departed & can_fly,
+                            *self._resolve_args())  # fmt: skip
+            return self._buf_new_cell.copy(), self._buf_ok.copy()
         # A HOLD targets the UAV's own cell. No other UAV may enter it this slot (an occupied cell
         # is refused to everyone, the launch cell is closed while UAVs wait there), so a hold is
         # always granted; the caller must not count it as a move.
@@ -464,6 +518,16 @@ class World:
         new = np.where(ok[..., None], tgt, cur)
         return new, ok
 
+    def _flight_masks(self) -> tuple[np.ndarray, np.ndarray]:
+        """(can_fly, blocking) of this slot, into buffers (the fast path)."""
+        s = self.state
+        self._k.flight_masks(s.energy_j, self._active_thr, self.done, s.departed, self._buf_fly, self._buf_block)
+        return self._buf_fly, self._buf_block
+
+    def _resolve_args(self) -> tuple:
+        r0, c0 = self.launch
+        return self.state.cell, self.H, self.W, r0, c0, True, self._buf_new_cell, self._buf_ok
+
     # ------------------------------------------------------------------ the slot
     def step(self, actions: np.ndarray) -> StepResult:
         """Advance every live environment by one slot. ``actions``: (B, M) ints in [0, 4).
@@ -473,6 +537,10 @@ class World:
         environments do not change until they are reset.
         """
         actions = np.asarray(actions, dtype=np.int64).reshape(self.B, self.M)
+        if self._k is not None:
+            if not self._k.resolve(actions, _MOVES_OR_HOLD, N_ACTIONS, *self._flight_masks(), *self._resolve_args()):
+                raise ValueError(f"actions must be in [0, {N_ACTIONS})")
+            return self._advance_fast(self._buf_new_cell, self._buf_ok, None, True)
         if actions.min(initial=0) < 0 or actions.max(initial=0) >= N_ACTIONS:
             raise ValueError(f"actions must be in [0, {N_ACTIONS})")
         active = self.active & ~self.done[:, None]  # flies this slot
@@ -492,6 +560,8 @@ class World:
         altitude now (a landed or lost vehicle serves nobody), and ``capture=False``: its
         coverage truth comes from the vehicles' cameras, not from arrival.
         """
+        if self._k is not None:
+            return self._advance_fast(new_cell, moved, flying, capture)
         s = self.state
         live = ~self.done
         active = self.active & live[:, None]
@@ -555,8 +625,47 @@ class World:
         reward[~live] = 0.0
         return StepResult(reward=reward, done=ended, new_cells=new_cells, uploaded_bits=uploaded, hovered=hovered)
 
+    def _advance_fast(
+        self, new_cell: np.ndarray, moved: np.ndarray, flying: np.ndarray | None, capture: bool
+    ) -> StepResult:
+        """``advance`` in kernels, bit-identical; only the (B, M) results are allocated."""
+        s, k, B, M = self.state, self._k, self.B, self.M
+        live = ~self.done
+        active, airborne = self._buf_fly, self._buf_block
+        moved_out, hovered, new_cells = np.empty((B, M), bool), np.empty((B, M), bool), np.empty((B, M), bool)
+        fl = self._buf_ok if flying is None else np.asarray(flying, bool)
+        k.advance_pre(np.asarray(new_cell, np.int64), np.asarray(moved, bool), fl, flying is not None, capture,
+                      s.energy_j, self._active_thr, self.done, s.cell, s.departed, s.captured, active, moved_out,
+                      hovered, airborne, new_cells)  # fmt: skip
+        all_live = bool(live.all())
+        self._move_users(live, all_live)
+        uploaded = self._communicate(airborne, live, all_live)
+        comm = s.comm_ratio
+        task = self.mission.task
+        ended, reward = np.empty(B, bool), np.empty((B, M, 2))
+        k.advance_post(active, airborne, hovered, new_cells, uploaded, np.asarray(comm, np.float64), live,
+                       self.e_slot, self._active_thr, task.rho_c, task.rho_r,
+                       task.termination == "thresholds" or self.stop_at_completion, task.reward == "increment",
+                       1.0 / (self.H * self.W), 1.0 / s.data0_total, s.cell, s.captured, s.gu_data, s.energy_j, s.t,
+                       self.collisions, self.hovers, self.task_slot, self.completion_slot, self.at_completion,
+                       self.done, ended, reward)  # fmt: skip
+        return StepResult(reward=reward, done=ended, new_cells=new_cells, uploaded_bits=uploaded, hovered=hovered)
+
     def _move_users(self, live: np.ndarray, all_live: bool) -> None:
         u, s = self.mission.users, self.state
+        if self._k is not None:
+            a = self._gm_a
+            noise = self.rng.standard_normal(out=self._buf_noise)
+            sp, hd = self._buf_speed, self._buf_heading
+            self._k.gauss_markov(self.gu_speed, self.gu_heading, noise, a, (1 - a) * u.mean_speed_mps,
+                                 self._gm_noise * u.speed_std_mps, (1 - a) * u.mean_heading_rad,
+                                 self._gm_noise * u.heading_std_rad, sp, hd)  # fmt: skip
+            np.cos(hd, out=self._buf_cos)  # numpy's transcendentals, bit for bit
+            np.sin(hd, out=self._buf_sin)
+            self._k.move_users(s.gu_pos, sp, hd, self._buf_cos, self._buf_sin, self.t_slot, float(self._size[0]),
+                               float(self._size[1]), live, self.gu_speed, self.gu_heading, self._buf_pos,
+                               self._buf_out)  # fmt: skip
+            return
         a = self._gm_a
         noise = self.rng.standard_normal((2, self.B, self.N))
         speed = a * self.gu_speed + ((1 - a) * u.mean_speed_mps) + (self._gm_noise * u.speed_std_mps) * noise[0]
@@ -604,6 +713,8 @@ class World:
 
     def _communicate(self, airborne: np.ndarray, live: np.ndarray, all_live: bool) -> np.ndarray:
         s = self.state
+        if self._k is not None:
+            return self._communicate_fast(airborne, live)
         gain = self.channel_gain()
         eligible = (gain >= self._qos_gain) & airborne[:, :, None] & (s.gu_data > 0)[:, None, :]
         if not all_live:
@@ -627,6 +738,21 @@ class World:
         flat = np.where(served, assoc + self._b_idx * self.M, self.B * self.M)
         per_uav = np.bincount(flat.ravel(), weights=bits.ravel(), minlength=self.B * self.M + 1)
         return per_uav[: self.B * self.M].reshape(self.B, self.M)
+
+    def _communicate_fast(self, airborne: np.ndarray, live: np.ndarray) -> np.ndarray:
+        """``_communicate`` in kernels: the same fading draw, the same bits, no (B, M, N) temporaries."""
+        s, ch = self.state, self.mission.channel
+        z = self.rng.standard_normal(dtype=np.float32, out=self._buf_z)
+        assoc, g, bits = self._buf_assoc, self._buf_g, self._buf_bits
+        self._k.channel_and_match(s.cell, s.gu_pos, z, self.cell_m, self._h2, ch.ref_gain, np.float32(self._nlos),
+                                  np.float32(self._los), self._qos_gain, airborne, live, s.gu_data, self.capacity,
+                                  ch.subchannel_scope == "fleet", self._snr_scale, self._buf_score, assoc, g,
+                                  bits)  # fmt: skip
+        np.log2(bits, out=bits)  # numpy's log2, bit for bit
+        per_uav = np.empty((self.B, self.M))
+        self._k.deliver(bits, self._bs * self.mission.slot.comm_s, assoc, g, live, s.gu_data, s.assoc, s.gain,
+                        per_uav)  # fmt: skip
+        return per_uav
 
     # ------------------------------------------------------------------ metrics
     def metrics(self) -> dict[str, np.ndarray]:

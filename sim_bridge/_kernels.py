@@ -1,0 +1,512 @@
+"""Compiled (numba) kernels for the hot parts of :class:`~sim_bridge.world.World`'s slot.
+
+Why: one slot of the numpy world is ~290 small array calls, so a single environment pays
+interpreter and dispatch overhead, and a batched one pays for (B, M, N) temporaries and an
+``argsort`` per association round. These kernels do the same arithmetic in loops over
+preallocated buffers.
+
+They must stay bit-identical to the numpy reference (tests/test_fast_world.py), so:
+
+* every floating-point expression is evaluated in the reference's order, with no fastmath
+  and no fused multiply-add (numba's default), float32 where the reference is float32;
+* transcendental functions (cos, sin, log2) are *not* computed here: numpy's are SIMD
+  implementations on this CPU and may differ from libm in the last bit, so the world calls
+  numpy for them between kernels (see ``World._move_users_fast`` / ``_communicate_fast``);
+* ties are broken exactly as ``argmax`` (first maximum) and stable ``argsort`` do.
+
+Importing this module raises ImportError without numba; the world then stays on numpy.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+_jit = nb.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+
+@_jit
+def resolve(
+    actions: np.ndarray,
+    moves: np.ndarray,
+    n_valid: int,
+    can_fly: np.ndarray,
+    cur_block: np.ndarray,
+    cell: np.ndarray,
+    H: int,
+    W: int,
+    pad_r: int,
+    pad_c: int,
+    has_pad: bool,
+    new_cell: np.ndarray,
+    ok: np.ndarray,
+) -> bool:
+    """The priority rule of ``World._resolve``, UAV by UAV (the sequential definition its
+    fixed-point iteration converges to). Writes ``new_cell`` (B, M, 2) and ``ok`` (B, M);
+    returns False, writing nothing, if an action is outside [0, n_valid)."""
+    B, M = actions.shape
+    for b in range(B):
+        for m in range(M):
+            if actions[b, m] < 0 or actions[b, m] >= n_valid:
+                return False
+    pad = pad_r * W + pad_c
+    tgt_flat = np.empty(M, np.int64)
+    new_flat = np.empty(M, np.int64)
+    for b in range(B):
+        waiting = False
+        if has_pad:
+            for j in range(M):
+                if can_fly[b, j] and not cur_block[b, j]:
+                    waiting = True
+        for m in range(M):
+            a = actions[b, m]
+            tr = cell[b, m, 0] + moves[a, 0]
+            tc = cell[b, m, 1] + moves[a, 1]
+            inb = tr >= 0 and tr < H and tc >= 0 and tc < W
+            tgt_flat[m] = tr * W + tc if inb else -1
+            legal = inb and can_fly[b, m]
+            if legal and has_pad and waiting and cur_block[b, m] and tgt_flat[m] == pad:
+                legal = False
+            if legal:  # lower-priority UAVs' current cells
+                for j in range(m + 1, M):
+                    if cur_block[b, j] and tgt_flat[m] == cell[b, j, 0] * W + cell[b, j, 1]:
+                        legal = False
+                        break
+            if legal:  # higher-priority UAVs' cells after their moves
+                for j in range(m):
+                    if (cur_block[b, j] or ok[b, j]) and tgt_flat[m] == new_flat[j]:
+                        legal = False
+                        break
+            ok[b, m] = legal
+            if legal:
+                new_cell[b, m, 0] = tr
+                new_cell[b, m, 1] = tc
+                new_flat[m] = tgt_flat[m]
+            else:
+                new_cell[b, m, 0] = cell[b, m, 0]
+                new_cell[b, m, 1] = cell[b, m, 1]
+                new_flat[m] = cell[b, m, 0] * W + cell[b, m, 1]
+    return True
+
+
+@_jit
+def gauss_markov(
+    speed: np.ndarray,
+    heading: np.ndarray,
+    noise: np.ndarray,
+    a: float,
+    c_speed: float,
+    s_speed: float,
+    c_head: float,
+    s_head: float,
+    new_speed: np.ndarray,
+    new_heading: np.ndarray,
+) -> None:
+    """One Gauss-Markov update of speeds and headings (B, N), as ``World._move_users``."""
+    B, N = speed.shape
+    for b in range(B):
+        for n in range(N):
+            new_speed[b, n] = a * speed[b, n] + c_speed + s_speed * noise[0, b, n]
+            new_heading[b, n] = a * heading[b, n] + c_head + s_head * noise[1, b, n]
+
+
+@_jit
+def move_users(
+    gu_pos: np.ndarray,
+    speed: np.ndarray,
+    heading: np.ndarray,
+    cos_h: np.ndarray,
+    sin_h: np.ndarray,
+    t_slot: float,
+    width: float,
+    height: float,
+    live: np.ndarray,
+    gu_speed: np.ndarray,
+    gu_heading: np.ndarray,
+    pos: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Positions after the slot with reflection at the edges, written for live environments.
+
+    Mirrors ``World._move_users`` including its quirk that the reflection pass (``abs``,
+    mirror, clip) is applied to every position as soon as any user anywhere left the area."""
+    B, N = speed.shape
+    size = (width, height)
+    any_out = False
+    for b in range(B):
+        for n in range(N):
+            s = speed[b, n]
+            st = (s if (s >= 0.0 or s != s) else 0.0) * t_slot
+            p0 = gu_pos[b, n, 0] + st * cos_h[b, n]
+            p1 = gu_pos[b, n, 1] + st * sin_h[b, n]
+            pos[b, n, 0] = p0
+            pos[b, n, 1] = p1
+            o0 = p0 < 0.0 or p0 > width
+            o1 = p1 < 0.0 or p1 > height
+            out[b, n, 0] = o0
+            out[b, n, 1] = o1
+            any_out |= o0 | o1
+    if any_out:
+        two_pi = 2 * np.pi
+        for b in range(B):
+            for n in range(N):
+                for k in range(2):
+                    p = abs(pos[b, n, k])
+                    if p > size[k]:
+                        p = 2 * size[k] - p
+                    pos[b, n, k] = min(max(p, 0.0), size[k])
+                h = heading[b, n]
+                if out[b, n, 0]:
+                    h = np.pi - h
+                if out[b, n, 1]:
+                    h = -h
+                if out[b, n, 0] or out[b, n, 1]:
+                    h = (h + np.pi) % two_pi - np.pi  # Python's float %: numpy's remainder (npy_divmod)
+                heading[b, n] = h
+    for b in range(B):
+        if live[b]:
+            for n in range(N):
+                gu_pos[b, n, 0] = pos[b, n, 0]
+                gu_pos[b, n, 1] = pos[b, n, 1]
+                gu_speed[b, n] = speed[b, n]
+                gu_heading[b, n] = heading[b, n]
+
+
+@_jit
+def channel_and_match(
+    cell: np.ndarray,
+    gu_pos: np.ndarray,
+    z: np.ndarray,
+    cell_m: float,
+    h2: float,
+    ref_gain: float,
+    nlos: np.float32,
+    los: np.float32,
+    qos_gain: float,
+    airborne: np.ndarray,
+    live: np.ndarray,
+    gu_data: np.ndarray,
+    capacity: int,
+    fleet: bool,
+    snr_scale: float,
+    score: np.ndarray,
+    assoc: np.ndarray,
+    g: np.ndarray,
+    arg: np.ndarray,
+) -> None:
+    """Channel gain (path loss exponent 2), QoS eligibility and the association of one slot.
+
+    ``score`` (B, M, N) receives the gain where eligible and -1 elsewhere (the reference's
+    score matrix); ``assoc`` (B, N) the serving UAV or -1, ``g`` the serving gain (0 if
+    none) and ``arg`` = 1 + g * snr, whose log2 numpy takes next. Per-UAV matching is
+    :func:`~sim_bridge.world.associate`, fleet-wide :func:`~sim_bridge.world.associate_fleet`.
+    """
+    B, M, N = score.shape
+    best = np.empty(N, np.int64)
+    best_score = np.empty(N)
+    held = np.empty(N, np.int64)
+    keys = np.empty(N)
+    for b in range(B):
+        any_elig = False
+        for m in range(M):
+            ux = (cell[b, m, 1] + 0.5) * cell_m
+            uy = (cell[b, m, 0] + 0.5) * cell_m
+            fly = airborne[b, m] and live[b]
+            for n in range(N):
+                dx = ux - gu_pos[b, n, 0]
+                dy = uy - gu_pos[b, n, 1]
+                dist = dx * dx + dy * dy + h2
+                beta = ref_gain / dist
+                f0 = z[0, b, m, n] * nlos + los
+                f1 = z[1, b, m, n] * nlos
+                fade = f0 * f0 + f1 * f1
+                gain = beta * np.float64(fade)
+                if fly and gain >= qos_gain and gu_data[b, n] > 0:
+                    score[b, m, n] = gain
+                    any_elig = True
+                else:
+                    score[b, m, n] = -1.0
+        for n in range(N):
+            assoc[b, n] = -1
+        if any_elig:
+            if fleet:
+                _match_fleet(score[b], capacity, best, best_score, keys, assoc[b])
+            else:
+                _match_per_uav(score[b], capacity, best, best_score, held, keys, assoc[b])
+        for n in range(N):
+            k = assoc[b, n]
+            # the reference reads the serving gain back from the gain matrix: the score equals it
+            gv = score[b, k, n] if k >= 0 else 0.0
+            g[b, n] = gv
+            arg[b, n] = 1.0 + gv * snr_scale
+
+
+@_jit
+def _argmax_m(score: np.ndarray, n: int) -> tuple[int, float]:
+    """First maximum over UAVs of column n, as ``argmax(axis=1)``."""
+    bi = 0
+    bs = score[0, n]
+    for m in range(1, score.shape[0]):
+        if score[m, n] > bs:
+            bs = score[m, n]
+            bi = m
+    return bi, bs
+
+
+@_jit
+def _match_per_uav(
+    score: np.ndarray,
+    capacity: int,
+    best: np.ndarray,
+    best_score: np.ndarray,
+    held: np.ndarray,
+    keys: np.ndarray,
+    assoc: np.ndarray,
+) -> None:
+    """GU-proposing deferred acceptance of :func:`~sim_bridge.world.associate` for one env
+    (``score`` (M, N) is refused in place, as in the reference)."""
+    M, N = score.shape
+    for _ in range(M * N + 1):
+        propose = False
+        for n in range(N):
+            bi, bs = _argmax_m(score, n)
+            if assoc[n] < 0 and bs >= 0:
+                assoc[n] = bi
+                propose = True
+        if not propose:
+            return
+        over = False
+        for m in range(M):
+            c = 0
+            for n in range(N):
+                if assoc[n] == m:
+                    c += 1
+            if c > capacity:
+                over = True
+                break
+        if not over:
+            return
+        for m in range(M):
+            c = 0
+            for n in range(N):
+                if assoc[n] == m:
+                    held[c] = n
+                    keys[c] = -score[m, n]
+                    c += 1
+            if c <= capacity:
+                continue
+            order = np.argsort(keys[:c], kind="mergesort")  # stable: ties to the lower GU index
+            for r in range(capacity, c):
+                n = held[order[r]]
+                score[m, n] = -1.0
+                assoc[n] = -1
+
+
+@_jit
+def _match_fleet(
+    score: np.ndarray, capacity: int, best: np.ndarray, best_score: np.ndarray, keys: np.ndarray, assoc: np.ndarray
+) -> None:
+    """:func:`~sim_bridge.world.associate_fleet` for one env: the ``capacity`` strongest best gains."""
+    N = score.shape[1]
+    for n in range(N):
+        best[n], best_score[n] = _argmax_m(score, n)
+        keys[n] = -best_score[n]
+    order = np.argsort(keys, kind="mergesort")
+    for r in range(min(capacity, N)):
+        n = order[r]
+        if best_score[n] >= 0:
+            assoc[n] = best[n]
+
+
+@_jit
+def deliver(
+    bits: np.ndarray,
+    comm_scale: float,
+    assoc: np.ndarray,
+    g: np.ndarray,
+    live: np.ndarray,
+    gu_data: np.ndarray,
+    s_assoc: np.ndarray,
+    s_gain: np.ndarray,
+    per_uav: np.ndarray,
+) -> None:
+    """Upload ``bits`` (B, N), holding log2(1 + g snr) on entry: queues, last association and
+    per-UAV credit (summed in GU order from 0, as ``bincount``), as ``World._communicate``."""
+    B, N = bits.shape
+    M = per_uav.shape[1]
+    for b in range(B):
+        for m in range(M):
+            per_uav[b, m] = 0.0
+        for n in range(N):
+            x = bits[b, n] * comm_scale
+            d = gu_data[b, n]
+            if x > d:
+                x = d
+            bits[b, n] = x
+            d = d - x
+            gu_data[b, n] = d if (d >= 0.0 or d != d) else 0.0
+            if live[b]:
+                s_assoc[b, n] = assoc[b, n]
+                s_gain[b, n] = g[b, n]
+            k = assoc[b, n]
+            if k >= 0:
+                per_uav[b, k] += x
+
+
+@_jit
+def flight_masks(
+    energy: np.ndarray, threshold: float, done: np.ndarray, departed: np.ndarray, can_fly: np.ndarray,
+    block: np.ndarray,
+) -> None:  # fmt: skip
+    """``World.active & ~done`` (flies this slot) and ``departed & can_fly`` (occupies its cell)."""
+    B, M = energy.shape
+    for b in range(B):
+        for m in range(M):
+            f = energy[b, m] >= threshold and not done[b]
+            can_fly[b, m] = f
+            block[b, m] = f and departed[b, m]
+
+
+@_jit
+def advance_pre(
+    new_cell: np.ndarray,
+    moved: np.ndarray,
+    flying: np.ndarray,
+    has_flying: bool,
+    capture: bool,
+    energy: np.ndarray,
+    threshold: float,
+    done: np.ndarray,
+    cell: np.ndarray,
+    departed: np.ndarray,
+    captured: np.ndarray,
+    active: np.ndarray,
+    moved_out: np.ndarray,
+    hovered: np.ndarray,
+    airborne: np.ndarray,
+    new_cells: np.ndarray,
+) -> None:
+    """Flight and capture of ``World.advance``: cells, departures, airborne, holds, new captures.
+
+    New captures are read before any UAV of the environment marks its cell (as the reference's
+    gather before scatter), so two UAVs reaching one cell would both count it."""
+    B, M = moved.shape
+    for b in range(B):
+        for m in range(M):
+            act = energy[b, m] >= threshold and not done[b]
+            mv = moved[b, m] and act
+            active[b, m] = act
+            moved_out[b, m] = mv
+            hovered[b, m] = act and not mv
+            if act:
+                cell[b, m, 0] = new_cell[b, m, 0]
+                cell[b, m, 1] = new_cell[b, m, 1]
+            if mv:
+                departed[b, m] = True
+            air = departed[b, m] and act
+            if has_flying:
+                air = air and flying[b, m]
+            airborne[b, m] = air
+        for m in range(M):
+            new_cells[b, m] = capture and moved_out[b, m] and not captured[b, cell[b, m, 0], cell[b, m, 1]]
+        if capture:
+            for m in range(M):
+                if moved_out[b, m]:
+                    captured[b, cell[b, m, 0], cell[b, m, 1]] = True
+
+
+@_jit
+def advance_post(
+    active: np.ndarray,
+    airborne: np.ndarray,
+    hovered: np.ndarray,
+    new_cells: np.ndarray,
+    uploaded: np.ndarray,
+    comm: np.ndarray,
+    live: np.ndarray,
+    e_slot: float,
+    threshold: float,
+    rho_c: float,
+    rho_r: float,
+    met_is_end: bool,
+    increment: bool,
+    inv_cells: float,
+    inv_data: float,
+    cell: np.ndarray,
+    captured: np.ndarray,
+    gu_data: np.ndarray,
+    energy: np.ndarray,
+    t: np.ndarray,
+    collisions: np.ndarray,
+    hovers: np.ndarray,
+    task_slot: np.ndarray,
+    completion_slot: np.ndarray,
+    at_completion: np.ndarray,
+    done: np.ndarray,
+    ended: np.ndarray,
+    reward: np.ndarray,
+) -> None:
+    """Energy, clocks, the collision guard, task bookkeeping, termination and rewards of
+    ``World.advance``, for the comm ratio ``comm`` (B,) numpy computed after the upload."""
+    B, M = active.shape
+    H, W = captured.shape[1], captured.shape[2]
+    N = gu_data.shape[1]
+    flat = np.empty(M, np.int64)
+    for b in range(B):
+        lv = live[b]
+        any_active = False
+        h = 0
+        for m in range(M):
+            if active[b, m]:
+                energy[b, m] -= e_slot
+            else:
+                energy[b, m] -= 0.0
+            any_active |= energy[b, m] >= threshold
+            flat[m] = cell[b, m, 0] * W + cell[b, m, 1] if airborne[b, m] else -1 - m
+            h += hovered[b, m]
+        if lv:
+            t[b] += 1
+        c = 0
+        for m in range(M):
+            for j in range(m + 1, M):
+                c += flat[m] == flat[j]
+        collisions[b] += c
+        hovers[b] += h
+        n_cap = 0
+        for i in range(H):
+            for k in range(W):
+                n_cap += captured[b, i, k]
+        cov = n_cap / (H * W)
+        e0 = cov >= rho_c - 1e-12
+        e1 = comm[b] >= rho_r - 1e-12
+        if e0 and task_slot[b, 0] < 0 and lv:
+            task_slot[b, 0] = t[b]
+        if e1 and task_slot[b, 1] < 0 and lv:
+            task_slot[b, 1] = t[b]
+        met = e0 and e1
+        if met and completion_slot[b] < 0 and lv:
+            completion_slot[b] = t[b]
+            at_completion[b, 0] = cov
+            at_completion[b, 1] = comm[b]
+        if met_is_end:
+            finished = met
+        else:
+            finished = n_cap == H * W
+            for n in range(N):
+                if not gu_data[b, n] <= 0:
+                    finished = False
+                    break
+        end = lv and (finished or not any_active)
+        ended[b] = end
+        if end:
+            done[b] = True
+        for m in range(M):
+            if not lv:
+                reward[b, m, 0] = 0.0
+                reward[b, m, 1] = 0.0
+            elif increment:
+                reward[b, m, 0] = new_cells[b, m] * inv_cells
+                reward[b, m, 1] = uploaded[b, m] * inv_data
+            else:
+                reward[b, m, 0] = cov
+                reward[b, m, 1] = comm[b]

@@ -1,0 +1,168 @@
+"""The compiled world (sim_bridge/_kernels.py) against the numpy reference, bit for bit.
+
+The numba kernels exist only for speed; they may never change an episode. Every test here
+steps a numba World and a numpy World from one seed with the same actions and asserts that
+everything either exposes is *identical* (``np.array_equal``, no tolerance): positions,
+captures, queues, gains, associations, energies, rewards, completion slots.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import variant
+
+from sim_bridge.mission import Mission, load_mission
+from sim_bridge.world import HOLD, World, associate, associate_fleet
+
+pytest.importorskip("sim_bridge._kernels", reason="numba (the 'fast' extra) is not installed")
+
+STATE = ("cell", "departed", "energy_j", "captured", "gu_pos", "gu_data", "assoc", "gain", "t")
+RESULT = ("reward", "done", "new_cells", "uploaded_bits", "hovered")
+WORLD = ("gu_speed", "gu_heading", "done", "completion_slot", "at_completion", "task_slot", "collisions", "hovers")
+
+
+def _same(a: World, b: World, where: str) -> None:
+    for f in STATE:
+        assert np.array_equal(getattr(a.state, f), getattr(b.state, f)), f"{where}: state.{f}"
+    for f in WORLD:
+        assert np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True), f"{where}: {f}"
+    assert a.rng.bit_generator.state == b.rng.bit_generator.state, f"{where}: random stream"
+
+
+def _run(mission: Mission, envs: int, slots: int, seed: int, hold: bool = False) -> dict[str, int]:
+    """Step both worlds ``slots`` times (resetting finished envs); returns what was exercised."""
+    ref = World(mission, envs, seed=seed, kernel="numpy")
+    fast = World(mission, envs, seed=seed, kernel="numba")
+    assert (ref.kernel, fast.kernel) == ("numpy", "numba")
+    rng = np.random.default_rng(seed + 1)
+    seen = {"served": 0, "completed": 0, "resets": 0, "partial": 0}
+    for t in range(slots):
+        if hold:  # the PettingZoo env's path: the priority rule with HOLD, then advance
+            act = rng.integers(0, HOLD + 1, (envs, mission.uav.count))
+            fly = ref.active & ~ref.done[:, None]
+            out = []
+            for w in (ref, fast):
+                new, moved = w._resolve(act, fly)
+                out.append(w.advance(new, moved & (act != HOLD)))
+        else:
+            act = rng.integers(0, 4, (envs, mission.uav.count))
+            out = [ref.step(act), fast.step(act)]
+        for f in RESULT:
+            assert np.array_equal(getattr(out[0], f), getattr(out[1], f)), f"slot {t}: {f}"
+        _same(ref, fast, f"slot {t}")
+        seen["served"] += int((ref.state.assoc >= 0).sum())
+        seen["partial"] += int(ref.done.any() and not ref.done.all())
+        if ref.done.any():
+            seen["completed"] += int((ref.completion_slot >= 0).sum())
+            seen["resets"] += 1
+            d = ref.done.copy()
+            ref.reset(envs=d)
+            fast.reset(envs=d)
+    return seen
+
+
+@pytest.mark.parametrize("name", ["paper-default", "paper-fleet-band", "clustered", "small", "large"])
+@pytest.mark.parametrize("envs", [1, 16])
+def test_shipped_missions_step_identically(name: str, envs: int) -> None:
+    seen = _run(load_mission(f"missions/{name}.toml"), envs, 120 if name != "large" else 60, seed=7)
+    assert seen["served"] > 0  # the channel and association were exercised
+
+
+def test_oversubscribed_deferred_acceptance_identical() -> None:
+    """Two sub-channels per UAV and 200 users: several proposal rounds per slot."""
+    m = variant(users={"count": 200}, channel={"subchannels": 2}, task={"termination": "thresholds"})
+    seen = _run(m, 8, 150, seed=3)
+    assert seen["served"] > 0 and seen["completed"] > 0 and seen["partial"] > 0
+
+
+def test_fleet_scope_clusters_ratio_reward_identical() -> None:
+    m = variant(
+        users={"count": 120, "layout": "clusters", "clusters": 4, "cluster_spread_m": 80.0,
+               "cluster_min_distance_m": 300.0},
+        channel={"subchannel_scope": "fleet", "subchannels": 7},
+        task={"reward": "ratio", "termination": "thresholds"},
+    )  # fmt: skip
+    seen = _run(m, 8, 150, seed=11)
+    assert seen["served"] > 0 and seen["completed"] > 0
+
+
+def test_fast_users_reflect_identically() -> None:
+    """Users fast enough to leave the area every slot: the reflection branch and its heading wrap."""
+    m = variant(users={"mean_speed_mps": 30.0, "speed_std_mps": 10.0})
+    _run(m, 4, 40, seed=5)
+    # the branch ran: a reflected user's displacement is shorter than the distance it walked
+    ref = World(m, 4, seed=5, kernel="numpy")
+    before = ref.state.gu_pos.copy()
+    ref.step(np.zeros((4, m.uav.count), int))
+    walked = np.maximum(ref.gu_speed, 0.0) * m.slot.total_s
+    assert (np.linalg.norm(ref.state.gu_pos - before, axis=-1) < walked - 1e-6).any()
+
+
+def test_hold_path_of_the_env_identical() -> None:
+    _run(load_mission("missions/paper-default.toml"), 4, 80, seed=2, hold=True)
+
+
+def test_simulator_advance_identical() -> None:
+    """``advance`` as the MAVLink simulator calls it: its own cells, ``flying`` and no capture."""
+    m = load_mission("missions/paper-default.toml")
+    ref, fast = World(m, 1, seed=4, kernel="numpy"), World(m, 1, seed=4, kernel="numba")
+    rng = np.random.default_rng(0)
+    for t in range(60):
+        new = np.clip(ref.state.cell + rng.integers(-1, 2, ref.state.cell.shape), 0, m.area.rows - 1)
+        moved = (new != ref.state.cell).any(-1)
+        flying = rng.random((1, m.uav.count)) < 0.8
+        out = [w.advance(new.copy(), moved.copy(), flying=flying, capture=False) for w in (ref, fast)]
+        for f in RESULT:
+            assert np.array_equal(getattr(out[0], f), getattr(out[1], f)), f"slot {t}: {f}"
+        _same(ref, fast, f"slot {t}")
+
+
+def test_bad_actions_are_refused_without_a_change() -> None:
+    m = load_mission("missions/paper-default.toml")
+    w = World(m, 2, seed=0, kernel="numba")
+    before = w.state.cell.copy()
+    with pytest.raises(ValueError):
+        w.step(np.full((2, m.uav.count), 4))
+    assert np.array_equal(w.state.cell, before) and w.state.t.tolist() == [0, 0]
+
+
+def test_kernel_association_matches_reference_functions() -> None:
+    """The kernel's matching on random gains equals :func:`associate` / :func:`associate_fleet`."""
+    from sim_bridge import _kernels
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        b, m, n, cap = 3, int(rng.integers(1, 6)), int(rng.integers(1, 40)), int(rng.integers(1, 5))
+        gain = rng.random((b, m, n)).round(2)  # rounded: ties in gains and in rank
+        eligible = rng.random((b, m, n)) < 0.6
+        for fleet, ref_fn in ((False, associate), (True, associate_fleet)):
+            want = ref_fn(gain, eligible, cap)
+            for k in range(b):
+                score = np.where(eligible[k], gain[k], -1.0)
+                got = np.full(n, -1, np.int64)
+                buf = (np.empty(n, np.int64), np.empty(n), np.empty(n, np.int64), np.empty(n))
+                if fleet:
+                    _kernels._match_fleet(score, cap, buf[0], buf[1], buf[3], got)
+                else:
+                    _kernels._match_per_uav(score, cap, *buf, got)
+                assert np.array_equal(got, want[k]), (trial, fleet, k)
+
+
+def test_hand_computed_gain_and_upload() -> None:
+    """One UAV straight above one user, no fading spread (K huge): |h|^2 = beta = alpha / h^2."""
+    m = variant(uav={"count": 1}, users={"count": 1, "mean_speed_mps": 0.0, "speed_std_mps": 0.0},
+                channel={"rician_k": 1e12})  # fmt: skip
+    w = World(m, 1, seed=0, kernel="numba")
+    w.step(np.array([[0]]))  # north: airborne over cell (1, 0)
+    cx, cy = 0.5 * m.area.cell_m, 1.5 * m.area.cell_m
+    w.state.gu_pos[0, 0] = (cx, cy)
+    w.gu_speed[:] = 0.0
+    d0 = w.state.gu_data[0, 0]
+    w.step(np.array([[2]]))  # east to (1, 1): 100 m away horizontally
+    ch = m.channel
+    beta = ch.ref_gain / (m.uav.altitude_m**2 + m.area.cell_m**2)
+    assert w.state.assoc[0, 0] == 0
+    assert w.state.gain[0, 0] == pytest.approx(beta, rel=1e-5)
+    rate = ch.bandwidth_hz / ch.subchannels * np.log2(1 + w.state.gain[0, 0] * ch.tx_power_w / ch.noise_w)
+    assert d0 - w.state.gu_data[0, 0] == pytest.approx(rate * m.slot.comm_s, rel=1e-12)
