@@ -7,7 +7,11 @@ from __future__ import annotations
 
 import os
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -29,27 +33,77 @@ def _rate(world: World, actions: np.ndarray, seconds: float) -> float:
     return n / elapsed
 
 
-def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: int = 5) -> dict[str, Any]:
+def baseline_module(ref: str, path: str) -> ModuleType | None:
+    """Module ``path`` (e.g. "sim_bridge/world.py") as it is at git revision ``ref``, for an A/B
+    inside one run; None when there is no git checkout or no such revision.
+
+    Its own imports resolve to the current tree, so only that one file is the old code: what
+    is measured is that file's change, on the same interpreter, in the same process."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "-C", str(root), "show", f"{ref}:{path}"], check=True, capture_output=True,
+                             text=True).stdout  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    name = f"_baseline_{ref}_{path.replace('/', '_').removesuffix('.py')}".replace("-", "_").replace(".", "_")
+    mod = ModuleType(name)
+    mod.__file__ = f"<{ref}:{path}>"
+    sys.modules[name] = mod  # dataclasses look their module up while the source runs
+    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+    return mod
+
+
+def _paired(new: list[float], old: list[float]) -> float:
+    """Median of the per-repeat ratios: robust to load that drifts between repeats."""
+    return statistics.median(a / b for a, b in zip(new, old, strict=True))
+
+
+def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: int = 5,
+              baseline: str | None = "main") -> dict[str, Any]:  # fmt: skip
+    """Slots per second of one environment and UAV-steps per second of ``envs`` batched ones.
+
+    With ``baseline`` (a git revision), the world model of that revision is measured in the
+    same run, repeats alternating with the current one so that load on the machine hits both
+    alike, and the ratios current / baseline are reported."""
     rng = np.random.default_rng(0)
     m = mission.uav.count
-    single = World(mission, 1, seed=0)
-    batched = World(mission, envs, seed=0)
     a1 = rng.integers(0, 4, (512, 1, m))
     ab = rng.integers(0, 4, (64, envs, m))
-    _rate(single, a1, 0.2)  # warm-up
-    _rate(batched, ab, 0.2)
-    singles = [_rate(single, a1, seconds) for _ in range(repeats)]
-    batches = [_rate(batched, ab, seconds) * envs * m for _ in range(repeats)]
-    return {
+    old = baseline_module(baseline, "sim_bridge/world.py") if baseline else None
+    variants = {"current": World} | ({"baseline": old.World} if old is not None else {})
+    worlds = {k: (cls(mission, 1, seed=0), cls(mission, envs, seed=0)) for k, cls in variants.items()}
+    for single, batched in worlds.values():
+        _rate(single, a1, 0.2)  # warm-up (and numba's compilation, or its cache load)
+        _rate(batched, ab, 0.2)
+    singles: dict[str, list[float]] = {k: [] for k in worlds}
+    batches: dict[str, list[float]] = {k: [] for k in worlds}
+    for _ in range(repeats):
+        for k, (single, batched) in worlds.items():
+            singles[k].append(_rate(single, a1, seconds))
+            batches[k].append(_rate(batched, ab, seconds) * envs * m)
+    out: dict[str, Any] = {
         "mission": mission.mission.name,
         "uavs": m,
         "users": mission.users.count,
-        "single_slots_per_s": statistics.median(singles),
-        "single_slots_per_s_all": singles,
+        "kernel": worlds["current"][0].kernel,
+        "single_slots_per_s": statistics.median(singles["current"]),
+        "single_slots_per_s_all": singles["current"],
         "envs": envs,
-        "batched_uav_steps_per_s": statistics.median(batches),
-        "batched_uav_steps_per_s_all": batches,
+        "batched_uav_steps_per_s": statistics.median(batches["current"]),
+        "batched_uav_steps_per_s_all": batches["current"],
     }
+    if old is not None:
+        out |= {
+            "baseline": baseline,
+            "baseline_single_slots_per_s": statistics.median(singles["baseline"]),
+            "baseline_batched_uav_steps_per_s": statistics.median(batches["baseline"]),
+            # ratio of medians and median of the paired per-repeat ratios (robust to drifting load)
+            "single_ratio": statistics.median(singles["current"]) / statistics.median(singles["baseline"]),
+            "batched_ratio": statistics.median(batches["current"]) / statistics.median(batches["baseline"]),
+            "single_ratio_paired": _paired(singles["current"], singles["baseline"]),
+            "batched_ratio_paired": _paired(batches["current"], batches["baseline"]),
+        }
+    return out
 
 
 def bench_sim(mission: Mission, speedups: tuple[float, ...] = (1, 10, 50, 100, 200), seconds: float = 5.0,
@@ -260,9 +314,6 @@ def bench_evaluate(mission_file: str, methods: tuple[str, ...] = ("lawnmower", "
                    seed: int = 2026, repeats: int = 3) -> list[dict[str, Any]]:  # fmt: skip
     """Wall time of ``planner evaluate`` as a user runs it (a fresh process: imports included),
     stopping each episode at T (the default) and flying on to the paper's termination (--full)."""
-    import subprocess
-    import sys
-
     rows = []
     for method in methods:
         for full in (True, False):

@@ -380,11 +380,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             f"download median {r['download_ms_median']:.1f} ms"
         )
         return 0
-    r = bench_env(mission, envs=args.envs, seconds=args.seconds, repeats=args.repeats)
+    r = bench_env(mission, envs=args.envs, seconds=args.seconds, repeats=args.repeats, baseline=args.baseline or None)
     if args.json:
         print(json.dumps(r))
         return 0
-    print(f"mission {r['mission']} ({r['uavs']} UAVs, {r['users']} users), median of {args.repeats}")
+    print(f"mission {r['mission']} ({r['uavs']} UAVs, {r['users']} users), median of {args.repeats}, "
+          f"kernel {r['kernel']}")  # fmt: skip
+    if "baseline" in r:
+        print(f"  single environment : {r['single_slots_per_s']:,.0f} slots/s, {r['baseline']} "
+              f"{r['baseline_single_slots_per_s']:,.0f}: {r['single_ratio']:.2f}x")  # fmt: skip
+        print(f"  {r['envs']} environments   : {r['batched_uav_steps_per_s']:,.0f} UAV-steps/s, {r['baseline']} "
+              f"{r['baseline_batched_uav_steps_per_s']:,.0f}: {r['batched_ratio']:.2f}x")  # fmt: skip
+        return 0
     print(f"  single environment : {r['single_slots_per_s']:,.0f} slots/s")
     print(f"  {r['envs']} environments   : {r['batched_uav_steps_per_s']:,.0f} UAV-steps/s")
     return 0
@@ -899,6 +906,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "and scaled fleets)")  # fmt: skip
     _add(be, "--mission", default="paper-default")
     be.add_argument("--envs", type=_positive_int, default=256, help="batched environments (bench env)")
+    be.add_argument("--baseline", default="main", metavar="REV",
+                    help="bench env/scale: also time this git revision's code in the same run and print the "
+                    "ratios ('' to skip)")  # fmt: skip
     be.add_argument("--seconds", type=_positive_float, default=2.0, help="measuring time per point")
     be.add_argument("--repeats", type=_positive_int, default=5, help="repetitions (the median is reported)")
     be.add_argument(

@@ -211,21 +211,21 @@ def channel_and_match(
         for m in range(M):
             ux = (cell[b, m, 1] + 0.5) * cell_m
             uy = (cell[b, m, 0] + 0.5) * cell_m
-            fly = airborne[b, m] and live[b]
-            for n in range(N):
+            if not (airborne[b, m] and live[b]):
+                score[b, m, :] = -1.0  # serves nobody: its gains are never read
+                continue
+            row = score[b, m]
+            for n in range(N):  # branch-free, so that LLVM vectorises it
                 dx = ux - gu_pos[b, n, 0]
                 dy = uy - gu_pos[b, n, 1]
                 dist = dx * dx + dy * dy + h2
-                beta = ref_gain / dist
                 f0 = z[0, b, m, n] * nlos + los
                 f1 = z[1, b, m, n] * nlos
-                fade = f0 * f0 + f1 * f1
-                gain = beta * np.float64(fade)
-                if fly and gain >= qos_gain and gu_data[b, n] > 0:
-                    score[b, m, n] = gain
-                    any_elig = True
-                else:
-                    score[b, m, n] = -1.0
+                row[n] = (ref_gain / dist) * np.float64(f0 * f0 + f1 * f1)
+            for n in range(N):
+                ok = row[n] >= qos_gain and gu_data[b, n] > 0
+                any_elig |= ok
+                row[n] = row[n] if ok else -1.0
         for n in range(N):
             assoc[b, n] = -1
         if any_elig:
@@ -264,42 +264,51 @@ def _match_per_uav(
     assoc: np.ndarray,
 ) -> None:
     """GU-proposing deferred acceptance of :func:`~sim_bridge.world.associate` for one env
-    (``score`` (M, N) is refused in place, as in the reference)."""
+    (``score`` (M, N) is refused in place, as in the reference).
+
+    A holder's rank among its UAV's holders is the number of holders with a stronger gain plus
+    those with an equal gain and a lower GU index: the position a stable descending sort gives
+    it, counted without sorting or allocating (a UAV rarely holds more than a few dozen)."""
     M, N = score.shape
+    count = np.zeros(M, np.int64)
     for _ in range(M * N + 1):
         propose = False
         for n in range(N):
-            bi, bs = _argmax_m(score, n)
-            if assoc[n] < 0 and bs >= 0:
-                assoc[n] = bi
-                propose = True
+            if assoc[n] < 0:
+                bi, bs = _argmax_m(score, n)
+                if bs >= 0:
+                    assoc[n] = bi
+                    propose = True
         if not propose:
             return
+        count[:] = 0
+        for n in range(N):
+            if assoc[n] >= 0:
+                count[assoc[n]] += 1
         over = False
         for m in range(M):
-            c = 0
-            for n in range(N):
-                if assoc[n] == m:
-                    c += 1
-            if c > capacity:
-                over = True
-                break
+            over |= count[m] > capacity
         if not over:
             return
         for m in range(M):
+            if count[m] <= capacity:
+                continue
             c = 0
             for n in range(N):
                 if assoc[n] == m:
                     held[c] = n
-                    keys[c] = -score[m, n]
+                    keys[c] = score[m, n]
                     c += 1
-            if c <= capacity:
-                continue
-            order = np.argsort(keys[:c], kind="mergesort")  # stable: ties to the lower GU index
-            for r in range(capacity, c):
-                n = held[order[r]]
-                score[m, n] = -1.0
-                assoc[n] = -1
+            for i in range(c):  # rank of holder i: stronger holders, then equal ones before it
+                r = 0
+                for j in range(c):
+                    if keys[j] > keys[i] or (keys[j] == keys[i] and j < i):
+                        r += 1
+                best[i] = r
+            for i in range(c):
+                if best[i] >= capacity:
+                    score[m, held[i]] = -1.0
+                    assoc[held[i]] = -1
 
 
 @_jit
