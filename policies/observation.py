@@ -20,6 +20,7 @@ window around the UAV, rows north to south, with cells outside the grid read as 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -84,8 +85,28 @@ def local_state_dim(mission: Mission) -> int:
 _WINDOW = np.array([(dr, dc) for dr in (1, 0, -1) for dc in (-1, 0, 1)], dtype=np.int64)
 
 
+@lru_cache(maxsize=32)
+def _tables(M: int, S: int, H: int, W: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Index tables of one fleet and grid shape, built once (they cost O(M^2) Python to build).
+
+    ``others`` (M, M-1): the other UAVs in priority order; ``users_idx`` (M, (M-1) S F): for
+    each UAV, where its other-users block reads in the flattened (M S F) users of the fleet;
+    ``cells`` (2, H W): the row and column of every flat cell index."""
+    others = np.array([[j for j in range(M) if j != m] for m in range(M)], dtype=np.int64).reshape(M, M - 1)
+    block = S * GU_FEATURES
+    users_idx = (others[:, :, None] * block + np.arange(block)).reshape(M, (M - 1) * block)
+    cells = np.stack(np.divmod(np.arange(H * W), W))
+    for t in (others, users_idx, cells):
+        t.flags.writeable = False
+    return others, users_idx, cells
+
+
 def local_states(state: FleetState, mission: Mission) -> np.ndarray:
-    """(B, M, D) float32 local states x_t of every UAV in every environment."""
+    """(B, M, D) float32 local states x_t of every UAV in every environment.
+
+    Written straight into the float32 result: each value is the float64 computation rounded
+    once to float32, as before when the parts were concatenated in float64 and cast at the end.
+    """
     lay = layout(mission)
     B, M, _ = state.cell.shape
     N = state.gu_pos.shape[1]
@@ -93,40 +114,57 @@ def local_states(state: FleetState, mission: Mission) -> np.ndarray:
     width, height = mission.area.width_m, mission.area.height_m
     H, W = state.captured.shape[1:]
     cell_m = mission.area.cell_m
+    _, users_idx, _ = _tables(M, S, H, W)
+    out = np.empty((B, M, lay.dim), np.float32)
 
     # P: UAV positions as normalised cell centres (x, y).
-    pos = np.empty((B, M, 2), np.float64)
+    pos = out[..., lay.own_pos]
     pos[..., 0] = (state.cell[..., 1] + 0.5) * cell_m / width
     pos[..., 1] = (state.cell[..., 0] + 0.5) * cell_m / height
 
     # U: per-UAV padded list of the GUs it served in the last slot.
-    gu = np.empty((B, N, GU_FEATURES), np.float64)
-    gu[..., 0] = 1.0
-    gu[..., 1] = state.gu_pos[..., 0] / width
-    gu[..., 2] = state.gu_pos[..., 1] / height
-    gu[..., 3] = state.gu_data / (state.data0_total / N)
-    users = np.zeros((B, M, S, GU_FEATURES), np.float64)
-    onehot = state.assoc[:, None, :] == np.arange(M)[None, :, None]  # (B, M, N)
-    if onehot.any():
-        slot = np.cumsum(onehot, axis=2) - 1
-        b, m, n = np.nonzero(onehot & (slot < S))
-        users[b, m, slot[b, m, n]] = gu[b, n]
+    users = np.zeros((B, M, S, GU_FEATURES), np.float32)
+    b, n = np.nonzero(state.assoc >= 0)
+    if len(b):
+        m = state.assoc[b, n]
+        # slot = rank of GU n among the GUs of its UAV, by GU id (np.nonzero is in (b, n) order)
+        key = b * M + m
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        first = np.searchsorted(ks, ks, side="left")
+        slot = np.empty_like(order)
+        slot[order] = np.arange(len(order)) - first
+        keep = slot < S
+        b, m, n, slot = b[keep], m[keep], n[keep], slot[keep]
+        users[b, m, slot, 0] = 1.0
+        users[b, m, slot, 1] = state.gu_pos[b, n, 0] / width
+        users[b, m, slot, 2] = state.gu_pos[b, n, 1] / height
+        users[b, m, slot, 3] = state.gu_data[b, n] / (state.data0_total / N)
     users = users.reshape(B, M, S * GU_FEATURES)
+    out[..., lay.own_users] = users
 
     # Others, in priority order, excluding self.
-    others = np.array([[j for j in range(M) if j != m] for m in range(M)], dtype=np.int64).reshape(M, M - 1)
-    other_pos = pos[:, others].reshape(B, M, 2 * (M - 1))
-    other_users = users[:, others].reshape(B, M, (M - 1) * S * GU_FEATURES)
+    if M > 1:
+        out[..., lay.other_pos] = np.take(pos.reshape(B, 2 * M), users_idx_pos(M), axis=1)
+        out[..., lay.other_users] = np.take(users.reshape(B, M * S * GU_FEATURES), users_idx, axis=1)
 
     # C_m: 3x3 window, outside the grid counts as captured.
-    padded = np.ones((B, H + 2, W + 2), np.float64)
+    padded = np.ones((B, H + 2, W + 2), np.float32)
     padded[:, 1:-1, 1:-1] = state.captured
     rows = state.cell[..., 0][:, :, None] + _WINDOW[None, None, :, 0] + 1
     cols = state.cell[..., 1][:, :, None] + _WINDOW[None, None, :, 1] + 1
-    window = padded[np.arange(B)[:, None, None], rows, cols]  # (B, M, 9)
+    out[..., lay.capture] = padded[np.arange(B)[:, None, None], rows, cols]  # (B, M, 9)
+    out[..., lay.guidance] = guidance(state, mission)
+    return out
 
-    out = np.concatenate([pos, users, other_pos, other_users, window, guidance(state, mission)], axis=2)
-    return out.astype(np.float32)
+
+@lru_cache(maxsize=32)
+def users_idx_pos(M: int) -> np.ndarray:
+    """(M, 2 (M-1)): where each UAV's other-positions block reads in the flattened (M 2) positions."""
+    others = _tables(M, 1, 1, 1)[0]
+    idx = (others[:, :, None] * 2 + np.arange(2)).reshape(M, 2 * (M - 1))
+    idx.flags.writeable = False
+    return idx
 
 
 def guidance(state: FleetState, mission: Mission) -> np.ndarray:
@@ -185,7 +223,7 @@ def guidance(state: FleetState, mission: Mission) -> np.ndarray:
     out[..., 4:8] = halves(rows_unc[:, None], cols_unc[:, None]) / hw  # the same counts for every UAV
     # Territory: the cells no other UAV is nearer to, i.e. those where this UAV is at the fleet's
     # minimum distance (ties shared).
-    rr, cc = np.divmod(np.arange(hw), W)
+    rr, cc = _tables(M, 1, H, W)[2]
     own = np.abs(rr - r[..., None]) + np.abs(cc - c[..., None])  # (B, M, HW)
     mine = (own == own.min(axis=1, keepdims=True)).reshape(B, M, H, W) & unc[:, None]
     out[..., 8:12] = halves(mine.sum(axis=3), mine.sum(axis=2)) / hw

@@ -23,7 +23,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from sim_bridge.mission import Mission
-from sim_bridge.world import MOVES, Chooser, FleetState, decide_sequential
+from sim_bridge.world import MOVES, Chooser, FleetState, decide_greedy, decide_sequential
 
 
 @runtime_checkable
@@ -94,6 +94,13 @@ class FleetView:
         return decide_sequential(
             self.state.cell, self.blocking, self.can_fly, (self.H, self.W), recording, self.mission.uav.initial_cell
         )
+
+    def decide_greedy(self, scores: np.ndarray) -> np.ndarray:
+        """``decide`` with each UAV's best-scoring legal move, vectorised (:func:`decide_greedy`)."""
+        acts, self.masks[...] = decide_greedy(
+            self.state.cell, self.blocking, self.can_fly, (self.H, self.W), scores, self.mission.uav.initial_cell
+        )
+        return acts
 
 
 def move_toward(view: PlanningView, m: int, mask: np.ndarray, target: np.ndarray) -> np.ndarray:

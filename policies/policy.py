@@ -22,6 +22,10 @@ from policies.weighting import DynamicWeights, fuse, mixing_coefficient
 from sim_bridge.mission import Mission
 from sim_bridge.world import Chooser
 
+#: From this many UAVs on, the vectorised greedy decision is faster than the loop (measured by
+#: ``planner bench scale``, docs/BENCHMARKS.md); below, the loop's few small calls win.
+GREEDY_FROM_UAVS = 2
+
 
 class PolicyMixin:
     """Weights and moves from ``q_values``, ``step_weights`` and ``episode_alpha``.
@@ -69,14 +73,19 @@ class PolicyMixin:
         w: np.ndarray,
         epsilon: float = 0.0,
         rng: np.random.Generator | None = None,
+        decide_greedy: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> np.ndarray:
         """Priority-ordered epsilon-greedy choice on the scalarised Q = <w_t, Q_heads>.
 
         ``decide_fn(choose)`` runs the priority order with masks: ``World.decide`` in training,
-        :func:`~policies.actions.decide_sequential` on the service's fleet state.
+        :func:`~policies.actions.decide_sequential` on the service's fleet state. Without
+        exploration, ``decide_greedy(scores)`` (the view's vectorised equivalent, same moves)
+        is used when given and the fleet is large enough for it to be faster.
         """
         q = self.q_values(x, w)
         scalar = np.einsum("bmh,bmha->bma", w, q)
+        if decide_greedy is not None and not (epsilon > 0 and rng is not None) and self.n_agents >= GREEDY_FROM_UAVS:
+            return decide_greedy(scalar)
 
         def choose(m: int, mask: np.ndarray) -> np.ndarray:
             s = np.where(mask, scalar[:, m], -np.inf)
@@ -193,4 +202,4 @@ class LearnedPlanner(Planner):
         dyn = self._dyn.weights(cov, comm) if self.agent.cfg.method == "dynamic" else None
         w = self.agent.weights(x, cov, comm, self.alpha, dyn)
         self.weights = w
-        return self.agent.decide(view.decide, x, w)
+        return self.agent.decide(view.decide, x, w, decide_greedy=getattr(view, "decide_greedy", None))

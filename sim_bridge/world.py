@@ -261,6 +261,50 @@ def decide_sequential(
     return actions
 
 
+def decide_greedy(
+    cell: np.ndarray,
+    blocking: np.ndarray,
+    can_fly: np.ndarray,
+    shape: tuple[int, int],
+    scores: np.ndarray,
+    launch: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`decide_sequential` with ``choose`` = the best-scoring legal move, without the loop.
+
+    ``scores`` (B, M, 4). Returns the (B, M) actions and the (B, M, 4) masks each UAV was given,
+    both exactly those of the loop with ``choose(m, mask) = argmax(where(mask, scores[:, m], -inf))``.
+    Why it is exact: UAV m's mask depends only on the moves of UAVs j < m, so iterating "take
+    the current guess of everyone's move, recompute every mask and choice" fixes UAV 0 in the
+    first round, UAV 1 in the second, ...; it stops when the masks no longer change (after two
+    or three rounds unless moves conflict in a chain), at most M + 1 rounds. Each round is a
+    handful of (B, M, 4, M) array operations instead of M rounds of Python, which is faster
+    from a few UAVs on (docs/BENCHMARKS.md).
+    """
+    B, M, _ = cell.shape
+    W = shape[1]
+    tgt = cell[:, :, None, :] + MOVES[None, None]  # (B, M, 4, 2)
+    tflat = tgt[..., 0] * W + tgt[..., 1]
+    cur = cell[..., 0] * W + cell[..., 1]
+    # static part: on the grid, flying, pad open, and not into a successor's current cell
+    succ = blocking[:, None, :] & np.triu(np.ones((M, M), bool), k=1)[None]  # (B, M, M) [m, j]: j > m
+    vs_succ = ((tflat[..., None] == cur[:, None, None, :]) & succ[:, :, None, :]).any(axis=-1)
+    static = _on_grid(tgt, shape) & can_fly[..., None] & ~vs_succ & ~_pad_closed(tflat, blocking, can_fly, launch, W)
+    pred = np.tril(np.ones((M, M), bool), k=-1)[None]  # [m, j]: j < m
+    rows_b, rows_m = np.arange(B)[:, None], np.arange(M)[None, :]
+    mask = static
+    for _ in range(M + 1):
+        a = np.where(mask, scores, -np.inf).argmax(axis=-1)  # (B, M)
+        ok = mask[rows_b, rows_m, a]
+        new_flat = np.where(ok, tflat[rows_b, rows_m, a], cur)
+        occupied = (blocking | ok)[:, None, :] & pred  # (B, M, M): j < m occupies new_flat[j]
+        hit = ((tflat[..., None] == new_flat[:, None, None, :]) & occupied[:, :, None, :]).any(axis=-1)
+        nxt = static & ~hit
+        if np.array_equal(nxt, mask):
+            break
+        mask = nxt
+    return a, mask
+
+
 def slot_start_masks(
     cell: np.ndarray,
     blocking: np.ndarray,
@@ -471,6 +515,12 @@ class World:
         can_fly = self.active & ~self.done[:, None]
         s = self.state
         return decide_sequential(s.cell, s.departed & can_fly, can_fly, (self.H, self.W), choose, self.launch)
+
+    def decide_greedy(self, scores: np.ndarray) -> np.ndarray:
+        """``decide`` choosing each UAV's best-scoring legal move; see :func:`decide_greedy`."""
+        can_fly = self.active & ~self.done[:, None]
+        s = self.state
+        return decide_greedy(s.cell, s.departed & can_fly, can_fly, (self.H, self.W), scores, self.launch)[0]
 
     def slot_start_masks(self) -> np.ndarray:
         """(B, M, 4) legal moves against the others' current cells; see :func:`slot_start_masks`."""
