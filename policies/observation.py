@@ -146,7 +146,14 @@ def local_states(state: FleetState, mission: Mission) -> np.ndarray:
     # Others, in priority order, excluding self.
     if M > 1:
         out[..., lay.other_pos] = np.take(pos.reshape(B, 2 * M), users_idx_pos(M), axis=1)
-        out[..., lay.other_users] = np.take(users.reshape(B, M * S * GU_FEATURES), users_idx, axis=1)
+        flat = users.reshape(B, M * S * GU_FEATURES)
+        if M < 16:  # one gather through the cached table
+            out[..., lay.other_users] = np.take(flat, users_idx, axis=1)
+        else:  # UAV m's block is the fleet's with block m cut out: two contiguous copies, no index traffic
+            blk, o = S * GU_FEATURES, lay.other_users.start
+            for m in range(M):
+                out[:, m, o : o + m * blk] = flat[:, : m * blk]
+                out[:, m, o + m * blk : o + (M - 1) * blk] = flat[:, (m + 1) * blk :]
 
     # C_m: 3x3 window, outside the grid counts as captured.
     padded = np.ones((B, H + 2, W + 2), np.float32)
