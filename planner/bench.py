@@ -328,3 +328,107 @@ def bench_evaluate(mission_file: str, methods: tuple[str, ...] = ("lawnmower", "
                 walls.append(time.perf_counter() - t0)
             rows.append({"method": method, "full": full, "wall_s_median": statistics.median(walls), "walls": walls})
     return rows
+
+
+def _median_us(fn: Any, seconds: float, repeats: int) -> list[float]:
+    """Per-call microseconds of ``fn()``, one figure per repeat of about ``seconds`` each."""
+    fn()  # warm-up (compilation, caches)
+    out = []
+    for _ in range(repeats):
+        n, t0 = 0, time.perf_counter()
+        while (elapsed := time.perf_counter() - t0) < seconds:
+            fn()
+            n += 1
+        out.append(1e6 * elapsed / n)
+    return out
+
+
+def scaled_mission(mission: Mission, uavs: int, users: int) -> Mission:
+    """The mission with ``uavs`` UAVs and ``users`` users on a grid of at least 4 cells per UAV
+    (at least the paper's 10 x 10), as ``bench_decide`` scales it."""
+    from sim_bridge.mission import mission_from_dict, mission_to_dict
+
+    d = mission_to_dict(mission)
+    side = int(np.ceil(np.sqrt(max(4 * uavs, 100))))
+    d["area"].update(width_m=side * d["area"]["cell_m"], height_m=side * d["area"]["cell_m"])
+    d["uav"]["count"] = uavs
+    d["users"]["count"] = users
+    return mission_from_dict(d)
+
+
+def _warm_world(cls: type, mission: Mission, slots: int) -> World:
+    """A world of ``cls`` (either version) from seed 0 after ``slots`` random slots."""
+    w = cls(mission, 1, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(slots):
+        w.step(rng.integers(0, 4, (1, mission.uav.count)))
+    return w
+
+
+def _time_parts(cls: type, obs: Any, greedy: bool, mission: Mission, agent: Any, seconds: float, repeats: int,
+                warm_slots: int) -> dict[str, float]:  # fmt: skip
+    """Median microseconds of a world step, an observation and a decision for one version."""
+    m = mission.uav.count
+    stepper, w = _warm_world(cls, mission, warm_slots), _warm_world(cls, mission, warm_slots)
+    acts = np.random.default_rng(1).integers(0, 4, (64, 1, m))
+    k = [0]
+
+    def step() -> None:
+        stepper.step(acts[k[0] % 64])
+        k[0] += 1
+        if stepper.done.any():
+            stepper.reset()
+
+    x = obs(w.state, mission)
+
+    def decide() -> None:
+        weights = agent.weights(x, w.state.coverage, w.state.comm_ratio, 0.5)
+        agent.decide(w.decide, x, weights, decide_greedy=w.decide_greedy if greedy else None)
+
+    parts = {"step": step, "observation": lambda: obs(w.state, mission), "decision": decide}
+    return {p: statistics.median(_median_us(fn, seconds, repeats)) for p, fn in parts.items()}
+
+
+def bench_scale(mission: Mission, uavs: tuple[int, ...] = (6, 24, 96), users: tuple[int, ...] = (50, 400, 2000),
+                seconds: float = 0.3, repeats: int = 5, baseline: str | None = "main",
+                warm_slots: int = 12) -> list[dict[str, Any]]:  # fmt: skip
+    """World step, observation and decision of one environment for every fleet and user count,
+    for the current code and (with ``baseline``) that git revision's world.py and observation.py.
+
+    Each version gets worlds from one seed stepped ``warm_slots`` random slots (UAVs airborne,
+    users served): the step is timed going on from there, the observation and the decision on
+    that state. The decision is the learned planner's with an untrained agent, one module per
+    UAV as in the paper: step weights, Q-values and the masked priority-ordered choice, the
+    observation excluded; the baseline decides through its world's loop (``decide_sequential``),
+    the current code through :func:`~sim_bridge.world.decide_greedy`.
+    """
+    import torch
+
+    from policies.hdwdrl import Config, HdwdrlAgent
+    from policies.observation import local_state_dim, local_states
+    from policies.policy import NumpyPolicy
+
+    torch.set_num_threads(1)
+    old_world = baseline_module(baseline, "sim_bridge/world.py") if baseline else None
+    old_obs = baseline_module(baseline, "policies/observation.py") if baseline else None
+    rows = []
+    for m in uavs:
+        for n in users:
+            ms = scaled_mission(mission, m, n)
+            cfg = Config.from_mission(ms, "hdwdrl")
+            torch.manual_seed(0)
+            net = HdwdrlAgent(cfg, m, local_state_dim(ms))
+            agent = NumpyPolicy(cfg, m, local_state_dim(ms), {k: v.numpy() for k, v in net.state_dict().items()})
+            del net
+            row: dict[str, Any] = {"uavs": m, "users": n, "grid": f"{ms.area.rows}x{ms.area.cols}"}
+            versions = {"after": (World, local_states, True)}
+            if old_world is not None and old_obs is not None:
+                versions["before"] = (old_world.World, old_obs.local_states, False)
+            for label, (cls, obs, greedy) in versions.items():
+                for part, us in _time_parts(cls, obs, greedy, ms, agent, seconds, repeats, warm_slots).items():
+                    row[f"{part}_us_{label}"] = us
+            if "before" in versions:
+                for part in ("step", "observation", "decision"):
+                    row[f"{part}_ratio"] = row[f"{part}_us_before"] / row[f"{part}_us_after"]
+            rows.append(row)
+    return rows

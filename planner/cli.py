@@ -345,6 +345,25 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             print(f"{r['uavs']:4d} UAVs, {r['users']} users, {r['grid']} grid ({r['policy']}): decision "
                   f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms")  # fmt: skip
         return 0
+    if args.what == "scale":
+        from planner.bench import bench_scale
+
+        rows = bench_scale(mission, seconds=args.seconds, repeats=args.repeats, baseline=args.baseline or None)
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        both = "step_ratio" in rows[0]
+        print(
+            "  M     N  grid    world step us   observation us   decision us" + ("   (before -> after)" if both else "")
+        )
+        for r in rows:
+            parts = []
+            for part in ("step", "observation", "decision"):
+                after = r[f"{part}_us_after"]
+                parts.append(f"{r[f'{part}_us_before']:.0f} -> {after:.0f} ({r[f'{part}_ratio']:.1f}x)" if both
+                             else f"{after:.0f}")  # fmt: skip
+            print(f"{r['uavs']:3d} {r['users']:5d}  {r['grid']:6s}  " + "   ".join(parts))
+        return 0
     if args.what == "train":
         from planner.bench import bench_train
 
@@ -896,8 +915,9 @@ def build_parser() -> argparse.ArgumentParser:
     be = command("bench", "speed benchmarks")
     be.add_argument(
         "what",
-        choices=["env", "sim", "upload", "decide", "train", "evaluate"],
-        help="world model, simulated world, MAVSDK upload, decision, training, evaluation",
+        choices=["env", "sim", "upload", "decide", "train", "evaluate", "scale"],
+        help="world model, simulated world, MAVSDK upload, decision, training, evaluation, "
+        "scaling (world step, observation, decision for M in 6, 24, 96 UAVs and N in 50, 400, 2000 users)",
     )
     _add(be, "--episodes", help="training episodes (bench train; default: its own)")
     be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
