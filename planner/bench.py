@@ -92,6 +92,18 @@ def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: 
         "batched_uav_steps_per_s": statistics.median(batches["current"]),
         "batched_uav_steps_per_s_all": batches["current"],
     }
+    # The floor no kernel can go under: the slot's random draws (fading and mobility), which both
+    # versions must make identically for the episodes to stay the same.
+    for key, b, rate in (
+        ("single", 1, out["single_slots_per_s"]),
+        ("batched", envs, out["batched_uav_steps_per_s"] / (envs * m)),
+    ):
+        g = np.random.default_rng(0)
+        us = statistics.median(_median_us(lambda b=b, g=g: (g.standard_normal((2, b, mission.users.count)),
+                                          g.standard_normal((2, b, m, mission.users.count), dtype=np.float32)),
+                                          seconds / 4, repeats))  # fmt: skip
+        out[f"{key}_draws_us"] = us
+        out[f"{key}_draws_share"] = us * 1e-6 * rate  # of the current slot time
     if old is not None:
         out |= {
             "baseline": baseline,

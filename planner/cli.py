@@ -410,6 +410,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
               f"{r['baseline_single_slots_per_s']:,.0f}: {r['single_ratio']:.2f}x")  # fmt: skip
         print(f"  {r['envs']} environments   : {r['batched_uav_steps_per_s']:,.0f} UAV-steps/s, {r['baseline']} "
               f"{r['baseline_batched_uav_steps_per_s']:,.0f}: {r['batched_ratio']:.2f}x")  # fmt: skip
+        print(f"  random draws of a slot (the floor): {r['single_draws_share']:.0%} of a single slot, "
+              f"{r['batched_draws_share']:.0%} of a batched one")  # fmt: skip
         return 0
     print(f"  single environment : {r['single_slots_per_s']:,.0f} slots/s")
     print(f"  {r['envs']} environments   : {r['batched_uav_steps_per_s']:,.0f} UAV-steps/s")
