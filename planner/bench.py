@@ -7,7 +7,11 @@ from __future__ import annotations
 
 import os
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -29,27 +33,89 @@ def _rate(world: World, actions: np.ndarray, seconds: float) -> float:
     return n / elapsed
 
 
-def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: int = 5) -> dict[str, Any]:
+def baseline_module(ref: str, path: str) -> ModuleType | None:
+    """Module ``path`` (e.g. "sim_bridge/world.py") as it is at git revision ``ref``, for an A/B
+    inside one run; None when there is no git checkout or no such revision.
+
+    Its own imports resolve to the current tree, so only that one file is the old code: what
+    is measured is that file's change, on the same interpreter, in the same process."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "-C", str(root), "show", f"{ref}:{path}"], check=True, capture_output=True,
+                             text=True).stdout  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    name = f"_baseline_{ref}_{path.replace('/', '_').removesuffix('.py')}".replace("-", "_").replace(".", "_")
+    mod = ModuleType(name)
+    mod.__file__ = f"<{ref}:{path}>"
+    sys.modules[name] = mod  # dataclasses look their module up while the source runs
+    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+    return mod
+
+
+def _paired(new: list[float], old: list[float]) -> float:
+    """Median of the per-repeat ratios: robust to load that drifts between repeats."""
+    return statistics.median(a / b for a, b in zip(new, old, strict=True))
+
+
+def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: int = 5,
+              baseline: str | None = "main") -> dict[str, Any]:  # fmt: skip
+    """Slots per second of one environment and UAV-steps per second of ``envs`` batched ones.
+
+    With ``baseline`` (a git revision), the world model of that revision is measured in the
+    same run, repeats alternating with the current one so that load on the machine hits both
+    alike, and the ratios current / baseline are reported."""
     rng = np.random.default_rng(0)
     m = mission.uav.count
-    single = World(mission, 1, seed=0)
-    batched = World(mission, envs, seed=0)
     a1 = rng.integers(0, 4, (512, 1, m))
     ab = rng.integers(0, 4, (64, envs, m))
-    _rate(single, a1, 0.2)  # warm-up
-    _rate(batched, ab, 0.2)
-    singles = [_rate(single, a1, seconds) for _ in range(repeats)]
-    batches = [_rate(batched, ab, seconds) * envs * m for _ in range(repeats)]
-    return {
+    old = baseline_module(baseline, "sim_bridge/world.py") if baseline else None
+    variants = {"current": World} | ({"baseline": old.World} if old is not None else {})
+    worlds = {k: (cls(mission, 1, seed=0), cls(mission, envs, seed=0)) for k, cls in variants.items()}
+    for single, batched in worlds.values():
+        _rate(single, a1, 0.2)  # warm-up (and numba's compilation, or its cache load)
+        _rate(batched, ab, 0.2)
+    singles: dict[str, list[float]] = {k: [] for k in worlds}
+    batches: dict[str, list[float]] = {k: [] for k in worlds}
+    for _ in range(repeats):
+        for k, (single, batched) in worlds.items():
+            singles[k].append(_rate(single, a1, seconds))
+            batches[k].append(_rate(batched, ab, seconds) * envs * m)
+    out: dict[str, Any] = {
         "mission": mission.mission.name,
         "uavs": m,
         "users": mission.users.count,
-        "single_slots_per_s": statistics.median(singles),
-        "single_slots_per_s_all": singles,
+        "kernel": worlds["current"][0].kernel,
+        "single_slots_per_s": statistics.median(singles["current"]),
+        "single_slots_per_s_all": singles["current"],
         "envs": envs,
-        "batched_uav_steps_per_s": statistics.median(batches),
-        "batched_uav_steps_per_s_all": batches,
+        "batched_uav_steps_per_s": statistics.median(batches["current"]),
+        "batched_uav_steps_per_s_all": batches["current"],
     }
+    # The floor no kernel can go under: the slot's random draws (fading and mobility), which both
+    # versions must make identically for the episodes to stay the same.
+    for key, b, rate in (
+        ("single", 1, out["single_slots_per_s"]),
+        ("batched", envs, out["batched_uav_steps_per_s"] / (envs * m)),
+    ):
+        g = np.random.default_rng(0)
+        us = statistics.median(_median_us(lambda b=b, g=g: (g.standard_normal((2, b, mission.users.count)),
+                                          g.standard_normal((2, b, m, mission.users.count), dtype=np.float32)),
+                                          seconds / 4, repeats))  # fmt: skip
+        out[f"{key}_draws_us"] = us
+        out[f"{key}_draws_share"] = us * 1e-6 * rate  # of the current slot time
+    if old is not None:
+        out |= {
+            "baseline": baseline,
+            "baseline_single_slots_per_s": statistics.median(singles["baseline"]),
+            "baseline_batched_uav_steps_per_s": statistics.median(batches["baseline"]),
+            # ratio of medians and median of the paired per-repeat ratios (robust to drifting load)
+            "single_ratio": statistics.median(singles["current"]) / statistics.median(singles["baseline"]),
+            "batched_ratio": statistics.median(batches["current"]) / statistics.median(batches["baseline"]),
+            "single_ratio_paired": _paired(singles["current"], singles["baseline"]),
+            "batched_ratio_paired": _paired(batches["current"], batches["baseline"]),
+        }
+    return out
 
 
 def bench_sim(mission: Mission, speedups: tuple[float, ...] = (1, 10, 50, 100, 200), seconds: float = 5.0,
@@ -260,9 +326,6 @@ def bench_evaluate(mission_file: str, methods: tuple[str, ...] = ("lawnmower", "
                    seed: int = 2026, repeats: int = 3) -> list[dict[str, Any]]:  # fmt: skip
     """Wall time of ``planner evaluate`` as a user runs it (a fresh process: imports included),
     stopping each episode at T (the default) and flying on to the paper's termination (--full)."""
-    import subprocess
-    import sys
-
     rows = []
     for method in methods:
         for full in (True, False):
@@ -276,4 +339,108 @@ def bench_evaluate(mission_file: str, methods: tuple[str, ...] = ("lawnmower", "
                 subprocess.run(cmd, check=True, capture_output=True)
                 walls.append(time.perf_counter() - t0)
             rows.append({"method": method, "full": full, "wall_s_median": statistics.median(walls), "walls": walls})
+    return rows
+
+
+def _median_us(fn: Any, seconds: float, repeats: int) -> list[float]:
+    """Per-call microseconds of ``fn()``, one figure per repeat of about ``seconds`` each."""
+    fn()  # warm-up (compilation, caches)
+    out = []
+    for _ in range(repeats):
+        n, t0 = 0, time.perf_counter()
+        while (elapsed := time.perf_counter() - t0) < seconds:
+            fn()
+            n += 1
+        out.append(1e6 * elapsed / n)
+    return out
+
+
+def scaled_mission(mission: Mission, uavs: int, users: int) -> Mission:
+    """The mission with ``uavs`` UAVs and ``users`` users on a grid of at least 4 cells per UAV
+    (at least the paper's 10 x 10), as ``bench_decide`` scales it."""
+    from sim_bridge.mission import mission_from_dict, mission_to_dict
+
+    d = mission_to_dict(mission)
+    side = int(np.ceil(np.sqrt(max(4 * uavs, 100))))
+    d["area"].update(width_m=side * d["area"]["cell_m"], height_m=side * d["area"]["cell_m"])
+    d["uav"]["count"] = uavs
+    d["users"]["count"] = users
+    return mission_from_dict(d)
+
+
+def _warm_world(cls: type, mission: Mission, slots: int) -> World:
+    """A world of ``cls`` (either version) from seed 0 after ``slots`` random slots."""
+    w = cls(mission, 1, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(slots):
+        w.step(rng.integers(0, 4, (1, mission.uav.count)))
+    return w
+
+
+def _time_parts(cls: type, obs: Any, greedy: bool, mission: Mission, agent: Any, seconds: float, repeats: int,
+                warm_slots: int) -> dict[str, float]:  # fmt: skip
+    """Median microseconds of a world step, an observation and a decision for one version."""
+    m = mission.uav.count
+    stepper, w = _warm_world(cls, mission, warm_slots), _warm_world(cls, mission, warm_slots)
+    acts = np.random.default_rng(1).integers(0, 4, (64, 1, m))
+    k = [0]
+
+    def step() -> None:
+        stepper.step(acts[k[0] % 64])
+        k[0] += 1
+        if stepper.done.any():
+            stepper.reset()
+
+    x = obs(w.state, mission)
+
+    def decide() -> None:
+        weights = agent.weights(x, w.state.coverage, w.state.comm_ratio, 0.5)
+        agent.decide(w.decide, x, weights, decide_greedy=w.decide_greedy if greedy else None)
+
+    parts = {"step": step, "observation": lambda: obs(w.state, mission), "decision": decide}
+    return {p: statistics.median(_median_us(fn, seconds, repeats)) for p, fn in parts.items()}
+
+
+def bench_scale(mission: Mission, uavs: tuple[int, ...] = (6, 24, 96), users: tuple[int, ...] = (50, 400, 2000),
+                seconds: float = 0.3, repeats: int = 5, baseline: str | None = "main",
+                warm_slots: int = 12) -> list[dict[str, Any]]:  # fmt: skip
+    """World step, observation and decision of one environment for every fleet and user count,
+    for the current code and (with ``baseline``) that git revision's world.py and observation.py.
+
+    Each version gets worlds from one seed stepped ``warm_slots`` random slots (UAVs airborne,
+    users served): the step is timed going on from there, the observation and the decision on
+    that state. The decision is the learned planner's with an untrained agent, one module per
+    UAV as in the paper: step weights, Q-values and the masked priority-ordered choice, the
+    observation excluded; the baseline decides through its world's loop (``decide_sequential``),
+    the current code through :func:`~sim_bridge.world.decide_greedy`.
+    """
+    import torch
+
+    from policies.hdwdrl import Config, HdwdrlAgent
+    from policies.observation import local_state_dim, local_states
+    from policies.policy import NumpyPolicy
+
+    torch.set_num_threads(1)
+    old_world = baseline_module(baseline, "sim_bridge/world.py") if baseline else None
+    old_obs = baseline_module(baseline, "policies/observation.py") if baseline else None
+    rows = []
+    for m in uavs:
+        for n in users:
+            ms = scaled_mission(mission, m, n)
+            cfg = Config.from_mission(ms, "hdwdrl")
+            torch.manual_seed(0)
+            net = HdwdrlAgent(cfg, m, local_state_dim(ms))
+            agent = NumpyPolicy(cfg, m, local_state_dim(ms), {k: v.numpy() for k, v in net.state_dict().items()})
+            del net
+            row: dict[str, Any] = {"uavs": m, "users": n, "grid": f"{ms.area.rows}x{ms.area.cols}"}
+            versions = {"after": (World, local_states, True)}
+            if old_world is not None and old_obs is not None:
+                versions["before"] = (old_world.World, old_obs.local_states, False)
+            for label, (cls, obs, greedy) in versions.items():
+                for part, us in _time_parts(cls, obs, greedy, ms, agent, seconds, repeats, warm_slots).items():
+                    row[f"{part}_us_{label}"] = us
+            if "before" in versions:
+                for part in ("step", "observation", "decision"):
+                    row[f"{part}_ratio"] = row[f"{part}_us_before"] / row[f"{part}_us_after"]
+            rows.append(row)
     return rows

@@ -405,6 +405,25 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             print(f"{r['uavs']:4d} UAVs, {r['users']} users, {r['grid']} grid ({r['policy']}): decision "
                   f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.3f} ms")  # fmt: skip
         return 0
+    if args.what == "scale":
+        from planner.bench import bench_scale
+
+        rows = bench_scale(mission, seconds=args.seconds, repeats=args.repeats, baseline=args.baseline or None)
+        if args.json:
+            print(json.dumps(rows))
+            return 0
+        both = "step_ratio" in rows[0]
+        print(
+            "  M     N  grid    world step us   observation us   decision us" + ("   (before -> after)" if both else "")
+        )
+        for r in rows:
+            parts = []
+            for part in ("step", "observation", "decision"):
+                after = r[f"{part}_us_after"]
+                parts.append(f"{r[f'{part}_us_before']:.0f} -> {after:.0f} ({r[f'{part}_ratio']:.1f}x)" if both
+                             else f"{after:.0f}")  # fmt: skip
+            print(f"{r['uavs']:3d} {r['users']:5d}  {r['grid']:6s}  " + "   ".join(parts))
+        return 0
     if args.what == "train":
         from planner.bench import bench_train
 
@@ -440,11 +459,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             f"download median {r['download_ms_median']:.1f} ms"
         )
         return 0
-    r = bench_env(mission, envs=args.envs, seconds=args.seconds, repeats=args.repeats)
+    r = bench_env(mission, envs=args.envs, seconds=args.seconds, repeats=args.repeats, baseline=args.baseline or None)
     if args.json:
         print(json.dumps(r))
         return 0
-    print(f"mission {r['mission']} ({r['uavs']} UAVs, {r['users']} users), median of {args.repeats}")
+    print(f"mission {r['mission']} ({r['uavs']} UAVs, {r['users']} users), median of {args.repeats}, "
+          f"kernel {r['kernel']}")  # fmt: skip
+    if "baseline" in r:
+        print(f"  single environment : {r['single_slots_per_s']:,.0f} slots/s, {r['baseline']} "
+              f"{r['baseline_single_slots_per_s']:,.0f}: {r['single_ratio']:.2f}x")  # fmt: skip
+        print(f"  {r['envs']} environments   : {r['batched_uav_steps_per_s']:,.0f} UAV-steps/s, {r['baseline']} "
+              f"{r['baseline_batched_uav_steps_per_s']:,.0f}: {r['batched_ratio']:.2f}x")  # fmt: skip
+        print(f"  random draws of a slot (the floor): {r['single_draws_share']:.0%} of a single slot, "
+              f"{r['batched_draws_share']:.0%} of a batched one")  # fmt: skip
+        return 0
     print(f"  single environment : {r['single_slots_per_s']:,.0f} slots/s")
     print(f"  {r['envs']} environments   : {r['batched_uav_steps_per_s']:,.0f} UAV-steps/s")
     return 0
@@ -1002,8 +1030,9 @@ def build_parser() -> argparse.ArgumentParser:
     be = command("bench", "speed benchmarks")
     be.add_argument(
         "what",
-        choices=["env", "sim", "upload", "decide", "train", "evaluate"],
-        help="world model, simulated world, MAVSDK upload, decision, training, evaluation",
+        choices=["env", "sim", "upload", "decide", "train", "evaluate", "scale"],
+        help="world model, simulated world, MAVSDK upload, decision, training, evaluation, "
+        "scaling (world step, observation, decision for M in 6, 24, 96 UAVs and N in 50, 400, 2000 users)",
     )
     _add(be, "--episodes", help="training episodes (bench train; default: its own)")
     be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
@@ -1012,6 +1041,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "and scaled fleets)")  # fmt: skip
     _add(be, "--mission", default="paper-default")
     be.add_argument("--envs", type=_positive_int, default=256, help="batched environments (bench env)")
+    be.add_argument("--baseline", default="main", metavar="REV",
+                    help="bench env/scale: also time this git revision's code in the same run and print the "
+                    "ratios ('' to skip)")  # fmt: skip
     be.add_argument("--seconds", type=_positive_float, default=2.0, help="measuring time per point")
     be.add_argument("--repeats", type=_positive_int, default=5, help="repetitions (the median is reported)")
     be.add_argument(

@@ -30,6 +30,7 @@ import dataclasses
 import importlib.util
 import itertools
 import json
+import multiprocessing
 import os
 import tomllib
 from collections.abc import Callable, Sequence
@@ -106,7 +107,10 @@ def execute(
                 ray.shutdown()
     else:
         jobs = max(1, min(jobs, len(tasks), os.cpu_count() or 1))
-        pool = ProcessPoolExecutor(jobs, initializer=_ignore_sigint)
+        # forkserver: a worker starts from a clean interpreter, not a fork of this one (whose Ray,
+        # numba or zenoh threads a fork would copy half-way: workers then crash under load)
+        ctx = multiprocessing.get_context("forkserver")
+        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_ignore_sigint)
         try:
             futures = {pool.submit(fn, t): k for k, t in enumerate(tasks)}
             for f in as_completed(futures):
