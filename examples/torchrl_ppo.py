@@ -175,6 +175,7 @@ def train(cfg: Config) -> dict[str, Any]:
         storage=LazyTensorStorage(cfg.frames_per_batch), sampler=SamplerWithoutReplacement(), batch_size=cfg.minibatch
     )
     start, returns = time.perf_counter(), []
+    initial = nn.utils.parameters_to_vector(actor_net.parameters()).detach().clone()
     with tqdm(total=cfg.frames, desc="mappo", unit="slot") as bar:
         for batch in collector:
             # The env's done/terminated are per episode; PPO's value target wants them per agent.
@@ -203,7 +204,10 @@ def train(cfg: Config) -> dict[str, Any]:
     actor_net.eval()
     mission = env._env.mission
     res = run_episodes(mission, TorchRLPlanner(actor_net, mission), cfg.eval_episodes, cfg.eval_seed).means()
-    out = {"config": dataclasses.asdict(cfg), "train_s": train_s, "reward_per_slot": returns, **res}
+    # How far PPO moved the shared actor (L2 over its weights): zero would mean the loss never reached it.
+    change = float((nn.utils.parameters_to_vector(actor_net.parameters()).detach() - initial).norm())
+    out = {"config": dataclasses.asdict(cfg), "train_s": train_s, "reward_per_slot": returns, "policy_change": change}
+    out |= res
     print(
         f"{cfg.mission}: {cfg.frames} frames in {train_s:.0f} s; greedy on {cfg.eval_episodes} episodes of seed "
         f"{cfg.eval_seed}: success rate {res['success_rate']:.2f}, mean T {res['completion_slot']:.2f}, "
