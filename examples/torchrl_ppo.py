@@ -178,10 +178,6 @@ def train(cfg: Config) -> dict[str, Any]:
     initial = nn.utils.parameters_to_vector(actor_net.parameters()).detach().clone()
     with tqdm(total=cfg.frames, desc="mappo", unit="slot") as bar:
         for batch in collector:
-            # The env's done/terminated are per episode; PPO's value target wants them per agent.
-            for key in ("done", "terminated"):
-                batch.set(("next", "agents", key), batch.get(("next", key)).unsqueeze(-1).expand_as(
-                    batch.get(("next", "agents", "reward"))))  # fmt: skip
             with torch.no_grad():
                 loss.value_estimator(
                     batch, params=loss.critic_network_params, target_params=loss.target_critic_network_params
