@@ -31,6 +31,7 @@ from planner.intake import Intake
 from planner.mavlink_out import VehicleLink, mav
 from planner.state import MissionState
 from planner.store import Store
+from planner.web import snapshot
 from policies.planning import Planner
 from policies.policy import PolicyMixin
 from sim_bridge.bus import Keys, Plan, Status, encode
@@ -619,8 +620,6 @@ class PlannerService:
             d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
             self._log_slot(slot, d)
             if self.web is not None:
-                from planner.web import snapshot
-
                 self.web.publish(snapshot(self, slot, d))
             if slot == SPEED_CHECK_SLOT:
                 self._check_speed()
