@@ -89,9 +89,10 @@ def _method(text: str) -> str:
     raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(names)}, or MODULE:NAME)")
 
 
-def _add_planner_args(p: argparse.ArgumentParser, default: str) -> None:
-    """``--method`` / ``--policy``, the same on every command that flies a planner."""
+def _add_planner_args(p: argparse.ArgumentParser, default: str, fallback: str = "none") -> None:
+    """``--method`` / ``--policy`` / ``--fallback``, the same on every command that flies a planner."""
     from policies.planning import planner_names
+    from policies.reference import PLANNERS
 
     p.add_argument(
         "--method",
@@ -101,14 +102,24 @@ def _add_planner_args(p: argparse.ArgumentParser, default: str) -> None:
         f"is given), or your own as MODULE:NAME or FILE.py:NAME (docs/PLANNERS.md); default: {default}",
     )
     p.add_argument("--policy", metavar="FILE", help="checkpoint (.pt) written by planner train, for this mission")
+    p.add_argument(
+        "--fallback",
+        choices=["none", *sorted(PLANNERS)],
+        default=fallback,
+        help="reference planner that decides while the fleet makes no progress (a policy flying in a circle), "
+        "until the next new cell or delivery; none: the planner alone (docs/PLANNERS.md)",
+    )
 
 
 def _planner(args: argparse.Namespace, mission):
     """The planner a command flies, from its ``--method`` / ``--policy``; one-line errors."""
-    from policies.planning import PlannerError, make_planner
+    from policies.planning import PlannerError, guarded, make_planner
 
     try:
-        return make_planner(mission, args.method, args.policy, seed=args.seed)
+        planner, info = make_planner(mission, args.method, args.policy, seed=args.seed)
+        if args.command in ("evaluate", "export-plan"):  # the service wraps its own (ServiceOptions.fallback)
+            planner = guarded(planner, mission, args.fallback, seed=args.seed)
+        return planner, info
     except PlannerError as exc:
         raise CliError(str(exc)) from None
 
@@ -185,6 +196,7 @@ def _stop_on_signals():
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from planner.evaluate import format_summary, run_episodes, summarise
+    from policies.planning import StallGuard
 
     mission = load_mission(args.mission)
     if args.method is None and args.policy is None:
@@ -195,6 +207,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         mission, planner, args.episodes, args.seed, progress=not args.json and sys.stderr.isatty(), full=args.full
     )
     summary = summarise(mission, name, args.seed, results)
+    if isinstance(planner, StallGuard):
+        summary["fallback"] = {"planner": planner.fallback.name, "episodes": int((planner.engaged > 0).sum()),
+                               "slots": int(planner.slots.sum())}  # fmt: skip
     if args.policy is not None:
         summary["policy"] = str(args.policy)
     print(json.dumps(summary) if args.json else format_summary(summary))
@@ -620,6 +635,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     endpoints = _zenoh_endpoints(args)
     opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout,
                           tlog_dir=str(db.parent), tlog_append=args.resume, signing_key=_signing_key(args),
+                          fallback=None if args.fallback == "none" else args.fallback,
                           zenoh_endpoints=", ".join(endpoints) or str(args.zenoh_config))  # fmt: skip
     try:
         view = _live_view(args)  # a taken web port: refused before anything connects
@@ -670,7 +686,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
                                 stop, autopilot=args.autopilot, key_prefix=args.key_prefix,
-                                signing=_signing(args), web=view, auth_dir=out / "zenoh-auth")  # fmt: skip
+                                signing=_signing(args), web=view, auth_dir=out / "zenoh-auth",
+                                fallback=None if args.fallback == "none" else args.fallback)  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
         raise CliError(str(exc)) from None
     finally:
@@ -940,7 +957,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sv = command("serve", "run the planner service against MAVLink vehicles and zenoh")
     _add(sv, "--mission", required=True)
-    _add_planner_args(sv, "the mission's shipped hdwdrl policy")
+    _add_planner_args(sv, "the mission's shipped hdwdrl policy", fallback="greedy")
     _add(sv, "--seed", help="seed of a planner that draws (random)")
     sv.add_argument(
         "--vehicles", nargs="+", metavar="URL", help="pymavlink connection per UAV (default: udpout:127.0.0.1:14580+i)"
@@ -989,7 +1006,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = command("demo", "simulator + bridge + service on a mission, to the end, with a flight plot")
     _add(dm, "--mission", default="paper-default")
-    _add_planner_args(dm, "the mission's shipped hdwdrl policy")
+    _add_planner_args(dm, "the mission's shipped hdwdrl policy", fallback="greedy")
     _add(dm, "--speedup", default=50.0)
     _add(dm, "--seed")
     _add(dm, "--base-port")

@@ -194,6 +194,7 @@ def run_demo(
     signing: str | None = None,
     web=None,
     auth_dir: Path | None = None,
+    fallback: str | None = "greedy",
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator.
 
@@ -212,7 +213,8 @@ def run_demo(
             vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
             store = Store(db, mission)
             opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0, tlog_dir=str(Path(db).parent),
-                                  signing_key=None if signing is None else signing_key(signing))  # fmt: skip
+                                  signing_key=None if signing is None else signing_key(signing),
+                                  fallback=fallback)  # fmt: skip
             service = PlannerService(mission, planner, session, vehicles, store, opts, keys=keys, stop=stop)
             service.web = web  # a planner.web.LiveView, or None
             try:

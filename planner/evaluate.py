@@ -87,4 +87,8 @@ def format_summary(s: dict[str, Any]) -> str:
         f"  collisions          {s['collisions']}",
         f"  held moves/episode  {s['hovers_per_episode']:.2f}",
     ]
+    if "fallback" in s:
+        f = s["fallback"]
+        lines.append(f"  fallback ({f['planner']})   decided {f['slots']} slots in {f['episodes']} episodes "
+                     "(the planner made no progress)")  # fmt: skip
     return "\n".join(lines)

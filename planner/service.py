@@ -32,7 +32,7 @@ from planner.mavlink_out import VehicleLink, mav
 from planner.state import MissionState
 from planner.store import Store
 from planner.web import snapshot
-from policies.planning import Planner
+from policies.planning import Planner, StallGuard, guarded
 from policies.policy import PolicyMixin
 from sim_bridge.bus import Keys, Plan, Status, encode
 from sim_bridge.mission import Mission
@@ -71,6 +71,9 @@ class ServiceOptions:
     #: How the zenoh session was configured, for the operator when no telemetry arrives.
     zenoh_endpoints: str = ""
     no_telemetry_warn_s: float = 5.0
+    #: The reference planner that decides while the fleet makes no progress (a policy flying in a
+    #: circle; policies.planning.StallGuard); None: the planner alone, whatever it does.
+    fallback: str | None = "greedy"
 
 
 @dataclass
@@ -93,6 +96,7 @@ class Summary:
     end_to_end_ms_p99: float = 0.0
     max_rss_mb: float = 0.0
     separation: str = ""  # the simulator's minimum separation line, where one measured it (demo)
+    fallback_slots: int = 0  # slots the fallback planner decided because the planner made no progress
 
     def text(self) -> str:
         t = f"T = {self.completion_slot} slots" if self.success else "thresholds NOT met"
@@ -111,6 +115,8 @@ class Summary:
             lines.append(f"users that left (not served): {self.users_left}")
         if self.refused_inputs:
             lines.append("refused inputs: " + ", ".join(f"{k} {v}" for k, v in sorted(self.refused_inputs.items())))
+        if self.fallback_slots:
+            lines.append(f"fallback planner decided {self.fallback_slots} slots (the planner made no progress)")
         if self.separation:
             lines.append(self.separation)
         return "\n".join(lines)
@@ -133,7 +139,10 @@ class PlannerService:
         self.keys = keys or Keys(mission.mission.name)
         self.session = session
         self.state = MissionState(mission, list(vehicles))
-        self.decider = Decider(mission, planner)  # any planner; a trained agent flies greedily
+        # Any planner (a trained agent flies greedily), behind the stall guard unless told not to.
+        self.decider = Decider(mission, guarded(planner, mission, self.opt.fallback))
+        self._guard = self.decider.planner if isinstance(self.decider.planner, StallGuard) else None
+        self._stalled = False
         self.store = store
         d = self.opt.tlog_dir
         logs = {s: Path(d) / f"{mission.mission.name}-uav{s}.tlog" if d else None for s in vehicles}
@@ -470,6 +479,7 @@ class PlannerService:
         can_fly = can_fly & ~homeward
         d = self.decider.decide(fs, can_fly, blocking)
         self.latencies.append(d.latency_s)
+        self._note_guard(slot)
         self._send_targets(d, can_fly, stamp)
         for m, s in enumerate(st.sysids):
             if can_fly[0, m]:
@@ -486,6 +496,21 @@ class PlannerService:
                         w_comm=float(np.clip(d.weights[m, 1], 0, 1)))  # fmt: skip
             self._plan_pubs[s].put(encode(plan))
         return d
+
+    def _note_guard(self, slot: int) -> None:
+        """Tell the operator when the fallback takes the decision over, and when it gives it back."""
+        g = self._guard
+        if g is None or bool(g.stalled[0]) == self._stalled:
+            return
+        self._stalled = bool(g.stalled[0])
+        if self._stalled:
+            log.warning("slot %d: %s made no progress (the fleet came back to where it was, or %d slots without a "
+                        "new cell or delivery): %s decides until there is", slot, g.primary.name, g.patience_slots,
+                        g.fallback.name)  # fmt: skip
+            self.store.event("fallback", f"{slot} {g.fallback.name}")
+        else:
+            log.info("slot %d: progress again: %s decides", slot, g.primary.name)
+            self.store.event("fallback_end", str(slot))
 
     def _log_slot(self, slot: int, d: Decision) -> None:
         """The operator's one line per slot (INFO): progress, fleet, users, decision time; the
@@ -683,4 +708,5 @@ class PlannerService:
             end_to_end_ms_p50=float(np.percentile(e2e, 50)),
             end_to_end_ms_p99=float(np.percentile(e2e, 99)),
             max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            fallback_slots=0 if self._guard is None else int(self._guard.slots[0]),
         )

@@ -114,6 +114,102 @@ def move_toward(view: PlanningView, m: int, mask: np.ndarray, target: np.ndarray
     return np.where(mask, -dist, -np.inf).argmax(axis=1)
 
 
+class StallGuard(Planner):
+    """A planner that hands over to a fallback while the fleet makes no progress.
+
+    A deterministic policy can fly in a circle: a learned greedy policy that meets a state it
+    never saw in training (a vehicle that held its cell for a while because its link was cut)
+    may shuttle between captured cells for the rest of its energy. "Progress" is a new cell
+    captured while coverage is below rho_c, or data delivered while R is below rho_r. The
+    guard calls it a stall when the fleet is back at an arrangement of cells it flew before
+    with no progress since (a loop, caught on its second lap), or when nothing progressed for
+    ``patience`` slots (default: the grid's rows + columns, the longest path to a cell). While
+    stalled the fallback decides; the first progress hands the decision back to the primary.
+
+    ``slots`` (B,) counts the slots the fallback decided, ``engaged`` (B,) the hand-overs,
+    ``idle`` (B,) the slots since the last progress.
+    """
+
+    def __init__(self, primary: Planner, fallback: Planner, patience: int | None = None) -> None:
+        self.primary, self.fallback = primary, fallback
+        self.name = getattr(primary, "name", "planner")
+        self.patience = patience
+        self.slots, self.engaged = np.zeros(1, np.int64), np.zeros(1, np.int64)
+        self.stalled = np.zeros(1, bool)
+        self._token: list[tuple | None] = []
+
+    def reset(self, view: PlanningView) -> None:
+        self.primary.reset(view)
+        self.fallback.reset(view)
+        self.patience_slots = self.patience or view.H + view.W
+        self.slots = np.zeros(view.B, np.int64)
+        self.engaged = np.zeros(view.B, np.int64)
+        self.stalled = np.zeros(view.B, bool)
+        self._token = [None] * view.B
+        self.idle = np.zeros(view.B, np.int64)
+        self._seen: list[set[bytes]] = [set() for _ in range(view.B)]  # arrangements since then
+
+    def _progress_token(self, view: PlanningView) -> list[tuple]:
+        """Per environment, what only progress changes: captured cells while coverage is short
+        of rho_c, the data still held while R is short of rho_r (a met task counts no more)."""
+        s, task = view.state, view.mission.task
+        cov, comm = s.coverage, s.comm_ratio
+        cells = np.where(cov < task.rho_c - 1e-12, s.captured.reshape(view.B, -1).sum(axis=1), -1)
+        left = np.where(comm < task.rho_r - 1e-12, s.gu_data.sum(axis=1), -1.0)
+        return list(zip(cells.tolist(), left.tolist(), strict=True))
+
+    def act(self, view: PlanningView) -> np.ndarray:
+        if len(self._token) != view.B:  # used without reset (a planner's contract asks for one)
+            self.reset(view)
+        tokens = self._progress_token(view)
+        where = view.state.cell.reshape(view.B, -1)
+        done = getattr(view, "done", None)  # a World's finished episodes are not stalled
+        for b in range(view.B):
+            if done is not None and done[b]:
+                self.stalled[b] = False
+                continue
+            if tokens[b] != self._token[b]:  # progress (or the first slot): the primary decides
+                self._token[b], self.idle[b], self.stalled[b] = tokens[b], 0, False
+                self._seen[b].clear()
+            else:
+                self.idle[b] += 1
+            key = where[b].tobytes()
+            if not self.stalled[b] and (key in self._seen[b] or self.idle[b] >= self.patience_slots):
+                self.stalled[b] = True
+                self.engaged[b] += 1
+            self._seen[b].add(key)
+        self.slots += self.stalled
+        if not self.stalled.any():
+            acts = self.primary.act(view)
+            self.weights = self.primary.weights
+            return acts
+        self.fallback.weights = None
+        if self.stalled.all():
+            acts = self.fallback.act(view)
+            self.weights = self.fallback.weights
+            return acts
+        # Some environments stalled (offline, B > 1): each takes its own planner's moves.
+        first = np.asarray(self.primary.act(view)).reshape(view.B, view.M)
+        w = self.primary.weights
+        second = np.asarray(self.fallback.act(view)).reshape(view.B, view.M)
+        self.weights = None if w is None else np.where(self.stalled[:, None, None], 0.5, w)
+        return np.where(self.stalled[:, None], second, first)
+
+
+def guarded(planner: Any, mission: Mission, fallback: str | None, seed: int = 0) -> Planner:
+    """``planner`` behind a :class:`StallGuard` with the reference planner ``fallback`` (a name
+    from ``policies.reference.PLANNERS``); None or "none": the planner alone."""
+    planner = as_planner(planner, mission)
+    if fallback in (None, "none") or isinstance(planner, StallGuard):
+        return planner
+    from policies.reference import PLANNERS
+    from policies.reference import make_planner as make_reference
+
+    if fallback not in PLANNERS:
+        raise PlannerError(f"unknown fallback {fallback!r}; choose from none, {', '.join(sorted(PLANNERS))}")
+    return StallGuard(planner, make_reference(fallback, seed=seed))
+
+
 class PlannerError(ValueError):
     """A ``--method`` or ``--policy`` that names no usable planner; the CLI prints it as one line."""
 
