@@ -1061,8 +1061,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--baseline", default="main", metavar="REV",
                     help="bench env/scale: also time this git revision's code in the same run and print the "
                     "ratios ('' to skip)")  # fmt: skip
-    be.add_argument("--seconds", type=_positive_float, default=2.0, help="measuring time per point")
-    be.add_argument("--repeats", type=_positive_int, default=5, help="repetitions (the median is reported)")
+    be.add_argument("--seconds", type=_positive_float, default=1.0, help="measuring time per point")
+    be.add_argument("--repeats", type=_positive_int, default=3, help="repetitions (the median is reported)")
     be.add_argument(
         "--speedups",
         type=_positive_float,

@@ -21,6 +21,7 @@ from mavsdk.plugins import action_server as act  # noqa: E402
 from mavsdk.plugins import mission_raw_server as mrs  # noqa: E402
 from mavsdk.plugins import telemetry_server as tel  # noqa: E402
 
+from planner.airspace import launch_layer  # noqa: E402
 from planner.service import PlannerService, ServiceOptions  # noqa: E402
 from planner.store import Store  # noqa: E402
 from policies import checkpoint  # noqa: E402
@@ -79,9 +80,12 @@ class MavsdkServerVehicle:
 
     def _run(self) -> None:
         dt = 0.05
+        # MAVSDK's ActionServer does not pass the take-off altitude on: climb to the highest
+        # launch layer of the fleet, which is at least what the planner commanded.
+        top = self.mission.uav.altitude_m + launch_layer(self.mission.uav.count - 1)
         while not self._stop.wait(dt):
-            if self.took_off and self.z < self.mission.uav.altitude_m:
-                self.z = min(self.mission.uav.altitude_m, self.z + 5.0 * dt * self.speedup)
+            if self.took_off and self.z < top:
+                self.z = min(top, self.z + 5.0 * dt * self.speedup)
             if self.target is not None and self.z > 1:
                 dx, dy = self.target[0] - self.x, self.target[1] - self.y
                 d = math.hypot(dx, dy)
