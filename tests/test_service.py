@@ -78,14 +78,21 @@ def test_served_missions_agree_with_evaluate(tmp_path) -> None:
 
     small = load_mission(SMALL)
     agent, _ = checkpoint.load_policy(checkpoint.shipped(small), small)
-    served, offline = [], []
-    for k, seed in enumerate((11, 12, 13)):
-        base, zport = 25500 + 20 * k, 27630 + k
-        proc = start_simulator(SMALL, 10, seed, base, zport)  # 10x: slack for a loaded machine
-        try:
-            served.append(finish(serve(SMALL, base, zport, tmp_path / f"{seed}.sqlite")))
-        finally:
+    seeds = (11, 12, 13)
+    # The three missions fly at once, each on its own ports (10x: slack for a loaded machine).
+    sims = [start_simulator(SMALL, 10, seed, 25500 + 20 * k, 27630 + k) for k, seed in enumerate(seeds)]
+    procs: list[subprocess.Popen] = []
+    try:
+        procs = [serve(SMALL, 25500 + 20 * k, 27630 + k, tmp_path / f"{seed}.sqlite") for k, seed in enumerate(seeds)]
+        served = [finish(p) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        for proc in sims:
             stop_process(proc)
+    offline = []
+    for seed in seeds:
         r = run_episodes(small, LearnedPlanner(agent, small), 1, seed)
         offline.append((int(r.completion_slot[0]), float(r.coverage[0]), float(r.communication[0])))
     assert all(s["success"] for s in served)
