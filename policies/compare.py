@@ -23,6 +23,7 @@ import numpy as np
 
 from policies import checkpoint
 from policies.bound import mission_bound
+from policies.config import parse_setting, setting_types
 from policies.hdwdrl import Config, LearnedPlanner, train
 from policies.methods import METHODS
 from policies.reference import make_planner
@@ -38,12 +39,6 @@ FINAL_SEED = 2026
 REFERENCES = ("lawnmower", "greedy", "coverage", "comm", "random")
 
 
-#: Configuration fields a variant may set, with their types (everything else is refused).
-_VARIANT_KEYS = {"static_weight_cov": float, "delta_0": float, "delta_beta": float, "delta_min": float,
-                 "delta_max": float, "lambda_reward": float, "lambda_deficit": float, "lambda_episode": float,
-                 "n_envs": int, "n_step": int, "hidden": int, "gamma": float, "train_until": str}  # fmt: skip
-
-
 def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
     """``"static[static_weight_cov=0.1]"`` -> ``("static", {"static_weight_cov": 0.1})``; a bare
     method name has no overrides. Raises ValueError with a one-line reason."""
@@ -57,12 +52,14 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
         for item in filter(None, rest[:-1].split(",")):
             key, eq, value = item.partition("=")
             key = key.strip()
-            if not eq or key not in _VARIANT_KEYS:
-                raise ValueError(f"{spec!r}: {item!r} is not key=value with key one of {', '.join(_VARIANT_KEYS)}")
+            types = setting_types()
+            if not eq or key not in types:
+                raise ValueError(f"{spec!r}: {item!r} is not key=value with key a training setting "
+                                 "(a field of policies/config.py's Config, e.g. delta_0)")  # fmt: skip
             try:
-                over[key] = _VARIANT_KEYS[key](value.strip())
+                over[key] = parse_setting(types[key], value)
             except ValueError:
-                raise ValueError(f"{spec!r}: {key} must be a {_VARIANT_KEYS[key].__name__}") from None
+                raise ValueError(f"{spec!r}: {key} must be a {types[key].__name__}") from None
     return name, over
 
 

@@ -119,3 +119,30 @@ class Config:
     @property
     def conditions_on_weight(self) -> bool:
         return self.method == "dynamic"
+
+
+#: Run identity, set by the commands themselves (compare's and a sweep's seeds, methods and
+#: lengths): never a variant's or a grid's setting.
+RUN_FIELDS = frozenset({"method", "seed", "episodes", "eval_every"})
+
+
+def setting_types() -> dict[str, type]:
+    """The Config fields a variant (``planner compare``) or a sweep's grid may set, with their
+    types: every scalar field (from the annotations; tuples excluded) but the run's identity.
+    One table for both, so they accept the same settings."""
+    kinds = {"int": int, "float": float, "str": str, "bool": bool}
+    return {
+        f.name: kinds[str(f.type)]
+        for f in dataclasses.fields(Config)
+        if str(f.type) in kinds and f.name not in RUN_FIELDS
+    }
+
+
+def parse_setting(kind: type, text: str) -> Any:
+    """A setting's value from text (``key=value`` in a variant); ValueError if it is not one."""
+    if kind is bool:
+        low = text.strip().lower()
+        if low not in ("true", "false"):
+            raise ValueError(text)
+        return low == "true"
+    return kind(text.strip())

@@ -26,7 +26,6 @@ a file system every node sees (the workers write the checkpoints).
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
 import itertools
 import json
@@ -40,12 +39,10 @@ from typing import Any
 
 import numpy as np
 
-from policies.config import Config
+from policies.config import Config, setting_types
 from sim_bridge.mission import MissionError, load_mission
 
 BACKENDS = ("auto", "ray", "pool")
-#: Config fields a sweep must not set in [grid]: they are the sweep's own axes.
-_AXES = {"method", "seed", "episodes", "eval_every"}
 
 
 class SweepError(ValueError):
@@ -135,12 +132,6 @@ def _ignore_sigint() -> None:
 
 
 # --------------------------------------------------------------------------- the sweep file
-def _grid_types() -> dict[str, type]:
-    """The Config fields a grid may set, with their types (from the annotations; tuples excluded)."""
-    kinds = {"int": int, "float": float, "str": str, "bool": bool}
-    return {f.name: kinds[str(f.type)] for f in dataclasses.fields(Config) if str(f.type) in kinds}
-
-
 def load_sweep(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The sweep file's settings and its runs (one dict per mission x method x grid point x seed).
 
@@ -192,9 +183,9 @@ def load_sweep(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     if not (isinstance(settings["eval_every"], int) and settings["eval_every"] >= 0):
         raise SweepError(f"{path}: [sweep] eval_every must be an integer >= 0")
     grid = doc.get("grid", {})
-    types = _grid_types()
+    types = setting_types()
     for key, values in grid.items():
-        if key not in types or key in _AXES:
+        if key not in types:
             raise SweepError(f"{path}: [grid] {key} is not a training setting (see policies/config.py)")
         kind = float if types[key] is float else types[key]
         ok = (

@@ -16,6 +16,22 @@ def test_variant_specs() -> None:
     assert parse_variant("hdwdrl[delta_0=0.15,delta_min=0.15]") == ("hdwdrl", {"delta_0": 0.15, "delta_min": 0.15})
 
 
+def test_variants_and_sweep_grids_accept_the_same_settings() -> None:
+    """One table of settings (policies.config.setting_types) for `compare` variants and sweep
+    grids: every scalar Config field but the run's own method, seed and lengths."""
+    from policies.config import RUN_FIELDS, setting_types
+
+    types = setting_types()
+    assert not RUN_FIELDS & set(types) and {"delta_0", "teacher", "share_parameters"} <= set(types)
+    assert parse_variant("hdwdrl[share_parameters=false,teacher=none,n_step=3]") == (
+        "hdwdrl", {"share_parameters": False, "teacher": "none", "n_step": 3})  # fmt: skip
+    for bad in ("hdwdrl[seed=3]", "hdwdrl[episodes=10]"):
+        with pytest.raises(ValueError, match="is not key=value"):
+            parse_variant(bad)
+    with pytest.raises(ValueError, match="share_parameters must be a bool"):
+        parse_variant("hdwdrl[share_parameters=yes]")
+
+
 @pytest.mark.parametrize(
     ("spec", "expect"),
     [
