@@ -896,7 +896,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--teacher",
-        choices=["both", "auto", "none", *TEACHER_CANDIDATES],
+        choices=["both", "auto", "none", *TEACHER_CANDIDATES, "lookahead"],
         default="both",
         help="reference planner to learn from first: auto, the mission's best one; none, the paper's learner "
         "(as in planner compare); both: with --seeds, every other run without a teacher (docs/PAPER.md)",

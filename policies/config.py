@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from policies.methods import METHODS
+from policies.methods import METHODS, MISSION_PLANNERS
 from policies.reference import PLANNERS
 from sim_bridge.mission import Mission
 
@@ -71,7 +71,9 @@ class Config:
     # and every later update adds teacher samples with a large-margin loss that keeps the
     # teacher's move the greedy one where the TD targets do not show a better one.
     # "auto": the best reference planner of the mission (success, then mean T, on teacher_seed);
-    # "none": no teacher (the paper's learner); or a planner name (policies/reference.py).
+    # "none": no teacher (the paper's learner); a planner name (policies/reference.py); or
+    # "lookahead", the mission's shipped policy (else the lawnmower) improved by rollouts in the
+    # world model (policies/lookahead.py): one step of approximate policy iteration.
     teacher: str = "none"
     teacher_episodes: int = 256  # teacher episodes in the permanent replay (at most replay_size rows)
     teacher_pretrain_updates: int = 2000  # updates on teacher samples alone, before the first slot
@@ -99,8 +101,9 @@ class Config:
         if cfg.reward_credit not in ("own", "team"):
             raise ValueError(f"reward_credit must be 'own' or 'team', got {cfg.reward_credit!r}")
         if cfg.teacher != "none":
-            if cfg.teacher != "auto" and cfg.teacher not in PLANNERS:
-                raise ValueError(f"unknown teacher {cfg.teacher!r}; choose auto, none or one of {', '.join(PLANNERS)}")
+            if cfg.teacher != "auto" and cfg.teacher not in PLANNERS and cfg.teacher not in MISSION_PLANNERS:
+                names = ", ".join([*PLANNERS, *MISSION_PLANNERS])
+                raise ValueError(f"unknown teacher {cfg.teacher!r}; choose auto, none or one of {names}")
             if cfg.n_step != 1:
                 raise ValueError("a teacher needs n_step = 1 (its samples are one-step transitions)")
             if not cfg.teacher_episodes > 0:

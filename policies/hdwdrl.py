@@ -48,6 +48,7 @@ from torch.nn import functional as F
 from policies.config import Config
 from policies.methods import TEACHER_CANDIDATES
 from policies.observation import GLOBAL_CONTEXT_DIM, EpisodeTracker, global_context, local_state_dim, local_states
+from policies.planning import Planner
 from policies.policy import LearnedPlanner, PolicyMixin
 from policies.reference import make_planner
 from policies.rollout import run_episodes
@@ -270,6 +271,15 @@ def episode_return(mission: Mission, coverage: float, comm: float, completion_sl
     return -(max(slots, budget) / budget) - short
 
 
+def make_teacher(mission: Mission, name: str, seed: int) -> Planner:
+    """The teacher planner ``name``: a reference planner, or the look-ahead over the mission."""
+    if name == "lookahead":
+        from policies.lookahead import LookaheadPlanner
+
+        return LookaheadPlanner(mission, seed=seed)
+    return make_planner(name, seed=seed)
+
+
 def best_reference(mission: Mission, seed: int, episodes: int = 16) -> str:
     """The reference planner with the most successes, then the shortest mean T, on ``seed``.
 
@@ -476,7 +486,7 @@ class Learner:
         """n teacher episodes in one batched world: per slot, the live environments' rows."""
         cfg, mission = self.cfg, self.mission
         world = World(mission, n, seed=seed, stop_at_completion=cfg.train_until == "completion")
-        planner = make_planner(name, seed=seed)
+        planner = make_teacher(mission, name, seed)
         planner.reset(world)
         st = world.state
         dyn = DynamicWeights(n, cfg.ema_alpha)

@@ -216,10 +216,10 @@ class PlannerError(ValueError):
 
 def planner_names() -> list[str]:
     """Every name ``--method`` accepts: the reference planners, then the learned methods."""
-    from policies.methods import METHODS
+    from policies.methods import METHODS, MISSION_PLANNERS
     from policies.reference import PLANNERS
 
-    return [*sorted(PLANNERS), *METHODS]
+    return [*sorted(PLANNERS), *MISSION_PLANNERS, *METHODS]
 
 
 def _load_custom(spec: str) -> Any:
@@ -286,6 +286,11 @@ def make_planner(
         if policy is not None:
             raise PlannerError(f"--method {method} is a reference planner; it takes no --policy")
         return make_reference(method, seed=seed), {"method": method, "policy": None}
+    if method == "lookahead":
+        from policies.lookahead import LookaheadPlanner, base_from
+
+        base = None if policy is None else base_from(mission, policy)
+        return LookaheadPlanner(mission, base=base, seed=seed), {"method": method, "policy": policy and str(policy)}
     if method is not None and method not in METHODS:
         raise PlannerError(f"unknown method {method!r}; choose from {', '.join(planner_names())} or MODULE:NAME")
     # The numpy policy: importing torch would be most of a command's time (policies/policy.py).

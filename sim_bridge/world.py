@@ -488,6 +488,37 @@ class World:
         self.collisions[sel] = 0
         self.hovers[sel] = 0
 
+    def load(
+        self,
+        src: FleetState,
+        rows: np.ndarray,
+        gu_speed: np.ndarray | None = None,
+        gu_heading: np.ndarray | None = None,
+    ) -> None:
+        """Set environment i to ``src``'s environment ``rows[i]``: where a look-ahead starts
+        (policies/lookahead.py). ``gu_speed`` / ``gu_heading`` (src's B, N) are the users'
+        Gauss-Markov state; without them (the service knows positions only) every user starts
+        at the mission's mean speed and heading. Users absent from ``src`` carry no data. The
+        episodes' bookkeeping (completion, task slots, collisions, holds) starts afresh; the
+        random stream stays this world's own (reseed ``rng`` for common random numbers)."""
+        rows = np.asarray(rows, np.int64)
+        if rows.shape != (self.B,):
+            raise ValueError(f"rows must have one entry per environment ({self.B})")
+        s = self.state
+        for name in ("cell", "departed", "energy_j", "captured", "gu_pos", "gu_data", "assoc", "gain", "t"):
+            getattr(s, name)[...] = getattr(src, name)[rows]
+        if src.present is not None:
+            s.gu_data[~src.present[rows]] = 0.0
+        u = self.mission.users
+        self.gu_speed[...] = u.mean_speed_mps if gu_speed is None else gu_speed[rows]
+        self.gu_heading[...] = u.mean_heading_rad if gu_heading is None else gu_heading[rows]
+        self.done[...] = False
+        self.completion_slot[...] = -1
+        self.at_completion[...] = np.nan
+        self.task_slot[...] = -1
+        self.collisions[...] = 0
+        self.hovers[...] = 0
+
     def _clustered_positions(self, k: int) -> np.ndarray:
         """(k, N, 2) start positions around the hotspots (``users.layout = "clusters"``).
 
