@@ -8,6 +8,14 @@ the altitude of a COMMAND_LONG above home; SET_POSITION_TARGET_GLOBAL_INT is a g
 (no setpoint stream needed). Everything physical (flight, energy, camera) is the airframe's, and
 the PX4-shaped internals of the base class stay as they are: ArduCopter's parameters are
 translated onto them, so both personalities fly alike.
+
+Missions are ArduPilot's (:class:`~sim_bridge.mavlink_mission.ArduPilotMissionServer` for the
+protocol): slot 0 is home and is never flown, AUTO starts at item 1 and is refused without a
+mission, or on the ground armed when the first navigation item is not a take-off ("Auto: Missing
+Takeoff Cmd"); arming in AUTO is refused (AUTO_OPTIONS 0); MISSION_CURRENT counts the items
+without home, reports 0 until the mission starts and mission_mode 1 only in AUTO;
+MISSION_ITEM_REACHED goes out for every completed item except those AP_Mission finishes by itself
+(DO_JUMP, DO_SET_CAM_TRIGG_DIST, DO_DIGICAM_CONTROL).
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ import math
 import struct
 
 from sim_bridge.mavlink_link import Sender, mavlink2
+from sim_bridge.mavlink_mission import AP_SILENT_COMMANDS, ArduPilotMissionServer, MissionItem
 from sim_bridge.vehicle import FlightMode, Param, SoftwareUav
 
 m2 = mavlink2
@@ -32,6 +41,8 @@ COPTER_MODES: dict[int, FlightMode] = {
     17: FlightMode.HOLD,  # BRAKE
 }
 GUIDED, LOITER, AUTO, RTL, LAND = 4, 5, 3, 6, 9
+#: MAV_CMD ids up to this one are navigation commands for AP_Mission (MAV_CMD_NAV_LAST).
+_NAV_LAST = 95
 #: ArduCopter's default waypoint / guided speed (WPNAV_SPEED 1000 cm/s): below the mission's 20.
 COPTER_WPNAV_SPEED_MPS = 10.0
 _BEHAVIOUR_MODE = {FlightMode.MISSION: AUTO, FlightMode.RTL: RTL, FlightMode.LAND: LAND, FlightMode.TAKEOFF: GUIDED}
@@ -57,12 +68,28 @@ class ArduCopterUav(SoftwareUav):
     def __init__(self, *args, **kwargs) -> None:
         self.copter_mode = LOITER
         super().__init__(*args, **kwargs)
+        base = self.mission_server  # the PX4 one the base class built: same limits, ArduPilot's protocol
+        self.mission_server = ArduPilotMissionServer(
+            self.sysid,
+            self._send_to,
+            self._on_mission_changed,
+            self._current_nav_index,
+            self._home_item,
+            guided=self._guided_item,
+            running=lambda: self.mode == FlightMode.MISSION and self._mission_started and not self._mission_complete,
+            status=lambda text: self._status(m2.MAV_SEVERITY_INFO, text),
+            max_items=base.max_items,
+            final_ack_repeats=base.final_ack_repeats,
+        )
 
     # -- identity and modes
     def _identity(self) -> tuple[int, int]:
         return m2.MAV_AUTOPILOT_ARDUPILOTMEGA, self.copter_mode
 
     def _set_mode(self, mode: FlightMode, keep_takeoff_alt: bool = False) -> int:
+        if mode == FlightMode.MISSION and self.mode != mode and (why := self._auto_refused()) is not None:
+            self._status(m2.MAV_SEVERITY_WARNING, why)
+            return m2.MAV_RESULT_FAILED
         result = super()._set_mode(mode, keep_takeoff_alt)
         if result == m2.MAV_RESULT_ACCEPTED:
             if mode in _BEHAVIOUR_MODE:
@@ -76,6 +103,9 @@ class ArduCopterUav(SoftwareUav):
         if mode is None:
             self._status(m2.MAV_SEVERITY_WARNING, f"mode {number} not available")
             return m2.MAV_RESULT_DENIED
+        if mode == FlightMode.MISSION and (why := self._auto_refused()) is not None:
+            self._status(m2.MAV_SEVERITY_WARNING, why)
+            return m2.MAV_RESULT_FAILED
         result = super()._set_mode(mode)
         if result == m2.MAV_RESULT_ACCEPTED:
             self.copter_mode = number
@@ -88,8 +118,98 @@ class ArduCopterUav(SoftwareUav):
         result = self._set_copter_mode(msg.custom_mode)
         self._ack(m2.MAV_CMD_DO_SET_MODE, result, sender)
 
+    # -- missions: slot 0 is home
+    def _auto_refused(self) -> str | None:
+        """Why ArduCopter's ModeAuto::init would refuse AUTO now (None: it accepts)."""
+        items = self.mission_server.items
+        if len(items) <= 1:
+            return "Mode change to AUTO failed: no mission"
+        if self.armed and self.on_ground:
+            first_nav = next((it for it in items[1:] if it.command <= _NAV_LAST), None)
+            if first_nav is None or first_nav.command != m2.MAV_CMD_NAV_TAKEOFF:
+                return "Auto: Missing Takeoff Cmd"
+        return None
+
+    def _home_item(self) -> MissionItem:
+        """Slot 0 as ArduPilot reports it: the home position, AMSL, as a plain waypoint."""
+        lat, lon, alt = self.frame.to_wgs84(*self.home)
+        return MissionItem(
+            0, m2.MAV_FRAME_GLOBAL, m2.MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
+            round(lat * 1e7), round(lon * 1e7), int(alt * 100) / 100,
+        )  # fmt: skip
+
+    def _current_nav_index(self) -> int:
+        """AP_Mission's current command index: none (-1 here, 0 on the wire) until the mission starts."""
+        return self.current_seq if self._mission_started else -1
+
+    def _guided_item(self, item: MissionItem) -> bool:
+        """A MISSION_ITEM_INT with current = 2: "fly here" in GUIDED (MAVProxy's ``guided``)."""
+        if self.copter_mode != GUIDED or self.on_ground or not item.has_position:
+            return False
+        z = self._alt_to_local(item.z, item.frame)
+        if z is None:
+            return False
+        x, y, _ = self.frame.to_local(item.lat_deg, item.lon_deg)
+        self._hold_target = (x, y, max(self.ground_z + 0.5, z))
+        return True
+
+    @property
+    def mission_items(self) -> tuple[MissionItem, ...]:
+        """The plan as a download returns it: home in slot 0, then the stored items."""
+        with self._lock:
+            return self.mission_server.download_items()
+
+    @property
+    def mission_state(self) -> int:
+        """ArduPilot's MISSION_STATE: no mission until something beyond home is stored; never PAUSED."""
+        if len(self.mission_server.items) <= 1:
+            return m2.MISSION_STATE_NO_MISSION
+        if self._mission_complete:
+            return m2.MISSION_STATE_COMPLETE
+        if self.mode == FlightMode.MISSION and self._mission_started:
+            return m2.MISSION_STATE_ACTIVE
+        return m2.MISSION_STATE_NOT_STARTED
+
+    def _on_mission_changed(self, items: tuple[MissionItem, ...]) -> None:
+        super()._on_mission_changed(items)
+        self.current_seq = 1 if len(items) > 1 else 0  # AP_MISSION_FIRST_REAL_COMMAND
+        if len(items) == 1 and self.mode == FlightMode.MISSION:  # home only: nothing to fly
+            self._mission_complete = True
+            self._hold_target = (self.x, self.y, self.z)
+
+    def _set_current(self, seq: int) -> bool:
+        """AP_Mission::set_current_cmd: 0 restarts the mission at item 1; home alone is no mission."""
+        if len(self.mission_server.items) <= 1:
+            return False
+        return super()._set_current(1 if seq == 0 else seq)
+
+    def _item_reached(self, seq: int) -> None:
+        items = self.mission_server.items
+        if 0 <= seq < len(items) and items[seq].command in AP_SILENT_COMMANDS:
+            return  # AP_Mission completes these itself, without telling the ground station
+        super()._item_reached(seq)
+
+    def _msg_mission_current(self):
+        n = len(self.mission_server.items)
+        seq = self.current_seq if self._mission_started else 0
+        return self._enc.mission_current_encode(
+            min(seq, 65535), max(n - 1, 0), self.mission_state, 1 if self.mode == FlightMode.MISSION else 0
+        )
+
+    def _cmd_arm(self, p1: float, p2: float) -> int:
+        if p1 == 1 and not self.armed and self.copter_mode == AUTO:
+            self._status(m2.MAV_SEVERITY_CRITICAL, "Arm: Mode not armable")  # AUTO_OPTIONS bit 0 unset
+            return m2.MAV_RESULT_FAILED
+        return super()._cmd_arm(p1, p2)
+
     # -- command semantics
     def _command(self, cmd: int, p, lat: float, lon: float, alt: float, frame: int, sender) -> int:
+        if cmd == m2.MAV_CMD_MISSION_START:
+            # ArduCopter: switch to AUTO and start or resume (param 1 / 2 are ignored); a completed
+            # mission starts over from item 1.
+            if self._mission_complete:
+                self._set_current(1)
+            return self._set_copter_mode(AUTO)
         if cmd == m2.MAV_CMD_NAV_TAKEOFF:
             if self.copter_mode != GUIDED:
                 self._status(m2.MAV_SEVERITY_WARNING, "takeoff denied: not in GUIDED")

@@ -31,6 +31,7 @@ for clients that do re-send.
 from __future__ import annotations
 
 import math
+import struct
 import time
 import zlib
 from collections.abc import Callable
@@ -264,6 +265,13 @@ class MissionServer:
         self._send(m2.MAVLink_mission_request_int_message(p.sysid, p.compid, up.next_seq, up.mission_type), p.address)
         up.last_request = self._clock()
 
+    def _timed_out(self, up: _Upload) -> None:
+        """An upload was abandoned for silence. PX4 tells the client nothing (it only logs)."""
+
+    def download_items(self) -> tuple[MissionItem, ...]:
+        """The plan as a download returns it (PX4: exactly what was uploaded)."""
+        return self.items
+
     def _fail(self, result: int, why: str) -> None:
         up = self._upload
         assert up is not None
@@ -295,6 +303,7 @@ class MissionServer:
                 self._upload = None
                 self.stats.uploads_failed += 1
                 self.last_error = f"upload from {up.partner.address} timed out at item {up.next_seq}/{up.count}"
+                self._timed_out(up)
             elif now - up.last_request >= self.retry_s:
                 self.stats.request_resends += 1
                 self._request(up)
@@ -433,3 +442,250 @@ class MissionServer:
             self._ack(sender, m2.MAV_MISSION_ACCEPTED, mtype)
         else:
             self._ack(sender, m2.MAV_MISSION_UNSUPPORTED, mtype)
+
+
+# ====================================================================== ArduPilot
+#: Commands ArduPilot stores with a location (AP_Mission copies x / y / z for them).
+AP_LOCATION_COMMANDS = {
+    m2.MAV_CMD_NAV_WAYPOINT,
+    m2.MAV_CMD_NAV_LOITER_UNLIM,
+    m2.MAV_CMD_NAV_LOITER_TIME,
+    m2.MAV_CMD_NAV_LAND,
+    m2.MAV_CMD_NAV_TAKEOFF,
+}
+#: Frames ArduPilot takes for a location (terrain frames need terrain data, which we do not model).
+AP_LOCATION_FRAMES = GLOBAL_FRAMES | {m2.MAV_FRAME_MISSION}
+#: ArduPilot returns every location in a float-era frame, even inside MISSION_ITEM_INT.
+_AP_FRAME_ON_DOWNLOAD = {
+    m2.MAV_FRAME_GLOBAL_INT: m2.MAV_FRAME_GLOBAL,
+    m2.MAV_FRAME_MISSION: m2.MAV_FRAME_GLOBAL,
+    m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: m2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+}
+#: Items AP_Mission completes by itself: they never produce a MISSION_ITEM_REACHED.
+AP_SILENT_COMMANDS = {m2.MAV_CMD_DO_JUMP, m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST, m2.MAV_CMD_DO_DIGICAM_CONTROL}
+#: Altitudes ArduPilot refuses (LOCATION_ALT_MAX_M).
+_AP_ALT_MAX_M = 83000.0
+
+
+def _u16(v: float) -> float:
+    """A float parameter stored in one of AP_Mission's uint16 fields (C truncation, then wrap)."""
+    return float(int(v) & 0xFFFF) if math.isfinite(v) else 0.0
+
+
+def _f32(v: float) -> float:
+    """A parameter stored as a C float (what a download gives back)."""
+    return struct.unpack("<f", struct.pack("<f", v))[0] if math.isfinite(v) else 0.0
+
+
+def ardupilot_validate(item: MissionItem, count: int) -> int:
+    """MAV_MISSION_ACCEPTED, or the result ArduPilot's ``mavlink_int_to_mission_cmd`` (and the
+    DO_JUMP check of MissionItemProtocol_Waypoints) gives this item of a ``count``-item upload."""
+    if item.command not in SUPPORTED_COMMANDS:
+        return m2.MAV_MISSION_UNSUPPORTED
+    nan_ok_p4 = item.command in (m2.MAV_CMD_NAV_WAYPOINT, m2.MAV_CMD_NAV_LAND, m2.MAV_CMD_NAV_TAKEOFF)
+    params = (item.param1, item.param2, item.param3, item.param4)
+    results = (
+        m2.MAV_MISSION_INVALID_PARAM1,
+        m2.MAV_MISSION_INVALID_PARAM2,
+        m2.MAV_MISSION_INVALID_PARAM3,
+        m2.MAV_MISSION_INVALID_PARAM4,
+    )
+    for k, (v, bad) in enumerate(zip(params, results, strict=True)):
+        if math.isinf(v) or (math.isnan(v) and not (k == 3 and nan_ok_p4)):
+            return bad
+    if item.command in AP_LOCATION_COMMANDS:
+        if not -900_000_000 <= item.x <= 900_000_000:
+            return m2.MAV_MISSION_INVALID_PARAM5_X
+        if not -1_800_000_000 <= item.y <= 1_800_000_000:
+            return m2.MAV_MISSION_INVALID_PARAM6_Y
+        if not (math.isfinite(item.z) and abs(item.z) < _AP_ALT_MAX_M):
+            return m2.MAV_MISSION_INVALID_PARAM7
+        if item.frame not in AP_LOCATION_FRAMES:
+            return m2.MAV_MISSION_UNSUPPORTED_FRAME
+    if item.command == m2.MAV_CMD_DO_JUMP and (int(item.param1) == 0 or int(item.param1) >= count):
+        return m2.MAV_MISSION_ERROR  # slot 0 is home: a jump there, or past the end, is refused
+    return m2.MAV_MISSION_ACCEPTED
+
+
+def ardupilot_stored(item: MissionItem) -> MissionItem:
+    """What ArduPilot keeps of an uploaded item, i.e. what a download returns: AP_Mission stores
+    only the fields a command uses (15 bytes), so the others come back as 0, altitudes in whole
+    centimetres, frames without the ``_INT`` suffix, autocontinue 1, and no ``current`` flag."""
+    cmd = item.command
+    p = [0.0, 0.0, 0.0, 0.0]
+    if cmd in (m2.MAV_CMD_NAV_WAYPOINT, m2.MAV_CMD_NAV_TAKEOFF):
+        p[0] = _u16(item.param1)  # delay at the waypoint, s / minimum pitch
+    elif cmd == m2.MAV_CMD_NAV_LOITER_UNLIM:
+        p[2] = math.copysign(_u16(abs(item.param3)), -1.0 if item.param3 < 0 else 1.0)
+    elif cmd == m2.MAV_CMD_NAV_LOITER_TIME:
+        p[0] = _u16(item.param1)
+        p[2] = -1.0 if item.param3 < 0 else 1.0
+        p[3] = 1.0 if item.param4 > 0 else 0.0
+    elif cmd == m2.MAV_CMD_NAV_LAND:
+        p[0] = _u16(item.param1)
+        p[3] = -1.0 if item.param4 < 0 else 1.0
+    elif cmd == m2.MAV_CMD_DO_JUMP:
+        p[0], p[1] = _u16(item.param1), float(int(item.param2))
+    elif cmd == m2.MAV_CMD_DO_CHANGE_SPEED:
+        p[0], p[1], p[2] = float(int(item.param1) & 0xFF), _f32(item.param2), _f32(item.param3)
+    elif cmd == m2.MAV_CMD_DO_SET_CAM_TRIGG_DIST:
+        p[0] = _f32(item.param1)
+    elif cmd != m2.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        p = [_f32(v) for v in (item.param1, item.param2, item.param3, item.param4)]  # camera, gimbal, video
+    if cmd in AP_LOCATION_COMMANDS:
+        frame = _AP_FRAME_ON_DOWNLOAD.get(item.frame, item.frame)
+        x, y, z = item.x, item.y, int(item.z * 100) / 100  # the altitude is an int32 of cm
+    elif cmd == m2.MAV_CMD_DO_DIGICAM_CONTROL:
+        frame, x, y, z = m2.MAV_FRAME_GLOBAL, item.x, item.y, 0.0
+    else:
+        frame, x, y, z = m2.MAV_FRAME_GLOBAL, 0, 0, 0.0
+    return MissionItem(item.seq, frame, cmd, 0, 1, *p, x, y, z, item.mission_type)
+
+
+class ArduPilotMissionServer(MissionServer):
+    """The mission protocol as ArduPilot's ``MissionItemProtocol_Waypoints`` and ``AP_Mission``
+    run it, where that differs from PX4's (a ground station that works with one must cope with
+    the other):
+
+    * Slot 0 is home. An upload's item 0 is stored but never flown; a download's item 0 is the
+      vehicle's home (NAV_WAYPOINT, MAV_FRAME_GLOBAL, AMSL altitude), and it can be read even
+      when the mission is empty. MISSION_COUNT counts home; an empty (cleared) mission is 0.
+    * The vehicle requests items with the deprecated MISSION_REQUEST (a client answers with
+      MISSION_ITEM_INT), re-sends after 1 s of silence and gives up after 8 s, telling the
+      client MAV_MISSION_OPERATION_CANCELLED.
+    * An item other than the one requested gets MAV_MISSION_INVALID_SEQUENCE and the transfer
+      goes on (a duplicate included); an item while no upload runs gets MAV_MISSION_ERROR (so a
+      re-sent last item after a lost final ACK is an error, not a second ACK).
+    * While an upload runs, downloads (MISSION_REQUEST_LIST, MISSION_REQUEST_INT) are DENIED and
+      MISSION_CLEAR_ALL gets MAV_MISSION_ERROR; clearing a mission that is running is an error too.
+    * Only the fields a command uses are stored (:func:`ardupilot_stored`): a download returns
+      what the vehicle will fly, which is not always byte for byte what was sent.
+    * A MISSION_ITEM_INT with ``current`` = 2 is not a mission item but a guided go-to ("fly
+      here", MAVProxy's ``guided``), accepted in GUIDED only.
+
+    Kept from the base class (unlike ArduPilot): the new mission replaces the old one only when
+    the last item has arrived. ArduPilot truncates its stored mission at MISSION_COUNT and
+    writes each item as it arrives, so there a failed upload leaves a partial mission.
+    """
+
+    def __init__(
+        self,
+        sysid: int,
+        send: Callable[[mavlink2.MAVLink_message, tuple[str, int]], None],
+        on_change: Callable[[tuple[MissionItem, ...]], None],
+        get_current: Callable[[], int],
+        home: Callable[[], MissionItem],
+        *,
+        guided: Callable[[MissionItem], bool] | None = None,
+        running: Callable[[], bool] | None = None,
+        status: Callable[[str], None] | None = None,
+        retry_s: float = 1.0,
+        timeout_s: float = 8.0,
+        **kwargs,
+    ) -> None:
+        super().__init__(sysid, send, on_change, get_current, retry_s=retry_s, timeout_s=timeout_s, **kwargs)
+        self._home = home
+        self._guided = guided
+        self._running = running or (lambda: False)
+        self._text = status or (lambda text: None)
+
+    def download_items(self) -> tuple[MissionItem, ...]:
+        """What a download returns: home in slot 0, then the stored items."""
+        if not self.items:
+            return ()
+        return (self._home(), *self.items[1:])
+
+    # -- upload
+    def _request(self, up: _Upload) -> None:
+        p = up.partner
+        self._send(m2.MAVLink_mission_request_message(p.sysid, p.compid, up.next_seq, up.mission_type), p.address)
+        up.last_request = self._clock()
+
+    def _timed_out(self, up: _Upload) -> None:
+        self._text("Mission upload timeout")
+        self._ack(up.partner, m2.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)
+
+    def _on_mission_item_int(self, msg, sender: Sender) -> None:
+        if msg.current == 2 and msg.mission_type == m2.MAV_MISSION_TYPE_MISSION:
+            ok = self._guided is not None and self._guided(MissionItem.from_msg(msg))
+            self._ack(sender, m2.MAV_MISSION_ACCEPTED if ok else m2.MAV_MISSION_ERROR, msg.mission_type)
+            return
+        up = self._upload
+        if up is None or msg.mission_type != up.mission_type:
+            self._ack(sender, m2.MAV_MISSION_ERROR, msg.mission_type)  # that protocol is not receiving
+            return
+        if msg.seq != up.next_seq:
+            self._ack(sender, m2.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)  # and the upload goes on
+            return
+        if sender.key != up.partner.key:
+            self._ack(sender, m2.MAV_MISSION_DENIED, msg.mission_type)
+            return
+        up.last_activity = self._clock()
+        item = MissionItem.from_msg(msg)
+        result = ardupilot_validate(item, up.count)
+        if result != m2.MAV_MISSION_ACCEPTED:
+            self._fail(result, f"item {msg.seq} (command {item.command}, frame {item.frame}) rejected: result {result}")
+            return
+        up.items.append(ardupilot_stored(item))
+        if up.next_seq < up.count:
+            self._request(up)
+            return
+        self._upload = None
+        self._text("Flight plan received")
+        self._commit(tuple(up.items), sender, up.mission_type)
+
+    _on_mission_item = _on_mission_item_int
+
+    # -- download
+    def _on_mission_request_list(self, msg, sender: Sender) -> None:
+        if self._upload is not None:
+            self.stats.denied += 1
+            self._ack(sender, m2.MAV_MISSION_DENIED, msg.mission_type)
+            return
+        super()._on_mission_request_list(msg, sender)
+
+    def _item_for(self, msg, sender: Sender) -> MissionItem | None:
+        """The item a request asks for, or None once the error is answered (as ``get_item``)."""
+        if msg.mission_type != m2.MAV_MISSION_TYPE_MISSION:
+            self._ack(sender, m2.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)
+            return None
+        if msg.seq != 0 and msg.seq >= len(self.items):
+            # ArduPilot tells the client the real size of the mission, then refuses.
+            count = m2.MAVLink_mission_count_message(sender.sysid, sender.compid, len(self.items), 0)
+            self._send(count, sender.address)
+            self._ack(sender, m2.MAV_MISSION_ERROR, msg.mission_type)
+            return None
+        return self._home() if msg.seq == 0 else self.items[msg.seq]
+
+    def _on_mission_request_int(self, msg, sender: Sender) -> None:
+        if self._upload is not None:
+            self.stats.denied += 1
+            self._ack(sender, m2.MAV_MISSION_DENIED, msg.mission_type)
+            return
+        if (item := self._item_for(msg, sender)) is not None:
+            self._send(item.to_msg(sender, current=msg.seq == self._get_current()), sender.address)
+
+    def _on_mission_request(self, msg, sender: Sender) -> None:
+        """The deprecated request gets the deprecated float MISSION_ITEM back (not denied during
+        an upload: ArduPilot checks that for MISSION_REQUEST_INT only)."""
+        if (item := self._item_for(msg, sender)) is None:
+            return
+        scale = 1e-7 if item.command != m2.MAV_CMD_DO_DIGICAM_CONTROL else 1.0
+        self._send(
+            m2.MAVLink_mission_item_message(
+                sender.sysid, sender.compid, item.seq, item.frame, item.command, int(msg.seq == self._get_current()),
+                item.autocontinue, item.param1, item.param2, item.param3, item.param4,
+                item.x * scale, item.y * scale, item.z, item.mission_type,
+            ),
+            sender.address,
+        )  # fmt: skip
+
+    # -- clear
+    def _on_mission_clear_all(self, msg, sender: Sender) -> None:
+        mtype = msg.mission_type
+        if mtype in (m2.MAV_MISSION_TYPE_MISSION, m2.MAV_MISSION_TYPE_ALL) and (
+            self._upload is not None or self._running()
+        ):
+            self._ack(sender, m2.MAV_MISSION_ERROR, mtype)
+            return
+        super()._on_mission_clear_all(msg, sender)
