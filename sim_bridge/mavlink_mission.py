@@ -534,7 +534,7 @@ def ardupilot_stored(item: MissionItem) -> MissionItem:
         p = [_f32(v) for v in (item.param1, item.param2, item.param3, item.param4)]  # camera, gimbal, video
     if cmd in AP_LOCATION_COMMANDS:
         frame = _AP_FRAME_ON_DOWNLOAD.get(item.frame, item.frame)
-        x, y, z = item.x, item.y, int(item.z * 100) / 100  # the altitude is an int32 of cm
+        x, y, z = item.x, item.y, _f32(int(_f32(item.z * 100.0)) / 100)  # int32 cm, from a float32 product
     elif cmd == m2.MAV_CMD_DO_DIGICAM_CONTROL:
         frame, x, y, z = m2.MAV_FRAME_GLOBAL, item.x, item.y, 0.0
     else:

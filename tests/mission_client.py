@@ -21,9 +21,9 @@ import time
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set first)
+from pymavlink import mavutil  # after MAVLINK20 is set: pymavlink reads it on import
 
-from sim_bridge.mavlink_mission import MissionItem  # noqa: E402
+from sim_bridge.mavlink_mission import MissionItem
 
 m2 = mavutil.mavlink
 
@@ -32,9 +32,7 @@ class MissionClient:
     """One pymavlink ``udpout`` connection to a vehicle, with upload and download."""
 
     def __init__(self, port: int, target: int = 1, sysid: int = 255, compid: int = 190) -> None:
-        self.conn = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=compid
-        )
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=compid)
         self.target = target
         self.invalid_sequence_acks = 0  # INVALID_SEQUENCE seen during uploads (ArduPilot: duplicates)
         self.count_resends = 0
