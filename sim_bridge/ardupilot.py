@@ -150,6 +150,8 @@ class ArduCopterUav(SoftwareUav):
         if z is None:
             return False
         x, y, _ = self.frame.to_local(item.lat_deg, item.lon_deg)
+        if self.mode != FlightMode.HOLD:
+            self._set_mode(FlightMode.HOLD)  # a go-to during a guided take-off ends the take-off, as in ModeGuided
         self._hold_target = (x, y, max(self.ground_z + 0.5, z))
         return True
 
