@@ -1,17 +1,21 @@
-"""MAVProxy, the ground station many pilots use from a terminal, on a simulated PX4 vehicle."""
+"""MAVProxy, the ground station many pilots use from a terminal, on simulated PX4 and ArduCopter vehicles."""
 
 from __future__ import annotations
 
 import importlib.util
+import math
 import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
+from conftest import variant, wait_until
 
+from sim_bridge.mavlink_link import mavlink2 as m2
 from sim_bridge.vehicle import SoftwareUav
 
 # the script next to this interpreter (the project's venv), else one on PATH
@@ -48,3 +52,137 @@ def test_mavproxy_attaches_names_the_px4_mode_and_fetches_every_parameter(small,
         assert got and int(got.group(1)) == len(uav.params), out
     finally:
         uav.stop()
+
+
+# ---------------------------------------------------------------------------------- missions
+
+
+class MavproxySession:
+    """MAVProxy driven through its stdin, as a pilot's script would type into its prompt (its
+    --non-interactive mode reads no commands); every line it prints is kept, read on a thread
+    so that no wait ever blocks past its deadline."""
+
+    def __init__(self, port: int, state_dir: Path) -> None:
+        cmd = [MAVPROXY, "--master", f"udpout:127.0.0.1:{port}", "--state-basedir", str(state_dir), "--no-state"]
+        self.proc = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        self.lines: list[str] = []
+        self._new = threading.Condition()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            with self._new:
+                self.lines.append(line.rstrip("\n"))
+                self._new.notify_all()
+
+    def send(self, line: str) -> None:
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
+    def wait_for(self, pattern: str, timeout: float, start: int = 0) -> int:
+        """Index of the first line from ``start`` on that matches ``pattern``; fails after ``timeout`` s."""
+        rx = re.compile(pattern)
+        end = time.monotonic() + timeout
+        with self._new:
+            while True:
+                for k in range(start, len(self.lines)):
+                    if rx.search(self.lines[k]):
+                        return k
+                left = end - time.monotonic()
+                if left <= 0:
+                    pytest.fail(f"MAVProxy never printed {pattern!r}:\n" + "\n".join(self.lines[-40:]))
+                self._new.wait(left)
+
+    def close(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:  # pragma: no cover - a hung MAVProxy
+            self.proc.kill()
+            self.proc.communicate(timeout=5)
+
+
+#: One line of MAVProxy's `wp list`: command frame lat lon alt p1..p4 cur auto.
+_WP_LINE = re.compile(
+    r"^(\d+) (\d+) (-?\d+\.\d{10}) (-?\d+\.\d{10}) (-?\d+\.\d+|nan) p1=(\S+) p2=(\S+) p3=(\S+) p4=(\S+) "
+    r"cur=(\d) auto=(\d)$"
+)
+
+
+def _waypoint_file(path: Path, uav: SoftwareUav, ardupilot: bool) -> int:
+    """A QGC WPL 110 file (what `wp load` reads): a take-off, six waypoints, a loiter and RTL; for
+    ArduCopter, line 0 is home, as its ground stations write it (a stale one here, 1 km off).
+    Returns the number of items."""
+    lat0, lon0, alt0 = uav.frame.to_wgs84(*uav.home)
+    rows = []
+    if ardupilot:
+        rows.append((0, 16, 0, 0, 0, 0, lat0 + 0.01, lon0, alt0))  # a stale home, 1 km north
+    rows.append((3, 22, 0, 0, 0, 0, 0.0, 0.0, 20.0))
+    for k in range(6):
+        rows.append((3, 16, 0, 0, 0, 0, lat0 + 0.0003 * (k + 1), lon0 + 0.0002 * (k % 3), 30.0 + k))
+    rows.append((3, 19, 5, 0, 0, 0, lat0, lon0 + 0.001, 40.0))  # LOITER_TIME 5 s
+    rows.append((2, 20, 0, 0, 0, 0, 0.0, 0.0, 0.0))  # RTL
+    text = ["QGC WPL 110"]
+    for seq, (frame, cmd, p1, p2, p3, p4, x, y, z) in enumerate(rows):
+        text.append(f"{seq}\t0\t{frame}\t{cmd}\t{p1}\t{p2}\t{p3}\t{p4}\t{x:.8f}\t{y:.8f}\t{z:.3f}\t1")
+    path.write_text("\n".join(text) + "\n")
+    return len(rows)
+
+
+def _printed(value: str) -> float:
+    return math.nan if value == "nan" else float(value)
+
+
+@pytest.mark.skipif(MAVPROXY is None or importlib.util.find_spec("MAVProxy") is None, reason="MAVProxy not installed")
+@pytest.mark.parametrize(("personality", "port"), [("px4", 32160), ("arducopter", 32162)])
+def test_mavproxy_uploads_and_lists_the_mission_the_vehicle_holds(tmp_path, personality: str, port: int) -> None:
+    """A pilot types `wp load survey.txt` then `wp list` into MAVProxy: the upload goes through
+    the vehicle's mission protocol (ArduCopter's asks with MISSION_REQUEST, PX4's with
+    MISSION_REQUEST_INT), and the list MAVProxy prints is, line for line, the mission the vehicle
+    holds (command, frame, position to 1e-7 degree, altitude, parameters). On ArduCopter its
+    first line is the vehicle's home, whatever line 0 of the file said."""
+    from sim_bridge.ardupilot import ArduCopterUav
+
+    cls = ArduCopterUav if personality == "arducopter" else SoftwareUav
+    uav = cls(variant("small"), 1, port=port, send_to_client=False, strict=True).start()
+    plan = tmp_path / "survey.txt"
+    n = _waypoint_file(plan, uav, personality == "arducopter")
+    session = MavproxySession(port, tmp_path)
+    try:
+        session.wait_for(r"Detected vehicle 1:1 ", 30)
+        start = len(session.lines)
+        session.send(f"wp load {plan}")
+        session.wait_for(rf"Sent all {n} waypoints", 30, start)
+        assert wait_until(lambda: len(uav.mission_items) == n, 10), session.lines[-20:]
+        start = len(session.lines)
+        session.send("wp list")
+        first = session.wait_for(rf"Requesting {n} waypoints", 30, start)
+        last = session.wait_for(_WP_LINE.pattern, 30, first)
+        session.wait_for(_WP_LINE.pattern, 30, last + n - 1)
+        listed = [m for line in session.lines[first:] if (m := _WP_LINE.match(line))][:n]
+    finally:
+        session.close()
+        held = uav.mission_items
+        uav.stop()
+    assert len(listed) == n == len(held)
+    for m, it in zip(listed, held, strict=True):
+        cmd, frame, lat, lon, alt, *params = m.groups()
+        assert (int(cmd), int(frame)) == (it.command, it.frame)
+        if it.is_nav and it.has_position:
+            assert (round(float(lat) * 1e7), round(float(lon) * 1e7)) == (it.x, it.y)
+        assert float(alt) == pytest.approx(it.z, abs=1e-5)
+        for shown, value in zip(params[:4], (it.param1, it.param2, it.param3, it.param4), strict=True):
+            assert (math.isnan(_printed(shown)) and math.isnan(value)) or _printed(shown) == pytest.approx(
+                value, abs=0.05
+            )
+        assert int(params[5]) == it.autocontinue
+    if personality == "arducopter":
+        lat0, lon0, _ = uav.frame.to_wgs84(*uav.home)
+        home = listed[0]
+        assert int(home.group(2)) == m2.MAV_FRAME_GLOBAL
+        assert (round(float(home.group(3)) * 1e7), round(float(home.group(4)) * 1e7)) == (
+            round(lat0 * 1e7), round(lon0 * 1e7),
+        )  # fmt: skip
