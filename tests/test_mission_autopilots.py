@@ -302,3 +302,61 @@ def test_arducopter_flies_a_guided_mission_item_in_guided_only(copter) -> None:
     arrived = recv(c, "GLOBAL_POSITION_INT", 30.0, lambda m: abs(m.lat - target.x) < 20 and m.relative_alt > 39_000)
     assert arrived is not None
     assert uav.mission_items == ()
+
+
+# ---------------------------------------------------------------------------------- MAVSDK
+
+
+def test_mavsdk_uploads_downloads_and_flies_an_arducopter_mission_from_item_1() -> None:
+    """MAVSDK (mission_raw), which knows ArduPilot keeps home in slot 0: it uploads a plan whose
+    item 0 is a stale home 4 km off, downloads the vehicle's real home in its place and the rest
+    as sent, and flies it in AUTO: take-off, then items 2-4, is_mission_finished at the end, and
+    the vehicle never heads for item 0."""
+    mavsdk = pytest.importorskip("mavsdk")
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.mission_raw import MissionItem as RawItem
+    from mavsdk.plugins.mission_raw import MissionRaw
+
+    uav = ArduCopterUav(_mission(), 1, port=32174, client=("127.0.0.1", 32175), strict=True, speedup=20.0)
+    sdk = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION))
+    try:
+        sdk.add_any_connection(uav.connection_url)
+        uav.start()
+        system = sdk.first_autopilot(5.0)
+        assert system is not None
+        raw, action = MissionRaw(system), Action(system)
+        lat, lon, alt = uav.frame.to_wgs84(*uav.home)
+        x0, y0 = round(lat * 1e7), round(lon * 1e7)
+
+        def item(seq: int, frame: int, cmd: int, x: int, y: int, z: float) -> RawItem:
+            return RawItem(seq=seq, frame=frame, command=cmd, current=int(seq == 0), autocontinue=1, param1=0.0,
+                           param2=0.0, param3=0.0, param4=0.0, x=x, y=y, z=z, mission_type=0)  # fmt: skip
+
+        items = [item(0, m2.MAV_FRAME_GLOBAL, m2.MAV_CMD_NAV_WAYPOINT, x0 + 400_000, y0, alt)]
+        items.append(item(1, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT, m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 20.0))
+        items += [
+            item(k, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT, m2.MAV_CMD_NAV_WAYPOINT, x0 + 300 * k, y0, 30.0)
+            for k in (2, 3, 4)
+        ]
+        raw.upload_mission(items)
+        got = raw.download_mission()
+        assert [(g.seq, g.frame, g.x, g.y) for g in got] == [(0, m2.MAV_FRAME_GLOBAL, x0, y0)] + [
+            (it.seq, it.frame, it.x, it.y) for it in items[1:]
+        ]
+        action.arm()
+        raw.start_mission()
+        assert wait_for_true(raw.is_mission_finished, 30.0)
+        assert uav.reached == [1, 2, 3, 4] and uav.copter_mode == AUTO
+        assert abs(uav.y - uav.frame.to_local(lat + 400_000 * 1e-7, lon)[1]) > 3000
+    finally:
+        sdk.destroy()
+        uav.stop()
+
+
+def wait_for_true(pred, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
