@@ -1,6 +1,10 @@
 """The vehicle side of the MAVLink mission protocol (https://mavlink.io/en/services/mission.html).
 
-Modelled on PX4's ``MavlinkMissionManager`` where the protocol leaves room:
+Two dialects: :class:`MissionServer` is PX4's, :class:`ArduPilotMissionServer` ArduPilot's
+(home in slot 0, MISSION_REQUEST, what it stores; its docstring lists the differences), so
+that a ground station tested against the simulator meets each autopilot's habits.
+
+:class:`MissionServer` is modelled on PX4's ``MavlinkMissionManager`` where the protocol leaves room:
 
 * Upload: MISSION_COUNT -> MISSION_REQUEST_INT(0..n-1) -> MISSION_ITEM_INT each -> MISSION_ACK.
   The vehicle drives the transfer, so on a lossy link it is the vehicle that re-sends its
