@@ -67,6 +67,7 @@ class ArduCopterUav(SoftwareUav):
 
     def __init__(self, *args, **kwargs) -> None:
         self.copter_mode = LOITER
+        self._nav_index_set = False  # MISSION_SET_CURRENT before the start loads AP_Mission's nav command
         super().__init__(*args, **kwargs)
         base = self.mission_server  # the PX4 one the base class built: same limits, ArduPilot's protocol
         self.mission_server = ArduPilotMissionServer(
@@ -139,8 +140,9 @@ class ArduCopterUav(SoftwareUav):
         )  # fmt: skip
 
     def _current_nav_index(self) -> int:
-        """AP_Mission's current command index: none (-1 here, 0 on the wire) until the mission starts."""
-        return self.current_seq if self._mission_started else -1
+        """AP_Mission's current command index: none (-1 here, 0 on the wire) until the mission starts
+        or a ground station sets the current item."""
+        return self.current_seq if self._mission_started or self._nav_index_set else -1
 
     def _guided_item(self, item: MissionItem) -> bool:
         """A MISSION_ITEM_INT with current = 2: "fly here" in GUIDED (MAVProxy's ``guided``)."""
@@ -173,6 +175,7 @@ class ArduCopterUav(SoftwareUav):
         return m2.MISSION_STATE_NOT_STARTED
 
     def _on_mission_changed(self, items: tuple[MissionItem, ...]) -> None:
+        self._nav_index_set = False
         super()._on_mission_changed(items)
         self.current_seq = 1 if len(items) > 1 else 0  # AP_MISSION_FIRST_REAL_COMMAND
         if len(items) == 1 and self.mode == FlightMode.MISSION:  # home only: nothing to fly
@@ -183,7 +186,9 @@ class ArduCopterUav(SoftwareUav):
         """AP_Mission::set_current_cmd: 0 restarts the mission at item 1; home alone is no mission."""
         if len(self.mission_server.items) <= 1:
             return False
-        return super()._set_current(1 if seq == 0 else seq)
+        ok = super()._set_current(1 if seq == 0 else seq)
+        self._nav_index_set = self._nav_index_set or ok
+        return ok
 
     def _item_reached(self, seq: int) -> None:
         items = self.mission_server.items
@@ -193,7 +198,7 @@ class ArduCopterUav(SoftwareUav):
 
     def _msg_mission_current(self):
         n = len(self.mission_server.items)
-        seq = self.current_seq if self._mission_started else 0
+        seq = max(self._current_nav_index(), 0)
         return self._enc.mission_current_encode(
             min(seq, 65535), max(n - 1, 0), self.mission_state, 1 if self.mode == FlightMode.MISSION else 0
         )

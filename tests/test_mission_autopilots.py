@@ -224,6 +224,21 @@ def test_arducopter_refuses_auto_without_a_mission_or_a_takeoff_and_arming_in_au
     assert statustext(c, "Mode not armable")
 
 
+def test_arducopter_set_current_0_means_item_1_and_is_answered_with_mission_current(copter) -> None:
+    """A ground station that sets the current item (MAVProxy `wp set`) waits for MISSION_CURRENT
+    with that seq: ArduCopter answers with it even before the mission starts, and takes 0 (home)
+    as "start over" at item 1; without a mission beyond home there is nothing to set."""
+    uav, c = copter
+    mav = c.conn.mav
+    mav.mission_set_current_send(1, 1, 2)
+    assert statustext(c, "does not exist")  # home alone: no item 2
+    assert c.upload(survey(uav)) == m2.MAV_MISSION_ACCEPTED
+    mav.mission_set_current_send(1, 1, 2)
+    assert recv(c, "MISSION_CURRENT", cond=lambda m: m.seq == 2) is not None
+    mav.mission_set_current_send(1, 1, 0)
+    assert recv(c, "MISSION_CURRENT", cond=lambda m: m.seq == 1) is not None
+
+
 # ---------------------------------------------------------------------------------- the upload protocol
 
 
