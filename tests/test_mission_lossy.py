@@ -122,3 +122,54 @@ def test_missions_round_trip_through_a_duplicating_reordering_link(small, person
                 client.close()
     finally:
         uav.stop()
+
+
+def test_mavsdk_missions_round_trip_through_the_same_link_on_px4(small) -> None:
+    """The same faults with MAVSDK (mission_raw) as the ground station, the client of issue 12's
+    report: six 50-item uploads to the PX4 personality succeed within 4 tries each (none failed
+    when this was written), and each download equals its plan. Not asserted for ArduCopter:
+    MAVSDK gives an upload up on the INVALID_SEQUENCE that ArduPilot sends for a duplicated item
+    (docs/AUTOPILOTS.md)."""
+    mavsdk = pytest.importorskip("mavsdk")
+    from mavsdk.plugins.mission_raw import MissionItem as RawItem
+    from mavsdk.plugins.mission_raw import MissionRaw
+
+    mavsdk.log_subscribe(lambda level, message, file, line: True)  # MAVSDK prints every debug line otherwise
+    rng = random.Random(3)
+    uav = SoftwareUav(small, 1, port=32146, send_to_client=False, strict=True).start()
+    try:
+        with LossyProxy(32147, 32146, dup=0.05, reorder=0.05, seed=5) as proxy:
+            sdk = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION))
+            try:
+                sdk.add_any_connection("udpout://127.0.0.1:32147")
+                system = sdk.first_autopilot(10.0)
+                assert system is not None
+                raw = MissionRaw(system)
+                lat, lon, _ = uav.frame.to_wgs84(*uav.home)
+                failures = 0
+                for _ in range(ROUNDS):
+                    items = [
+                        RawItem(seq=k, frame=m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command=m2.MAV_CMD_NAV_WAYPOINT,
+                                current=int(k == 0), autocontinue=1, param1=0.0, param2=0.0, param3=0.0, param4=0.0,
+                                x=round(lat * 1e7) + rng.randint(-20000, 20000),
+                                y=round(lon * 1e7) + rng.randint(-20000, 20000), z=rng.randint(120, 320) / 4,
+                                mission_type=0)
+                        for k in range(ITEMS)
+                    ]  # fmt: skip
+                    for _attempt in range(4):
+                        try:
+                            raw.upload_mission(items)
+                            break
+                        except Exception:  # MAVSDK raises its MissionRaw result as an exception
+                            failures += 1
+                    else:
+                        pytest.fail(f"MAVSDK upload failed 4 times: {uav.mission_server.last_error}")
+                    got = raw.download_mission()
+                    assert [(g.seq, g.x, g.y, g.z) for g in got] == [(i.seq, i.x, i.y, i.z) for i in items]
+                print(f"MAVSDK/PX4: {ROUNDS} rounds, {failures} failed uploads, proxy {proxy.stats}")
+                assert proxy.stats.duplicated > 0 and proxy.stats.reordered > 0  # the faults did happen
+            finally:
+                sdk.destroy()
+    finally:
+        mavsdk.log_unsubscribe()
+        uav.stop()
