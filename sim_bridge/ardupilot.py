@@ -24,7 +24,13 @@ import math
 import struct
 
 from sim_bridge.mavlink_link import Sender, mavlink2
-from sim_bridge.mavlink_mission import AP_SILENT_COMMANDS, ArduPilotMissionServer, MissionItem
+from sim_bridge.mavlink_mission import (
+    AP_SILENT_COMMANDS,
+    ArduPilotMissionServer,
+    MissionItem,
+    ardupilot_stored,
+    ardupilot_validate,
+)
 from sim_bridge.vehicle import FlightMode, Param, SoftwareUav
 
 m2 = mavlink2
@@ -156,6 +162,18 @@ class ArduCopterUav(SoftwareUav):
             self._set_mode(FlightMode.HOLD)  # a go-to during a guided take-off ends the take-off, as in ModeGuided
         self._hold_target = (x, y, max(self.ground_z + 0.5, z))
         return True
+
+    def set_mission(self, items: list[MissionItem]) -> None:
+        """Install a mission directly, as an upload would store it: item 0 is home (kept, never
+        flown), each item checked and cut down to what ArduPilot keeps."""
+        for k, it in enumerate(items):
+            if it.seq != k:
+                raise ValueError(f"mission item {k} has seq {it.seq}")
+            if (res := ardupilot_validate(it, len(items))) != m2.MAV_MISSION_ACCEPTED:
+                raise ValueError(f"mission item {it.seq} rejected with MAV_MISSION_RESULT {res}")
+        with self._lock:
+            self.mission_server.items = tuple(ardupilot_stored(it) for it in items)
+            self._on_mission_changed(self.mission_server.items)
 
     @property
     def mission_items(self) -> tuple[MissionItem, ...]:
