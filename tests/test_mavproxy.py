@@ -186,3 +186,40 @@ def test_mavproxy_uploads_and_lists_the_mission_the_vehicle_holds(tmp_path, pers
         assert (round(float(home.group(3)) * 1e7), round(float(home.group(4)) * 1e7)) == (
             round(lat0 * 1e7), round(lon0 * 1e7),
         )  # fmt: skip
+
+
+@pytest.mark.skipif(MAVPROXY is None or importlib.util.find_spec("MAVProxy") is None, reason="MAVProxy not installed")
+def test_mavproxy_guided_flies_an_arducopter_there_both_ways(tmp_path) -> None:
+    """A pilot types `guided LAT LON ALT` into MAVProxy with an ArduCopter hovering in GUIDED:
+    the vehicle flies there, whether MAVProxy sends it as DO_REPOSITION (its default) or, with
+    `set guided_use_reposition 0`, as ArduPilot's guided mission item (current = 2); the stored
+    mission stays empty."""
+    from sim_bridge.ardupilot import GUIDED, ArduCopterUav
+
+    uav = ArduCopterUav(variant("small"), 1, port=32164, send_to_client=False, strict=True, speedup=20.0).start()
+    guided_items: list = []  # which of MAVProxy's two forms reached the mission server
+    go_to = uav.mission_server._guided
+    uav.mission_server._guided = lambda item: guided_items.append(item) or go_to(item)
+    session = MavproxySession(32164, tmp_path)
+    try:
+        assert uav.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED) == 0
+        assert uav.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+        assert uav.command(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, 20.0) == 0
+        assert wait_until(lambda: uav.state().agl_m > 19.5, 30)
+        session.wait_for(r"Detected vehicle 1:1 ", 30)
+        for setting, north_m in (("1", 60.0), ("0", 120.0)):
+            lat, lon, _ = uav.frame.to_wgs84(uav.home[0], uav.home[1] + north_m, 0.0)
+            session.send(f"set guided_use_reposition {setting}")
+            session.send(f"guided {lat:.7f} {lon:.7f} 40")
+
+            def there(north_m: float = north_m) -> bool:
+                s = uav.state()
+                off = math.hypot(s.x_m - uav.home[0], s.y_m - uav.home[1] - north_m)
+                return off < 1.0 and abs(s.agl_m - 40.0) < 0.5
+
+            assert wait_until(there, 30), (setting, uav.state(), session.lines[-10:])
+        assert len(guided_items) == 1  # the DO_REPOSITION did not come as an item, the second did
+        assert uav.mission_items == ()
+    finally:
+        session.close()
+        uav.stop()
