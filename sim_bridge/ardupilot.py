@@ -140,9 +140,10 @@ class ArduCopterUav(SoftwareUav):
     def _home_item(self) -> MissionItem:
         """Slot 0 as ArduPilot reports it: the home position, AMSL, as a plain waypoint."""
         lat, lon, alt = self.frame.to_wgs84(*self.home)
+        z = struct.unpack("<f", struct.pack("<f", round(alt * 100) / 100))[0]  # whole cm, sent as a float
         return MissionItem(
             0, m2.MAV_FRAME_GLOBAL, m2.MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
-            round(lat * 1e7), round(lon * 1e7), int(alt * 100) / 100,
+            round(lat * 1e7), round(lon * 1e7), z,
         )  # fmt: skip
 
     def _current_nav_index(self) -> int:

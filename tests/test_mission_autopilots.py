@@ -332,6 +332,7 @@ def test_mavsdk_uploads_downloads_and_flies_an_arducopter_mission_from_item_1() 
     from mavsdk.plugins.mission_raw import MissionItem as RawItem
     from mavsdk.plugins.mission_raw import MissionRaw
 
+    mavsdk.log_subscribe(lambda level, message, file, line: True)  # MAVSDK prints every debug line otherwise
     uav = ArduCopterUav(_mission(), 1, port=32174, client=("127.0.0.1", 32175), strict=True, speedup=20.0)
     sdk = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION))
     try:
@@ -365,6 +366,7 @@ def test_mavsdk_uploads_downloads_and_flies_an_arducopter_mission_from_item_1() 
         assert abs(uav.y - uav.frame.to_local(lat + 400_000 * 1e-7, lon)[1]) > 3000
     finally:
         sdk.destroy()
+        mavsdk.log_unsubscribe()
         uav.stop()
 
 

@@ -74,10 +74,11 @@ def test_missions_round_trip_through_a_duplicating_reordering_link(small, person
     """A pilot on a link that duplicates and reorders packets uploads six different 50-item
     missions one after another, downloading each back: every one completes within a few tries
     and the vehicle holds, and returns, exactly the plan that was sent (ArduCopter: with its
-    home in slot 0). Bounded: at most 4 tries per transfer, 120 s in all."""
+    home, 30.37 m above the mission origin, in slot 0). Bounded: at most 4 tries per transfer,
+    120 s in all."""
     ardupilot = personality is ArduCopterUav
     rng = random.Random(seed)
-    uav = personality(small, 1, port=vport, send_to_client=False, strict=True).start()
+    uav = personality(small, 1, port=vport, send_to_client=False, strict=True, ground_alt_m=30.37).start()
     try:
         with LossyProxy(pport, vport, dup=0.05, reorder=0.05, seed=seed) as proxy:
             client = MissionClient(pport)
