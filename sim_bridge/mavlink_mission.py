@@ -567,9 +567,11 @@ class ArduPilotMissionServer(MissionServer):
     * A MISSION_ITEM_INT with ``current`` = 2 is not a mission item but a guided go-to ("fly
       here", MAVProxy's ``guided``), accepted in GUIDED only.
 
-    Kept from the base class (unlike ArduPilot): the new mission replaces the old one only when
-    the last item has arrived. ArduPilot truncates its stored mission at MISSION_COUNT and
-    writes each item as it arrives, so there a failed upload leaves a partial mission.
+    * No all-or-nothing upload: ArduPilot truncates its stored mission at MISSION_COUNT and
+      writes each item as it arrives, so a failed, cancelled or abandoned upload leaves the new
+      items up to the failure followed by what is left of the old mission. Here the vehicle
+      takes that partial mission when the transfer ends (it flies the old one until then), so a
+      running AUTO mission never sees an item disappear under it.
     """
 
     def __init__(
@@ -592,6 +594,8 @@ class ArduPilotMissionServer(MissionServer):
         self._guided = guided
         self._running = running or (lambda: False)
         self._text = status or (lambda text: None)
+        #: ArduPilot's storage while an upload runs: truncated at MISSION_COUNT, written item by item.
+        self._storage: list[MissionItem] | None = None
 
     def download_items(self) -> tuple[MissionItem, ...]:
         """What a download returns: home in slot 0, then the stored items."""
@@ -600,6 +604,46 @@ class ArduPilotMissionServer(MissionServer):
         return (self._home(), *self.items[1:])
 
     # -- upload
+    def _on_mission_count(self, msg, sender: Sender) -> None:
+        before = self._upload
+        super()._on_mission_count(msg, sender)
+        up = self._upload
+        if up is not None and up is not before:  # a transfer (re)started: ArduPilot truncates now
+            kept = self._storage if self._storage is not None else list(self.items)
+            self._storage = kept[: up.count]
+        elif up is None and before is not None:  # the uploader started over with a count refused
+            self._take_partial()
+
+    def _store(self, item: MissionItem) -> None:
+        assert self._storage is not None
+        if item.seq < len(self._storage):
+            self._storage[item.seq] = item
+        else:
+            self._storage.append(item)
+
+    def _take_partial(self) -> None:
+        """The transfer ended without completing: the vehicle now holds what storage holds."""
+        if self._storage is None:
+            return
+        items, self._storage = tuple(self._storage), None
+        if items != self.items:
+            self.items = items
+            self._on_change(items)
+
+    def _fail(self, result: int, why: str) -> None:
+        super()._fail(result, why)
+        self._take_partial()
+
+    def _on_mission_ack(self, msg, sender: Sender) -> None:
+        had = self._upload
+        super()._on_mission_ack(msg, sender)
+        if had is not None and self._upload is None:
+            self._take_partial()
+
+    def _commit(self, items: tuple[MissionItem, ...], sender: Sender, mtype: int, last_seq: int = -1) -> None:
+        self._storage = None
+        super()._commit(items, sender, mtype, last_seq)
+
     def _request(self, up: _Upload) -> None:
         p = up.partner
         self._send(m2.MAVLink_mission_request_message(p.sysid, p.compid, up.next_seq, up.mission_type), p.address)
@@ -608,6 +652,7 @@ class ArduPilotMissionServer(MissionServer):
     def _timed_out(self, up: _Upload) -> None:
         self._text("Mission upload timeout")
         self._ack(up.partner, m2.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)
+        self._take_partial()
 
     def _on_mission_item_int(self, msg, sender: Sender) -> None:
         if msg.current == 2 and msg.mission_type == m2.MAV_MISSION_TYPE_MISSION:
@@ -631,6 +676,7 @@ class ArduPilotMissionServer(MissionServer):
             self._fail(result, f"item {msg.seq} (command {item.command}, frame {item.frame}) rejected: result {result}")
             return
         up.items.append(ardupilot_stored(item))
+        self._store(up.items[-1])
         if up.next_seq < up.count:
             self._request(up)
             return

@@ -270,6 +270,25 @@ def test_arducopter_requests_items_with_mission_request_and_shrugs_off_a_duplica
     assert ack is not None and ack.type == m2.MAV_MISSION_ERROR
 
 
+def test_a_failed_upload_leaves_px4_its_old_mission_and_arducopter_a_partial_one(px4, copter) -> None:
+    """The third item of a new 4-item plan is refused (a local frame): PX4 still holds the old
+    5-item plan, whole; ArduCopter, which truncated its mission to 4 at MISSION_COUNT and wrote
+    items as they came, holds home, the new item 1, then old items 2 and 3. A ground station
+    must download after a failed upload to ArduPilot to know what it will fly."""
+    for uav, c in (px4, copter):
+        old = [wp(k, uav, 10.0 * k) for k in range(5)]
+        assert c.upload(old) == m2.MAV_MISSION_ACCEPTED
+        new = [wp(k, uav, 100.0 + 10.0 * k) for k in range(4)]
+        new[2] = MissionItem(2, m2.MAV_FRAME_LOCAL_NED, m2.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, math.nan, 0, 0, 30.0)
+        assert c.upload(new) == m2.MAV_MISSION_UNSUPPORTED_FRAME
+        got = c.download()
+        if isinstance(uav, ArduCopterUav):
+            assert [it.x for it in got[1:]] == [new[1].x, old[2].x, old[3].x]  # x: latitude, degE7
+        else:
+            assert [it.x for it in got] == [it.x for it in old]
+        assert [(it.x, it.y, it.z) for it in uav.mission_items] == [(it.x, it.y, it.z) for it in got]
+
+
 def test_arducopter_refuses_downloads_and_clears_during_an_upload_then_cancels_it(copter) -> None:
     """While an upload runs, ArduCopter denies a download (MISSION_REQUEST_LIST: DENIED) and a
     clear (ERROR), re-asks for the missing item after 1 s, and gives the upload up after its
