@@ -566,7 +566,6 @@ class ArduPilotMissionServer(MissionServer):
       what the vehicle will fly, which is not always byte for byte what was sent.
     * A MISSION_ITEM_INT with ``current`` = 2 is not a mission item but a guided go-to ("fly
       here", MAVProxy's ``guided``), accepted in GUIDED only.
-
     * No all-or-nothing upload: ArduPilot truncates its stored mission at MISSION_COUNT and
       writes each item as it arrives, so a failed, cancelled or abandoned upload leaves the new
       items up to the failure followed by what is left of the old mission. Here the vehicle
