@@ -121,7 +121,30 @@ class ArduCopterUav(SoftwareUav):
                 default = p.high  # no separate speed limit to raise, unlike PX4's MPC_XY_VEL_MAX
             out.append(Param(name, f32, default / scale, p.low / scale, p.high / scale, p.doc))
         out.append(Param("SIM_SPEEDUP", f32, self.speedup, 0.01, 10000, "time warp of flight and energy"))
+        # GCS failsafe (ArduCopter/events.cpp failsafe_gcs_check): off by default; 1-4 and 6 return
+        # (no SmartRTL or DO_LAND_START here), 5 lands, 7 brakes. Only SYSID_MYGCS's heartbeats count.
+        out += [Param("FS_GCS_ENABLE", f32, 0, 0, 7, "GCS failsafe: 0 off, 1 RTL, 5 Land, 7 Brake"),
+                Param("FS_GCS_TIMEOUT", f32, 5, 2, 120, "GCS failsafe timeout, s"),
+                Param("SYSID_MYGCS", f32, 255, 1, 255, "system id of the GCS whose heartbeat counts")]  # fmt: skip
         return out
+
+    _DLL_LOST_TEXT, _DLL_BACK_TEXT, _DLL_ACTION_TEXT, _DLL_RESTORES = (
+        "GCS Failsafe",
+        "GCS Failsafe Cleared",
+        None,
+        False,
+    )
+
+    def _is_gcs_heartbeat(self, msg, sender) -> bool:
+        return sender.sysid == int(self._param_values["SYSID_MYGCS"])
+
+    def _dll_settings(self) -> tuple[bool, FlightMode | None, float]:
+        enable = int(self._param_values["FS_GCS_ENABLE"])
+        action = {0: None, 5: FlightMode.LAND, 7: FlightMode.HOLD}.get(enable, FlightMode.RTL)
+        return enable != 0, action, self._param_values["FS_GCS_TIMEOUT"]
+
+    def _dll_engage(self, action: FlightMode) -> None:
+        _ = self._set_copter_mode(17) if action == FlightMode.HOLD else self._set_mode(action)  # 17: BRAKE
 
     def _p(self, name: str) -> float:
         if name in _PARAM_MAP:

@@ -41,7 +41,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 from sim_bridge.airframe import Airframe, Capture
-from sim_bridge.mavlink_link import Address, MavlinkLink, Received, Sender, mavlink2
+from sim_bridge.mavlink_link import Address, MavlinkLink, Peer, Received, Sender, mavlink2
 from sim_bridge.mavlink_mission import GLOBAL_FRAMES, RELATIVE_FRAMES, MissionItem, MissionServer, mission_id
 from sim_bridge.mission import Mission
 
@@ -131,6 +131,46 @@ class Strict:
         if isinstance(strict, Strict):
             return strict
         return cls() if strict else cls(autopilot_speed=False, photos_on_command=False, one_client_per_port=False)
+
+
+#: A peer heard within this many seconds is active: a full table never evicts it for a newcomer
+#: (clients send a HEARTBEAT every second, so three missed ones make a peer idle).
+PEER_ACTIVE_S = 3.0
+
+
+class _PeerTableLink(MavlinkLink):
+    """The vehicle's MAVLink endpoint with a peer table that an address flood cannot take over.
+
+    With ``one_client`` (strict, PX4) nothing changes: the first client is the partner for good,
+    as PX4's UDP receiver never unsets ``_src_addr_initialized``; a silent partner keeps the port
+    and a second client is heard (its commands act) but never answered. Without it, the table of
+    answered clients is bounded at ``max_peers``; when it is full a newcomer takes the place of
+    the least recently heard peer only if that one has been idle ``PEER_ACTIVE_S``; otherwise the
+    newcomer is not added (``peers_refused``, one log line per link): it gets direct replies to its
+    requests but none of the streams, and the clients already there keep theirs. A flood of
+    spoofed source addresses therefore fills at most the free places and evicts no active client.
+    (This lives here, in the vehicle's own module, rather than in ``sim_bridge.mavlink_link``.)
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.peers_refused = 0
+
+    def _add_peer(self, addr: Address) -> Peer:
+        dynamic = [p for p in self._peers.values() if not p.static]
+        if len(dynamic) >= self.max_peers:
+            oldest = min(dynamic, key=lambda p: p.last_rx)
+            if self._clock() - oldest.last_rx <= PEER_ACTIVE_S:
+                self.peers_refused += 1
+                if self.peers_refused == 1:
+                    log.warning("uav %d: port %d serves %d active clients already: %s:%d gets replies only, "
+                                "no streams (counted in peers_refused)", self.sysid, self.address[1],
+                                self.max_peers, *addr)  # fmt: skip
+                return Peer(addr, self._encoder(), self._clock())  # not kept: nothing grows
+            del self._peers[oldest.address]
+        peer = Peer(addr, self._encoder(), self._clock())
+        self._peers[addr] = peer
+        return peer
 
 
 #: PX4's defaults (multicopter position control).
@@ -302,6 +342,12 @@ class SoftwareUav(Airframe):
         self._flew_since_arm = False
         self._offboard_sp: tuple[float, float, float] | None = None
         self._offboard_sp_wall = -math.inf
+        # Data-link-loss failsafe: like PX4 and ArduCopter it arms only once a GCS has been heard.
+        self._gcs_seen: float | None = None  # wall (monotonic) time of the last GCS heartbeat
+        self.data_link_lost = False
+        self._dll_engaged: FlightMode | None = None  # the mode the failsafe put the vehicle in
+        self._dll_prior: FlightMode | None = None  # ... and the one it left (a Hold returns to it)
+        self.dll_events = 0  # failsafes that changed the mode
         # Mission execution
         self.current_seq = 0
         self._mission_started = False
@@ -352,6 +398,7 @@ class SoftwareUav(Airframe):
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
+            "HEARTBEAT": self._on_heartbeat,
         }
 
     # ================================================================== lifecycle
@@ -364,8 +411,8 @@ class SoftwareUav(Airframe):
             for bind, client in self.instances:
                 try:
                     self._links.append(
-                        MavlinkLink(self.sysid, COMPID, bind, client, drop_rate=self.drop_rate, rng=self._rng,
-                                    one_client=self.strict.one_client_per_port, signing_key=self.signing_key)
+                        _PeerTableLink(self.sysid, COMPID, bind, client, drop_rate=self.drop_rate, rng=self._rng,
+                                       one_client=self.strict.one_client_per_port, signing_key=self.signing_key)
                     )  # fmt: skip
                 except OSError as exc:  # say which vehicle and which port: "address in use" alone helps nobody
                     for link in self._links:
@@ -586,6 +633,10 @@ class SoftwareUav(Airframe):
             Param("COM_DISARM_LAND", f32, 2.0, -1, 20, "auto-disarm after landing, simulated s (<0: off)"),
             Param("COM_DISARM_PRFLT", f32, 10.0, -1, 60, "auto-disarm when armed but not flying, wall s (<0: off)"),
             Param("COM_OF_LOSS_T", f32, 1.0, 0, 60, "offboard setpoint timeout before Hold, wall s"),
+            # PX4's data-link-loss failsafe (commander dataLinkCheck + failsafe.cpp): off by default;
+            # 5 Terminate and 6 Disarm are not simulated.
+            Param("NAV_DLL_ACT", i32, 0, 0, 3, "GCS link loss action: 0 off, 1 Hold, 2 Return, 3 Land"),
+            Param("COM_DL_LOSS_T", i32, 10, 5, 300, "no GCS heartbeat this long = data link lost, wall s"),
             Param("SIM_SPEEDUP", f32, self.speedup, 0.01, 10000, "time warp of flight and energy (not of links)"),
         ]
 
@@ -808,6 +859,60 @@ class SoftwareUav(Airframe):
             return None
         x, y, _ = self.frame.to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7)
         return x, y, max(self.ground_z, z)
+
+    # ================================================================== data-link-loss failsafe
+    #: STATUSTEXTs of the failsafe, PX4's words (commander's dataLinkCheck).
+    _DLL_LOST_TEXT = "Connection to ground station lost"
+    _DLL_BACK_TEXT = "GCS connection regained"
+    _DLL_ACTION_TEXT: str | None = "Failsafe activated: {mode}"  # then the mode change, in the HEARTBEAT
+    _DLL_RESTORES = True  # a Hold failsafe gives the vehicle back its mode when the link returns (PX4)
+
+    def _is_gcs_heartbeat(self, msg, sender: Sender) -> bool:
+        """Does this HEARTBEAT keep the data link alive? PX4 counts a heartbeat of type GCS from
+        another system, on any of its links (MAVSDK and our planner send MAV_TYPE_GCS; the
+        telemetry bridge says it is an onboard controller, so it does not count)."""
+        return msg.type == m2.MAV_TYPE_GCS and sender.sysid != self.sysid
+
+    def _dll_settings(self) -> tuple[bool, FlightMode | None, float]:
+        """(check the link at all, the action or None, timeout in wall seconds): NAV_DLL_ACT,
+        COM_DL_LOSS_T. PX4 says the link is lost even with the action off."""
+        action = {1: FlightMode.HOLD, 2: FlightMode.RTL, 3: FlightMode.LAND}.get(int(self._p("NAV_DLL_ACT")))
+        return True, action, self._p("COM_DL_LOSS_T")
+
+    def _dll_engage(self, action: FlightMode) -> None:
+        self._set_mode(action)
+
+    def _on_heartbeat(self, msg, sender: Sender) -> None:
+        if not self._is_gcs_heartbeat(msg, sender):
+            return
+        self._gcs_seen = time.monotonic()
+        if self.data_link_lost:
+            self.data_link_lost = False
+            self._status(m2.MAV_SEVERITY_INFO, self._DLL_BACK_TEXT)
+            # PX4: a Hold failsafe clears with its condition and the vehicle goes back to the mode
+            # it was in, unless someone changed the mode meanwhile; Return and Land stay until a
+            # mode change or disarm (ArduCopter's failsafes all stay).
+            if self._dll_engaged == FlightMode.HOLD and self.mode == FlightMode.HOLD and self._DLL_RESTORES:
+                prior = self._dll_prior
+                if prior is not None and prior != FlightMode.HOLD:
+                    self._set_mode(prior)
+            self._dll_engaged = self._dll_prior = None
+
+    def _check_data_link(self, now: float) -> None:
+        """The failsafe itself, on the wall clock (a link timer, not warped)."""
+        check, action, timeout = self._dll_settings()
+        if not check or self._gcs_seen is None or self.data_link_lost or now - self._gcs_seen <= timeout:
+            return
+        self.data_link_lost = True
+        self._status(m2.MAV_SEVERITY_WARNING, self._DLL_LOST_TEXT)
+        # Only an armed vehicle in the air acts; a landing goes on (PX4 ignores the loss in Land).
+        if action is None or not self.armed or self.on_ground or self.mode in (FlightMode.LAND, action):
+            return
+        self._dll_prior, self._dll_engaged = self.mode, action
+        self.dll_events += 1
+        if self._DLL_ACTION_TEXT is not None:
+            self._status(m2.MAV_SEVERITY_WARNING, self._DLL_ACTION_TEXT.format(mode=action.name.lower()))
+        self._dll_engage(action)
 
     def _on_ping(self, msg, sender: Sender) -> None:
         if msg.target_system == 0 and msg.target_component == 0:  # a request (a reply would carry our id)
@@ -1269,6 +1374,7 @@ class SoftwareUav(Airframe):
 
     # ================================================================== wall-clock timers and streams
     def _wall_timers(self, now: float) -> None:
+        self._check_data_link(now)
         if self.strict.photos_on_command and now >= self._camera_hb_due:
             hb = self._enc.heartbeat_encode(m2.MAV_TYPE_CAMERA, m2.MAV_AUTOPILOT_INVALID, 0, 0, m2.MAV_STATE_ACTIVE, 3)
             self._send_to(hb, None, compid=CAMERA_COMPID)  # the camera announces itself, as a MAVLink camera does
