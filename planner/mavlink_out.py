@@ -31,6 +31,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 from pymavlink import mavutil
 
 from sim_bridge.mavlink_link import setup_signing
+from sim_bridge.telemetry_bridge import mode_name
 
 log = logging.getLogger(__name__)
 mav = mavutil.mavlink
@@ -50,10 +51,14 @@ class Dialect:
     takeoff_above_home: bool
     #: The return altitude parameter above home and its unit per metre.
     return_alt_param: tuple[str, float]
+    #: The modes (sim_bridge.telemetry_bridge.mode_name) the service flies a vehicle in: one seen
+    #: in any other mode was switched by a pilot or a failsafe, and is left alone.
+    flown_modes: frozenset[str] = frozenset()
 
 
-PX4 = Dialect("px4", None, False, ("RTL_RETURN_ALT", 1.0))
-ARDUCOPTER = Dialect("arducopter", (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 0.0), True, ("RTL_ALT", 100.0))
+PX4 = Dialect("px4", None, False, ("RTL_RETURN_ALT", 1.0), frozenset({"takeoff", "hold", "mission"}))
+ARDUCOPTER = Dialect("arducopter", (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 0.0), True, ("RTL_ALT", 100.0),
+                     frozenset({"guided", "auto"}))  # fmt: skip
 DIALECTS = {mav.MAV_AUTOPILOT_PX4: PX4, mav.MAV_AUTOPILOT_ARDUPILOTMEGA: ARDUCOPTER}
 
 
@@ -103,6 +108,9 @@ class VehicleLink:
         self._pending_goto: _Cmd | None = None
         self._goto_lock = threading.Lock()
         self._stop = threading.Event()
+        #: Set when a pilot or a failsafe has the vehicle: no guided target goes out any more, not
+        #: even the retry of one sent before (a late DO_REPOSITION would switch its mode back).
+        self.hands_off = threading.Event()
         self._thread: threading.Thread | None = None
         self._conn = None
         self.latencies: list[float] = []  # input arrival -> first transmission of a guided target (s)
@@ -111,6 +119,8 @@ class VehicleLink:
         self.home_amsl_m: float | None = None  # HOME_POSITION altitude: heights are flown relative to it
         self.home_seen = threading.Event()
         self.autopilot: int | None = None  # HEARTBEAT autopilot field: picks the dialect
+        self.mode = "unknown"  # the vehicle's mode from its last HEARTBEAT (telemetry_bridge.mode_name)
+        self.mode_seen = 0.0  # monotonic time of that HEARTBEAT
         self.identified = threading.Event()  # set at the first autopilot HEARTBEAT
         # How the cells get photographed: "distance" (DO_SET_CAM_TRIGG_DIST, re-armed at each target
         # so the trigger counts from the cell centre the vehicle is at), "single" (IMAGE_START_CAPTURE
@@ -178,6 +188,8 @@ class VehicleLink:
             return
         if msg.get_type() == "HEARTBEAT" and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
             self.autopilot = int(msg.autopilot)
+            self.mode = mode_name(msg.autopilot, msg.base_mode, msg.custom_mode)
+            self.mode_seen = time.monotonic()
             self.identified.set()
         elif msg.get_type() == "HOME_POSITION":
             alt = msg.altitude / 1e3
@@ -283,11 +295,20 @@ class VehicleLink:
             trigger_m=trigger_m,
             capture_here=capture_here,
         )
+        if self.hands_off.is_set():
+            self.stats["goto_hands_off"] += 1
+            return
         with self._goto_lock:
             if self._pending_goto is not None:
                 self.stats["goto_superseded"] += 1
             self._pending_goto = cmd
         self._queue.put(None)  # wake the link thread now
+
+    def let_go(self) -> None:
+        """Stop steering the vehicle (someone else flies it): drop the pending target, stop retrying."""
+        self.hands_off.set()
+        with self._goto_lock:
+            self._pending_goto = None
 
     # -- the link thread
     def _send(self, cmd: _Cmd) -> None:
@@ -382,6 +403,9 @@ class VehicleLink:
         if cmd.param_id is not None:
             self._finish(cmd, self._param_set(cmd))
             return
+        if cmd.name == "goto" and self.hands_off.is_set():
+            self._cancel(cmd)
+            return
         if cmd.name == "goto":
             self._before_target(cmd)
         if cmd.name == "goto" and self.steering == "mission":
@@ -391,6 +415,9 @@ class VehicleLink:
             return
         result = None
         for attempt in range(self.retries + 1):
+            if cmd.name == "goto" and self.hands_off.is_set():
+                self._cancel(cmd)
+                return
             if attempt:
                 self.stats["retries"] += 1
             self._send(cmd)
@@ -410,6 +437,12 @@ class VehicleLink:
             self.steering = "mission"
             result = self._goto_by_mission(cmd)
         self._finish(cmd, result)
+
+    def _cancel(self, cmd: _Cmd) -> None:
+        """A target dropped because the vehicle is no longer ours to steer (counted, not an error)."""
+        self.stats[f"{cmd.name}_cancelled"] += 1
+        if cmd.done is not None:
+            cmd.done.set()
 
     def _finish(self, cmd: _Cmd, result: int | None) -> None:
         cmd.result = result

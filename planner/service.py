@@ -97,6 +97,8 @@ class Summary:
     max_rss_mb: float = 0.0
     separation: str = ""  # the simulator's minimum separation line, where one measured it (demo)
     fallback_slots: int = 0  # slots the fallback planner decided because the planner made no progress
+    #: Vehicles the service stopped commanding and flew around: sysid -> why ("hold -> posctl", a refusal).
+    released: dict[int, str] = field(default_factory=dict)
 
     def text(self) -> str:
         t = f"T = {self.completion_slot} slots" if self.success else "thresholds NOT met"
@@ -113,6 +115,9 @@ class Summary:
             lines.append(f"lost vehicles: {self.lost_vehicles}")
         if self.users_left:
             lines.append(f"users that left (not served): {self.users_left}")
+        if self.released:
+            lines.append("not commanded, flown around: " + ", ".join(f"vehicle {s} ({why})" for s, why in
+                                                                   sorted(self.released.items())))  # fmt: skip
         if self.refused_inputs:
             lines.append("refused inputs: " + ", ".join(f"{k} {v}" for k, v in sorted(self.refused_inputs.items())))
         if self.fallback_slots:
@@ -169,6 +174,8 @@ class PlannerService:
         self._none_reachable_since: float | None = None
         self._token = self._rival_sub = None  # the planner's liveliness token, and its watch on rivals
         self._disputed: set[int] = set()  # claimed completion slots already logged as disputed
+        self._launched = False  # preflight is over: a vehicle out of its flown modes was switched by someone
+        self._flown_mode: dict[int, str] = {}  # per vehicle: the last mission mode it was seen in
 
     # ------------------------------------------------------------------ helpers
     def _once(self, kind: str, text: str) -> None:
@@ -205,6 +212,37 @@ class PlannerService:
                 self._send_home([s], f"given up after {self.opt.vehicle_giveup_s:.0f} s without telemetry")
         reachable = any(u.reachable for u in st.uavs.values())
         self._none_reachable_since = None if reachable else (self._none_reachable_since or now)
+        self._check_modes()
+
+    def _vehicle_mode(self, sysid: int) -> str:
+        """The vehicle's mode: from its own HEARTBEAT on the command link while that is fresh,
+        else from the bridge's telemetry (the same HEARTBEAT, relayed)."""
+        link = self.links[sysid]
+        if link.mode != "unknown" and time.monotonic() - link.mode_seen < self.opt.telemetry_timeout_s:
+            return link.mode
+        return self.state.uavs[sysid].mode
+
+    def _check_modes(self) -> None:
+        """A vehicle in the air that leaves the modes the service flies it in (HEARTBEAT custom_mode:
+        a pilot took it to Position or Loiter, a failsafe to Hold, Return or Land) is no longer
+        commanded: one line, its cell keeps blocking while it flies, the others go on. The service
+        never switches it back (that would fight the pilot)."""
+        if not self._launched:
+            return
+        for s, u in self.state.uavs.items():
+            if u.released or s in self.rtl or not u.reachable or not u.airborne:
+                continue
+            mode, flown = self._vehicle_mode(s), self.links[s].dialect.flown_modes
+            if mode == "unknown" or mode in flown:
+                self._flown_mode[s] = mode
+                continue
+            was = self._flown_mode.get(s, "its mission mode")
+            log.warning("vehicle %d left %s for %s (pilot or failsafe): no longer commanded, planned around",
+                        s, was, mode)  # fmt: skip
+            self.state.release(s, f"{was} -> {mode}")
+            self.links[s].let_go()  # not even a retry of the last target
+            self.links[s].camera = "off"  # no more photos commanded either
+            self.store.event("released", f"{s} {was}->{mode}")
 
     def _apply(self, kind: str, msg) -> None:
         """One decoded input into the state (the loop's thread)."""
@@ -336,7 +374,8 @@ class PlannerService:
         for k, s in enumerate(ground):  # staggered: the next one waits until this one has climbed
             # Each waits over its launch spot on its own layer until its first target (the lowest
             # layer is the mission height): movers leaving the launch cell pass the others apart.
-            self._launch(s, self.flight_amsl[s] + airspace.launch_layer(st.uavs[s].index))
+            if not self._launch(s, self.flight_amsl[s] + airspace.launch_layer(st.uavs[s].index)):
+                continue  # it refused: nothing to wait for
             if k + 1 < len(ground):
                 u = st.uavs[s]
                 self._wait(lambda u=u: u.rel_alt >= airspace.STAGGER_ALT_M or not u.alive, STAGGER_TIMEOUT_S)
@@ -346,9 +385,10 @@ class PlannerService:
             return u.rel_alt >= (h + airspace.launch_layer(u.index) - 1.0 if u.sysid in launched else 0.9 * h)
 
         self._wait(
-            lambda: all(up(u) for u in st.uavs.values() if u.reachable and u.sysid not in self.rtl),
+            lambda: all(up(u) for u in st.uavs.values() if u.reachable and u.sysid not in self.rtl and not u.released),
             self.opt.preflight_timeout_s,
         )
+        self._launched = True
 
     def _read_homes(self, timeout_s: float = 3.0) -> None:
         """Each vehicle's home altitude (HOME_POSITION): every height is commanded relative to it,
@@ -368,22 +408,35 @@ class PlannerService:
                             "altitude (%g m)", s, self.mission.uav.altitude_m, origin)  # fmt: skip
             self.flight_amsl[s] = (origin if home is None else home) + self.mission.uav.altitude_m
 
-    def _launch(self, sysid: int, alt: float) -> None:
+    def _launch(self, sysid: int, alt: float) -> bool:
         """Arm and take off to ``alt`` (AMSL) the way the vehicle's autopilot wants it (its dialect,
-        from the HEARTBEAT: ArduCopter takes off in GUIDED, to an altitude above home)."""
+        from the HEARTBEAT: ArduCopter takes off in GUIDED, to an altitude above home).
+
+        A vehicle that refuses (a COMMAND_ACK other than ACCEPTED: its mode change, arming or the
+        take-off denied) never leaves its mode: one line, it is not flown, the mission goes on with
+        the others; False. Silence is not a refusal (a lossy link loses ACKs): the next step is tried.
+        """
         link = self.links[sysid]
         dialect = link.dialect
         log.info("vehicle %d: %s", sysid, dialect.name)
-        if (
-            dialect.guided_mode is not None
-            and link.command("guided", mav.MAV_CMD_DO_SET_MODE, *dialect.guided_mode) != 0
-        ):
-            log.warning("vehicle %d did not enter its guided mode: it may refuse take-off and targets", sysid)
-        if link.arm() != 0:
-            log.warning("vehicle %d refused or did not answer arming", sysid)
         home = self.flight_amsl[sysid] - self.mission.uav.altitude_m
-        if link.takeoff(alt - home if dialect.takeoff_above_home else alt) != 0:
-            log.warning("vehicle %d refused or did not answer take-off", sysid)
+        steps = [("arming", link.arm), ("take-off", lambda: link.takeoff(alt - home if dialect.takeoff_above_home
+                                                                         else alt))]  # fmt: skip
+        if dialect.guided_mode is not None:
+            steps.insert(
+                0, ("guided mode", lambda: link.command("guided", mav.MAV_CMD_DO_SET_MODE, *dialect.guided_mode))
+            )
+        for what, send in steps:
+            result = send()
+            if result is None:
+                log.warning("vehicle %d did not answer %s", sysid, what)
+            elif result != mav.MAV_RESULT_ACCEPTED:
+                why = f"refused {what} (MAV_RESULT {result})"
+                log.warning("vehicle %d %s: it never left its mode; not flown, the mission goes on without it",
+                            sysid, why)  # fmt: skip
+                self.state.release(sysid, why)
+                self.store.event("released", f"{sysid} {why}")
+                return False
         if link.set_speed(self.mission.uav.speed_mps) != 0:  # every guided target carries it too
             log.warning("vehicle %d refused or did not answer DO_CHANGE_SPEED", sysid)
         self._start_camera(sysid)
@@ -392,6 +445,7 @@ class PlannerService:
         name, unit = dialect.return_alt_param
         if link.set_param(name, layer * unit) != 0:
             log.warning("vehicle %d did not take %s %g: it returns at its own altitude", sysid, name, layer * unit)
+        return True
 
     def _start_camera(self, sysid: int) -> None:
         """Real autopilots photograph only when told: distance triggering at the cell size puts a
@@ -472,7 +526,7 @@ class PlannerService:
         """One decision: state -> observation -> policy -> masked actions -> waypoints -> MAVLink."""
         st = self.state
         for s in st.sysids:
-            if s not in self.rtl and st.uavs[s].reachable and self._needs_home(s):
+            if s not in self.rtl and st.uavs[s].reachable and not st.uavs[s].released and self._needs_home(s):
                 self._send_home([s], "energy for the way back")
         fs, can_fly, blocking = st.fleet_state()
         homeward = np.array([s in self.rtl for s in st.sysids])[None]
@@ -536,7 +590,7 @@ class PlannerService:
         moves = []
         for m, s in enumerate(st.sysids):
             u = st.uavs[s]
-            if not u.alive or u.lost or s in self.rtl:
+            if not u.alive or u.lost or s in self.rtl or u.released:
                 continue
             start = self.points.get(s, (u.x, u.y))
             if not all(math.isfinite(v) for v in start):
@@ -637,7 +691,7 @@ class PlannerService:
                 self.store.save_slot(slot, self.state, None, self.rtl)
                 self.store.mark_completed(self.completion_slot)
                 break
-            flying = [s for s in self.state.sysids if s not in self.rtl]
+            flying = [s for s in self.state.sysids if s not in self.rtl and not self.state.uavs[s].released]
             if not flying or slot >= max_slots:
                 log.warning("stopping at slot %d: %s", slot, "no vehicle left" if not flying else "slot limit")
                 break
@@ -659,7 +713,7 @@ class PlannerService:
         # Every vehicle ever heard, the silent ones too (the MAVLink link may still reach a
         # vehicle whose telemetry path, bridge or zenoh, is what failed): those we see first, in
         # landing order; a silent one gets its RTL when its turn comes (it cannot be watched).
-        self._come_home([s for s, u in self.state.uavs.items() if u.alive], why)
+        self._come_home([s for s, u in self.state.uavs.items() if u.alive and not u.released], why)
         self._publish_status(slot)
         return self.summary(slot)
 
@@ -671,7 +725,10 @@ class PlannerService:
     def wait_landed(self) -> bool:
         st = self.state
         return self._wait(
-            lambda: self._next_home() and all(u.landed == "on_ground" for u in st.uavs.values() if u.reachable),
+            lambda: (
+                self._next_home()
+                and all(u.landed == "on_ground" for u in st.uavs.values() if u.reachable and not u.released)
+            ),
             self.opt.land_timeout_s * max(1, len(self._homecoming)),
         )
 
@@ -709,4 +766,5 @@ class PlannerService:
             end_to_end_ms_p99=float(np.percentile(e2e, 99)),
             max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             fallback_slots=0 if self._guard is None else int(self._guard.slots[0]),
+            released={s: u.released for s, u in st.uavs.items() if u.released},
         )

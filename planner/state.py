@@ -52,6 +52,9 @@ class UavTrack:
     link_lost: bool = False  # no telemetry for a while: planned around, reinstated when it returns
     link_lost_since: float = 0.0  # monotonic time its link was lost
     departed: bool = False
+    #: Why the service no longer commands it ("" while it does): it left the mission's mode (a
+    #: pilot or a failsafe switched it), or it refused to launch. Planned around, never fought.
+    released: str = ""
 
     @property
     def reachable(self) -> bool:
@@ -206,7 +209,14 @@ class MissionState:
 
     def flying(self) -> np.ndarray:
         """(M,) the policy may command this UAV: its telemetry flows, airborne, over the grid."""
-        return np.array([u.reachable and u.airborne and u.cell is not None for u in self._ordered()])
+        return np.array([u.reachable and u.airborne and u.cell is not None and not u.released for u in self._ordered()])
+
+    def release(self, sysid: int, why: str) -> None:
+        """Stop commanding a vehicle (a pilot or a failsafe has it): plan from where it reports
+        itself, not from where it was sent."""
+        with self._lock:
+            self.uavs[sysid].released = why
+            self.commanded.pop(sysid, None)
 
     def _ordered(self) -> list[UavTrack]:
         return [self.uavs[s] for s in self.sysids]
@@ -242,7 +252,13 @@ class MissionState:
             departed = np.array(
                 [u.departed or (c is not None and c != self.launch) for u, c in zip(uavs, cells, strict=True)]
             )[None]
-            blocking = departed & np.array([c is not None for c in cells])[None]
+            # A released vehicle blocks its cell while it is airborne (nobody knows where it goes next).
+            blocking = (
+                departed
+                & np.array(
+                    [c is not None and (not u.released or u.airborne) for u, c in zip(uavs, cells, strict=True)]
+                )[None]
+            )
             captured = self.captured.copy()
             for u, c in zip(uavs, cells, strict=True):
                 if c is not None and c == self.commanded.get(u.sysid) and u.reachable:

@@ -1,0 +1,171 @@
+"""Served missions where a vehicle stops being the service's: a pilot takes it, a failsafe takes
+it, or it never leaves the ground. What the operator sees: one line per vehicle, that vehicle left
+alone (never switched back), flown around, and the mission carried on by the others.
+
+Each test serves the `small` mission in this process against a strict :class:`SimulatedWorld`
+(PX4-like vehicles on loopback). Ports: MAVLink 31300-31399 (vehicles' clients and extra
+instances 31350-31399 and 32300-32499), zenoh 31500-31509.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+
+import pytest
+from conftest import wait_until
+
+from planner.service import PlannerService, ServiceOptions, Summary
+from planner.store import Store
+from policies import checkpoint
+from sim_bridge.bus import Keys, open_session
+from sim_bridge.mavlink_link import mavlink2 as m2
+from sim_bridge.simulator import SimulatedWorld
+from sim_bridge.vehicle import FlightMode, SoftwareUav
+
+
+@pytest.fixture(autouse=True)
+def _own_instance_ports(monkeypatch) -> None:
+    """Strict vehicles get PX4's GCS and onboard instances at PX4's offsets from the API port
+    (+3990, -300): here they move to +1000 and +1100, inside this module's port range."""
+    ports = staticmethod(lambda strict, base: {"base_gcs_port": base + 1000, "base_onboard_port": base + 1100})
+    monkeypatch.setattr(SimulatedWorld, "_instance_ports", ports)
+
+
+def _world(mission, base: int, zport: int, speedup: float, seed: int) -> SimulatedWorld:
+    return SimulatedWorld(mission, speedup=speedup, seed=seed, base_port=base, base_client_port=base + 50,
+                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
+
+
+def _serve(mission, base: int, zport: int, tmp_path, during: Callable[[PlannerService], None] | None = None,
+           timeout: float = 120.0) -> tuple[PlannerService, Summary]:  # fmt: skip
+    """The service with the shipped policy, flying the world's vehicles to the end; ``during``
+    runs in this thread while the mission flies (the pilot, the radio cut)."""
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+    result: dict = {}
+    with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+        vehicles = {i + 1: f"udpout:127.0.0.1:{base + i}" for i in range(mission.uav.count)}
+        store = Store(tmp_path / "m.sqlite", mission)
+        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30),
+                             keys=Keys(mission.mission.name))  # fmt: skip
+        svc.start()
+        t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
+        t.start()
+        try:
+            if during is not None:
+                during(svc)
+            t.join(timeout=timeout)
+            svc.wait_landed()
+        finally:
+            svc.stop_event.set()
+            t.join(timeout=10)
+            svc.close()
+            store.close()
+    assert "s" in result, "the service did not finish"
+    return svc, result["s"]
+
+
+def _lines(caplog, text: str) -> list[str]:
+    return [r.getMessage() for r in caplog.records if text in r.getMessage()]
+
+
+def test_a_pilot_who_takes_a_vehicle_keeps_it_and_the_mission_goes_on(small, tmp_path, caplog) -> None:
+    """At slot 3 the pilot of UAV 2 flips its RC mode switch to Position. The operator reads one
+    line, 'vehicle 2 left hold for posctl (pilot or failsafe): no longer commanded, planned
+    around'; UAV 2 stays in Position for the rest of the flight (the service neither re-commands
+    its mode nor sends it home), its cell keeps blocking while it hovers, UAV 1 completes the
+    mission alone without coming close to it, and the summary names UAV 2."""
+    base, zport = 31300, 31500
+    sim = _world(small, base, zport, speedup=10, seed=11)
+    pilot_took: list[float] = []
+
+    def pilot(svc: PlannerService) -> None:
+        assert wait_until(lambda: svc.last_slot >= 3, 60.0)
+        uav2 = sim.fleet[1]
+        assert uav2.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0) == 0  # POSCTL
+        pilot_took.append(time.monotonic())
+        assert wait_until(lambda: svc.state.uavs[2].released, 5.0)
+        _, can_fly, blocking = svc.state.fleet_state()
+        assert not can_fly[0, 1] and blocking[0, 1]
+
+    with caplog.at_level(logging.INFO, logger="planner"), sim:
+        _, s = _serve(small, base, zport, tmp_path, during=pilot)
+        assert sim.fleet[1].mode == FlightMode.POSCTL and sim.fleet[1].state().in_air  # still the pilot's
+        separation = sim.separation
+    lines = _lines(caplog, "vehicle 2 left")
+    assert lines == ["vehicle 2 left hold for posctl (pilot or failsafe): no longer commanded, planned around"]
+    assert not _lines(caplog, "vehicle 1 left")
+    assert s.success, s.text()
+    assert s.released == {2: "hold -> posctl"} and "vehicle 2 (hold -> posctl)" in s.text()
+    assert separation.violations == 0, separation.first_breaches
+    assert not any("vehicle 2: return to launch" in m for m in _lines(caplog, "return to launch"))
+
+
+def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_path, caplog) -> None:
+    """UAV 2 is set up as a user should (NAV_DLL_ACT 2, COM_DL_LOSS_T 5 s). At slot 2 the
+    planner's radio to it is cut (its telemetry still reaches the service through the companion
+    link): 5 s later the vehicle's failsafe returns it; the service logs 'vehicle 2 left hold for
+    rtl', stops commanding it and carries on with UAV 1. When the radio comes back the service
+    does not take UAV 2 back out of its return: it lands at home in RTL."""
+    base, zport = 31310, 31501
+    sim = _world(small, base, zport, speedup=3, seed=12)
+    uav2 = sim.fleet[1]
+    uav2.set_param("NAV_DLL_ACT", 2)
+    uav2.set_param("COM_DL_LOSS_T", 5)
+    cut_at: list[float] = []
+
+    def radio_cut(svc: PlannerService) -> None:
+        assert wait_until(lambda: svc.last_slot >= 2, 60.0)
+        uav2._link.drop_rate = 0.999999  # the API link (the planner's) loses everything, both ways
+        cut_at.append(time.monotonic())
+        assert wait_until(lambda: uav2.mode == FlightMode.RTL, 10.0)
+        assert time.monotonic() - cut_at[0] >= 4.0  # COM_DL_LOSS_T after the last heartbeat heard
+        assert wait_until(lambda: svc.state.uavs[2].released, 10.0)
+        uav2._link.drop_rate = 0.0  # the radio is back
+
+    with caplog.at_level(logging.INFO, logger="planner"), sim:
+        svc, s = _serve(small, base, zport, tmp_path, during=radio_cut)
+        assert wait_until(lambda: not uav2.state().in_air, 60.0)
+        assert uav2.mode == FlightMode.RTL and uav2.dll_events == 1
+        home = uav2.home
+        assert math.hypot(uav2.x - home[0], uav2.y - home[1]) < 1.0
+    assert _lines(caplog, "vehicle 2 left") == [
+        "vehicle 2 left hold for rtl (pilot or failsafe): no longer commanded, planned around"
+    ]
+    assert s.released == {2: "hold -> rtl"}
+    assert svc.state.uavs[1].released == "" and svc.links[1].stats["goto_ok"] > svc.links[2].stats["goto_ok"]
+    assert s.success, s.text()
+
+
+def test_a_vehicle_that_refuses_take_off_is_flown_around_at_once(small, tmp_path, caplog, monkeypatch) -> None:
+    """UAV 2 denies NAV_TAKEOFF (a pre-arm check, a switch): one line 'vehicle 2 refused take-off
+    (MAV_RESULT 2): it never left its mode; not flown, the mission goes on without it', no wait
+    for it to climb, UAV 1 flies the mission to both thresholds, UAV 2 is never sent home (it
+    never left), and the summary names it."""
+    real = SoftwareUav._cmd_takeoff
+    monkeypatch.setattr(
+        SoftwareUav, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_DENIED if self.sysid == 2 else real(self, z)
+    )
+    base, zport = 31320, 31502
+    sim = _world(small, base, zport, speedup=25, seed=13)
+    started = time.monotonic()
+    first_slot: list[float] = []
+
+    def watch(svc: PlannerService) -> None:
+        assert wait_until(lambda: svc.last_slot >= 1, 60.0)
+        first_slot.append(time.monotonic())
+
+    with caplog.at_level(logging.INFO, logger="planner"), sim:
+        _, s = _serve(small, base, zport, tmp_path, during=watch)
+        assert not sim.fleet[1].state().in_air
+    refusals = [m for m in _lines(caplog, "vehicle 2") if "refused" in m or "did not" in m]
+    assert refusals == [
+        "vehicle 2 refused take-off (MAV_RESULT 2): it never left its mode; not flown, the mission goes on without it"
+    ]
+    assert first_slot[0] - started < 20.0  # not the 60 s preflight timeout
+    assert s.success, s.text()
+    assert s.released == {2: "refused take-off (MAV_RESULT 2)"}
+    assert not _lines(caplog, "vehicle 2: return to launch")
