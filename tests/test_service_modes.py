@@ -35,9 +35,9 @@ def _own_instance_ports(monkeypatch) -> None:
     monkeypatch.setattr(SimulatedWorld, "_instance_ports", ports)
 
 
-def _world(mission, base: int, zport: int, speedup: float, seed: int) -> SimulatedWorld:
+def _world(mission, base: int, zport: int, speedup: float, seed: int, **kw) -> SimulatedWorld:
     return SimulatedWorld(mission, speedup=speedup, seed=seed, base_port=base, base_client_port=base + 50,
-                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
+                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0, **kw)  # fmt: skip
 
 
 def _serve(mission, base: int, zport: int, tmp_path, during: Callable[[PlannerService], None] | None = None,
@@ -150,7 +150,9 @@ def test_a_vehicle_that_refuses_take_off_is_flown_around_at_once(small, tmp_path
         SoftwareUav, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_DENIED if self.sysid == 2 else real(self, z)
     )
     base, zport = 31320, 31502
-    sim = _world(small, base, zport, speedup=25, seed=13)
+    # The simulator starts its slot clock when the whole fleet is up, or start_timeout_s after the
+    # first take-off: with one vehicle on the ground for good, that timeout is what starts it.
+    sim = _world(small, base, zport, speedup=25, seed=13, start_timeout_s=2.0)
     started = time.monotonic()
     first_slot: list[float] = []
 
