@@ -128,20 +128,16 @@ class ArduCopterUav(SoftwareUav):
                 Param("SYSID_MYGCS", f32, 255, 1, 255, "system id of the GCS whose heartbeat counts")]  # fmt: skip
         return out
 
-    _DLL_LOST_TEXT, _DLL_BACK_TEXT, _DLL_ACTION_TEXT, _DLL_RESTORES = (
-        "GCS Failsafe",
-        "GCS Failsafe Cleared",
-        None,
-        False,
-    )
+    _DLL_LOST_TEXT, _DLL_BACK_TEXT, _DLL_RESTORES = "GCS Failsafe", "GCS Failsafe Cleared", False
+    _DLL_DELAY_TEXT = _DLL_ACTION_TEXT = None  # no delay: the mode changes at once
 
     def _is_gcs_heartbeat(self, msg, sender) -> bool:
         return sender.sysid == int(self._param_values["SYSID_MYGCS"])
 
-    def _dll_settings(self) -> tuple[bool, FlightMode | None, float]:
+    def _dll_settings(self) -> tuple[bool, FlightMode | None, float, float]:
         enable = int(self._param_values["FS_GCS_ENABLE"])
         action = {0: None, 5: FlightMode.LAND, 7: FlightMode.HOLD}.get(enable, FlightMode.RTL)
-        return enable != 0, action, self._param_values["FS_GCS_TIMEOUT"]
+        return enable != 0, action, self._param_values["FS_GCS_TIMEOUT"], 0.0
 
     def _dll_engage(self, action: FlightMode) -> None:
         _ = self._set_copter_mode(17) if action == FlightMode.HOLD else self._set_mode(action)  # 17: BRAKE

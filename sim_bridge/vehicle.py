@@ -347,6 +347,7 @@ class SoftwareUav(Airframe):
         self.data_link_lost = False
         self._dll_engaged: FlightMode | None = None  # the mode the failsafe put the vehicle in
         self._dll_prior: FlightMode | None = None  # ... and the one it left (a Hold returns to it)
+        self._dll_due: float | None = None  # PX4's delayed action: when it fires (wall)
         self.dll_events = 0  # failsafes that changed the mode
         # Mission execution
         self.current_seq = 0
@@ -637,6 +638,7 @@ class SoftwareUav(Airframe):
             # 5 Terminate and 6 Disarm are not simulated.
             Param("NAV_DLL_ACT", i32, 0, 0, 3, "GCS link loss action: 0 off, 1 Hold, 2 Return, 3 Land"),
             Param("COM_DL_LOSS_T", i32, 10, 5, 300, "no GCS heartbeat this long = data link lost, wall s"),
+            Param("COM_FAIL_ACT_T", f32, 5.0, 0, 25, "Hold this long before a failsafe action, wall s"),
             Param("SIM_SPEEDUP", f32, self.speedup, 0.01, 10000, "time warp of flight and energy (not of links)"),
         ]
 
@@ -861,10 +863,11 @@ class SoftwareUav(Airframe):
         return x, y, max(self.ground_z, z)
 
     # ================================================================== data-link-loss failsafe
-    #: STATUSTEXTs of the failsafe, PX4's words (commander's dataLinkCheck).
+    #: STATUSTEXTs of the failsafe, PX4's words (commander's dataLinkCheck, the failsafe framework).
     _DLL_LOST_TEXT = "Connection to ground station lost"
     _DLL_BACK_TEXT = "GCS connection regained"
-    _DLL_ACTION_TEXT: str | None = "Failsafe activated: {mode}"  # then the mode change, in the HEARTBEAT
+    _DLL_DELAY_TEXT: str | None = "Failsafe activated: entering Hold for {delay:.0f} seconds"
+    _DLL_ACTION_TEXT: str | None = "Failsafe activated"  # then the mode change, in the HEARTBEAT
     _DLL_RESTORES = True  # a Hold failsafe gives the vehicle back its mode when the link returns (PX4)
 
     def _is_gcs_heartbeat(self, msg, sender: Sender) -> bool:
@@ -873,11 +876,13 @@ class SoftwareUav(Airframe):
         telemetry bridge says it is an onboard controller, so it does not count)."""
         return msg.type == m2.MAV_TYPE_GCS and sender.sysid != self.sysid
 
-    def _dll_settings(self) -> tuple[bool, FlightMode | None, float]:
-        """(check the link at all, the action or None, timeout in wall seconds): NAV_DLL_ACT,
-        COM_DL_LOSS_T. PX4 says the link is lost even with the action off."""
+    def _dll_settings(self) -> tuple[bool, FlightMode | None, float, float]:
+        """(check the link at all, the action or None, timeout, delay; wall seconds): NAV_DLL_ACT,
+        COM_DL_LOSS_T and COM_FAIL_ACT_T, PX4's wait in Hold before a failsafe action (0.1 s or
+        less: none). PX4 says the link is lost even with the action off."""
         action = {1: FlightMode.HOLD, 2: FlightMode.RTL, 3: FlightMode.LAND}.get(int(self._p("NAV_DLL_ACT")))
-        return True, action, self._p("COM_DL_LOSS_T")
+        delay = self._p("COM_FAIL_ACT_T")
+        return True, action, self._p("COM_DL_LOSS_T"), delay if delay > 0.1 else 0.0
 
     def _dll_engage(self, action: FlightMode) -> None:
         self._set_mode(action)
@@ -889,18 +894,21 @@ class SoftwareUav(Airframe):
         if self.data_link_lost:
             self.data_link_lost = False
             self._status(m2.MAV_SEVERITY_INFO, self._DLL_BACK_TEXT)
-            # PX4: a Hold failsafe clears with its condition and the vehicle goes back to the mode
-            # it was in, unless someone changed the mode meanwhile; Return and Land stay until a
-            # mode change or disarm (ArduCopter's failsafes all stay).
-            if self._dll_engaged == FlightMode.HOLD and self.mode == FlightMode.HOLD and self._DLL_RESTORES:
-                prior = self._dll_prior
-                if prior is not None and prior != FlightMode.HOLD:
-                    self._set_mode(prior)
-            self._dll_engaged = self._dll_prior = None
+            # PX4 clears a Hold failsafe with its cause: the vehicle goes back to the mode it was
+            # in, unless someone changed the mode meanwhile. A Return or Land stays, even one still
+            # in its delay, until a mode change or disarm (ArduCopter's failsafes all stay).
+            if self._dll_engaged == FlightMode.HOLD and self._DLL_RESTORES:
+                if self.mode == FlightMode.HOLD and self._dll_prior not in (None, FlightMode.HOLD):
+                    self._set_mode(self._dll_prior)
+                self._dll_engaged = self._dll_prior = self._dll_due = None
 
     def _check_data_link(self, now: float) -> None:
         """The failsafe itself, on the wall clock (a link timer, not warped)."""
-        check, action, timeout = self._dll_settings()
+        if self._dll_due is not None and now >= self._dll_due:
+            self._dll_due = None
+            if self.mode == FlightMode.HOLD and not self.on_ground:  # not taken over during the delay
+                self._dll_fire(self._dll_engaged)
+        check, action, timeout, delay = self._dll_settings()
         if not check or self._gcs_seen is None or self.data_link_lost or now - self._gcs_seen <= timeout:
             return
         self.data_link_lost = True
@@ -910,9 +918,23 @@ class SoftwareUav(Airframe):
             return
         self._dll_prior, self._dll_engaged = self.mode, action
         self.dll_events += 1
+        if delay > 0 and self._DLL_DELAY_TEXT is not None:
+            # PX4 first holds COM_FAIL_ACT_T for the pilot to notice (a mode switch then takes
+            # over); a vehicle already in Hold (a guided go-to is AUTO.LOITER) just flies on.
+            self._status(m2.MAV_SEVERITY_CRITICAL, self._DLL_DELAY_TEXT.format(delay=delay))
+            if self.mode != FlightMode.HOLD:
+                self._set_mode(FlightMode.HOLD)
+            self._dll_due = now + delay
+        else:
+            self._dll_fire(action)
+
+    def _dll_fire(self, action: FlightMode | None) -> None:
+        if action is None:
+            return
         if self._DLL_ACTION_TEXT is not None:
-            self._status(m2.MAV_SEVERITY_WARNING, self._DLL_ACTION_TEXT.format(mode=action.name.lower()))
-        self._dll_engage(action)
+            self._status(m2.MAV_SEVERITY_CRITICAL, self._DLL_ACTION_TEXT)
+        if self.mode != action:
+            self._dll_engage(action)
 
     def _on_ping(self, msg, sender: Sender) -> None:
         if msg.target_system == 0 and msg.target_component == 0:  # a request (a reply would carry our id)

@@ -36,8 +36,9 @@ def _own_instance_ports(monkeypatch) -> None:
 
 
 def _world(mission, base: int, zport: int, speedup: float, seed: int, **kw) -> SimulatedWorld:
+    zenoh = (f"tcp/127.0.0.1:{zport}",)
     return SimulatedWorld(mission, speedup=speedup, seed=seed, base_port=base, base_client_port=base + 50,
-                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0, **kw)  # fmt: skip
+                          zenoh_listen=zenoh, strict=True, launch_spacing_m=30.0, **kw)  # fmt: skip
 
 
 def _serve(mission, base: int, zport: int, tmp_path, during: Callable[[PlannerService], None] | None = None,
@@ -107,8 +108,9 @@ def test_a_pilot_who_takes_a_vehicle_keeps_it_and_the_mission_goes_on(small, tmp
 def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_path, caplog) -> None:
     """UAV 2 is set up as a user should (NAV_DLL_ACT 2, COM_DL_LOSS_T 5 s). At slot 2 the
     planner's radio to it is cut (its telemetry still reaches the service through the companion
-    link): 5 s later the vehicle's failsafe returns it; the service logs 'vehicle 2 left hold for
-    rtl', stops commanding it and carries on with UAV 1. When the radio comes back the service
+    link): 5 s later the vehicle says the link is lost and holds, 5 s more (PX4's COM_FAIL_ACT_T)
+    and it returns; the service logs 'vehicle 2 left hold for rtl', stops commanding it and
+    carries on with UAV 1. When the radio comes back the service
     does not take UAV 2 back out of its return: it lands at home in RTL."""
     base, zport = 31310, 31501
     sim = _world(small, base, zport, speedup=3, seed=12)
@@ -121,8 +123,11 @@ def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_pat
         assert wait_until(lambda: svc.last_slot >= 2, 60.0)
         uav2._link.drop_rate = 0.999999  # the API link (the planner's) loses everything, both ways
         cut_at.append(time.monotonic())
+        assert wait_until(lambda: uav2.data_link_lost, 10.0)
+        assert uav2.mode == FlightMode.HOLD and not svc.state.uavs[2].released  # the delay: no mode change yet
         assert wait_until(lambda: uav2.mode == FlightMode.RTL, 10.0)
-        assert time.monotonic() - cut_at[0] >= 4.0  # COM_DL_LOSS_T after the last heartbeat heard
+        after = time.monotonic() - uav2._gcs_seen
+        assert 10.0 - 0.05 <= after <= 10.0 + 0.5, after  # COM_DL_LOSS_T + COM_FAIL_ACT_T
         assert wait_until(lambda: svc.state.uavs[2].released, 10.0)
         uav2._link.drop_rate = 0.0  # the radio is back
 

@@ -80,8 +80,9 @@ def test_px4_failsafe_is_off_by_default_and_only_says_the_link_is_lost(small) ->
 
 def test_px4_failsafe_acts_after_the_timeout_not_before_and_never_before_a_gcs_was_heard(small) -> None:
     """NAV_DLL_ACT 2: no ground station ever heard, nothing happens; heard once, the vehicle
-    keeps its mode until COM_DL_LOSS_T has passed without a GCS heartbeat, then returns. In Land
-    the loss is ignored (the landing goes on)."""
+    keeps its mode until COM_DL_LOSS_T has passed without a GCS heartbeat, holds COM_FAIL_ACT_T
+    (5 s by default) for the pilot to notice, then returns; with COM_FAIL_ACT_T 0 it returns at
+    once. In Land the loss is ignored (the landing goes on)."""
     uav = SoftwareUav(small, 1, send_to_client=False)
     uav.set_param("NAV_DLL_ACT", 2)
     uav.set_param("COM_DL_LOSS_T", 5)
@@ -94,7 +95,20 @@ def test_px4_failsafe_acts_after_the_timeout_not_before_and_never_before_a_gcs_w
     uav._check_data_link(104.99)
     assert uav.mode == FlightMode.HOLD and not uav.data_link_lost
     uav._check_data_link(105.01)
-    assert uav.mode == FlightMode.RTL and uav.dll_events == 1
+    assert uav.data_link_lost and uav.mode == FlightMode.HOLD and uav.dll_events == 1  # the delay
+    uav._check_data_link(109.99)
+    assert uav.mode == FlightMode.HOLD
+    uav._check_data_link(110.02)
+    assert uav.mode == FlightMode.RTL
+    at_once = SoftwareUav(small, 3, send_to_client=False)
+    at_once.set_param("NAV_DLL_ACT", 2)
+    at_once.set_param("COM_FAIL_ACT_T", 0)
+    at_once.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    at_once.command(m2.MAV_CMD_NAV_TAKEOFF)
+    at_once.advance(30.0)
+    at_once._gcs_seen = 100.0
+    at_once._check_data_link(110.01)
+    assert at_once.mode == FlightMode.RTL
     landing = SoftwareUav(small, 2, send_to_client=False)
     landing.set_param("NAV_DLL_ACT", 1)
     landing.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -109,9 +123,10 @@ def test_px4_failsafe_acts_after_the_timeout_not_before_and_never_before_a_gcs_w
 def test_px4_returns_when_the_planner_falls_silent_and_says_so(small) -> None:
     """Over MAVLink: NAV_DLL_ACT and COM_DL_LOSS_T set by PARAM_SET, the planner's link flies the
     vehicle up and then stops (its GCS heartbeats stop); an observer on the GCS port sees the
-    vehicle keep AUTO.LOITER for COM_DL_LOSS_T, then 'Connection to ground station lost' and the
-    HEARTBEAT switch to AUTO.RTL. The observer's own heartbeats (an onboard controller) keep no
-    link alive."""
+    vehicle keep AUTO.LOITER for COM_DL_LOSS_T, then 'Connection to ground station lost' and
+    'Failsafe activated: entering Hold for 5 seconds', and after COM_FAIL_ACT_T the HEARTBEAT
+    switches to AUTO.RTL: 10 s after the last heartbeat. The observer's own heartbeats (an onboard
+    controller) keep no link alive."""
     uav = SoftwareUav(small, 1, port=31100, client=("127.0.0.1", 31101), gcs_port=31102, speedup=10, strict=True)
     with uav:
         link = VehicleLink("udpout:127.0.0.1:31100", 1).start()
@@ -127,12 +142,18 @@ def test_px4_returns_when_the_planner_falls_silent_and_says_so(small) -> None:
         try:
             last_hb = uav._gcs_seen
             assert last_hb is not None
-            assert obs.until(lambda: uav.mode != FlightMode.HOLD, 10.0)
+            assert obs.until(lambda: uav.data_link_lost, 8.0)
+            lost = time.monotonic()
+            assert 5.0 - 0.05 <= lost - last_hb <= 5.0 + 0.5, lost - last_hb
+            assert uav.mode == FlightMode.HOLD
+            assert obs.until(lambda: uav.mode != FlightMode.HOLD, 8.0)
             changed = time.monotonic()
             assert uav.mode == FlightMode.RTL
-            assert 5.0 - 0.05 <= changed - last_hb <= 5.0 + 1.0, changed - last_hb
+            assert 10.0 - 0.05 <= changed - last_hb <= 10.0 + 0.5, changed - last_hb
             assert obs.until(lambda: FlightMode.RTL.custom_mode in obs.modes, 3.0)
-            assert obs.until(lambda: "Connection to ground station lost" in obs.texts, 3.0), obs.texts
+            assert "Connection to ground station lost" in obs.texts, obs.texts
+            assert "Failsafe activated: entering Hold for 5 seconds" in obs.texts, obs.texts
+            print(f"data link lost {lost - last_hb:.3f} s, RTL {changed - last_hb:.3f} s after the last heartbeat")
             assert FlightMode.HOLD.custom_mode in obs.modes[: obs.modes.index(FlightMode.RTL.custom_mode)]
         finally:
             obs.close()
