@@ -420,12 +420,10 @@ class PlannerService:
         dialect = link.dialect
         log.info("vehicle %d: %s", sysid, dialect.name)
         home = self.flight_amsl[sysid] - self.mission.uav.altitude_m
-        steps = [("arming", link.arm), ("take-off", lambda: link.takeoff(alt - home if dialect.takeoff_above_home
-                                                                         else alt))]  # fmt: skip
-        if dialect.guided_mode is not None:
-            steps.insert(
-                0, ("guided mode", lambda: link.command("guided", mav.MAV_CMD_DO_SET_MODE, *dialect.guided_mode))
-            )
+        takeoff_alt = alt - home if dialect.takeoff_above_home else alt
+        steps = [("arming", link.arm), ("take-off", lambda: link.takeoff(takeoff_alt))]
+        if (guided := dialect.guided_mode) is not None:
+            steps.insert(0, ("guided mode", lambda: link.command("guided", mav.MAV_CMD_DO_SET_MODE, *guided)))
         for what, send in steps:
             result = send()
             if result is None:

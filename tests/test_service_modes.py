@@ -105,6 +105,30 @@ def test_a_pilot_who_takes_a_vehicle_keeps_it_and_the_mission_goes_on(small, tmp
     assert not any("vehicle 2: return to launch" in m for m in _lines(caplog, "return to launch"))
 
 
+def test_an_arducopter_switched_to_loiter_is_left_alone(small, tmp_path, caplog) -> None:
+    """A mixed fleet (UAV 1 PX4, UAV 2 ArduCopter): the pilot of the ArduCopter switches it from
+    GUIDED to LOITER at slot 3. The service reads ArduCopter's mode numbers: 'vehicle 2 left
+    guided for loiter'; UAV 2 stays in LOITER (mode 5) and airborne, UAV 1 completes the mission."""
+    from sim_bridge.ardupilot import LOITER
+
+    base, zport = 31330, 31503
+    sim = _world(small, base, zport, speedup=10, seed=14, autopilot="mixed")
+
+    def pilot(svc: PlannerService) -> None:
+        assert wait_until(lambda: svc.last_slot >= 3, 60.0)
+        assert sim.fleet[1].command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LOITER) == 0
+        assert wait_until(lambda: svc.state.uavs[2].released, 5.0)
+
+    with caplog.at_level(logging.INFO, logger="planner"), sim:
+        _, s = _serve(small, base, zport, tmp_path, during=pilot)
+        assert sim.fleet[1].copter_mode == LOITER and sim.fleet[1].state().in_air
+    assert _lines(caplog, "vehicle 2 left") == [
+        "vehicle 2 left guided for loiter (pilot or failsafe): no longer commanded, planned around"
+    ]
+    assert s.success, s.text()
+    assert s.released == {2: "guided -> loiter"}
+
+
 def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_path, caplog) -> None:
     """UAV 2 is set up as a user should (NAV_DLL_ACT 2, COM_DL_LOSS_T 5 s). At slot 2 the
     planner's radio to it is cut (its telemetry still reaches the service through the companion
