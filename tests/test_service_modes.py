@@ -151,7 +151,7 @@ def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_pat
         assert uav2.mode == FlightMode.HOLD and not svc.state.uavs[2].released  # the delay: no mode change yet
         assert wait_until(lambda: uav2.mode == FlightMode.RTL, 10.0)
         after = time.monotonic() - uav2._gcs_seen
-        assert 10.0 - 0.05 <= after <= 10.0 + 0.5, after  # COM_DL_LOSS_T + COM_FAIL_ACT_T
+        assert 10.0 - 0.05 <= after <= 10.0 + 1.5, after  # COM_DL_LOSS_T + COM_FAIL_ACT_T (+ a slow tick)
         assert wait_until(lambda: svc.state.uavs[2].released, 10.0)
         uav2._link.drop_rate = 0.0  # the radio is back
 

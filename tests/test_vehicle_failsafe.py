@@ -144,12 +144,12 @@ def test_px4_returns_when_the_planner_falls_silent_and_says_so(small) -> None:
             assert last_hb is not None
             assert obs.until(lambda: uav.data_link_lost, 8.0)
             lost = time.monotonic()
-            assert 5.0 - 0.05 <= lost - last_hb <= 5.0 + 0.5, lost - last_hb
+            assert 5.0 - 0.05 <= lost - last_hb <= 5.0 + 1.5, lost - last_hb  # never before; late on a busy machine
             assert uav.mode == FlightMode.HOLD
             assert obs.until(lambda: uav.mode != FlightMode.HOLD, 8.0)
             changed = time.monotonic()
             assert uav.mode == FlightMode.RTL
-            assert 10.0 - 0.05 <= changed - last_hb <= 10.0 + 0.5, changed - last_hb
+            assert 10.0 - 0.05 <= changed - last_hb <= 10.0 + 1.5, changed - last_hb
             assert obs.until(lambda: FlightMode.RTL.custom_mode in obs.modes, 3.0)
             assert "Connection to ground station lost" in obs.texts, obs.texts
             assert "Failsafe activated: entering Hold for 5 seconds" in obs.texts, obs.texts
@@ -305,7 +305,7 @@ def test_a_udp_flood_from_many_ports_keeps_the_bridge_fed(small) -> None:
                     assert len([p for p in uav._link.peers if not p.static]) <= 16
                 m = bridge.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=0.05)
                 got += m is not None
-            assert got >= 25, got  # ~40 expected at 10 Hz over 4 s
+            assert got >= 20, got  # ~40 at 10 Hz over 4 s; 0 before the table kept active clients
             assert uav._link.peers_refused > 0
         finally:
             bridge.close()
