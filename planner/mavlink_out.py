@@ -54,11 +54,14 @@ class Dialect:
     #: The modes (sim_bridge.telemetry_bridge.mode_name) the service flies a vehicle in: one seen
     #: in any other mode was switched by a pilot or a failsafe, and is left alone.
     flown_modes: frozenset[str] = frozenset()
+    #: Mission item 0 is the vehicle's home (ArduPilot): an upload starts with a placeholder for
+    #: it, which the autopilot replaces by its own home and never flies.
+    home_in_mission: bool = False
 
 
 PX4 = Dialect("px4", None, False, ("RTL_RETURN_ALT", 1.0), frozenset({"takeoff", "hold", "mission"}))
 ARDUCOPTER = Dialect("arducopter", (float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 0.0), True, ("RTL_ALT", 100.0),
-                     frozenset({"guided", "auto"}))  # fmt: skip
+                     frozenset({"guided", "auto"}), home_in_mission=True)  # fmt: skip
 DIALECTS = {mav.MAV_AUTOPILOT_PX4: PX4, mav.MAV_AUTOPILOT_ARDUPILOTMEGA: ARDUCOPTER}
 
 
@@ -347,18 +350,25 @@ class VehicleLink:
         return None
 
     def _upload_waypoint(self, lat: float, lon: float, alt_amsl: float) -> int | None:
-        """A one-item mission by the MAVLink mission protocol; returns the MAV_MISSION_RESULT."""
+        """A one-waypoint mission by the MAVLink mission protocol (behind a home placeholder in
+        slot 0 where the autopilot keeps its home there); returns the MAV_MISSION_RESULT."""
         c = self._conn
-        item = c.mav.mission_item_int_encode(
-            self.target, 1, 0, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_WAYPOINT, 1, 1,
+        items = []
+        if self.dialect.home_in_mission:
+            items.append(c.mav.mission_item_int_encode(
+                self.target, 1, 0, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                0, 0, 0, 0, round(lat * 1e7), round(lon * 1e7), alt_amsl, mav.MAV_MISSION_TYPE_MISSION,
+            ))  # fmt: skip
+        items.append(c.mav.mission_item_int_encode(
+            self.target, 1, len(items), mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_WAYPOINT, 1, 1,
             0, 0, 0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_amsl, mav.MAV_MISSION_TYPE_MISSION,
-        )  # fmt: skip
+        ))  # fmt: skip
         for attempt in range(self.retries + 1):
             if self._stop.is_set():
                 return None
             if attempt:
                 self.stats["retries"] += 1
-            c.mav.mission_count_send(self.target, 1, 1, mav.MAV_MISSION_TYPE_MISSION)
+            c.mav.mission_count_send(self.target, 1, len(items), mav.MAV_MISSION_TYPE_MISSION)
             deadline = time.monotonic() + self.ack_timeout_s
             while time.monotonic() < deadline and not self._stop.is_set():
                 try:
@@ -372,8 +382,8 @@ class VehicleLink:
                     continue
                 if msg.get_type() == "MISSION_ACK":
                     return int(msg.type)
-                if msg.seq == 0:
-                    c.mav.send(item)
+                if 0 <= msg.seq < len(items):
+                    c.mav.send(items[msg.seq])
                     deadline = time.monotonic() + self.ack_timeout_s
         return None
 

@@ -346,6 +346,33 @@ def test_arducopter_takes_off_in_guided_to_an_altitude_above_home(small) -> None
             gcs.close()
 
 
+def test_arducopter_steered_by_mission_gets_a_home_placeholder_in_slot_0(small) -> None:
+    """A vehicle that does not take DO_REPOSITION is steered by one-waypoint missions; on
+    ArduCopter, whose mission slot 0 is its home, the upload puts a placeholder there: the
+    vehicle keeps its own home in slot 0, holds the target in slot 1, and flies to it in AUTO."""
+    from planner.mavlink_out import ARDUCOPTER
+    from sim_bridge.ardupilot import AUTO, ArduCopterUav
+
+    uav = ArduCopterUav(small, 1, port=26196, client=("127.0.0.1", 26197), strict=True, speedup=10)
+    with uav:
+        link = VehicleLink("udpout:127.0.0.1:26196", 1, speed_mps=small.uav.speed_mps).start()
+        try:
+            assert link.identified.wait(5.0) and link.dialect is ARDUCOPTER
+            assert link.command("guided", m2.MAV_CMD_DO_SET_MODE, *ARDUCOPTER.guided_mode) == OK
+            assert link.arm() == OK and link.takeoff(small.uav.altitude_m) == OK  # above home
+            assert _wait(lambda: uav.state().agl_m >= small.uav.altitude_m - 0.5, 30.0)
+            link.steering = "mission"  # as after a refused DO_REPOSITION
+            lat, lon, _ = uav.grid.cell_center_wgs84(1, 0)
+            link.goto(float(lat), float(lon), uav.frame.alt0_m + small.uav.altitude_m)
+            assert _wait(lambda: uav.state().cell == (1, 0), 60.0)
+            items = uav.mission_server.items
+            assert len(items) == 2 and uav.copter_mode == AUTO
+            assert abs(items[1].x * 1e-7 - lat) < 1e-6 and abs(items[1].y * 1e-7 - lon) < 1e-6
+            assert link.stats["goto_ok"] >= 1
+        finally:
+            link.stop()
+
+
 def test_planner_flies_a_mixed_px4_and_arducopter_fleet(small, tmp_path) -> None:
     """One PX4 and one ArduCopter vehicle: the planner tells them apart by their HEARTBEAT, puts
     the ArduCopter in GUIDED for take-off, sets each one's return altitude in its own parameter,
