@@ -80,7 +80,7 @@ def test_json_for_scripts(tmp_path) -> None:
     t = json.loads(tr.stdout)
     assert t["method"] == "hdwdrl" and t["episodes"] == 3 and os.path.exists(t["checkpoint"])
     cp = planner("compare", "--mission", SMALL, "--seeds", "1", "--episodes", "3", "--methods", "static",
-                 "--jobs", "1", "--out", str(tmp_path / "c"), "--json")  # fmt: skip
+                 "--jobs", "1", "--backend", "pool", "--out", str(tmp_path / "c"), "--json")  # fmt: skip
     assert cp.returncode == 0, cp.stderr
     c = json.loads(cp.stdout)
     assert c["seeds"] == 1 and [m["method"] for m in c["methods"]] == ["static"] and "lawnmower" in c["reference"]
@@ -91,8 +91,10 @@ def test_json_for_scripts(tmp_path) -> None:
 
 def test_compare_with_one_seed_reads_cleanly(tmp_path) -> None:
     """`compare --seeds 1`: '1 seed', a value without '+-', no numpy warnings, no 'nan'."""
+    # The pool, not a local Ray (tests/test_sweep.py runs Ray): Ray's start-up on a busy
+    # 2-core machine took minutes, and this test is about the output.
     p = planner("compare", "--mission", SMALL, "--seeds", "1", "--episodes", "4", "--eval-every", "2",
-                "--methods", "static", "--jobs", "1", "--out", str(tmp_path))  # fmt: skip
+                "--methods", "static", "--jobs", "1", "--backend", "pool", "--out", str(tmp_path))  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "1 seed x 4 episodes" in p.stdout and "1 seeds" not in p.stdout
     assert "Warning" not in p.stderr and "Mean of empty slice" not in p.stderr
