@@ -84,3 +84,17 @@ def test_lookahead_flies_in_the_service_view(small) -> None:
     acts = np.asarray(planner.act(view))
     assert acts.shape == (1, small.uav.count)
     assert view.masks[0, np.arange(small.uav.count), acts[0]].any()
+
+
+def test_lookahead_teaches_the_learner(small) -> None:
+    """`planner train --teacher lookahead`: the look-ahead flies the teacher's episodes, stored
+    in the learner's permanent replay like a reference planner's."""
+    from policies.hdwdrl import Config, Learner
+
+    cfg = Config.from_mission(small, "hdwdrl", seed=0, episodes=2, teacher="lookahead", teacher_episodes=4,
+                              teacher_pretrain_updates=5)  # fmt: skip
+    learner = Learner(small, cfg)
+    assert learner.teacher_name == "lookahead"
+    assert learner.teacher is not None and learner.teacher.size >= 4 * 9  # 4 episodes of about 10 slots
+    with pytest.raises(ValueError, match="unknown teacher"):
+        Config.from_mission(small, "hdwdrl", seed=0, teacher="lookahead-2")
