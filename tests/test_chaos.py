@@ -216,10 +216,10 @@ def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
     """5,000 invalid zenoh messages per second through the whole mission (a hostile or broken
     peer): every one is refused or dropped and counted, T stays within one slot of the same
     mission without the flood, and memory stays within 100 MB of where it started."""
-    with served(tmp_path, 3, seed=1, speedup=5) as run:  # 5x: slack for a busy machine
+    with served(tmp_path, 3, seed=1, speedup=2.5) as run:  # 2.5x: 0.3 s of slack per slot on a busy machine
         baseline = run.summary(120)
     assert baseline.success
-    with served(tmp_path, 4, seed=1, speedup=5) as run:
+    with served(tmp_path, 4, seed=1, speedup=2.5) as run:
         rss0 = _rss_mb()
         flood = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
                                   f"tcp/127.0.0.1:{_ZENOH + 4}", "--mission", "small", "--rate", "5000",

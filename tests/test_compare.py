@@ -50,8 +50,10 @@ def test_small_comparison_with_a_variant(tmp_path) -> None:
     """Two methods, one of them a static variant, one seed, a few episodes: every run has its folder,
     the table names both and every reference planner, the figure is written."""
     out = tmp_path / "cmp"
+    # The process pool: a local Ray's start-up took minutes on a busy machine (tests/test_sweep.py
+    # checks that Ray gives the same figures).
     s = compare(str(MISSIONS / "small.toml"), out, seeds=1, episodes=6, eval_every=3, jobs=1, progress=False,
-                methods=("static", "static[static_weight_cov=0.9]"))  # fmt: skip
+                methods=("static", "static[static_weight_cov=0.9]"), backend="pool")  # fmt: skip
     assert [row["method"] for row in s["methods"]] == ["static", "static[static_weight_cov=0.9]"]
     assert set(s["reference"]) == {"lawnmower", "greedy", "coverage", "comm", "random"}
     assert (out / "static" / "seed0" / "policy.pt").exists()

@@ -29,10 +29,10 @@ def planner(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 
 def test_one_registry_of_names() -> None:
-    """`--method` accepts every reference planner and every learned method, from one list."""
-    from policies.methods import METHODS
+    """`--method` accepts every reference planner, the look-ahead and every learned method, from one list."""
+    from policies.methods import METHODS, MISSION_PLANNERS
 
-    assert planner_names() == [*sorted(PLANNERS), *METHODS]
+    assert planner_names() == [*sorted(PLANNERS), *MISSION_PLANNERS, *METHODS]
 
 
 @pytest.mark.parametrize("name", ["lawnmower", "greedy", "comm", "random"])
