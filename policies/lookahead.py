@@ -24,7 +24,7 @@ environments: on the paper's mission about 1 s per slot for 100 episodes (docs/R
 far above the paper's decision time t_d = 10 ms. So it is an offline planner: a stronger
 reference than the hand-written sweeps (what is achievable on a mission) and a teacher for
 the learned policy (``Config.teacher = "lookahead"``), whose decision then costs what any
-policy's does. It also flies in the service (B = 1: tens of milliseconds a slot), from the
+policy's does. It also flies in the service (B = 1: about 0.1-0.2 s a slot), from the
 positions only: the users' Gauss-Markov speed and heading are not reported, so their mean is
 assumed.
 """
