@@ -20,7 +20,7 @@ Score of a simulated future: its completion slot T; one that does not complete w
 horizon scores the horizon's end plus ten slots per unit of the unmet thresholds' deficits.
 
 What it costs: per slot, (1 + 3 M) rollouts of up to ``horizon`` slots over B x samples
-environments: on the paper's mission about 1 s per slot for 100 episodes (docs/RESULTS.md),
+environments: on the paper's mission about 3.5 s per slot for 100 episodes (docs/RESULTS.md),
 far above the paper's decision time t_d = 10 ms. So it is an offline planner: a stronger
 reference than the hand-written sweeps (what is achievable on a mission) and a teacher for
 the learned policy (``Config.teacher = "lookahead"``), whose decision then costs what any
