@@ -8,6 +8,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from conftest import wait_until
 from mission_client import MissionClient, m2
 
 from sim_bridge.ardupilot import AUTO, GUIDED, ArduCopterUav
@@ -380,19 +381,10 @@ def test_mavsdk_uploads_downloads_and_flies_an_arducopter_mission_from_item_1() 
         ]
         action.arm()
         raw.start_mission()
-        assert wait_for_true(raw.is_mission_finished, 30.0)
+        assert wait_until(raw.is_mission_finished, 30.0, poll=0.05)
         assert uav.reached == [1, 2, 3, 4] and uav.copter_mode == AUTO
         assert abs(uav.y - uav.frame.to_local(lat + 400_000 * 1e-7, lon)[1]) > 3000
     finally:
         sdk.destroy()
         mavsdk.log_unsubscribe()
         uav.stop()
-
-
-def wait_for_true(pred, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()

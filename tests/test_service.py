@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import MISSIONS, ROOT, wait_for_slot
+from conftest import MISSIONS, ROOT, wait_for_slot, wait_until
 
 from planner.demo import start_simulator, stop_process
 from planner.service import PlannerService, ServiceOptions
@@ -174,12 +174,7 @@ def test_a_lost_vehicle_is_replanned_around(paper, tmp_path) -> None:
 
 
 def _wait(pred, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
+    return wait_until(pred, timeout, poll=0.05)
 
 
 def test_mission_that_does_not_match_the_policy_is_refused(tmp_path) -> None:
