@@ -105,3 +105,23 @@ def test_served_mission_with_a_looping_planner_completes(sim_small, tmp_path) ->
     s = finish(proc, timeout=180)
     assert s["success"] and s["coverage"] >= 0.8
     assert 0 < s["fallback_slots"] < s["slots"]
+
+
+def test_evaluate_reports_what_the_fallback_decided() -> None:
+    """`planner evaluate --fallback greedy` flies the planner behind the guard and says how many
+    slots and episodes the fallback decided; a bad name is one line and exit 2."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    cmd = [sys.executable, "-m", "planner.cli", "evaluate", "--mission", SMALL, "--method",
+           "tests/shuttle_planner.py:Shuttle", "--episodes", "5"]  # fmt: skip
+    p = subprocess.run([*cmd, "--fallback", "greedy", "--json"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["success_rate"] == 1.0 and s["fallback"]["planner"] == "greedy"
+    assert s["fallback"]["episodes"] == 5 and s["fallback"]["slots"] > 0
+    bad = subprocess.run([*cmd, "--fallback", "nope"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--fallback" in bad.stderr
