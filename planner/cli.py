@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -151,8 +152,6 @@ def _demo_endpoint(args: argparse.Namespace) -> str:
 def _signing(args: argparse.Namespace) -> str | None:
     """The MAVLink 2 signing passphrase: --signing-key, else the environment (so that it need not
     appear on a command line other users can read), else None (no signing)."""
-    import os
-
     from sim_bridge.mavlink_link import SIGNING_ENV
 
     p = getattr(args, "signing_key", None) or os.environ.get(SIGNING_ENV) or None
@@ -375,8 +374,6 @@ def _cmd_optimum(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         # After an interrupted search, CP-SAT's native threads abort the interpreter's normal
         # teardown ("terminate called without an active exception", SIGABRT): leave at once.
-        import os
-
         print("planner: interrupted", file=sys.stderr, flush=True)
         sys.stdout.flush()
         os._exit(130)
@@ -1086,7 +1083,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"planner: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("planner: interrupted", file=sys.stderr)
+        print("planner: interrupted", file=sys.stderr, flush=True)
+        if args.command in ("train", "compare", "sweep"):
+            # Their workers are stopped already (policies.sweep.execute); the interpreter's exit
+            # would still join the process pool's manager thread, which can wait on a worker
+            # that was starting when Ctrl-C came (a run beside two busy loops once took over 30 s
+            # to end): leave at once.
+            sys.stdout.flush()
+            os._exit(130)
         return 130
 
 

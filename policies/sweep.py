@@ -114,7 +114,8 @@ def execute(
                 results[futures[f]] = f.result()
                 bar.update(1)
         except KeyboardInterrupt:  # Ctrl-C: stop the workers now rather than after their runs
-            for proc in list(getattr(pool, "_processes", {}).values()):
+            workers = list(getattr(pool, "_processes", {}).values()) + multiprocessing.active_children()
+            for proc in workers:
                 proc.terminate()
             pool.shutdown(wait=False, cancel_futures=True)
             raise
