@@ -123,8 +123,8 @@ class LookaheadPlanner(Planner):
         K = self.samples
         w = self._clone(B * K)
         rows = np.repeat(np.arange(B), K)
-        src = getattr(view, "world", view)  # a World (offline) knows its users' motion state
-        speed, heading = (src.gu_speed, src.gu_heading) if isinstance(src, World) else (None, None)
+        # A World (offline) knows its users' motion state; the service's view has positions only.
+        speed, heading = (view.gu_speed, view.gu_heading) if isinstance(view, World) else (None, None)
         seed = int(self.rng.integers(2**63))
         task = self.mission.task
         out = np.empty((B, C))
