@@ -179,3 +179,36 @@ def launch_layer(index: int) -> float:
 def return_layer(index: int, altitude_m: float) -> float:
     """UAV ``index``'s return altitude above its home: one layer each, above the mission height."""
     return altitude_m + LAYER_M * (index + 1)
+
+
+@dataclass(frozen=True)
+class HomePlan:
+    """How the fleet comes home at the end: each UAV climbs in place to its layer, flies to the
+    point above its home at that layer, and lands there once those it must wait for are down.
+
+    ``layer_amsl``: the waiting height of each UAV (AMSL), one :data:`LAYER_M` apart, ranked by the
+    UAVs' heights now, so no climb passes another UAV of the same column. ``after``: the UAVs that
+    must be on the ground before this one descends: those of a lower layer that land within
+    :data:`HORIZONTAL_FLOOR_M` of its home (a shared landing spot). UAVs whose homes are that far
+    apart land at the same time, each through empty air."""
+
+    layer_amsl: dict[int, float]
+    after: dict[int, frozenset[int]]
+
+    def descent_m(self, sysid: int, home_amsl: float) -> float:
+        return max(self.layer_amsl[sysid] - home_amsl, 0.0)
+
+
+def plan_homecoming(
+    alt_amsl: dict[int, float],
+    homes: dict[int, tuple[float, float]],
+    base_amsl: float,
+    floor_m: float = HORIZONTAL_FLOOR_M,
+) -> HomePlan:
+    """The :class:`HomePlan` of the UAVs in ``alt_amsl`` (their heights now, AMSL) with their
+    ``homes`` (local x, y). ``base_amsl`` is the mission height over the highest home: the lowest
+    layer is one :data:`LAYER_M` above it, so every UAV going home is above the working height."""
+    order = sorted(alt_amsl, key=lambda s: (alt_amsl[s], s))
+    layer = {s: base_amsl + LAYER_M * (k + 1) for k, s in enumerate(order)}
+    after = {s: frozenset(t for t in order[:k] if math.dist(homes[t], homes[s]) < floor_m) for k, s in enumerate(order)}
+    return HomePlan(layer, after)

@@ -120,6 +120,7 @@ class VehicleLink:
         self.steering = "reposition"  # or "mission" once the vehicle refused DO_REPOSITION
         # What the vehicle says of itself, kept from whatever arrives (set on the link thread).
         self.home_amsl_m: float | None = None  # HOME_POSITION altitude: heights are flown relative to it
+        self.home_latlon: tuple[float, float] | None = None  # ... and where it is: where the vehicle lands
         self.home_seen = threading.Event()
         self.autopilot: int | None = None  # HEARTBEAT autopilot field: picks the dialect
         self.mode = "unknown"  # the vehicle's mode from its last HEARTBEAT (telemetry_bridge.mode_name)
@@ -196,8 +197,11 @@ class VehicleLink:
             self.identified.set()
         elif msg.get_type() == "HOME_POSITION":
             alt = msg.altitude / 1e3
+            lat, lon = msg.latitude / 1e7, msg.longitude / 1e7
             if -1000.0 < alt < 10000.0:  # a home at an absurd altitude is no home
                 self.home_amsl_m = alt
+                if abs(lat) <= 90.0 and abs(lon) <= 180.0 and (lat, lon) != (0.0, 0.0):  # (0, 0): no fix
+                    self.home_latlon = (lat, lon)
                 self.home_seen.set()
 
     @property
@@ -274,6 +278,11 @@ class VehicleLink:
 
     def rtl(self, wait: bool = False) -> int | None:
         return self.command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, wait=wait)
+
+    def land(self, wait: bool = False) -> int | None:
+        """NAV_LAND where the vehicle is (no latitude/longitude: both autopilots land in place)."""
+        nan = float("nan")
+        return self.command("land", mav.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan, wait=wait)
 
     def goto(
         self,

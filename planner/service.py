@@ -77,6 +77,23 @@ class ServiceOptions:
 
 
 @dataclass
+class _Homecoming:
+    """The fleet's way home at the end of the mission (``Service._come_home``)."""
+
+    why: str
+    plan: airspace.HomePlan
+    group: list[int]  # watched: climbed, flown over their homes and landed by the service
+    later: list[int]  # silent or homeless: an RTL once the group is down
+    phase: str = "climb"  # then "fly": to the points above the homes, landing as each may
+    deadline: float = 0.0  # monotonic: the phase's end at the latest
+    expected_s: float = 0.0  # simulated seconds until the last touchdown
+    sent: set[int] = field(default_factory=set)  # told to land (or to return)
+    landing_s: float = 0.0  # simulated seconds of landings one after another (shared spots)
+    final: float = math.inf  # monotonic: after this nobody waits for a landing spot
+    warned: set[str] = field(default_factory=set)
+
+
+@dataclass
 class Summary:
     mission: str
     slots: int
@@ -169,8 +186,8 @@ class PlannerService:
         self.flight_amsl: dict[int, float] = {}  # per vehicle: its home altitude + the mission's height
         self.points: dict[int, tuple[float, float]] = {}  # last target per vehicle (local x, y)
         self._at_centre: dict[int, bool] = {}  # ... and whether it was a cell centre at the mission height
-        self._homecoming: list[int] = []  # UAVs still to send home at the end, in landing order
-        self._home_why = "mission complete"
+        self.home_xy: dict[int, tuple[float, float]] = {}  # per vehicle: where it lands (local x, y)
+        self._homecoming: _Homecoming | None = None  # the end of the mission, while the fleet comes home
         self._none_reachable_since: float | None = None
         self._token = self._rival_sub = None  # the planner's liveliness token, and its watch on rivals
         self._disputed: set[int] = set()  # claimed completion slots already logged as disputed
@@ -334,11 +351,12 @@ class PlannerService:
         self._token = live.declare_token(mine)
 
     def close(self) -> None:
-        for s in self._homecoming:  # stopping before all came home: the rest return at once
-            if s not in self.rtl:
-                self.rtl.add(s)
-                self.links[s].command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, timeout=1.0)
-        self._homecoming = []
+        if self._homecoming is not None:  # stopping before all came home: the rest return at once
+            hc, self._homecoming = self._homecoming, None
+            for s in [*hc.group, *hc.later]:
+                if s not in hc.sent:
+                    log.info("vehicle %d: return to launch (%s)", s, hc.why)
+                    self.links[s].command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, timeout=1.0)
         for link in self.links.values():
             link.stop()
         self.intake.stop()
@@ -371,6 +389,9 @@ class PlannerService:
         h = self.mission.uav.altitude_m
         self._read_homes()
         ground = [s for s, u in st.uavs.items() if u.reachable and not u.airborne and s not in self.rtl]
+        # The highest layer first: where the vehicles share one launch spot, each later one climbs
+        # to a layer below those already up, never through them.
+        ground.sort(key=lambda s: -st.uavs[s].index)
         for k, s in enumerate(ground):  # staggered: the next one waits until this one has climbed
             # Each waits over its launch spot on its own layer until its first target (the lowest
             # layer is the mission height): movers leaving the launch cell pass the others apart.
@@ -407,6 +428,12 @@ class PlannerService:
                 log.warning("vehicle %d reports no HOME_POSITION: flying %g m above the mission origin's "
                             "altitude (%g m)", s, self.mission.uav.altitude_m, origin)  # fmt: skip
             self.flight_amsl[s] = (origin if home is None else home) + self.mission.uav.altitude_m
+            u = self.state.uavs[s]
+            if link.home_latlon is not None:
+                x, y, _ = self.state.grid.frame.to_local(*link.home_latlon)
+                self.home_xy[s] = (float(x), float(y))
+            elif not u.airborne and math.isfinite(u.x):  # still on the ground: where it stands
+                self.home_xy[s] = (u.x, u.y)
 
     def _launch(self, sysid: int, alt: float) -> bool:
         """Arm and take off to ``alt`` (AMSL) the way the vehicle's autopilot wants it (its dialect,
@@ -484,37 +511,152 @@ class PlannerService:
         ) * m.uav.propulsion_power_w + 2 * m.energy_per_slot_j
         return self._energy_left(sysid) < need
 
+    def _stop_work(self, s: int, why: str) -> None:
+        """No more targets or photos for vehicle ``s``: it is on its way home."""
+        self.rtl.add(s)
+        if self.links[s].camera == "distance":  # no photos on the way home
+            self.links[s].trigger_distance(0.0, once=False, wait=False)
+        self.links[s].camera = "off"
+        self.store.event("rtl", f"{s} {why}")
+
     def _send_home(self, sysids, why: str) -> None:
         for s in sysids:
             if s not in self.rtl:
-                self.rtl.add(s)
-                if self.links[s].camera == "distance":  # no photos on the way home
-                    self.links[s].trigger_distance(0.0, once=False, wait=False)
-                self.links[s].camera = "off"
+                self._stop_work(s, why)
                 self.links[s].rtl()
                 log.info("vehicle %d: return to launch (%s)", s, why)
-                self.store.event("rtl", f"{s} {why}")
+
+    def _amsl(self, s: int) -> float:
+        """Vehicle ``s``'s height now, AMSL (its home altitude + its height above home)."""
+        home = self.flight_amsl.get(s, self._origin_flight_amsl()) - self.mission.uav.altitude_m
+        return home + self.state.uavs[s].rel_alt
+
+    def _origin_flight_amsl(self) -> float:
+        return self.mission.mission.origin.altitude_m + self.mission.uav.altitude_m
 
     def _come_home(self, sysids: list[int], why: str = "mission complete") -> None:
-        """The end of the mission: home one at a time, the lowest return layer first, the next one
-        once the previous has landed. Each lands through the layers of those that wait, all above
-        it or still at work at the mission height, so no landing descends through a UAV flying home."""
-        self._homecoming = sorted(sysids, key=lambda s: (not self.state.uavs[s].reachable, self.state.uavs[s].index))
-        self._home_why = why
+        """The end of the mission (:class:`planner.airspace.HomePlan`): every vehicle climbs in
+        place to its own layer, then all fly at once to the point above their homes, and each
+        lands there when the vehicles of lower layers have arrived and those sharing its landing
+        spot are down. With homes 20 m apart or more the whole fleet lands at once; with one
+        landing spot they land one after another, the lowest first, the others waiting above it.
+
+        A vehicle whose energy would not last until its turn lands where it is, now (said once).
+        Silent vehicles and those with no known home get an RTL when the others are down: no
+        one can watch them."""
+        st, m = self.state, self.mission
+        group, later = [], []
+        for s in sorted(sysids, key=lambda s: st.uavs[s].index):
+            u = st.uavs[s]
+            if u.reachable and not u.airborne:
+                self.rtl.add(s)  # on the ground already: nothing to do
+            elif u.reachable and s in self.home_xy and math.isfinite(u.rel_alt) and math.isfinite(u.x):
+                group.append(s)
+            else:
+                later.append(s)
+        base = max((self.flight_amsl.get(s, self._origin_flight_amsl()) for s in group), default=0.0)
+        plan = airspace.plan_homecoming({s: self._amsl(s) for s in group}, {s: self.home_xy[s] for s in group}, base)
+        hc = _Homecoming(why, plan, group, later)
+        self._homecoming = hc
+        for s in group + later:
+            if s not in self.rtl:
+                self._stop_work(s, why)
+        # Time to each one's touchdown (simulated seconds), for the energy check and the deadlines.
+        climb = max((abs(plan.layer_amsl[s] - self._amsl(s)) / airspace.CLIMB_MPS for s in group), default=0.0)
+        fly = max((math.dist((st.uavs[s].x, st.uavs[s].y), self.home_xy[s]) / m.uav.speed_mps for s in group),
+                  default=0.0)  # fmt: skip
+        descent = {s: plan.descent_m(s, self.flight_amsl.get(s, base) - m.uav.altitude_m) / DESCENT_MPS for s in group}
+
+        def touchdown(s: int) -> float:
+            return max((touchdown(t) for t in plan.after[s]), default=climb + fly) + descent[s]
+
+        hc.expected_s = max((touchdown(s) for s in group), default=0.0)
+        hc.landing_s = hc.expected_s - climb - fly
+        for s in list(group):
+            need = touchdown(s) * m.uav.propulsion_power_w + m.energy_per_slot_j
+            if self._energy_left(s) < need:
+                log.warning("vehicle %d: its energy (%.0f kJ) does not last until its turn to land (%.0f s away): "
+                            "landing where it is", s, self._energy_left(s) / 1e3, touchdown(s))  # fmt: skip
+                self.links[s].land()
+                hc.sent.add(s)
+                self.store.event("land", f"{s} energy for its turn")
+        shared = any(plan.after.values())
+        log.info("coming home (%s): %d vehicles on layers %s m, %s", why, len(group),
+                 "/".join(f"{plan.layer_amsl[s] - base:.0f}" for s in group),
+                 "sharing landing spots: one after another" if shared else "landing together")  # fmt: skip
+        for s in group:
+            if s not in hc.sent:
+                self._goto_local(s, st.uavs[s].x, st.uavs[s].y, plan.layer_amsl[s])
+        hc.deadline = time.monotonic() + self._wall(climb)
         self._next_home()
 
+    def _wall(self, sim_s: float) -> float:
+        """A generous wall-clock allowance for ``sim_s`` simulated seconds of flight."""
+        return 10.0 + 3.0 * sim_s / max(self.opt.speedup, 1e-9)
+
+    def _goto_local(self, s: int, x: float, y: float, alt_amsl: float) -> None:
+        lat, lon, _ = self.state.grid.frame.to_wgs84(x, y, 0.0)
+        self.links[s].goto(float(lat), float(lon), float(alt_amsl))
+
     def _next_home(self) -> bool:
-        """Send the next UAV home when the one before is down; True when all are on their way."""
-        while self._homecoming:
-            s = self._homecoming[0]
-            u = self.state.uavs[s]
-            if s not in self.rtl:
-                self._send_home([s], self._home_why)
-                if u.reachable:  # a silent one cannot be watched down: the next one goes on
-                    return False
-            if u.landed != "on_ground" and u.reachable:
+        """Advance the homecoming; True when every vehicle has been told to land or return."""
+        hc = self._homecoming
+        if hc is None:
+            return True
+        st, plan, now = self.state, hc.plan, time.monotonic()
+
+        def gone(s: int) -> bool:  # nothing more to wait for
+            u = st.uavs[s]
+            return s in hc.sent or not u.reachable or u.landed == "on_ground"
+
+        def at_layer(s: int) -> bool:
+            return gone(s) or abs(self._amsl(s) - plan.layer_amsl[s]) <= 1.5
+
+        def over_home(s: int) -> bool:
+            u = st.uavs[s]
+            return gone(s) or (at_layer(s) and math.dist((u.x, u.y), self.home_xy[s]) <= 3.0)
+
+        if hc.phase == "climb":
+            if not all(at_layer(s) for s in hc.group) and now < hc.deadline:
                 return False
-            self._homecoming.pop(0)
+            late = [s for s in hc.group if not at_layer(s)]
+            if late:
+                log.warning("vehicles %s did not reach their return layers in time: flying home anyway", late)
+            hc.phase = "fly"
+            fly = max((math.dist((st.uavs[s].x, st.uavs[s].y), self.home_xy[s]) / self.mission.uav.speed_mps
+                       for s in hc.group if not gone(s)), default=0.0)  # fmt: skip
+            hc.deadline = now + self._wall(fly)
+            hc.final = hc.deadline + self._wall(hc.landing_s) + self.opt.land_timeout_s
+            for s in hc.group:
+                if not gone(s):
+                    self._goto_local(s, *self.home_xy[s], plan.layer_amsl[s])
+        # Late: the others' arrival is no longer waited for; very late: nothing is (the batteries).
+        late, very_late = now >= hc.deadline, now >= hc.final
+        for s in hc.group:
+            if s in hc.sent or (not over_home(s) and not late):
+                continue
+            below = [t for t in hc.group if plan.layer_amsl[t] < plan.layer_amsl[s]]
+            arrived = late or all(over_home(t) for t in below)
+            spot_free = all(st.uavs[t].landed == "on_ground" or not st.uavs[t].reachable for t in plan.after[s])
+            if very_late or (arrived and spot_free):
+                self.links[s].land()
+                hc.sent.add(s)
+                log.info("vehicle %d: landing at home (%s)", s, hc.why)
+        for flag, what in ((late, "not over their homes in time: landing without waiting for them"),
+                           (very_late, "landing spot still taken in time: landing anyway")):  # fmt: skip
+            if flag and what not in hc.warned and not all(s in hc.sent for s in hc.group):
+                hc.warned.add(what)
+                log.warning("coming home: vehicles %s %s", [s for s in hc.group if s not in hc.sent], what)
+        if not all(s in hc.sent for s in hc.group):
+            return False
+        if hc.later and not all(st.uavs[s].landed == "on_ground" or not st.uavs[s].reachable for s in hc.group):
+            return False
+        for s in hc.later:  # silent or homeless: the autopilot's own RTL, now that the others are down
+            if s not in hc.sent:
+                self.links[s].rtl()
+                hc.sent.add(s)
+                log.info("vehicle %d: return to launch (%s; %s)", s, hc.why,
+                         "no telemetry" if not st.uavs[s].reachable else "home unknown")  # fmt: skip
         return True
 
     def _slot_ready(self) -> bool:
@@ -727,7 +869,7 @@ class PlannerService:
                 self._next_home()
                 and all(u.landed == "on_ground" for u in st.uavs.values() if u.reachable and not u.released)
             ),
-            self.opt.land_timeout_s * max(1, len(self._homecoming)),
+            self.opt.land_timeout_s + (0.0 if self._homecoming is None else self._wall(self._homecoming.expected_s)),
         )
 
     def summary(self, slots: int) -> Summary:

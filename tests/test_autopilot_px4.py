@@ -250,19 +250,51 @@ def test_standalone_bridge_and_planner_share_a_strict_vehicle_on_separate_ports(
     assert proc.returncode == 130 and "Traceback" not in out, out  # Ctrl-C: the CLI's 130, cleanly
 
 
+def _landed_at_home(sim: SimulatedWorld) -> None:
+    """Every vehicle is on the ground within 1 m of its own home, landed by the planner (LAND),
+    not by its battery failsafe, with energy to spare."""
+    for v in sim.fleet:
+        st = v.state()
+        assert not st.in_air and math.dist((st.x_m, st.y_m), v.home[:2]) < 1.0, (st.sysid, st)
+        assert st.battery_fraction > 0.05, (st.sysid, st.battery_fraction)
+
+
 def test_fleet_keeps_separation_from_launch_to_landing(paper, tmp_path) -> None:
     """Six strict vehicles launched 30 m apart fly the paper's mission to both thresholds and
-    land, and no two airborne ever come within 20 m horizontally and 5 m vertically at once."""
+    land, and no two airborne ever come within 20 m horizontally and 5 m vertically at once.
+    Their homes are apart, so they come home together: each climbs to its own layer, flies over
+    its home and lands there, all within the energy they have (one at a time, the last two ran
+    their batteries empty waiting for their turn)."""
     base, zport = 26180, 27750
     sim = SimulatedWorld(paper, speedup=50, seed=0, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
     with sim:
         _, s = _fly_service(paper, sim, base, zport, tmp_path)
         assert _wait(lambda: all(not v.state().in_air for v in sim.fleet), 30.0)  # all down again
+        _landed_at_home(sim)
     sep = sim.separation
     assert s.success, s.text()
     assert sep.violations == 0, sep.first_breaches
     assert sep.samples > 100 and math.isfinite(sep.min_3d_m)
+
+
+def test_a_fleet_sharing_one_landing_spot_lands_one_after_another(small, tmp_path) -> None:
+    """Two strict vehicles that stand on one spot: at the end each climbs to its own layer and
+    waits over the spot; the lower lands first, the other only once it is down, so the
+    separation holds to the ground."""
+    from planner.airspace import LAYER_M, plan_homecoming
+
+    plan = plan_homecoming({1: 150.0, 2: 150.0}, {1: (0.0, 0.0), 2: (0.0, 0.0)}, 150.0)
+    assert plan.after == {1: frozenset(), 2: frozenset({1})} and plan.layer_amsl[2] - plan.layer_amsl[1] == LAYER_M
+    base, zport = 26270, 27795
+    sim = SimulatedWorld(small, speedup=25, seed=3, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True)  # fmt: skip
+    with sim:
+        _, s = _fly_service(small, sim, base, zport, tmp_path)
+        assert _wait(lambda: all(not v.state().in_air for v in sim.fleet), 30.0)
+        _landed_at_home(sim)
+    assert s.success, s.text()
+    assert sim.separation.violations == 0, sim.separation.first_breaches
 
 
 def test_queue_slots_and_layers_keep_two_uavs_apart() -> None:
