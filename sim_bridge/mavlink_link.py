@@ -29,6 +29,7 @@ import os
 os.environ["MAVLINK20"] = "1"  # must precede any pymavlink import (mavutil reads it once)
 
 import hashlib
+import logging
 import random
 import socket
 import time
@@ -42,8 +43,12 @@ _MAGIC_V2 = 0xFD
 _MAGIC_V1 = 0xFE
 _HEADER_V2 = 10
 _HEADER_V1 = 6
+log = logging.getLogger(__name__)
 _SIGNATURE_LEN = 13
 _MAX_DATAGRAMS_PER_POLL = 512  # bounds the work of one poll so a flood cannot starve the flight loop
+#: A peer heard within this many seconds is active: a full table never evicts it for a newcomer
+#: (clients send a HEARTBEAT every second, so three missed ones make a peer idle).
+PEER_ACTIVE_S = 3.0
 SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing counts time from 2015-01-01, in 10 us units
 #: Where `planner` commands read the signing passphrase when --signing-key is not given.
 SIGNING_ENV = "PLANNER_SIGNING_KEY"
@@ -171,6 +176,7 @@ class MavlinkLink:
         self.max_peers = max_peers
         self.peer_timeout_s = peer_timeout_s
         self.stats = LinkStats()
+        self.peers_refused = 0  # newcomers not kept: the table was full of active clients
         self.one_client = one_client
         self.partner: Address | None = None  # one_client: the address the link locked onto
         self.signing_key = signing_key  # MAVLink 2 signing: sign every frame, refuse unsigned ones
@@ -271,9 +277,23 @@ class MavlinkLink:
         return got
 
     def _add_peer(self, addr: Address) -> Peer:
+        """A new client. The table of answered clients is bounded at ``max_peers``; when it is
+        full a newcomer takes the place of the least recently heard peer only if that one has been
+        idle :data:`PEER_ACTIVE_S`; otherwise the newcomer is not kept (``peers_refused``, one log
+        line per link): it gets direct replies to its requests but none of the streams, and the
+        clients already there keep theirs. A flood of spoofed source addresses therefore fills at
+        most the free places and evicts no active client. (With ``one_client``, strict PX4, the
+        first client is the partner for good and the table only decides who gets replies.)"""
         dynamic = [p for p in self._peers.values() if not p.static]
         if len(dynamic) >= self.max_peers:
             oldest = min(dynamic, key=lambda p: p.last_rx)
+            if self._clock() - oldest.last_rx <= PEER_ACTIVE_S:
+                self.peers_refused += 1
+                if self.peers_refused == 1:
+                    log.warning("uav %d: port %d serves %d active clients already: %s:%d gets replies only, "
+                                "no streams (counted in peers_refused)", self.sysid, self.address[1],
+                                self.max_peers, *addr)  # fmt: skip
+                return Peer(addr, self._encoder(), self._clock())  # not kept: nothing grows
             del self._peers[oldest.address]
         peer = Peer(addr, self._encoder(), self._clock())
         self._peers[addr] = peer

@@ -41,7 +41,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 from sim_bridge.airframe import Airframe, Capture
-from sim_bridge.mavlink_link import Address, MavlinkLink, Peer, Received, Sender, mavlink2
+from sim_bridge.mavlink_link import Address, MavlinkLink, Received, Sender, mavlink2
 from sim_bridge.mavlink_mission import GLOBAL_FRAMES, RELATIVE_FRAMES, MissionItem, MissionServer, mission_id
 from sim_bridge.mission import Mission
 
@@ -131,46 +131,6 @@ class Strict:
         if isinstance(strict, Strict):
             return strict
         return cls() if strict else cls(autopilot_speed=False, photos_on_command=False, one_client_per_port=False)
-
-
-#: A peer heard within this many seconds is active: a full table never evicts it for a newcomer
-#: (clients send a HEARTBEAT every second, so three missed ones make a peer idle).
-PEER_ACTIVE_S = 3.0
-
-
-class _PeerTableLink(MavlinkLink):
-    """The vehicle's MAVLink endpoint with a peer table that an address flood cannot take over.
-
-    With ``one_client`` (strict, PX4) nothing changes: the first client is the partner for good,
-    as PX4's UDP receiver never unsets ``_src_addr_initialized``; a silent partner keeps the port
-    and a second client is heard (its commands act) but never answered. Without it, the table of
-    answered clients is bounded at ``max_peers``; when it is full a newcomer takes the place of
-    the least recently heard peer only if that one has been idle ``PEER_ACTIVE_S``; otherwise the
-    newcomer is not added (``peers_refused``, one log line per link): it gets direct replies to its
-    requests but none of the streams, and the clients already there keep theirs. A flood of
-    spoofed source addresses therefore fills at most the free places and evicts no active client.
-    (This lives here, in the vehicle's own module, rather than in ``sim_bridge.mavlink_link``.)
-    """
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.peers_refused = 0
-
-    def _add_peer(self, addr: Address) -> Peer:
-        dynamic = [p for p in self._peers.values() if not p.static]
-        if len(dynamic) >= self.max_peers:
-            oldest = min(dynamic, key=lambda p: p.last_rx)
-            if self._clock() - oldest.last_rx <= PEER_ACTIVE_S:
-                self.peers_refused += 1
-                if self.peers_refused == 1:
-                    log.warning("uav %d: port %d serves %d active clients already: %s:%d gets replies only, "
-                                "no streams (counted in peers_refused)", self.sysid, self.address[1],
-                                self.max_peers, *addr)  # fmt: skip
-                return Peer(addr, self._encoder(), self._clock())  # not kept: nothing grows
-            del self._peers[oldest.address]
-        peer = Peer(addr, self._encoder(), self._clock())
-        self._peers[addr] = peer
-        return peer
 
 
 #: PX4's defaults (multicopter position control).
@@ -412,7 +372,7 @@ class SoftwareUav(Airframe):
             for bind, client in self.instances:
                 try:
                     self._links.append(
-                        _PeerTableLink(self.sysid, COMPID, bind, client, drop_rate=self.drop_rate, rng=self._rng,
+                        MavlinkLink(self.sysid, COMPID, bind, client, drop_rate=self.drop_rate, rng=self._rng,
                                        one_client=self.strict.one_client_per_port, signing_key=self.signing_key)
                     )  # fmt: skip
                 except OSError as exc:  # say which vehicle and which port: "address in use" alone helps nobody

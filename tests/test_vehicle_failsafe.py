@@ -21,7 +21,8 @@ from pymavlink import mavutil
 
 from planner.mavlink_out import PLANNER_SYSID, VehicleLink
 from sim_bridge.ardupilot import ArduCopterUav
-from sim_bridge.vehicle import PEER_ACTIVE_S, FlightMode, SoftwareUav, _PeerTableLink
+from sim_bridge.mavlink_link import PEER_ACTIVE_S, MavlinkLink
+from sim_bridge.vehicle import FlightMode, SoftwareUav
 
 m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED
@@ -213,7 +214,7 @@ def test_arducopter_gcs_failsafe_counts_only_its_gcs_and_returns(small) -> None:
     assert not uav.data_link_lost and uav.copter_mode == RTL  # ArduCopter stays in RTL
 
 
-def _spoof(link: _PeerTableLink, port: int) -> None:
+def _spoof(link: MavlinkLink, port: int) -> None:
     """One valid HEARTBEAT 'from' 127.0.0.1:port, fed to the link as if it had arrived."""
     mav = m2.MAVLink(None, srcSystem=200, srcComponent=1)
     frame = mav.heartbeat_encode(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav)
@@ -226,7 +227,7 @@ def test_a_flood_of_spoofed_addresses_neither_grows_the_table_nor_evicts_an_acti
     second, still in it; the ones left out are counted. A client idle for longer than
     PEER_ACTIVE_S gives its place to a newcomer."""
     now = [0.0]
-    link = _PeerTableLink(1, 1, ("127.0.0.1", 0), ("127.0.0.1", 31110), max_peers=16, clock=lambda: now[0])
+    link = MavlinkLink(1, 1, ("127.0.0.1", 0), ("127.0.0.1", 31110), max_peers=16, clock=lambda: now[0])
     try:
         _spoof(link, 31111)  # the telemetry bridge
         _spoof(link, 31112)  # the planner
