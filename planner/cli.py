@@ -534,6 +534,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     finally:
         world.stop()
     print(world.separation.text(), flush=True)
+    print(world.landing_text(), flush=True)
     print("simulator stopped", flush=True)
     return 130 if stop.is_set() else 0
 

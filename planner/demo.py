@@ -230,4 +230,5 @@ def run_demo(
         if proc.returncode not in (0, 130, 2, -signal.SIGINT):
             log.warning("simulator exited with %s:\n%s", proc.returncode, out[-2000:])
     summary.separation = next((line for line in out.splitlines() if line.startswith("minimum separation")), "")
+    summary.landing = next((line for line in out.splitlines() if line.startswith("landed at home")), "")
     return summary, png

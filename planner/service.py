@@ -113,6 +113,7 @@ class Summary:
     end_to_end_ms_p99: float = 0.0
     max_rss_mb: float = 0.0
     separation: str = ""  # the simulator's minimum separation line, where one measured it (demo)
+    landing: str = ""  # the simulator's line on where the vehicles ended (demo)
     fallback_slots: int = 0  # slots the fallback planner decided because the planner made no progress
     #: Vehicles the service stopped commanding and flew around: sysid -> why ("hold -> posctl", a refusal).
     released: dict[int, str] = field(default_factory=dict)
@@ -141,6 +142,8 @@ class Summary:
             lines.append(f"fallback planner decided {self.fallback_slots} slots (the planner made no progress)")
         if self.separation:
             lines.append(self.separation)
+        if self.landing:
+            lines.append(self.landing)
         return "\n".join(lines)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -60,13 +61,17 @@ def test_small_mission_end_to_end(sim_small, tmp_path) -> None:
 
 
 def test_paper_mission_demo(tmp_path) -> None:
-    """`planner demo` flies the paper's mission with the shipped policy to both thresholds and
-    leaves nothing running."""
+    """`planner demo` flies the paper's mission with the shipped policy to both thresholds, keeps
+    the separation floor, brings every vehicle back to the ground at its home with battery to
+    spare, and leaves nothing running."""
     cmd = [sys.executable, "-m", "planner.cli", "demo", "--base-port", "25450", "--zenoh", "tcp/127.0.0.1:27620",
            "--out", str(tmp_path)]  # fmt: skip
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
     assert "T = " in p.stdout and "thresholds NOT met" not in p.stdout
+    assert " 0 breaches of 20 m / 5 m" in p.stdout, p.stdout
+    landed = re.search(r"landed at home: (\d+) of (\d+) vehicles; least battery left (\d+) %", p.stdout)
+    assert landed and landed[1] == landed[2] == "6" and int(landed[3]) >= 10, p.stdout
     assert (tmp_path / "paper-default-flight.png").stat().st_size > 10_000
     ps = subprocess.run(["pgrep", "-f", "planner.cli sim .*25450"], capture_output=True, text=True)
     assert ps.stdout.strip() == ""
