@@ -402,16 +402,28 @@ class PlannerService:
                 continue  # it refused: nothing to wait for
             if k + 1 < len(ground):
                 u = st.uavs[s]
-                self._wait(lambda u=u: u.rel_alt >= airspace.STAGGER_ALT_M or not u.alive, STAGGER_TIMEOUT_S)
+                stagger = min(STAGGER_TIMEOUT_S, self.opt.preflight_timeout_s)
+                self._wait(lambda u=u: u.rel_alt >= airspace.STAGGER_ALT_M or not u.alive, stagger)
         launched = set(ground)  # these climb to their launch layer; the others were up already
 
         def up(u) -> bool:
             return u.rel_alt >= (h + airspace.launch_layer(u.index) - 1.0 if u.sysid in launched else 0.9 * h)
 
-        self._wait(
-            lambda: all(up(u) for u in st.uavs.values() if u.reachable and u.sysid not in self.rtl and not u.released),
-            self.opt.preflight_timeout_s,
-        )
+        def flown(u) -> bool:
+            return u.reachable and u.sysid not in self.rtl and not u.released
+
+        t0 = time.monotonic()
+        self._wait(lambda: all(up(u) for u in st.uavs.values() if flown(u)), self.opt.preflight_timeout_s)
+        for u in st.uavs.values():
+            if flown(u) and u.sysid in launched and not u.airborne and not self.stop_event.is_set():
+                # It took the take-off but stayed on the ground (a pre-flight check after the ACK,
+                # a stuck motor): left on the ground, told to land (disarm), never commanded.
+                why = f"did not take off within {time.monotonic() - t0:.0f} s"
+                log.warning("vehicle %d accepted take-off but %s: not flown, the mission goes on without it",
+                            u.sysid, why)  # fmt: skip
+                st.release(u.sysid, why)
+                self.store.event("released", f"{u.sysid} {why}")
+                self.links[u.sysid].land()
         self._launched = True
 
     def _read_homes(self, timeout_s: float = 3.0) -> None:

@@ -42,7 +42,7 @@ def _world(mission, base: int, zport: int, speedup: float, seed: int, **kw) -> S
 
 
 def _serve(mission, base: int, zport: int, tmp_path, during: Callable[[PlannerService], None] | None = None,
-           timeout: float = 120.0) -> tuple[PlannerService, Summary]:  # fmt: skip
+           timeout: float = 120.0, **options) -> tuple[PlannerService, Summary]:  # fmt: skip
     """The service with the shipped policy, flying the world's vehicles to the end; ``during``
     runs in this thread while the mission flies (the pilot, the radio cut)."""
     agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
@@ -50,7 +50,7 @@ def _serve(mission, base: int, zport: int, tmp_path, during: Callable[[PlannerSe
     with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
         vehicles = {i + 1: f"udpout:127.0.0.1:{base + i}" for i in range(mission.uav.count)}
         store = Store(tmp_path / "m.sqlite", mission)
-        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30),
+        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30, **options),
                              keys=Keys(mission.mission.name))  # fmt: skip
         svc.start()
         t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
@@ -167,6 +167,27 @@ def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_pat
     assert s.released == {2: "hold -> rtl"}
     assert svc.state.uavs[1].released == "" and svc.links[1].stats["goto_ok"] > svc.links[2].stats["goto_ok"]
     assert s.success, s.text()
+
+
+def test_a_vehicle_that_takes_the_take_off_but_stays_down_is_flown_around(small, tmp_path, caplog, monkeypatch) -> None:
+    """UAV 2 acknowledges NAV_TAKEOFF and then never leaves the ground (a check after the ACK, a
+    stuck motor): after the pre-flight wait, one line 'vehicle 2 accepted take-off but did not
+    take off within N s: not flown, the mission goes on without it', a LAND to keep it down,
+    and UAV 1 flies the mission to both thresholds alone."""
+    real = SoftwareUav._cmd_takeoff
+    monkeypatch.setattr(
+        SoftwareUav, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_ACCEPTED if self.sysid == 2 else real(self, z)
+    )
+    base, zport = 31340, 31505
+    sim = _world(small, base, zport, speedup=25, seed=14, start_timeout_s=2.0)
+    with caplog.at_level(logging.INFO, logger="planner"), sim:
+        _, s = _serve(small, base, zport, tmp_path, preflight_timeout_s=5.0)
+        assert not sim.fleet[1].state().in_air
+    stayed = [m for m in _lines(caplog, "vehicle 2 accepted take-off")]
+    assert len(stayed) == 1 and stayed[0].endswith("not flown, the mission goes on without it"), stayed
+    assert s.success, s.text()
+    assert list(s.released) == [2] and s.released[2].startswith("did not take off within")
+    assert not _lines(caplog, "vehicle 2: return to launch") and not _lines(caplog, "vehicle 2: landing at home")
 
 
 def test_a_vehicle_that_refuses_take_off_is_flown_around_at_once(small, tmp_path, caplog, monkeypatch) -> None:
