@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -570,6 +571,30 @@ def _cmd_router(args: argparse.Namespace) -> int:
     return 130
 
 
+def _endpoint_arg(text: str) -> str:
+    """A zenoh endpoint such as tcp/127.0.0.1:7447 (protocol, host, port 1-65535)."""
+    m = re.fullmatch(r"(tcp|udp|tls|quic)/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9.-]+):(\d{1,5})", text)
+    if not m or not 0 < int(m[3]) < 65536:
+        raise argparse.ArgumentTypeError(f"not a zenoh endpoint: {text!r} (e.g. tcp/127.0.0.1:7447)")
+    return text
+
+
+def _cmd_zenoh_auth(args: argparse.Namespace) -> int:
+    from sim_bridge.zenoh_auth import write_local_auth, write_sites_auth
+
+    mission = load_mission(args.mission)
+    try:
+        if args.sites:
+            files = write_sites_auth(args.out, *args.sites, mission.mission.name, args.key_prefix)
+        else:
+            files = write_local_auth(args.out, args.endpoint, mission.mission.name, args.key_prefix)
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    for name, path in files.items():
+        print(f"{name}: --zenoh-config {path}")
+    return 0
+
+
 def _setup_logging(args: argparse.Namespace) -> None:
     """The service's log on stderr, with levels: INFO (a status line per slot) by default,
     ``-q`` warnings only, ``-v`` debug (also the libraries' INFO)."""
@@ -1001,6 +1026,17 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--connect", nargs="*", default=[], metavar="ENDPOINT", help="other routers to connect to")
     _add(rt, "--zenoh-config")
     rt.set_defaults(func=_cmd_router)
+
+    za = command("zenoh-auth", "credentials and access control for a mission's zenoh, as config files "
+                 "(one hub, or two sites' routers: docs/RELIABILITY.md, docs/DEPLOYMENT.md)")  # fmt: skip
+    _add(za, "--mission", required=True)
+    _add(za, "--out", required=True)
+    za.add_argument("--endpoint", type=_endpoint_arg, default=DEFAULT_ZENOH,
+                    help=f"the hub's endpoint: the simulator listens there (default {DEFAULT_ZENOH})")  # fmt: skip
+    za.add_argument("--sites", type=_endpoint_arg, nargs=2, metavar=("ROUTER_A", "ROUTER_B"),
+                    help="two sites instead: the endpoints of router A (field) and router B (operations)")  # fmt: skip
+    _add(za, "--key-prefix")
+    za.set_defaults(func=_cmd_zenoh_auth)
 
     dm = command("demo", "simulator + bridge + service on a mission, to the end, with a flight plot")
     _add(dm, "--mission", default="paper-default")

@@ -32,9 +32,10 @@ _READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_quer
 _DELIVER = ["put", "delete", "liveliness_token", "reply"]
 
 
-def _acl(prefix: str) -> dict:
-    """Default deny; the simulator and the planner may do anything on the mission's keys; an
-    observer may subscribe to them and receive what is published, nothing else."""
+def _acl(prefix: str, crew: tuple[str, ...] = ("sim", "planner"), observers: tuple[str, ...] = ("observer",)) -> dict:
+    """Default deny; the crew (the simulator and the planner, or a router that relays them) may do
+    anything on the mission's keys; an observer may subscribe to them and receive what is
+    published, nothing else."""
     keys = [f"{prefix}/**"]
     return {
         "enabled": True,
@@ -44,12 +45,107 @@ def _acl(prefix: str) -> dict:
             {"id": "read", "messages": _READ, "flows": ["ingress"], "permission": "allow", "key_exprs": keys},
             {"id": "deliver", "messages": _DELIVER, "flows": ["egress"], "permission": "allow", "key_exprs": keys},
         ],
-        "subjects": [{"id": "crew", "usernames": ["sim", "planner"]}, {"id": "observers", "usernames": ["observer"]}],
-        "policies": [
-            {"rules": ["crew"], "subjects": ["crew"]},
-            {"rules": ["read", "deliver"], "subjects": ["observers"]},
-        ],
+        "subjects": [{"id": "crew", "usernames": list(crew)}]
+        + ([{"id": "observers", "usernames": list(observers)}] if observers else []),
+        "policies": [{"rules": ["crew"], "subjects": ["crew"]}]
+        + ([{"rules": ["read", "deliver"], "subjects": ["observers"]}] if observers else []),
     }
+
+
+def _observers_read_only() -> dict:
+    """Router B's access control. In zenoh only the listening side of a link learns the other's
+    user name, so router B knows the names of its own clients (every one authenticated) but not
+    router A's, on the link it opened itself: a default-deny list would cut that link. So the
+    default is allow, and observers may not write: no put, delete, liveliness token, queryable
+    or reply from them (subscribing and receiving stay allowed)."""
+    writes = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
+    return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [
+            {"id": "no-writes", "messages": writes, "flows": ["ingress"], "permission": "deny", "key_exprs": ["**"]}
+        ],
+        "subjects": [{"id": "observers", "usernames": ["observer"]}],
+        "policies": [{"rules": ["no-writes"], "subjects": ["observers"]}],
+    }
+
+
+def _passwords(folder: Path, users: tuple[str, ...], name: str = "passwords.txt") -> tuple[Path, dict[str, str]]:
+    """The password dictionary in ``folder`` (mode 0600, random per user), created once and kept;
+    a user missing from an existing file is an error (delete the file to start again)."""
+    dictionary = folder / name
+    if not dictionary.exists():
+        fd = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.writelines(f"{user}:{secrets.token_urlsafe(24)}\n" for user in users)
+    passwords = dict(line.strip().split(":", 1) for line in dictionary.read_text().splitlines() if ":" in line)
+    if missing := [u for u in users if u not in passwords]:
+        raise ValueError(f"{dictionary} has no password for {', '.join(missing)}: delete it to generate a new one")
+    return dictionary, passwords
+
+
+def _write(path: Path, cfg: dict) -> Path:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        json.dump(cfg, f, indent=2)
+    return path
+
+
+def _dictionary(folder: Path, name: str, passwords: dict[str, str], users: tuple[str, ...]) -> Path:
+    """One router's own dictionary: only the users that connect to it (and the other router)."""
+    path = folder / name
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.writelines(f"{u}:{passwords[u]}\n" for u in users)
+    return path
+
+
+SITE_USERS = ("router-a", "router-b", "sim", "planner", "observer")
+
+
+def write_sites_auth(
+    folder: str | Path, endpoint_a: str, endpoint_b: str, mission: str, prefix: str = "hdw"
+) -> dict[str, Path]:
+    """Authenticated configs for the two-site deployment of docs/DEPLOYMENT.md; {name: path}.
+
+    ``router-site-a.json5`` listens on ``endpoint_a`` for the field site's clients (the simulator
+    or the vehicles' bridges, user ``sim``) and for router B (user ``router-b``): default deny,
+    the crew rules for both on the mission's keys. ``router-site-b.json5`` listens on
+    ``endpoint_b`` for the operations site's clients (``planner``; ``observer``: read only, see
+    :func:`_observers_read_only`) and connects to router A with its own password. Each site's
+    router enforces the access control for its own clients; the routers trust each other.
+    ``client-site-a.json5``, ``client-site-b.json5`` and
+    ``observer-site-b.json5`` are the clients' files, each with its own password only. Each
+    router gets a dictionary of the users that connect to it (``passwords-site-a.txt``,
+    ``passwords-site-b.txt``, mode 0600), to copy to that site's host with its config; the
+    generated ``passwords.txt`` is the master copy.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    _, pw = _passwords(folder, SITE_USERS)
+    keys = f"{prefix}/{mission}"
+    dict_a = _dictionary(folder, "passwords-site-a.txt", pw, ("sim", "router-b", "router-a"))
+    dict_b = _dictionary(folder, "passwords-site-b.txt", pw, ("planner", "observer", "router-a", "router-b"))
+    base = {"scouting": {"multicast": {"enabled": False}}}
+
+    def auth(user: str, dictionary: Path | None = None) -> dict:
+        usrpwd = {"user": user, "password": pw[user]}
+        if dictionary is not None:
+            usrpwd["dictionary_file"] = str(dictionary.resolve())
+        return {"transport": {"auth": {"usrpwd": usrpwd}}}
+
+    files = {
+        "router-site-a": base | {"mode": "router", "listen": {"endpoints": [endpoint_a]},
+                                 "access_control": _acl(keys, crew=("sim", "router-b"), observers=())}
+        | auth("router-a", dict_a),
+        "router-site-b": base | {"mode": "router", "listen": {"endpoints": [endpoint_b]},
+                                 "connect": {"endpoints": [endpoint_a]}, "access_control": _observers_read_only()}
+        | auth("router-b", dict_b),
+        "client-site-a": base | {"mode": "client", "connect": {"endpoints": [endpoint_a]}} | auth("sim"),
+        "client-site-b": base | {"mode": "client", "connect": {"endpoints": [endpoint_b]}} | auth("planner"),
+        "observer-site-b": base | {"mode": "client", "connect": {"endpoints": [endpoint_b]}} | auth("observer"),
+    }  # fmt: skip
+    return {name: _write(folder / f"{name}.json5", cfg) for name, cfg in files.items()}
 
 
 def write_local_auth(folder: str | Path, endpoint: str, mission: str, prefix: str = "hdw") -> dict[str, Path]:
@@ -60,15 +156,9 @@ def write_local_auth(folder: str | Path, endpoint: str, mission: str, prefix: st
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    dictionary = folder / "passwords.txt"
-    if not dictionary.exists():
-        fd = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.writelines(f"{role}:{secrets.token_urlsafe(24)}\n" for role in ROLES)
-    passwords = dict(line.strip().split(":", 1) for line in dictionary.read_text().splitlines() if ":" in line)
+    dictionary, passwords = _passwords(folder, ROLES)
     out = {}
     for role in ROLES:
-        path = folder / f"{role}.json5"
         cfg: dict = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
         if role == "sim":
             # The hub: it alone verifies passwords (only the listening side of a zenoh link
@@ -81,8 +171,5 @@ def write_local_auth(folder: str | Path, endpoint: str, mission: str, prefix: st
             auth = {"user": role, "password": passwords[role]}
             cfg |= {"listen": {"endpoints": []}, "connect": {"endpoints": [endpoint]}}
         cfg["transport"] = {"auth": {"usrpwd": auth}}
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            json.dump(cfg, f, indent=2)
-        out[role] = path
+        out[role] = _write(folder / f"{role}.json5", cfg)
     return out

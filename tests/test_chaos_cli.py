@@ -154,6 +154,24 @@ def test_bad_serve_inputs_get_one_line(tmp_path, args: list[str], words: list[st
     one_error_line(planner(*base, *args), *words)
 
 
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--endpoint", "notanendpoint"], ["--endpoint", "notanendpoint"]),
+        (["--sites", "tcp/127.0.0.1:7501", "tcp/127.0.0.1:70000"], ["--sites", "70000"]),
+        (["--out", "/etc/hostname/auth"], ["/etc/hostname/auth"]),
+    ],
+)
+def test_bad_zenoh_auth_inputs_get_one_line(tmp_path, args: list[str], words: list[str]) -> None:
+    """An endpoint that is not one, a port above 65535, a folder that cannot be made: one line,
+    exit 2, nothing written."""
+    base = ["zenoh-auth", "--mission", SMALL]
+    if "--out" not in args:
+        base += ["--out", str(tmp_path / "auth")]
+    one_error_line(planner(*base, *args), *words)
+    assert not (tmp_path / "auth").exists()
+
+
 def test_sim_speedup_must_be_finite_and_sensible() -> None:
     for v in ("inf", "nan", "1e-300"):
         one_error_line(planner("sim", "--mission", SMALL, "--speedup", v), "--speedup")

@@ -11,12 +11,15 @@ import json
 import os
 import subprocess
 import sys
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 from conftest import MISSIONS, ROOT
 
 from planner.demo import stop_process
+from sim_bridge.bus import Keys, Status, encode, open_session
 
 SMALL = str(MISSIONS / "small.toml")
 DEPLOY = ROOT / "deploy"
@@ -36,18 +39,27 @@ def _planner(*args: str) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
 
 
+@contextmanager
+def _routers(config_a: str, config_b: str):
+    """`planner router` processes from the two router files; stopped by Ctrl-C at the end."""
+    routers = [_planner("router", "--zenoh-config", c) for c in (config_a, config_b)]
+    try:
+        for r in routers:
+            line = r.stdout.readline()
+            assert line.startswith("zenoh router "), line
+        yield
+    finally:
+        for r in routers:
+            out = stop_process(r)
+            assert r.returncode == 130, out  # Ctrl-C: stopped cleanly
+
+
 @pytest.fixture
 def two_sites(tmp_path):
     """Routers of site A and site B (B connected to A), as `planner router` processes."""
     a, b = 27951, 27952
-    routers = [_planner("router", "--zenoh-config", _config(tmp_path, f"router-site-{s}.json5", a, b)) for s in "ab"]
-    for r in routers:
-        line = r.stdout.readline()
-        assert line.startswith("zenoh router "), line
-    yield _config(tmp_path, "client-site-a.json5", a, b), _config(tmp_path, "client-site-b.json5", a, b)
-    for r in routers:
-        out = stop_process(r)
-        assert r.returncode == 130, out  # Ctrl-C: stopped cleanly
+    with _routers(*(_config(tmp_path, f"router-site-{s}.json5", a, b) for s in "ab")):
+        yield _config(tmp_path, "client-site-a.json5", a, b), _config(tmp_path, "client-site-b.json5", a, b)
 
 
 def _fly(site_a: str, site_b: str, base: int, prefix: str, db: Path) -> tuple[subprocess.Popen, subprocess.Popen]:
@@ -88,3 +100,41 @@ def test_two_missions_share_the_routers_without_crosstalk(two_sites, tmp_path) -
             stop_process(sim)
     for s in results:
         assert s["success"] and s["lost_vehicles"] == [] and 10 <= s["completion_slot"] <= 20
+
+
+def test_authenticated_sites_refuse_strangers_and_read_only_observers(tmp_path) -> None:
+    """With `planner zenoh-auth --sites`, the two routers check every client's password and
+    their access control: the mission flies as before; a client with no password is refused
+    at router B; an observer at site B reads the mission's telemetry, but the completions it
+    forges never reach the planner (the planner would have disputed them: none is)."""
+    a, b = "tcp/127.0.0.1:27961", "tcp/127.0.0.1:27962"
+    out = tmp_path / "auth"
+    gen = subprocess.run([sys.executable, "-m", "planner.cli", "zenoh-auth", "--mission", SMALL, "--out", str(out),
+                          "--sites", a, b], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert gen.returncode == 0, gen.stderr
+    assert (out / "passwords-site-a.txt").stat().st_mode & 0o077 == 0
+    keys = Keys("small")
+    with _routers(str(out / "router-site-a.json5"), str(out / "router-site-b.json5")):
+        sim, serve = _fly(str(out / "client-site-a.json5"), str(out / "client-site-b.json5"), base=26950,
+                          prefix="hdw", db=tmp_path / "m.sqlite")  # fmt: skip
+        try:
+            with open_session(connect=[b]) as stranger:
+                time.sleep(1.0)
+                assert list(stranger.info.routers_zid()) == [] and list(stranger.info.peers_zid()) == []
+            with open_session(config_file=str(out / "observer-site-b.json5")) as observer:
+                heard: list = []
+                sub = observer.declare_subscriber(keys.telemetry(), lambda sample: heard.append(1))
+                deadline = time.monotonic() + 30
+                while not heard and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                assert heard, "the observer reads nothing"
+                for slot in range(1, 40):
+                    forged = Status(source="simulator", slot=slot, coverage=1.0, communication=1.0,
+                                    completion_slot=slot, uavs=2, users=10)  # fmt: skip
+                    observer.put(keys.status, encode(forged))
+                    time.sleep(0.02)
+                sub.undeclare()
+            s = _summary(serve)
+        finally:
+            stop_process(sim)
+    assert s["success"] and s["lost_vehicles"] == [] and s["disputed_completions"] == 0, s
