@@ -130,17 +130,20 @@ def test_an_arducopter_switched_to_loiter_is_left_alone(small, tmp_path, caplog)
 
 
 def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_path, caplog) -> None:
-    """UAV 2 is set up as a user should (NAV_DLL_ACT 2, COM_DL_LOSS_T 5 s). At slot 2 the
-    planner's radio to it is cut (its telemetry still reaches the service through the companion
-    link): 5 s later the vehicle says the link is lost and holds, 5 s more (PX4's COM_FAIL_ACT_T)
-    and it returns; the service logs 'vehicle 2 left hold for rtl', stops commanding it and
-    carries on with UAV 1. When the radio comes back the service
-    does not take UAV 2 back out of its return: it lands at home in RTL."""
+    """UAV 2 is set up as a user should (NAV_DLL_ACT 2, COM_DL_LOSS_T 5 s; COM_FAIL_ACT_T 2 s
+    here, PX4's default is 5). At slot 2 the planner's radio to it is cut (its telemetry still
+    reaches the service through the companion link): 5 s later the vehicle says the link is lost
+    and holds, 2 s more and it returns; the service logs 'vehicle 2 left hold for rtl', stops
+    commanding it and carries on with UAV 1. When the radio comes back the service does not take
+    UAV 2 back out of its return: it lands at home in RTL. (The failsafe's timers run on the wall
+    clock, so the mission flies at 6x: the return comes about 7 slots after the cut, long before
+    UAV 1 alone completes; tests/test_vehicle_failsafe.py times PX4's defaults.)"""
     base, zport = 31310, 31501
-    sim = _world(small, base, zport, speedup=3, seed=12)
+    sim = _world(small, base, zport, speedup=6, seed=12)
     uav2 = sim.fleet[1]
     uav2.set_param("NAV_DLL_ACT", 2)
     uav2.set_param("COM_DL_LOSS_T", 5)
+    uav2.set_param("COM_FAIL_ACT_T", 2.0)
     cut_at: list[float] = []
 
     def radio_cut(svc: PlannerService) -> None:
@@ -151,7 +154,7 @@ def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_pat
         assert uav2.mode == FlightMode.HOLD and not svc.state.uavs[2].released  # the delay: no mode change yet
         assert wait_until(lambda: uav2.mode == FlightMode.RTL, 10.0)
         after = time.monotonic() - uav2._gcs_seen
-        assert 10.0 - 0.05 <= after <= 10.0 + 1.5, after  # COM_DL_LOSS_T + COM_FAIL_ACT_T (+ a slow tick)
+        assert 7.0 - 0.05 <= after <= 7.0 + 1.5, after  # COM_DL_LOSS_T + COM_FAIL_ACT_T (+ a slow tick)
         assert wait_until(lambda: svc.state.uavs[2].released, 10.0)
         uav2._link.drop_rate = 0.0  # the radio is back
 
