@@ -32,10 +32,16 @@ _READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_quer
 _DELIVER = ["put", "delete", "liveliness_token", "reply"]
 
 
-def _acl(prefix: str, crew: tuple[str, ...] = ("sim", "planner"), observers: tuple[str, ...] = ("observer",)) -> dict:
+def _acl(
+    prefix: str,
+    crew: tuple[str, ...] = ("sim", "planner"),
+    observers: tuple[str, ...] = ("observer",),
+    by: str = "usernames",
+) -> dict:
     """Default deny; the crew (the simulator and the planner, or a router that relays them) may do
     anything on the mission's keys; an observer may subscribe to them and receive what is
-    published, nothing else."""
+    published, nothing else. ``by``: how a link is named, ``usernames`` (user/password) or
+    ``cert_common_names`` (mutual TLS)."""
     keys = [f"{prefix}/**"]
     return {
         "enabled": True,
@@ -45,8 +51,8 @@ def _acl(prefix: str, crew: tuple[str, ...] = ("sim", "planner"), observers: tup
             {"id": "read", "messages": _READ, "flows": ["ingress"], "permission": "allow", "key_exprs": keys},
             {"id": "deliver", "messages": _DELIVER, "flows": ["egress"], "permission": "allow", "key_exprs": keys},
         ],
-        "subjects": [{"id": "crew", "usernames": list(crew)}]
-        + ([{"id": "observers", "usernames": list(observers)}] if observers else []),
+        "subjects": [{"id": "crew", by: list(crew)}]
+        + ([{"id": "observers", by: list(observers)}] if observers else []),
         "policies": [{"rules": ["crew"], "subjects": ["crew"]}]
         + ([{"rules": ["read", "deliver"], "subjects": ["observers"]}] if observers else []),
     }
@@ -101,10 +107,95 @@ def _dictionary(folder: Path, name: str, passwords: dict[str, str], users: tuple
 
 
 SITE_USERS = ("router-a", "router-b", "sim", "planner", "observer")
+TLS_HINT = "mutual TLS needs the 'cryptography' package: pip install 'hdwdrl-planner[tls]'"
+
+
+def _host(endpoint: str) -> str:
+    """The host of a ``tls/HOST:PORT`` endpoint (brackets of an IPv6 address removed)."""
+    if not endpoint.startswith("tls/"):
+        raise ValueError(f"mutual TLS needs tls/ endpoints, got {endpoint!r} (e.g. tls/10.0.0.1:7501)")
+    return endpoint[4:].rsplit(":", 1)[0].strip("[]")
+
+
+def _certificates(folder: Path, names: dict[str, list[str]], days: int = 365) -> dict[str, tuple[Path, Path]]:
+    """A mission certificate authority (``ca.pem``; its key ``ca.key``, mode 0600, made once and
+    kept) and, per name, a key and a certificate signed by it: common name = the name (what the
+    access control matches), subject alternative names = the hosts it listens on (what a
+    connecting side verifies). ECDSA P-256. Returns {name: (key, certificate)}."""
+    try:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives.asymmetric import ec
+        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    except ImportError:  # pragma: no cover - depends on the installation
+        raise ValueError(TLS_HINT) from None
+    import datetime
+    import ipaddress
+
+    now = datetime.datetime.now(datetime.UTC)
+    pem = serialization.Encoding.PEM
+
+    def key_bytes(key) -> bytes:
+        return key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+
+    def secret(path: Path, data: bytes) -> Path:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        return path
+
+    ca_key_path, ca_path = folder / "ca.key", folder / "ca.pem"
+    if ca_key_path.exists() and ca_path.exists():
+        ca_key = serialization.load_pem_private_key(ca_key_path.read_bytes(), None)
+        ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
+    else:
+        ca_key = ec.generate_private_key(ec.SECP256R1())
+        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"hdwdrl mission CA {secrets.token_hex(4)}")])
+        ca = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(ca_key.public_key())
+              .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+              .not_valid_after(now + datetime.timedelta(days=days))
+              .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+              .sign(ca_key, hashes.SHA256()))  # fmt: skip
+        secret(ca_key_path, key_bytes(ca_key))
+        ca_path.write_bytes(ca.public_bytes(pem))
+    usage = x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH])
+    out = {}
+    for who, hosts in names.items():
+        key = ec.generate_private_key(ec.SECP256R1())
+        sans = []
+        for h in hosts:
+            try:
+                sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+            except ValueError:
+                sans.append(x509.DNSName(h))
+        builder = (x509.CertificateBuilder()
+                   .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, who)]))
+                   .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                   .not_valid_before(now - datetime.timedelta(minutes=5))
+                   .not_valid_after(now + datetime.timedelta(days=days))
+                   .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                   .add_extension(usage, critical=False))  # fmt: skip
+        if sans:
+            builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        cert = builder.sign(ca_key, hashes.SHA256())
+        (folder / f"{who}.pem").write_bytes(cert.public_bytes(pem))
+        out[who] = (secret(folder / f"{who}.key", key_bytes(key)), folder / f"{who}.pem")
+    return out
+
+
+def _tls(certs: dict[str, tuple[Path, Path]], ca: Path, who: str, listens: bool) -> dict:
+    """The zenoh TLS block of ``who``: its key and certificate for the links it opens (and the
+    ones it accepts, if it listens), the mission CA to verify the other side, mTLS on."""
+    key, cert = (str(p.resolve()) for p in certs[who])
+    tls = {"root_ca_certificate": str(ca.resolve()), "enable_mtls": True, "verify_name_on_connect": True,
+           "connect_private_key": key, "connect_certificate": cert}  # fmt: skip
+    if listens:
+        tls |= {"listen_private_key": key, "listen_certificate": cert}
+    return {"transport": {"link": {"tls": tls}}}
 
 
 def write_sites_auth(
-    folder: str | Path, endpoint_a: str, endpoint_b: str, mission: str, prefix: str = "hdw"
+    folder: str | Path, endpoint_a: str, endpoint_b: str, mission: str, prefix: str = "hdw", tls: bool = False
 ) -> dict[str, Path]:
     """Authenticated configs for the two-site deployment of docs/DEPLOYMENT.md; {name: path}.
 
@@ -119,9 +210,17 @@ def write_sites_auth(
     router gets a dictionary of the users that connect to it (``passwords-site-a.txt``,
     ``passwords-site-b.txt``, mode 0600), to copy to that site's host with its config; the
     generated ``passwords.txt`` is the master copy.
+
+    With ``tls`` (``tls/`` endpoints), mutual TLS replaces the passwords: a mission CA and one
+    certificate per user (:func:`_certificates`), every link encrypted and both of its ends
+    named by their certificates, so router B, too, can deny by default (crew ``planner`` and
+    ``router-a``, observers read only). Copy to each host its config, its ``.key`` and ``.pem``
+    and ``ca.pem``; ``ca.key`` stays with whoever issues certificates.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    if tls:
+        return _write_sites_tls(folder, endpoint_a, endpoint_b, f"{prefix}/{mission}")
     _, pw = _passwords(folder, SITE_USERS)
     keys = f"{prefix}/{mission}"
     dict_a = _dictionary(folder, "passwords-site-a.txt", pw, ("sim", "router-b", "router-a"))
@@ -144,6 +243,31 @@ def write_sites_auth(
         "client-site-a": base | {"mode": "client", "connect": {"endpoints": [endpoint_a]}} | auth("sim"),
         "client-site-b": base | {"mode": "client", "connect": {"endpoints": [endpoint_b]}} | auth("planner"),
         "observer-site-b": base | {"mode": "client", "connect": {"endpoints": [endpoint_b]}} | auth("observer"),
+    }  # fmt: skip
+    return {name: _write(folder / f"{name}.json5", cfg) for name, cfg in files.items()}
+
+
+def _write_sites_tls(folder: Path, endpoint_a: str, endpoint_b: str, keys: str) -> dict[str, Path]:
+    host_a, host_b = _host(endpoint_a), _host(endpoint_b)
+    certs = _certificates(folder, {"router-a": [host_a], "router-b": [host_b], "sim": [], "planner": [],
+                                   "observer": []})  # fmt: skip
+    ca = folder / "ca.pem"
+    base = {"scouting": {"multicast": {"enabled": False}}}
+    cn = "cert_common_names"
+    files = {
+        "router-site-a": base | {"mode": "router", "listen": {"endpoints": [endpoint_a]},
+                                 "access_control": _acl(keys, crew=("sim", "router-b"), observers=(), by=cn)}
+        | _tls(certs, ca, "router-a", listens=True),
+        "router-site-b": base | {"mode": "router", "listen": {"endpoints": [endpoint_b]},
+                                 "connect": {"endpoints": [endpoint_a]},
+                                 "access_control": _acl(keys, ("planner", "router-a"), ("observer",), by=cn)}
+        | _tls(certs, ca, "router-b", listens=True),
+        "client-site-a": base | {"mode": "client", "connect": {"endpoints": [endpoint_a]}}
+        | _tls(certs, ca, "sim", listens=False),
+        "client-site-b": base | {"mode": "client", "connect": {"endpoints": [endpoint_b]}}
+        | _tls(certs, ca, "planner", listens=False),
+        "observer-site-b": base | {"mode": "client", "connect": {"endpoints": [endpoint_b]}}
+        | _tls(certs, ca, "observer", listens=False),
     }  # fmt: skip
     return {name: _write(folder / f"{name}.json5", cfg) for name, cfg in files.items()}
 

@@ -102,20 +102,25 @@ def test_two_missions_share_the_routers_without_crosstalk(two_sites, tmp_path) -
         assert s["success"] and s["lost_vehicles"] == [] and 10 <= s["completion_slot"] <= 20
 
 
-def test_authenticated_sites_refuse_strangers_and_read_only_observers(tmp_path) -> None:
-    """With `planner zenoh-auth --sites`, the two routers check every client's password and
-    their access control: the mission flies as before; a client with no password is refused
-    at router B; an observer at site B reads the mission's telemetry, but the completions it
-    forges never reach the planner (the planner would have disputed them: none is)."""
-    a, b = "tcp/127.0.0.1:27961", "tcp/127.0.0.1:27962"
+@pytest.mark.parametrize("tls", [False, True], ids=["passwords", "mutual-tls"])
+def test_authenticated_sites_refuse_strangers_and_read_only_observers(tmp_path, tls: bool) -> None:
+    """With `planner zenoh-auth --sites` (passwords, or `--tls`: a mission CA and a certificate
+    per user), the two routers check every client and their access control: the mission flies
+    as before; a client with no credentials gets no link to router B; an observer at site B
+    reads the mission's telemetry, but the completions it forges never reach the planner (the
+    planner would have disputed them: none is)."""
+    proto, (pa, pb) = ("tls", (27963, 27964)) if tls else ("tcp", (27961, 27962))
+    a, b = f"{proto}/127.0.0.1:{pa}", f"{proto}/127.0.0.1:{pb}"
     out = tmp_path / "auth"
     gen = subprocess.run([sys.executable, "-m", "planner.cli", "zenoh-auth", "--mission", SMALL, "--out", str(out),
-                          "--sites", a, b], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+                          "--sites", a, b, *(["--tls"] if tls else [])], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)  # fmt: skip
     assert gen.returncode == 0, gen.stderr
-    assert (out / "passwords-site-a.txt").stat().st_mode & 0o077 == 0
+    secret = out / ("router-a.key" if tls else "passwords-site-a.txt")
+    assert secret.stat().st_mode & 0o077 == 0
     keys = Keys("small")
     with _routers(str(out / "router-site-a.json5"), str(out / "router-site-b.json5")):
-        sim, serve = _fly(str(out / "client-site-a.json5"), str(out / "client-site-b.json5"), base=26950,
+        sim, serve = _fly(str(out / "client-site-a.json5"), str(out / "client-site-b.json5"), base=26950 + 4 * tls,
                           prefix="hdw", db=tmp_path / "m.sqlite")  # fmt: skip
         try:
             with open_session(connect=[b]) as stranger:
