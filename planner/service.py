@@ -84,7 +84,9 @@ class _Homecoming:
     plan: airspace.HomePlan
     group: list[int]  # watched: climbed, flown over their homes and landed by the service
     later: list[int]  # silent or homeless: an RTL once the group is down
-    phase: str = "climb"  # then "fly": to the points above the homes, landing as each may
+    returning: list[int] = field(default_factory=list)  # on their own RTL since before the end
+    phase: str = "climb"  # ("wait" for the returning ones first), then "fly": over the homes, landing as each may
+    climb_s: float = 0.0  # simulated seconds of the longest climb
     deadline: float = 0.0  # monotonic: the phase's end at the latest
     expected_s: float = 0.0  # simulated seconds until the last touchdown
     sent: set[int] = field(default_factory=set)  # told to land (or to return)
@@ -558,20 +560,25 @@ class PlannerService:
 
         A vehicle whose energy would not last until its turn lands where it is, now (said once).
         Silent vehicles and those with no known home get an RTL when the others are down: no
-        one can watch them."""
+        one can watch them. Vehicles already on their way home by RTL (energy, a resumed
+        mission) keep it: the others wait at the mission height, below the return layers, until
+        those are over their homes, then take layers above theirs."""
         st, m = self.state, self.mission
-        group, later = [], []
+        group, later, returning = [], [], []
         for s in sorted(sysids, key=lambda s: st.uavs[s].index):
             u = st.uavs[s]
             if u.reachable and not u.airborne:
                 self.rtl.add(s)  # on the ground already: nothing to do
             elif u.reachable and s in self.home_xy and math.isfinite(u.rel_alt) and math.isfinite(u.x):
-                group.append(s)
+                (returning if s in self.rtl else group).append(s)
             else:
                 later.append(s)
         base = max((self.flight_amsl.get(s, self._origin_flight_amsl()) for s in group), default=0.0)
+        for s in returning:  # above their RTL layers (RTL_RETURN_ALT, set at preflight)
+            home = self.flight_amsl.get(s, self._origin_flight_amsl()) - m.uav.altitude_m
+            base = max(base, home + airspace.return_layer(st.uavs[s].index, m.uav.altitude_m))
         plan = airspace.plan_homecoming({s: self._amsl(s) for s in group}, {s: self.home_xy[s] for s in group}, base)
-        hc = _Homecoming(why, plan, group, later)
+        hc = _Homecoming(why, plan, group, later, returning)
         self._homecoming = hc
         for s in group + later:
             if s not in self.rtl:
@@ -599,11 +606,25 @@ class PlannerService:
         log.info("coming home (%s): %d vehicles on layers %s m, %s", why, len(group),
                  "/".join(f"{plan.layer_amsl[s] - base:.0f}" for s in group),
                  "sharing landing spots: one after another" if shared else "landing together")  # fmt: skip
-        for s in group:
-            if s not in hc.sent:
-                self._goto_local(s, st.uavs[s].x, st.uavs[s].y, plan.layer_amsl[s])
-        hc.deadline = time.monotonic() + self._wall(climb)
+        hc.climb_s = climb
+        if returning:
+            hc.phase = "wait"
+            far = max(math.dist((st.uavs[s].x, st.uavs[s].y), self.home_xy[s]) for s in returning)
+            hc.deadline = time.monotonic() + self._wall(far / m.uav.speed_mps + 60.0)
+            log.info("coming home: vehicles %s are returning already; the others wait for them", returning)
+        else:
+            self._climb(hc)
         self._next_home()
+
+    def _climb(self, hc: _Homecoming) -> None:
+        """Every vehicle of the group climbs (or descends) in place to its return layer."""
+        st = self.state
+        hc.phase = "climb"
+        for s in hc.group:
+            u = st.uavs[s]
+            if s not in hc.sent and u.reachable and u.landed != "on_ground":
+                self._goto_local(s, u.x, u.y, hc.plan.layer_amsl[s])
+        hc.deadline = time.monotonic() + self._wall(hc.climb_s)
 
     def _wall(self, sim_s: float) -> float:
         """A generous wall-clock allowance for ``sim_s`` simulated seconds of flight."""
@@ -631,6 +652,16 @@ class PlannerService:
             u = st.uavs[s]
             return gone(s) or (at_layer(s) and math.dist((u.x, u.y), self.home_xy[s]) <= 3.0)
 
+        def returned(s: int) -> bool:  # on its own RTL: over its home (descending) or down
+            u = st.uavs[s]
+            return not u.reachable or u.landed == "on_ground" or math.dist((u.x, u.y), self.home_xy[s]) <= 3.0
+
+        if hc.phase == "wait":
+            if not all(returned(s) for s in hc.returning) and now < hc.deadline:
+                return False
+            if late := [s for s in hc.returning if not returned(s)]:
+                log.warning("vehicles %s are not home yet: the others climb to their layers anyway", late)
+            self._climb(hc)
         if hc.phase == "climb":
             if not all(at_layer(s) for s in hc.group) and now < hc.deadline:
                 return False
@@ -652,7 +683,9 @@ class PlannerService:
                 continue
             below = [t for t in hc.group if plan.layer_amsl[t] < plan.layer_amsl[s]]
             arrived = late or all(over_home(t) for t in below)
-            spot_free = all(st.uavs[t].landed == "on_ground" or not st.uavs[t].reachable for t in plan.after[s])
+            near = airspace.HORIZONTAL_FLOOR_M
+            shares = [*plan.after[s], *(t for t in hc.returning if math.dist(self.home_xy[t], self.home_xy[s]) < near)]
+            spot_free = all(st.uavs[t].landed == "on_ground" or not st.uavs[t].reachable for t in shares)
             if very_late or (arrived and spot_free):
                 self.links[s].land()
                 hc.sent.add(s)

@@ -83,9 +83,11 @@ def test_strict_vehicle_never_flies_faster_than_its_speed_limit(small) -> None:
     assert uav.cruise_speed == 20.0
 
 
-def _fly_service(mission, sim: SimulatedWorld, base_port: int, zport: int, tmp_path, timeout: float = 120):
-    """The planner service, in this process, flying ``sim``'s vehicles to the end; returns it and its summary."""
-    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+def _fly_service(mission, sim: SimulatedWorld, base_port: int, zport: int, tmp_path, timeout: float = 120,
+                 planner=None):  # fmt: skip
+    """The planner service, in this process, flying ``sim``'s vehicles to the end (with the
+    shipped policy, or ``planner``); returns it and its summary."""
+    agent = planner if planner is not None else checkpoint.load_policy(checkpoint.shipped(mission), mission)[0]
     with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
         vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
         store = Store(tmp_path / "m.sqlite", mission)
@@ -295,6 +297,33 @@ def test_a_fleet_sharing_one_landing_spot_lands_one_after_another(small, tmp_pat
         _landed_at_home(sim)
     assert s.success, s.text()
     assert sim.separation.violations == 0, sim.separation.first_breaches
+
+
+def test_a_vehicle_already_returning_lands_first_and_the_other_waits(small, tmp_path, monkeypatch, caplog) -> None:
+    """UAV 2 is sent home for energy near the end (its RTL, at its own return layer) and is still
+    on its way when the mission completes: UAV 1 waits at the mission height below the return
+    layers until UAV 2 is over the shared landing spot, climbs above it, and lands only once UAV 2
+    is down. Both end at home, with no breach of the separation floor."""
+    import logging
+
+    from policies.planning import make_planner
+
+    # Two cells before the coverage threshold: its way home and its descent outlast the mission
+    # (the lawnmower: UAV 1 goes on sweeping alone, as the shipped policy for two may not).
+    monkeypatch.setattr(PlannerService, "_needs_home", lambda self, s: s == 2 and self.state.coverage >= 0.72)
+    base, zport = 26330, 27796
+    sim = SimulatedWorld(small, speedup=25, seed=5, base_port=base, base_client_port=base + 50,
+                         zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True)  # fmt: skip
+    with caplog.at_level(logging.INFO, logger="planner"), sim:
+        _, s = _fly_service(small, sim, base, zport, tmp_path, planner=make_planner(small, "lawnmower")[0])
+        assert _wait(lambda: all(not v.state().in_air for v in sim.fleet), 30.0)
+        _landed_at_home(sim)
+    messages = [r.getMessage() for r in caplog.records]
+    assert any(m.startswith("vehicle 2: return to launch (energy") for m in messages), messages
+    assert s.success, s.text()
+    assert sim.separation.violations == 0, sim.separation.first_breaches
+    assert "coming home: vehicles [2] are returning already; the others wait for them" in messages
+    assert [m for m in messages if "landing at home" in m] == ["vehicle 1: landing at home (mission complete)"]
 
 
 def test_queue_slots_and_layers_keep_two_uavs_apart() -> None:
