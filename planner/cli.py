@@ -584,12 +584,10 @@ def _cmd_zenoh_auth(args: argparse.Namespace) -> int:
 
     mission = load_mission(args.mission)
     try:
-        if args.tls and not args.sites:
-            raise CliError("--tls is for --sites (routers across hosts); a local hub uses passwords")
         if args.sites:
             files = write_sites_auth(args.out, *args.sites, mission.mission.name, args.key_prefix, tls=args.tls)
         else:
-            files = write_local_auth(args.out, args.endpoint, mission.mission.name, args.key_prefix)
+            files = write_local_auth(args.out, args.endpoint, mission.mission.name, args.key_prefix, tls=args.tls)
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from None
     for name, path in files.items():
@@ -1038,8 +1036,8 @@ def build_parser() -> argparse.ArgumentParser:
     za.add_argument("--sites", type=_endpoint_arg, nargs=2, metavar=("ROUTER_A", "ROUTER_B"),
                     help="two sites instead: the endpoints of router A (field) and router B (operations)")  # fmt: skip
     za.add_argument("--tls", action="store_true",
-                    help="with --sites: mutual TLS (a mission CA and a certificate per user) instead of passwords; "
-                    "tls/ endpoints")  # fmt: skip
+                    help="mutual TLS (a mission CA and a certificate per user) instead of passwords; needs tls/ "
+                    "endpoints")  # fmt: skip
     _add(za, "--key-prefix")
     za.set_defaults(func=_cmd_zenoh_auth)
 

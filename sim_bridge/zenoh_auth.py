@@ -272,14 +272,29 @@ def _write_sites_tls(folder: Path, endpoint_a: str, endpoint_b: str, keys: str) 
     return {name: _write(folder / f"{name}.json5", cfg) for name, cfg in files.items()}
 
 
-def write_local_auth(folder: str | Path, endpoint: str, mission: str, prefix: str = "hdw") -> dict[str, Path]:
+def write_local_auth(
+    folder: str | Path, endpoint: str, mission: str, prefix: str = "hdw", tls: bool = False
+) -> dict[str, Path]:
     """Generate credentials and one config per role in ``folder``; returns {role: config path}.
 
     The password file is kept once written (the same credentials for every process of the
-    mission); the configs are rewritten each time, so a new endpoint takes effect.
+    mission); the configs are rewritten each time, so a new endpoint takes effect. With ``tls``
+    (a ``tls/`` endpoint), mutual TLS instead: the mission CA and one certificate per role
+    (:func:`_certificates`), the access control by common name, every link encrypted.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    if tls:
+        certs = _certificates(folder, {"sim": [_host(endpoint)], "planner": [], "observer": []})
+        base = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
+        hub = {
+            "listen": {"endpoints": [endpoint]},
+            "access_control": _acl(f"{prefix}/{mission}", by="cert_common_names"),
+        }
+        client = {"listen": {"endpoints": []}, "connect": {"endpoints": [endpoint]}}
+        ca = folder / "ca.pem"
+        configs = {r: base | (hub if r == "sim" else client) | _tls(certs, ca, r, r == "sim") for r in ROLES}
+        return {role: _write(folder / f"{role}.json5", cfg) for role, cfg in configs.items()}
     dictionary, passwords = _passwords(folder, ROLES)
     out = {}
     for role in ROLES:

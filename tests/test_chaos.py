@@ -237,6 +237,31 @@ def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
     assert grown < 100
 
 
+def test_with_mutual_tls_only_the_missions_certificates_connect(tmp_path) -> None:
+    """`planner zenoh-auth --tls` on one hub: the planner's certificate connects and its
+    messages arrive; a client without a certificate, or with one from another mission's CA, gets
+    no link; an observer's certificate connects, but what it publishes is dropped at the hub."""
+    endpoint = f"tls/127.0.0.1:{_ZENOH + 31}"
+    auth = write_local_auth(tmp_path / "tls", endpoint, "small", tls=True)
+    other = write_local_auth(tmp_path / "other", endpoint, "small", tls=True)  # another mission CA
+    keys, heard = Keys("small"), []
+    with open_session(config_file=str(auth["sim"])) as hub:
+        sub = hub.declare_subscriber(keys.status, lambda sample: heard.append(bytes(sample.payload)))
+        with open_session(connect=[endpoint]) as stranger, open_session(config_file=str(other["planner"])) as foreign:
+            time.sleep(1.5)
+            assert list(stranger.info.peers_zid()) == [] and list(foreign.info.peers_zid()) == []
+        with open_session(config_file=str(auth["observer"])) as observer:
+            assert wait_until(lambda: len(list(observer.info.peers_zid())) == 1, 10)
+            for _ in range(20):
+                observer.put(keys.status, b"observer")
+                time.sleep(0.01)
+        with open_session(config_file=str(auth["planner"])) as planner:
+            assert wait_until(lambda: len(list(planner.info.peers_zid())) == 1, 10)
+            assert wait_until(lambda: planner.put(keys.status, b"planner") or b"planner" in heard, 10, poll=0.05)
+        sub.undeclare()
+    assert b"observer" not in heard
+
+
 def test_with_authentication_strangers_and_observers_cannot_publish(tmp_path) -> None:
     """With the generated credentials and access control (sim_bridge.zenoh_auth), the mission
     flies as before; a peer without credentials is refused at connection, and an authenticated
