@@ -17,6 +17,7 @@ from pathlib import Path
 
 from policies.errors import CheckpointError
 from sim_bridge.mission import MissionError, load_mission, resolve_mission_path
+from sim_bridge.zenoh_auth import DEFAULT_MAX_RATE_HZ
 
 
 class CliError(Exception):
@@ -580,7 +581,8 @@ def _endpoint_arg(text: str) -> str:
 
 
 def _cmd_zenoh_auth(args: argparse.Namespace) -> int:
-    from sim_bridge.zenoh_auth import write_local_auth, write_sites_auth
+    from sim_bridge.bus import Keys
+    from sim_bridge.zenoh_auth import add_rate_limits, write_local_auth, write_sites_auth
 
     mission = load_mission(args.mission)
     try:
@@ -588,6 +590,9 @@ def _cmd_zenoh_auth(args: argparse.Namespace) -> int:
             files = write_sites_auth(args.out, *args.sites, mission.mission.name, args.key_prefix, tls=args.tls)
         else:
             files = write_local_auth(args.out, args.endpoint, mission.mission.name, args.key_prefix, tls=args.tls)
+        if args.max_rate > 0:
+            root = Keys(mission.mission.name, args.key_prefix).root
+            add_rate_limits(files, root, mission.uav.count, mission.users.count, args.max_rate)
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from None
     for name, path in files.items():
@@ -1038,6 +1043,9 @@ def build_parser() -> argparse.ArgumentParser:
     za.add_argument("--tls", action="store_true",
                     help="mutual TLS (a mission CA and a certificate per user) instead of passwords; needs tls/ "
                     "endpoints")  # fmt: skip
+    za.add_argument("--max-rate", type=_nonneg_float, default=DEFAULT_MAX_RATE_HZ, metavar="HZ",
+                    help="per publisher and key, at most HZ messages a second pass the hub or routers (streams: "
+                    "status, plans, telemetry, users' reports; 0: no limit)")  # fmt: skip
     _add(za, "--key-prefix")
     za.set_defaults(func=_cmd_zenoh_auth)
 

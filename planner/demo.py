@@ -26,7 +26,7 @@ from policies.planning import Planner
 from sim_bridge.bus import DEFAULT_PREFIX, Keys, open_session
 from sim_bridge.mavlink_link import SIGNING_ENV, signing_key
 from sim_bridge.mission import Mission
-from sim_bridge.zenoh_auth import write_local_auth
+from sim_bridge.zenoh_auth import DEFAULT_MAX_RATE_HZ, add_rate_limits, write_local_auth
 
 log = logging.getLogger("planner")
 
@@ -204,6 +204,8 @@ def run_demo(
     # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
     extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot, "--key-prefix", key_prefix]
     auth = write_local_auth(auth_dir, _endpoint(zenoh), mission.mission.name, key_prefix) if auth_dir else None
+    if auth:  # and per-publisher rate limits at the hub, as `planner zenoh-auth` writes them
+        add_rate_limits(auth, keys.root, mission.uav.count, mission.users.count, DEFAULT_MAX_RATE_HZ)
     if auth:
         extra += ["--zenoh-config", str(auth["sim"])]
     proc = start_simulator(mission_path, speedup, seed, base_port, zenoh, extra, signing=signing)

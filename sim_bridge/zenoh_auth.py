@@ -272,6 +272,40 @@ def _write_sites_tls(folder: Path, endpoint_a: str, endpoint_b: str, keys: str) 
     return {name: _write(folder / f"{name}.json5", cfg) for name, cfg in files.items()}
 
 
+#: Per publisher and key, at most this many messages a second pass a listener (hub or router):
+#: ten times the fastest honest stream (telemetry at PX4's 10 Hz; one status, plan and user
+#: report per slot, 8.5 Hz at the demo's 50x).
+DEFAULT_MAX_RATE_HZ = 100.0
+#: The listeners among the generated files: the hub, and the two sites' routers.
+LISTENERS = ("sim", "router-site-a", "router-site-b")
+
+
+def rate_limits(root: str, uavs: int, users: int, hz: float) -> list[dict]:
+    """zenoh downsampling on a listener's ingress, i.e. per link (one publisher: every client
+    has its own) and per key: at most ``hz`` puts a second on each key that the mission's peers
+    publish as a stream (status, plans, telemetry, the users' reports), whatever else the same
+    publisher sends. zenoh keeps the first message of a burst and drops the rest, which suits
+    streams whose next sample supersedes the last. Captures are exempt: they are events, and
+    none may be lost (the planner's per-key token bucket still bounds them). Keys follow
+    :class:`sim_bridge.bus.Keys` with system ids 1..uavs and users 0..users-1."""
+    keys = [f"{root}/status"]
+    keys += [f"{root}/plan/{s}" for s in range(1, uavs + 1)]
+    keys += [f"{root}/uav/{s}/telemetry" for s in range(1, uavs + 1)]
+    keys += [f"{root}/gu/{n}/report" for n in range(users)]
+    rules = [{"key_expr": k, "freq": float(hz)} for k in keys]
+    return [{"id": "per-publisher", "messages": ["put"], "flows": ["ingress"], "rules": rules}]
+
+
+def add_rate_limits(files: dict[str, Path], root: str, uavs: int, users: int, hz: float) -> None:
+    """Write :func:`rate_limits` into the listeners' configs among ``files`` (from
+    :func:`write_local_auth` or :func:`write_sites_auth`)."""
+    for name in LISTENERS:
+        if name in files:
+            cfg = json.loads(files[name].read_text())
+            cfg["downsampling"] = rate_limits(root, uavs, users, hz)
+            _write(files[name], cfg)
+
+
 def write_local_auth(
     folder: str | Path, endpoint: str, mission: str, prefix: str = "hdw", tls: bool = False
 ) -> dict[str, Path]:

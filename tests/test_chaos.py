@@ -29,7 +29,7 @@ from policies import checkpoint
 from sim_bridge.bus import Keys, Status, encode, open_session
 from sim_bridge.mission import load_mission
 from sim_bridge.simulator import SimulatedWorld
-from sim_bridge.zenoh_auth import write_local_auth
+from sim_bridge.zenoh_auth import add_rate_limits, write_local_auth
 
 SMALL = str(MISSIONS / "small.toml")
 #: This module's ports: MAVLink 29100-29499 (+1000 for the vehicles' clients), zenoh 29700-29739.
@@ -260,6 +260,43 @@ def test_with_mutual_tls_only_the_missions_certificates_connect(tmp_path) -> Non
             assert wait_until(lambda: planner.put(keys.status, b"planner") or b"planner" in heard, 10, poll=0.05)
         sub.undeclare()
     assert b"observer" not in heard
+
+
+def test_the_hub_limits_each_publisher_per_key(tmp_path) -> None:
+    """`planner zenoh-auth --max-rate 20`: two crew clients each flood the status and a plan key
+    for 1.5 s; the hub lets about 20 a second per key through from each of them (each link is a
+    publisher of its own), the rest is dropped before it costs the planner anything, and the
+    captures sent meanwhile (events, exempt) all arrive."""
+    endpoint = f"tcp/127.0.0.1:{_ZENOH + 32}"
+    keys = Keys("small")
+    auth = write_local_auth(tmp_path / "auth", endpoint, "small")
+    add_rate_limits(auth, keys.root, uavs=2, users=10, hz=20.0)
+    got: dict[str, int] = {}
+
+    def count(sample) -> None:  # only counts (never block or publish in a zenoh callback)
+        k = str(sample.key_expr)
+        got[k] = got.get(k, 0) + 1
+
+    with open_session(config_file=str(auth["sim"])) as hub:
+        sub = hub.declare_subscriber(f"{keys.root}/**", count)
+        with open_session(config_file=str(auth["planner"])) as a, open_session(config_file=str(auth["planner"])) as b:
+            assert wait_until(lambda: len(list(a.info.peers_zid())) == 1 and len(list(b.info.peers_zid())) == 1, 10)
+            sent, t0 = 0, time.monotonic()
+            while time.monotonic() - t0 < 1.5:
+                for peer in (a, b):
+                    peer.put(keys.status, b"s")
+                    peer.put(keys.plan(1), b"p")
+                sent += 1
+                if sent % 100 == 0:
+                    a.put(keys.capture(1), b"c")
+            time.sleep(0.5)
+        sub.undeclare()
+    per_key = {k: got.get(k, 0) for k in (keys.status, keys.plan(1))}
+    print(f"sent {sent} per key and publisher; passed {per_key}; captures {got.get(keys.capture(1), 0)}")
+    assert sent > 1000
+    for n in per_key.values():
+        assert 2 * 20 <= n <= 2 * (20 * 1.5 + 5)  # two publishers, 20 Hz each, over 1.5 s
+    assert got.get(keys.capture(1), 0) == sent // 100
 
 
 def test_with_authentication_strangers_and_observers_cannot_publish(tmp_path) -> None:
