@@ -32,30 +32,48 @@ _READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_quer
 _DELIVER = ["put", "delete", "liveliness_token", "reply"]
 
 
+#: What each role may publish (puts, deletes, liveliness tokens), below the mission's keys: the
+#: simulator (or the vehicles' bridges) the vehicles' telemetry and captures, the users'
+#: reports and the world's status; the planner its plans, its status and its planner token.
+WRITES = {
+    "sim": ("uav/**", "gu/**", "status", "alive/uav/**", "alive/gu/**"),
+    "planner": ("plan/**", "status", "alive/planner/**"),
+}
+_PUBLISH = ["put", "delete", "liveliness_token"]
+
+
 def _acl(
     prefix: str,
     crew: tuple[str, ...] = ("sim", "planner"),
     observers: tuple[str, ...] = ("observer",),
     by: str = "usernames",
 ) -> dict:
-    """Default deny; the crew (the simulator and the planner, or a router that relays them) may do
-    anything on the mission's keys; an observer may subscribe to them and receive what is
-    published, nothing else. ``by``: how a link is named, ``usernames`` (user/password) or
-    ``cert_common_names`` (mutual TLS)."""
+    """Default deny, on the mission's keys only. Every member of the crew may subscribe to them
+    and be told everything; the simulator and the planner may publish only on their own keys
+    (:data:`WRITES`: a planner cannot forge telemetry, nor the simulator a plan); any other crew
+    member (a router relaying the other site's clients) may do everything; an observer may
+    subscribe and receive, nothing else. ``by``: how a link is named, ``usernames``
+    (user/password) or ``cert_common_names`` (mutual TLS)."""
     keys = [f"{prefix}/**"]
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": [
-            {"id": "crew", "messages": _ALL, "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": keys},
-            {"id": "read", "messages": _READ, "flows": ["ingress"], "permission": "allow", "key_exprs": keys},
-            {"id": "deliver", "messages": _DELIVER, "flows": ["egress"], "permission": "allow", "key_exprs": keys},
-        ],
-        "subjects": [{"id": "crew", by: list(crew)}]
-        + ([{"id": "observers", by: list(observers)}] if observers else []),
-        "policies": [{"rules": ["crew"], "subjects": ["crew"]}]
-        + ([{"rules": ["read", "deliver"], "subjects": ["observers"]}] if observers else []),
-    }
+    rules = [
+        {"id": "relay", "messages": _ALL, "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": keys},
+        {"id": "told", "messages": _ALL, "flows": ["egress"], "permission": "allow", "key_exprs": keys},
+        {"id": "read", "messages": _READ, "flows": ["ingress"], "permission": "allow", "key_exprs": keys},
+        {"id": "deliver", "messages": _DELIVER, "flows": ["egress"], "permission": "allow", "key_exprs": keys},
+    ]
+    subjects, policies = [], []
+    for who in crew:
+        subjects.append({"id": who, by: [who]})
+        if who in WRITES:
+            rules.append({"id": f"writes-{who}", "messages": _PUBLISH, "flows": ["ingress"], "permission": "allow",
+                          "key_exprs": [f"{prefix}/{k}" for k in WRITES[who]]})  # fmt: skip
+            policies.append({"rules": ["told", "read", f"writes-{who}"], "subjects": [who]})
+        else:
+            policies.append({"rules": ["relay"], "subjects": [who]})
+    if observers:
+        subjects.append({"id": "observers", by: list(observers)})
+        policies.append({"rules": ["read", "deliver"], "subjects": ["observers"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 def _observers_read_only() -> dict:

@@ -6,6 +6,7 @@ planner service in this process (so the test can watch its state), on ports of i
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -29,7 +30,7 @@ from policies import checkpoint
 from sim_bridge.bus import Keys, Status, encode, open_session
 from sim_bridge.mission import load_mission
 from sim_bridge.simulator import SimulatedWorld
-from sim_bridge.zenoh_auth import add_rate_limits, write_local_auth
+from sim_bridge.zenoh_auth import rate_limits, write_local_auth
 
 SMALL = str(MISSIONS / "small.toml")
 #: This module's ports: MAVLink 29100-29499 (+1000 for the vehicles' clients), zenoh 29700-29739.
@@ -240,7 +241,8 @@ def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
 def test_with_mutual_tls_only_the_missions_certificates_connect(tmp_path) -> None:
     """`planner zenoh-auth --tls` on one hub: the planner's certificate connects and its
     messages arrive; a client without a certificate, or with one from another mission's CA, gets
-    no link; an observer's certificate connects, but what it publishes is dropped at the hub."""
+    no link; an observer's certificate connects, but what it publishes is dropped at the hub, and
+    so is telemetry published with the planner's certificate (each role writes its own keys)."""
     endpoint = f"tls/127.0.0.1:{_ZENOH + 31}"
     auth = write_local_auth(tmp_path / "tls", endpoint, "small", tls=True)
     other = write_local_auth(tmp_path / "other", endpoint, "small", tls=True)  # another mission CA
@@ -255,31 +257,39 @@ def test_with_mutual_tls_only_the_missions_certificates_connect(tmp_path) -> Non
             for _ in range(20):
                 observer.put(keys.status, b"observer")
                 time.sleep(0.01)
+        forged: list = []
+        tel = hub.declare_subscriber(keys.telemetry(1), lambda sample: forged.append(1))
         with open_session(config_file=str(auth["planner"])) as planner:
             assert wait_until(lambda: len(list(planner.info.peers_zid())) == 1, 10)
             assert wait_until(lambda: planner.put(keys.status, b"planner") or b"planner" in heard, 10, poll=0.05)
+            for _ in range(20):  # the planner's role may not publish a vehicle's telemetry
+                planner.put(keys.telemetry(1), b"{}")
+            time.sleep(0.3)
         sub.undeclare()
-    assert b"observer" not in heard
+        tel.undeclare()
+    assert b"observer" not in heard and forged == []
 
 
 def test_the_hub_limits_each_publisher_per_key(tmp_path) -> None:
-    """`planner zenoh-auth --max-rate 20`: two crew clients each flood the status and a plan key
+    """`planner zenoh-auth --max-rate 20` at the hub: two clients each flood the status and a plan key
     for 1.5 s; the hub lets about 20 a second per key through from each of them (each link is a
     publisher of its own), the rest is dropped before it costs the planner anything, and the
     captures sent meanwhile (events, exempt) all arrive."""
     endpoint = f"tcp/127.0.0.1:{_ZENOH + 32}"
     keys = Keys("small")
-    auth = write_local_auth(tmp_path / "auth", endpoint, "small")
-    add_rate_limits(auth, keys.root, uavs=2, users=10, hz=20.0)
+    hub_cfg = tmp_path / "hub.json5"  # the limits alone (the access control is tested below)
+    hub_cfg.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
+                                   "listen": {"endpoints": [endpoint]},
+                                   "downsampling": rate_limits(keys.root, uavs=2, users=10, hz=20.0)}))  # fmt: skip
     got: dict[str, int] = {}
 
     def count(sample) -> None:  # only counts (never block or publish in a zenoh callback)
         k = str(sample.key_expr)
         got[k] = got.get(k, 0) + 1
 
-    with open_session(config_file=str(auth["sim"])) as hub:
+    with open_session(config_file=str(hub_cfg)) as hub:
         sub = hub.declare_subscriber(f"{keys.root}/**", count)
-        with open_session(config_file=str(auth["planner"])) as a, open_session(config_file=str(auth["planner"])) as b:
+        with open_session(connect=[endpoint]) as a, open_session(connect=[endpoint]) as b:
             assert wait_until(lambda: len(list(a.info.peers_zid())) == 1 and len(list(b.info.peers_zid())) == 1, 10)
             sent, t0 = 0, time.monotonic()
             while time.monotonic() - t0 < 1.5:
