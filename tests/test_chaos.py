@@ -233,7 +233,10 @@ def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
             flood.wait(10)
         refused = sum(s.refused_inputs.values())
     print(f"T {baseline.completion_slot} -> {s.completion_slot}, {refused} refused, RSS +{grown:.0f} MB")
-    assert s.success and abs(s.completion_slot - baseline.completion_slot) <= 1
+    # One-sided: the flood may not cost more than a slot. The same seed served twice varies by
+    # up to 3 slots either way on a busy machine (a late decision holds a vehicle for a slot), so
+    # a flooded run faster than its baseline is timing, not a fault (seen: T 13 -> 10).
+    assert s.success and s.completion_slot <= baseline.completion_slot + 1
     assert refused >= 1000 and run.svc.intake.max_depth <= 256
     assert grown < 100
 
