@@ -293,7 +293,8 @@ def test_the_hub_limits_each_publisher_per_key(tmp_path) -> None:
     with open_session(config_file=str(hub_cfg)) as hub:
         sub = hub.declare_subscriber(f"{keys.root}/**", count)
         with open_session(connect=[endpoint]) as a, open_session(connect=[endpoint]) as b:
-            assert wait_until(lambda: len(list(a.info.peers_zid())) == 1 and len(list(b.info.peers_zid())) == 1, 10)
+            # Both linked to the hub (as peers they may also link to each other: count at the hub).
+            assert wait_until(lambda: len(list(hub.info.peers_zid())) >= 2, 10)
             sent, t0 = 0, time.monotonic()
             while time.monotonic() - t0 < 1.5:
                 for peer in (a, b):
