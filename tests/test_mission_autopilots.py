@@ -374,7 +374,13 @@ def test_mavsdk_uploads_downloads_and_flies_an_arducopter_mission_from_item_1() 
             item(k, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT, m2.MAV_CMD_NAV_WAYPOINT, x0 + 300 * k, y0, 30.0)
             for k in (2, 3, 4)
         ]
-        raw.upload_mission(items)
+        for attempt in range(3):  # as a ground station's user would: MAVSDK's timeouts are short on a busy machine
+            try:
+                raw.upload_mission(items)
+                break
+            except Exception as exc:  # MissionRawError TIMEOUT (seen once beside two busy loops)
+                if "TIMEOUT" not in str(exc) or attempt == 2:
+                    raise
         got = raw.download_mission()
         assert [(g.seq, g.frame, g.x, g.y) for g in got] == [(0, m2.MAV_FRAME_GLOBAL, x0, y0)] + [
             (it.seq, it.frame, it.x, it.y) for it in items[1:]
