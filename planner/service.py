@@ -543,10 +543,13 @@ class PlannerService:
                 self.links[s].rtl()
                 log.info("vehicle %d: return to launch (%s)", s, why)
 
+    def _home_amsl(self, s: int) -> float:
+        """Vehicle ``s``'s home altitude (HOME_POSITION; the mission origin's if it reported none)."""
+        return self.flight_amsl.get(s, self._origin_flight_amsl()) - self.mission.uav.altitude_m
+
     def _amsl(self, s: int) -> float:
         """Vehicle ``s``'s height now, AMSL (its home altitude + its height above home)."""
-        home = self.flight_amsl.get(s, self._origin_flight_amsl()) - self.mission.uav.altitude_m
-        return home + self.state.uavs[s].rel_alt
+        return self._home_amsl(s) + self.state.uavs[s].rel_alt
 
     def _origin_flight_amsl(self) -> float:
         return self.mission.mission.origin.altitude_m + self.mission.uav.altitude_m
@@ -573,10 +576,9 @@ class PlannerService:
                 (returning if s in self.rtl else group).append(s)
             else:
                 later.append(s)
-        base = max((self.flight_amsl.get(s, self._origin_flight_amsl()) for s in group), default=0.0)
+        base = max((self._home_amsl(s) + m.uav.altitude_m for s in group), default=0.0)
         for s in returning:  # above their RTL layers (RTL_RETURN_ALT, set at preflight)
-            home = self.flight_amsl.get(s, self._origin_flight_amsl()) - m.uav.altitude_m
-            base = max(base, home + airspace.return_layer(st.uavs[s].index, m.uav.altitude_m))
+            base = max(base, self._home_amsl(s) + airspace.return_layer(st.uavs[s].index, m.uav.altitude_m))
         plan = airspace.plan_homecoming({s: self._amsl(s) for s in group}, {s: self.home_xy[s] for s in group}, base)
         hc = _Homecoming(why, plan, group, later, returning)
         self._homecoming = hc
@@ -587,10 +589,11 @@ class PlannerService:
         climb = max((abs(plan.layer_amsl[s] - self._amsl(s)) / airspace.CLIMB_MPS for s in group), default=0.0)
         fly = max((math.dist((st.uavs[s].x, st.uavs[s].y), self.home_xy[s]) / m.uav.speed_mps for s in group),
                   default=0.0)  # fmt: skip
-        descent = {s: plan.descent_m(s, self.flight_amsl.get(s, base) - m.uav.altitude_m) / DESCENT_MPS for s in group}
-
-        def touchdown(s: int) -> float:
-            return max((touchdown(t) for t in plan.after[s]), default=climb + fly) + descent[s]
+        descent = {s: plan.descent_m(s, self._home_amsl(s)) / DESCENT_MPS for s in group}
+        down: dict[int, float] = {}  # touchdown per vehicle, lowest layer first (after[s] is below s)
+        for s in sorted(group, key=plan.layer_amsl.get):
+            down[s] = max((down[t] for t in plan.after[s]), default=climb + fly) + descent[s]
+        touchdown = down.__getitem__
 
         hc.expected_s = max((touchdown(s) for s in group), default=0.0)
         hc.landing_s = hc.expected_s - climb - fly
@@ -792,7 +795,7 @@ class PlannerService:
                 continue
             s = mv.sysid
             lat, lon, _ = st.grid.frame.to_wgs84(p.x, p.y, 0.0)
-            alt = self.flight_amsl.get(s, self.mission.mission.origin.altitude_m + self.mission.uav.altitude_m)
+            alt = self.flight_amsl.get(s, self._origin_flight_amsl())
             photo = p.centre and p.extra_alt_m == 0
             leg = math.dist(mv.start, (p.x, p.y))
             trigger = max(leg - TRIGGER_MARGIN_M, 0.0) if photo else 0.0
