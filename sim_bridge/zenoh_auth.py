@@ -94,14 +94,21 @@ def _observers_read_only() -> dict:
     }
 
 
+def _secret(path: Path, data: str | bytes, exclusive: bool = False) -> Path:
+    """Write ``data`` to ``path`` readable by its owner only (mode 0600 from creation on);
+    ``exclusive``: fail if it exists."""
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_EXCL if exclusive else os.O_TRUNC)
+    with os.fdopen(os.open(path, flags, 0o600), "wb") as f:
+        f.write(data.encode() if isinstance(data, str) else data)
+    return path
+
+
 def _passwords(folder: Path, users: tuple[str, ...], name: str = "passwords.txt") -> tuple[Path, dict[str, str]]:
     """The password dictionary in ``folder`` (mode 0600, random per user), created once and kept;
     a user missing from an existing file is an error (delete the file to start again)."""
     dictionary = folder / name
     if not dictionary.exists():
-        fd = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.writelines(f"{user}:{secrets.token_urlsafe(24)}\n" for user in users)
+        _secret(dictionary, "".join(f"{user}:{secrets.token_urlsafe(24)}\n" for user in users), exclusive=True)
     passwords = dict(line.strip().split(":", 1) for line in dictionary.read_text().splitlines() if ":" in line)
     if missing := [u for u in users if u not in passwords]:
         raise ValueError(f"{dictionary} has no password for {', '.join(missing)}: delete it to generate a new one")
@@ -109,19 +116,12 @@ def _passwords(folder: Path, users: tuple[str, ...], name: str = "passwords.txt"
 
 
 def _write(path: Path, cfg: dict) -> Path:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        json.dump(cfg, f, indent=2)
-    return path
+    return _secret(path, json.dumps(cfg, indent=2))
 
 
 def _dictionary(folder: Path, name: str, passwords: dict[str, str], users: tuple[str, ...]) -> Path:
     """One router's own dictionary: only the users that connect to it (and the other router)."""
-    path = folder / name
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.writelines(f"{u}:{passwords[u]}\n" for u in users)
-    return path
+    return _secret(folder / name, "".join(f"{u}:{passwords[u]}\n" for u in users))
 
 
 SITE_USERS = ("router-a", "router-b", "sim", "planner", "observer")
@@ -156,12 +156,6 @@ def _certificates(folder: Path, names: dict[str, list[str]], days: int = 365) ->
     def key_bytes(key) -> bytes:
         return key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
 
-    def secret(path: Path, data: bytes) -> Path:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        return path
-
     ca_key_path, ca_path = folder / "ca.key", folder / "ca.pem"
     if ca_key_path.exists() and ca_path.exists():
         ca_key = serialization.load_pem_private_key(ca_key_path.read_bytes(), None)
@@ -174,7 +168,7 @@ def _certificates(folder: Path, names: dict[str, list[str]], days: int = 365) ->
               .not_valid_after(now + datetime.timedelta(days=days))
               .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
               .sign(ca_key, hashes.SHA256()))  # fmt: skip
-        secret(ca_key_path, key_bytes(ca_key))
+        _secret(ca_key_path, key_bytes(ca_key))
         ca_path.write_bytes(ca.public_bytes(pem))
     usage = x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH])
     out = {}
@@ -197,7 +191,7 @@ def _certificates(folder: Path, names: dict[str, list[str]], days: int = 365) ->
             builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
         cert = builder.sign(ca_key, hashes.SHA256())
         (folder / f"{who}.pem").write_bytes(cert.public_bytes(pem))
-        out[who] = (secret(folder / f"{who}.key", key_bytes(key)), folder / f"{who}.pem")
+        out[who] = (_secret(folder / f"{who}.key", key_bytes(key)), folder / f"{who}.pem")
     return out
 
 
