@@ -15,6 +15,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+# One BLAS thread, set before numpy loads OpenBLAS: every product here is small (a policy's
+# layers, the world's few matrices), and a second BLAS thread that spins on a core another
+# process holds made the 100-UAV decision 8x slower (docs/BENCHMARKS.md). A user's own
+# setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 from policies.errors import CheckpointError
 from sim_bridge.mission import MissionError, load_mission, resolve_mission_path
 from sim_bridge.zenoh_auth import DEFAULT_MAX_RATE_HZ

@@ -25,7 +25,7 @@ from functools import lru_cache
 import numpy as np
 
 from sim_bridge.mission import Mission
-from sim_bridge.world import MOVES, FleetState
+from sim_bridge.world import MOVES, FleetState, _load_kernels
 
 GU_FEATURES = 4  # present, x, y, data fraction
 GUIDANCE_DIM = 16  # 4 moves x nearest gap, 4 half-planes x (gaps, own gaps, data left)
@@ -174,7 +174,7 @@ def users_idx_pos(M: int) -> np.ndarray:
     return idx
 
 
-def guidance(state: FleetState, mission: Mission) -> np.ndarray:
+def guidance(state: FleetState, mission: Mission, kernel: str | None = None) -> np.ndarray:
     """(B, M, 16) F_m: where the work is, beyond the 3x3 window (the project's addition to x_t).
 
     The paper's x_t shows a UAV the captures of its 3x3 window only: once its neighbourhood is
@@ -188,14 +188,31 @@ def guidance(state: FleetState, mission: Mission) -> np.ndarray:
       of all cells that are uncaptured there; the share that are uncaptured and no farther from
       this UAV than from any other (its "territory"); and the share of the users' initial data
       still undelivered there (users no longer present excluded).
+
+    The integer part runs in a compiled kernel where the world's kernels are available
+    (``kernel``: None as the world decides, "numpy" for the reference), with identical results.
     """
+    B, M, _ = state.cell.shape
+    H, W = state.captured.shape[1:]
+    out = np.empty((B, M, GUIDANCE_DIM), np.float64)
+    k = None if kernel == "numpy" else _load_kernels()
+    r, c = state.cell[..., 0], state.cell[..., 1]
+    if k is not None and (r >= 0).all() and (r < H).all() and (c >= 0).all() and (c < W).all():
+        k.guidance_cells(state.captured, state.cell, MOVES, out)  # the same integers, compiled
+    else:
+        _guidance_cells(state, out)
+    _guidance_data(state, mission, out)
+    return out
+
+
+def _guidance_cells(state: FleetState, out: np.ndarray) -> None:
+    """Entries 0-11 of :func:`guidance` in numpy (the reference of the compiled kernel)."""
     B, M, _ = state.cell.shape
     H, W = state.captured.shape[1:]
     hw = H * W
     big = H + W
     unc = ~state.captured  # (B, H, W)
     r, c = state.cell[..., 0], state.cell[..., 1]  # (B, M)
-    out = np.empty((B, M, GUIDANCE_DIM), np.float64)
 
     # Distance of every cell to the nearest uncaptured one: the Manhattan distance transform,
     # separable (a forward and a backward sweep along the columns, then along the rows).
@@ -235,7 +252,10 @@ def guidance(state: FleetState, mission: Mission) -> np.ndarray:
     mine = (own == own.min(axis=1, keepdims=True)).reshape(B, M, H, W) & unc[:, None]
     out[..., 8:12] = halves(mine.sum(axis=3), mine.sum(axis=2)) / hw
 
-    # undelivered data per half-plane, by the users' positions against the UAV's cell centre
+
+def _guidance_data(state: FleetState, mission: Mission, out: np.ndarray) -> None:
+    """Entries 12-15 of :func:`guidance`: the undelivered data per half-plane, by the users'
+    positions against the UAV's cell centre (float sums: numpy's order, never compiled)."""
     cell_m = mission.area.cell_m
     ux = ((state.cell[..., 1] + 0.5) * cell_m)[..., None]  # (B, M, 1)
     uy = ((state.cell[..., 0] + 0.5) * cell_m)[..., None]
@@ -246,7 +266,6 @@ def guidance(state: FleetState, mission: Mission) -> np.ndarray:
     out[..., 13] = (data * (gy < uy)).sum(-1)
     out[..., 14] = (data * (gx > ux)).sum(-1)
     out[..., 15] = (data * (gx < ux)).sum(-1)
-    return out
 
 
 def global_context(coverage: np.ndarray, comm: np.ndarray, alpha: np.ndarray | float) -> np.ndarray:

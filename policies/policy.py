@@ -16,15 +16,20 @@ from collections.abc import Callable
 import numpy as np
 
 from policies.config import Config
-from policies.observation import global_context, local_states
+from policies.observation import GLOBAL_CONTEXT_DIM, ObsLayout, global_context, local_states
 from policies.planning import Planner, PlanningView
 from policies.weighting import DynamicWeights, fuse, mixing_coefficient
 from sim_bridge.mission import Mission
-from sim_bridge.world import Chooser
+from sim_bridge.world import Chooser, _load_kernels
 
 #: From this many UAVs on, the vectorised greedy decision is faster than the loop (measured by
 #: ``planner bench scale``, docs/BENCHMARKS.md); below, the loop's few small calls win.
 GREEDY_FROM_UAVS = 2
+
+#: From this many first-layer weights (all modules of one network together) on, the first layer
+#: runs as a :class:`FleetLayer`: the weights no longer fit in cache and reading them is the
+#: decision's cost (100 UAVs: 27 M floats per network, ``planner bench decide``).
+FLEET_LAYER_FROM = 4_000_000
 
 
 class PolicyMixin:
@@ -104,6 +109,90 @@ def _relu(x: np.ndarray) -> np.ndarray:
     return np.maximum(x, 0.0, out=x)
 
 
+def fleet_layout(n_agents: int, obs_dim: int) -> ObsLayout | None:
+    """The local-state layout of ``n_agents`` UAVs whose local state has ``obs_dim`` entries
+    (the sub-channel count solved from the size), or None if no layout has that size."""
+    m = n_agents
+    rest = obs_dim - ObsLayout(m, 0).dim
+    if m < 2 or rest <= 0 or rest % (4 * m):
+        return None
+    lay = ObsLayout(m, rest // (4 * m))
+    return lay if lay.dim == obs_dim else None
+
+
+class FleetLayer:
+    """The first layer of one module per UAV, computed from what the fleet's UAVs share.
+
+    Most of UAV m's local state is the fleet's own positions and GU lists in another order
+    (its own first, the others after), so ``x_m @ W_m`` equals ``f @ W'_m`` where ``f`` holds
+    every UAV's position and GU rows once, in fleet order, and ``W'_m`` is ``W_m`` with its
+    rows permuted to match (built once here). The fleet vector is the same for every module, so
+    the M products become one, and its zero entries (the padding of the GU lists: most of it
+    in a large fleet) select rows of ``W'`` that need not be read at all. Only the 3x3 window,
+    the guidance features and per-UAV extras stay a per-module product.
+
+    Exact in real arithmetic; in float32 the sums run in another order than the dense layer's,
+    so the outputs differ in the last bits (tests/test_policy.py bounds them).
+    """
+
+    def __init__(self, w: np.ndarray, b: np.ndarray, lay: ObsLayout, shared_extra: int = 0) -> None:
+        """``w`` (M, i, o), ``b`` (M, 1, o) of a first layer whose input is the local state,
+        then ``shared_extra`` columns equal for every UAV (the global context g), then any
+        per-UAV extras (the weights w_t of ``dynamic``)."""
+        m, i, o = w.shape
+        self.m, self.o, self.b = m, o, b
+        blk = lay.slots * 4
+        # rank[k, j]: UAV j's place among UAV k's others (-1 for j == k)
+        j, k = np.meshgrid(np.arange(m), np.arange(m))
+        rank = np.where(j < k, j, j - 1)
+        own = j == k
+        pos = np.where(
+            own[..., None], lay.own_pos.start + np.arange(2), lay.other_pos.start + 2 * rank[..., None] + np.arange(2)
+        )
+        users = np.where(own[..., None], lay.own_users.start + np.arange(blk),
+                         lay.other_users.start + blk * rank[..., None] + np.arange(blk))  # fmt: skip
+        shared = np.broadcast_to(lay.dim + np.arange(shared_extra), (m, shared_extra))
+        # (M, F): fleet order is every position and the shared extras (never zero: one dense
+        # product), then every GU row (mostly padding: only the rows of present entries are read)
+        cols = np.concatenate([pos.reshape(m, -1), shared, users.reshape(m, -1)], axis=1)
+        self.fleet_cols = cols
+        self.dense_rows = 2 * m + shared_extra
+        self.w_fleet = np.ascontiguousarray(w[np.arange(m)[:, None], cols].transpose(1, 0, 2).reshape(-1, m * o))
+        local = np.r_[lay.capture.start : lay.dim, lay.dim + shared_extra : i]
+        self.w_local = np.ascontiguousarray(w[:, local])  # (M, L, o)
+        self.local = local
+        self.lay = lay
+        self._k = _load_kernels()
+
+    def __call__(self, x: np.ndarray, shared: np.ndarray | None = None, own: np.ndarray | None = None) -> np.ndarray:
+        """(M, B, o) pre-activations for local states ``x`` (B, M, D), the shared extras (B, e)
+        and the per-UAV extras (B, M, e'), in the ensemble layout of :class:`NumpyPolicy`."""
+        b = x.shape[0]
+        lay = self.lay
+        parts = [x[:, :, lay.own_pos].reshape(b, -1)]
+        if shared is not None:
+            parts.append(shared.astype(np.float32, copy=False))
+        users = x[:, :, lay.own_users].reshape(b, -1)  # (B, M S 4), fleet order
+        nz = np.flatnonzero((users != 0).any(axis=0))
+        d = self.dense_rows
+        if self._k is not None and b <= 4:  # one pass over the selected rows, none copied
+            vals = np.concatenate([*parts, users[:, nz]], axis=1)
+            out = np.zeros((b, self.m * self.o), np.float32)
+            self._k.rows_gemv(vals, np.concatenate([np.arange(d), d + nz]), self.w_fleet, out)
+        else:
+            out = np.concatenate(parts, axis=1) @ self.w_fleet[:d]  # (B, M o)
+            # read only the rows of W' that a non-zero entry selects, unless that is most of them
+            if len(nz) < 0.7 * users.shape[1]:
+                out += users[:, nz] @ self.w_fleet[d + nz]
+            else:
+                out += users @ self.w_fleet[d:]
+        loc = x[:, :, lay.capture.start :]
+        if own is not None:
+            loc = np.concatenate([loc, own.astype(np.float32, copy=False)], axis=-1)
+        loc = np.ascontiguousarray(loc.transpose(1, 0, 2), np.float32)  # (M, B, L)
+        return np.matmul(loc, self.w_local) + out.reshape(b, self.m, self.o).transpose(1, 0, 2) + self.b
+
+
 class NumpyPolicy(PolicyMixin):
     """The greedy policy of a trained agent in numpy, built from its state dict.
 
@@ -128,6 +217,16 @@ class NumpyPolicy(PolicyMixin):
             "actor.net.0.weight" in f32
         ) else []  # fmt: skip
         self.episode_state = np.asarray(state["episode_state"], np.float32)
+        # A large fleet's first layers run as FleetLayers; their dense weights are then dropped
+        # (they live on, rows permuted, in the FleetLayer).
+        self._fleet_q = self._fleet_step = None
+        lay = None if cfg.share_parameters else fleet_layout(n_agents, obs_dim)
+        if lay is not None and self._backbone[0][0].size >= FLEET_LAYER_FROM:
+            self._fleet_q = FleetLayer(*self._backbone[0], lay)
+            self._backbone[0] = None
+            if self._step:
+                self._fleet_step = FleetLayer(*self._step[0], lay, shared_extra=GLOBAL_CONTEXT_DIM)
+                self._step[0] = None
 
     # -- (B, M, D) <-> (K, n, D) ensemble batches, as HdwdrlAgent._to_ens / _from_ens
     def _to_ens(self, x: np.ndarray) -> np.ndarray:
@@ -146,9 +245,12 @@ class NumpyPolicy(PolicyMixin):
     def q_values(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
         """(B, M, 2, 4) task-specific Q-values."""
         b = x.shape[0]
-        inp = np.concatenate([x, w], axis=-1) if self.cfg.conditions_on_weight else x
-        h = self._to_ens(inp)
-        for wb in self._backbone:
+        if self._fleet_q is not None:
+            h = _relu(self._fleet_q(x, own=w if self.cfg.conditions_on_weight else None))
+        else:
+            inp = np.concatenate([x, w], axis=-1) if self.cfg.conditions_on_weight else x
+            h = _relu(self._layer(self._to_ens(inp), self._backbone[0]))
+        for wb in self._backbone[1:]:
             h = _relu(self._layer(h, wb))
         heads = [self._layer(_relu(self._layer(h, first)), last) for first, last in self._heads]
         return self._from_ens(np.stack(heads, axis=2), b)
@@ -156,9 +258,12 @@ class NumpyPolicy(PolicyMixin):
     def step_weights(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
         """(B, M, 2) w_t^st from the step-level net for local states x (B, M, D) and g (B, 7)."""
         b = x.shape[0]
-        inp = np.concatenate([x, np.broadcast_to(g[:, None, :], (b, self.n_agents, g.shape[-1]))], axis=-1)
-        h = self._to_ens(inp)
-        for wb in self._step[:-1]:
+        if self._fleet_step is not None:
+            h = _relu(self._fleet_step(x, shared=g))
+        else:
+            inp = np.concatenate([x, np.broadcast_to(g[:, None, :], (b, self.n_agents, g.shape[-1]))], axis=-1)
+            h = _relu(self._layer(self._to_ens(inp), self._step[0]))
+        for wb in self._step[1:-1]:
             h = _relu(self._layer(h, wb))
         z = self._layer(h, self._step[-1]) / np.float32(self.cfg.softmax_tau)
         z = np.exp(z - z.max(axis=-1, keepdims=True))

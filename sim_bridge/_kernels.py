@@ -519,3 +519,87 @@ def advance_post(
             else:
                 reward[b, m, 0] = cov
                 reward[b, m, 1] = comm[b]
+
+
+@_jit
+def guidance_cells(captured: np.ndarray, cell: np.ndarray, moves: np.ndarray, out: np.ndarray) -> None:
+    """Entries 0-11 of the guidance features (policies/observation.py ``guidance``), which are
+    integer counts and distances divided once: the distance from each move's cell to the nearest
+    uncaptured cell, and the uncaptured cells and the UAV's territory in each half-plane. The
+    same transform and the same divisions as the numpy code, so the results are identical.
+    Every UAV's cell must be on the grid (the caller checks)."""
+    B, H, W = captured.shape
+    M = cell.shape[1]
+    big = H + W
+    hw = H * W
+    d = np.empty((H, W), np.int64)
+    near = np.empty((H, W), np.int64)
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                d[i, j] = big if captured[b, i, j] else 0
+        for i in range(H):
+            for k in range(1, W):
+                d[i, k] = min(d[i, k], d[i, k - 1] + 1)
+            for k in range(W - 2, -1, -1):
+                d[i, k] = min(d[i, k], d[i, k + 1] + 1)
+        for j in range(W):
+            for k in range(1, H):
+                d[k, j] = min(d[k, j], d[k - 1, j] + 1)
+            for k in range(H - 2, -1, -1):
+                d[k, j] = min(d[k, j], d[k + 1, j] + 1)
+        # the fleet's distance to every cell, for the territories
+        for i in range(H):
+            for j in range(W):
+                best = big * 2
+                for m in range(M):
+                    dist = abs(i - cell[b, m, 0]) + abs(j - cell[b, m, 1])
+                    if dist < best:
+                        best = dist
+                near[i, j] = best
+        for m in range(M):
+            r, c = cell[b, m, 0], cell[b, m, 1]
+            for a in range(4):
+                tr, tc = r + moves[a, 0], c + moves[a, 1]
+                inside = tr >= 0 and tr < H and tc >= 0 and tc < W
+                out[b, m, a] = min(d[tr, tc], big) / big if inside else big / big
+            n_unc = np.zeros(4, np.int64)
+            n_own = np.zeros(4, np.int64)
+            for i in range(H):
+                for j in range(W):
+                    if captured[b, i, j]:
+                        continue
+                    own = abs(i - r) + abs(j - c) == near[i, j]
+                    if i > r:
+                        n_unc[0] += 1
+                        n_own[0] += own
+                    elif i < r:
+                        n_unc[1] += 1
+                        n_own[1] += own
+                    if j > c:
+                        n_unc[2] += 1
+                        n_own[2] += own
+                    elif j < c:
+                        n_unc[3] += 1
+                        n_own[3] += own
+            for a in range(4):
+                out[b, m, 4 + a] = n_unc[a] / hw
+                out[b, m, 8 + a] = n_own[a] / hw
+
+
+@_jit
+def rows_gemv(vals: np.ndarray, rows: np.ndarray, w: np.ndarray, out: np.ndarray) -> None:
+    """``out[b] += sum_t vals[b, t] * w[rows[t]]``, the rows summed in the order given.
+
+    For the learned policy's :class:`~policies.policy.FleetLayer`: it reads each selected row of
+    ``w`` once, where numpy would first copy them out (``vals @ w[rows]``: 5x slower at 100
+    UAVs). A float32 sum in another order than BLAS's, so not bit-identical to numpy's product.
+    """
+    B, n = vals.shape
+    C = w.shape[1]
+    for b in range(B):
+        for t in range(n):
+            v = vals[b, t]
+            r = rows[t]
+            for c in range(C):
+                out[b, c] += v * w[r, c]

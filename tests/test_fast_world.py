@@ -8,12 +8,17 @@ captures, queues, gains, associations, energies, rewards, completion slots.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from conftest import variant
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from policies.observation import guidance
 from sim_bridge.mission import Mission, load_mission
-from sim_bridge.world import HOLD, World, associate, associate_fleet
+from sim_bridge.world import HOLD, World, _load_kernels, associate, associate_fleet
 
 pytest.importorskip("sim_bridge._kernels", reason="numba (the 'fast' extra) is not installed")
 
@@ -166,3 +171,41 @@ def test_hand_computed_gain_and_upload() -> None:
     assert w.state.gain[0, 0] == pytest.approx(beta, rel=1e-5)
     rate = ch.bandwidth_hz / ch.subchannels * np.log2(1 + w.state.gain[0, 0] * ch.tx_power_w / ch.noise_w)
     assert d0 - w.state.gu_data[0, 0] == pytest.approx(rate * m.slot.comm_s, rel=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    h=st.integers(1, 12),
+    w=st.integers(1, 12),
+    envs=st.integers(1, 3),
+    uavs=st.integers(1, 9),
+    seed=st.integers(0, 2**32 - 1),
+    captured_share=st.floats(0.0, 1.0),
+)
+def test_guidance_kernel_identical(h: int, w: int, envs: int, uavs: int, seed: int, captured_share: float) -> None:
+    """The observation's guidance features (distance to the nearest uncaptured cell per move,
+    uncaptured cells and territory per half-plane) from the compiled kernel equal numpy's, on
+    any grid shape, capture map and fleet placement (shared cells, edges, all or nothing captured)."""
+    rng = np.random.default_rng(seed)
+    state = SimpleNamespace(
+        cell=np.stack([rng.integers(0, h, (envs, uavs)), rng.integers(0, w, (envs, uavs))], axis=-1),
+        captured=rng.random((envs, h, w)) < captured_share,
+        gu_pos=rng.random((envs, 5, 2)) * 100.0 * np.array([w, h]),
+        gu_data=rng.random((envs, 5)),
+        present=None,
+        data0_total=5.0,
+    )
+    mission = SimpleNamespace(area=SimpleNamespace(cell_m=100.0))
+    assert _load_kernels() is not None
+    fast, ref = guidance(state, mission), guidance(state, mission, kernel="numpy")
+    assert np.array_equal(fast, ref), np.argwhere(fast != ref)[:5]
+
+
+def test_guidance_kernel_runs_on_the_world_states() -> None:
+    """The same on real episodes of paper-default, so the policy's input is unchanged."""
+    m = load_mission("missions/paper-default.toml")
+    world = World(m, 4, seed=11)
+    rng = np.random.default_rng(12)
+    while not world.done.all():
+        assert np.array_equal(guidance(world.state, m), guidance(world.state, m, kernel="numpy"))
+        world.step(rng.integers(0, 4, (4, m.uav.count)))

@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
-from conftest import MISSIONS, ROOT
+from conftest import MISSIONS, ROOT, variant
 
 from policies import checkpoint
+from policies import policy as policy_module
 from policies.errors import CheckpointError
 from policies.hdwdrl import Config, HdwdrlAgent
 from policies.methods import METHODS
-from policies.observation import global_context, local_state_dim, local_states
-from policies.policy import LearnedPlanner, NumpyPolicy
+from policies.observation import global_context, layout, local_state_dim, local_states
+from policies.policy import FleetLayer, LearnedPlanner, NumpyPolicy
 from sim_bridge.world import World
 
 
@@ -89,3 +91,65 @@ def test_evaluating_a_learned_policy_never_imports_torch() -> None:
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
     assert '"method": "hdwdrl"' in p.stdout
+
+
+def _fleet_pair(monkeypatch, mission, method: str, seed: int = 0) -> tuple[NumpyPolicy, NumpyPolicy]:
+    """The same weights as a dense policy and as one whose first layers are FleetLayers (the
+    threshold lowered so that a small fleet gets them too)."""
+    torch.manual_seed(seed)
+    cfg = Config.from_mission(mission, method)
+    agent = HdwdrlAgent(cfg, mission.uav.count, local_state_dim(mission)).eval()
+    state = {k: v.numpy() for k, v in agent.state_dict().items()}
+    dense = NumpyPolicy(cfg, mission.uav.count, local_state_dim(mission), state)
+    monkeypatch.setattr(policy_module, "FLEET_LAYER_FROM", 0)
+    fleet = NumpyPolicy(cfg, mission.uav.count, local_state_dim(mission), state)
+    assert dense._fleet_q is None and isinstance(fleet._fleet_q, FleetLayer)
+    return dense, fleet
+
+
+@pytest.mark.parametrize("kernel", ["numba", "numpy"])
+@pytest.mark.parametrize("envs", [1, 6])
+@pytest.mark.parametrize("method", ["hdwdrl", "dynamic"])
+def test_fleet_layer_equals_the_dense_layer(monkeypatch, method: str, envs: int, kernel: str) -> None:
+    """A large fleet's policy computes its first layers from the fleet's shared entries: the same
+    Q-values and step weights as the dense layers, to float32 rounding, on real local states
+    (GU lists partly empty) and on fully occupied ones, with and without the compiled kernel."""
+    m = variant("paper-default", uav={"count": 12}, users={"count": 120})
+    dense, fleet = _fleet_pair(monkeypatch, m, method)
+    if kernel == "numpy":
+        fleet._fleet_q._k = None
+        if fleet._fleet_step is not None:
+            fleet._fleet_step._k = None
+    elif fleet._fleet_q._k is None:
+        pytest.skip("numba (the 'fast' extra) is not installed")
+    w = World(m, envs, seed=2)
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        w.step(rng.integers(0, 4, (envs, m.uav.count)))
+    x = local_states(w.state, m)
+    assert 0 < (x != 0).mean() < 0.5  # padding is there to skip
+    # every GU list full: 120 users, 10 each on 12 UAVs (nothing to skip)
+    assoc = np.broadcast_to(np.arange(m.users.count) % m.uav.count, w.state.assoc.shape).copy()
+    full = local_states(dataclasses.replace(w.state, assoc=assoc), m)
+    assert (full[..., layout(m).other_users].reshape(envs, m.uav.count, -1, 4)[..., 0] == 1).all()
+    wt = rng.dirichlet([1, 1], (envs, m.uav.count))
+    g = global_context(w.state.coverage, w.state.comm_ratio, 0.3)
+    for xs in (x, full):
+        np.testing.assert_allclose(fleet.q_values(xs, wt), dense.q_values(xs, wt), rtol=1e-5, atol=1e-6)
+        if dense.has_step_net:
+            np.testing.assert_allclose(fleet.step_weights(xs, g), dense.step_weights(xs, g), rtol=1e-5, atol=1e-6)
+
+
+def test_fleet_layer_flies_the_same_moves(monkeypatch) -> None:
+    """Flown through FleetLayers, the policy makes the dense policy's moves slot after slot."""
+    m = variant("paper-default", uav={"count": 12}, users={"count": 120})
+    dense, fleet = _fleet_pair(monkeypatch, m, "hdwdrl", seed=4)
+    a, b = LearnedPlanner(dense, m), LearnedPlanner(fleet, m)
+    wa, wb = World(m, 1, seed=6), World(m, 1, seed=6)
+    a.reset(wa)
+    b.reset(wb)
+    for _ in range(40):
+        xa, xb = a.act(wa), b.act(wb)
+        np.testing.assert_array_equal(xa, xb)
+        wa.step(xa)
+        wb.step(xb)
