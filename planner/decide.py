@@ -20,7 +20,7 @@ from policies.planning import FleetView, Planner, as_planner
 from policies.policy import PolicyMixin
 from sim_bridge.geo import Grid
 from sim_bridge.mission import Mission
-from sim_bridge.world import FleetState
+from sim_bridge.world import FleetState, warm_kernels
 
 #: Reported as w_t by a planner that keeps no task weighting of its own.
 NEUTRAL_WEIGHTS = (0.5, 0.5)
@@ -41,6 +41,7 @@ class Decider:
         self.mission = mission
         self.planner = as_planner(planner, mission)
         self._reset = False
+        warm_kernels(mission)  # numba's loading (~0.6 s) here, not in the first decision
         self.grid = Grid.from_mission(mission)
         rows, cols = np.meshgrid(np.arange(self.grid.rows), np.arange(self.grid.cols), indexing="ij")
         lat, lon, alt = self.grid.cell_center_wgs84(rows, cols, mission.uav.altitude_m)

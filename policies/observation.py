@@ -25,7 +25,7 @@ from functools import lru_cache
 import numpy as np
 
 from sim_bridge.mission import Mission
-from sim_bridge.world import MOVES, FleetState, _load_kernels
+from sim_bridge.world import MOVES, FleetState, _load_kernels, kernels_ready
 
 GU_FEATURES = 4  # present, x, y, data fraction
 GUIDANCE_DIM = 16  # 4 moves x nearest gap, 4 half-planes x (gaps, own gaps, data left)
@@ -189,16 +189,18 @@ def guidance(state: FleetState, mission: Mission, kernel: str | None = None) -> 
       this UAV than from any other (its "territory"); and the share of the users' initial data
       still undelivered there (users no longer present excluded).
 
-    The integer part runs in a compiled kernel where the world's kernels are available
-    (``kernel``: None as the world decides, "numpy" for the reference), with identical results.
+    The integer part runs in a compiled kernel, with identical results, where this process has
+    loaded the kernels already (``kernel`` None; "numba" loads them, "numpy" is the reference).
     """
     B, M, _ = state.cell.shape
     H, W = state.captured.shape[1:]
     out = np.empty((B, M, GUIDANCE_DIM), np.float64)
-    k = None if kernel == "numpy" else _load_kernels()
+    k = None if kernel == "numpy" else (kernels_ready() if kernel is None else _load_kernels())
     r, c = state.cell[..., 0], state.cell[..., 1]
     if k is not None and (r >= 0).all() and (r < H).all() and (c >= 0).all() and (c < W).all():
-        k.guidance_cells(state.captured, state.cell, MOVES, out)  # the same integers, compiled
+        # the same integers, compiled (in the one specialisation that warm_kernels loads)
+        k.guidance_cells(np.ascontiguousarray(state.captured, bool), np.ascontiguousarray(state.cell, np.int64),
+                         MOVES, out)  # fmt: skip
     else:
         _guidance_cells(state, out)
     _guidance_data(state, mission, out)

@@ -163,6 +163,9 @@ class FleetLayer:
         self.local = local
         self.lay = lay
         self._k = _load_kernels()
+        if self._k is not None:  # load it now, not in the first decision
+            self._k.rows_gemv(np.zeros((1, 1), np.float32), np.zeros(1, np.int64), self.w_fleet[:1, :1].copy(),
+                              np.zeros((1, 1), np.float32))  # fmt: skip
 
     def __call__(self, x: np.ndarray, shared: np.ndarray | None = None, own: np.ndarray | None = None) -> np.ndarray:
         """(M, B, o) pre-activations for local states ``x`` (B, M, D), the shared extras (B, e)

@@ -10,7 +10,7 @@ from tqdm import tqdm
 from policies.bound import episode_estimates
 from policies.reference import Planner
 from sim_bridge.mission import Mission
-from sim_bridge.world import World
+from sim_bridge.world import World, kernel_for
 
 
 @dataclass
@@ -48,7 +48,7 @@ def run_episodes(
     ``full=True`` flies on to the mission's termination and also fills the final C and R.
     T, C(T) and R(T) are the same either way for the same seed.
     """
-    world = World(mission, episodes, seed=seed, stop_at_completion=not full)
+    world = World(mission, episodes, seed=seed, stop_at_completion=not full, kernel=kernel_for(mission, episodes))
     planner.reset(world)
     estimates = episode_estimates(mission, world.state.gu_pos)
     limit = mission.slots_per_budget + 1

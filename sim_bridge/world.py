@@ -52,15 +52,54 @@ def _load_kernels() -> ModuleType | None:
 
 _KERNELS_WARM = False
 
+#: Below this many UAV-user pairs per batched slot, a process that has not loaded the kernels yet
+#: runs a World faster in numpy: loading them costs about 0.6 s once (numba's import and its LLVM
+#: start), which a 100-episode paper-default evaluation (30,000 pairs, ~20 slots) never earns back;
+#: `large` at 100 episodes (960,000) does (docs/BENCHMARKS.md).
+COMPILE_FROM_PAIRS = 500_000
+
 
 def _warm_kernels(mission: Mission) -> None:
     """Load (or compile) every kernel once per process, on a throwaway world, when the first
     compiled World is built: a first call costs 0.1-0.2 s (seconds without numba's cache), and
-    the simulator must not pay that inside a slot at 50x time warp, after its clock started."""
+    the simulator must not pay that inside a slot at 50x time warp, after its clock started.
+    The policy's kernels (guidance features, fleet layer) are loaded here too."""
     w = World(mission, 1, seed=0, kernel="numba")
     w.step(np.zeros((1, w.M), np.int64))
     fly = w.active & ~w.done[:, None]
     w.advance(*w._resolve(np.full((1, w.M), HOLD), fly), flying=fly, capture=False)
+    k = w._k
+    k.guidance_cells(np.zeros((1, 1, 1), bool), np.zeros((1, 1, 2), np.int64), MOVES, np.empty((1, 1, 16)))
+    k.rows_gemv(np.zeros((1, 1), np.float32), np.zeros(1, np.int64), np.zeros((1, 1), np.float32),
+                np.zeros((1, 1), np.float32))  # fmt: skip
+
+
+def warm_kernels(mission: Mission) -> bool:
+    """Load every compiled kernel now, if numba is there (and not turned off), so that no later
+    call pays for it: what a service does before its first decision. True if they are loaded."""
+    global _KERNELS_WARM
+    if _load_kernels() is None:
+        return False
+    if not _KERNELS_WARM:
+        _KERNELS_WARM = True
+        _warm_kernels(mission)
+    return True
+
+
+def kernels_ready() -> ModuleType | None:
+    """The kernel module if this process has already loaded it (a compiled World was built, or
+    :func:`warm_kernels` ran), else None: code outside the World uses the kernels only where
+    their loading is already paid for."""
+    return _load_kernels() if _KERNELS_WARM else None
+
+
+def kernel_for(mission: Mission, envs: int) -> str | None:
+    """The ``kernel`` for a World of ``envs`` environments in a short run (an evaluation): the
+    compiled one where it is loaded already or the work is large enough to pay for loading it
+    (:data:`COMPILE_FROM_PAIRS`), else numpy. Either gives the same episodes."""
+    if kernels_ready() is not None or envs * mission.uav.count * mission.users.count >= COMPILE_FROM_PAIRS:
+        return None
+    return "numpy"
 
 
 # --------------------------------------------------------------------------- physics

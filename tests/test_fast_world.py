@@ -8,17 +8,20 @@ captures, queues, gains, associations, energies, rewards, completion slots.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from conftest import variant
+from conftest import ROOT, variant
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from policies.observation import guidance
+from sim_bridge import world as world_module
 from sim_bridge.mission import Mission, load_mission
-from sim_bridge.world import HOLD, World, _load_kernels, associate, associate_fleet
+from sim_bridge.world import HOLD, World, _load_kernels, associate, associate_fleet, kernel_for
 
 pytest.importorskip("sim_bridge._kernels", reason="numba (the 'fast' extra) is not installed")
 
@@ -209,3 +212,27 @@ def test_guidance_kernel_runs_on_the_world_states() -> None:
     while not world.done.all():
         assert np.array_equal(guidance(world.state, m), guidance(world.state, m, kernel="numpy"))
         world.step(rng.integers(0, 4, (4, m.uav.count)))
+
+
+def test_short_runs_do_not_load_the_kernels(monkeypatch) -> None:
+    """An evaluation too small to earn back numba's loading (~0.6 s) runs in numpy unless the
+    process has loaded the kernels already; a large one, or any once they are loaded, compiled."""
+    paper, large = load_mission("missions/paper-default.toml"), load_mission("missions/large.toml")
+    monkeypatch.setattr(world_module, "_KERNELS_WARM", False)
+    assert kernel_for(paper, 100) == "numpy"
+    assert kernel_for(large, 100) is None  # 960,000 UAV-user pairs a slot
+    monkeypatch.setattr(world_module, "_KERNELS_WARM", True)
+    assert kernel_for(paper, 100) is None
+
+
+def test_a_paper_evaluation_never_imports_numba() -> None:
+    """What a user sees: `planner evaluate` of 100 paper-default episodes starts no compiler."""
+    code = (
+        "import sys; from sim_bridge.mission import load_mission; from policies.rollout import run_episodes;"
+        "from policies.reference import LawnmowerPlanner; m = load_mission('missions/paper-default.toml');"
+        "r = run_episodes(m, LawnmowerPlanner(), 100, 2026); assert 'numba' not in sys.modules;"
+        "print(r.completion_slot.mean())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert float(out.stdout) == pytest.approx(17.03)  # docs/RESULTS.md, seed 2026
