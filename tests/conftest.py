@@ -14,6 +14,42 @@ from sim_bridge.mission import Mission, mission_from_dict
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def serve_mission(mission: Mission, base: int, zport: int, tmp_path: Path, planner=None, during=None,
+                  timeout: float = 120.0, **options):  # fmt: skip
+    """The planner service, in this process, flying the vehicles on ``base``.. (zenoh on
+    ``zport``) to the end with the shipped policy, or ``planner``; ``during(svc)`` runs in this
+    thread while the mission flies (the pilot, the radio cut). Returns the service and its summary."""
+    import threading
+
+    from planner.service import Keys, PlannerService, ServiceOptions
+    from planner.store import Store
+    from policies import checkpoint
+    from sim_bridge.bus import open_session
+
+    agent = planner if planner is not None else checkpoint.load_policy(checkpoint.shipped(mission), mission)[0]
+    result: dict = {}
+    with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+        vehicles = {i + 1: f"udpout:127.0.0.1:{base + i}" for i in range(mission.uav.count)}
+        store = Store(tmp_path / "m.sqlite", mission)
+        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30, **options),
+                             keys=Keys(mission.mission.name))  # fmt: skip
+        svc.start()
+        t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
+        t.start()
+        try:
+            if during is not None:
+                during(svc)
+            t.join(timeout=timeout)
+            svc.wait_landed()
+        finally:
+            svc.stop_event.set()
+            t.join(timeout=10)
+            svc.close()
+            store.close()
+    assert "s" in result, "the service did not finish"
+    return svc, result["s"]
+
+
 def wait_until(pred, timeout: float, poll: float = 0.02) -> bool:
     """Poll ``pred`` until it holds or ``timeout`` passes (tests wait on events, not on luck)."""
     end = time.monotonic() + timeout

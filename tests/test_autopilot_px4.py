@@ -11,18 +11,15 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
-from conftest import MISSIONS, ROOT, wait_until
+from conftest import MISSIONS, ROOT, serve_mission, wait_until
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from planner.mavlink_out import VehicleLink
-from planner.service import PlannerService, ServiceOptions
-from planner.store import Store
-from policies import checkpoint
+from planner.service import PlannerService
 from sim_bridge.bus import Decoder, Keys, Telemetry, open_session
 from sim_bridge.simulator import SimulatedWorld
 from sim_bridge.vehicle import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, FlightMode, SoftwareUav
@@ -83,31 +80,6 @@ def test_strict_vehicle_never_flies_faster_than_its_speed_limit(small) -> None:
     assert uav.cruise_speed == 20.0
 
 
-def _fly_service(mission, sim: SimulatedWorld, base_port: int, zport: int, tmp_path, timeout: float = 120,
-                 planner=None):  # fmt: skip
-    """The planner service, in this process, flying ``sim``'s vehicles to the end (with the
-    shipped policy, or ``planner``); returns it and its summary."""
-    agent = planner if planner is not None else checkpoint.load_policy(checkpoint.shipped(mission), mission)[0]
-    with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
-        vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
-        store = Store(tmp_path / "m.sqlite", mission)
-        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30),
-                             keys=Keys(mission.mission.name))  # fmt: skip
-        result: dict = {}
-        svc.start()
-        t = threading.Thread(target=lambda: result.update(s=svc.run()))
-        t.start()
-        try:
-            t.join(timeout=timeout)
-            svc.wait_landed()
-        finally:
-            svc.stop_event.set()
-            t.join(timeout=10)
-            svc.close()
-            store.close()
-    return svc, result["s"]
-
-
 def test_vehicle_with_a_higher_home_still_flies_the_mission_height_above_its_ground(small, tmp_path) -> None:
     """UAV 2 stands on ground 30 m above the mission origin: the planner reads its HOME_POSITION
     and flies it 50 m above that ground (80 m above the origin), where its photos cover a cell."""
@@ -115,7 +87,7 @@ def test_vehicle_with_a_higher_home_still_flies_the_mission_height_above_its_gro
     sim = SimulatedWorld(small, speedup=25, seed=1, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, ground_alt_m=(0.0, 30.0))  # fmt: skip
     with sim:
-        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+        svc, s = serve_mission(small, base, zport, tmp_path)
     origin = small.mission.origin.altitude_m
     assert svc.flight_amsl == {1: origin + 50.0, 2: origin + 80.0}
     assert s.success
@@ -188,7 +160,7 @@ def test_planner_commands_the_photos_of_a_strict_fleet(small, tmp_path) -> None:
     sim = SimulatedWorld(small, speedup=25, seed=2, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True)  # fmt: skip
     with sim:
-        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+        svc, s = serve_mission(small, base, zport, tmp_path)
     assert s.success and s.coverage >= 0.8
     assert all(link.stats["camera_trigger_ok"] >= 1 for link in svc.links.values())
     covering = [c for c in sim.fleet.captures if c.covers]
@@ -271,7 +243,7 @@ def test_fleet_keeps_separation_from_launch_to_landing(paper, tmp_path) -> None:
     sim = SimulatedWorld(paper, speedup=50, seed=0, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
     with sim:
-        _, s = _fly_service(paper, sim, base, zport, tmp_path)
+        _, s = serve_mission(paper, base, zport, tmp_path)
         assert _wait(lambda: all(not v.state().in_air for v in sim.fleet), 30.0)  # all down again
         _landed_at_home(sim)
     sep = sim.separation
@@ -292,7 +264,7 @@ def test_a_fleet_sharing_one_landing_spot_lands_one_after_another(small, tmp_pat
     sim = SimulatedWorld(small, speedup=25, seed=3, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True)  # fmt: skip
     with sim:
-        _, s = _fly_service(small, sim, base, zport, tmp_path)
+        _, s = serve_mission(small, base, zport, tmp_path)
         assert _wait(lambda: all(not v.state().in_air for v in sim.fleet), 30.0)
         _landed_at_home(sim)
     assert s.success, s.text()
@@ -315,7 +287,7 @@ def test_a_vehicle_already_returning_lands_first_and_the_other_waits(small, tmp_
     sim = SimulatedWorld(small, speedup=25, seed=5, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True)  # fmt: skip
     with caplog.at_level(logging.INFO, logger="planner"), sim:
-        _, s = _fly_service(small, sim, base, zport, tmp_path, planner=make_planner(small, "lawnmower")[0])
+        _, s = serve_mission(small, base, zport, tmp_path, planner=make_planner(small, "lawnmower")[0])
         assert _wait(lambda: all(not v.state().in_air for v in sim.fleet), 30.0)
         _landed_at_home(sim)
     messages = [r.getMessage() for r in caplog.records]
@@ -443,7 +415,7 @@ def test_planner_flies_a_mixed_px4_and_arducopter_fleet(small, tmp_path) -> None
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, autopilot="mixed",
                          launch_spacing_m=30.0)  # fmt: skip
     with sim:
-        svc, s = _fly_service(small, sim, base, zport, tmp_path)
+        svc, s = serve_mission(small, base, zport, tmp_path)
         px4, copter = sim.fleet[0], sim.fleet[1]
         assert svc.links[1].dialect.name == "px4" and svc.links[2].dialect.name == "arducopter"
         assert svc.links[2].stats["guided_ok"] == 1 and svc.links[1].stats["guided_ok"] == 0
@@ -460,7 +432,7 @@ def test_strict_fleet_on_a_lossy_link_still_completes(small, tmp_path) -> None:
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, drop_rate=0.05,
                          launch_spacing_m=30.0)  # fmt: skip
     with sim:
-        _, s = _fly_service(small, sim, base, zport, tmp_path, timeout=240)
+        _, s = serve_mission(small, base, zport, tmp_path, timeout=240)
     assert s.success, s.text()
     assert sim.separation.violations == 0, sim.separation.first_breaches
 
@@ -473,7 +445,7 @@ def test_vehicles_without_distance_triggering_are_photographed_by_command(small,
     sim = SimulatedWorld(small, speedup=25, seed=5, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
     with caplog.at_level("WARNING", logger="planner"), sim:
-        _, s = _fly_service(small, sim, base, zport, tmp_path)
+        _, s = serve_mission(small, base, zport, tmp_path)
     assert s.success, s.text()
     lines = [r.getMessage() for r in caplog.records if "no distance triggering" in r.getMessage()]
     assert sorted(int(t.split()[1].rstrip(":")) for t in lines) == [1, 2]  # once per vehicle

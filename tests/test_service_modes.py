@@ -11,17 +11,12 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
-from collections.abc import Callable
 
 import pytest
-from conftest import wait_until
+from conftest import serve_mission, wait_until
 
-from planner.service import PlannerService, ServiceOptions, Summary
-from planner.store import Store
-from policies import checkpoint
-from sim_bridge.bus import Keys, open_session
+from planner.service import PlannerService
 from sim_bridge.mavlink_link import mavlink2 as m2
 from sim_bridge.simulator import SimulatedWorld
 from sim_bridge.vehicle import FlightMode, SoftwareUav
@@ -39,34 +34,6 @@ def _world(mission, base: int, zport: int, speedup: float, seed: int, **kw) -> S
     zenoh = (f"tcp/127.0.0.1:{zport}",)
     return SimulatedWorld(mission, speedup=speedup, seed=seed, base_port=base, base_client_port=base + 50,
                           zenoh_listen=zenoh, strict=True, launch_spacing_m=30.0, **kw)  # fmt: skip
-
-
-def _serve(mission, base: int, zport: int, tmp_path, during: Callable[[PlannerService], None] | None = None,
-           timeout: float = 120.0, **options) -> tuple[PlannerService, Summary]:  # fmt: skip
-    """The service with the shipped policy, flying the world's vehicles to the end; ``during``
-    runs in this thread while the mission flies (the pilot, the radio cut)."""
-    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
-    result: dict = {}
-    with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
-        vehicles = {i + 1: f"udpout:127.0.0.1:{base + i}" for i in range(mission.uav.count)}
-        store = Store(tmp_path / "m.sqlite", mission)
-        svc = PlannerService(mission, agent, session, vehicles, store, ServiceOptions(slot_timeout_s=30, **options),
-                             keys=Keys(mission.mission.name))  # fmt: skip
-        svc.start()
-        t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
-        t.start()
-        try:
-            if during is not None:
-                during(svc)
-            t.join(timeout=timeout)
-            svc.wait_landed()
-        finally:
-            svc.stop_event.set()
-            t.join(timeout=10)
-            svc.close()
-            store.close()
-    assert "s" in result, "the service did not finish"
-    return svc, result["s"]
 
 
 def _lines(caplog, text: str) -> list[str]:
@@ -93,7 +60,7 @@ def test_a_pilot_who_takes_a_vehicle_keeps_it_and_the_mission_goes_on(small, tmp
         assert not can_fly[0, 1] and blocking[0, 1]
 
     with caplog.at_level(logging.INFO, logger="planner"), sim:
-        _, s = _serve(small, base, zport, tmp_path, during=pilot)
+        _, s = serve_mission(small, base, zport, tmp_path, during=pilot)
         assert sim.fleet[1].mode == FlightMode.POSCTL and sim.fleet[1].state().in_air  # still the pilot's
         separation = sim.separation
     lines = _lines(caplog, "vehicle 2 left")
@@ -120,7 +87,7 @@ def test_an_arducopter_switched_to_loiter_is_left_alone(small, tmp_path, caplog)
         assert wait_until(lambda: svc.state.uavs[2].released, 5.0)
 
     with caplog.at_level(logging.INFO, logger="planner"), sim:
-        _, s = _serve(small, base, zport, tmp_path, during=pilot)
+        _, s = serve_mission(small, base, zport, tmp_path, during=pilot)
         assert sim.fleet[1].copter_mode == LOITER and sim.fleet[1].state().in_air
     assert _lines(caplog, "vehicle 2 left") == [
         "vehicle 2 left guided for loiter (pilot or failsafe): no longer commanded, planned around"
@@ -159,7 +126,7 @@ def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_pat
         uav2._link.drop_rate = 0.0  # the radio is back
 
     with caplog.at_level(logging.INFO, logger="planner"), sim:
-        svc, s = _serve(small, base, zport, tmp_path, during=radio_cut)
+        svc, s = serve_mission(small, base, zport, tmp_path, during=radio_cut)
         assert wait_until(lambda: not uav2.state().in_air, 60.0)
         assert uav2.mode == FlightMode.RTL and uav2.dll_events == 1
         home = uav2.home
@@ -184,7 +151,7 @@ def test_a_vehicle_that_takes_the_take_off_but_stays_down_is_flown_around(small,
     base, zport = 31340, 31505
     sim = _world(small, base, zport, speedup=25, seed=14, start_timeout_s=2.0)
     with caplog.at_level(logging.INFO, logger="planner"), sim:
-        _, s = _serve(small, base, zport, tmp_path, preflight_timeout_s=5.0)
+        _, s = serve_mission(small, base, zport, tmp_path, preflight_timeout_s=5.0)
         assert not sim.fleet[1].state().in_air
     stayed = [m for m in _lines(caplog, "vehicle 2 accepted take-off")]
     assert len(stayed) == 1 and stayed[0].endswith("not flown, the mission goes on without it"), stayed
@@ -214,7 +181,7 @@ def test_a_vehicle_that_refuses_take_off_is_flown_around_at_once(small, tmp_path
         first_slot.append(time.monotonic())
 
     with caplog.at_level(logging.INFO, logger="planner"), sim:
-        _, s = _serve(small, base, zport, tmp_path, during=watch)
+        _, s = serve_mission(small, base, zport, tmp_path, during=watch)
         assert not sim.fleet[1].state().in_air
     refusals = [m for m in _lines(caplog, "vehicle 2") if "refused" in m or "did not" in m]
     assert refusals == [

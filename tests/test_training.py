@@ -187,5 +187,8 @@ def test_shipped_policy_beats_every_reference_planner(name: str) -> None:
     assert (r.completion_slot > 0).mean() >= 0.99 and r.collisions.sum() == 0
     learned = _mean_t(r, budget)
     for ref in ("lawnmower", "greedy", "coverage", "comm"):
-        other = _mean_t(run_episodes(mission, make_planner(ref, seed=0), episodes, seed=4242), budget)
+        # the communication-only planner costs ~1.5 s an episode on large and is ~40 slots behind
+        # there (most episodes never finish): 10 episodes show it
+        n = 10 if (name, ref) == ("large", "comm") else episodes
+        other = _mean_t(run_episodes(mission, make_planner(ref, seed=0), n, seed=4242), budget)
         assert learned < other, f"{ref}: {other:.2f} slots against the learned {learned:.2f}"
