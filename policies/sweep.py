@@ -107,6 +107,10 @@ def execute(
         # forkserver: a worker starts from a clean interpreter, not a fork of this one (whose Ray,
         # numba or zenoh threads a fork would copy half-way: workers then crash under load)
         ctx = multiprocessing.get_context("forkserver")
+        # Ctrl-C ends the process at once (os._exit), before the pool's queues release their
+        # semaphores; the resource tracker (a child, started with this environment) then removes
+        # them, as it is there to do, but also printed a UserWarning about each one to the user
+        os.environ.setdefault("PYTHONWARNINGS", "ignore:resource_tracker:UserWarning")
         pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_ignore_sigint)
         try:
             futures = {pool.submit(fn, t): k for k, t in enumerate(tasks)}

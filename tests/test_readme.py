@@ -101,6 +101,7 @@ def test_every_line_of_using_it_runs_as_written(repo_like: Path) -> None:
                             rc = proc.wait()
                 assert not _looks_wrong(stderr), (cmd, stderr[-1500:])
                 assert rc == 130, (cmd, rc, err.read_text()[-1500:])  # Ctrl-C ends it at once, status 130
+                assert not _looks_wrong(err.read_text()), (cmd, err.read_text()[-1500:])  # and quietly
             elif cmd.endswith("&"):  # the simulator, in the background until the service is done
                 sim = _bash(prefix, cmd[:-1].strip(), cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
                 deadline = time.monotonic() + 60
