@@ -228,10 +228,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     if args.method not in METHODS:  # before torch is imported: a usage error should be instant
         raise CliError(f"--method {args.method} is not a learned method; train one of {', '.join(METHODS)}")
+    from policies.config import parse_setting, setting_types
     from policies.hdwdrl import Config
     from policies.sweep import VALIDATION_EPISODES as VALIDATION
 
     mission = load_mission(args.mission)
+    kinds, sets = setting_types(), {}
+    for item in args.set:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or key not in kinds or key in ("episodes", "eval_every", "eval_episodes", "train_until", "teacher"):
+            raise CliError(f"--set {item}: expected KEY=VALUE with KEY a Config setting not set by another option")
+        try:
+            sets[key] = parse_setting(kinds[key], text)
+        except ValueError:
+            raise CliError(f"--set {item}: {text!r} is not a valid {kinds[key].__name__}") from None
     try:
         cfg = Config.from_mission(
             mission,
@@ -242,11 +253,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
             eval_episodes=args.eval_episodes,
             train_until=args.train_until,
             teacher="auto" if args.teacher == "both" else args.teacher,
+            **sets,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
     out = Path(args.out)
     over = {k: getattr(cfg, k) for k in ("episodes", "eval_every", "eval_episodes", "train_until", "teacher")}
+    over.update(sets)
     if args.seeds > 1:
         from policies.sweep import train_best_of
 
@@ -934,6 +947,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="both",
         help="reference planner to learn from first: auto, the mission's best one; none, the paper's learner "
         "(as in planner compare); both: with --seeds, every other run without a teacher (docs/PAPER.md)",
+    )
+    tr.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a setting of policies/config.py's Config, e.g. n_envs=16 or lr_dqn=5e-4 (repeatable)",
     )
     tr.add_argument(
         "--seeds",

@@ -192,3 +192,20 @@ def test_shipped_policy_beats_every_reference_planner(name: str) -> None:
         n = 10 if (name, ref) == ("large", "comm") else episodes
         other = _mean_t(run_episodes(mission, make_planner(ref, seed=0), n, seed=4242), budget)
         assert learned < other, f"{ref}: {other:.2f} slots against the learned {learned:.2f}"
+
+
+def test_set_reaches_the_run_and_refuses_what_it_cannot_set(tmp_path) -> None:
+    """`planner train --set KEY=VALUE` changes that setting of the run (its policy file says so);
+    an unknown key, a value of the wrong type, or a key another option owns is one line, exit 2."""
+    out = tmp_path / "o"
+    p = _planner("train", "--mission", str(MISSIONS / "small.toml"), "--method", "hdwdrl", "--episodes", "4",
+                 "--eval-every", "0", "--seeds", "1", "--teacher", "none", "--set", "hidden=8",
+                 "--set", "lr_dqn=5e-4", "--out", str(out))  # fmt: skip
+    assert p.returncode == 0, p.stderr[-1500:]
+    cfg = json.loads((out / "policy.json").read_text())["config"]
+    assert (cfg["hidden"], cfg["lr_dqn"]) == (8, 5e-4)
+    for bad, says in (("bogus=1", "bogus"), ("hidden=wide", "'wide' is not a valid int"), ("episodes=3", "episodes")):
+        p = _planner("train", "--mission", str(MISSIONS / "small.toml"), "--method", "hdwdrl", "--set", bad,
+                     "--out", str(tmp_path / "x"))  # fmt: skip
+        assert p.returncode == 2 and says in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+        assert not (tmp_path / "x").exists()
