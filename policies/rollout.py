@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from policies.bound import episode_estimates
 from policies.reference import Planner
@@ -52,10 +51,19 @@ def run_episodes(
     planner.reset(world)
     estimates = episode_estimates(mission, world.state.gu_pos)
     limit = mission.slots_per_budget + 1
-    with tqdm(total=limit, desc=f"{planner.name}", unit="slot", disable=not progress, leave=False) as bar:
+    bar = None
+    if progress:  # tqdm only when asked: its import is a few per cent of a short evaluation
+        from tqdm import tqdm
+
+        bar = tqdm(total=limit, desc=f"{planner.name}", unit="slot", leave=False)
+    try:
         while not world.done.all():
             world.step(planner.act(world))
-            bar.update(1)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
     m = world.metrics()
     ok = m["completion_slot"] >= 0
     return EpisodeResults(

@@ -14,7 +14,7 @@ from conftest import variant
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from policies.bound import mission_bound
+from policies.bound import communication_estimate, episode_estimates, mission_bound
 from policies.reference import make_planner
 from sim_bridge.mission import Mission
 from sim_bridge.world import World
@@ -102,3 +102,17 @@ def test_bound_holds_on_random_variants(
     for planner in ("lawnmower", "random"):
         t = _completion(m, planner, 64, seed)
         assert (t[t > 0] >= bound).all(), (planner, int(t[t > 0].min()), bound)
+
+
+@pytest.mark.parametrize(
+    "mission",
+    [variant("paper-default"), variant("large"), variant("small", task={"rho_r": 0.5, "rho_c": 0.04})],
+    ids=["paper-default", "large", "small-low-rho"],
+)
+def test_batched_episode_estimates_equal_the_one_episode_estimate(mission: Mission) -> None:
+    """`planner evaluate`'s per-episode estimate of T, computed for all episodes at once, is the
+    one-episode computation's for every episode (the same sums, row by row)."""
+    gu = World(mission, 40, seed=9).state.gu_pos
+    b = mission_bound(mission)
+    one = [max(b.completion_slots, communication_estimate(mission, g)) for g in gu]
+    assert one == episode_estimates(mission, gu).tolist()
