@@ -33,7 +33,7 @@ import multiprocessing
 import os
 import tomllib
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -114,9 +114,16 @@ def execute(
         pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_ignore_sigint)
         try:
             futures = {pool.submit(fn, t): k for k, t in enumerate(tasks)}
-            for f in as_completed(futures):
-                results[futures[f]] = f.result()
-                bar.update(1)
+            pending = set(futures)
+            while pending:
+                # a bounded wait, as with Ray: a Ctrl-C that the kernel handed to another thread
+                # (the pool's manager thread, say) is only seen when this thread runs Python again;
+                # an unbounded wait on a lock may never return to it (once, beside two busy loops,
+                # `planner train` ignored two Ctrl-C for 60 s)
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                for f in done:
+                    results[futures[f]] = f.result()
+                    bar.update(1)
         except KeyboardInterrupt:  # Ctrl-C: stop the workers now rather than after their runs
             workers = list(getattr(pool, "_processes", {}).values()) + multiprocessing.active_children()
             for proc in workers:

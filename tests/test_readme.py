@@ -97,6 +97,8 @@ def test_every_line_of_using_it_runs_as_written(repo_like: Path) -> None:
                         try:
                             rc = proc.wait(timeout=30)
                         except subprocess.TimeoutExpired:
+                            os.kill(proc.pid, signal.SIGUSR1)  # its threads' stacks, for the report
+                            time.sleep(1.0)
                             os.killpg(proc.pid, signal.SIGKILL)
                             rc = proc.wait()
                 assert not _looks_wrong(stderr), (cmd, stderr[-1500:])
