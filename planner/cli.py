@@ -1149,11 +1149,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     # `kill -USR1 <pid>` prints every thread's stack on stderr, without stopping the process:
     # what a hung command is doing (written by the C handler, so even if Python cannot run)
+    import contextlib
     import faulthandler
     import signal
 
+    # (not where stderr is no file: main() called in-process, under pytest's capture)
     if hasattr(signal, "SIGUSR1"):
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
+        with contextlib.suppress(AttributeError, ValueError, OSError):
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
     parser = build_parser()
     args = parser.parse_args(argv)
     if hasattr(args, "mission"):
