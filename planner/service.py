@@ -43,6 +43,11 @@ DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
 #: between neighbouring centres may be a centimetre short of the cell size (the photo is still
 #: well within the centre's footprint tolerance).
 TRIGGER_MARGIN_M = 0.5
+#: Over its home when this close: NAV_LAND lands where the vehicle is, and a vehicle told to land
+#: at 3 m while still closing in came down 2.2 m from its home (telemetry a slot-fraction old at
+#: 50x time warp on a loaded machine). It holds at the point it was sent to, so it gets this close;
+#: if it never does (a poor GPS), it lands after the fly-home deadline anyway.
+HOME_ARRIVAL_M = 0.5
 SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
 STAGGER_TIMEOUT_S = 30.0  # take-off of the next UAV at the latest this long after the previous one
 
@@ -653,7 +658,7 @@ class PlannerService:
 
         def over_home(s: int) -> bool:
             u = st.uavs[s]
-            return gone(s) or (at_layer(s) and math.dist((u.x, u.y), self.home_xy[s]) <= 3.0)
+            return gone(s) or (at_layer(s) and math.dist((u.x, u.y), self.home_xy[s]) <= HOME_ARRIVAL_M)
 
         def returned(s: int) -> bool:  # on its own RTL: over its home (descending) or down
             u = st.uavs[s]

@@ -116,10 +116,7 @@ def execute(
             futures = {pool.submit(fn, t): k for k, t in enumerate(tasks)}
             pending = set(futures)
             while pending:
-                # a bounded wait, as with Ray: a Ctrl-C that the kernel handed to another thread
-                # (the pool's manager thread, say) is only seen when this thread runs Python again;
-                # an unbounded wait on a lock may never return to it (once, beside two busy loops,
-                # `planner train` ignored two Ctrl-C for 60 s)
+                # a bounded wait, as with Ray: this thread runs Python at least every 0.5 s
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                 for f in done:
                     results[futures[f]] = f.result()

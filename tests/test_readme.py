@@ -44,10 +44,18 @@ def repo_like(tmp_path: Path) -> Path:
     return tmp_path
 
 
+def _default_sigint() -> None:
+    """In the child before bash starts: Ctrl-C as in a terminal. A suite started in the background
+    (`make test-loaded &`, nohup) passes SIGINT on as ignored, and Python then keeps it ignored:
+    `planner train` (which installs no handler of its own) could not be interrupted, and this
+    test failed in three loaded runs until a stack dump showed its main thread waiting normally."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _bash(prefix: str, line: str, cwd: Path, **kw) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(["bash", "-c", f"{prefix}; exec {line}"], cwd=cwd, env=env, text=True,
-                            start_new_session=True, **kw)  # fmt: skip
+                            start_new_session=True, preexec_fn=_default_sigint, **kw)  # fmt: skip
 
 
 def _run(prefix: str, line: str, cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -90,9 +98,7 @@ def test_every_line_of_using_it_runs_as_written(repo_like: Path) -> None:
                     try:
                         rc = proc.wait(timeout=30)
                     except subprocess.TimeoutExpired:
-                        # A second Ctrl-C, as a user would press: in two fresh clones the first one
-                        # did not end `planner train` (its pool starting its workers; not reproduced
-                        # outside this test, docs/RELIABILITY.md).
+                        # A second Ctrl-C, as a user would press.
                         os.killpg(proc.pid, signal.SIGINT)
                         try:
                             rc = proc.wait(timeout=30)
