@@ -1161,6 +1161,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if hasattr(args, "mission"):
         args.mission = resolve_mission_path(args.mission)
+    if args.command in ("train", "compare", "sweep"):
+        # SIGTERM as Ctrl-C: its default would end this process alone, and the pool's workers
+        # (children of the forkserver) trained on, on every core, with no one to read their results
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         return int(args.func(args) or 0)
     except (MissionError, CliError, CheckpointError) as exc:

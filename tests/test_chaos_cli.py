@@ -6,6 +6,7 @@ Everything runs on loopback; zenoh ports 29740-29769 are this module's.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -198,3 +199,39 @@ def test_sim_stops_within_2_s_of_a_signal(sig: int) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def _marked(mark: str) -> list[int]:
+    """Processes whose environment carries ``mark`` (a command and every child it started)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and mark.encode() in (d / "environ").read_bytes():
+                pids.append(int(d.name))
+        except OSError:
+            pass
+    return pids
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_train_stops_with_its_workers_within_2_s_of_a_signal(tmp_path, sig: int) -> None:
+    """`planner train` (two seeds on the process pool) ends within 2 s of Ctrl-C or SIGTERM with
+    status 130, and leaves no worker training on: SIGTERM used to end the parent alone."""
+    mark = f"HDWDRL_TEST_MARK={os.getpid()}-{sig}-{time.monotonic_ns()}"
+    env = dict(os.environ, HDWDRL_TEST_MARK=mark.split("=", 1)[1])
+    p = subprocess.Popen([sys.executable, "-m", "planner.cli", "train", "--mission", str(MISSIONS / "small.toml"),
+                          "--method", "hdwdrl", "--out", str(tmp_path / "run")], cwd=ROOT, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+    try:
+        # the workers have started when more than the parent (and the forkserver) carry the mark
+        assert wait_until(lambda: len(_marked(mark)) >= 4, 60.0), "the workers did not start"
+        t0 = time.monotonic()
+        p.send_signal(sig)
+        assert p.wait(timeout=10) == 130
+        assert time.monotonic() - t0 < 2.0
+        assert wait_until(lambda: not _marked(mark), 5.0), f"left running: {_marked(mark)}"
+    finally:
+        for pid in [p.pid, *_marked(mark)]:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
