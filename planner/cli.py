@@ -25,6 +25,12 @@ from policies.errors import CheckpointError
 from sim_bridge.mission import MissionError, load_mission, resolve_mission_path
 from sim_bridge.zenoh_auth import DEFAULT_MAX_RATE_HZ
 
+#: Commands whose runs go to a process pool (policies.sweep.execute): Ctrl-C and SIGTERM end
+#: them, workers included, and leave at once.
+POOL_COMMANDS = ("train", "compare", "sweep")
+#: Settings of `planner train` that have options of their own (not `--set`).
+TRAIN_OPTIONS = ("episodes", "eval_every", "eval_episodes", "train_until", "teacher")
+
 
 class CliError(Exception):
     """A user error found after parsing; printed as one line."""
@@ -237,7 +243,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     for item in args.set:
         key, sep, text = item.partition("=")
         key = key.strip()
-        if not sep or key not in kinds or key in ("episodes", "eval_every", "eval_episodes", "train_until", "teacher"):
+        if not sep or key not in kinds or key in TRAIN_OPTIONS:
             raise CliError(f"--set {item}: expected KEY=VALUE with KEY a Config setting not set by another option")
         try:
             sets[key] = parse_setting(kinds[key], text)
@@ -258,7 +264,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     out = Path(args.out)
-    over = {k: getattr(cfg, k) for k in ("episodes", "eval_every", "eval_episodes", "train_until", "teacher")}
+    over = {k: getattr(cfg, k) for k in TRAIN_OPTIONS}
     over.update(sets)
     if args.seeds > 1:
         from policies.sweep import train_best_of
@@ -1161,7 +1167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if hasattr(args, "mission"):
         args.mission = resolve_mission_path(args.mission)
-    if args.command in ("train", "compare", "sweep"):
+    if args.command in POOL_COMMANDS:
         # SIGTERM as Ctrl-C: its default would end this process alone, and the pool's workers
         # (children of the forkserver) trained on, on every core, with no one to read their results
         signal.signal(signal.SIGTERM, signal.default_int_handler)
@@ -1172,7 +1178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         print("planner: interrupted", file=sys.stderr, flush=True)
-        if args.command in ("train", "compare", "sweep"):
+        if args.command in POOL_COMMANDS:
             # Their workers are stopped already (policies.sweep.execute); the interpreter's exit
             # would still join the process pool's manager thread, which can wait on a worker
             # that was starting when Ctrl-C came (a run beside two busy loops once took over 30 s

@@ -96,15 +96,14 @@ def service_slots_estimate(mission: Mission) -> int:
 
 
 def earliest_service_slot(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
-    """(..., N) first slot at which some UAV can be over a cell within the mean-gain QoS radius
-    of each GU, for start positions (..., N, 2) (one episode, or a batch of them)."""
+    """(N,) first slot at which some UAV can be over a cell within the mean-gain QoS radius of each GU."""
     rows, cols, L = mission.area.rows, mission.area.cols, mission.area.cell_m
     rr, cc = np.divmod(np.arange(rows * cols), cols)
     centres = np.stack([(cc + 0.5) * L, (rr + 0.5) * L], axis=1)  # (HW, 2) x, y
     reach = _distances_from_start(mission)
-    d = np.linalg.norm(gu_xy[..., :, None, :] - centres, axis=-1)  # (..., N, HW)
-    slot = np.where(d <= qos_radius_m(mission), np.maximum(reach, 1), np.iinfo(np.int64).max)
-    return slot.min(axis=-1)
+    d = np.linalg.norm(gu_xy[:, None, :] - centres[None], axis=2)  # (N, HW)
+    slot = np.where(d <= qos_radius_m(mission), np.maximum(reach, 1)[None], np.iinfo(np.int64).max)
+    return slot.min(axis=1)
 
 
 def _channel_capacity(mission: Mission, horizon: int) -> np.ndarray:
@@ -122,21 +121,32 @@ def communication_estimate(
     users per slot, each delivering at most the best mean rate or its whole queue). An estimate,
     not a bound: fading beats the mean.
     """
-    per = bits_per_slot(mission, 0.0)
-    d0 = mission.users.initial_data_mbit * 1e6
     n = mission.users.count
     start = np.ones(n, np.int64) if gu_xy is None else earliest_service_slot(mission, gu_xy)
-    need = mission.task.rho_r * d0 * n - 1e-6
+    return int(_communication_slots(mission, start[None], capacity)[0])
+
+
+def _communication_slots(mission: Mission, start: np.ndarray, capacity: np.ndarray | None = None) -> np.ndarray:
+    """(B,) :func:`communication_estimate` of B episodes from their users' first service slots
+    (B, N): one pass over the horizon for all of them."""
+    per = bits_per_slot(mission, 0.0)
+    d0 = mission.users.initial_data_mbit * 1e6
+    need = mission.task.rho_r * d0 * mission.users.count - 1e-6
     horizon = mission.slots_per_budget + service_slots_estimate(mission) + 1
     if capacity is None:
         capacity = _channel_capacity(mission, horizon)
+    est = np.full(len(start), horizon + 1, np.int64)
+    open_ = np.ones(len(start), bool)
     channels = 0.0
     for t in range(1, horizon + 1):
         channels += capacity[t - 1] * min(per, d0)  # a sub-channel empties one user at most
-        own = np.minimum(d0, np.maximum(0, t - start + 1) * per).sum()
-        if min(own, channels) >= need:
-            return t
-    return horizon + 1
+        own = np.minimum(d0, np.maximum(0, t - start + 1) * per).sum(axis=1)
+        met = open_ & (np.minimum(own, channels) >= need)
+        est[met] = t
+        open_ &= ~met
+        if not open_.any():
+            break
+    return est
 
 
 @dataclass(frozen=True)
@@ -176,23 +186,5 @@ def episode_estimate(mission: Mission, gu_xy: np.ndarray) -> int:
 def episode_estimates(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
     """(B,) :func:`episode_estimate` for B episodes (B, N, 2); the mission's parts computed once."""
     c = max(1, coverage_bound(mission, mission.task.rho_c), communication_bound(mission))
-    horizon = mission.slots_per_budget + service_slots_estimate(mission) + 1
-    cap = _channel_capacity(mission, horizon)
-    # communication_estimate for every episode at once: the same sums, row by row
-    per = bits_per_slot(mission, 0.0)
-    d0 = mission.users.initial_data_mbit * 1e6
-    need = mission.task.rho_r * d0 * mission.users.count - 1e-6
-    # (B, N), one episode at a time: batched, its (B, N, H W) distances reach gigabytes on large
     start = np.array([earliest_service_slot(mission, g) for g in gu_xy], np.int64).reshape(len(gu_xy), -1)
-    est = np.full(len(gu_xy), horizon + 1, np.int64)
-    open_ = np.ones(len(gu_xy), bool)
-    channels = 0.0
-    for t in range(1, horizon + 1):
-        channels += cap[t - 1] * min(per, d0)
-        own = np.minimum(d0, np.maximum(0, t - start + 1) * per).sum(axis=1)
-        met = open_ & (np.minimum(own, channels) >= need)
-        est[met] = t
-        open_ &= ~met
-        if not open_.any():
-            break
-    return np.maximum(c, est)
+    return np.maximum(c, _communication_slots(mission, start))

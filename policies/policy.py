@@ -155,12 +155,10 @@ class FleetLayer:
         # (M, F): fleet order is every position and the shared extras (never zero: one dense
         # product), then every GU row (mostly padding: only the rows of present entries are read)
         cols = np.concatenate([pos.reshape(m, -1), shared, users.reshape(m, -1)], axis=1)
-        self.fleet_cols = cols
         self.dense_rows = 2 * m + shared_extra
         self.w_fleet = np.ascontiguousarray(w[np.arange(m)[:, None], cols].transpose(1, 0, 2).reshape(-1, m * o))
         local = np.r_[lay.capture.start : lay.dim, lay.dim + shared_extra : i]
         self.w_local = np.ascontiguousarray(w[:, local])  # (M, L, o)
-        self.local = local
         self.lay = lay
         self._k = _load_kernels()
         if self._k is not None:  # load it now, not in the first decision

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm import tqdm
 
 from policies.bound import episode_estimates
 from policies.reference import Planner
@@ -51,19 +52,10 @@ def run_episodes(
     planner.reset(world)
     estimates = episode_estimates(mission, world.state.gu_pos)
     limit = mission.slots_per_budget + 1
-    bar = None
-    if progress:  # tqdm only when asked: its import is a few per cent of a short evaluation
-        from tqdm import tqdm
-
-        bar = tqdm(total=limit, desc=f"{planner.name}", unit="slot", leave=False)
-    try:
+    with tqdm(total=limit, desc=f"{planner.name}", unit="slot", disable=not progress, leave=False) as bar:
         while not world.done.all():
             world.step(planner.act(world))
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+            bar.update(1)
     m = world.metrics()
     ok = m["completion_slot"] >= 0
     return EpisodeResults(

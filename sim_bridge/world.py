@@ -63,15 +63,12 @@ def _warm_kernels(mission: Mission) -> None:
     """Load (or compile) every kernel once per process, on a throwaway world, when the first
     compiled World is built: a first call costs 0.1-0.2 s (seconds without numba's cache), and
     the simulator must not pay that inside a slot at 50x time warp, after its clock started.
-    The policy's kernels (guidance features, fleet layer) are loaded here too."""
+    The observation's guidance kernel is loaded here too (a FleetLayer loads its own)."""
     w = World(mission, 1, seed=0, kernel="numba")
     w.step(np.zeros((1, w.M), np.int64))
     fly = w.active & ~w.done[:, None]
     w.advance(*w._resolve(np.full((1, w.M), HOLD), fly), flying=fly, capture=False)
-    k = w._k
-    k.guidance_cells(np.zeros((1, 1, 1), bool), np.zeros((1, 1, 2), np.int64), MOVES, np.empty((1, 1, 16)))
-    k.rows_gemv(np.zeros((1, 1), np.float32), np.zeros(1, np.int64), np.zeros((1, 1), np.float32),
-                np.zeros((1, 1), np.float32))  # fmt: skip
+    w._k.guidance_cells(np.zeros((1, 1, 1), bool), np.zeros((1, 1, 2), np.int64), MOVES, np.empty((1, 1, 16)))
 
 
 def warm_kernels(mission: Mission) -> bool:
@@ -449,10 +446,8 @@ class World:
         if self._k is not None and self._kps_half != 1:
             self._k = None  # the kernel's path loss is the paper's exponent 2 (no pow): stay exact
         self.kernel = "numpy" if self._k is None else "numba"
-        global _KERNELS_WARM
-        if self._k is not None and not _KERNELS_WARM:
-            _KERNELS_WARM = True
-            _warm_kernels(mission)
+        if self._k is not None:
+            warm_kernels(mission)
         if self._k is not None:  # per-slot buffers, allocated once
             self._buf_new_cell = np.empty((B, M, 2), np.int64)
             self._buf_ok = np.empty((B, M), bool)
