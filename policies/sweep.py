@@ -111,7 +111,7 @@ def execute(
         # semaphores; the resource tracker (a child, started with this environment) then removes
         # them, as it is there to do, but also printed a UserWarning about each one to the user
         os.environ.setdefault("PYTHONWARNINGS", "ignore:resource_tracker:UserWarning")
-        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_ignore_sigint)
+        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_start_worker, initargs=(os.getpid(),))
         try:
             futures = {pool.submit(fn, t): k for k, t in enumerate(tasks)}
             pending = set(futures)
@@ -133,14 +133,47 @@ def execute(
     return [r for r in results if r is not None]
 
 
-def _ignore_sigint() -> None:
-    """Workers leave Ctrl-C to the parent (which stops them), instead of each printing a traceback."""
+def _start_worker(parent: int) -> None:
+    """Set up a pool worker: Ctrl-C is the parent's to handle (it stops the workers, rather than
+    each printing a traceback), and the worker ends as soon as the parent has gone.
+
+    The parent's terminate() on Ctrl-C misses a worker whose start a signal interrupted (it is
+    not yet in the pool's table); such a worker would wait on the call queue forever, and keep
+    the forkserver and the resource tracker alive with it. Watching the parent also covers a
+    parent killed with SIGKILL, which no handler sees.
+    """
     import signal
+    import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_exit_with, args=(parent,), name="parent-watch", daemon=True).start()
 
 
-# --------------------------------------------------------------------------- the sweep file
+def _exit_with(parent: int) -> None:
+    """End this process as soon as process ``parent`` has ended (a pidfd turns readable then)."""
+    import select
+    import time
+
+    try:
+        fd = os.pidfd_open(parent)
+    except (AttributeError, OSError):  # no pidfd (old kernel, not Linux): poll instead
+        while _alive(parent):
+            time.sleep(0.2)
+    else:
+        select.select([fd], [], [])
+    os._exit(1)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
 def load_sweep(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The sweep file's settings and its runs (one dict per mission x method x grid point x seed).
 

@@ -213,10 +213,12 @@ def _marked(mark: str) -> list[int]:
     return pids
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_train_stops_with_its_workers_within_2_s_of_a_signal(tmp_path, sig: int) -> None:
     """`planner train` (two seeds on the process pool) ends within 2 s of Ctrl-C or SIGTERM with
-    status 130, and leaves no worker training on: SIGTERM used to end the parent alone."""
+    status 130, and leaves no worker training on: SIGTERM used to end the parent alone, and a
+    signal that came while the second worker was starting left that worker (and the forkserver)
+    behind. After SIGKILL, which the parent cannot handle, the workers end by themselves."""
     mark = f"HDWDRL_TEST_MARK={os.getpid()}-{sig}-{time.monotonic_ns()}"
     env = dict(os.environ, HDWDRL_TEST_MARK=mark.split("=", 1)[1])
     p = subprocess.Popen([sys.executable, "-m", "planner.cli", "train", "--mission", str(MISSIONS / "small.toml"),
@@ -228,7 +230,7 @@ def test_train_stops_with_its_workers_within_2_s_of_a_signal(tmp_path, sig: int)
         assert wait_until(lambda: len(_marked(mark)) >= 4, 60.0), "the workers did not start"
         t0 = time.monotonic()
         p.send_signal(sig)
-        assert p.wait(timeout=10) == 130
+        assert p.wait(timeout=10) == (-signal.SIGKILL if sig == signal.SIGKILL else 130)
         assert time.monotonic() - t0 < 2.0
         assert wait_until(lambda: not _marked(mark), 5.0), f"left running: {_marked(mark)}"
     finally:
