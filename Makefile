@@ -7,7 +7,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-loaded chaos lint bench clean
+.PHONY: install demo test test-loaded chaos chaos-loaded lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -32,16 +32,22 @@ test: $(STAMP)
 	$(BIN)/pytest -q
 
 # The fault suite alone (issue 12): forged status, frozen and dead simulator, floods, auth, soak.
+CHAOS_TESTS = tests/test_chaos.py tests/test_chaos_cli.py tests/test_vehicle_protocol.py
 chaos: $(STAMP)
-	$(BIN)/pytest -q tests/test_chaos.py tests/test_chaos_cli.py tests/test_vehicle_protocol.py
+	$(BIN)/pytest -q $(CHAOS_TESTS)
 
 # The suite on a busy machine: two busy-loop processes beside it for the whole run, LOADED_RUNS
 # times in a row (3 for the issue's bar); the loops are stopped however the run ends.
+# LOADED_TESTS picks the tests (default: all); `make chaos-loaded` is the fault suite so (CI).
 LOADED_RUNS ?= 1
+LOADED_TESTS ?=
 test-loaded: $(STAMP)
 	@$(PY) -c 'while True: pass' & a=$$!; $(PY) -c 'while True: pass' & b=$$!; \
 	trap "kill $$a $$b 2>/dev/null" EXIT INT TERM; \
-	for i in $$(seq $(LOADED_RUNS)); do echo "loaded run $$i/$(LOADED_RUNS)"; $(BIN)/pytest -q || exit 1; done
+	for i in $$(seq $(LOADED_RUNS)); do echo "loaded run $$i/$(LOADED_RUNS)"; $(BIN)/pytest -q $(LOADED_TESTS) || exit 1; done
+
+chaos-loaded:
+	$(MAKE) test-loaded LOADED_TESTS="$(CHAOS_TESTS)"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
