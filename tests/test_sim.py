@@ -76,6 +76,9 @@ def test_planner_sim_runs_and_stops_on_ctrl_c(small) -> None:
             links = [VehicleLink(f"udpout:127.0.0.1:{25020 + i}", i + 1).start() for i in range(2)]
             try:
                 for link in links:
+                    # the process may still be starting (seconds on a loaded machine): commands
+                    # wait for the vehicle's first HEARTBEAT, as a ground station does
+                    assert link.identified.wait(60.0), "no HEARTBEAT from the simulated vehicle"
                     assert link.arm() == 0
                     assert link.takeoff(small.mission.origin.altitude_m + 50.0) == 0
                 # the slot clock starts with a planner's first plan once both are up: then
