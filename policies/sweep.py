@@ -174,6 +174,7 @@ def _alive(pid: int) -> bool:
     return True
 
 
+# --------------------------------------------------------------------------- the sweep file
 def load_sweep(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The sweep file's settings and its runs (one dict per mission x method x grid point x seed).
 
