@@ -5,10 +5,15 @@ Each figure is the median of several timed repeats, since this machine is noisy.
 
 from __future__ import annotations
 
+import io
+import json
+import math
 import os
 import statistics
 import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from pathlib import Path
 from types import ModuleType
@@ -93,14 +98,17 @@ def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: 
         "batched_uav_steps_per_s_all": batches["current"],
     }
     # The floor no kernel can go under: the slot's random draws (fading and mobility), which both
-    # versions must make identically for the episodes to stay the same.
+    # versions must make identically for the episodes to stay the same; drawn as the current
+    # world draws them (compiled from MIN_COMPILED_DRAWS values on, numpy's below).
+    k = worlds["current"][0]._k
+    fill = k.fill_normal if k is not None else (lambda g, a: g.standard_normal(dtype=a.dtype, out=a))
     for key, b, rate in (
         ("single", 1, out["single_slots_per_s"]),
         ("batched", envs, out["batched_uav_steps_per_s"] / (envs * m)),
     ):
         g = np.random.default_rng(0)
-        us = statistics.median(_median_us(lambda b=b, g=g: (g.standard_normal((2, b, mission.users.count)),
-                                          g.standard_normal((2, b, m, mission.users.count), dtype=np.float32)),
+        noise, z = np.empty((2, b, mission.users.count)), np.empty((2, b, m, mission.users.count), np.float32)
+        us = statistics.median(_median_us(lambda g=g, noise=noise, z=z: (fill(g, noise), fill(g, z)),
                                           seconds / 4, repeats))  # fmt: skip
         out[f"{key}_draws_us"] = us
         out[f"{key}_draws_share"] = us * 1e-6 * rate  # of the current slot time
@@ -322,23 +330,86 @@ def bench_train(mission: Mission, episodes: int | None = None, seed: int = 0, te
     return rows
 
 
+def _tree_at(ref: str, dest: Path) -> bool:
+    """Unpack git revision ``ref`` of this checkout into ``dest`` (``git archive``): a whole old
+    tree to run as a user would, where one old module in this process is not enough."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        tar = subprocess.run(["git", "-C", str(root), "archive", ref], check=True, capture_output=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return False
+    with tarfile.open(fileobj=io.BytesIO(tar)) as tf:
+        tf.extractall(dest, filter="data")
+    return True
+
+
+def _evaluate_once(cmd: list[str], cwd: Path) -> tuple[float, dict[str, Any]]:
+    """One ``planner evaluate --json`` process from ``cwd`` (whose tree it imports first):
+    its wall time, imports included, and its summary."""
+    env = os.environ | {"PYTHONPATH": str(cwd)}
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env)
+    wall = time.perf_counter() - t0
+    if done.returncode:
+        tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise ValueError(f"bench evaluate: {' '.join(cmd[3:])} in {cwd} failed: {tail}")
+    return wall, json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _same_results(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Success, C(T), R(T) and T of two evaluate summaries agree (keys both versions print)."""
+    keys = (("success_rate",), ("coverage", "mean"), ("communication", "mean"), ("completion_time_slots", "mean"))
+
+    def get(d: dict[str, Any], path: tuple[str, ...]) -> Any:
+        for k in path:
+            d = d[k]
+        return d
+
+    return all(math.isclose(get(a, k), get(b, k), rel_tol=1e-12, abs_tol=1e-12) for k in keys)
+
+
 def bench_evaluate(mission_file: str, methods: tuple[str, ...] = ("lawnmower", "hdwdrl"), episodes: int = 100,
-                   seed: int = 2026, repeats: int = 3) -> list[dict[str, Any]]:  # fmt: skip
+                   seed: int = 2026, repeats: int = 3,
+                   baseline: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """Wall time of ``planner evaluate`` as a user runs it (a fresh process: imports included),
-    stopping each episode at T (the default) and flying on to the paper's termination (--full)."""
-    rows = []
-    for method in methods:
-        for full in (True, False):
-            cmd = [sys.executable, "-m", "planner.cli", "evaluate", "--mission", mission_file,
-                   "--method", method, "--episodes", str(episodes), "--seed", str(seed), "--json"]  # fmt: skip
-            if full:
-                cmd.append("--full")
-            walls = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                subprocess.run(cmd, check=True, capture_output=True)
-                walls.append(time.perf_counter() - t0)
-            rows.append({"method": method, "full": full, "wall_s_median": statistics.median(walls), "walls": walls})
+    stopping each episode at T (the default) and flying on to the paper's termination (--full).
+
+    With ``baseline`` (a git revision), that revision's whole tree is unpacked into a temporary
+    folder and its ``planner evaluate`` (its own default mode, its own shipped policy) is run
+    in turn with the current default, one warm-up round first, so that both see the same load
+    and the same page cache; the ratio is baseline / current of the medians."""
+    root = Path(__file__).resolve().parents[1]
+    mission_path = Path(mission_file).resolve()
+    with tempfile.TemporaryDirectory(prefix="bench-evaluate-") as tmp:
+        old_root = Path(tmp)
+        if baseline and not _tree_at(baseline, old_root):
+            raise ValueError(f"bench evaluate: no git revision {baseline!r} in {root}")
+        rows = []
+        for method in methods:
+            for full in (False, True):
+                cmd = [sys.executable, "-m", "planner.cli", "evaluate", "--mission", str(mission_path), "--method",
+                       method, "--episodes", str(episodes), "--seed", str(seed), "--json"]  # fmt: skip
+                row: dict[str, Any] = {"method": method, "full": full}
+                if baseline and not full:
+                    # the old tree's copy of the mission where it has one (its format may be older)
+                    rel = mission_path.relative_to(root) if mission_path.is_relative_to(root) else None
+                    old_mission = old_root / rel if rel is not None and (old_root / rel).exists() else mission_path
+                    old_cmd = [*cmd[:5], str(old_mission), *cmd[6:]]
+                    walls, old_walls = [], []
+                    for i in range(repeats + 1):  # round 0 warms the page cache and numba's, not timed
+                        w_old, s_old = _evaluate_once(old_cmd, old_root)
+                        w_new, s_new = _evaluate_once(cmd, root)
+                        if i:
+                            old_walls.append(w_old)
+                            walls.append(w_new)
+                    row |= {"baseline": baseline, "baseline_walls": old_walls,
+                            "baseline_wall_s_median": statistics.median(old_walls),
+                            "speedup": statistics.median(old_walls) / statistics.median(walls),
+                            "speedup_paired": 1.0 / _paired(walls, old_walls),
+                            "same_results": _same_results(s_new, s_old)}  # fmt: skip
+                else:
+                    walls = [_evaluate_once(cmd + ["--full"] * full, root)[0] for _ in range(repeats)]
+                rows.append(row | {"wall_s_median": statistics.median(walls), "walls": walls})
     return rows
 
 

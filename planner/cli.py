@@ -479,13 +479,22 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "evaluate":
         from planner.bench import bench_evaluate
 
-        rows = bench_evaluate(args.mission, repeats=args.repeats)
+        try:
+            rows = bench_evaluate(args.mission, repeats=args.repeats, baseline=args.baseline or None)
+        except ValueError as exc:
+            print(f"planner: {exc}", file=sys.stderr)
+            return 2
         if args.json:
             print(json.dumps(rows))
             return 0
         for r in rows:
             mode = "to the paper's termination (--full)" if r["full"] else "to T (default)"
-            print(f"planner evaluate --method {r['method']}, 100 episodes, {mode}: {r['wall_s_median']:.2f} s")
+            line = f"planner evaluate --method {r['method']}, 100 episodes, {mode}: {r['wall_s_median']:.2f} s"
+            if "baseline" in r:
+                same = "same" if r["same_results"] else "DIFFERENT"
+                line += (f"; {r['baseline']}: {r['baseline_wall_s_median']:.2f} s, {r['speedup']:.2f}x "
+                         f"(paired {r['speedup_paired']:.2f}x), {same} success, C, R, T")  # fmt: skip
+            print(line)
         return 0
     if args.what == "upload":
         r = bench_upload(mission)
@@ -1136,8 +1145,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add(be, "--mission", default="paper-default")
     be.add_argument("--envs", type=_positive_int, default=256, help="batched environments (bench env)")
     be.add_argument("--baseline", default="main", metavar="REV",
-                    help="bench env/scale: also time this git revision's code in the same run and print the "
-                    "ratios ('' to skip)")  # fmt: skip
+                    help="bench env/scale/evaluate: also time this git revision's code in the same run and "
+                    "print the ratios ('' to skip)")  # fmt: skip
     be.add_argument("--seconds", type=_positive_float, default=1.0, help="measuring time per point")
     be.add_argument("--repeats", type=_positive_int, default=3, help="repetitions (the median is reported)")
     be.add_argument(

@@ -96,14 +96,21 @@ def service_slots_estimate(mission: Mission) -> int:
 
 
 def earliest_service_slot(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
-    """(N,) first slot at which some UAV can be over a cell within the mean-gain QoS radius of each GU."""
+    """(..., N) first slot at which some UAV can be over a cell within the mean-gain QoS radius
+    of each GU, for users at ``gu_xy`` (..., N, 2): one episode or a batch of them at once."""
     rows, cols, L = mission.area.rows, mission.area.cols, mission.area.cell_m
     rr, cc = np.divmod(np.arange(rows * cols), cols)
     centres = np.stack([(cc + 0.5) * L, (rr + 0.5) * L], axis=1)  # (HW, 2) x, y
-    reach = _distances_from_start(mission)
-    d = np.linalg.norm(gu_xy[:, None, :] - centres[None], axis=2)  # (N, HW)
-    slot = np.where(d <= qos_radius_m(mission), np.maximum(reach, 1)[None], np.iinfo(np.int64).max)
-    return slot.min(axis=1)
+    reach = np.maximum(_distances_from_start(mission), 1)
+    radius = qos_radius_m(mission)
+    xy = np.asarray(gu_xy, dtype=float)
+    flat = xy.reshape(-1, 2)
+    out = np.empty(len(flat), np.int64)
+    step = max(1, 4_000_000 // max(1, rows * cols))  # users per chunk: a few tens of MB of distances
+    for i in range(0, len(flat), step):
+        d = np.linalg.norm(flat[i : i + step, None, :] - centres[None], axis=2)  # (chunk, HW)
+        out[i : i + step] = np.where(d <= radius, reach[None], np.iinfo(np.int64).max).min(axis=1)
+    return out.reshape(xy.shape[:-1])
 
 
 def _channel_capacity(mission: Mission, horizon: int) -> np.ndarray:
@@ -186,5 +193,5 @@ def episode_estimate(mission: Mission, gu_xy: np.ndarray) -> int:
 def episode_estimates(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
     """(B,) :func:`episode_estimate` for B episodes (B, N, 2); the mission's parts computed once."""
     c = max(1, coverage_bound(mission, mission.task.rho_c), communication_bound(mission))
-    start = np.array([earliest_service_slot(mission, g) for g in gu_xy], np.int64).reshape(len(gu_xy), -1)
+    start = earliest_service_slot(mission, np.asarray(gu_xy).reshape(len(gu_xy), -1, 2))
     return np.maximum(c, _communication_slots(mission, start))

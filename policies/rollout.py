@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from policies.bound import episode_estimates
 from policies.reference import Planner
@@ -52,10 +51,16 @@ def run_episodes(
     planner.reset(world)
     estimates = episode_estimates(mission, world.state.gu_pos)
     limit = mission.slots_per_budget + 1
-    with tqdm(total=limit, desc=f"{planner.name}", unit="slot", disable=not progress, leave=False) as bar:
+    if progress:  # tqdm's import is about 5 % of a short evaluation: only when a bar is shown
+        from tqdm import tqdm
+
+        with tqdm(total=limit, desc=f"{planner.name}", unit="slot", leave=False) as bar:
+            while not world.done.all():
+                world.step(planner.act(world))
+                bar.update(1)
+    else:
         while not world.done.all():
             world.step(planner.act(world))
-            bar.update(1)
     m = world.metrics()
     ok = m["completion_slot"] >= 0
     return EpisodeResults(
