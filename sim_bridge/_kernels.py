@@ -603,3 +603,215 @@ def rows_gemv(vals: np.ndarray, rows: np.ndarray, w: np.ndarray, out: np.ndarray
             r = rows[t]
             for c in range(C):
                 out[b, c] += v * w[r, c]
+
+
+# ------------------------------------------------------------------ normal draws
+# numpy's ``Generator.standard_normal`` (PCG64, ziggurat) spends most of its ~10 ns a value on a
+# sign branch that mispredicts half the time and on an indirect call per raw draw; the fading
+# and mobility draws it makes were half to two thirds of a compiled slot (docs/BENCHMARKS.md).
+# The kernels below produce the *same values and the same generator state*: PCG64's 128-bit
+# LCG step and XSL-RR output, its buffered 32-bit halves (low half first), and numpy's
+# ziggurat with numpy's tables (numba ships them, for its own Generator), the sign applied by
+# a multiplication by +-1 (exact) instead of a branch. Rare paths (about 1.5 % of values: the
+# wedges and the tail) go through the same libm exp / log1p as numpy's C code.
+# tests/test_fast_world.py compares them with numpy value for value and state for state.
+
+try:
+    from llvmlite import ir
+    from numba.extending import intrinsic
+    from numba.np.random import _constants as _zig
+
+    _TABLES: tuple | None = (_zig.ki_float, _zig.wi_float, _zig.fi_float, _zig.ki_double, _zig.wi_double,
+                             _zig.fi_double)  # fmt: skip
+    _R_F, _INV_R_F = _zig.ziggurat_nor_r_f, _zig.ziggurat_nor_inv_r_f
+    _R, _INV_R = float(_zig.ziggurat_nor_r), float(_zig.ziggurat_nor_inv_r)
+except ImportError:  # a numba without its tables: draws stay numpy's
+    _TABLES = None
+    _R_F = _INV_R_F = np.float32(0.0)
+    _R = _INV_R = 0.0
+
+    def intrinsic(fn):  # type: ignore[no-redef]
+        return fn
+
+
+_jit_inline = nb.njit(cache=True, nogil=True, fastmath=False, error_model="numpy", inline="always")
+_U32 = np.uint32
+_U64 = np.uint64
+_MUL_HI = np.uint64(0x2360ED051FC65DA4)  # PCG64's 128-bit multiplier, high and low words
+_MUL_LO = np.uint64(0x4385DF649FCCF645)
+_LOW32 = np.uint64(0xFFFFFFFF)
+_MASK64 = (1 << 64) - 1
+#: Fewer values than this are drawn by numpy: reading and writing the generator's state costs
+#: about 5 us, which ~7 ns saved a value repays from about 700 values on.
+MIN_COMPILED_DRAWS = 2048
+
+
+@intrinsic
+def _mulhi64(typingctx, a, b):
+    """High 64 bits of the 128-bit product a * b, as one machine multiplication."""
+    sig = nb.types.uint64(nb.types.uint64, nb.types.uint64)
+
+    def codegen(context, builder, signature, args):
+        i128 = ir.IntType(128)
+        p = builder.mul(builder.zext(args[0], i128), builder.zext(args[1], i128))
+        return builder.trunc(builder.lshr(p, ir.Constant(i128, 64)), ir.IntType(64))
+
+    return sig, codegen
+
+
+@_jit_inline
+def _pcg64_next(st: np.ndarray) -> np.uint64:
+    """One 64-bit output of PCG64 (state: st[0] high, st[1] low word; increment st[2], st[3])."""
+    hi, lo = st[0], st[1]
+    nlo = lo * _MUL_LO
+    nhi = _mulhi64(lo, _MUL_LO) + lo * _MUL_HI + hi * _MUL_LO
+    lo = nlo + st[3]
+    hi = nhi + st[2] + (_U64(1) if lo < nlo else _U64(0))
+    st[0], st[1] = hi, lo
+    x = hi ^ lo
+    rot = hi >> _U64(58)
+    return (x >> rot) | (x << ((_U64(64) - rot) & _U64(63)))
+
+
+@_jit_inline
+def _pcg64_next32(st: np.ndarray) -> np.uint32:
+    """numpy's 32-bit draw: the low half of a 64-bit output, its high half kept for the next."""
+    if st[4]:
+        st[4] = _U64(0)
+        return _U32(st[5])
+    v = _pcg64_next(st)
+    st[4], st[5] = _U64(1), v >> _U64(32)
+    return _U32(v & _LOW32)
+
+
+@_jit_inline
+def _next_float(st: np.ndarray) -> np.float32:
+    return np.float32(_pcg64_next32(st) >> _U32(8)) * np.float32(1.0 / 16777216.0)
+
+
+@_jit_inline
+def _next_double(st: np.ndarray) -> float:
+    return float(_pcg64_next(st) >> _U64(11)) * (1.0 / 9007199254740992.0)
+
+
+@_jit
+def _normal_f32_rare(st: np.ndarray, idx: np.uint32, rabs: np.uint32, x: np.float32, fi: np.ndarray,
+                     r_f: np.float32, inv_r_f: np.float32) -> tuple[bool, np.float32]:  # fmt: skip
+    """The ziggurat's tail (layer 0) or a wedge test: (accepted, value)."""
+    if idx == 0:
+        while True:
+            xx = -inv_r_f * np.log1p(-_next_float(st))
+            yy = -np.log1p(-_next_float(st))
+            if yy + yy > xx * xx:
+                return True, (-(r_f + xx) if (rabs >> _U32(8)) & _U32(1) else r_f + xx)
+    if (fi[idx - 1] - fi[idx]) * _next_float(st) + fi[idx] < np.exp(-0.5 * np.float64(x) * np.float64(x)):
+        return True, x
+    return False, x
+
+
+@_jit
+def normal_f32(st: np.ndarray, out: np.ndarray, ki: np.ndarray, wi: np.ndarray, fi: np.ndarray, r_f: np.float32,
+               inv_r_f: np.float32) -> None:  # fmt: skip
+    """``out`` (1-D float32) := the next standard normals of the PCG64 state ``st`` (6 uint64:
+    state high, low, increment high, low, has-buffered-half, buffered half), which it advances."""
+    hi, lo, inc_hi, inc_lo, has, half = st[0], st[1], st[2], st[3], st[4], st[5]
+    n = out.size
+    i = 0
+    while i < n:
+        if has:
+            has = _U64(0)
+            r = _U32(half)
+        else:  # the LCG step of _pcg64_next, on locals (kept in registers in this loop)
+            nlo = lo * _MUL_LO
+            nhi = _mulhi64(lo, _MUL_LO) + lo * _MUL_HI + hi * _MUL_LO
+            lo = nlo + inc_lo
+            hi = nhi + inc_hi + (_U64(1) if lo < nlo else _U64(0))
+            x64 = hi ^ lo
+            rot = hi >> _U64(58)
+            v = (x64 >> rot) | (x64 << ((_U64(64) - rot) & _U64(63)))
+            has, half = _U64(1), v >> _U64(32)
+            r = _U32(v & _LOW32)
+        idx = r & _U32(0xFF)
+        rabs = (r >> _U32(9)) & _U32(0x007FFFFF)
+        x = (np.float32(rabs) * wi[idx]) * (np.float32(1.0) - np.float32(2.0) * np.float32((r >> _U32(8)) & _U32(1)))
+        if rabs < ki[idx]:  # 98.5 % of values
+            out[i] = x
+            i += 1
+            continue
+        st[0], st[1], st[4], st[5] = hi, lo, has, half
+        ok, x = _normal_f32_rare(st, idx, rabs, x, fi, r_f, inv_r_f)
+        hi, lo, has, half = st[0], st[1], st[4], st[5]
+        if ok:
+            out[i] = x
+            i += 1
+    st[0], st[1], st[4], st[5] = hi, lo, has, half
+
+
+@_jit
+def _normal_f64_rare(st: np.ndarray, idx: np.uint64, rabs: np.uint64, x: float, fi: np.ndarray, r: float,
+                     inv_r: float) -> tuple[bool, float]:  # fmt: skip
+    if idx == 0:
+        while True:
+            xx = -inv_r * np.log1p(-_next_double(st))
+            yy = -np.log1p(-_next_double(st))
+            if yy + yy > xx * xx:
+                return True, (-(r + xx) if (rabs >> _U64(8)) & _U64(1) else r + xx)
+    if (fi[idx - 1] - fi[idx]) * _next_double(st) + fi[idx] < np.exp(-0.5 * x * x):
+        return True, x
+    return False, x
+
+
+@_jit
+def normal_f64(st: np.ndarray, out: np.ndarray, ki: np.ndarray, wi: np.ndarray, fi: np.ndarray, r: float,
+               inv_r: float) -> None:  # fmt: skip
+    """:func:`normal_f32` for float64 values (one 64-bit draw each; the buffered half untouched)."""
+    hi, lo, inc_hi, inc_lo = st[0], st[1], st[2], st[3]
+    n = out.size
+    i = 0
+    while i < n:
+        nlo = lo * _MUL_LO
+        nhi = _mulhi64(lo, _MUL_LO) + lo * _MUL_HI + hi * _MUL_LO
+        lo = nlo + inc_lo
+        hi = nhi + inc_hi + (_U64(1) if lo < nlo else _U64(0))
+        x64 = hi ^ lo
+        rot = hi >> _U64(58)
+        raw = (x64 >> rot) | (x64 << ((_U64(64) - rot) & _U64(63)))
+        idx = raw & _U64(0xFF)
+        v = raw >> _U64(8)
+        rabs = (v >> _U64(1)) & _U64(0x000FFFFFFFFFFFFF)
+        x = (float(rabs) * wi[idx]) * (1.0 - 2.0 * float(v & _U64(1)))
+        if rabs < ki[idx]:
+            out[i] = x
+            i += 1
+            continue
+        st[0], st[1] = hi, lo
+        ok, x = _normal_f64_rare(st, idx, rabs, x, fi, r, inv_r)
+        hi, lo = st[0], st[1]
+        if ok:
+            out[i] = x
+            i += 1
+    st[0], st[1] = hi, lo
+
+
+def fill_normal(rng: np.random.Generator, out: np.ndarray, min_size: int = MIN_COMPILED_DRAWS) -> None:
+    """``rng.standard_normal(dtype=out.dtype, out=out)``, bit for bit and leaving ``rng`` in the
+    same state, compiled where that is faster (a PCG64 generator, a C-contiguous float32 or
+    float64 buffer of at least ``min_size`` values); numpy's own draw otherwise."""
+    bg = rng.bit_generator
+    if (_TABLES is None or type(bg) is not np.random.PCG64 or out.size < min_size or not out.flags.c_contiguous
+            or out.dtype not in (np.float32, np.float64)):  # fmt: skip
+        rng.standard_normal(dtype=out.dtype, out=out)
+        return
+    with bg.lock:
+        s = bg.state
+        pcg = s["state"]
+        st = np.array([pcg["state"] >> 64, pcg["state"] & _MASK64, pcg["inc"] >> 64, pcg["inc"] & _MASK64,
+                       s["has_uint32"], s["uinteger"]], np.uint64)  # fmt: skip
+        ki, wi, fi, kd, wd, fd = _TABLES
+        if out.dtype == np.float32:
+            normal_f32(st, out.reshape(-1), ki, wi, fi, _R_F, _INV_R_F)
+        else:
+            normal_f64(st, out.reshape(-1), kd, wd, fd, _R, _INV_R)
+        pcg["state"] = (int(st[0]) << 64) | int(st[1])
+        s["has_uint32"], s["uinteger"] = int(st[4]), int(st[5])
+        bg.state = s

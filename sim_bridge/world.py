@@ -69,6 +69,8 @@ def _warm_kernels(mission: Mission) -> None:
     fly = w.active & ~w.done[:, None]
     w.advance(*w._resolve(np.full((1, w.M), HOLD), fly), flying=fly, capture=False)
     w._k.guidance_cells(np.zeros((1, 1, 1), bool), np.zeros((1, 1, 2), np.int64), MOVES, np.empty((1, 1, 16)))
+    for dtype in (np.float32, np.float64):  # a World draws these compiled only from 2048 values on
+        w._k.fill_normal(np.random.default_rng(0), np.empty(8, dtype), min_size=0)
 
 
 def warm_kernels(mission: Mission) -> bool:
@@ -787,7 +789,8 @@ class World:
         u, s = self.mission.users, self.state
         if self._k is not None:
             a = self._gm_a
-            noise = self.rng.standard_normal(out=self._buf_noise)
+            noise = self._buf_noise
+            self._k.fill_normal(self.rng, noise)  # = rng.standard_normal(out=noise), compiled
             sp, hd = self._buf_speed, self._buf_heading
             self._k.gauss_markov(self.gu_speed, self.gu_heading, noise, a, (1 - a) * u.mean_speed_mps,
                                  self._gm_noise * u.speed_std_mps, (1 - a) * u.mean_heading_rad,
@@ -874,7 +877,8 @@ class World:
     def _communicate_fast(self, airborne: np.ndarray, live: np.ndarray) -> np.ndarray:
         """``_communicate`` in kernels: the same fading draw, the same bits, no (B, M, N) temporaries."""
         s, ch = self.state, self.mission.channel
-        z = self.rng.standard_normal(dtype=np.float32, out=self._buf_z)
+        z = self._buf_z
+        self._k.fill_normal(self.rng, z)  # = rng.standard_normal(dtype=np.float32, out=z), compiled
         assoc, g, bits = self._buf_assoc, self._buf_g, self._buf_bits
         self._k.channel_and_match(s.cell, s.gu_pos, z, self.cell_m, self._h2, ch.ref_gain, np.float32(self._nlos),
                                   np.float32(self._los), self._qos_gain, airborne, live, s.gu_data, self.capacity,

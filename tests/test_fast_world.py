@@ -77,6 +77,40 @@ def test_shipped_missions_step_identically(name: str, envs: int) -> None:
     assert seen["served"] > 0  # the channel and association were exercised
 
 
+def test_both_random_draws_compiled_step_identically() -> None:
+    """48 environments: the mobility noise (2 B N = 4,800 float64) is drawn compiled too, not
+    only the fading (28,800 float32), the draws of every batched training slot."""
+    assert _load_kernels().MIN_COMPILED_DRAWS <= 2 * 48 * 50
+    seen = _run(load_mission("missions/paper-default.toml"), 48, 100, seed=3)
+    assert seen["resets"] > 0  # draws of reset() interleaved with the compiled ones
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_compiled_normals_are_numpys_value_for_value(dtype) -> None:
+    """fill_normal gives Generator.standard_normal's values and leaves the same generator
+    state: from fresh seeds and from a state holding a buffered 32-bit half (after an odd
+    number of float32 uniforms), over enough values that the ziggurat's rare paths run many
+    times (the tail, the only source of |z| > r, ~2.6e-4 of values; the wedges ~1.5 %)."""
+    k = _load_kernels()
+    for seed in range(3):
+        for odd in (0, 3):
+            ref, fast = np.random.default_rng(seed), np.random.default_rng(seed)
+            ref.random(odd, dtype=np.float32)
+            fast.random(odd, dtype=np.float32)
+            for n in (1, 5, 4096, 400_000):
+                want = ref.standard_normal(n, dtype=dtype)
+                got = np.empty(n, dtype)
+                k.fill_normal(fast, got, min_size=0)
+                assert np.array_equal(want.view(np.uint8), got.view(np.uint8)), (seed, odd, n)
+                assert fast.bit_generator.state == ref.bit_generator.state, (seed, odd, n)
+            assert (np.abs(want) > 3.6541528853610088).sum() > 20  # the tail ran
+    # another bit generator: numpy's own draw
+    mt_ref, mt = np.random.Generator(np.random.MT19937(1)), np.random.Generator(np.random.MT19937(1))
+    got = np.empty(5000, dtype)
+    k.fill_normal(mt, got)
+    assert np.array_equal(got, mt_ref.standard_normal(5000, dtype=dtype))
+
+
 def test_oversubscribed_deferred_acceptance_identical() -> None:
     """Two sub-channels per UAV and 200 users: several proposal rounds per slot."""
     m = variant(users={"count": 200}, channel={"subchannels": 2}, task={"termination": "thresholds"})
