@@ -99,17 +99,20 @@ def earliest_service_slot(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
     """(..., N) first slot at which some UAV can be over a cell within the mean-gain QoS radius
     of each GU, for users at ``gu_xy`` (..., N, 2): one episode or a batch of them at once."""
     rows, cols, L = mission.area.rows, mission.area.cols, mission.area.cell_m
-    rr, cc = np.divmod(np.arange(rows * cols), cols)
-    centres = np.stack([(cc + 0.5) * L, (rr + 0.5) * L], axis=1)  # (HW, 2) x, y
-    reach = np.maximum(_distances_from_start(mission), 1)
+    reach = np.maximum(_distances_from_start(mission), 1).reshape(rows, cols)
     radius = qos_radius_m(mission)
     xy = np.asarray(gu_xy, dtype=float)
     flat = xy.reshape(-1, 2)
     out = np.empty(len(flat), np.int64)
+    never = np.iinfo(np.int64).max
     step = max(1, 4_000_000 // max(1, rows * cols))  # users per chunk: a few tens of MB of distances
     for i in range(0, len(flat), step):
-        d = np.linalg.norm(flat[i : i + step, None, :] - centres[None], axis=2)  # (chunk, HW)
-        out[i : i + step] = np.where(d <= radius, reach[None], np.iinfo(np.int64).max).min(axis=1)
+        # the distance to every cell centre as |p - c| = sqrt(dx^2 + dy^2), from the x and the y
+        # offsets to the columns and the rows (the same sum numpy's norm of (dx, dy) forms)
+        dx = flat[i : i + step, 0, None] - (np.arange(cols) + 0.5) * L  # (chunk, W)
+        dy = flat[i : i + step, 1, None] - (np.arange(rows) + 0.5) * L  # (chunk, H)
+        d = np.sqrt(np.square(dx)[:, None, :] + np.square(dy)[:, :, None])  # (chunk, H, W)
+        out[i : i + step] = np.where(d <= radius, reach[None], never).min(axis=(1, 2))
     return out.reshape(xy.shape[:-1])
 
 
