@@ -117,8 +117,16 @@ def earliest_service_slot(mission: Mission, gu_xy: np.ndarray) -> np.ndarray:
 
 
 def _channel_capacity(mission: Mission, horizon: int) -> np.ndarray:
-    """(horizon,) most users served in slots 1..horizon (``users_per_slot_max``)."""
-    return np.array([users_per_slot_max(mission, t) for t in range(1, horizon + 1)], np.int64)
+    """(horizon,) most users served in slots 1..horizon (``users_per_slot_max`` of each slot,
+    all at once: the cells within reach of each slot counted from the sorted launch distances)."""
+    t = np.arange(1, horizon + 1)
+    d = np.sort(_distances_from_start(mission))
+    cells = np.searchsorted(d, t, side="right") - np.searchsorted(d, 1, side="left") + (t >= 2)
+    S = mission.channel.subchannels
+    cap = (
+        np.full(horizon, S) if mission.channel.subchannel_scope == "fleet" else S * np.minimum(mission.uav.count, cells)
+    )
+    return np.minimum(mission.users.count, cap).astype(np.int64)
 
 
 def communication_estimate(
