@@ -815,3 +815,51 @@ def fill_normal(rng: np.random.Generator, out: np.ndarray, min_size: int = MIN_C
         pcg["state"] = (int(st[0]) << 64) | int(st[1])
         s["has_uint32"], s["uinteger"] = int(st[4]), int(st[5])
         bg.state = s
+
+
+# ------------------------------------------------------------------ greedy decision
+@_jit
+def greedy_decide(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, H: int, W: int, scores: np.ndarray,
+                  has_launch: bool, pad: int, moves: np.ndarray, actions: np.ndarray,
+                  masks: np.ndarray) -> None:  # fmt: skip
+    """``world.decide_greedy`` as the priority loop it is equivalent to: UAV by UAV, its mask
+    from its successors' current cells and its predecessors' new ones, then the first maximum
+    of ``where(mask, scores, -inf)`` as numpy's argmax takes it (a NaN first, else the first of
+    equal maxima; 0 when nothing is legal). Writes ``actions`` (B, M) and ``masks`` (B, M, 4)."""
+    B, M = blocking.shape
+    flat = np.empty(M, np.int64)
+    block = np.empty(M, np.bool_)
+    for b in range(B):
+        waiting = False
+        for j in range(M):
+            flat[j] = cell[b, j, 0] * W + cell[b, j, 1]
+            block[j] = blocking[b, j]
+            if can_fly[b, j] and not blocking[b, j]:
+                waiting = True
+        for m in range(M):
+            best = 0
+            best_v = -np.inf
+            found_nan = False
+            for k in range(4):
+                r = cell[b, m, 0] + moves[k, 0]
+                c = cell[b, m, 1] + moves[k, 1]
+                t = r * W + c
+                legal = 0 <= r < H and 0 <= c < W and can_fly[b, m]
+                if legal and has_launch and waiting and blocking[b, m] and t == pad:
+                    legal = False
+                if legal:
+                    for j in range(M):
+                        if j != m and block[j] and flat[j] == t:
+                            legal = False
+                            break
+                masks[b, m, k] = legal
+                v = scores[b, m, k] if legal else -np.inf
+                if not found_nan:
+                    if v != v:
+                        best, found_nan = k, True
+                    elif v > best_v:
+                        best, best_v = k, v
+            actions[b, m] = best
+            if masks[b, m, best]:  # it moves: its new cell is taken for the UAVs after it
+                flat[m] = (cell[b, m, 0] + moves[best, 0]) * W + cell[b, m, 1] + moves[best, 1]
+                block[m] = True

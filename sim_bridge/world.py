@@ -69,6 +69,7 @@ def _warm_kernels(mission: Mission) -> None:
     fly = w.active & ~w.done[:, None]
     w.advance(*w._resolve(np.full((1, w.M), HOLD), fly), flying=fly, capture=False)
     w._k.guidance_cells(np.zeros((1, 1, 1), bool), np.zeros((1, 1, 2), np.int64), MOVES, np.empty((1, 1, 16)))
+    decide_greedy(w.state.cell, w.state.departed, w.active, (w.H, w.W), np.zeros((1, w.M, 4)), w.launch, kernel="numba")
     for dtype in (np.float32, np.float64):  # a World draws these compiled only from 2048 values on
         w._k.fill_normal(np.random.default_rng(0), np.empty(8, dtype), min_size=0)
 
@@ -319,8 +320,13 @@ def decide_greedy(
     shape: tuple[int, int],
     scores: np.ndarray,
     launch: tuple[int, int] | None = None,
+    kernel: str | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`decide_sequential` with ``choose`` = the best-scoring legal move, without the loop.
+
+    Where this process has loaded the compiled kernels (``kernel`` None; "numba" loads them,
+    "numpy" is this function's own fixed point), the loop runs compiled instead: 6 UAVs in a few
+    microseconds, against about a hundred for the fixed point on one environment.
 
     ``scores`` (B, M, 4). Returns the (B, M) actions and the (B, M, 4) masks each UAV was given,
     both exactly those of the loop with ``choose(m, mask) = argmax(where(mask, scores[:, m], -inf))``.
@@ -333,6 +339,14 @@ def decide_greedy(
     """
     B, M, _ = cell.shape
     W = shape[1]
+    k = (kernels_ready() if kernel is None else _load_kernels()) if kernel != "numpy" else None
+    if k is not None:  # the loop itself, compiled: the same masks and moves (tests/test_fast_decide.py)
+        acts, masks = np.empty((B, M), np.int64), np.empty((B, M, 4), bool)
+        pad = -1 if launch is None else launch[0] * W + launch[1]
+        k.greedy_decide(np.ascontiguousarray(cell, np.int64), np.ascontiguousarray(blocking, bool),
+                        np.ascontiguousarray(can_fly, bool), shape[0], W, np.ascontiguousarray(scores, np.float64),
+                        launch is not None, pad, MOVES, acts, masks)  # fmt: skip
+        return acts, masks
     tgt = cell[:, :, None, :] + MOVES[None, None]  # (B, M, 4, 2)
     tflat = tgt[..., 0] * W + tgt[..., 1]
     cur = cell[..., 0] * W + cell[..., 1]

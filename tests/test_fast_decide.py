@@ -15,7 +15,7 @@ from policies import checkpoint
 from policies.observation import layout, local_states
 from policies.planning import FleetView
 from policies.policy import LearnedPlanner
-from sim_bridge.world import World, decide_greedy, decide_sequential
+from sim_bridge.world import World, _load_kernels, decide_greedy, decide_sequential
 
 
 def _loop(cell, blocking, can_fly, shape, scores, launch):
@@ -28,9 +28,14 @@ def _loop(cell, blocking, can_fly, shape, scores, launch):
     return decide_sequential(cell, blocking, can_fly, shape, choose, launch), masks
 
 
+KERNELS = ["numpy"] + (["numba"] if _load_kernels() is not None else [])
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("uavs,side", [(2, 3), (6, 10), (24, 6), (100, 20)])
-def test_greedy_equals_the_priority_loop(uavs: int, side: int) -> None:
-    """Crowded random fleets (a third waiting on the launch cell, ties in the scores)."""
+def test_greedy_equals_the_priority_loop(uavs: int, side: int, kernel: str) -> None:
+    """Crowded random fleets (a third waiting on the launch cell, ties in the scores), through
+    the numpy fixed point and the compiled loop."""
     rng = np.random.default_rng(uavs)
     for trial in range(60):
         B = int(rng.integers(1, 5))
@@ -41,9 +46,26 @@ def test_greedy_equals_the_priority_loop(uavs: int, side: int) -> None:
         scores = rng.random((B, uavs, 4)).round(1)
         launch = None if trial % 4 == 0 else (0, 0)
         want_a, want_m = _loop(cell, blocking, can_fly, (side, side), scores, launch)
-        got_a, got_m = decide_greedy(cell, blocking, can_fly, (side, side), scores, launch)
+        got_a, got_m = decide_greedy(cell, blocking, can_fly, (side, side), scores, launch, kernel=kernel)
         assert np.array_equal(got_m, want_m), trial
         assert np.array_equal(got_a, want_a), trial
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_greedy_takes_numpys_argmax_on_nan_and_infinite_scores(kernel: str) -> None:
+    """A policy gone wrong (NaN or -inf Q-values): the same moves as numpy's argmax in the loop,
+    a NaN first, ties to the first move, move 0 (a hold: not legal) where nothing is legal."""
+    rng = np.random.default_rng(5)
+    for trial in range(100):
+        cell = rng.integers(0, 4, (2, 6, 2))
+        blocking = rng.random((2, 6)) < 0.7
+        can_fly = blocking | (rng.random((2, 6)) < 0.5)
+        scores = rng.random((2, 6, 4)).round(1)
+        scores[rng.random(scores.shape) < 0.1] = np.nan
+        scores[rng.random(scores.shape) < 0.2] = -np.inf
+        want = _loop(cell, blocking, can_fly, (4, 4), scores, (0, 0))
+        got = decide_greedy(cell, blocking, can_fly, (4, 4), scores, (0, 0), kernel=kernel)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1]), trial
 
 
 def test_a_chain_of_followers_needs_many_rounds() -> None:
@@ -56,10 +78,11 @@ def test_a_chain_of_followers_needs_many_rounds() -> None:
     scores[..., 2] = 1.0  # everyone wants east
     scores[0, 0, 2] = -1.0  # except the leader, who prefers north
     scores[0, 0, 0] = 2.0
-    acts, masks = decide_greedy(cell, blocking, blocking, (3, M), scores)
-    assert acts.tolist() == [[0] + [2] * (M - 1)]  # the leader goes north, each follower takes its cell
     want = _loop(cell, blocking, blocking, (3, M), scores, None)
-    assert np.array_equal(acts, want[0]) and np.array_equal(masks, want[1])
+    for kernel in KERNELS:
+        acts, masks = decide_greedy(cell, blocking, blocking, (3, M), scores, kernel=kernel)
+        assert acts.tolist() == [[0] + [2] * (M - 1)], kernel  # the leader goes north, each follower its cell
+        assert np.array_equal(acts, want[0]) and np.array_equal(masks, want[1]), kernel
 
 
 def test_learned_planner_flies_the_moves_of_the_loop(paper) -> None:
