@@ -157,6 +157,24 @@ def test_the_guide_example_is_a_working_planner(small) -> None:
     assert r.collisions.sum() == 0 and (r.episode_slots > 0).all()
 
 
+def test_bench_evaluate_times_a_revision_beside_the_tree() -> None:
+    """`planner bench evaluate --baseline REV`: that revision's whole tree is run as a user runs
+    it, in turn with the current one; here REV is this very commit, so the two agree on every
+    figure. A revision that does not exist is one line on stderr and status 2."""
+    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True).returncode:
+        pytest.skip("not a git checkout")
+    from planner.bench import bench_evaluate
+
+    rows = bench_evaluate(str(MISSIONS / "small.toml"), methods=("lawnmower",), episodes=10, repeats=1,
+                          baseline="HEAD")  # fmt: skip
+    to_t, full = rows
+    assert (to_t["full"], full["full"]) == (False, True) and "baseline" not in full
+    assert to_t["baseline"] == "HEAD" and to_t["same_results"] is True
+    assert len(to_t["walls"]) == len(to_t["baseline_walls"]) == 1 and to_t["speedup"] > 0
+    p = planner("bench", "evaluate", "--baseline", "no-such-revision")
+    assert p.returncode == 2 and p.stderr.strip().count("\n") == 0 and "no git revision" in p.stderr, p.stderr
+
+
 def test_bench_decide_times_any_planner() -> None:
     """`planner bench decide --method lawnmower --json` times that planner's decisions in the service's stage."""
     p = planner("bench", "decide", "--method", "lawnmower", "--json")
