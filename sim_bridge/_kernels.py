@@ -660,17 +660,23 @@ def _mulhi64(typingctx, a, b):
 
 
 @_jit_inline
-def _pcg64_next(st: np.ndarray) -> np.uint64:
-    """One 64-bit output of PCG64 (state: st[0] high, st[1] low word; increment st[2], st[3])."""
-    hi, lo = st[0], st[1]
+def _pcg64_step(hi: np.uint64, lo: np.uint64, inc_hi: np.uint64, inc_lo: np.uint64) -> tuple:
+    """PCG64's step on a state held in locals: (new high word, new low word, 64-bit output).
+    Inlined, so that the draw loops keep the state in registers."""
     nlo = lo * _MUL_LO
     nhi = _mulhi64(lo, _MUL_LO) + lo * _MUL_HI + hi * _MUL_LO
-    lo = nlo + st[3]
-    hi = nhi + st[2] + (_U64(1) if lo < nlo else _U64(0))
-    st[0], st[1] = hi, lo
+    lo = nlo + inc_lo
+    hi = nhi + inc_hi + (_U64(1) if lo < nlo else _U64(0))
     x = hi ^ lo
     rot = hi >> _U64(58)
-    return (x >> rot) | (x << ((_U64(64) - rot) & _U64(63)))
+    return hi, lo, (x >> rot) | (x << ((_U64(64) - rot) & _U64(63)))
+
+
+@_jit_inline
+def _pcg64_next(st: np.ndarray) -> np.uint64:
+    """One 64-bit output of PCG64 (state: st[0] high, st[1] low word; increment st[2], st[3])."""
+    st[0], st[1], v = _pcg64_step(st[0], st[1], st[2], st[3])
+    return v
 
 
 @_jit_inline
@@ -721,14 +727,8 @@ def normal_f32(st: np.ndarray, out: np.ndarray, ki: np.ndarray, wi: np.ndarray, 
         if has:
             has = _U64(0)
             r = _U32(half)
-        else:  # the LCG step of _pcg64_next, on locals (kept in registers in this loop)
-            nlo = lo * _MUL_LO
-            nhi = _mulhi64(lo, _MUL_LO) + lo * _MUL_HI + hi * _MUL_LO
-            lo = nlo + inc_lo
-            hi = nhi + inc_hi + (_U64(1) if lo < nlo else _U64(0))
-            x64 = hi ^ lo
-            rot = hi >> _U64(58)
-            v = (x64 >> rot) | (x64 << ((_U64(64) - rot) & _U64(63)))
+        else:
+            hi, lo, v = _pcg64_step(hi, lo, inc_hi, inc_lo)
             has, half = _U64(1), v >> _U64(32)
             r = _U32(v & _LOW32)
         idx = r & _U32(0xFF)
@@ -769,13 +769,7 @@ def normal_f64(st: np.ndarray, out: np.ndarray, ki: np.ndarray, wi: np.ndarray, 
     n = out.size
     i = 0
     while i < n:
-        nlo = lo * _MUL_LO
-        nhi = _mulhi64(lo, _MUL_LO) + lo * _MUL_HI + hi * _MUL_LO
-        lo = nlo + inc_lo
-        hi = nhi + inc_hi + (_U64(1) if lo < nlo else _U64(0))
-        x64 = hi ^ lo
-        rot = hi >> _U64(58)
-        raw = (x64 >> rot) | (x64 << ((_U64(64) - rot) & _U64(63)))
+        hi, lo, raw = _pcg64_step(hi, lo, inc_hi, inc_lo)
         idx = raw & _U64(0xFF)
         v = raw >> _U64(8)
         rabs = (v >> _U64(1)) & _U64(0x000FFFFFFFFFFFFF)
