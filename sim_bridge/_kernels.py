@@ -11,7 +11,7 @@ They must stay bit-identical to the numpy reference (tests/test_fast_world.py), 
   and no fused multiply-add (numba's default), float32 where the reference is float32;
 * transcendental functions (cos, sin, log2) are *not* computed here: numpy's are SIMD
   implementations on this CPU and may differ from libm in the last bit, so the world calls
-  numpy for them between kernels (see ``World._move_users_fast`` / ``_communicate_fast``);
+  numpy for them between kernels (see ``World._move_users`` / ``_communicate_fast``);
   the one exception is the normal draws' rare paths, whose exp and log1p numpy's random module
   takes from libm's scalar functions, as these kernels do;
 * ties are broken exactly as ``argmax`` (first maximum) and stable ``argsort`` do.
