@@ -60,9 +60,10 @@ class Decider:
         self.planner.weights = None
         acts = np.asarray(self.planner.act(view), np.int64).reshape(view.B, view.M)[0]
         ok = (acts >= 0) & (acts < len(MOVES))
-        legal = ok & view.masks[0, np.arange(view.M), np.clip(acts, 0, len(MOVES) - 1)]
+        move = np.where(ok, acts, 0)  # any move: only a legal one is flown
+        legal = ok & view.masks[0, np.arange(view.M), move]
         actions = np.where(legal, acts, -1)
-        cells = np.where(legal[:, None], fs.cell[0] + MOVES[np.clip(acts, 0, len(MOVES) - 1)], fs.cell[0])
+        cells = np.where(legal[:, None], fs.cell[0] + MOVES[move], fs.cell[0])
         waypoints = self._table[cells[:, 0], cells[:, 1]]
         w = self.planner.weights
         weights = np.broadcast_to(NEUTRAL_WEIGHTS, (view.M, 2)) if w is None else np.asarray(w)[0]

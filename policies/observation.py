@@ -81,6 +81,9 @@ def local_state_dim(mission: Mission) -> int:
     return layout(mission).dim
 
 
+_NO_PRESENT = np.ones((1, 1), bool)  # the compiled data terms' ``present`` when every user takes part
+_TERMS_BUFFER = 1 << 18  # float64 values (2 MiB): the compiled data terms, per call
+
 # The 3x3 window around a UAV: (d_row, d_col), rows from north (+1) to south (-1).
 _WINDOW = np.array([(dr, dc) for dr in (1, 0, -1) for dc in (-1, 0, 1)], dtype=np.int64)
 
@@ -101,11 +104,14 @@ def _tables(M: int, S: int, H: int, W: int) -> tuple[np.ndarray, np.ndarray, np.
     return others, users_idx, cells
 
 
-def local_states(state: FleetState, mission: Mission) -> np.ndarray:
+def local_states(state: FleetState, mission: Mission, kernel: str | None = None) -> np.ndarray:
     """(B, M, D) float32 local states x_t of every UAV in every environment.
 
     Written straight into the float32 result: each value is the float64 computation rounded
     once to float32, as before when the parts were concatenated in float64 and cast at the end.
+    All but the guidance features' float sums run in one compiled kernel (``local_obs``), with
+    identical results, where this process has loaded the kernels (``kernel`` as in
+    :func:`guidance`): the numpy code below is the reference, and a decision's largest part.
     """
     lay = layout(mission)
     B, M, _ = state.cell.shape
@@ -114,8 +120,17 @@ def local_states(state: FleetState, mission: Mission) -> np.ndarray:
     width, height = mission.area.width_m, mission.area.height_m
     H, W = state.captured.shape[1:]
     cell_m = mission.area.cell_m
-    _, users_idx, _ = _tables(M, S, H, W)
     out = np.empty((B, M, lay.dim), np.float32)
+    k = kernels_ready() if kernel is None else (None if kernel == "numpy" else _load_kernels())
+    if k is not None and k.local_obs(
+        np.ascontiguousarray(state.cell, np.int64), np.ascontiguousarray(state.assoc, np.int64),
+        np.ascontiguousarray(state.gu_pos, np.float64), np.ascontiguousarray(state.gu_data, np.float64),
+        np.ascontiguousarray(state.captured, bool), float(width), float(height), float(cell_m),
+        state.data0_total / N, S, out,
+    ):  # fmt: skip
+        out[..., lay.guidance] = guidance(state, mission, kernel)
+        return out
+    _, users_idx, _ = _tables(M, S, H, W)
 
     # P: UAV positions as normalised cell centres (x, y).
     pos = out[..., lay.own_pos]
@@ -193,16 +208,27 @@ def guidance(state: FleetState, mission: Mission, kernel: str | None = None) -> 
     loaded the kernels already (``kernel`` None; "numba" loads them, "numpy" is the reference).
     """
     B, M, _ = state.cell.shape
-    H, W = state.captured.shape[1:]
     out = np.empty((B, M, GUIDANCE_DIM), np.float64)
     k = None if kernel == "numpy" else (kernels_ready() if kernel is None else _load_kernels())
-    r, c = state.cell[..., 0], state.cell[..., 1]
-    if k is not None and (r >= 0).all() and (r < H).all() and (c >= 0).all() and (c < W).all():
-        # the same integers, compiled (in the one specialisation that warm_kernels loads)
-        k.guidance_cells(np.ascontiguousarray(state.captured, bool), np.ascontiguousarray(state.cell, np.int64),
-                         MOVES, out)  # fmt: skip
-    else:
-        _guidance_cells(state, out)
+    cell = np.ascontiguousarray(state.cell, np.int64)
+    # the same integers, compiled, where every UAV's cell is on the grid (the kernel checks)
+    if k is not None and k.guidance_cells(np.ascontiguousarray(state.captured, bool), cell, MOVES, out):
+        # the data terms compiled too, a few environments at a time (a bounded buffer); their
+        # sums stay numpy's, whose pairwise order is the reference's
+        N = state.gu_data.shape[1]
+        pos, data = np.ascontiguousarray(state.gu_pos, np.float64), np.ascontiguousarray(state.gu_data, np.float64)
+        present = _NO_PRESENT if state.present is None else np.ascontiguousarray(state.present, bool)
+        step = max(1, _TERMS_BUFFER // (M * 4 * N))
+        terms = np.empty((min(B, step), M, 4, N), np.float64)
+        for b0 in range(0, B, step):
+            sl = slice(b0, min(B, b0 + step))
+            t = terms[: sl.stop - b0]
+            k.guidance_data_terms(cell[sl], pos[sl], data[sl], present if state.present is None else present[sl],
+                                  state.present is not None, float(mission.area.cell_m), float(state.data0_total),
+                                  t)  # fmt: skip
+            out[sl, :, 12:16] = t.sum(-1)
+        return out
+    _guidance_cells(state, out)
     _guidance_data(state, mission, out)
     return out
 
@@ -274,8 +300,11 @@ def global_context(coverage: np.ndarray, comm: np.ndarray, alpha: np.ndarray | f
     """(B, 7) g_t = [C, R, 1-C, 1-R, a_k, 1-a_k, C-R] for the step-level weight network."""
     c = np.asarray(coverage, np.float64)
     r = np.asarray(comm, np.float64)
-    a = np.broadcast_to(np.asarray(alpha, np.float64), c.shape)
-    return np.stack([c, r, 1 - c, 1 - r, a, 1 - a, c - r], axis=-1).astype(np.float32)
+    a = np.asarray(alpha, np.float64)
+    a = a if a.shape == c.shape else np.full(c.shape, a)
+    # each value computed in float64 and rounded once, as stack + astype did, in fewer calls
+    g = np.array([c, r, 1 - c, 1 - r, a, 1 - a, c - r], np.float32)
+    return (g.T if g.ndim == 2 else np.moveaxis(g, 0, -1)).copy()
 
 
 class EpisodeTracker:

@@ -63,11 +63,11 @@ class PolicyMixin:
         """(B, M, 2) fused weights w_t = [w_cov, w_comm] for every UAV in every environment."""
         b = x.shape[0]
         a = np.asarray(alpha, np.float64).reshape(-1, 1)  # one alpha_k, or one per environment
-        w_ep = np.broadcast_to(np.concatenate([a, 1 - a], -1)[:, None, :], (b, self.n_agents, 2))
+        w_ep = np.concatenate([a, 1 - a], -1)[:, None, :]  # (1 or B, 1, 2), broadcast over UAVs
         if self.cfg.method == "dynamic":
             return np.broadcast_to(dyn[:, None, :], (b, self.n_agents, 2)).copy()
         if not self.has_step_net:
-            return w_ep.copy()
+            return np.broadcast_to(w_ep, (b, self.n_agents, 2)).copy()
         w_st = self.step_weights(x, global_context(coverage, comm, alpha))
         return fuse(w_ep, w_st, mixing_coefficient(self.cfg, coverage, comm)[:, None])
 
@@ -262,8 +262,12 @@ class NumpyPolicy(PolicyMixin):
         if self._fleet_step is not None:
             h = _relu(self._fleet_step(x, shared=g))
         else:
-            inp = np.concatenate([x, np.broadcast_to(g[:, None, :], (b, self.n_agents, g.shape[-1]))], axis=-1)
-            h = _relu(self._layer(self._to_ens(inp), self._step[0]))
+            d = x.shape[-1]  # [x_m, g] per UAV, built in the ensemble layout (M, B, D + 7)
+            inp = np.empty((self.n_agents, b, d + g.shape[-1]), np.float32)
+            inp[..., :d] = x.transpose(1, 0, 2)
+            inp[..., d:] = g
+            h = _relu(self._layer(inp.reshape(1, -1, inp.shape[-1]) if self.cfg.share_parameters else inp,
+                                  self._step[0]))  # fmt: skip
         for wb in self._step[1:-1]:
             h = _relu(self._layer(h, wb))
         z = self._layer(h, self._step[-1]) / np.float32(self.cfg.softmax_tau)
@@ -304,7 +308,7 @@ class LearnedPlanner(Planner):
         x = local_states(s, self.mission)
         # R(t) is in [0, 1] in the world model; the service's estimate from user reports is
         # clipped to the same range so the policy never sees a value it was not trained on.
-        cov, comm = s.coverage, np.clip(s.comm_ratio, 0.0, 1.0)
+        cov, comm = s.coverage, np.minimum(np.maximum(s.comm_ratio, 0.0), 1.0)
         dyn = self._dyn.weights(cov, comm) if self.agent.cfg.method == "dynamic" else None
         w = self.agent.weights(x, cov, comm, self.alpha, dyn)
         self.weights = w

@@ -18,7 +18,8 @@ def normalize(v: np.ndarray, empty: str = "uniform") -> np.ndarray:
 def mixing_coefficient(cfg: Config, coverage: np.ndarray, comm: np.ndarray) -> np.ndarray:
     """delta_t = clip(delta_0 + beta d_t, delta_min, delta_max), d_t = |(1-C) - (1-R)|."""
     d = np.abs((1 - coverage) - (1 - comm))
-    return np.clip(cfg.delta_0 + cfg.delta_beta * d, cfg.delta_min, cfg.delta_max)
+    # np.clip's value, without its Python-level wrapper (a third of this function's time)
+    return np.minimum(np.maximum(cfg.delta_0 + cfg.delta_beta * d, cfg.delta_min), cfg.delta_max)
 
 
 def fuse(w_ep: np.ndarray, w_st: np.ndarray, delta: np.ndarray) -> np.ndarray:

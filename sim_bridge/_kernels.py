@@ -524,14 +524,19 @@ def advance_post(
 
 
 @_jit
-def guidance_cells(captured: np.ndarray, cell: np.ndarray, moves: np.ndarray, out: np.ndarray) -> None:
+def guidance_cells(captured: np.ndarray, cell: np.ndarray, moves: np.ndarray, out: np.ndarray) -> bool:
     """Entries 0-11 of the guidance features (policies/observation.py ``guidance``), which are
     integer counts and distances divided once: the distance from each move's cell to the nearest
     uncaptured cell, and the uncaptured cells and the UAV's territory in each half-plane. The
     same transform and the same divisions as the numpy code, so the results are identical.
-    Every UAV's cell must be on the grid (the caller checks)."""
+    Returns False, having written nothing, unless every UAV's cell is on the grid (the numpy
+    reference then decides what an off-grid cell means)."""
     B, H, W = captured.shape
     M = cell.shape[1]
+    for b in range(B):
+        for m in range(M):
+            if not (0 <= cell[b, m, 0] < H and 0 <= cell[b, m, 1] < W):
+                return False
     big = H + W
     hw = H * W
     d = np.empty((H, W), np.int64)
@@ -587,6 +592,97 @@ def guidance_cells(captured: np.ndarray, cell: np.ndarray, moves: np.ndarray, ou
             for a in range(4):
                 out[b, m, 4 + a] = n_unc[a] / hw
                 out[b, m, 8 + a] = n_own[a] / hw
+    return True
+
+
+@_jit
+def guidance_data_terms(cell: np.ndarray, gu_pos: np.ndarray, gu_data: np.ndarray, present: np.ndarray,
+                        has_present: bool, cell_m: float, data0_total: float, terms: np.ndarray) -> None:  # fmt: skip
+    """The summands of guidance entries 12-15 (``_guidance_data``): ``terms`` (B, M, 4, N) gets
+    each user's share of the initial data where it lies north / south / east / west of the UAV's
+    cell centre, else 0, by the reference's float64 expressions. The sums are left to numpy
+    (``terms.sum(-1)``), whose pairwise order is the reference's: only the comparisons and
+    the elementwise products, exact in any order, are compiled."""
+    B, M = cell.shape[0], cell.shape[1]
+    N = gu_data.shape[1]
+    for b in range(B):
+        for m in range(M):
+            ux = (cell[b, m, 1] + 0.5) * cell_m
+            uy = (cell[b, m, 0] + 0.5) * cell_m
+            for n in range(N):
+                d = gu_data[b, n]
+                if has_present:
+                    d = d * (1.0 if present[b, n] else 0.0)
+                d = d / data0_total
+                gx, gy = gu_pos[b, n, 0], gu_pos[b, n, 1]
+                terms[b, m, 0, n] = d * (1.0 if gy > uy else 0.0)
+                terms[b, m, 1, n] = d * (1.0 if gy < uy else 0.0)
+                terms[b, m, 2, n] = d * (1.0 if gx > ux else 0.0)
+                terms[b, m, 3, n] = d * (1.0 if gx < ux else 0.0)
+
+
+@_jit
+def local_obs(cell: np.ndarray, assoc: np.ndarray, gu_pos: np.ndarray, gu_data: np.ndarray, captured: np.ndarray,
+              width: float, height: float, cell_m: float, d0n: float, S: int, out: np.ndarray) -> bool:  # fmt: skip
+    """Every part of the local states x_t but the guidance features (policies/observation.py
+    ``local_states``): positions, the GU lists ranked by GU id, the other UAVs' parts in priority
+    order and the 3x3 capture window, written into ``out`` (B, M, D) float32. Each value is the
+    reference's float64 expression rounded once to float32. Returns False, having written
+    nothing that counts, where the reference would index out of range (a cell off the grid, a
+    serving UAV that does not exist): the caller then runs the numpy reference."""
+    B, M, _ = cell.shape
+    N = assoc.shape[1]
+    H, W = captured.shape[1], captured.shape[2]
+    blk = S * 4
+    o_users = 2
+    o_pos = o_users + blk
+    o_ousers = o_pos + 2 * (M - 1)
+    o_cap = o_ousers + (M - 1) * blk
+    count = np.empty(M, np.int64)
+    for b in range(B):
+        for m in range(M):
+            if not (0 <= cell[b, m, 0] < H and 0 <= cell[b, m, 1] < W):
+                return False
+        for n in range(N):
+            if assoc[b, n] >= M:
+                return False
+    for b in range(B):
+        for m in range(M):
+            out[b, m, 0] = (cell[b, m, 1] + 0.5) * cell_m / width
+            out[b, m, 1] = (cell[b, m, 0] + 0.5) * cell_m / height
+            for k in range(blk):
+                out[b, m, o_users + k] = 0.0
+            count[m] = 0
+        for n in range(N):  # GU ids in order: each UAV's rows come ranked by id
+            m = assoc[b, n]
+            if m < 0:
+                continue
+            slot = count[m]
+            count[m] += 1
+            if slot < S:
+                k = o_users + 4 * slot
+                out[b, m, k] = 1.0
+                out[b, m, k + 1] = gu_pos[b, n, 0] / width
+                out[b, m, k + 2] = gu_pos[b, n, 1] / height
+                out[b, m, k + 3] = gu_data[b, n] / d0n
+        for m in range(M):
+            i = 0
+            for j in range(M):
+                if j == m:
+                    continue
+                out[b, m, o_pos + 2 * i] = out[b, j, 0]
+                out[b, m, o_pos + 2 * i + 1] = out[b, j, 1]
+                for k in range(blk):
+                    out[b, m, o_ousers + i * blk + k] = out[b, j, o_users + k]
+                i += 1
+            k = o_cap
+            for dr in (1, 0, -1):  # rows north to south, columns west to east
+                for dc in (-1, 0, 1):
+                    r, c = cell[b, m, 0] + dr, cell[b, m, 1] + dc
+                    inside = 0 <= r < H and 0 <= c < W
+                    out[b, m, k] = 1.0 if not inside or captured[b, r, c] else 0.0
+                    k += 1
+    return True
 
 
 @_jit

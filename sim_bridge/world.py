@@ -41,13 +41,19 @@ _MOVES_OR_HOLD = np.vstack([MOVES, np.zeros((1, 2), np.int64)])
 def _load_kernels() -> ModuleType | None:
     """sim_bridge._kernels when numba is installed (the ``fast`` extra) and not turned off
     with ``HDWDRL_KERNEL=numpy``; None otherwise (the numpy reference path)."""
+    global _KERNEL_MODULE
     if os.environ.get("HDWDRL_KERNEL", "numba") == "numpy":
         return None
-    try:
-        from sim_bridge import _kernels
-    except ImportError:
-        return None
-    return _kernels
+    if _KERNEL_MODULE is None:  # the import statement costs microseconds a call, in every decision
+        try:
+            from sim_bridge import _kernels
+        except ImportError:
+            return None
+        _KERNEL_MODULE = _kernels
+    return _KERNEL_MODULE
+
+
+_KERNEL_MODULE: ModuleType | None = None
 
 
 _KERNELS_WARM = False
@@ -63,12 +69,18 @@ def _warm_kernels(mission: Mission) -> None:
     """Load (or compile) every kernel once per process, on a throwaway world, when the first
     compiled World is built: a first call costs 0.1-0.2 s (seconds without numba's cache), and
     the simulator must not pay that inside a slot at 50x time warp, after its clock started.
-    The observation's guidance kernel is loaded here too (a FleetLayer loads its own)."""
+    The observation's kernels are loaded here too (a FleetLayer loads its own)."""
     w = World(mission, 1, seed=0, kernel="numba")
     w.step(np.zeros((1, w.M), np.int64))
     fly = w.active & ~w.done[:, None]
     w.advance(*w._resolve(np.full((1, w.M), HOLD), fly), flying=fly, capture=False)
-    w._k.guidance_cells(np.zeros((1, 1, 1), bool), np.zeros((1, 1, 2), np.int64), MOVES, np.empty((1, 1, 16)))
+    s, S = w.state, mission.channel.subchannels
+    w._k.guidance_cells(s.captured, s.cell, MOVES, np.empty((1, w.M, 16)))
+    w._k.guidance_data_terms(s.cell, s.gu_pos, s.gu_data, np.ones((1, w.N), bool), True, 1.0, 1.0,
+                             np.empty((1, w.M, 4, w.N)))  # fmt: skip
+    dim = 2 + 4 * S + (w.M - 1) * (2 + 4 * S) + 9 + 16  # policies/observation.py's layout
+    w._k.local_obs(s.cell, s.assoc, s.gu_pos, s.gu_data, s.captured, 1.0, 1.0, 1.0, 1.0, S,
+                   np.empty((1, w.M, dim), np.float32))  # fmt: skip
     decide_greedy(w.state.cell, w.state.departed, w.active, (w.H, w.W), np.zeros((1, w.M, 4)), w.launch, kernel="numba")
     for dtype in (np.float32, np.float64):  # a World draws these compiled only from 2048 values on
         w._k.fill_normal(np.random.default_rng(0), np.empty(8, dtype), min_size=0)

@@ -238,6 +238,59 @@ def test_guidance_kernel_identical(h: int, w: int, envs: int, uavs: int, seed: i
     assert np.array_equal(fast, ref), np.argwhere(fast != ref)[:5]
 
 
+@settings(max_examples=300, deadline=None)
+@given(
+    h=st.integers(1, 12),
+    w=st.integers(1, 12),
+    envs=st.integers(1, 3),
+    uavs=st.integers(1, 9),
+    users=st.integers(1, 40),
+    slots=st.integers(1, 6),
+    seed=st.integers(0, 2**32 - 1),
+    with_present=st.booleans(),
+    off_grid=st.booleans(),
+    buffer=st.sampled_from([1, 7, 1 << 18]),
+)
+def test_local_state_kernel_identical(
+    h: int, w: int, envs: int, uavs: int, users: int, slots: int, seed: int, with_present: bool, off_grid: bool,
+    buffer: int,
+) -> None:  # fmt: skip
+    """The whole local state x_t (positions, GU lists ranked by id with more users than
+    sub-channels, the others' parts, the 3x3 window, the guidance features with users who left)
+    from the compiled kernels equals numpy's bit for bit: what the policy sees in flight and in
+    training does not depend on whether numba is installed. A UAV one cell off the grid (a
+    service's stale report) takes the numpy path and gives numpy's answer; the data terms come in
+    buffers of any size (``_TERMS_BUFFER``) with the same sums."""
+    from policies import observation
+
+    rng = np.random.default_rng(seed)
+    cell = np.stack([rng.integers(0, h, (envs, uavs)), rng.integers(0, w, (envs, uavs))], axis=-1)
+    if off_grid:
+        cell[0, 0] = (-1, w - 1)
+    present = rng.random((envs, users)) < 0.7 if with_present else None
+    assoc = rng.integers(-1, uavs, (envs, users))
+    state = SimpleNamespace(
+        cell=cell,
+        captured=rng.random((envs, h, w)) < rng.random(),
+        gu_pos=rng.random((envs, users, 2)) * 100.0 * np.array([w, h]),
+        gu_data=rng.random((envs, users)) * 3e6,
+        assoc=assoc if present is None else np.where(present, assoc, -1),
+        present=present,
+        data0_total=4e6 * users,
+    )
+    mission = SimpleNamespace(
+        area=SimpleNamespace(cell_m=100.0, width_m=100.0 * w, height_m=100.0 * h),
+        uav=SimpleNamespace(count=uavs),
+        channel=SimpleNamespace(subchannels=slots),
+    )
+    assert _load_kernels() is not None
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(observation, "_TERMS_BUFFER", buffer)
+        fast = observation.local_states(state, mission, kernel="numba")
+    ref = observation.local_states(state, mission, kernel="numpy")
+    assert np.array_equal(fast.view(np.uint32), ref.view(np.uint32)), np.argwhere(fast != ref)[:5]
+
+
 def test_guidance_kernel_runs_on_the_world_states() -> None:
     """The same on real episodes of paper-default, so the policy's input is unchanged."""
     m = load_mission("missions/paper-default.toml")
