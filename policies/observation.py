@@ -122,7 +122,7 @@ def local_states(state: FleetState, mission: Mission, kernel: str | None = None)
     cell_m = mission.area.cell_m
     out = np.empty((B, M, lay.dim), np.float32)
     k = kernels_ready() if kernel is None else (None if kernel == "numpy" else _load_kernels())
-    if k is not None and k.local_obs(
+    if k is not None and _float64(state) and k.local_obs(
         np.ascontiguousarray(state.cell, np.int64), np.ascontiguousarray(state.assoc, np.int64),
         np.ascontiguousarray(state.gu_pos, np.float64), np.ascontiguousarray(state.gu_data, np.float64),
         np.ascontiguousarray(state.captured, bool), float(width), float(height), float(cell_m),
@@ -180,6 +180,12 @@ def local_states(state: FleetState, mission: Mission, kernel: str | None = None)
     return out
 
 
+def _float64(state: FleetState) -> bool:
+    """The kernels compute in float64: a state held in float32 (a user's own) goes to numpy,
+    whose float32 arithmetic rounds differently."""
+    return state.gu_pos.dtype == np.float64 and state.gu_data.dtype == np.float64
+
+
 @lru_cache(maxsize=32)
 def users_idx_pos(M: int) -> np.ndarray:
     """(M, 2 (M-1)): where each UAV's other-positions block reads in the flattened (M 2) positions."""
@@ -204,32 +210,35 @@ def guidance(state: FleetState, mission: Mission, kernel: str | None = None) -> 
       this UAV than from any other (its "territory"); and the share of the users' initial data
       still undelivered there (users no longer present excluded).
 
-    The integer part runs in a compiled kernel, with identical results, where this process has
-    loaded the kernels already (``kernel`` None; "numba" loads them, "numpy" is the reference).
+    The integer part and the data terms (not their sums) run in compiled kernels, with identical
+    results, where this process has loaded the kernels already (``kernel`` None; "numba" loads
+    them, "numpy" is the reference); a cell off the grid, or a state held in float32, takes the
+    numpy path for the part concerned.
     """
     B, M, _ = state.cell.shape
     out = np.empty((B, M, GUIDANCE_DIM), np.float64)
     k = None if kernel == "numpy" else (kernels_ready() if kernel is None else _load_kernels())
     cell = np.ascontiguousarray(state.cell, np.int64)
     # the same integers, compiled, where every UAV's cell is on the grid (the kernel checks)
-    if k is not None and k.guidance_cells(np.ascontiguousarray(state.captured, bool), cell, MOVES, out):
-        # the data terms compiled too, a few environments at a time (a bounded buffer); their
-        # sums stay numpy's, whose pairwise order is the reference's
-        N = state.gu_data.shape[1]
-        pos, data = np.ascontiguousarray(state.gu_pos, np.float64), np.ascontiguousarray(state.gu_data, np.float64)
-        present = _NO_PRESENT if state.present is None else np.ascontiguousarray(state.present, bool)
-        step = max(1, _TERMS_BUFFER // (M * 4 * N))
-        terms = np.empty((min(B, step), M, 4, N), np.float64)
-        for b0 in range(0, B, step):
-            sl = slice(b0, min(B, b0 + step))
-            t = terms[: sl.stop - b0]
-            k.guidance_data_terms(cell[sl], pos[sl], data[sl], present if state.present is None else present[sl],
-                                  state.present is not None, float(mission.area.cell_m), float(state.data0_total),
-                                  t)  # fmt: skip
-            out[sl, :, 12:16] = t.sum(-1)
+    if k is None or not k.guidance_cells(np.ascontiguousarray(state.captured, bool), cell, MOVES, out):
+        _guidance_cells(state, out)
+    if k is None or not _float64(state):
+        _guidance_data(state, mission, out)
         return out
-    _guidance_cells(state, out)
-    _guidance_data(state, mission, out)
+    # the data terms compiled too, a few environments at a time (a bounded buffer); their sums
+    # stay numpy's, whose pairwise order is the reference's
+    N = state.gu_data.shape[1]
+    pos, data = np.ascontiguousarray(state.gu_pos), np.ascontiguousarray(state.gu_data)
+    present = _NO_PRESENT if state.present is None else np.ascontiguousarray(state.present, bool)
+    step = max(1, _TERMS_BUFFER // (M * 4 * N))
+    terms = np.empty((min(B, step), M, 4, N), np.float64)
+    for b0 in range(0, B, step):
+        sl = slice(b0, min(B, b0 + step))
+        t = terms[: sl.stop - b0]
+        k.guidance_data_terms(cell[sl], pos[sl], data[sl], present if state.present is None else present[sl],
+                              state.present is not None, float(mission.area.cell_m), float(state.data0_total),
+                              t)  # fmt: skip
+        out[sl, :, 12:16] = t.sum(-1)
     return out
 
 

@@ -250,17 +250,19 @@ def test_guidance_kernel_identical(h: int, w: int, envs: int, uavs: int, seed: i
     with_present=st.booleans(),
     off_grid=st.booleans(),
     buffer=st.sampled_from([1, 7, 1 << 18]),
+    dtype=st.sampled_from([np.float64, np.float32]),
 )
 def test_local_state_kernel_identical(
     h: int, w: int, envs: int, uavs: int, users: int, slots: int, seed: int, with_present: bool, off_grid: bool,
-    buffer: int,
+    buffer: int, dtype: type,
 ) -> None:  # fmt: skip
     """The whole local state x_t (positions, GU lists ranked by id with more users than
     sub-channels, the others' parts, the 3x3 window, the guidance features with users who left)
     from the compiled kernels equals numpy's bit for bit: what the policy sees in flight and in
     training does not depend on whether numba is installed. A UAV one cell off the grid (a
-    service's stale report) takes the numpy path and gives numpy's answer; the data terms come in
-    buffers of any size (``_TERMS_BUFFER``) with the same sums."""
+    service's stale report) takes the numpy path and gives numpy's answer, as does a state held
+    in float32 (whose arithmetic numpy rounds in float32); the data terms come in buffers of any
+    size (``_TERMS_BUFFER``) with the same sums."""
     from policies import observation
 
     rng = np.random.default_rng(seed)
@@ -272,8 +274,8 @@ def test_local_state_kernel_identical(
     state = SimpleNamespace(
         cell=cell,
         captured=rng.random((envs, h, w)) < rng.random(),
-        gu_pos=rng.random((envs, users, 2)) * 100.0 * np.array([w, h]),
-        gu_data=rng.random((envs, users)) * 3e6,
+        gu_pos=(rng.random((envs, users, 2)) * 100.0 * np.array([w, h])).astype(dtype),
+        gu_data=(rng.random((envs, users)) * 3e6).astype(dtype),
         assoc=assoc if present is None else np.where(present, assoc, -1),
         present=present,
         data0_total=4e6 * users,
