@@ -500,7 +500,10 @@ class PlannerService:
         (to its camera component) before each target, i.e. at the cell it has just reached."""
         link = self.links[sysid]
         link.trigger_distance_m = self.mission.area.cell_m - TRIGGER_MARGIN_M
-        result = link.trigger_distance(link.trigger_distance_m)
+        # No photo now (param 3 = 0): the vehicle has just been told to take off, and a shot
+        # taken on the ground or in the climb covers nothing (the launch cell counts as
+        # photographed at take-off, as in the model); under load one was seen 1.5 m up.
+        result = link.trigger_distance(link.trigger_distance_m, once=False)
         if result == 0:
             link.camera = "distance"
         else:
