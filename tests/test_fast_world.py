@@ -210,12 +210,14 @@ def test_hand_computed_gain_and_upload() -> None:
     assert d0 - w.state.gu_data[0, 0] == pytest.approx(rate * m.slot.comm_s, rel=1e-12)
 
 
+#: Grid shapes and fleets the observation kernels are checked on: 1 x 1 up to 12 x 12, 1-9 UAVs.
+_GRIDS_AND_FLEETS = {"h": st.integers(1, 12), "w": st.integers(1, 12), "envs": st.integers(1, 3),
+                     "uavs": st.integers(1, 9)}  # fmt: skip
+
+
 @settings(max_examples=300, deadline=None)
 @given(
-    h=st.integers(1, 12),
-    w=st.integers(1, 12),
-    envs=st.integers(1, 3),
-    uavs=st.integers(1, 9),
+    **_GRIDS_AND_FLEETS,
     seed=st.integers(0, 2**32 - 1),
     captured_share=st.floats(0.0, 1.0),
 )
@@ -240,10 +242,7 @@ def test_guidance_kernel_identical(h: int, w: int, envs: int, uavs: int, seed: i
 
 @settings(max_examples=300, deadline=None)
 @given(
-    h=st.integers(1, 12),
-    w=st.integers(1, 12),
-    envs=st.integers(1, 3),
-    uavs=st.integers(1, 9),
+    **_GRIDS_AND_FLEETS,
     users=st.integers(1, 40),
     slots=st.integers(1, 6),
     seed=st.integers(0, 2**32 - 1),
