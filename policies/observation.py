@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from types import ModuleType
 
 import numpy as np
 
@@ -121,7 +122,7 @@ def local_states(state: FleetState, mission: Mission, kernel: str | None = None)
     H, W = state.captured.shape[1:]
     cell_m = mission.area.cell_m
     out = np.empty((B, M, lay.dim), np.float32)
-    k = kernels_ready() if kernel is None else (None if kernel == "numpy" else _load_kernels())
+    k = _kernels_for(kernel)
     if k is not None and _float64(state) and k.local_obs(
         np.ascontiguousarray(state.cell, np.int64), np.ascontiguousarray(state.assoc, np.int64),
         np.ascontiguousarray(state.gu_pos, np.float64), np.ascontiguousarray(state.gu_data, np.float64),
@@ -180,6 +181,14 @@ def local_states(state: FleetState, mission: Mission, kernel: str | None = None)
     return out
 
 
+def _kernels_for(kernel: str | None) -> ModuleType | None:
+    """The kernel module an observation function uses: None (the numpy reference) for "numpy",
+    loaded for "numba", and for None only if this process has loaded it already."""
+    if kernel is None:
+        return kernels_ready()
+    return None if kernel == "numpy" else _load_kernels()
+
+
 def _float64(state: FleetState) -> bool:
     """The kernels compute in float64: a state held in float32 (a user's own) goes to numpy,
     whose float32 arithmetic rounds differently."""
@@ -217,7 +226,7 @@ def guidance(state: FleetState, mission: Mission, kernel: str | None = None) -> 
     """
     B, M, _ = state.cell.shape
     out = np.empty((B, M, GUIDANCE_DIM), np.float64)
-    k = None if kernel == "numpy" else (kernels_ready() if kernel is None else _load_kernels())
+    k = _kernels_for(kernel)
     cell = np.ascontiguousarray(state.cell, np.int64)
     # the same integers, compiled, where every UAV's cell is on the grid (the kernel checks)
     if k is None or not k.guidance_cells(np.ascontiguousarray(state.captured, bool), cell, MOVES, out):

@@ -629,7 +629,8 @@ def local_obs(cell: np.ndarray, assoc: np.ndarray, gu_pos: np.ndarray, gu_data: 
     order and the 3x3 capture window, written into ``out`` (B, M, D) float32. Each value is the
     reference's float64 expression rounded once to float32. Returns False, having written
     nothing that counts, where the reference would index out of range (a cell off the grid, a
-    serving UAV that does not exist): the caller then runs the numpy reference."""
+    serving UAV that does not exist) or ``out`` is too short for the layout (nothing is written
+    past it: these loops are not bounds-checked): the caller then runs the numpy reference."""
     B, M, _ = cell.shape
     N = assoc.shape[1]
     H, W = captured.shape[1], captured.shape[2]
@@ -638,6 +639,8 @@ def local_obs(cell: np.ndarray, assoc: np.ndarray, gu_pos: np.ndarray, gu_data: 
     o_pos = o_users + blk
     o_ousers = o_pos + 2 * (M - 1)
     o_cap = o_ousers + (M - 1) * blk
+    if out.shape[0] < B or out.shape[1] < M or out.shape[2] < o_cap + 9:
+        return False
     count = np.empty(M, np.int64)
     for b in range(B):
         for m in range(M):

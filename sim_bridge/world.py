@@ -38,6 +38,9 @@ HOLD = N_ACTIONS
 _MOVES_OR_HOLD = np.vstack([MOVES, np.zeros((1, 2), np.int64)])
 
 
+_KERNEL_MODULE: ModuleType | None = None  # sim_bridge._kernels once imported
+
+
 def _load_kernels() -> ModuleType | None:
     """sim_bridge._kernels when numba is installed (the ``fast`` extra) and not turned off
     with ``HDWDRL_KERNEL=numpy``; None otherwise (the numpy reference path)."""
@@ -51,9 +54,6 @@ def _load_kernels() -> ModuleType | None:
             return None
         _KERNEL_MODULE = _kernels
     return _KERNEL_MODULE
-
-
-_KERNEL_MODULE: ModuleType | None = None
 
 
 _KERNELS_WARM = False

@@ -292,6 +292,19 @@ def test_local_state_kernel_identical(
     assert np.array_equal(fast.view(np.uint32), ref.view(np.uint32)), np.argwhere(fast != ref)[:5]
 
 
+def test_local_state_kernel_refuses_a_buffer_too_short_for_its_layout() -> None:
+    """The compiled observation writes without bounds checks, so it checks the buffer first: one
+    value short of the layout (2 UAVs, 1 sub-channel: 2 + 4 + 2 + 4 + 9 = 21) and it writes
+    nothing and says so; the exact size is taken."""
+    k = _load_kernels()
+    args = (np.zeros((1, 2, 2), np.int64), np.full((1, 3), -1, np.int64), np.zeros((1, 3, 2)), np.zeros((1, 3)),
+            np.zeros((1, 2, 2), bool), 200.0, 200.0, 100.0, 1.0, 1)  # fmt: skip
+    short = np.full((1, 2, 20), 7.0, np.float32)
+    assert not k.local_obs(*args, short)
+    assert (short == 7.0).all()
+    assert k.local_obs(*args, np.zeros((1, 2, 21), np.float32))
+
+
 def test_guidance_kernel_runs_on_the_world_states() -> None:
     """The same on real episodes of paper-default, so the policy's input is unchanged."""
     m = load_mission("missions/paper-default.toml")
