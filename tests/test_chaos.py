@@ -243,8 +243,8 @@ def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
     # flood is measured against the slower of the two unflooded runs.
     assert s.success
     if s.completion_slot > baseline.completion_slot + 1:
-        with served(tmp_path, 6, seed=1, speedup=2.5) as run:
-            again = run.summary(120)
+        with served(tmp_path, 6, seed=1, speedup=2.5) as calm:  # not `run`: the checks below are the flood's
+            again = calm.summary(120)
         print(f"baseline again: T {again.completion_slot}")
         assert again.success
         baseline = max(baseline, again, key=lambda b: b.completion_slot)
