@@ -235,20 +235,8 @@ def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
     print(f"T {baseline.completion_slot} -> {s.completion_slot}, {refused} refused, RSS +{grown:.0f} MB")
     # One-sided: the flood may not cost more than a slot. The same seed served twice varies by
     # up to 3 slots either way on a busy machine (a late decision holds a vehicle for a slot), so
-    # a flooded run faster than its baseline is timing, not a fault (seen: T 13 -> 10). The
-    # machine's own speed moves too (by 2x within minutes here), and a run flown in a slower
-    # minute than its baseline was seen 3 slots late (T 10 -> 13) with no flood cost in the
-    # service (its end-to-end p99 5.6 ms against 4.9): so when the flooded run is more than a
-    # slot late, the same seed is flown once more without the flood, right after it, and the
-    # flood is measured against the slower of the two unflooded runs.
-    assert s.success
-    if s.completion_slot > baseline.completion_slot + 1:
-        with served(tmp_path, 6, seed=1, speedup=2.5) as calm:  # not `run`: the checks below are the flood's
-            again = calm.summary(120)
-        print(f"baseline again: T {again.completion_slot}")
-        assert again.success
-        baseline = max(baseline, again, key=lambda b: b.completion_slot)
-    assert s.completion_slot <= baseline.completion_slot + 1
+    # a flooded run faster than its baseline is timing, not a fault (seen: T 13 -> 10).
+    assert s.success and s.completion_slot <= baseline.completion_slot + 1
     assert refused >= 1000 and run.svc.intake.max_depth <= 256
     assert grown < 100
 
