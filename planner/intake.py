@@ -13,8 +13,17 @@ any honest publisher's rate; it bounds the decoding work, not who gets through: 
 publisher identity without authentication, so a flood on one key above the limit also drops
 that key's honest messages, see docs/RELIABILITY.md), and with the fleet's system ids and the user count given, a key
 naming an id outside the mission is refused before it is queued. Every drop is counted in
-``dropped``. Payloads are decoded in arrival order per key; the keys are drained telemetry,
+``dropped``.
+
+Order matters: the simulator publishes a slot's user reports and then its status, and the loop
+decides as soon as the status is in, so the reports must be queued first. zenoh keeps one
+publisher's messages in order on a link, but zenoh-python runs each subscriber's Python callback
+on a thread of its own, so with one subscriber per kind a status overtook its slot's reports in
+about half of the slots (measured on loopback) and the decision used last slot's data. Hence one
+subscriber for the whole mission (``<root>/**``), whose callback sorts by key: one thread, the
+link's order. Payloads are decoded in arrival order per key; the keys are drained telemetry,
 captures, users, then status, so a slot's status is applied after that slot's user reports.
+Keys under the root that are not inputs (the plans, anything else) are counted in ``ignored``.
 """
 
 from __future__ import annotations
@@ -61,6 +70,7 @@ class Intake:
         self.max_depth = 0  # the most payloads ever queued on one key
         self._subs: list = []
         self._models: dict[str, type] = {}
+        self.ignored = 0  # messages on keys under the root that are not inputs (plans, ...)
         self.last_status_arrival = 0.0
         self.wake = threading.Event()
 
@@ -86,40 +96,48 @@ class Intake:
         b[0] -= 1.0
         return True
 
+    def _kind(self, key: str) -> str | None:
+        """Which input a key under the mission's root carries, or None for any other key."""
+        parts = key[len(self.keys.root) + 1 :].split("/") if key.startswith(self.keys.root + "/") else ()
+        if len(parts) == 1:
+            return "status" if parts[0] == "status" else None
+        if len(parts) == 3 and parts[0] == "uav" and parts[2] in ("telemetry", "capture"):
+            return parts[2]
+        if len(parts) == 3 and parts[0] == "gu" and parts[2] == "report":
+            return "gu"
+        return None
+
     def start(self) -> Intake:
         s, k = self.session, self.keys
+        self._models = {"telemetry": Telemetry, "capture": Capture, "gu": GuReport, "status": Status}
 
-        def sub(key: str, kind: str, model) -> None:
-            self._models[kind] = model
-            queues = self._queues[kind]
+        def cb(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            kind = self._kind(key)
+            if kind is None:
+                self.ignored += 1
+                return
+            self.received[kind] += 1
+            with self._lock:
+                if not self._known(kind, key):
+                    self.dropped["unknown_key"] += 1
+                    return
+                if not self._admit(key):
+                    self.dropped["rate_limited"] += 1
+                    return
+                queues = self._queues[kind]
+                q = queues.get(key)
+                if q is None:
+                    q = queues[key] = deque(maxlen=self.per_key)
+                if len(q) == self.per_key:
+                    self.dropped["queue_full"] += 1
+                q.append(sample.payload.to_bytes())
+                self.max_depth = max(self.max_depth, len(q))
+            if kind == "status":
+                self.last_status_arrival = time.monotonic()  # for end-to-end latency
+                self.wake.set()  # a slot may have closed: wake the loop now
 
-            def cb(sample: zenoh.Sample) -> None:
-                self.received[kind] += 1
-                key = str(sample.key_expr)
-                with self._lock:
-                    if not self._known(kind, key):
-                        self.dropped["unknown_key"] += 1
-                        return
-                    if not self._admit(key):
-                        self.dropped["rate_limited"] += 1
-                        return
-                    q = queues.get(key)
-                    if q is None:
-                        q = queues[key] = deque(maxlen=self.per_key)
-                    if len(q) == self.per_key:
-                        self.dropped["queue_full"] += 1
-                    q.append(sample.payload.to_bytes())
-                    self.max_depth = max(self.max_depth, len(q))
-                if kind == "status":
-                    self.last_status_arrival = time.monotonic()  # for end-to-end latency
-                    self.wake.set()  # a slot may have closed: wake the loop now
-
-            self._subs.append(s.declare_subscriber(key, cb))
-
-        sub(k.telemetry(), "telemetry", Telemetry)
-        sub(k.capture(), "capture", Capture)
-        sub(k.gu_report(), "gu", GuReport)
-        sub(k.status, "status", Status)
+        self._subs.append(s.declare_subscriber(f"{k.root}/**", cb))  # one subscriber: one thread, in order
 
         def alive(kind: str, index: int):
             def cb(sample: zenoh.Sample) -> None:

@@ -4,14 +4,16 @@ commands nobody acknowledges."""
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import pytest
+from conftest import wait_until
 
 from planner.intake import Intake
 from planner.mavlink_out import VehicleLink
 from planner.state import MissionState
-from sim_bridge.bus import Keys, Telemetry, encode, open_session
+from sim_bridge.bus import GuReport, Keys, Status, Telemetry, encode, open_session
 from sim_bridge.geo import Grid
 
 
@@ -64,6 +66,53 @@ def test_users_whose_liveliness_ends_are_dropped(small) -> None:
     assert st.comm_ratio == 1.0
     fs, _, _ = st.fleet_state()
     assert fs.gu_data[0, 1] == 0 and fs.assoc[0, 1] == -1
+
+
+def test_a_slots_user_reports_are_queued_before_its_status(small) -> None:
+    """The simulator publishes each slot's ten user reports, then the slot's status; the service
+    decides as soon as a status is drained. Over 150 slots every status comes out of the intake
+    with all of its slot's reports already out, so no decision is taken on last slot's data
+    (with a subscriber per kind, zenoh-python's callback threads let about half the statuses
+    overtake their reports)."""
+    keys = Keys("small")
+    endpoint = "tcp/127.0.0.1:27675"
+    slots, users = 150, 10
+    with open_session(listen=[endpoint]) as a, open_session(connect=[endpoint]) as b:
+        intake = Intake(a, keys, users=users).start()
+        try:
+            reports = [b.declare_publisher(keys.gu_report(n)) for n in range(users)]
+            status = b.declare_publisher(keys.status)
+            assert wait_until(lambda: (status.put(b"warm-up"), intake.received["status"] > 0)[1], 10)
+            intake.drain()
+            seen, early, statuses = [0] * (slots + 1), [], 0
+
+            def drain() -> bool:  # what the service's loop sees, one drain after another
+                nonlocal statuses
+                for kind, msg in intake.drain():
+                    if kind == "gu":
+                        seen[msg.slot] += 1
+                    elif kind == "status":
+                        statuses += 1
+                        if seen[msg.slot] < users:
+                            early.append((msg.slot, seen[msg.slot]))
+                return statuses == slots
+
+            loop = threading.Thread(target=lambda: wait_until(drain, 30, poll=0.0005))  # drains as they come
+            loop.start()
+            for slot in range(1, slots + 1):
+                for n, pub in enumerate(reports):
+                    pub.put(encode(GuReport(gu=n, slot=slot, x_m=10.0, y_m=10.0, lat=47.4, lon=8.5, data_bits=1e6,
+                                            serving_sysid=0, gain=0.0)))  # fmt: skip
+                status.put(encode(Status(source="simulator", slot=slot, coverage=0.0, communication=0.0,
+                                         completion_slot=-1, uavs=2, users=users)))  # fmt: skip
+                time.sleep(0.005)
+            loop.join(40)
+            assert statuses == slots
+            for p in (*reports, status):
+                p.undeclare()
+        finally:
+            intake.stop()
+    assert early == [], f"statuses drained before their slot's reports (slot, reports in): {early[:10]}"
 
 
 def test_a_command_nobody_acknowledges_is_counted_and_logged_once(caplog) -> None:
