@@ -26,10 +26,12 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/planner demo --mission missions/paper-default.toml --out runs/demo
 
+# Two workers (pytest-xdist): the modules that share loopback ports stay together on one, in
+# order (group "shared-ports", tests/conftest.py); everything else runs beside them.
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2 --dist loadgroup
 
 # The fault suite alone (issue 12): forged status, frozen and dead simulator, floods, auth, soak.
 CHAOS_TESTS = tests/test_chaos.py tests/test_chaos_cli.py tests/test_vehicle_protocol.py
