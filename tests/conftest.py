@@ -117,20 +117,26 @@ def wait_for_slot(db, slot: int, timeout: float = 60.0) -> bool:
 
 
 #: Modules that may run beside the others (``make test``: ``pytest -n 2 --dist loadgroup``):
-#: those that open no socket and start no simulator, and those whose loopback ports meet no
-#: other module's. Measured, not guessed: every bind, connect and sendto of the tests and of
-#: the processes they start (a ``sitecustomize`` wrapping ``socket.socket`` under the
-#: ``PYTEST_CURRENT_TEST`` of the test that started it), with every port literal of the module
-#: for what zenoh and MAVSDK open natively (docs/BENCHMARKS.md, "The suite on two workers"). The
-#: modules left out share ports with one another (a simulator's client and PX4 GCS ports lie
-#: 1000 and 3990 above its base, the README's walk-through uses PX4's and zenoh's defaults), so
-#: they go to one worker together, in file order. A new module joins them until it is listed.
-ALONGSIDE = frozenset(
+#: those that open no socket and start no simulator (test by test), and those whose loopback
+#: ports meet no other module's (module by module). Measured, not guessed: every bind, connect
+#: and sendto of the tests and of the processes they start (a ``sitecustomize`` wrapping
+#: ``socket.socket``, under the ``PYTEST_CURRENT_TEST`` of the test that started the process),
+#: with every port literal of the module for what zenoh and MAVSDK open natively
+#: (docs/BENCHMARKS.md, "The suite on two workers"). The other modules share ports with one
+#: another (a simulator's client and PX4 GCS ports lie 1000 and 3990 above its base; the
+#: README's walk-through uses PX4's and zenoh's defaults), so they run together on one worker,
+#: in file order. A new module joins them until it is listed here.
+NO_SOCKETS = frozenset(
     [
         *("bound_validity", "compare", "decide", "env", "fast_decide", "fast_world", "geo", "gu_sim", "hdwdrl"),
         *("lookahead", "mission", "mobility", "observation", "optimum", "physics", "policy", "properties"),
         *("reference", "scenarios", "teacher", "torchrl_example", "training", "world", "cli"),
-        # loopback, on ports of their own (Ray's, test_sweep, are chosen natively: not listed)
+    ]
+)
+#: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not
+#: listed). Their own tests reuse their ports, so each module stays on one worker, in order.
+OWN_PORTS = frozenset(
+    [
         *("service_modes", "chaos_cli", "mission_autopilots", "mavsdk_server_vehicle", "vehicle_failsafe"),
         *("stall_guard", "signing", "sim", "mission_lossy", "vehicle_protocol", "vehicle_fuzz", "web"),
     ]
@@ -139,5 +145,6 @@ ALONGSIDE = frozenset(
 
 def pytest_collection_modifyitems(config, items) -> None:
     for item in items:
-        if item.path.stem.removeprefix("test_") not in ALONGSIDE:
-            item.add_marker(pytest.mark.xdist_group("shared-ports"))
+        name = item.path.stem.removeprefix("test_")
+        if name not in NO_SOCKETS:
+            item.add_marker(pytest.mark.xdist_group(name if name in OWN_PORTS else "shared-ports"))
