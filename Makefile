@@ -27,11 +27,11 @@ demo: $(STAMP)
 	$(BIN)/planner demo --mission missions/paper-default.toml --out runs/demo
 
 # Two workers (pytest-xdist): the modules that share loopback ports stay together on one, in
-# order (group "shared-ports", tests/conftest.py); everything else runs beside them.
+# order, and so does each module on ports of its own (tests/conftest.py: worker_scope).
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/pytest -q -n 2 --dist loadgroup
+	$(BIN)/pytest -q -n 2
 
 # The fault suite alone (issue 12): forged status, frozen and dead simulator, floods, auth, soak.
 CHAOS_TESTS = tests/test_chaos.py tests/test_chaos_cli.py tests/test_vehicle_protocol.py

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import importlib.util
 import time
 import tomllib
 from pathlib import Path
@@ -116,7 +117,7 @@ def wait_for_slot(db, slot: int, timeout: float = 60.0) -> bool:
     return False
 
 
-#: Modules that may run beside the others (``make test``: ``pytest -n 2 --dist loadgroup``):
+#: Modules that may run beside the others (``make test``: ``pytest -n 2``, pytest-xdist):
 #: those that open no socket and start no simulator (test by test), and those whose loopback
 #: ports meet no other module's (module by module). Measured, not guessed: every bind, connect
 #: and sendto of the tests and of the processes they start (a ``sitecustomize`` wrapping
@@ -143,8 +144,24 @@ OWN_PORTS = frozenset(
 )
 
 
-def pytest_collection_modifyitems(config, items) -> None:
-    for item in items:
-        name = item.path.stem.removeprefix("test_")
-        if name not in NO_SOCKETS:
-            item.add_marker(pytest.mark.xdist_group(name if name in OWN_PORTS else "shared-ports"))
+def worker_scope(nodeid: str) -> str:
+    """What must run on one worker, in order: a loopback module on ports of its own as a whole, the
+    modules that share ports all together, a test that opens no socket alone."""
+    name = Path(nodeid.split("::", 1)[0]).stem.removeprefix("test_")
+    if name in NO_SOCKETS:
+        return nodeid
+    return f"module {name}" if name in OWN_PORTS else "shared-ports"
+
+
+if importlib.util.find_spec("xdist") is not None:  # a hook pytest only knows with pytest-xdist
+
+    def pytest_xdist_make_scheduler(config, log):
+        """xdist's own grouping (``--dist loadgroup``) rewrites test ids in a way pytest 9 no longer
+        reads, so the scopes are given to its scope scheduler directly."""
+        from xdist.scheduler import LoadScopeScheduling
+
+        class PortScopes(LoadScopeScheduling):
+            def _split_scope(self, nodeid: str) -> str:
+                return worker_scope(nodeid)
+
+        return PortScopes(config, log)
