@@ -7,7 +7,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-loaded chaos chaos-loaded lint bench clean
+.PHONY: install demo test test-fast test-loaded chaos chaos-loaded lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -26,9 +26,17 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/planner demo --mission missions/paper-default.toml --out runs/demo
 
-# Two workers (pytest-xdist): the modules that share loopback ports stay together on one, in
-# order, and so does each module on ports of its own (tests/conftest.py: worker_scope).
 test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/pytest -q
+
+# The same suite on two workers (pytest-xdist), about 10.5 instead of 18 minutes here: the
+# modules that share loopback ports stay together on one worker, in order, and so does each
+# module on ports of its own (tests/conftest.py: worker_scope). Not yet CI's command: the
+# other worker's load makes a lossy-link separation test fail about one run in three
+# (docs/BENCHMARKS.md, "The suite on two workers").
+test-fast: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/pytest -q -n 2
