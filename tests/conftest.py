@@ -156,8 +156,9 @@ def worker_scope(nodeid: str) -> str:
 if importlib.util.find_spec("xdist") is not None:  # a hook pytest only knows with pytest-xdist
 
     def pytest_xdist_make_scheduler(config, log):
-        """xdist's own grouping (``--dist loadgroup``) rewrites test ids in a way pytest 9 no longer
-        reads, so the scopes are given to its scope scheduler directly."""
+        """The scopes, given to xdist's scope scheduler directly: with pytest-xdist 3.8, ``--dist
+        loadgroup`` rewrites ``item._nodeid``, which pytest 9 no longer reads (its groups were
+        ignored), and one hook is simpler than a marker in every module anyway."""
         from xdist.scheduler import LoadScopeScheduling
 
         class PortScopes(LoadScopeScheduling):
