@@ -18,8 +18,9 @@ naming an id outside the mission is refused before it is queued. Every drop is c
 Order matters: the simulator publishes a slot's user reports and then its status, and the loop
 decides as soon as the status is in, so the reports must be queued first. zenoh keeps one
 publisher's messages in order on a link, but zenoh-python runs each subscriber's Python callback
-on a thread of its own, so with one subscriber per kind a status overtook its slot's reports in
-about half of the slots (measured on loopback) and the decision used last slot's data. Hence one
+on a thread of its own, so with one subscriber per kind a status could be queued before its
+slot's reports (8 of 150 slots in ``test_a_slots_user_reports_are_queued_before_its_status``)
+and the decision used last slot's data for those users. Hence one
 subscriber for the whole mission (``<root>/**``), whose callback sorts by key: one thread, the
 link's order. Payloads are decoded in arrival order per key; the keys are drained telemetry,
 captures, users, then status, so a slot's status is applied after that slot's user reports.
@@ -40,6 +41,7 @@ from sim_bridge.bus import Capture, Decoder, GuReport, Keys, Status, Telemetry
 
 #: Drained in this order, so that a slot's status comes after the user reports it closes.
 KINDS = ("telemetry", "capture", "gu", "status")
+MODELS = {"telemetry": Telemetry, "capture": Capture, "gu": GuReport, "status": Status}
 
 
 class Intake:
@@ -69,7 +71,6 @@ class Intake:
         self.dropped: Counter[str] = Counter()
         self.max_depth = 0  # the most payloads ever queued on one key
         self._subs: list = []
-        self._models: dict[str, type] = {}
         self.ignored = 0  # messages on keys under the root that are not inputs (plans, ...)
         self.last_status_arrival = 0.0
         self.wake = threading.Event()
@@ -96,24 +97,12 @@ class Intake:
         b[0] -= 1.0
         return True
 
-    def _kind(self, key: str) -> str | None:
-        """Which input a key under the mission's root carries, or None for any other key."""
-        parts = key[len(self.keys.root) + 1 :].split("/") if key.startswith(self.keys.root + "/") else ()
-        if len(parts) == 1:
-            return "status" if parts[0] == "status" else None
-        if len(parts) == 3 and parts[0] == "uav" and parts[2] in ("telemetry", "capture"):
-            return parts[2]
-        if len(parts) == 3 and parts[0] == "gu" and parts[2] == "report":
-            return "gu"
-        return None
-
     def start(self) -> Intake:
         s, k = self.session, self.keys
-        self._models = {"telemetry": Telemetry, "capture": Capture, "gu": GuReport, "status": Status}
 
         def cb(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            kind = self._kind(key)
+            kind = k.input_kind(key)
             if kind is None:
                 self.ignored += 1
                 return
@@ -180,7 +169,7 @@ class Intake:
             self._events.clear()
         out: list[tuple[str, Any]] = []
         for kind, payloads in raw:
-            model = self._models[kind]
+            model = MODELS[kind]
             for payload in payloads:
                 msg = self.decoder.decode(payload, model)
                 if msg is not None:

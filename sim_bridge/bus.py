@@ -117,6 +117,17 @@ class Keys:
         """The planner service's token (one service per mission), named by its zenoh session id."""
         return f"{self.root}/alive/planner/{zid}"
 
+    def input_kind(self, key: str) -> str | None:
+        """Which of the planner's inputs a key carries ("telemetry", "capture", "gu", "status"),
+        read off the formats above, or None for any other key (a plan, another mission's)."""
+        if key == self.status:
+            return "status"
+        for kind, pattern in (("telemetry", self.telemetry()), ("capture", self.capture()), ("gu", self.gu_report())):
+            head, tail = pattern.split("*")
+            if key.startswith(head) and key.endswith(tail) and "/" not in key[len(head) : len(key) - len(tail)]:
+                return kind
+        return None
+
     @staticmethod
     def last_id(key: str, index: int) -> int | None:
         """The numeric id at position ``index`` from the end of a key, or None."""

@@ -68,12 +68,24 @@ def test_users_whose_liveliness_ends_are_dropped(small) -> None:
     assert fs.gu_data[0, 1] == 0 and fs.assoc[0, 1] == -1
 
 
+def test_the_intake_reads_an_inputs_kind_off_the_key_formats() -> None:
+    """The one subscriber on the mission's root sorts by key: the four inputs are recognised
+    from the formats that build them, and anything else under the root (a plan, a liveliness
+    key, a deeper or another mission's key) is none of them."""
+    k = Keys("small")
+    assert [k.input_kind(x) for x in (k.status, k.telemetry(3), k.capture(12), k.gu_report(0))] == [
+        "status", "telemetry", "capture", "gu"]  # fmt: skip
+    others = (k.plan(1), k.alive_uav(1), k.telemetry(1) + "/x", f"{k.root}/uav/1/2/telemetry",
+              Keys("other").status, k.root)  # fmt: skip
+    assert [k.input_kind(x) for x in others] == [None] * len(others)
+
+
 def test_a_slots_user_reports_are_queued_before_its_status(small) -> None:
     """The simulator publishes each slot's ten user reports, then the slot's status; the service
     decides as soon as a status is drained. Over 150 slots every status comes out of the intake
     with all of its slot's reports already out, so no decision is taken on last slot's data
-    (with a subscriber per kind, zenoh-python's callback threads let about half the statuses
-    overtake their reports)."""
+    (with a subscriber per kind, zenoh-python's one callback thread per subscriber let 8 of the
+    150 statuses out early)."""
     keys = Keys("small")
     endpoint = "tcp/127.0.0.1:27675"
     slots, users = 150, 10
