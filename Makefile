@@ -36,9 +36,7 @@ test: $(STAMP)
 # module on ports of its own (tests/conftest.py: worker_scope). Not yet CI's command: the
 # other worker's load makes a lossy-link separation test fail about one run in three
 # (docs/BENCHMARKS.md, "The suite on two workers").
-test-fast: $(STAMP)
-	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
+test-fast: lint
 	$(BIN)/pytest -q -n 2
 
 # The fault suite alone (issue 12): forged status, frozen and dead simulator, floods, auth, soak.
