@@ -8,6 +8,11 @@ would still pass another aircraft closer than the horizontal floor is flown a la
 climb of ``LAYER_M`` is quick, and the descent back fits in one slot's flight). Returning, each
 UAV has its own layer above the mission height. The floor itself is the simulator's
 (``sim_bridge.simulator.SEPARATION_*``): 20 m horizontally or 5 m vertically.
+
+All of this assumes the legs start together. A command can reach one vehicle late (a retry over
+a lossy link), so :func:`waits_for` names, for each UAV, the ones still at the point it flies to:
+the service holds its command until they are on their way (their vehicle accepted its target,
+or is seen 20 m away).
 """
 
 from __future__ import annotations
@@ -160,6 +165,8 @@ def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Poin
                     break
         # Otherwise a layer up, if the climb is done before the legs come close ...
         found = conflicts(b, pb)
+        if not found:  # the other waiting point cleared it
+            continue
         if min(t for _, t in found) >= LAYER_M / CLIMB_MPS:
             while found := conflicts(b, pb):
                 pb = Point(pb.x, pb.y, max(out.get(a, Point(0, 0)).extra_alt_m for a, _ in found) + LAYER_M, pb.centre)
@@ -168,6 +175,29 @@ def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Poin
             del out[b]  # ... else it holds where it is for this slot (no target sent)
         else:  # nothing clears it: the highest layer of the two, the best there is
             out[b] = Point(pb.x, pb.y, max(out.get(a, Point(0, 0)).extra_alt_m for a, _ in found) + LAYER_M, pb.centre)
+    return out
+
+
+def waits_for(moves: list[Move], points: dict[int, Point], extra_m: dict[int, float]) -> dict[int, list[int]]:
+    """For each UAV sent somewhere, the moving UAVs still at its destination: within the
+    horizontal floor of it and less than a layer apart in height (``extra_m``: each UAV's height
+    above the mission height now). A UAV that follows another into the cell it leaves gets
+    there in one slot's flight, while the other's command may still be on its way."""
+    out: dict[int, list[int]] = {}
+    for b in moves:
+        pb = points.get(b.sysid)
+        if pb is None:
+            continue
+        there = [
+            a.sysid
+            for a in moves
+            if a.sysid != b.sysid and a.sysid in points
+            and math.dist(a.start, (points[a.sysid].x, points[a.sysid].y)) >= HORIZONTAL_FLOOR_M  # it leaves
+            and math.dist(a.start, (pb.x, pb.y)) < HORIZONTAL_FLOOR_M
+            and abs(extra_m.get(a.sysid, 0.0) - pb.extra_alt_m) < LAYER_M
+        ]  # fmt: skip
+        if there:
+            out[b.sysid] = there
     return out
 
 

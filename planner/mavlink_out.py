@@ -24,6 +24,7 @@ import struct
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,6 +80,13 @@ class _Cmd:
     param_id: str | None = None  # a PARAM_SET of this parameter (params[0] the value), not a command
     trigger_m: float | None = None  # goto: the distance trigger for this leg (None: the link's default)
     capture_here: bool = False  # goto, "single" camera: photograph where the vehicle is before it leaves
+    #: goto: held until this holds (the aircraft at its destination have left), for at most
+    #: ``after_s``; past that it goes ``over_m`` higher with the camera off (see ``goto``)
+    after: Callable[[], bool] | None = None
+    after_s: float = 0.0
+    over_m: float = 0.0
+    held_since: float | None = None
+    seq: int = 0  # goto: its number on this link (``VehicleLink.accepted``)
 
 
 class VehicleLink:
@@ -109,6 +117,8 @@ class VehicleLink:
         self.stats: Counter[str] = Counter()
         self._queue: queue.Queue[_Cmd | None] = queue.Queue()  # None: a guided target is pending
         self._pending_goto: _Cmd | None = None
+        self._goto_seq = 0  # the number of the last goto asked for ...
+        self._goto_accepted = 0  # ... and of the last one the vehicle accepted
         self._goto_lock = threading.Lock()
         self._stop = threading.Event()
         #: Set when a pilot or a failsafe has the vehicle: no guided target goes out any more, not
@@ -292,11 +302,18 @@ class VehicleLink:
         stamp: float | None = None,
         trigger_m: float | None = None,
         capture_here: bool = False,
-    ) -> None:
+        after: Callable[[], bool] | None = None,
+        after_s: float = 0.0,
+        over_m: float = 0.0,
+    ) -> int:
         """Guided target (DO_REPOSITION); replaces a target not yet sent. Never blocks.
 
         ``stamp`` (monotonic seconds) is when the input that caused it arrived: the time from
-        there to the command on the wire is kept in ``latencies``.
+        there to the command on the wire is kept in ``latencies``. ``after``: the target waits
+        on the link until it holds (polled, so it must be cheap and take no lock), at most
+        ``after_s`` seconds; if it still does not, the target goes ``over_m`` higher with the
+        camera off, vertically clear of whatever is still there. Returns the target's number
+        on this link, for :meth:`accepted`.
         """
         cmd = _Cmd(
             "goto",
@@ -306,15 +323,26 @@ class VehicleLink:
             stamp=stamp,
             trigger_m=trigger_m,
             capture_here=capture_here,
+            after=after,
+            after_s=after_s,
+            over_m=over_m,
         )
+        with self._goto_lock:
+            self._goto_seq += 1
+            cmd.seq = self._goto_seq
         if self.hands_off.is_set():
             self.stats["goto_hands_off"] += 1
-            return
+            return cmd.seq
         with self._goto_lock:
             if self._pending_goto is not None:
                 self.stats["goto_superseded"] += 1
             self._pending_goto = cmd
         self._queue.put(None)  # wake the link thread now
+        return cmd.seq
+
+    def accepted(self, seq: int) -> bool:
+        """Whether the vehicle has accepted target ``seq`` or a later one: it is on its way."""
+        return self._goto_accepted >= seq
 
     def let_go(self) -> None:
         """Stop steering the vehicle (someone else flies it): drop the pending target, stop retrying."""
@@ -471,10 +499,36 @@ class VehicleLink:
                 log.warning("vehicle %d: %s never acknowledged", self.target, cmd.name)
         elif result == mav.MAV_RESULT_ACCEPTED:
             self.stats[f"{cmd.name}_ok"] += 1
+            if cmd.name == "goto":
+                self._goto_accepted = max(self._goto_accepted, cmd.seq)
         else:
             self.stats[f"{cmd.name}_refused"] += 1
         if cmd.done is not None:
             cmd.done.set()
+
+    def _may_go(self, cmd: _Cmd, now: float) -> bool:
+        """Whether a held target may go now; past its wait, it goes over what is still there."""
+        if cmd.after is None:
+            return True
+        try:
+            clear = bool(cmd.after())
+        except Exception:  # a predicate's failure must not stop the link: go over, to be safe
+            log.exception("vehicle %d: the wait of a target failed", self.target)
+            clear = False
+        if cmd.held_since is None:
+            cmd.held_since = now
+            if not clear:
+                self.stats["goto_waited"] += 1
+        if clear:
+            cmd.after = None
+            return True
+        if now - cmd.held_since < cmd.after_s:
+            return False
+        self.stats["goto_over"] += 1
+        p = cmd.params
+        cmd.params = (*p[:6], p[6] + cmd.over_m)
+        cmd.trigger_m, cmd.capture_here, cmd.after = 0.0, False, None
+        return True
 
     def _run(self) -> None:
         last_hb = 0.0
@@ -485,9 +539,12 @@ class VehicleLink:
                 last_hb = now
             with self._goto_lock:
                 cmd, self._pending_goto = self._pending_goto, None
+                held = cmd is not None and not self._may_go(cmd, now)
+                if held:
+                    self._pending_goto, cmd = cmd, None  # still waiting (a newer target replaces it)
             if cmd is None:
                 try:
-                    cmd = self._queue.get(timeout=0.05)
+                    cmd = self._queue.get(timeout=0.005 if held else 0.05)
                 except queue.Empty:
                     try:  # drain what the vehicle streams at us
                         while self._conn.recv_msg() is not None:

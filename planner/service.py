@@ -18,6 +18,7 @@ import resource
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -196,6 +197,7 @@ class PlannerService:
         self.flight_amsl: dict[int, float] = {}  # per vehicle: its home altitude + the mission's height
         self.points: dict[int, tuple[float, float]] = {}  # last target per vehicle (local x, y)
         self._at_centre: dict[int, bool] = {}  # ... and whether it was a cell centre at the mission height
+        self._extra_m: dict[int, float] = {}  # ... and its height above the mission height (m)
         self.home_xy: dict[int, tuple[float, float]] = {}  # per vehicle: where it lands (local x, y)
         self._homecoming: _Homecoming | None = None  # the end of the mission, while the fleet comes home
         self._none_reachable_since: float | None = None
@@ -797,6 +799,10 @@ class PlannerService:
             goes = bool(can_fly[0, m] and d.actions[m] >= 0)
             moves.append(airspace.Move(s, start, (int(d.cells[m, 0]), int(d.cells[m, 1])) if goes else None))
         points = airspace.assign(moves, L, self.mission.uav.speed_mps)
+        extra = {mv.sysid: self._extra_m.get(mv.sysid, airspace.launch_layer(st.uavs[mv.sysid].index)) for mv in moves}
+        waits = airspace.waits_for(moves, points, extra)
+        hold_s = self.mission.slot.flight_s / max(self.opt.speedup, 1e-9)  # one slot's flight, at most
+        issued: dict[int, int] = {}  # each vehicle's target number on its link (filled as they go out)
         for mv in moves:
             p = points.get(mv.sysid)
             if p is None:
@@ -807,10 +813,30 @@ class PlannerService:
             photo = p.centre and p.extra_alt_m == 0
             leg = math.dist(mv.start, (p.x, p.y))
             trigger = max(leg - TRIGGER_MARGIN_M, 0.0) if photo else 0.0
-            self.links[s].goto(float(lat), float(lon), alt + p.extra_alt_m, stamp=stamp, trigger_m=trigger,
-                               capture_here=self._at_centre.get(s, False))  # fmt: skip
+            after = self._on_their_way((p.x, p.y), waits[s], issued) if s in waits else None
+            issued[s] = self.links[s].goto(float(lat), float(lon), alt + p.extra_alt_m, stamp=stamp, trigger_m=trigger,
+                               capture_here=self._at_centre.get(s, False), after=after, after_s=hold_s,
+                               over_m=airspace.LAYER_M)  # fmt: skip
             self.points[s] = (p.x, p.y)
             self._at_centre[s] = photo
+            self._extra_m[s] = p.extra_alt_m
+
+    def _on_their_way(
+        self, point: tuple[float, float], sysids: list[int], issued: dict[int, int]
+    ) -> Callable[[], bool]:
+        """Whether the vehicles ``sysids``, still at ``point``, are all on their way out: each has
+        accepted its target of this slot (``issued``), or its telemetry shows it 20 m away. One
+        whose telemetry stopped may still be there: the wait runs out and the follower goes over
+        it. Polled by the link of the vehicle that flies to ``point``."""
+        floor = airspace.HORIZONTAL_FLOOR_M
+
+        def left(s: int) -> bool:
+            u, seq = self.state.uavs[s], issued.get(s)
+            if not u.reachable:
+                return False
+            return (seq is not None and self.links[s].accepted(seq)) or math.dist((u.x, u.y), point) >= floor
+
+        return lambda: all(left(s) for s in sysids)
 
     def _publish_status(self, slot: int) -> None:
         st = self.state

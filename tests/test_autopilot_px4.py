@@ -303,16 +303,39 @@ def test_a_vehicle_already_returning_lands_first_and_the_other_waits(small, tmp_
     assert [m for m in messages if "landing at home" in m] == ["vehicle 1: landing at home (mission complete)"]
 
 
-def test_queue_slots_and_layers_keep_two_uavs_apart() -> None:
-    """Two UAVs sent to one cell: the first gets the centre, the second a waiting point 42 m
-    away; two UAVs swapping cells pass each other a layer apart."""
-    from planner.airspace import LAYER_M, Move, assign
+def test_a_target_held_for_a_leader_goes_when_it_has_left_or_else_a_layer_up(small) -> None:
+    """A vehicle sent into the spot another one is leaving: its DO_REPOSITION waits on the link
+    until the other is on its way, then goes as planned; if the other never leaves within the
+    wait, it goes anyway one layer higher, with its distance trigger off (no photo from there)."""
+    from planner.airspace import LAYER_M
 
-    same = assign([Move(1, (50.0, 50.0), (1, 1)), Move(2, (250.0, 150.0), (1, 1))], 100.0, 20.0)
-    assert (same[1].x, same[1].y, same[1].centre) == (150.0, 150.0, True)
-    assert not same[2].centre and math.dist((same[2].x, same[2].y), (150.0, 150.0)) > 40
-    swap = assign([Move(1, (150.0, 50.0), (0, 2)), Move(2, (250.0, 50.0), (0, 1))], 100.0, 20.0)
-    assert abs(swap[2].extra_alt_m - swap[1].extra_alt_m) >= LAYER_M
+    uav = SoftwareUav(small, 1, port=26122, client=("127.0.0.1", 26123), speedup=10, strict=True)
+    with uav:
+        link = VehicleLink("udpout:127.0.0.1:26122", 1, speed_mps=small.uav.speed_mps).start()
+        try:
+            _airborne(uav, link, small.uav.altitude_m)
+            assert link.trigger_distance(99.0, once=False) == OK
+            link.camera = "distance"  # as the service sets it up
+            alt = uav.frame.alt0_m + small.uav.altitude_m
+            gone = {"leader": False}
+            lat, lon, _ = uav.grid.cell_center_wgs84(1, 1)
+            seq = link.goto(lat, lon, alt, trigger_m=140.0, after=lambda: gone["leader"], after_s=30.0, over_m=LAYER_M)
+            assert _wait(lambda: link.stats["goto_waited"] == 1, 5.0)
+            time.sleep(0.3)
+            assert link.stats["goto_ok"] == 0 and uav.state().cell == (0, 0)  # still waiting
+            assert not link.accepted(seq)  # what a vehicle following this one would wait on
+            gone["leader"] = True
+            assert _wait(lambda: link.stats["goto_ok"] == 1, 5.0) and link.accepted(seq)
+            assert uav._hold_target is not None and abs(uav._hold_target[2] - small.uav.altitude_m) < 0.5
+            assert uav.trigger_distance_m == 140.0  # its photo, as planned
+            lat, lon, _ = uav.grid.cell_center_wgs84(2, 2)
+            link.goto(lat, lon, alt, trigger_m=99.0, after=lambda: False, after_s=0.3, over_m=LAYER_M)
+            assert _wait(lambda: link.stats["goto_ok"] == 2, 5.0)
+            assert link.stats["goto_over"] == 1 and link.stats["goto_waited"] == 2
+            assert abs(uav._hold_target[2] - (small.uav.altitude_m + LAYER_M)) < 0.5
+            assert uav.trigger_distance_m == 0.0  # the camera is off for that leg
+        finally:
+            link.stop()
 
 
 def test_connection_strings_printed_by_planner_sim_reach_the_vehicle(small) -> None:
