@@ -7,7 +7,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-fast test-loaded chaos chaos-loaded lint bench clean
+.PHONY: install demo test test-serial test-loaded chaos chaos-loaded lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -26,18 +26,15 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/planner demo --mission missions/paper-default.toml --out runs/demo
 
-test: $(STAMP)
-	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
-	$(BIN)/pytest -q
-
-# The same suite on two workers (pytest-xdist), about 10.5 instead of 18 minutes here: the
+# Lint, then the suite on two workers (pytest-xdist), about 11 instead of 18 minutes here: the
 # modules that share loopback ports stay together on one worker, in order, and so does each
-# module on ports of its own (tests/conftest.py: worker_scope). Not yet CI's command: the
-# other worker's load makes a lossy-link separation test fail about one run in three
-# (docs/BENCHMARKS.md, "The suite on two workers").
-test-fast: lint
+# module on ports of its own (tests/conftest.py: worker_scope). `make test-serial` runs it on
+# one (docs/BENCHMARKS.md, "The suite on two workers").
+test: lint
 	$(BIN)/pytest -q -n 2
+
+test-serial: lint
+	$(BIN)/pytest -q
 
 # The fault suite alone (issue 12): forged status, frozen and dead simulator, floods, auth, soak.
 CHAOS_TESTS = tests/test_chaos.py tests/test_chaos_cli.py tests/test_vehicle_protocol.py
@@ -46,16 +43,19 @@ chaos: $(STAMP)
 
 # The suite on a busy machine: two busy-loop processes beside it for the whole run, LOADED_RUNS
 # times in a row (3 for the issue's bar); the loops are stopped however the run ends.
-# LOADED_TESTS picks the tests (default: all); `make chaos-loaded` is the fault suite so (CI).
+# LOADED_TESTS picks the tests (default: all), LOADED_WORKERS the pytest-xdist workers (2, as
+# `make test`; 0: none); `make chaos-loaded` is the fault suite so, on one process (CI).
 LOADED_RUNS ?= 1
 LOADED_TESTS ?=
+LOADED_WORKERS ?= 2
 test-loaded: $(STAMP)
 	@$(PY) -c 'while True: pass' & a=$$!; $(PY) -c 'while True: pass' & b=$$!; \
 	trap "kill $$a $$b 2>/dev/null" EXIT INT TERM; \
-	for i in $$(seq $(LOADED_RUNS)); do echo "loaded run $$i/$(LOADED_RUNS)"; $(BIN)/pytest -q $(LOADED_TESTS) || exit 1; done
+	for i in $$(seq $(LOADED_RUNS)); do echo "loaded run $$i/$(LOADED_RUNS)"; \
+	  $(BIN)/pytest -q -n $(LOADED_WORKERS) $(LOADED_TESTS) || exit 1; done
 
 chaos-loaded:
-	$(MAKE) test-loaded LOADED_TESTS="$(CHAOS_TESTS)"
+	$(MAKE) test-loaded LOADED_TESTS="$(CHAOS_TESTS)" LOADED_WORKERS=0
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

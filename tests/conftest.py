@@ -117,7 +117,7 @@ def wait_for_slot(db, slot: int, timeout: float = 60.0) -> bool:
     return False
 
 
-#: Modules that may run beside the others (``make test-fast``: ``pytest -n 2``, pytest-xdist):
+#: Modules that may run beside the others (``make test``: ``pytest -n 2``, pytest-xdist):
 #: those that open no socket and start no simulator (test by test), and those whose loopback
 #: ports meet no other module's (module by module). Measured, not guessed: every bind, connect
 #: and sendto of the tests and of the processes they start (a ``sitecustomize`` wrapping

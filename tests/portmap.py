@@ -1,4 +1,4 @@
-"""Which test modules share loopback ports: the map behind ``make test-fast``'s two workers.
+"""Which test modules share loopback ports: the map behind ``make test``'s two workers.
 
 Run as a script (about 15 minutes: the loopback modules one after another)::
 
