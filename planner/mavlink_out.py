@@ -330,10 +330,9 @@ class VehicleLink:
         with self._goto_lock:
             self._goto_seq += 1
             cmd.seq = self._goto_seq
-        if self.hands_off.is_set():
-            self.stats["goto_hands_off"] += 1
-            return cmd.seq
-        with self._goto_lock:
+            if self.hands_off.is_set():
+                self.stats["goto_hands_off"] += 1
+                return cmd.seq
             if self._pending_goto is not None:
                 self.stats["goto_superseded"] += 1
             self._pending_goto = cmd

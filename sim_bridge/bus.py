@@ -24,6 +24,7 @@ service (the planner imports it, and nothing else of ``sim_bridge`` but the worl
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import threading
@@ -122,11 +123,17 @@ class Keys:
         read off the formats above, or None for any other key (a plan, another mission's)."""
         if key == self.status:
             return "status"
-        for kind, pattern in (("telemetry", self.telemetry()), ("capture", self.capture()), ("gu", self.gu_report())):
-            head, tail = pattern.split("*")
+        for kind, head, tail in self._input_patterns:
             if key.startswith(head) and key.endswith(tail) and "/" not in key[len(head) : len(key) - len(tail)]:
                 return kind
         return None
+
+    @functools.cached_property
+    def _input_patterns(self) -> tuple[tuple[str, str, str], ...]:
+        """(kind, text before the id, text after it) of each per-id input key, built once: the
+        intake asks for every message it receives."""
+        keys = (("telemetry", self.telemetry()), ("capture", self.capture()), ("gu", self.gu_report()))
+        return tuple((kind, *pattern.split("*")) for kind, pattern in keys)
 
     @staticmethod
     def last_id(key: str, index: int) -> int | None:

@@ -15,11 +15,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.airspace import CLIMB_MPS, HORIZONTAL_FLOOR_M, LAYER_M, Move, Point, assign, waits_for
+from planner.airspace import CLIMB_MPS, LAYER_M, Move, Point, assign, waits_for
+from sim_bridge.simulator import SEPARATION_HORIZONTAL_M, SEPARATION_VERTICAL_M
 from sim_bridge.world import MOVES, decide_sequential
 
 CELL_M, SPEED = 100.0, 20.0
-VERTICAL_FLOOR_M = 5.0
 
 
 def centre(cell: tuple[int, int]) -> tuple[float, float]:
@@ -44,13 +44,14 @@ def breaches(
 ) -> list[tuple[int, int, float]]:
     """Pairs that come closer than the floor while every UAV flies its leg, the one ``late``
     starting a whole leg late (it is still where it was while the others fly), and with it
-    every UAV the service holds for it (``waits_for``). ``start_m``: heights above the mission
-    height now (default: all at it)."""
+    every UAV the service holds for it (``waits_for``), and those held for these in turn.
+    ``start_m``: heights above the mission height now (default: all at it)."""
     start_m = start_m or {}
     t = np.linspace(0.0, 2 * CELL_M / SPEED, 801)
     held = {late} if late is not None else set()
-    if late is not None:
-        held |= {b for b, leaders in waits_for(moves, points, start_m).items() if late in leaders}
+    waits = waits_for(moves, points, start_m)
+    while grown := {b for b, leaders in waits.items() if b not in held and held & set(leaders)}:
+        held |= grown  # a held UAV has not accepted its target either: its followers wait too
     paths = {}
     for m in moves:
         p = points.get(m.sysid)
@@ -64,7 +65,7 @@ def breaches(
         for b in ids[i + 1 :]:
             h = np.linalg.norm(paths[a][0] - paths[b][0], axis=1)
             v = np.abs(paths[a][1] - paths[b][1])
-            bad = (h < HORIZONTAL_FLOOR_M - 1e-6) & (v < VERTICAL_FLOOR_M)
+            bad = (h < SEPARATION_HORIZONTAL_M - 1e-6) & (v < SEPARATION_VERTICAL_M)  # the simulator's floor
             if bad.any():
                 out.append((a, b, float(h[bad].min())))
     return out
@@ -94,7 +95,17 @@ def test_a_uav_following_another_into_its_cell_waits_for_it_to_leave() -> None:
     # without the wait, the late leader is still on the centre when UAV 2 arrives
     t = np.linspace(0.0, 10.0, 101)
     gap = np.linalg.norm(track(moves[1].start, (points[2].x, points[2].y), t) - np.array(centre((1, 1))), axis=1)
-    assert gap.min() < HORIZONTAL_FLOOR_M
+    assert gap.min() < SEPARATION_HORIZONTAL_M
+
+
+def test_a_column_of_followers_waits_for_its_head() -> None:
+    """Three UAVs in a column, each flying into the cell the one ahead leaves: the second waits
+    for the first, the third for the second, so a late first command holds the whole column
+    (hypothesis found a fleet where a model holding only direct followers met 0 m apart)."""
+    moves = [Move(1, centre((2, 3)), (3, 3)), Move(2, centre((1, 3)), (2, 3)), Move(3, centre((1, 2)), (1, 3))]
+    points = assign(moves, CELL_M, SPEED)
+    assert waits_for(moves, points, {}) == {2: [1], 3: [2]}
+    assert all(breaches(moves, points, late) == [] for late in (None, 1, 2, 3))
 
 
 def test_a_uav_a_layer_away_does_not_wait() -> None:
