@@ -27,7 +27,7 @@ from sim_bridge.zenoh_auth import DEFAULT_MAX_RATE_HZ
 
 #: Commands whose runs go to a process pool (policies.sweep.execute): Ctrl-C and SIGTERM end
 #: them, workers included, and leave at once.
-POOL_COMMANDS = ("train", "compare", "sweep")
+POOL_COMMANDS = ("train", "improve", "compare", "sweep")
 #: Settings of `planner train` that have options of their own (not `--set`).
 TRAIN_OPTIONS = ("episodes", "eval_every", "eval_episodes", "train_until", "teacher")
 
@@ -309,6 +309,34 @@ def _cmd_train(args: argparse.Namespace) -> int:
     print(f"  checkpoints policy.pt / best.pt (+ .npz, .json), episodes.csv, TensorBoard tb/: {where}")
     if run["best"]:
         print(f"  best greedy evaluation at episode {run['best_episode']}: {out / 'best.pt'} (the one to fly)")
+    return 0
+
+
+def _cmd_improve(args: argparse.Namespace) -> int:
+    from policies import checkpoint
+    from policies.improve import ImproveConfig, improve
+
+    mission = load_mission(args.mission)
+    policy = Path(args.policy) if args.policy else checkpoint.shipped(mission)
+    if not checkpoint.paths(policy)[0].exists():
+        raise CliError(f"--policy {policy}: no such checkpoint (train one with planner train)")
+    checkpoint.load_policy(policy, mission)  # refuse a checkpoint of another mission before any rollout
+    try:
+        cfg = ImproveConfig(rounds=args.rounds, episodes=args.episodes, seed=args.seed, steps=args.steps,
+                            val_episodes=args.val_episodes)  # fmt: skip
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    s = improve(mission, policy, Path(args.out), cfg, jobs=args.jobs, progress=sys.stderr.isatty() or args.progress)
+    if args.json:
+        print(json.dumps(s, default=float))
+        return 0
+    print(f"improved {policy} on {mission.mission.name}: validation T ({cfg.val_episodes} episodes of seed "
+          f"{cfg.val_seed}) {s['start_T']:.2f} -> {s['best_T']:.2f} in {s['wall_s']:.0f} s")  # fmt: skip
+    for r in s["rounds"]:
+        print(f"  round {r['round']}: {r['rows']} rows, validation T {r['validation_T']:.2f} "
+              f"({'kept' if r['kept'] else 'no gain: stopped'}), rollouts {r['rollout_s']:.0f} s, "
+              f"fit {r['fit_s']:.0f} s")  # fmt: skip
+    print(f"  the policy to fly: {s['best']} (validations in {Path(args.out) / 'improve.csv'}, TensorBoard tb/)")
     return 0
 
 
@@ -981,6 +1009,21 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
     _add(tr, "--json")
     tr.set_defaults(func=_cmd_train)
+
+    im = command("improve", "improve a trained policy by rollout policy iteration (policies/improve.py)")
+    _add(im, "--mission", required=True)
+    im.add_argument("--policy", metavar="FILE", help="checkpoint to improve (default: the mission's shipped policy)")
+    _add(im, "--out", required=True, help="output folder: round<r>.pt, best.pt, improve.csv, TensorBoard tb/")
+    im.add_argument("--rounds", type=_positive_int, default=2, help="rounds of rollouts and fitting")
+    _add(im, "--episodes", default=600, help="rollout episodes per round")
+    im.add_argument("--steps", type=_positive_int, default=6000, help="fitting updates per round")
+    im.add_argument("--val-episodes", type=_positive_int, default=300,
+                    help="validation episodes (seed 7777) that choose among the fitted policies")  # fmt: skip
+    _add(im, "--seed")
+    im.add_argument("--jobs", type=_positive_int, default=2, help="processes for the rollouts")
+    im.add_argument("--progress", action="store_true", help="show progress bars even when not on a terminal")
+    _add(im, "--json")
+    im.set_defaults(func=_cmd_improve)
 
     cp = command("compare", "train every method on several seeds and compare (the paper's Fig. 2)")
     _add(cp, "--mission", required=True)
