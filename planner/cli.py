@@ -336,7 +336,7 @@ def _cmd_improve(args: argparse.Namespace) -> int:
         print(f"  round {r['round']}: {r['rows']} rows, validation T {r['validation_T']:.2f} "
               f"({'kept' if r['kept'] else 'no gain: stopped'}), rollouts {r['rollout_s']:.0f} s, "
               f"fit {r['fit_s']:.0f} s")  # fmt: skip
-    print(f"  the policy to fly: {s['best']} (validations in {Path(args.out) / 'improve.csv'}, TensorBoard tb/)")
+    print(f"  the policy to fly: {s['best']} (validations: improve.csv, improve.png, TensorBoard tb/ in {args.out})")
     return 0
 
 

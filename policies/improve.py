@@ -257,7 +257,7 @@ def improve(
 ) -> dict[str, Any]:  # fmt: skip
     """Rounds of rollouts and fits from checkpoint ``policy``; writes ``out/round<r>.pt`` for
     every round that improved, ``out/best.pt`` (the best policy, the starting one if no round
-    improved), ``out/improve.csv`` (the validations) and TensorBoard scalars in ``out/tb``.
+    improved), ``out/improve.csv`` and ``out/improve.png`` (the validations) and TensorBoard scalars in ``out/tb``.
     Returns the summary also written to ``out/improve.json``."""
     import torch
 
@@ -315,7 +315,33 @@ def improve(
                                                           "improve_validation_T": best_T})  # fmt: skip
     summary.update(best=str(path), best_T=best_T, wall_s=time.perf_counter() - t0)
     (out / "improve.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    plot(summary, out / "improve.png", {"start": start})
     return summary
+
+
+def plot(summary: dict[str, Any], path: str | Path, lines: dict[str, float] | None = None) -> None:
+    """Validation T over the fitting updates of every round (``improve.json``'s summary), with
+    horizontal ``lines`` (name -> T: reference planners, the look-ahead, the optimum)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    steps = max((h["step"] for r in summary["rounds"] for h in r["history"]), default=1) or 1
+    for r in summary["rounds"]:
+        h = r["history"]
+        x = [r["round"] + s["step"] / steps for s in h]
+        ax.plot(x, [s["T"] for s in h], "o-", color="C0", label="validation T" if r["round"] == 0 else None)
+    for k, (name, t) in enumerate((lines or {}).items()):
+        ax.axhline(t, color=f"C{k + 1}", ls=":", lw=1.2, label=f"{name}: {t:.2f}")
+    ax.set_xlabel("round (fitting updates within a round)")
+    ax.set_ylabel(f"mean T, {summary['config']['val_episodes']} validation episodes (slots)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _meta(info: dict[str, Any]) -> dict[str, Any]:

@@ -95,6 +95,7 @@ def test_improve_keeps_only_what_validates_better(small, tmp_path):
     logged = (tmp_path / "improve.csv").read_text().splitlines()
     assert logged[0] == "round,step,validation_T,hinge" and len(logged) == 2 + 2  # start + two validations
     assert json.loads((tmp_path / "improve.json").read_text())["best_T"] == pytest.approx(s["best_T"])
+    assert (tmp_path / "improve.png").stat().st_size > 0
 
 
 @pytest.mark.parametrize(

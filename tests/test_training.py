@@ -194,6 +194,18 @@ def test_shipped_policy_beats_every_reference_planner(name: str) -> None:
         assert learned < other, f"{ref}: {other:.2f} slots against the learned {learned:.2f}"
 
 
+def test_shipped_paper_default_policy_is_within_half_a_slot_of_the_coverage_optimum() -> None:
+    """On the paper's mission the shipped policy (trained, then improved by rollout policy
+    iteration: planner improve) finishes in at most 16.5 slots on average, half a slot above
+    the exact coverage optimum of 16 (planner optimum), on episodes it never saw."""
+    mission = variant("paper-default")
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(mission), mission)
+    r = run_episodes(mission, LearnedPlanner(agent, mission), 100, seed=4242)
+    assert (r.completion_slot > 0).all() and r.collisions.sum() == 0
+    assert r.completion_slot.min() >= 16  # no planner can beat the optimum: a check of the check
+    assert r.completion_slot.mean() <= 16.5
+
+
 def test_set_reaches_the_run_and_refuses_what_it_cannot_set(tmp_path) -> None:
     """`planner train --set KEY=VALUE` changes that setting of the run (its policy file says so);
     an unknown key, a value of the wrong type, or a key another option owns is one line, exit 2."""
