@@ -36,6 +36,7 @@ what this adds to the paper, docs/RESULTS.md what it buys.
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
@@ -48,11 +49,9 @@ import numpy as np
 
 from policies.lookahead import LookaheadPlanner, base_from
 from policies.observation import local_states
+from policies.sweep import VALIDATION_SEED
 from sim_bridge.mission import Mission
 from sim_bridge.world import World
-
-#: The validation episodes of ``planner train --seeds`` (policies/sweep.py): never a training or test seed.
-VALIDATION_SEED = 7777
 
 
 @dataclass
@@ -104,18 +103,6 @@ def rollout_costs(
     live episodes and UAVs with at least two legal moves.
     """
     planner = LookaheadPlanner(mission, base=base_from(mission, policy), samples=samples, margin=margin, seed=seed)
-    seen: dict[str, np.ndarray] = {}
-    candidates, scores = planner.candidates, planner.scores
-
-    def keep_candidates(base_acts: np.ndarray) -> np.ndarray:
-        seen["base"] = base_acts.copy()
-        return candidates(base_acts)
-
-    def keep_scores(view: Any, cand: np.ndarray) -> np.ndarray:
-        seen["scores"] = sc = scores(view, cand)
-        return sc
-
-    planner.candidates, planner.scores = keep_candidates, keep_scores  # type: ignore[method-assign]
     world = World(mission, episodes, seed=seed, stop_at_completion=True)
     planner.reset(world)
     rows: dict[str, list[np.ndarray]] = {k: [] for k in FIELDS}
@@ -124,7 +111,7 @@ def rollout_costs(
         x = local_states(world.state, mission).astype(np.float32)
         live = ~world.done
         acts = planner.act(world)
-        base, sc = seen["base"], seen["scores"]
+        base, sc = planner.base_acts, planner.candidate_scores
         mask = _offered(world, base)  # (B, M, 4): what each UAV was offered under the policy's move
         B = base.shape[0]
         cost = np.empty((B, M, 4))
@@ -178,10 +165,10 @@ def collect(mission: Mission, policy: str | Path, cfg: ImproveConfig, round_: in
 
 # --------------------------------------------------------------------------- 2. cost-sensitive fit
 def fit(agent: Any, data: dict[str, np.ndarray], cfg: ImproveConfig, validate: Any, log: Any = None,
-        progress: bool = False) -> tuple[float, dict[str, Any], list[dict[str, float]]]:  # fmt: skip
+        progress: bool = False) -> tuple[float, list[dict[str, float]]]:  # fmt: skip
     """Fine-tune ``agent.q`` on ``data`` (module docstring, step 2); every ``eval_every`` updates
-    ``validate(agent) -> mean T``. Leaves the agent at its best validated state and returns
-    (its validation T, that state dict, the history of validations)."""
+    ``validate(agent) -> mean T``. Leaves the agent at its best validated state (the starting one
+    if no validation beat it) and returns (its validation T, the history of validations)."""
     import torch
     from tqdm import trange
 
@@ -192,34 +179,30 @@ def fit(agent: Any, data: dict[str, np.ndarray], cfg: ImproveConfig, validate: A
     cost = torch.as_tensor(np.where(data["mask"], data["cost"], np.inf))
     best_move = cost.argmin(-1)
     gap = torch.where(mask, cost - cost.min(-1, keepdim=True).values, torch.zeros(()))
-    need = cfg.cost_per_slot * gap.clamp(max=cfg.cost_cap_slots) * (gap > cfg.min_gap_slots)
-    counted = mask & (gap > cfg.min_gap_slots)
+    need = cfg.cost_per_slot * gap.clamp(max=cfg.cost_cap_slots)
+    counted = mask & (gap > cfg.min_gap_slots)  # legal moves dearer than the search's noise
     per_uav = [np.nonzero(data["uav"] == m)[0] for m in range(M)]
     if any(len(i) == 0 for i in per_uav):
         raise ValueError("every UAV needs rows to fit on: fly more rollout episodes")
     share = agent.cfg.share_parameters
+    q_start = copy.deepcopy(agent.q).requires_grad_(False)  # the Q before the fit, for the anchor
 
-    def q_of(xs: torch.Tensor) -> torch.Tensor:
+    def q_of(net: torch.nn.Module, xs: torch.Tensor) -> torch.Tensor:
         """(M, n, D) rows of each UAV -> (M, n, 2, 4): UAV m's module on UAV m's rows."""
-        return agent.q(xs.reshape(1, -1, xs.shape[-1])).reshape(M, -1, 2, 4) if share else agent.q(xs)
+        return net(xs.reshape(1, -1, xs.shape[-1])).reshape(M, -1, 2, 4) if share else net(xs)
 
-    with torch.no_grad():  # the Q-values before the fit, for the anchor
-        q0 = torch.empty(len(x), 2, 4)
-        for m, i in enumerate(per_uav):
-            ens = torch.zeros(M, len(i), x.shape[1])
-            ens[m] = x[i]
-            q0[i] = q_of(ens)[m]
     opt = torch.optim.Adam(agent.q.parameters(), lr=cfg.lr)
     history = [{"step": 0, "T": validate(agent)}]
     best = (history[0]["T"], {k: v.clone() for k, v in agent.state_dict().items()})
     agent.train()
     for step in trange(1, cfg.steps + 1, desc="fit", disable=not progress):
         idx = torch.as_tensor(np.stack([rng.choice(i, cfg.batch_size) for i in per_uav]))  # (M, n)
-        q = q_of(x[idx])
+        xb = x[idx]
+        q = q_of(agent.q, xb)
         s = torch.einsum("mnh,mnha->mna", w[idx], q)
         lead = s.gather(2, best_move[idx][..., None])
         hinge = (torch.relu(s - lead + need[idx]) * counted[idx]).sum(-1).mean()
-        loss = hinge + cfg.anchor * ((q - q0[idx]) ** 2).mean()
+        loss = hinge + cfg.anchor * ((q - q_of(q_start, xb)) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -234,7 +217,7 @@ def fit(agent: Any, data: dict[str, np.ndarray], cfg: ImproveConfig, validate: A
                 best = (t, {k: v.clone() for k, v in agent.state_dict().items()})
     agent.eval()
     agent.load_state_dict(best[1])
-    return best[0], best[1], history
+    return best[0], history
 
 
 # --------------------------------------------------------------------------- 3. the iteration
@@ -273,13 +256,9 @@ def improve(
     start = validate(agent)
     summary: dict[str, Any] = {"start": str(policy), "start_T": start, "config": dataclasses.asdict(cfg), "rounds": []}
     best_T, current = start, str(policy)
-    writer = None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
+    from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(out / "tb"))
-    except ImportError:  # tensorboard is a dev extra; the CSV has the same numbers
-        pass
+    writer = SummaryWriter(str(out / "tb"))
     with open(out / "improve.csv", "w", newline="") as fh:
         table = csv.writer(fh)
         table.writerow(["round", "step", "validation_T", "hinge"])
@@ -292,11 +271,10 @@ def improve(
             def log(step: int, t: float, hinge: float, r: int = r) -> None:
                 table.writerow([r, step, t, hinge])
                 fh.flush()
-                if writer is not None:
-                    writer.add_scalar("improve/validation_T", t, r * cfg.steps + step)
-                    writer.add_scalar("improve/hinge", hinge, r * cfg.steps + step)
+                writer.add_scalar("improve/validation_T", t, r * cfg.steps + step)
+                writer.add_scalar("improve/hinge", hinge, r * cfg.steps + step)
 
-            t_fit, _, history = fit(agent, data, cfg, validate, log=log, progress=progress)
+            t_fit, history = fit(agent, data, cfg, validate, log=log, progress=progress)
             row = {"round": r, "rows": len(data["uav"]), "validation_T": t_fit, "history": history,
                    "rollout_s": rollout_s, "fit_s": time.perf_counter() - t_r - rollout_s}  # fmt: skip
             summary["rounds"].append(row)
@@ -308,8 +286,7 @@ def improve(
             extra = {"improved_from": str(policy), "improve": {"round": r, "validation_T": t_fit,
                                                                "validation_seed": cfg.val_seed}}  # fmt: skip
             current = str(checkpoint.save(out / f"round{r}.pt", agent, mission, extra))
-    if writer is not None:
-        writer.close()
+    writer.close()
     best = checkpoint.load(current, mission)[0]
     path = checkpoint.save(out / "best.pt", best, mission, {**_meta(info), "improved_from": str(policy),
                                                           "improve_validation_T": best_T})  # fmt: skip

@@ -150,6 +150,8 @@ class LookaheadPlanner(Planner):
         self.weights = self.base.weights
         cand = self.candidates(base_acts)
         sc = self.scores(view, cand)
+        # what this slot's choice was made from (policies/improve.py learns from the scores)
+        self.base_acts, self.candidate_scores = base_acts, sc
         best = sc.argmin(axis=1)
         take = sc[np.arange(view.B), best] < sc[:, 0] - self.margin
         chosen = np.where(take[:, None], cand[np.arange(view.B), best], base_acts)

@@ -131,7 +131,7 @@ NO_SOCKETS = frozenset(
     [
         *("bound_validity", "compare", "decide", "env", "fast_decide", "fast_world", "geo", "gu_sim", "hdwdrl"),
         *("lookahead", "mission", "mobility", "observation", "optimum", "physics", "policy", "properties"),
-        *("reference", "scenarios", "teacher", "torchrl_example", "training", "world", "cli", "airspace"),
+        *("reference", "scenarios", "teacher", "torchrl_example", "training", "world", "cli", "airspace", "improve"),
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not

@@ -13,6 +13,7 @@ import pytest
 from planner.cli import main
 from policies import checkpoint
 from policies.improve import ImproveConfig, fit, improve, rollout_costs, validation_T
+from policies.lookahead import DEFICIT_PENALTY
 from sim_bridge.mission import load_mission
 
 MISSION = "missions/small.toml"
@@ -39,7 +40,9 @@ def test_every_row_prices_the_moves_a_uav_was_offered(small, rows):
     assert (rows["mask"].sum(-1) >= 2).all()
     legal = rows["cost"][rows["mask"]]
     assert np.isfinite(legal).all()
-    assert legal.min() >= 1 and legal.max() <= small.slots_per_budget + 1 + 10 * 2
+    # a future that never completes scores the end of its horizon (at most two budgets from the
+    # start) plus the penalty of both thresholds' deficits (each at most 1)
+    assert legal.min() >= 1 and legal.max() <= 2 * small.slots_per_budget + 1 + 2 * DEFICIT_PENALTY
     assert set(np.unique(rows["uav"])) <= set(range(small.uav.count))
 
 
@@ -77,7 +80,7 @@ def test_the_fit_teaches_the_cheapest_move(small, rows):
     before = agreement()
     cfg = ImproveConfig(steps=400, eval_every=400, lr=1e-3, anchor=0.0, batch_size=64)
     calls = []
-    t, _, history = fit(agent, data, cfg, validate=lambda a: calls.append(1) or -len(calls))
+    t, history = fit(agent, data, cfg, validate=lambda a: calls.append(1) or -len(calls))
     assert before < 0.7
     assert agreement() > 0.9
     assert [h["step"] for h in history] == [0, 400] and t == -2  # validated before and after, kept the better
