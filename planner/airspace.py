@@ -36,13 +36,23 @@ CLIMB_MPS = 3.0
 STAGGER_ALT_M = 10.0
 
 
+#: Vertical rates assumed when two legs cross (m/s): faster than PX4's and ArduCopter's defaults
+#: (1-1.5 down, 3 up), so that the vertical gap is never overestimated.
+DESCENT_CHECK_MPS = 2.0
+CLIMB_CHECK_MPS = 3.5
+#: Two aircraft count as vertically apart when this much apart (the 5 m floor, with a margin).
+VERTICAL_CLEAR_M = 5.5
+
+
 @dataclass(frozen=True)
 class Move:
-    """One UAV's slot: where it is (local x, y) and the cell it goes to (None: it stays)."""
+    """One UAV's slot: where it is (local x, y; ``start_alt_m`` above the mission height) and the
+    cell it goes to (None: it stays)."""
 
     sysid: int
     start: tuple[float, float]
     target: tuple[int, int] | None
+    start_alt_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -90,6 +100,38 @@ def _first_close(a0, a1, b0, b1, speed: float, floor: float = HORIZONTAL_FLOOR_M
     return None
 
 
+def _height(z0: float, z1: float, t: float) -> float:
+    """Height above the mission height at ``t`` s into a leg from z0 to z1: the climb at its
+    fastest (:data:`CLIMB_CHECK_MPS`), the descent at its fastest (:data:`DESCENT_CHECK_MPS`)."""
+    rate = CLIMB_CHECK_MPS if z1 > z0 else DESCENT_CHECK_MPS
+    return z1 if abs(z1 - z0) <= rate * t else z0 + math.copysign(rate * t, z1 - z0)
+
+
+def _legs_meet(a0, a1, za, b0, b1, zb, speed: float, floor: float = HORIZONTAL_FLOOR_M) -> bool:
+    """Whether two legs that start together come closer than ``floor`` horizontally while less
+    than :data:`VERTICAL_CLEAR_M` apart vertically (``za``, ``zb``: (start, end) heights above the
+    mission height; the vertical motion is bounded by the check rates, the worst case for the gap
+    when one climbs and the other descends towards it). Checked on the horizontal window given
+    by :func:`_first_close` and sampled every 20 ms of flight, which at 20 m/s is 0.4 m."""
+    t_in = _first_close(a0, a1, b0, b1, speed, floor)
+    if t_in is None:
+        return False
+    ta, tb = math.dist(a0, a1) / speed, math.dist(b0, b1) / speed
+    end = max(ta, tb, abs(za[1] - za[0]) / DESCENT_CHECK_MPS, abs(zb[1] - zb[0]) / DESCENT_CHECK_MPS) + 0.02
+
+    def at(p0, p1, t_leg, t):
+        f = 1.0 if t_leg == 0 or t >= t_leg else t / t_leg
+        return p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1])
+
+    t = t_in
+    while t <= end:
+        pa, pb = at(a0, a1, ta, t), at(b0, b1, tb, t)
+        if math.dist(pa, pb) < floor and abs(_height(*za, t) - _height(*zb, t)) < VERTICAL_CLEAR_M:
+            return True
+        t += 0.02
+    return False
+
+
 def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Point]:
     """Points for every UAV that moves (those that stay keep theirs and block them).
 
@@ -128,6 +170,7 @@ def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Poin
             x, y = slot_point(m.target, 0)
             out[m.sysid] = Point(x, y, LAYER_M * stacked[m.target], centre=False)
     starts = {m.sysid: m.start for m in moves}
+    heights = {m.sysid: m.start_alt_m for m in moves}
     order = [m.sysid for m in moves]
     targets = {m.sysid: m.target for m in moves}
 
@@ -138,12 +181,10 @@ def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Poin
         """Earlier legs that ``b``'s leg to ``pb`` passes too close, vertically unseparated."""
         found = []
         for a in order[: order.index(b)]:
-            pa = out.get(a, Point(*starts[a]))
-            if abs(pb.extra_alt_m - pa.extra_alt_m) >= LAYER_M:
-                continue
-            t = _first_close(starts[a], end(a), starts[b], (pb.x, pb.y), speed_mps)
-            if t is not None:
-                found.append((a, t))
+            pa = out.get(a, Point(*starts[a], heights[a]))
+            za, zb = (heights[a], pa.extra_alt_m), (heights[b], pb.extra_alt_m)
+            if _legs_meet(starts[a], end(a), za, starts[b], (pb.x, pb.y), zb, speed_mps):
+                found.append((a, _first_close(starts[a], end(a), starts[b], (pb.x, pb.y), speed_mps)))
         return found
 
     for b in order:
@@ -169,12 +210,19 @@ def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Poin
             continue
         if min(t for _, t in found) >= LAYER_M / CLIMB_MPS:
             while found := conflicts(b, pb):
-                pb = Point(pb.x, pb.y, max(out.get(a, Point(0, 0)).extra_alt_m for a, _ in found) + LAYER_M, pb.centre)
+                pb = Point(
+                    pb.x,
+                    pb.y,
+                    max(out[a].extra_alt_m if a in out else heights[a] for a, _ in found) + LAYER_M,
+                    pb.centre,
+                )
             out[b] = pb
-        elif not conflicts(b, Point(*starts[b], pb.extra_alt_m)):
+        elif not conflicts(b, Point(*starts[b], heights[b])):
             del out[b]  # ... else it holds where it is for this slot (no target sent)
         else:  # nothing clears it: the highest layer of the two, the best there is
-            out[b] = Point(pb.x, pb.y, max(out.get(a, Point(0, 0)).extra_alt_m for a, _ in found) + LAYER_M, pb.centre)
+            out[b] = Point(
+                pb.x, pb.y, max(out[a].extra_alt_m if a in out else heights[a] for a, _ in found) + LAYER_M, pb.centre
+            )
     return out
 
 

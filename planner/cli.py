@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import re
@@ -441,10 +442,49 @@ def _cmd_optimum(args: argparse.Namespace) -> int:
     return 0 if res.replay is not None and res.replay["ok"] else 1
 
 
+def _bench_fidelity(args: argparse.Namespace, mission) -> int:
+    from planner.fidelity import as_json, fidelity, summarise
+    from policies.planning import PlannerError, make_planner
+
+    try:
+        make_planner(mission, args.method, args.policy, seed=args.seed)  # refused here, in one line
+    except PlannerError as exc:
+        raise CliError(str(exc)) from None
+    quiet = args.json
+
+    def line(r) -> None:
+        if not quiet:
+            print(f"seed {r.seed:5d}: model T {r.model_T:3d}  served T {r.served_T:3d}  true C(T) "
+                  f"{r.true_coverage:.3f} R(T) {r.true_communication:.3f}  late legs {r.late_legs}  missed photos "
+                  f"{r.missed_photos}  {'identical' if r.identical else f'{r.slots_differing} slots differ'}",
+                  flush=True)  # fmt: skip
+
+    logging.getLogger("planner").setLevel(logging.ERROR)  # the demo's slot lines would drown the table
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    try:
+        rows = fidelity(mission, str(args.mission), seeds, args.method, args.policy, args.speedup, args.lockstep,
+                        args.base_port, f"tcp/127.0.0.1:{args.base_port - 130}", progress=line)  # fmt: skip
+    except RuntimeError as exc:
+        raise CliError(str(exc)) from None
+    if args.json:
+        print(json.dumps(as_json(rows, mission)))
+        return 0
+    s = summarise(rows, mission)
+    mode = "lockstep" if args.lockstep else "free-running"
+    print(f"{mission.mission.name}, {args.method or args.policy or 'hdwdrl'}, {mode} at {args.speedup:g}x: "
+          f"{s['identical']} of {s['seeds']} identical to the model; mean |served T - model T| "
+          f"{s['mean_abs_T_gap']:.2f} slots (served {s['served_T_mean']:.2f}, model {s['model_T_mean']:.2f}); "
+          f"truth met in every run: {s['truth_met_every_run']}; late legs {s['late_legs']}, missed photos "
+          f"{s['missed_photos']}")  # fmt: skip
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from planner.bench import bench_env, bench_sim, bench_upload
 
     mission = load_mission(args.mission)
+    if args.what == "fidelity":
+        return _bench_fidelity(args, mission)
     if args.what == "sim":
         rows = bench_sim(mission, speedups=tuple(args.speedups), seconds=args.seconds)
         if args.json:
@@ -577,6 +617,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         autopilot=args.autopilot,
         prefix=args.key_prefix,
         signing_key=_signing_key(args),
+        lockstep=args.lockstep,
     )
     try:
         world.start()
@@ -599,6 +640,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         world.stop()
     print(world.separation.text(), flush=True)
     print(world.landing_text(), flush=True)
+    print(world.fidelity_text(), flush=True)
     print("simulator stopped", flush=True)
     return 130 if stop.is_set() else 0
 
@@ -725,7 +767,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     endpoints = _zenoh_endpoints(args)
     opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout,
                           tlog_dir=str(db.parent), tlog_append=args.resume, signing_key=_signing_key(args),
-                          fallback=None if args.fallback == "none" else args.fallback,
+                          fallback=None if args.fallback == "none" else args.fallback, lockstep=args.lockstep,
                           zenoh_endpoints=", ".join(endpoints) or str(args.zenoh_config))  # fmt: skip
     try:
         view = _live_view(args)  # a taken web port: refused before anything connects
@@ -777,7 +819,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
                                 stop, autopilot=args.autopilot, key_prefix=args.key_prefix,
                                 signing=_signing(args), web=view, auth_dir=out / "zenoh-auth",
-                                fallback=None if args.fallback == "none" else args.fallback)  # fmt: skip
+                                fallback=None if args.fallback == "none" else args.fallback,
+                                lockstep=not args.free_running)  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
         raise CliError(str(exc)) from None
     finally:
@@ -1065,6 +1108,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add(sm, "--signing-key")
     sm.add_argument("--drop-rate", type=_probability, default=0.0, help="simulated MAVLink packet loss, 0 <= p < 1")
     sm.add_argument("--duration", type=_positive_float, help="stop after this many seconds (default: at Ctrl-C)")
+    sm.add_argument("--lockstep", action="store_true",
+                    help="simulated time runs only while the planner's targets of a slot are flown (as PX4 SITL "
+                    "with its simulator): the served mission is the world model's episode of --seed at any speed "
+                    "and load; the planner must say so too (serve --lockstep)")  # fmt: skip
     sm.set_defaults(func=_cmd_sim)
 
     sv = command("serve", "run the planner service against MAVLink vehicles and zenoh")
@@ -1084,7 +1131,10 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--fresh", action="store_true", help="delete the database first")
     sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")
     sv.add_argument("--sync", choices=["sim", "timer"], default="sim", help="slot clock: the simulator's or our own")
-    _add(sv, "--speedup", default=1.0, help="time warp of the own slot clock (--sync timer)")
+    _add(sv, "--speedup", default=1.0, help="time warp of the vehicles' flight (the slot's length and time-up)")
+    sv.add_argument("--lockstep", action="store_true",
+                    help="the simulator runs in lockstep (sim --lockstep): a leg is late only when its vehicle "
+                    "never arrives, whatever the wall clock says")  # fmt: skip
     sv.add_argument(
         "--slot-timeout",
         type=_positive_float,
@@ -1147,6 +1197,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add(dm, "--web-host")
     _add(dm, "--autopilot")
     _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
+    dm.add_argument("--free-running", action="store_true",
+                    help="no lockstep: simulated time follows the wall clock, as real vehicles fly (default: "
+                    "lockstep, the flight is the world model's episode of --seed)")  # fmt: skip
     _add(dm, "--json")
     _add_log_args(dm)
     dm.set_defaults(func=_cmd_demo)
@@ -1176,10 +1229,17 @@ def build_parser() -> argparse.ArgumentParser:
     be = command("bench", "speed benchmarks")
     be.add_argument(
         "what",
-        choices=["env", "sim", "upload", "decide", "train", "evaluate", "scale"],
+        choices=["env", "sim", "upload", "decide", "train", "evaluate", "scale", "fidelity"],
         help="world model, simulated world, MAVSDK upload, decision, training, evaluation, "
-        "scaling (world step, observation, decision for M in 6, 24, 96 UAVs and N in 50, 400, 2000 users)",
+        "scaling (world step, observation, decision for M in 6, 24, 96 UAVs and N in 50, 400, 2000 users), "
+        "fidelity (the served mission against the world model's episode, per seed)",
     )
+    be.add_argument("--seeds", type=_positive_int, default=3, help="bench fidelity: this many seeds, from --seed")
+    be.add_argument("--seed", type=int, default=1, help="bench fidelity: the first seed")
+    be.add_argument("--speedup", type=_positive_float, default=50.0, help="bench fidelity: the time warp")
+    be.add_argument("--lockstep", action="store_true", help="bench fidelity: the simulator in lockstep")
+    be.add_argument("--policy", metavar="FILE", help="bench fidelity: a checkpoint instead of --method")
+    be.add_argument("--base-port", type=_port, default=24580, help="bench fidelity: UDP port of UAV 1")
     _add(be, "--episodes", help="training episodes (bench train; default: its own)")
     be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
     be.add_argument("--method", type=_method, metavar="NAME",

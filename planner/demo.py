@@ -195,6 +195,7 @@ def run_demo(
     web=None,
     auth_dir: Path | None = None,
     fallback: str | None = "greedy",
+    lockstep: bool = True,
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator.
 
@@ -203,6 +204,8 @@ def run_demo(
     keys = Keys(mission.mission.name, key_prefix)
     # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
     extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot, "--key-prefix", key_prefix]
+    if lockstep:  # simulated time runs only while the slot's targets are flown: the model's episode
+        extra.append("--lockstep")
     auth = write_local_auth(auth_dir, _endpoint(zenoh), mission.mission.name, key_prefix) if auth_dir else None
     if auth:  # and per-publisher rate limits at the hub, as `planner zenoh-auth` writes them
         add_rate_limits(auth, keys.root, mission.uav.count, mission.users.count, DEFAULT_MAX_RATE_HZ)
@@ -216,7 +219,7 @@ def run_demo(
             store = Store(db, mission)
             opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0, tlog_dir=str(Path(db).parent),
                                   signing_key=None if signing is None else signing_key(signing),
-                                  fallback=fallback)  # fmt: skip
+                                  fallback=fallback, lockstep=lockstep)  # fmt: skip
             service = PlannerService(mission, planner, session, vehicles, store, opts, keys=keys, stop=stop)
             service.web = web  # a planner.web.LiveView, or None
             try:
@@ -233,4 +236,5 @@ def run_demo(
             log.warning("simulator exited with %s:\n%s", proc.returncode, out[-2000:])
     summary.separation = next((line for line in out.splitlines() if line.startswith("minimum separation")), "")
     summary.landing = next((line for line in out.splitlines() if line.startswith("landed at home")), "")
+    summary.fidelity = next((line for line in out.splitlines() if line.startswith("slots: ")), "")
     return summary, png

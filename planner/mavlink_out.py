@@ -119,6 +119,12 @@ class VehicleLink:
         self._pending_goto: _Cmd | None = None
         self._goto_seq = 0  # the number of the last goto asked for ...
         self._goto_accepted = 0  # ... and of the last one the vehicle accepted
+        self._goto_answered = 0  # ... and of the last one that was answered at all (or given up on)
+        self.went_over: set[int] = set()  # gotos that went a layer higher, camera off (a wait ran out)
+        #: CAMERA_IMAGE_CAPTURED of the vehicle as heard on this link: (image index, lat, lon,
+        #: alt AMSL, height above home), taken off by the service (``take_photos``).
+        self._photos: queue.SimpleQueue[tuple[int, float, float, float, float]] = queue.SimpleQueue()
+        self.photos_heard = 0
         self._goto_lock = threading.Lock()
         self._stop = threading.Event()
         #: Set when a pilot or a failsafe has the vehicle: no guided target goes out any more, not
@@ -198,6 +204,12 @@ class VehicleLink:
                         "vehicle %d: its camera refuses IMAGE_START_CAPTURE (result %d)", self.target, msg.result
                     )
             return
+        if msg.get_type() == "CAMERA_IMAGE_CAPTURED":  # from the camera or the autopilot component
+            if msg.capture_result == 1:
+                self._photos.put((int(msg.image_index), msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3,
+                                  msg.relative_alt / 1e3))  # fmt: skip
+                self.photos_heard += 1
+            return
         if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1:
             return
         if msg.get_type() == "HEARTBEAT" and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
@@ -255,6 +267,29 @@ class VehicleLink:
         return self.command(
             "camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, distance_m, 0, 1 if once else 0, wait=wait
         )
+
+    def capture(self) -> threading.Event:
+        """IMAGE_START_CAPTURE (one photo, now) to the vehicle's camera; never blocks. The event is
+        set once it is answered or given up on (``capture_result`` then holds the result)."""
+        cmd = _Cmd("capture", mav.MAV_CMD_IMAGE_START_CAPTURE, (0.0, 0.0, 1.0) + (0.0,) * 4,
+                   compid=mav.MAV_COMP_ID_CAMERA, done=threading.Event())  # fmt: skip
+        self._last_capture = cmd
+        self._queue.put(cmd)
+        return cmd.done
+
+    @property
+    def capture_result(self) -> int | None:
+        cmd = getattr(self, "_last_capture", None)
+        return None if cmd is None else cmd.result
+
+    def take_photos(self) -> list[tuple[int, float, float, float, float]]:
+        """The photos heard since the last call (link thread -> caller, thread-safe)."""
+        out = []
+        while True:
+            try:
+                out.append(self._photos.get_nowait())
+            except queue.Empty:
+                return out
 
     def set_param(self, name: str, value: float, timeout: float = 5.0) -> int | None:
         """PARAM_SET (a float parameter), confirmed by the PARAM_VALUE the vehicle answers with:
@@ -342,6 +377,11 @@ class VehicleLink:
     def accepted(self, seq: int) -> bool:
         """Whether the vehicle has accepted target ``seq`` or a later one: it is on its way."""
         return self._goto_accepted >= seq
+
+    def answered(self, seq: int) -> bool:
+        """Whether target ``seq`` (or a later one) is settled on the link: accepted, refused, or
+        unanswered after every retry (or dropped because the vehicle is no longer ours)."""
+        return self._goto_answered >= seq or self._goto_accepted >= seq
 
     def let_go(self) -> None:
         """Stop steering the vehicle (someone else flies it): drop the pending target, stop retrying."""
@@ -487,6 +527,8 @@ class VehicleLink:
     def _cancel(self, cmd: _Cmd) -> None:
         """A target dropped because the vehicle is no longer ours to steer (counted, not an error)."""
         self.stats[f"{cmd.name}_cancelled"] += 1
+        if cmd.name == "goto":
+            self._goto_answered = max(self._goto_answered, cmd.seq)
         if cmd.done is not None:
             cmd.done.set()
 
@@ -502,6 +544,8 @@ class VehicleLink:
                 self._goto_accepted = max(self._goto_accepted, cmd.seq)
         else:
             self.stats[f"{cmd.name}_refused"] += 1
+        if cmd.name == "goto":
+            self._goto_answered = max(self._goto_answered, cmd.seq)
         if cmd.done is not None:
             cmd.done.set()
 
@@ -524,6 +568,7 @@ class VehicleLink:
         if now - cmd.held_since < cmd.after_s:
             return False
         self.stats["goto_over"] += 1
+        self.went_over.add(cmd.seq)
         p = cmd.params
         cmd.params = (*p[:6], p[6] + cmd.over_m)
         cmd.trigger_m, cmd.capture_here, cmd.after = 0.0, False, None

@@ -5,9 +5,17 @@ slot. The loop owns all state; zenoh callbacks only queue (``planner.intake``), 
 send on their own threads (``planner.mavlink_out``), and each slot is persisted in one
 SQLite transaction (``planner.store``) so a restarted planner resumes where it stopped.
 
-Slot clock: with ``sync="sim"`` the planner decides right after the simulator closes a slot
-(its Status message), so decisions line up with the world's slots at any time warp; with
-``sync="timer"`` (real vehicles) it keeps its own clock of ``t_slot / speedup``.
+The slot, as the paper has it (flight, decision, photo, communication), and as real vehicles fly
+it: the planner decides, sends each UAV its target and waits until the vehicles have acknowledged
+them (a vehicle that never answers is declared lost and flown around), says so on zenoh
+(``Status.phase = "commanded"``), then watches the telemetry and photographs each cell when its
+vehicle is over it at the mission height (IMAGE_START_CAPTURE; the camera rule of
+``sim_bridge.camera`` decides what the photo covers), and says "photographed" once every moved
+vehicle has arrived and shot, or its time is up (late legs and missed photos are counted). With
+``sync="sim"`` the next decision follows the simulator's status that closes the slot (a lockstep
+simulator runs simulated time only between the two words, so the served mission is the model's
+episode); with ``sync="timer"`` (real vehicles, no simulator) the next slot begins when the
+fleet has photographed, but not before the slot's length ``t_slot / speedup``.
 """
 
 from __future__ import annotations
@@ -35,15 +43,20 @@ from planner.store import Store
 from planner.web import snapshot
 from policies.planning import Planner, StallGuard, guarded
 from policies.policy import PolicyMixin
-from sim_bridge.bus import Keys, Plan, Status, encode
+from sim_bridge.bus import Capture, Keys, Plan, Status, encode
 from sim_bridge.mission import Mission
 
 log = logging.getLogger("planner")
 DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
-#: Distance triggering fires this much short of a full cell: targets travel as degE7, so a leg
-#: between neighbouring centres may be a centimetre short of the cell size (the photo is still
-#: well within the centre's footprint tolerance).
-TRIGGER_MARGIN_M = 0.5
+#: A vehicle is at its target (and may photograph) within this much horizontally ...
+ARRIVAL_M = 1.5
+#: ... and vertically (the camera rule allows a few metres either way; telemetry is exact here).
+ARRIVAL_ALT_M = 0.5
+#: Planning the slot's time-up: the descent rate assumed for a leg that changes height (m/s;
+#: PX4's MPC_Z_VEL_MAX_DN and ArduCopter's WPNAV_SPEED_DN default to 1.5).
+LEG_DESCENT_MPS = 1.0
+#: A photo's CAMERA_IMAGE_CAPTURED is waited for this long (wall s) after the camera's ACK.
+PHOTO_WAIT_S = 1.0
 #: Over its home when this close: NAV_LAND lands where the vehicle is, and a vehicle told to land
 #: at 3 m while still closing in came down 2.2 m from its home (telemetry a slot-fraction old at
 #: 50x time warp on a loaded machine). It holds at the point it was sent to, so it gets this close;
@@ -80,6 +93,15 @@ class ServiceOptions:
     #: The reference planner that decides while the fleet makes no progress (a policy flying in a
     #: circle; policies.planning.StallGuard); None: the planner alone, whatever it does.
     fallback: str | None = "greedy"
+    #: The simulator runs in lockstep (sync="sim"): wall time says nothing of a leg's progress, so
+    #: a leg is late only when its vehicle never arrives; the time-up is ``lockstep_wait_s``.
+    lockstep: bool = False
+    lockstep_wait_s: float = 30.0
+    #: Wall seconds past the link's own retries that the slot's targets may take to be answered;
+    #: a vehicle whose target is still unanswered then is declared lost (not commanded any more).
+    command_timeout_s: float = 3.0
+    #: Free-running: wall seconds of slack on top of a leg's flight time before its time is up.
+    arrival_grace_s: float = 2.0
 
 
 @dataclass
@@ -99,6 +121,26 @@ class _Homecoming:
     landing_s: float = 0.0  # simulated seconds of landings one after another (shared spots)
     final: float = math.inf  # monotonic: after this nobody waits for a landing spot
     warned: set[str] = field(default_factory=set)
+
+
+@dataclass
+class _Leg:
+    """One vehicle's flight of this slot: where to (local x, y, AMSL), whether a photo is due
+    there, and how it went."""
+
+    sysid: int
+    x: float
+    y: float
+    alt_amsl: float
+    photo: bool
+    seq: int
+    cell: tuple[int, int]
+    flight_s: float  # simulated seconds the leg needs (horizontal at cruise, vertical at LEG_DESCENT_MPS)
+    arrived: bool = False
+    shot: threading.Event | None = None  # the capture command's completion
+    photos_before: int = 0
+    shot_at: float = 0.0  # monotonic time of the camera's answer
+    done: bool = False
 
 
 @dataclass
@@ -123,6 +165,13 @@ class Summary:
     separation: str = ""  # the simulator's minimum separation line, where one measured it (demo)
     landing: str = ""  # the simulator's line on where the vehicles ended (demo)
     fallback_slots: int = 0  # slots the fallback planner decided because the planner made no progress
+    late_legs: int = 0  # legs whose vehicle was not at its target within the slot (or ever, in lockstep)
+    missed_photos: int = 0  # cells a vehicle was sent to photograph that no photo of it covered
+    fidelity: str = ""  # the simulator's line on how its slots were closed, where one ran (demo)
+    #: Per slot k (after it closed): [k, C, R] as this service counted them ...
+    history: list[list[float]] = field(default_factory=list)
+    #: ... and [k, C, R] as the simulator reported them (its truth), where one reports.
+    truth: list[list[float]] = field(default_factory=list)
     #: Vehicles the service stopped commanding and flew around: sysid -> why ("hold -> posctl", a refusal).
     released: dict[int, str] = field(default_factory=dict)
 
@@ -148,6 +197,8 @@ class Summary:
             lines.append("refused inputs: " + ", ".join(f"{k} {v}" for k, v in sorted(self.refused_inputs.items())))
         if self.fallback_slots:
             lines.append(f"fallback planner decided {self.fallback_slots} slots (the planner made no progress)")
+        lines.append(f"late legs {self.late_legs}, missed photos {self.missed_photos}"
+                     + (f"; {self.fidelity}" if self.fidelity else ""))  # fmt: skip
         if self.separation:
             lines.append(self.separation)
         if self.landing:
@@ -191,18 +242,22 @@ class PlannerService:
         self.latencies: list[float] = []
         self._logged: set[str] = set()
         self._plan_pubs: dict[int, object] = {}
-        self._status_pub = None
+        self._status_pub = self._handshake_pub = None
         self.last_slot = -1
         self.tracks: dict[int, list[tuple[float, float]]] = {s: [] for s in vehicles}  # commanded cell centres
         self.flight_amsl: dict[int, float] = {}  # per vehicle: its home altitude + the mission's height
         self.points: dict[int, tuple[float, float]] = {}  # last target per vehicle (local x, y)
-        self._at_centre: dict[int, bool] = {}  # ... and whether it was a cell centre at the mission height
+        self._legs: dict[int, _Leg] = {}  # this slot's legs, per vehicle sent somewhere
+        self.history: list[list[float]] = []  # [slot, C, R] by this service's count, per slot closed
+        self.truth: dict[int, tuple[float, float]] = {}  # slot -> (C, R) the simulator reported
+        self.late_legs = 0
+        self.missed_photos = 0
         self._extra_m: dict[int, float] = {}  # ... and its height above the mission height (m)
         self.home_xy: dict[int, tuple[float, float]] = {}  # per vehicle: where it lands (local x, y)
         self._homecoming: _Homecoming | None = None  # the end of the mission, while the fleet comes home
         self._none_reachable_since: float | None = None
         self._token = self._rival_sub = None  # the planner's liveliness token, and its watch on rivals
-        self._disputed: set[int] = set()  # claimed completion slots already logged as disputed
+        self._disputed: set = set()  # claimed completion slots (and unconfirmed ones) already logged
         self._launched = False  # preflight is over: a vehicle out of its flown modes was switched by someone
         self._flown_mode: dict[int, str] = {}  # per vehicle: the last mission mode it was seen in
 
@@ -215,6 +270,7 @@ class PlannerService:
     def _pump(self) -> None:
         """Apply everything queued by the intake to the state (in this thread)."""
         st = self.state
+        self._take_photos()
         for kind, msg in self.intake.drain():
             try:
                 self._apply(kind, msg)
@@ -222,7 +278,7 @@ class PlannerService:
                 self.intake.decoder.errors["unusable"] += 1
                 self._once("unusable", f"refusing an input ({kind}): {exc.__class__.__name__}: {exc}")
         for kind, n in list(self.intake.decoder.errors.items()) + list(st.refused.items()):
-            if n and kind != "completion_disputed":  # that one has its own line
+            if n and kind not in ("completion_disputed", "completion_unconfirmed"):  # these have their own lines
                 self._once(kind, f"refusing inputs ({kind}): {self.intake.decoder.first.get(kind, kind)}")
         for kind, n in list(self.intake.dropped.items()):
             if n:
@@ -242,6 +298,19 @@ class PlannerService:
         reachable = any(u.reachable for u in st.uavs.values())
         self._none_reachable_since = None if reachable else (self._none_reachable_since or now)
         self._check_modes()
+
+    def _take_photos(self) -> None:
+        """The photos each vehicle reported on its command link, into the state (the bridge's
+        copies on zenoh carry the same image numbers: a photo counts once)."""
+        for s, link in self.links.items():
+            for index, lat, lon, alt, rel in link.take_photos():
+                try:
+                    cap = Capture(sysid=s, image_index=max(index, 0), lat=lat, lon=lon, alt_m=alt, time_s=time.time(),
+                                  rel_alt_m=rel)  # fmt: skip
+                except ValueError:  # an unknown position: counted as the intake counts bad input
+                    self.intake.decoder.errors["invalid"] += 1
+                    continue
+                self.state.apply_capture(cap)
 
     def _vehicle_mode(self, sysid: int) -> str:
         """The vehicle's mode: from its own HEARTBEAT on the command link while that is fresh,
@@ -291,6 +360,7 @@ class PlannerService:
             reported = st.sim_slot + 1 if self.mission.users.count and st.sim_slot >= 0 else last + 1000
             if msg.source == "simulator" and last <= msg.slot <= min(last + 1000, reported):
                 self.sim_status = msg
+                self.truth[msg.slot] = (msg.coverage, msg.communication)
             elif msg.source == "simulator":
                 st.refused["implausible_slot"] += 1
         elif kind == "uav_down":
@@ -328,6 +398,7 @@ class PlannerService:
         for link in self.links.values():
             link.start()
         self._status_pub = self.session.declare_publisher(self.keys.status)
+        self._handshake_pub = self.session.declare_publisher(self.keys.handshake)
         self._plan_pubs = {s: self.session.declare_publisher(self.keys.plan(s)) for s in self.links}
         last, rtl = self.store.restore(self.state)
         self.rtl |= rtl
@@ -376,10 +447,10 @@ class PlannerService:
             if h is not None:
                 h.undeclare()
         self._token = self._rival_sub = None
-        for p in [*self._plan_pubs.values(), self._status_pub]:
+        for p in [*self._plan_pubs.values(), self._status_pub, self._handshake_pub]:
             if p is not None:
                 p.undeclare()
-        self._plan_pubs, self._status_pub = {}, None
+        self._plan_pubs, self._status_pub, self._handshake_pub = {}, None, None
 
     def preflight(self) -> None:
         """Wait for every vehicle's telemetry, then arm and take off those still on the ground."""
@@ -452,6 +523,7 @@ class PlannerService:
                 log.warning("vehicle %d reports no HOME_POSITION: flying %g m above the mission origin's "
                             "altitude (%g m)", s, self.mission.uav.altitude_m, origin)  # fmt: skip
             self.flight_amsl[s] = (origin if home is None else home) + self.mission.uav.altitude_m
+            self.state.home_amsl[s] = origin if home is None else home  # the height of its photos
             u = self.state.uavs[s]
             if link.home_latlon is not None:
                 x, y, _ = self.state.grid.frame.to_local(*link.home_latlon)
@@ -497,22 +569,11 @@ class PlannerService:
         return True
 
     def _start_camera(self, sysid: int) -> None:
-        """Real autopilots photograph only when told: distance triggering at the cell size puts a
-        photo on every cell centre the vehicle reaches; a vehicle without it gets IMAGE_START_CAPTURE
-        (to its camera component) before each target, i.e. at the cell it has just reached."""
-        link = self.links[sysid]
-        link.trigger_distance_m = self.mission.area.cell_m - TRIGGER_MARGIN_M
-        # No photo now (param 3 = 0): the vehicle has just been told to take off, and a shot
-        # taken on the ground or in the climb covers nothing (the launch cell counts as
-        # photographed at take-off, as in the model); under load one was seen 1.5 m up.
-        result = link.trigger_distance(link.trigger_distance_m, once=False)
-        if result == 0:
-            link.camera = "distance"
-        else:
-            link.camera = "single"
-            why = "unanswered" if result is None else f"result {result}"
-            log.warning("vehicle %d: no distance triggering (DO_SET_CAM_TRIGG_DIST %s): photographing each "
-                        "cell with IMAGE_START_CAPTURE", sysid, why)  # fmt: skip
+        """Photos on arrival: the service sends IMAGE_START_CAPTURE to the vehicle's camera when
+        its telemetry shows it over its target at the mission height (``_fly_slot``), as a ground
+        station does with a guided vehicle. No distance triggering: a photo counted from where a
+        late command found the vehicle falls short of the centre."""
+        self.links[sysid].camera = "arrival"
 
     def _check_speed(self) -> None:
         """The slot timing needs the mission's speed: say so, once per vehicle, if one flies slower
@@ -541,9 +602,7 @@ class PlannerService:
     def _stop_work(self, s: int, why: str) -> None:
         """No more targets or photos for vehicle ``s``: it is on its way home."""
         self.rtl.add(s)
-        if self.links[s].camera == "distance":  # no photos on the way home
-            self.links[s].trigger_distance(0.0, once=False, wait=False)
-        self.links[s].camera = "off"
+        self.links[s].camera = "off"  # no photos on the way home
         self.store.event("rtl", f"{s} {why}")
 
     def _send_home(self, sysids, why: str) -> None:
@@ -786,9 +845,12 @@ class PlannerService:
     def _send_targets(self, d: Decision, can_fly: np.ndarray, stamp: float | None) -> None:
         """The slot's guided targets, separated (``planner.airspace``): the first UAV into a cell
         flies to its centre at the mission height over its home, later ones to a waiting point or
-        a layer up; the camera trigger is set to the leg so that the photo falls on the centre."""
+        a layer up. Each becomes a :class:`_Leg`; a leg to a centre at the mission height is
+        photographed on arrival (``_fly_slot``); any other leg cannot photograph its cell, which
+        stays uncaptured in the state, so the planner plans for it."""
         st, L = self.state, self.mission.area.cell_m
         moves = []
+        self._legs = {}
         for m, s in enumerate(st.sysids):
             u = st.uavs[s]
             if not u.alive or u.lost or s in self.rtl or u.released:
@@ -797,9 +859,10 @@ class PlannerService:
             if not all(math.isfinite(v) for v in start):
                 continue
             goes = bool(can_fly[0, m] and d.actions[m] >= 0)
-            moves.append(airspace.Move(s, start, (int(d.cells[m, 0]), int(d.cells[m, 1])) if goes else None))
+            high = self._extra_m.get(s, airspace.launch_layer(u.index))  # above the mission height now
+            moves.append(airspace.Move(s, start, (int(d.cells[m, 0]), int(d.cells[m, 1])) if goes else None, high))
         points = airspace.assign(moves, L, self.mission.uav.speed_mps)
-        extra = {mv.sysid: self._extra_m.get(mv.sysid, airspace.launch_layer(st.uavs[mv.sysid].index)) for mv in moves}
+        extra = {mv.sysid: mv.start_alt_m for mv in moves}
         waits = airspace.waits_for(moves, points, extra)
         hold_s = self.mission.slot.flight_s / max(self.opt.speedup, 1e-9)  # one slot's flight, at most
         issued: dict[int, int] = {}  # each vehicle's target number on its link (filled as they go out)
@@ -810,16 +873,97 @@ class PlannerService:
             s = mv.sysid
             lat, lon, _ = st.grid.frame.to_wgs84(p.x, p.y, 0.0)
             alt = self.flight_amsl.get(s, self._origin_flight_amsl())
-            photo = p.centre and p.extra_alt_m == 0
-            leg = math.dist(mv.start, (p.x, p.y))
-            trigger = max(leg - TRIGGER_MARGIN_M, 0.0) if photo else 0.0
+            photo = p.centre and p.extra_alt_m == 0 and self.links[s].camera == "arrival"
             after = self._on_their_way((p.x, p.y), waits[s], issued) if s in waits else None
-            issued[s] = self.links[s].goto(float(lat), float(lon), alt + p.extra_alt_m, stamp=stamp, trigger_m=trigger,
-                               capture_here=self._at_centre.get(s, False), after=after, after_s=hold_s,
-                               over_m=airspace.LAYER_M)  # fmt: skip
+            issued[s] = self.links[s].goto(float(lat), float(lon), alt + p.extra_alt_m, stamp=stamp, after=after,
+                                           after_s=hold_s, over_m=airspace.LAYER_M)  # fmt: skip
+            dz = abs(alt + p.extra_alt_m - self._amsl(s)) if math.isfinite(self._amsl(s)) else 0.0
+            need = math.dist(mv.start, (p.x, p.y)) / self.mission.uav.speed_mps + dz / LEG_DESCENT_MPS
+            self._legs[s] = _Leg(s, p.x, p.y, alt + p.extra_alt_m, photo, issued[s], mv.target, need)
             self.points[s] = (p.x, p.y)
-            self._at_centre[s] = photo
             self._extra_m[s] = p.extra_alt_m
+
+    def _await_commands(self, slot: int) -> None:
+        """Wait until every target of the slot is answered on its link (accepted, refused, or
+        given up after the retries), then say "commanded". A vehicle whose target is still
+        unanswered after ``command_timeout_s`` (past one slot's hold) is declared lost: one line,
+        no more commands, planned around; the mission goes on (and a lockstep simulator too)."""
+        legs = list(self._legs.values())
+        budget = self.opt.command_timeout_s + self.mission.slot.flight_s / max(self.opt.speedup, 1e-9)
+        self._wait(lambda: all(self.links[g.sysid].answered(g.seq) for g in legs), budget, poll=0.001)
+        for g in legs:
+            link = self.links[g.sysid]
+            if not link.accepted(g.seq):
+                g.done = True  # nothing to wait for: it does not fly this leg
+                if not link.answered(g.seq) and not self.stop_event.is_set():
+                    why = f"no answer to its target within {budget:.1f} s: declared lost"
+                    log.warning("vehicle %d: %s, planned around (slot %d)", g.sysid, why, slot + 1)
+                    self.state.release(g.sysid, why)
+                    link.let_go()
+                    self.store.event("released", f"{g.sysid} {why}")
+            elif g.seq in link.went_over:
+                g.photo, g.alt_amsl = False, g.alt_amsl + airspace.LAYER_M  # a layer higher, camera off
+        self._publish_status(slot, "commanded")
+
+    def _fly_slot(self, slot: int) -> None:
+        """The slot's flight: photograph each cell when its vehicle is over it at the mission
+        height, wait for every leg to end or its time to be up, then say "photographed".
+
+        Time-up: lockstep, ``lockstep_wait_s`` (wall time says nothing of simulated progress);
+        free-running, the slowest leg's flight time (warped) plus ``arrival_grace_s``. A vehicle
+        not there by then flew a late leg; a photo due and not taken is a missed photo."""
+        legs = [g for g in self._legs.values() if not g.done]
+        warp = max(self.opt.speedup, 1e-9)
+        t0 = time.monotonic()
+        nominal = t0 + self.mission.slot.total_s / warp + 0.2  # free-running: on time until then
+        if self.opt.lockstep:
+            budget = self.opt.lockstep_wait_s
+        else:
+            budget = max((g.flight_s for g in legs), default=0.0) / warp * 1.5 + self.opt.arrival_grace_s
+        late: set[int] = set()
+
+        def progress() -> bool:
+            now = time.monotonic()
+            for g in legs:
+                if g.done:
+                    continue
+                u = self.state.uavs[g.sysid]
+                if not g.arrived:
+                    if not u.reachable or u.released or g.sysid in self.rtl:
+                        g.done = True
+                        continue
+                    here = math.isfinite(u.x) and math.dist((u.x, u.y), (g.x, g.y)) <= ARRIVAL_M
+                    if not (here and abs(self._amsl(g.sysid) - g.alt_amsl) <= ARRIVAL_ALT_M):
+                        continue
+                    g.arrived = True
+                    if not self.opt.lockstep and now > nominal:
+                        late.add(g.sysid)
+                    if not g.photo:
+                        g.done = True
+                        continue
+                    g.photos_before = self.links[g.sysid].photos_heard
+                    g.shot = self.links[g.sysid].capture()
+                    continue
+                if g.shot is not None and g.shot.is_set():
+                    if not g.shot_at:
+                        g.shot_at = now
+                    heard = self.links[g.sysid].photos_heard > g.photos_before
+                    refused = self.links[g.sysid].capture_result not in (None, mav.MAV_RESULT_ACCEPTED)
+                    g.done = heard or refused or now - g.shot_at > PHOTO_WAIT_S
+            return all(g.done for g in legs)
+
+        self._wait(progress, budget, poll=0.001)
+        self._take_photos()
+        for g in legs:
+            if not g.arrived:
+                late.add(g.sysid)
+        self.late_legs += len(late)
+        for g in self._legs.values():
+            if g.photo and g.cell is not None and not self.state.captured[g.cell]:
+                self.missed_photos += 1
+        if late:
+            log.warning("slot %d: late legs: vehicles %s not at their targets in time", slot + 1, sorted(late))
+        self._publish_status(slot, "photographed")
 
     def _on_their_way(
         self, point: tuple[float, float], sysids: list[int], issued: dict[int, int]
@@ -838,10 +982,11 @@ class PlannerService:
 
         return lambda: all(left(s) for s in sysids)
 
-    def _publish_status(self, slot: int) -> None:
+    def _publish_status(self, slot: int, phase: str = "") -> None:
         st = self.state
         status = Status(
             source="planner",
+            phase=phase,
             slot=max(slot, 0),
             coverage=st.coverage,
             communication=float(np.clip(st.comm_ratio, 0, 1)),
@@ -849,40 +994,45 @@ class PlannerService:
             uavs=sum(1 for u in st.uavs.values() if u.reachable),
             users=int(st.gu_present.sum()),
         )
-        self._status_pub.put(encode(status))
+        (self._handshake_pub if phase else self._status_pub).put(encode(status))
 
     def _check_completion(self, slot: int) -> bool:
-        """Both thresholds met? The simulator's truth when it reports one, else our estimate
-        (captures and user reports can arrive a little after the slot they belong to).
+        """Both thresholds met, by the stricter of two counts: this service's own (photos judged
+        by the camera rule, the users' reports) and, where a simulator reports one, its truth.
 
-        A claimed completion is never taken from one message: anyone on the zenoh network can
-        publish a Status. It is believed only when what this service has seen itself (the
-        captures, the users' reports) agrees, within the captures one slot can still have in
-        flight; a disagreement is logged once per claim and counted, and the mission goes on.
+        Neither is taken alone. A claimed completion is never believed from one message (anyone on
+        the zenoh network can publish a Status): it ends the mission only when this service's own
+        count agrees; a claim it does not share is logged once and counted as disputed. And where
+        the simulator reports no completion although this service counts one (a photo the world
+        did not count), the mission goes on: logged once per slot and counted as
+        ``completion_unconfirmed``. A service fed photos off the footprint never reports success.
         """
         st, task = self.state, self.mission.task
         sim = self.sim_status if self.opt.sync == "sim" else None
         own_met = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
-        if sim is not None and sim.completion_slot >= 0:
-            in_flight = len(st.sysids) / st.captured.size  # a slot's captures may trail its status
-            agree = st.coverage >= task.rho_c - in_flight - 1e-12 and st.comm_ratio >= task.rho_r - 1e-9
-            if not agree:
-                if sim.completion_slot not in self._disputed:
-                    self._disputed.add(sim.completion_slot)
-                    st.refused["completion_disputed"] += 1
-                    log.warning("status claims completion at slot %d (C %.3f, R %.3f) but this service saw "
-                                "C %.3f, R %.3f: not ending the mission", sim.completion_slot, sim.coverage,
-                                sim.communication, st.coverage, st.comm_ratio)  # fmt: skip
-                    self.store.event("completion_disputed", f"{sim.completion_slot} {st.coverage:.3f}")
-                met, at, cov, comm = False, slot, st.coverage, st.comm_ratio
-            else:
-                met, at, cov, comm = True, sim.completion_slot, sim.coverage, sim.communication
-        else:
-            met, at, cov, comm = own_met, slot, st.coverage, st.comm_ratio
+        met, cov, comm = own_met, st.coverage, st.comm_ratio
+        if sim is not None and sim.completion_slot >= 0 and not own_met:
+            if sim.completion_slot not in self._disputed:
+                self._disputed.add(sim.completion_slot)
+                st.refused["completion_disputed"] += 1
+                log.warning("status claims completion at slot %d (C %.3f, R %.3f) but this service saw "
+                            "C %.3f, R %.3f: not ending the mission", sim.completion_slot, sim.coverage,
+                            sim.communication, st.coverage, st.comm_ratio)  # fmt: skip
+                self.store.event("completion_disputed", f"{sim.completion_slot} {st.coverage:.3f}")
+        elif sim is not None and own_met and sim.completion_slot < 0:
+            met = False
+            if ("unconfirmed", slot) not in self._disputed:
+                self._disputed.add(("unconfirmed", slot))
+                st.refused["completion_unconfirmed"] += 1
+                log.warning("slot %d: this service counts C %.3f, R %.3f but the simulator does not (C %.3f, "
+                            "R %.3f): the stricter count holds, the mission goes on", slot, st.coverage,
+                            st.comm_ratio, sim.coverage, sim.communication)  # fmt: skip
+        elif sim is not None and own_met:
+            cov, comm = min(cov, sim.coverage), min(comm, sim.communication)
         if met and self.completion_slot < 0:
-            self.completion_slot = at
+            self.completion_slot = slot
             self.at_completion = (cov, comm)
-            log.info("slot %d: both thresholds met (C %.3f, R %.3f)", at, cov, comm)
+            log.info("slot %d: both thresholds met (C %.3f, R %.3f)", slot, cov, comm)
         return met
 
     def run(self) -> Summary:
@@ -891,7 +1041,7 @@ class PlannerService:
         self.preflight()
         max_slots = opt.max_slots or self.mission.slots_per_budget
         period = self.mission.slot.total_s / opt.speedup
-        next_tick = time.monotonic()
+        next_tick = time.monotonic()  # sync=timer: the slot's earliest end
         slot = self.last_slot
         first = self.last_slot < 0  # a fresh mission: the first decision starts slot 1 at once
         while not self.stop_event.is_set():
@@ -906,12 +1056,15 @@ class PlannerService:
                 if not self._slot_ready():
                     break  # the fleet is gone (logged below)
                 slot = self.sim_status.slot
-            else:
-                next_tick += period
+            elif slot >= 0 or not first:  # timer: the fleet has photographed; not before the slot's length
                 self._wait(lambda t=next_tick: time.monotonic() >= t or self._fleet_gone(), None, poll=0.002)
                 slot += 1
+            else:
+                slot, first = 0, False
             if self._fleet_gone():
                 break
+            if slot > 0:
+                self.history.append([slot, self.state.coverage, float(np.clip(self.state.comm_ratio, 0, 1))])
             if self._check_completion(slot):
                 self.store.save_slot(slot, self.state, None, self.rtl)
                 self.store.mark_completed(self.completion_slot)
@@ -921,12 +1074,15 @@ class PlannerService:
                 log.warning("stopping at slot %d: %s", slot, "no vehicle left" if not flying else "slot limit")
                 break
             triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
+            next_tick = time.monotonic() + period
             d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
+            self._await_commands(slot)
             self._log_slot(slot, d)
             if self.web is not None:
                 self.web.publish(snapshot(self, slot, d))
             if slot == SPEED_CHECK_SLOT:
                 self._check_speed()
+            self._fly_slot(slot)
             self.store.save_slot(slot, self.state, d, self.rtl)
             self._publish_status(slot)
             self.last_slot = slot
@@ -935,6 +1091,7 @@ class PlannerService:
                         slot, opt.telemetry_timeout_s + opt.fleet_giveup_s)  # fmt: skip
         why = "stopped by the operator" if self.stop_event.is_set() else "mission complete" if (
             self.completion_slot >= 0) else "mission ended"  # fmt: skip
+        self._publish_status(max(slot, 0), "ended")  # no more slots: a lockstep simulator lets time run
         # Every vehicle ever heard, the silent ones too (the MAVLink link may still reach a
         # vehicle whose telemetry path, bridge or zenoh, is what failed): those we see first, in
         # landing order; a silent one gets its RTL when its turn comes (it cannot be watched).
@@ -991,5 +1148,9 @@ class PlannerService:
             end_to_end_ms_p99=float(np.percentile(e2e, 99)),
             max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             fallback_slots=0 if self._guard is None else int(self._guard.slots[0]),
+            late_legs=self.late_legs,
+            missed_photos=self.missed_photos,
+            history=[list(h) for h in self.history],
+            truth=[[k, c, r] for k, (c, r) in sorted(self.truth.items())],
             released={s: u.released for s, u in st.uavs.items() if u.released},
         )

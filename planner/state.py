@@ -27,8 +27,6 @@ from sim_bridge.world import FleetState
 
 #: How far outside the area a vehicle may report itself before the sample is refused (m).
 AREA_MARGIN_M = 500.0
-#: A photo counts for a cell when taken this close to its centre (fraction of the cell size).
-CAPTURE_CENTRE_TOL = 0.1
 
 
 @dataclass
@@ -88,6 +86,8 @@ class MissionState:
         self.refused: Counter[str] = Counter()
         self.captures_seen: set[tuple[int, int]] = set()
         self.commanded: dict[int, tuple[int, int]] = {}  # last target cell sent to each vehicle
+        self.camera = mission.camera  # the one camera rule (sim_bridge.camera)
+        self.home_amsl: dict[int, float] = {}  # each vehicle's home altitude (HOME_POSITION), for photo heights
         self.reinstated: list[int] = []  # vehicles whose telemetry came back, for the service to log
         self._lock = threading.RLock()
 
@@ -117,25 +117,30 @@ class MissionState:
         return True
 
     def apply_capture(self, c: Capture) -> bool:
-        """Mark the cell photographed; a repeated (vehicle, image) is ignored, so none counts twice."""
+        """Mark the cells the photo covers by the camera rule (sim_bridge.camera: where it was
+        taken and how high above the vehicle's home); a repeated (vehicle, image) is ignored, so
+        none counts twice. A photo that covers no cell (too high, too low, off a centre) is
+        counted as refused: ``capture_off_footprint``."""
         if c.sysid not in self.uavs:
             self.refused["unknown_sysid"] += 1
             return False
-        cell = self.grid.cell_of_wgs84(c.lat, c.lon)
-        if cell is None:
+        if self.grid.cell_of_wgs84(c.lat, c.lon) is None:
             self.refused["capture_outside"] += 1
             return False
         x, y, _ = self.grid.frame.to_local(c.lat, c.lon)
-        cx, cy = self.grid.cell_center_local(*cell)
-        if math.hypot(x - cx, y - cy) > CAPTURE_CENTRE_TOL * self.grid.cell_m:
-            self.refused["capture_off_centre"] += 1  # the cell's footprint is one photo from its centre
-            return False
+        home = self.home_amsl.get(c.sysid, self.mission.mission.origin.altitude_m)
+        agl = c.rel_alt_m if c.rel_alt_m is not None else c.alt_m - home
+        cells = self.camera.cells(float(x), float(y), float(agl))
         with self._lock:
             key = (c.sysid, c.image_index)
             if key in self.captures_seen:
                 return False
             self.captures_seen.add(key)
-            self.captured[cell] = True
+            if not cells:
+                self.refused["capture_off_footprint"] += 1
+                return False
+            for cell in cells:
+                self.captured[cell] = True
         return True
 
     def apply_gu(self, r: GuReport) -> bool:
@@ -240,8 +245,8 @@ class MissionState:
         """(FleetState with B = 1, can_fly (1, M), blocking (1, M)) for the decision stage.
 
         A lost vehicle keeps blocking the last cell it reported: it may still be flying there.
-        Users that left are removed from the policy's view (no position, no data). A cell a
-        vehicle is arriving at counts as photographed in this view (it will be within the slot).
+        Users that left are removed from the policy's view (no position, no data). Cells count as
+        photographed only where a photo covered them (the slot waits for its photos).
         """
         with self._lock:
             uavs = self._ordered()
@@ -259,10 +264,7 @@ class MissionState:
                     [c is not None and (not u.released or u.airborne) for u, c in zip(uavs, cells, strict=True)]
                 )[None]
             )
-            captured = self.captured.copy()
-            for u, c in zip(uavs, cells, strict=True):
-                if c is not None and c == self.commanded.get(u.sysid) and u.reachable:
-                    captured[c] = True
+            captured = self.captured.copy()  # only what photos covered: a missed photo is planned for
             energy = np.array(
                 [self.mission.uav.energy_budget_j * (u.battery_pct / 100 if u.battery_pct >= 0 else 1.0) for u in uavs]
             )[None]

@@ -40,7 +40,14 @@ class Capture:
     alt_m: float  # AMSL
     sim_time_s: float
     wall_time: float  # time.time() at capture
-    covers: bool = True  # taken over the cell's centre at the mission height: the cell counts as photographed
+    #: The cells the photo covers by the camera rule (sim_bridge.camera): from where and how high
+    #: it was taken; empty when it covers none (too high, too low, too far off a centre).
+    cells: tuple[tuple[int, int], ...] = ()
+
+    @property
+    def covers(self) -> bool:
+        """Whether the photo counts for any cell."""
+        return bool(self.cells)
 
 
 class Airframe:
@@ -98,6 +105,7 @@ class Airframe:
         self.energy_used_j = 0.0
         self.cruise_speed = mission.uav.speed_mps
         self._battery_failsafe = False
+        self.camera = mission.camera  # the one camera rule
         self.captures: list[Capture] = []
         self.captured_cells: set[tuple[int, int]] = set()
         self._in_disc: tuple[int, int] | None = None
@@ -214,9 +222,9 @@ class Airframe:
                 t = 0.0 if seg2 == 0 else max(0.0, min(1.0, ((cx - x0) * sx + (cy - y0) * sy) / seg2))
                 if math.hypot(x0 + t * sx - cx, y0 + t * sy - cy) <= r:
                     hits.append((t, row, col))
-        for _, row, col in sorted(hits):
+        for t, row, col in sorted(hits):
             if (row, col) != self._in_disc:
-                self._capture(row, col)
+                self._capture(row, col, at=(x0 + t * sx, y0 + t * sy))
         end = self.grid.cell_of_local(x1, y1)
         if end is not None:
             cx, cy = self.grid.cell_center_local(*end)
@@ -253,31 +261,32 @@ class Airframe:
             t0 = t
 
     def _capture_here(self) -> None:
-        """A commanded photo (IMAGE_START_CAPTURE, a trigger): of the cell below, wherever in it we are.
-
-        With ``auto_capture`` off (a real camera) it covers the cell only when taken over its centre
-        at the mission height, as the automatic photos do; otherwise it is reported but covers nothing.
-        """
+        """A commanded photo (IMAGE_START_CAPTURE, a trigger), taken where the vehicle is now."""
         self._capture_at(self.x, self.y)
 
     def _capture_at(self, x: float, y: float) -> None:
+        """A photo at (x, y) at the present height: the camera rule says which cells it covers.
+        Off the grid or on the ground nothing is taken at all."""
         self._last_shot_xy = (x, y)
         cell = self.grid.cell_of_local(x, y)
         if cell is None or self.on_ground:
             return
-        covers = True
-        if not self.auto_capture:
-            cx, cy = self.grid.cell_center_local(*cell)
-            covers = self._camera_ready() and math.hypot(x - cx, y - cy) <= self.capture_radius_m
-        self._capture(*cell, at=(x, y), covers=covers)
+        self._capture(*cell, at=(x, y), cells=self.camera.cells(x, y, self.agl))
 
-    def _capture(self, row: int, col: int, at: tuple[float, float] | None = None, covers: bool = True) -> None:
+    def _capture(
+        self,
+        row: int,
+        col: int,
+        at: tuple[float, float] | None = None,
+        cells: tuple[tuple[int, int], ...] | None = None,
+    ) -> None:
         x, y = (self.x, self.y) if at is None else at
+        if cells is None:
+            cells = self.camera.cells(x, y, self.agl)
         lat, lon, alt = self.frame.to_wgs84(x, y, self.z)
-        cap = Capture(len(self.captures), self.sysid, row, col, lat, lon, alt, self.sim_time, time.time(), covers)
+        cap = Capture(len(self.captures), self.sysid, row, col, lat, lon, alt, self.sim_time, time.time(), cells)
         self.captures.append(cap)
-        if covers:
-            self.captured_cells.add((row, col))
+        self.captured_cells.update(cells)
         self._photo_taken(cap)
         if self.on_capture is not None:
             try:

@@ -13,6 +13,7 @@ service (the planner imports it, and nothing else of ``sim_bridge`` but the worl
       <prefix>/uav/<sysid>/capture       Capture          (bridge -> planner)
       <prefix>/gu/<id>/report            GuReport         (GU/channel simulator -> planner)
       <prefix>/plan/<sysid>              Plan             (planner -> anyone)
+      <prefix>/plan/slot                 Status + phase   (planner -> simulator: the slot handshake)
       <prefix>/status                    Status           (planner / simulator -> anyone)
       <prefix>/alive/uav/<sysid>         liveliness token of a vehicle (bridge)
       <prefix>/alive/gu/<id>             liveliness token of a ground user
@@ -108,6 +109,13 @@ class Keys:
     def status(self) -> str:
         return f"{self.root}/status"
 
+    @property
+    def handshake(self) -> str:
+        """The planner's word on each slot (a Status with a ``phase``): under ``plan/``, which only
+        the planner may write, and apart from the status stream, so that no rate limit on that
+        stream drops one (every word counts: a lockstep simulator waits for it)."""
+        return f"{self.root}/plan/slot"
+
     def alive_uav(self, sysid: int | str = "*") -> str:
         return f"{self.root}/alive/uav/{sysid}"
 
@@ -183,6 +191,9 @@ class Capture(_Msg):
     lon: Lon
     alt_m: Finite
     time_s: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    #: Height above home when the photo was taken (CAMERA_IMAGE_CAPTURED relative_alt); None:
+    #: not reported, the planner derives it from alt_m and the vehicle's home altitude.
+    rel_alt_m: Finite | None = None
 
 
 class GuReport(_Msg):
@@ -217,10 +228,18 @@ class Plan(_Msg):
 
 
 class Status(_Msg):
-    """Mission progress, from whoever keeps the truth (simulator) or the estimate (planner)."""
+    """Mission progress, from whoever keeps the truth (simulator) or the estimate (planner).
+
+    ``phase`` is the slot handshake (docs/AUTOPILOTS.md, "The slot"): the simulator's status
+    closes slot ``slot`` (phase ""); the planner's "commanded" says its targets for the next slot
+    (decided after slot ``slot``) are acknowledged by the vehicles, "photographed" that the
+    vehicles it moved have arrived and taken their photos (or that it stopped waiting), so the
+    slot may close; "ended" that it commands no more slots (the fleet comes home). A lockstep
+    simulator lets simulated time run only between "commanded" and "photographed"."""
 
     kind: Literal["status"] = "status"
     source: str
+    phase: Literal["", "commanded", "photographed", "ended"] = ""
     slot: Count
     coverage: Annotated[float, Field(ge=0, le=1)]
     communication: Annotated[float, Field(ge=0, le=1)]

@@ -86,6 +86,12 @@ class Uav(_Strict):
     propulsion_power_w: Pos
     energy_budget_j: Pos
     camera_fov_deg: tuple[Annotated[float, Field(gt=0, lt=180)], Annotated[float, Field(gt=0, lt=180)]]
+    #: The camera rule (sim_bridge.camera): a photo covers a cell when its footprint covers at
+    #: least this share of the cell ...
+    min_cell_overlap: Annotated[float, Field(gt=0, le=1)] = 0.9
+    #: ... and it was taken no higher than this above the ground (None: 1.1 x altitude_m, the
+    #: ground resolution at most 10 % coarser than the mission's).
+    max_photo_agl_m: Pos | None = None
 
 
 class Slot(_Strict):
@@ -241,6 +247,7 @@ class Mission(_Strict):
                     f"uav.camera_fov_deg: {axis} footprint {footprint:.1f} m at {self.uav.altitude_m:g} m "
                     f"is smaller than a {self.area.cell_m:g} m cell"
                 )
+        self._check_camera()
         if self.uav.energy_budget_j < self.energy_per_slot_j:
             raise ValueError("uav.energy_budget_j does not cover a single slot")
         size = (self.area.width_m, self.area.height_m)
@@ -267,6 +274,30 @@ class Mission(_Strict):
                     f"area for hotspots (at least {MIN_CENTRE_SHARE:.0%} needed)"
                 )
         return self
+
+    def _check_camera(self) -> None:
+        """The camera rule must give the paper's coverage model: over a cell centre at the mission
+        height, a photo covers exactly that cell (not its neighbours: one cell per slot)."""
+        from sim_bridge.camera import CameraRule
+
+        u = self.uav
+        if u.max_photo_agl_m is not None and u.max_photo_agl_m < u.altitude_m:
+            raise ValueError(f"uav.max_photo_agl_m={u.max_photo_agl_m:g} is below uav.altitude_m={u.altitude_m:g}: "
+                             "no photo of the mission would count")  # fmt: skip
+        offsets = CameraRule.from_mission(self).centred_offsets(u.altitude_m)
+        if offsets != ((0, 0),):
+            raise ValueError(
+                f"uav.camera_fov_deg: a photo over a cell centre at {u.altitude_m:g} m covers {len(offsets)} cells "
+                f"at uav.min_cell_overlap={u.min_cell_overlap:g}; the model photographs one cell per slot "
+                "(narrow the field of view or raise the overlap)"
+            )
+
+    @property
+    def camera(self):
+        """The mission's :class:`sim_bridge.camera.CameraRule` (the one rule for every photo)."""
+        from sim_bridge.camera import CameraRule
+
+        return CameraRule.from_mission(self)
 
     # Derived quantities used everywhere; computed here once so no module re-derives them.
     @property

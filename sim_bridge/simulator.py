@@ -8,6 +8,19 @@ the planner's first plan on zenoh once the fleet is in the air (so that slot 1 i
 slot flown, as in the model), or ``start_timeout_s`` after take-off when no planner speaks.
 Captures reach the GU simulator straight from the vehicles' cameras (coverage truth).
 
+The slot (the planner's handshake, :class:`sim_bridge.bus.Status` ``phase``): after the
+simulator closes slot k, the planner decides, its vehicles acknowledge their targets
+("commanded"), they fly, each photographs its cell on arrival, and the planner says so
+("photographed"); then the simulator closes slot k + 1 at the vehicles' positions. Free-running
+(the default), simulated time follows the wall clock throughout, and a slot closes at the
+planner's "photographed" but not before its length (``t_slot / speedup``), or at the latest
+``slot_timeout_factor`` slot lengths after it began (a planner that never says it). With
+``lockstep=True``, as PX4 SITL with its simulator, simulated time runs only between the
+planner's "commanded" and its vehicles' arrival (at least one slot length, longer while a vehicle
+is still on its leg): at any time warp and any load, the served mission is the world model's
+episode of the same seed. A planner silent for ``lockstep_timeout_s`` (or that says "ended")
+releases the lockstep: the vehicles fly on free-running, so nothing stalls for ever.
+
 With ``clock=False`` no slot closes by itself: tests call :meth:`SimulatedWorld.close_slot`
 to move in lockstep with their own commands.
 """
@@ -22,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim_bridge.bus import Keys, open_session
+from sim_bridge.bus import Decoder, Keys, Status, open_session
 from sim_bridge.gu_sim import GuChannelSim
 from sim_bridge.mission import Mission
 from sim_bridge.telemetry_bridge import TelemetryBridge
@@ -42,6 +55,11 @@ DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 SEPARATION_HORIZONTAL_M = 20.0
 #: ... or by this much vertically, at all times.
 SEPARATION_VERTICAL_M = 5.0
+#: Lockstep: the longest a slot's flight is stretched (simulated seconds past its length) while
+#: a vehicle is still on its leg (a first leg that descends from a launch layer needs ~30 s).
+LOCKSTEP_MAX_EXTRA_S = 60.0
+#: Lockstep: simulated seconds granted at a time while a vehicle is still on its leg.
+LOCKSTEP_STEP_S = 0.25
 
 
 @dataclass
@@ -145,8 +163,16 @@ class SimulatedWorld:
         launch_spacing_m: float = 0.0,
         autopilot: str = "px4",
         signing_key: bytes | None = None,
+        lockstep: bool = False,
+        lockstep_timeout_s: float = 30.0,
+        slot_timeout_factor: float = 3.0,
     ) -> None:
+        if not slot_timeout_factor >= 1.0:
+            raise ValueError(f"slot_timeout_factor must be at least 1, got {slot_timeout_factor}")
         self.mission = mission
+        self.lockstep = lockstep
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self.slot_timeout_factor = slot_timeout_factor
         self.signing_key = signing_key  # vehicles and the telemetry bridge sign, and refuse unsigned frames
         self.speedup = speedup
         self.keys = Keys(mission.mission.name, prefix)
@@ -187,6 +213,19 @@ class SimulatedWorld:
         self.clock_started = threading.Event()
         self.first_plan = threading.Event()
         self._plan_sub = None
+        self._status_sub = None
+        self._said: dict[str, int] = {"commanded": -1, "photographed": -1, "ended": -1}  # planner: phase -> slot
+        self._heard: list[bytes] = []  # planner statuses as received (decoded on the clock thread)
+        self._heard_lock = threading.Lock()
+        self._heard_event = threading.Event()
+        self._decoder = Decoder()
+        self.planner_seen = 0.0  # monotonic time of the planner's last status
+        #: Fidelity counters: slots whose flight lockstep stretched for a vehicle still on its leg
+        #: (and by how much, simulated s), slots closed on the time-up instead of the planner's word.
+        self.stretched_slots = 0
+        self.stretched_s = 0.0
+        self.timed_out_slots = 0
+        self.lockstep_released = ""  # why the lockstep ended early ("" while it holds or never did)
         self.monitor = SeparationMonitor(self.fleet)
         self._monitor_thread: threading.Thread | None = None
 
@@ -213,7 +252,11 @@ class SimulatedWorld:
         try:
             self.gu = GuChannelSim(self.mission, self.positions, seed=self.seed, session=self.session, keys=self.keys)
             # Setting an Event is all this callback does (never block in a zenoh callback).
-            self._plan_sub = self.session.declare_subscriber(self.keys.plan(), lambda sample: self.first_plan.set())
+            first = self.first_plan.set  # any plan of a vehicle (not the handshake) starts the clock
+            self._plan_sub = self.session.declare_subscriber(
+                self.keys.plan(), lambda sample: first() if str(sample.key_expr) != self.keys.handshake else None
+            )
+            self._status_sub = self.session.declare_subscriber(self.keys.handshake, self._on_status)
             self.fleet.start()
             self._monitor_thread = threading.Thread(target=self.monitor.run, args=(self._stop,), daemon=True)
             self._monitor_thread.start()
@@ -235,9 +278,10 @@ class SimulatedWorld:
             self._monitor_thread.join(timeout=5.0)
         if self.bridge is not None:
             self.bridge.stop()
-        if self._plan_sub is not None:
-            self._plan_sub.undeclare()
-            self._plan_sub = None
+        for sub in (self._plan_sub, self._status_sub):
+            if sub is not None:
+                sub.undeclare()
+        self._plan_sub = self._status_sub = None
         self.fleet.stop()
         if self.gu is not None:
             self.gu.close()
@@ -276,12 +320,93 @@ class SimulatedWorld:
             caps, self._pending_captures = self._pending_captures, []
         L = self.mission.area.cell_m
         for c in caps:
-            self.gu.capture((c.col + 0.5) * L, (c.row + 0.5) * L)
+            for row, col in c.cells:  # the camera rule's cells, from where the photo was taken
+                self.gu.capture((col + 0.5) * L, (row + 0.5) * L)
         self.slots_closed += 1
         return self.gu.step_slot()
 
+    def _on_status(self, sample) -> None:
+        """A status on the mission's key (zenoh's thread): kept for the clock, nothing more."""
+        payload = bytes(sample.payload.to_bytes())
+        with self._heard_lock:
+            if len(self._heard) < 1000:  # bounded: a flood cannot grow it (the clock drains it)
+                self._heard.append(payload)
+        self._heard_event.set()
+
+    def _listen(self) -> None:
+        """Apply the planner's statuses heard so far (clock thread)."""
+        with self._heard_lock:
+            heard, self._heard = self._heard, []
+        for payload in heard:
+            st = self._decoder.decode(payload, Status)
+            if st is None or st.source != "planner":
+                continue
+            self.planner_seen = time.monotonic()
+            if st.phase:
+                self._said[st.phase] = max(self._said[st.phase], st.slot)
+
+    def _await(self, pred, deadline: float | None) -> bool:
+        """Wait (clock thread) until ``pred()`` holds, the deadline passes or the world stops."""
+        while not self._stop.is_set():
+            self._listen()
+            if pred():
+                return True
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
+            self._heard_event.wait(0.001)
+            self._heard_event.clear()
+        return False
+
+    def _said_at_least(self, phase: str, slot: int) -> bool:
+        return self._said[phase] >= slot
+
+    @property
+    def in_lockstep(self) -> bool:
+        return self.lockstep and not self.lockstep_released
+
+    def _release_lockstep(self, why: str) -> None:
+        if self.in_lockstep:
+            self.lockstep_released = why
+            log.warning("lockstep released: %s; simulated time follows the wall clock", why)
+        for v in self.fleet:
+            v.run_free()
+
+    def _planner_wait(self, phase: str, slot: int) -> bool:
+        """Lockstep: wait for the planner's ``phase`` of ``slot``; False when the lockstep ended."""
+        ok = self._await(lambda: self._said_at_least(phase, slot) or self._said["ended"] >= 0,
+                         time.monotonic() + self.lockstep_timeout_s)  # fmt: skip
+        if self._stop.is_set():
+            return False
+        if self._said["ended"] >= 0:
+            self._release_lockstep("the planner ended the mission")
+            return False
+        if not ok:
+            self._release_lockstep(
+                f"no '{phase}' from the planner for slot {slot + 1} in {self.lockstep_timeout_s:g} s"
+            )
+            return False
+        return True
+
+    def _fly(self, seconds: float) -> None:
+        """Lockstep: grant every vehicle ``seconds`` of simulated time and wait until it is flown."""
+        for v in self.fleet:
+            v.grant(seconds)
+        self._await(lambda: all(v.time_left <= 1e-9 or not v.running for v in self.fleet), None)
+
+    def _fly_slot(self) -> None:
+        """Lockstep: one slot's flight, stretched while a vehicle is still on its leg."""
+        self._fly(self.mission.slot.total_s)
+        extra = 0.0
+        while any(v.on_leg for v in self.fleet) and extra < LOCKSTEP_MAX_EXTRA_S and not self._stop.is_set():
+            self._fly(LOCKSTEP_STEP_S)
+            extra += LOCKSTEP_STEP_S
+        if extra:
+            self.stretched_slots += 1
+            self.stretched_s += extra
+
     def _run_clock(self) -> None:
-        """Start with the first plan once the fleet is up (or a timeout after take-off), then tick."""
+        """Start with the first plan once the fleet is up (or a timeout after take-off), then run
+        the slots: in lockstep, or free-running on the planner's word (see the module docstring)."""
         up_since = None
         while not self._stop.is_set():
             _, airborne = self.positions()
@@ -294,15 +419,44 @@ class SimulatedWorld:
             time.sleep(0.002)
         if self._stop.is_set():
             return
+        if self.lockstep:
+            for v in self.fleet:
+                v.hold()
         self.clock_started.set()
         period = self.mission.slot.total_s / self.speedup
-        nxt = time.monotonic() + period
+        begun = time.monotonic()
         while not self._stop.is_set() and not self.gu.done:
-            delay = nxt - time.monotonic()
-            if delay > 0 and self._stop.wait(delay):
+            k = self.slots_closed
+            if self.in_lockstep and self._planner_wait("commanded", k):
+                self._fly_slot()
+                if self._planner_wait("photographed", k):
+                    self.close_slot()
+                    begun = time.monotonic()
+                    continue
+            if self._stop.is_set():
                 break
+
+            # Free-running: the planner's word, not before the slot's length; at most the time-up.
+            def closes(k: int = k, b: float = begun) -> bool:
+                return self._said_at_least("photographed", k) and time.monotonic() >= b + period
+
+            ok = self._await(closes, begun + self.slot_timeout_factor * period)
+            if self._stop.is_set():
+                break
+            self.timed_out_slots += not ok and self._said["ended"] < 0  # after the mission: no planner to wait for
             self.close_slot()
-            nxt += period
+            begun = time.monotonic()
+
+    def fidelity_text(self) -> str:
+        """How the slots were closed: what a user reads to know the flight was the model's."""
+        mode = "lockstep" if self.lockstep else "free-running"
+        text = f"slots: {self.slots_closed} closed ({mode})"
+        if self.lockstep:
+            text += f", {self.stretched_slots} stretched for a vehicle still on its leg (+{self.stretched_s:.1f} s)"
+        text += f", {self.timed_out_slots} closed on the time-up"
+        if self.lockstep_released:
+            text += f"; lockstep released: {self.lockstep_released}"
+        return text
 
     def landing_text(self) -> str:
         """Where the fleet ended: how many vehicles are on the ground at their homes (within 2 m),

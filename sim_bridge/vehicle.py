@@ -346,6 +346,9 @@ class SoftwareUav(Airframe):
             m2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
         }
         self._boot_wall = time.monotonic()
+        #: Lockstep (sim_bridge.simulator): simulated seconds the vehicle may still fly; None runs
+        #: free with the wall clock. Set under the vehicle's lock (:meth:`grant`, :meth:`hold`).
+        self.sim_budget: float | None = None
         self._camera_hb_due = 0.0
         self._after_ack: list[Callable[[], None]] = []  # replies that must follow a COMMAND_ACK
         self._handlers: dict[str, Callable[[mavlink2.MAVLink_message, Sender], None]] = {
@@ -478,7 +481,11 @@ class SoftwareUav(Airframe):
             if now >= next_tick:
                 with self._lock:
                     try:
-                        self._advance(min(now - last_phys, 1.0) * self.speedup)
+                        want = min(now - last_phys, 1.0) * self.speedup
+                        if self.sim_budget is not None:  # lockstep: only the time the world grants
+                            want = min(want, self.sim_budget)
+                            self.sim_budget -= want
+                        self._advance(want)
                         self._wall_timers(now)
                         self.mission_server.poll()
                         self._send_streams(now)
@@ -491,6 +498,36 @@ class SoftwareUav(Airframe):
                     next_tick = now + self.tick_s
 
     # ================================================================== Python-side API
+    def hold(self) -> None:
+        """Lockstep: stop simulated time for this vehicle (links, streams and commands go on)."""
+        with self._lock:
+            self.sim_budget = 0.0
+
+    def grant(self, sim_seconds: float) -> None:
+        """Lockstep: let the vehicle fly ``sim_seconds`` more of simulated time, at its speedup."""
+        with self._lock:
+            self.sim_budget = (self.sim_budget or 0.0) + max(0.0, sim_seconds)
+
+    def run_free(self) -> None:
+        """Leave lockstep: simulated time follows the wall clock again."""
+        with self._lock:
+            self.sim_budget = None
+
+    @property
+    def time_left(self) -> float:
+        """Lockstep: granted simulated seconds not yet flown (0 when free-running)."""
+        return self.sim_budget or 0.0
+
+    @property
+    def on_leg(self) -> bool:
+        """Flying to a guided target (DO_REPOSITION, a guided go-to) it has not reached yet: what a
+        lockstep slot waits for. Returns, landings and missions are not the planner's legs."""
+        with self._lock:
+            t = self._hold_target
+            if self.on_ground or self.mode != FlightMode.HOLD or t is None:
+                return False
+            return math.dist((self.x, self.y, self.z), t) > 1e-3
+
     def advance(self, sim_seconds: float) -> None:
         """Step the flight model by ``sim_seconds`` of simulated time (for use without the thread)."""
         if self.running:

@@ -1,0 +1,155 @@
+"""Served against modelled: does the mission the user flies match the world model's episode?
+
+``planner bench fidelity`` flies, for each seed, the world model's episode (what ``planner
+evaluate --episodes 1 --seed S`` reports) and the served mission (``planner demo --seed S``: the
+simulator in its own process, the service over zenoh and MAVLink), and compares them slot by
+slot: C(t) and R(t) as the service counted them, the simulator's truth at the served T, the
+legs that were late and the photos that were missed. Under lockstep the two must be identical;
+free-running, the difference is what the wall clock costs.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from policies.planning import make_planner
+from sim_bridge.mission import Mission
+from sim_bridge.world import World
+
+
+@dataclass
+class Episode:
+    """One episode's per-slot record: C(t), R(t) for t = 1..T (or to the end), and T (-1: not met)."""
+
+    coverage: list[float]
+    communication: list[float]
+    completion_slot: int
+
+
+@dataclass
+class FidelityRow:
+    seed: int
+    model_T: int
+    served_T: int
+    true_coverage: float  # the simulator's C at the served T (NaN: no report)
+    true_communication: float
+    late_legs: int
+    missed_photos: int
+    identical: bool  # the same T and the same C(t), R(t) in every slot
+    slots_differing: int  # slots whose C or R differ from the model's
+    model: Episode = field(repr=False)
+    served: Episode = field(repr=False)
+    fidelity: str = ""
+
+
+def model_episode(mission: Mission, method: str | None, policy: str | None, seed: int) -> Episode:
+    """The world model's episode of ``seed`` (one environment: ``planner evaluate --episodes 1``)."""
+    planner, _ = make_planner(mission, method, policy, seed=seed)
+    world = World(mission, 1, seed=seed, stop_at_completion=True)
+    planner.reset(world)
+    cov, comm = [], []
+    while not world.done.all():
+        world.step(planner.act(world))
+        cov.append(float(world.state.coverage[0]))
+        comm.append(float(np.clip(world.state.comm_ratio[0], 0.0, 1.0)))
+    return Episode(cov, comm, int(world.completion_slot[0]))
+
+
+def _differing(a: Episode, b: Episode) -> int:
+    n = max(len(a.coverage), len(b.coverage))
+    out = 0
+    for k in range(n):
+        if (
+            k >= len(a.coverage)
+            or k >= len(b.coverage)
+            or abs(a.coverage[k] - b.coverage[k]) > 1e-9
+            or abs(a.communication[k] - b.communication[k]) > 1e-6
+        ):
+            out += 1
+    return out
+
+
+def served_episode(
+    mission: Mission,
+    mission_path: str,
+    method: str | None,
+    policy: str | None,
+    seed: int,
+    speedup: float,
+    lockstep: bool,
+    base_port: int,
+    zenoh: str,
+    out: Path,
+):
+    """``planner demo --seed seed`` (no fallback planner, as ``evaluate``), its Summary."""
+    from planner.demo import run_demo
+
+    planner, _ = make_planner(mission, method, policy, seed=seed)
+    summary, _ = run_demo(mission, mission_path, planner, speedup, seed, base_port, zenoh,
+                          str(out / f"{mission.mission.name}-{seed}.sqlite"), out / f"flight-{seed}.png",
+                          fallback=None, lockstep=lockstep)  # fmt: skip
+    return summary
+
+
+def fidelity(
+    mission: Mission,
+    mission_path: str,
+    seeds: list[int],
+    method: str | None = None,
+    policy: str | None = None,
+    speedup: float = 50.0,
+    lockstep: bool = False,
+    base_port: int = 24580,
+    zenoh: str = "tcp/127.0.0.1:24447",
+    out: Path | None = None,
+    progress=None,
+) -> list[FidelityRow]:
+    """One :class:`FidelityRow` per seed (``progress(row)`` after each, for a live line)."""
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="fidelity-") as tmp:
+        folder = Path(out) if out is not None else Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        for seed in seeds:
+            model = model_episode(mission, method, policy, seed)
+            s = served_episode(mission, mission_path, method, policy, seed, speedup, lockstep, base_port, zenoh,
+                               folder)  # fmt: skip
+            served = Episode([h[1] for h in s.history], [h[2] for h in s.history], s.completion_slot)
+            truth = {int(k): (c, r) for k, c, r in s.truth}
+            at = truth.get(s.completion_slot if s.success else s.slots, (math.nan, math.nan))
+            diff = _differing(model, served)
+            row = FidelityRow(seed, model.completion_slot, s.completion_slot, at[0], at[1], s.late_legs,
+                              s.missed_photos, diff == 0 and model.completion_slot == s.completion_slot, diff,
+                              model, served, s.fidelity)  # fmt: skip
+            rows.append(row)
+            if progress is not None:
+                progress(row)
+    return rows
+
+
+def summarise(rows: list[FidelityRow], mission: Mission) -> dict:
+    """Mean |served T - model T| and the truth checks over the rows (what docs/RESULTS.md quotes)."""
+    ok = [r for r in rows if r.served_T > 0 and r.model_T > 0]
+    gap = [abs(r.served_T - r.model_T) for r in ok]
+    t = mission.task
+    return {
+        "seeds": len(rows),
+        "identical": sum(r.identical for r in rows),
+        "mean_abs_T_gap": float(np.mean(gap)) if gap else math.nan,
+        "served_T_mean": float(np.mean([r.served_T for r in ok])) if ok else math.nan,
+        "model_T_mean": float(np.mean([r.model_T for r in ok])) if ok else math.nan,
+        "truth_met_every_run": all(
+            r.true_coverage >= t.rho_c - 1e-9 and r.true_communication >= t.rho_r - 1e-9 for r in rows if r.served_T > 0
+        ),
+        "served_failures": sum(r.served_T < 0 for r in rows),
+        "late_legs": sum(r.late_legs for r in rows),
+        "missed_photos": sum(r.missed_photos for r in rows),
+    }
+
+
+def as_json(rows: list[FidelityRow], mission: Mission) -> dict:
+    return {"rows": [asdict(r) for r in rows], "summary": summarise(rows, mission)}
