@@ -915,7 +915,10 @@ class PlannerService:
         legs = [g for g in self._legs.values() if not g.done]
         warp = max(self.opt.speedup, 1e-9)
         t0 = time.monotonic()
-        nominal = t0 + self.mission.slot.total_s / warp + 0.2  # free-running: on time until then
+        # Free-running, a leg is late when its vehicle arrives after the slot's length or, for a
+        # longer leg (a descent from a launch layer), after its own flight time; 0.2 s of telemetry
+        # slack either way.
+        due = {g.sysid: t0 + max(self.mission.slot.total_s, g.flight_s) / warp + 0.2 for g in legs}
         if self.opt.lockstep:
             budget = self.opt.lockstep_wait_s
         else:
@@ -936,7 +939,7 @@ class PlannerService:
                     if not (here and abs(self._amsl(g.sysid) - g.alt_amsl) <= ARRIVAL_ALT_M):
                         continue
                     g.arrived = True
-                    if not self.opt.lockstep and now > nominal:
+                    if not self.opt.lockstep and now > due[g.sysid]:
                         late.add(g.sysid)
                     if not g.photo:
                         g.done = True

@@ -12,9 +12,10 @@ The slot (the planner's handshake, :class:`sim_bridge.bus.Status` ``phase``): af
 simulator closes slot k, the planner decides, its vehicles acknowledge their targets
 ("commanded"), they fly, each photographs its cell on arrival, and the planner says so
 ("photographed"); then the simulator closes slot k + 1 at the vehicles' positions. Free-running
-(the default), simulated time follows the wall clock throughout, and a slot closes at the
-planner's "photographed" but not before its length (``t_slot / speedup``), or at the latest
-``slot_timeout_factor`` slot lengths after it began (a planner that never says it). With
+(the default), simulated time follows the wall clock throughout (the vehicles hover while the
+planner thinks, and spend energy doing so), and a slot closes at the planner's "photographed" but
+not before its length (``t_slot / speedup``); for a planner that does not speak the handshake, at
+the latest ``slot_timeout_factor`` slot lengths after it began. With
 ``lockstep=True``, as PX4 SITL with its simulator, simulated time runs only between the
 planner's "commanded" and its vehicles' arrival (at least one slot length, longer while a vehicle
 is still on its leg): at any time warp and any load, the served mission is the world model's
@@ -436,11 +437,22 @@ class SimulatedWorld:
             if self._stop.is_set():
                 break
 
-            # Free-running: the planner's word, not before the slot's length; at most the time-up.
+            # Free-running: the planner's word, not before the slot's length. A planner that speaks
+            # the handshake keeps the slot open until it says "photographed" (it knows its legs'
+            # time-up; silent for lockstep_timeout_s, it no longer does); one that never said
+            # "commanded" gets the slot closed without it after slot_timeout_factor slot lengths.
             def closes(k: int = k, b: float = begun) -> bool:
                 return self._said_at_least("photographed", k) and time.monotonic() >= b + period
 
-            ok = self._await(closes, begun + self.slot_timeout_factor * period)
+            def commanded(k: int = k) -> bool:
+                return self._said_at_least("commanded", k) or closes()
+
+            engaged = self._said["commanded"] >= 0 and self._said["ended"] < 0
+            ok = self._await(
+                commanded, begun + (self.lockstep_timeout_s if engaged else self.slot_timeout_factor * period)
+            )
+            if ok and not closes():
+                ok = self._await(closes, time.monotonic() + self.lockstep_timeout_s)
             if self._stop.is_set():
                 break
             self.timed_out_slots += not ok and self._said["ended"] < 0  # after the mission: no planner to wait for

@@ -221,8 +221,9 @@ class TelemetryBridge:
                 # A camera that does not number its images (-1) gets numbers of our own, far from its.
                 index = int(msg.image_index) if msg.image_index >= 0 else 2**30 + v.captures
                 try:
-                    cap = Capture(sysid=sysid, image_index=index, lat=msg.lat / 1e7, lon=msg.lon / 1e7, alt_m=msg.alt / 1e3,
-                                  time_s=time.time(), rel_alt_m=msg.relative_alt / 1e3)  # fmt: skip
+                    cap = Capture(sysid=sysid, image_index=index, lat=msg.lat / 1e7, lon=msg.lon / 1e7,
+                                  alt_m=msg.alt / 1e3, time_s=time.time(),
+                                  rel_alt_m=msg.relative_alt / 1e3)  # fmt: skip
                 except ValueError:  # "unknown" positions (INT32_MAX) and the like: counted, skipped
                     self.bad_frames += 1
                     return
