@@ -1050,7 +1050,7 @@ class PlannerService:
         while not self.stop_event.is_set():
             if opt.sync == "sim" and first:
                 slot, first = 0, False
-                self._pump()
+                self._await_users()
             elif opt.sync == "sim":
                 if not self._wait(lambda: self._slot_ready() or self._fleet_gone(), opt.slot_timeout_s):
                     if not self.stop_event.is_set():  # an operator's stop is not a simulator fault
@@ -1101,6 +1101,17 @@ class PlannerService:
         self._come_home([s for s, u in self.state.uavs.items() if u.alive and not u.released], why)
         self._publish_status(slot)
         return self.summary(slot)
+
+    def _await_users(self, timeout_s: float = 10.0) -> None:
+        """Before the first decision: every user's report of where it starts (the simulator
+        repeats slot 0's until its first slot). The model's first decision sees them; a planner
+        deciding without them flies another episode."""
+        st = self.state
+        if not self._wait(lambda: bool(st.gu_reported[st.gu_present].all()), timeout_s):
+            missing = int((~st.gu_reported & st.gu_present).sum())
+            if missing and not self.stop_event.is_set():
+                log.warning("no start report from %d of %d users after %.0f s: deciding without them", missing,
+                            len(st.gu_reported), timeout_s)  # fmt: skip
 
     def _fleet_gone(self) -> bool:
         """No vehicle's telemetry for telemetry_timeout_s + fleet_giveup_s: give the mission up."""

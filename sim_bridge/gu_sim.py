@@ -118,6 +118,15 @@ class GuChannelSim:
             self._status_pub.put(encode(status))
         return status.model_dump()
 
+    def publish_start(self) -> None:
+        """The users as they are before the first slot (slot 0): where each starts, with all its
+        data. The planner's first decision needs them as the model's does; the simulator repeats
+        them until its first slot, so that a planner that connects late still hears them."""
+        with self._lock:
+            reports = self._reports() if self.session is not None and self.slot == 0 else []
+        for pub, rep in zip(self._pubs, reports, strict=False):
+            pub.put(encode(rep))
+
     def _reports(self) -> list[GuReport]:
         s = self.world.state
         xy = s.gu_pos[0]

@@ -409,7 +409,11 @@ class SimulatedWorld:
         """Start with the first plan once the fleet is up (or a timeout after take-off), then run
         the slots: in lockstep, or free-running on the planner's word (see the module docstring)."""
         up_since = None
+        told = 0.0
         while not self._stop.is_set():
+            if time.monotonic() - told >= 0.25:  # the users' start, for the planner's first decision
+                self.gu.publish_start()
+                told = time.monotonic()
             _, airborne = self.positions()
             if airborne.any() and up_since is None:
                 up_since = time.monotonic()

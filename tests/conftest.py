@@ -132,6 +132,7 @@ NO_SOCKETS = frozenset(
         *("bound_validity", "compare", "decide", "env", "fast_decide", "fast_world", "geo", "gu_sim", "hdwdrl"),
         *("lookahead", "mission", "mobility", "observation", "optimum", "physics", "policy", "properties"),
         *("reference", "scenarios", "teacher", "torchrl_example", "training", "world", "cli", "airspace", "improve"),
+        "camera",
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not
@@ -139,7 +140,7 @@ NO_SOCKETS = frozenset(
 OWN_PORTS = frozenset(
     [
         *("service_modes", "chaos_cli", "mission_autopilots", "mavsdk_server_vehicle", "vehicle_failsafe"),
-        *("stall_guard", "signing", "sim", "mission_lossy", "vehicle_protocol", "vehicle_fuzz", "web"),
+        *("stall_guard", "signing", "sim", "mission_lossy", "vehicle_protocol", "vehicle_fuzz", "web", "lockstep"),
     ]
 )
 

@@ -1,0 +1,86 @@
+"""Lockstep: a served mission is the world model's episode of the same seed, slot by slot.
+
+The simulator (software PX4 vehicles over MAVLink, users and channel on zenoh) runs simulated
+time only while the planner's targets of a slot are flown; the service photographs each cell on
+arrival. Whatever the load, the cells, C(t), R(t) and T the service counts, and the simulator's
+truth, are those of ``planner evaluate --episodes 1 --seed S``.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+from conftest import MISSIONS
+
+from planner.fidelity import model_episode
+from planner.service import PlannerService, ServiceOptions
+from planner.store import Store
+from policies.planning import make_planner
+from sim_bridge.bus import Keys, open_session
+from sim_bridge.mission import load_mission
+from sim_bridge.simulator import SimulatedWorld
+
+BASE, ZPORT = 32600, 32950  # this module's ports (its GCS links: +3990, onboard: -300; tests/conftest.py OWN_PORTS)
+SPEEDUP = 100.0
+
+
+def fly(mission_name: str, method: str, seed: int, tmp_path, lockstep: bool = True, during=None):
+    """One served mission in this process: the simulated world and the service, to T; returns the
+    service's Summary and the world (stopped)."""
+    mission = load_mission(MISSIONS / f"{mission_name}.toml")
+    planner, _ = make_planner(mission, method, None, seed=seed)
+    world = SimulatedWorld(mission, speedup=SPEEDUP, seed=seed, base_port=BASE, base_client_port=BASE + 100,
+                           zenoh_listen=(f"tcp/127.0.0.1:{ZPORT}",), strict=True, launch_spacing_m=30.0,
+                           lockstep=lockstep)  # fmt: skip
+    result: dict = {}
+    with world:
+        with open_session(connect=[f"tcp/127.0.0.1:{ZPORT}"]) as session:
+            vehicles = {i + 1: f"udpout:127.0.0.1:{BASE + i}" for i in range(mission.uav.count)}
+            store = Store(tmp_path / f"{mission_name}-{method}-{seed}.sqlite", mission)
+            opts = ServiceOptions(speedup=SPEEDUP, slot_timeout_s=60.0, fallback=None, lockstep=lockstep)
+            svc = PlannerService(mission, planner, session, vehicles, store, opts, keys=Keys(mission.mission.name))
+            svc.start()
+            t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
+            try:
+                t.start()
+                if during is not None:
+                    during(svc, world)
+                t.join(timeout=240)
+            finally:
+                svc.stop_event.set()
+                t.join(timeout=10)
+                svc.close()
+                store.close()
+    assert "s" in result, "the service did not finish"
+    return result["s"], world
+
+
+CASES = [
+    (mission, method, seed)
+    for mission in ("small", "paper-default", "clustered")
+    for method in ("hdwdrl", "lawnmower", "greedy")
+    for seed in (1, 2, 3)
+]
+
+
+@pytest.mark.parametrize(("mission_name", "method", "seed"), CASES)
+def test_the_served_mission_is_the_models_episode(mission_name: str, method: str, seed: int, tmp_path) -> None:
+    """What the operator sees fly is what the model promised: the same T, and in every slot the
+    same C(t) and R(t), counted by the service from its vehicles' photos and its users' reports,
+    and reported by the simulator as the truth; no leg late, no photo missed."""
+    mission = load_mission(MISSIONS / f"{mission_name}.toml")
+    model = model_episode(mission, method, None, seed)
+    s, world = fly(mission_name, method, seed, tmp_path)
+    assert model.completion_slot > 0
+    assert s.success and s.completion_slot == model.completion_slot, (s.completion_slot, model.completion_slot)
+    served_c = [h[1] for h in s.history]
+    served_r = [h[2] for h in s.history]
+    assert served_c == pytest.approx(model.coverage, abs=1e-12)
+    assert served_r == pytest.approx(model.communication, abs=1e-9)
+    truth = {int(k): (c, r) for k, c, r in s.truth}
+    for t in range(1, model.completion_slot + 1):
+        assert truth[t] == pytest.approx((model.coverage[t - 1], model.communication[t - 1]), abs=1e-6), t
+    assert s.late_legs == 0 and s.missed_photos == 0
+    assert world.separation.violations == 0, world.separation.text()
+    assert not world.lockstep_released or "ended" in world.lockstep_released
