@@ -20,6 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 #: One layer: above the 5 m vertical floor, and small enough that PX4's default descent
 #: (MPC_Z_VEL_MAX_DN 1.5 m/s) comes back to the mission height within one slot's 5 s of flight.
 LAYER_M = 6.0
@@ -36,10 +38,11 @@ CLIMB_MPS = 3.0
 STAGGER_ALT_M = 10.0
 
 
-#: Vertical rates assumed when two legs cross (m/s): faster than PX4's and ArduCopter's defaults
-#: (1-1.5 down, 3 up), so that the vertical gap is never overestimated.
-DESCENT_CHECK_MPS = 2.0
-CLIMB_CHECK_MPS = 3.5
+#: Vertical rates (m/s) a crossing is checked with: each aircraft's height change may run at the
+#: slow or the fast end (PX4's and ArduCopter's defaults: 1-1.5 m/s down, 2.5-3 m/s up), and the
+#: smallest vertical gap over those counts, so it is never overestimated.
+DESCENT_CHECK_MPS = (1.0, 2.0)
+CLIMB_CHECK_MPS = (2.5, 3.5)
 #: Two aircraft count as vertically apart when this much apart (the 5 m floor, with a margin).
 VERTICAL_CLEAR_M = 5.5
 
@@ -100,36 +103,41 @@ def _first_close(a0, a1, b0, b1, speed: float, floor: float = HORIZONTAL_FLOOR_M
     return None
 
 
-def _height(z0: float, z1: float, t: float) -> float:
-    """Height above the mission height at ``t`` s into a leg from z0 to z1: the climb at its
-    fastest (:data:`CLIMB_CHECK_MPS`), the descent at its fastest (:data:`DESCENT_CHECK_MPS`)."""
-    rate = CLIMB_CHECK_MPS if z1 > z0 else DESCENT_CHECK_MPS
-    return z1 if abs(z1 - z0) <= rate * t else z0 + math.copysign(rate * t, z1 - z0)
+def _heights(z0: float, z1: float, t: np.ndarray) -> np.ndarray:
+    """(2, len(t)) heights above the mission height at times ``t`` of a leg from z0 to z1, its
+    height change at the slow and at the fast check rate (:data:`CLIMB_CHECK_MPS`,
+    :data:`DESCENT_CHECK_MPS`)."""
+    rates = np.array(CLIMB_CHECK_MPS if z1 > z0 else DESCENT_CHECK_MPS)[:, None]
+    return z0 + np.sign(z1 - z0) * np.minimum(rates * t[None], abs(z1 - z0))
 
 
 def _legs_meet(a0, a1, za, b0, b1, zb, speed: float, floor: float = HORIZONTAL_FLOOR_M) -> bool:
     """Whether two legs that start together come closer than ``floor`` horizontally while less
     than :data:`VERTICAL_CLEAR_M` apart vertically (``za``, ``zb``: (start, end) heights above the
-    mission height; the vertical motion is bounded by the check rates, the worst case for the gap
-    when one climbs and the other descends towards it). Checked on the horizontal window given
-    by :func:`_first_close` and sampled every 20 ms of flight, which at 20 m/s is 0.4 m."""
+    mission height; each height change at the slow or the fast check rate, the smallest gap of the
+    four combinations counting). Checked from the start of the horizontal window given by
+    :func:`_first_close`, sampled every 20 ms of flight (0.4 m at 20 m/s)."""
     t_in = _first_close(a0, a1, b0, b1, speed, floor)
     if t_in is None:
         return False
+    if za[0] == za[1] and zb[0] == zb[1]:  # level legs: apart vertically all along, or not at all
+        return abs(za[0] - zb[0]) < VERTICAL_CLEAR_M
     ta, tb = math.dist(a0, a1) / speed, math.dist(b0, b1) / speed
-    end = max(ta, tb, abs(za[1] - za[0]) / DESCENT_CHECK_MPS, abs(zb[1] - zb[0]) / DESCENT_CHECK_MPS) + 0.02
+    slowest = min(DESCENT_CHECK_MPS[0], CLIMB_CHECK_MPS[0])
+    end = max(ta, tb, abs(za[1] - za[0]) / slowest, abs(zb[1] - zb[0]) / slowest) + 0.02
+    t = np.arange(t_in, end + 0.02, 0.02)
 
-    def at(p0, p1, t_leg, t):
-        f = 1.0 if t_leg == 0 or t >= t_leg else t / t_leg
-        return p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1])
+    def at(p0, p1, t_leg):
+        f = np.ones_like(t) if t_leg == 0 else np.minimum(t / t_leg, 1.0)
+        return np.stack([p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1])])
 
-    t = t_in
-    while t <= end:
-        pa, pb = at(a0, a1, ta, t), at(b0, b1, tb, t)
-        if math.dist(pa, pb) < floor and abs(_height(*za, t) - _height(*zb, t)) < VERTICAL_CLEAR_M:
-            return True
-        t += 0.02
-    return False
+    pa, pb = at(a0, a1, ta), at(b0, b1, tb)
+    close = np.hypot(*(pa - pb)) < floor
+    if not close.any():
+        return False
+    ha, hb = _heights(*za, t[close]), _heights(*zb, t[close])
+    gap = np.abs(ha[:, None, :] - hb[None, :, :])  # (2, 2, n): every pairing of the rates
+    return bool((gap < VERTICAL_CLEAR_M).any())
 
 
 def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Point]:
@@ -208,15 +216,15 @@ def assign(moves: list[Move], cell_m: float, speed_mps: float) -> dict[int, Poin
         found = conflicts(b, pb)
         if not found:  # the other waiting point cleared it
             continue
-        if min(t for _, t in found) >= LAYER_M / CLIMB_MPS:
-            while found := conflicts(b, pb):
-                pb = Point(
-                    pb.x,
-                    pb.y,
-                    max(out[a].extra_alt_m if a in out else heights[a] for a, _ in found) + LAYER_M,
-                    pb.centre,
-                )
-            out[b] = pb
+        up = pb
+        if min(t for _, t in found) >= VERTICAL_CLEAR_M / CLIMB_CHECK_MPS[0]:  # the climb can be done in time
+            for _ in range(4):  # a few layers at most: above that, holding is better
+                above = max([up.extra_alt_m, *(out[a].extra_alt_m if a in out else heights[a] for a, _ in found)])
+                up = Point(pb.x, pb.y, above + LAYER_M, pb.centre)
+                if not (found := conflicts(b, up)):
+                    break
+        if not found:
+            out[b] = up
         elif not conflicts(b, Point(*starts[b], heights[b])):
             del out[b]  # ... else it holds where it is for this slot (no target sent)
         else:  # nothing clears it: the highest layer of the two, the best there is

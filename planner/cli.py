@@ -461,11 +461,14 @@ def _bench_fidelity(args: argparse.Namespace, mission) -> int:
 
     logging.getLogger("planner").setLevel(logging.ERROR)  # the demo's slot lines would drown the table
     seeds = list(range(args.seed, args.seed + args.seeds))
+    stop = _stop_on_signals()
     try:
         rows = fidelity(mission, str(args.mission), seeds, args.method, args.policy, args.speedup, args.lockstep,
-                        args.base_port, f"tcp/127.0.0.1:{args.base_port - 130}", progress=line)  # fmt: skip
+                        args.base_port, f"tcp/127.0.0.1:{args.base_port - 130}", progress=line, stop=stop)  # fmt: skip
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
+    if stop.is_set():
+        return 130
     if args.json:
         print(json.dumps(as_json(rows, mission)))
         return 0
@@ -1235,11 +1238,11 @@ def build_parser() -> argparse.ArgumentParser:
         "fidelity (the served mission against the world model's episode, per seed)",
     )
     be.add_argument("--seeds", type=_positive_int, default=3, help="bench fidelity: this many seeds, from --seed")
-    be.add_argument("--seed", type=int, default=1, help="bench fidelity: the first seed")
-    be.add_argument("--speedup", type=_positive_float, default=50.0, help="bench fidelity: the time warp")
+    _add(be, "--seed", default=1, help="bench fidelity: the first seed")
+    _add(be, "--speedup", default=50.0, help="bench fidelity: the time warp")
     be.add_argument("--lockstep", action="store_true", help="bench fidelity: the simulator in lockstep")
     be.add_argument("--policy", metavar="FILE", help="bench fidelity: a checkpoint instead of --method")
-    be.add_argument("--base-port", type=_port, default=24580, help="bench fidelity: UDP port of UAV 1")
+    _add(be, "--base-port", default=24580, help="bench fidelity: UDP port of UAV 1")
     _add(be, "--episodes", help="training episodes (bench train; default: its own)")
     be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")
     be.add_argument("--method", type=_method, metavar="NAME",

@@ -85,6 +85,7 @@ def served_episode(
     base_port: int,
     zenoh: str,
     out: Path,
+    stop=None,
 ):
     """``planner demo --seed seed`` (no fallback planner, as ``evaluate``), its Summary."""
     from planner.demo import run_demo
@@ -92,7 +93,7 @@ def served_episode(
     planner, _ = make_planner(mission, method, policy, seed=seed)
     summary, _ = run_demo(mission, mission_path, planner, speedup, seed, base_port, zenoh,
                           str(out / f"{mission.mission.name}-{seed}.sqlite"), out / f"flight-{seed}.png",
-                          fallback=None, lockstep=lockstep)  # fmt: skip
+                          stop=stop, fallback=None, lockstep=lockstep)  # fmt: skip
     return summary
 
 
@@ -108,8 +109,10 @@ def fidelity(
     zenoh: str = "tcp/127.0.0.1:24447",
     out: Path | None = None,
     progress=None,
+    stop=None,
 ) -> list[FidelityRow]:
-    """One :class:`FidelityRow` per seed (``progress(row)`` after each, for a live line)."""
+    """One :class:`FidelityRow` per seed (``progress(row)`` after each, for a live line); a set
+    ``stop`` (threading.Event: Ctrl-C) ends the flight under way and the run, with the rows so far."""
     rows = []
     with tempfile.TemporaryDirectory(prefix="fidelity-") as tmp:
         folder = Path(out) if out is not None else Path(tmp)
@@ -117,7 +120,9 @@ def fidelity(
         for seed in seeds:
             model = model_episode(mission, method, policy, seed)
             s = served_episode(mission, mission_path, method, policy, seed, speedup, lockstep, base_port, zenoh,
-                               folder)  # fmt: skip
+                               folder, stop)  # fmt: skip
+            if stop is not None and stop.is_set():
+                break
             served = Episode([h[1] for h in s.history], [h[2] for h in s.history], s.completion_slot)
             truth = {int(k): (c, r) for k, c, r in s.truth}
             at = truth.get(s.completion_slot if s.success else s.slots, (math.nan, math.nan))

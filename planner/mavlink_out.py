@@ -121,6 +121,7 @@ class VehicleLink:
         self._goto_accepted = 0  # ... and of the last one the vehicle accepted
         self._goto_answered = 0  # ... and of the last one that was answered at all (or given up on)
         self.went_over: set[int] = set()  # gotos that went a layer higher, camera off (a wait ran out)
+        self.unanswered: set[int] = set()  # gotos never acknowledged, after every retry
         #: CAMERA_IMAGE_CAPTURED of the vehicle as heard on this link: (image index, lat, lon,
         #: alt AMSL, height above home), taken off by the service (``take_photos``).
         self._photos: queue.SimpleQueue[tuple[int, float, float, float, float]] = queue.SimpleQueue()
@@ -147,6 +148,7 @@ class VehicleLink:
         # to the camera before each target), or "off".
         self.camera = "off"
         self.trigger_distance_m = 0.0
+        self.capture_compid = mav.MAV_COMP_ID_AUTOPILOT1  # who takes IMAGE_START_CAPTURE (see capture())
 
     # -- lifecycle
     def start(self) -> VehicleLink:
@@ -269,10 +271,13 @@ class VehicleLink:
         )
 
     def capture(self) -> threading.Event:
-        """IMAGE_START_CAPTURE (one photo, now) to the vehicle's camera; never blocks. The event is
-        set once it is answered or given up on (``capture_result`` then holds the result)."""
+        """IMAGE_START_CAPTURE (one photo, now); never blocks. The event is set once it is answered
+        or given up on (``capture_result`` then holds the result). It goes to the autopilot, which
+        triggers its camera (PX4's camera_trigger, ArduPilot's AP_Camera); one that refuses it as
+        unsupported or never answers it has its photos asked of its camera component (100) from
+        then on, as a MAVLink camera takes them."""
         cmd = _Cmd("capture", mav.MAV_CMD_IMAGE_START_CAPTURE, (0.0, 0.0, 1.0) + (0.0,) * 4,
-                   compid=mav.MAV_COMP_ID_CAMERA, done=threading.Event())  # fmt: skip
+                   compid=self.capture_compid, done=threading.Event())  # fmt: skip
         self._last_capture = cmd
         self._queue.put(cmd)
         return cmd.done
@@ -534,8 +539,14 @@ class VehicleLink:
 
     def _finish(self, cmd: _Cmd, result: int | None) -> None:
         cmd.result = result
+        if (cmd.name == "capture" and cmd.compid == mav.MAV_COMP_ID_AUTOPILOT1
+                and result in (None, mav.MAV_RESULT_UNSUPPORTED)):  # fmt: skip
+            log.info("vehicle %d: the autopilot takes no IMAGE_START_CAPTURE: asking its camera", self.target)
+            self.capture_compid = mav.MAV_COMP_ID_CAMERA
         if result is None:
             self.stats[f"{cmd.name}_no_ack"] += 1
+            if cmd.name == "goto":
+                self.unanswered.add(cmd.seq)
             if self.stats[f"{cmd.name}_no_ack"] == 1:  # once per kind; the counter keeps the rest
                 log.warning("vehicle %d: %s never acknowledged", self.target, cmd.name)
         elif result == mav.MAV_RESULT_ACCEPTED:

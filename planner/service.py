@@ -97,9 +97,10 @@ class ServiceOptions:
     #: a leg is late only when its vehicle never arrives; the time-up is ``lockstep_wait_s``.
     lockstep: bool = False
     lockstep_wait_s: float = 30.0
-    #: Wall seconds past the link's own retries that the slot's targets may take to be answered;
-    #: a vehicle whose target is still unanswered then is declared lost (not commanded any more).
-    command_timeout_s: float = 3.0
+    #: A vehicle whose target goes unanswered after every retry of its link (4 x 0.5 s, and the
+    #: mission-upload fallback where that applies), or is still unanswered after this many wall
+    #: seconds, is declared lost (not commanded any more, flown around).
+    command_timeout_s: float = 15.0
     #: Free-running: wall seconds of slack on top of a leg's flight time before its time is up.
     arrival_grace_s: float = 2.0
 
@@ -140,6 +141,8 @@ class _Leg:
     shot: threading.Event | None = None  # the capture command's completion
     photos_before: int = 0
     shot_at: float = 0.0  # monotonic time of the camera's answer
+    asked: int = 0  # the component the photo was asked of ...
+    retried: bool = False  # ... and whether it was asked again of the camera after a refusal
     done: bool = False
 
 
@@ -361,6 +364,10 @@ class PlannerService:
             if msg.source == "simulator" and last <= msg.slot <= min(last + 1000, reported):
                 self.sim_status = msg
                 self.truth[msg.slot] = (msg.coverage, msg.communication)
+                task = self.mission.task
+                own = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
+                if msg.completion_slot >= 0 and not own and self.completion_slot < 0:
+                    self._dispute(msg)
             elif msg.source == "simulator":
                 st.refused["implausible_slot"] += 1
         elif kind == "uav_down":
@@ -885,9 +892,10 @@ class PlannerService:
 
     def _await_commands(self, slot: int) -> None:
         """Wait until every target of the slot is answered on its link (accepted, refused, or
-        given up after the retries), then say "commanded". A vehicle whose target is still
-        unanswered after ``command_timeout_s`` (past one slot's hold) is declared lost: one line,
-        no more commands, planned around; the mission goes on (and a lockstep simulator too)."""
+        given up after the retries), then say "commanded". A vehicle that never answered it (after
+        its link's retries: 2 s at the defaults; at most ``command_timeout_s`` past one slot's hold)
+        is declared lost: one line, no more commands, planned around; the mission goes on (and a
+        lockstep simulator too)."""
         legs = list(self._legs.values())
         budget = self.opt.command_timeout_s + self.mission.slot.flight_s / max(self.opt.speedup, 1e-9)
         self._wait(lambda: all(self.links[g.sysid].answered(g.seq) for g in legs), budget, poll=0.001)
@@ -895,8 +903,9 @@ class PlannerService:
             link = self.links[g.sysid]
             if not link.accepted(g.seq):
                 g.done = True  # nothing to wait for: it does not fly this leg
-                if not link.answered(g.seq) and not self.stop_event.is_set():
-                    why = f"no answer to its target within {budget:.1f} s: declared lost"
+                silent = not link.answered(g.seq) or g.seq in link.unanswered
+                if silent and not self.stop_event.is_set():
+                    why = "no answer to its target after every retry: declared lost"
                     log.warning("vehicle %d: %s, planned around (slot %d)", g.sysid, why, slot + 1)
                     self.state.release(g.sysid, why)
                     link.let_go()
@@ -945,13 +954,18 @@ class PlannerService:
                         g.done = True
                         continue
                     g.photos_before = self.links[g.sysid].photos_heard
+                    g.asked = self.links[g.sysid].capture_compid
                     g.shot = self.links[g.sysid].capture()
                     continue
                 if g.shot is not None and g.shot.is_set():
+                    link = self.links[g.sysid]
+                    if link.capture_compid != g.asked and not g.retried:  # the autopilot refused: its camera
+                        g.asked, g.retried, g.shot = link.capture_compid, True, link.capture()
+                        continue
                     if not g.shot_at:
                         g.shot_at = now
-                    heard = self.links[g.sysid].photos_heard > g.photos_before
-                    refused = self.links[g.sysid].capture_result not in (None, mav.MAV_RESULT_ACCEPTED)
+                    heard = link.photos_heard > g.photos_before
+                    refused = link.capture_result not in (None, mav.MAV_RESULT_ACCEPTED)
                     g.done = heard or refused or now - g.shot_at > PHOTO_WAIT_S
             return all(g.done for g in legs)
 
@@ -1015,13 +1029,7 @@ class PlannerService:
         own_met = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
         met, cov, comm = own_met, st.coverage, st.comm_ratio
         if sim is not None and sim.completion_slot >= 0 and not own_met:
-            if sim.completion_slot not in self._disputed:
-                self._disputed.add(sim.completion_slot)
-                st.refused["completion_disputed"] += 1
-                log.warning("status claims completion at slot %d (C %.3f, R %.3f) but this service saw "
-                            "C %.3f, R %.3f: not ending the mission", sim.completion_slot, sim.coverage,
-                            sim.communication, st.coverage, st.comm_ratio)  # fmt: skip
-                self.store.event("completion_disputed", f"{sim.completion_slot} {st.coverage:.3f}")
+            self._dispute(sim)
         elif sim is not None and own_met and sim.completion_slot < 0:
             met = False
             if ("unconfirmed", slot) not in self._disputed:
@@ -1037,6 +1045,20 @@ class PlannerService:
             self.at_completion = (cov, comm)
             log.info("slot %d: both thresholds met (C %.3f, R %.3f)", slot, cov, comm)
         return met
+
+    def _dispute(self, claim: Status) -> None:
+        """A simulator's status that claims completion this service's own count does not share:
+        logged once per claimed slot and counted; nothing ends. Judged when the status arrives,
+        and again at the slot's check, so that a claim overtaken by the next status is seen too."""
+        st = self.state
+        if claim.completion_slot in self._disputed:
+            return
+        self._disputed.add(claim.completion_slot)
+        st.refused["completion_disputed"] += 1
+        log.warning("status claims completion at slot %d (C %.3f, R %.3f) but this service saw "
+                    "C %.3f, R %.3f: not ending the mission", claim.completion_slot, claim.coverage,
+                    claim.communication, st.coverage, st.comm_ratio)  # fmt: skip
+        self.store.event("completion_disputed", f"{claim.completion_slot} {st.coverage:.3f}")
 
     def run(self) -> Summary:
         """The whole mission: preflight, one decision per slot until done, RTL, summary."""

@@ -35,6 +35,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import zenoh
 
 from sim_bridge.bus import Decoder, Keys, Status, open_session
 from sim_bridge.gu_sim import GuChannelSim
@@ -215,7 +216,11 @@ class SimulatedWorld:
         self.first_plan = threading.Event()
         self._plan_sub = None
         self._status_sub = None
+        self._token_sub = None
         self._said: dict[str, int] = {"commanded": -1, "photographed": -1, "ended": -1}  # planner: phase -> slot
+        self._tokens: list[tuple[str, bool]] = []  # planner liveliness tokens heard: (key, alive)
+        self.planners: set[str] = set()  # the planners' tokens alive now
+        self._new_planner = False  # a planner appeared since the last slot closed (a restart, a resume)
         self._heard: list[bytes] = []  # planner statuses as received (decoded on the clock thread)
         self._heard_lock = threading.Lock()
         self._heard_event = threading.Event()
@@ -258,6 +263,9 @@ class SimulatedWorld:
                 self.keys.plan(), lambda sample: first() if str(sample.key_expr) != self.keys.handshake else None
             )
             self._status_sub = self.session.declare_subscriber(self.keys.handshake, self._on_status)
+            self._token_sub = self.session.liveliness().declare_subscriber(
+                self.keys.alive_planner(), self._on_token, history=True
+            )
             self.fleet.start()
             self._monitor_thread = threading.Thread(target=self.monitor.run, args=(self._stop,), daemon=True)
             self._monitor_thread.start()
@@ -279,10 +287,10 @@ class SimulatedWorld:
             self._monitor_thread.join(timeout=5.0)
         if self.bridge is not None:
             self.bridge.stop()
-        for sub in (self._plan_sub, self._status_sub):
+        for sub in (self._plan_sub, self._status_sub, self._token_sub):
             if sub is not None:
                 sub.undeclare()
-        self._plan_sub = self._status_sub = None
+        self._plan_sub = self._status_sub = self._token_sub = None
         self.fleet.stop()
         if self.gu is not None:
             self.gu.close()
@@ -334,10 +342,27 @@ class SimulatedWorld:
                 self._heard.append(payload)
         self._heard_event.set()
 
+    def _on_token(self, sample) -> None:
+        """A planner's liveliness token came or went (zenoh's thread): kept for the clock."""
+        with self._heard_lock:
+            if len(self._tokens) < 1000:
+                self._tokens.append((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        self._heard_event.set()
+
     def _listen(self) -> None:
-        """Apply the planner's statuses heard so far (clock thread)."""
+        """Apply the planner's statuses and tokens heard so far (clock thread). A planner that
+        appears while another was answering the handshake (a restarted or resumed service) gets
+        the slot closed at once, so that it hears a status to start from; one that is gone is
+        no longer waited for."""
         with self._heard_lock:
             heard, self._heard = self._heard, []
+            tokens, self._tokens = self._tokens, []
+        for key, alive in tokens:
+            if alive and key not in self.planners:
+                self.planners.add(key)
+                self._new_planner = self._said["commanded"] >= 0
+            elif not alive:
+                self.planners.discard(key)
         for payload in heard:
             st = self._decoder.decode(payload, Status)
             if st is None or st.source != "planner":
@@ -374,9 +399,9 @@ class SimulatedWorld:
 
     def _planner_wait(self, phase: str, slot: int) -> bool:
         """Lockstep: wait for the planner's ``phase`` of ``slot``; False when the lockstep ended."""
-        ok = self._await(lambda: self._said_at_least(phase, slot) or self._said["ended"] >= 0,
+        ok = self._await(lambda: self._said_at_least(phase, slot) or self._said["ended"] >= 0 or self._new_planner,
                          time.monotonic() + self.lockstep_timeout_s)  # fmt: skip
-        if self._stop.is_set():
+        if self._stop.is_set() or self._new_planner:
             return False
         if self._said["ended"] >= 0:
             self._release_lockstep("the planner ended the mission")
@@ -440,6 +465,11 @@ class SimulatedWorld:
                     continue
             if self._stop.is_set():
                 break
+            if self._new_planner:  # a new planner: the slot closes now, with what was flown of it
+                self._new_planner = False
+                self.close_slot()
+                begun = time.monotonic()
+                continue
 
             # Free-running: the planner's word, not before the slot's length. A planner that speaks
             # the handshake keeps the slot open until it says "photographed" (it knows its legs'
@@ -449,14 +479,17 @@ class SimulatedWorld:
                 return self._said_at_least("photographed", k) and time.monotonic() >= b + period
 
             def commanded(k: int = k) -> bool:
-                return self._said_at_least("commanded", k) or closes()
+                return self._said_at_least("commanded", k) or closes() or self._new_planner
 
-            engaged = self._said["commanded"] >= 0 and self._said["ended"] < 0
+            engaged = self._said["commanded"] >= 0 and self._said["ended"] < 0 and bool(self.planners)
             ok = self._await(
                 commanded, begun + (self.lockstep_timeout_s if engaged else self.slot_timeout_factor * period)
             )
-            if ok and not closes():
-                ok = self._await(closes, time.monotonic() + self.lockstep_timeout_s)
+            if ok and not closes() and not self._new_planner:
+                ok = self._await(lambda: closes() or self._new_planner or not self.planners,
+                                 time.monotonic() + self.lockstep_timeout_s)  # fmt: skip
+            if self._new_planner:
+                continue  # closed at the top
             if self._stop.is_set():
                 break
             self.timed_out_slots += not ok and self._said["ended"] < 0  # after the mission: no planner to wait for

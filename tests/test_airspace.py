@@ -9,14 +9,17 @@ module's own closed-form test.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.airspace import CLIMB_MPS, LAYER_M, Move, Point, assign, waits_for
+from planner.airspace import CLIMB_MPS, LAYER_M, Move, Point, assign, launch_layer, waits_for
 from sim_bridge.simulator import SEPARATION_HORIZONTAL_M, SEPARATION_VERTICAL_M
+from sim_bridge.vehicle import launch_spots
 from sim_bridge.world import MOVES, decide_sequential
 
 CELL_M, SPEED = 100.0, 20.0
@@ -152,3 +155,43 @@ def test_legal_moves_stay_separated_even_when_one_command_is_late(moves, data) -
     points = assign(moves, CELL_M, SPEED)
     late = data.draw(st.sampled_from([None] + [m.sysid for m in moves]))
     assert breaches(moves, points, late) == []
+
+
+@pytest.mark.parametrize("pair", list(itertools.permutations(range(6), 2)))
+@pytest.mark.parametrize("descent_mps", [1.0, 1.5])
+def test_uavs_leaving_the_launch_cell_from_their_layers_fly_to_their_photos(pair, descent_mps) -> None:
+    """Six UAVs over their launch spots (30 m apart, as `planner demo` stands them), each on its own
+    launch layer: any two that leave for the two neighbouring cells at once are sent to the
+    centres at the mission height (their photos, as in the model: no detour a layer up), and
+    flown with PX4's climb and a descent of 1-1.5 m/s, nobody comes closer than the floor."""
+    spots = [(50.0 + x, 50.0 + y) for x, y in launch_spots(6, 30.0)]
+    first, second = pair
+    targets = {first: (1, 0), second: (0, 1)}
+    moves = [Move(k + 1, spots[k], targets.get(k), launch_layer(k)) for k in range(6)]
+    points = assign(moves, CELL_M, SPEED)
+    for k, cell in targets.items():
+        p = points[k + 1]
+        assert (p.x, p.y, p.extra_alt_m, p.centre) == (*centre(cell), 0.0, True)
+    t = np.linspace(0.0, 40.0, 4001)
+    paths = {}
+    for m in moves:
+        p = points.get(m.sysid)
+        end = (p.x, p.y) if p is not None else m.start
+        z0, z1 = m.start_alt_m, p.extra_alt_m if p is not None else m.start_alt_m
+        rate = CLIMB_MPS if z1 > z0 else descent_mps
+        paths[m.sysid] = (track(m.start, end, t), z0 + np.sign(z1 - z0) * np.clip(t * rate, 0.0, abs(z1 - z0)))
+    for a, b in itertools.combinations(sorted(paths), 2):
+        h = np.linalg.norm(paths[a][0] - paths[b][0], axis=1)
+        v = np.abs(paths[a][1] - paths[b][1])
+        assert not ((h < SEPARATION_HORIZONTAL_M) & (v < SEPARATION_VERTICAL_M)).any(), (a, b)
+
+
+def test_a_crossing_counts_the_heights_the_legs_start_from() -> None:
+    """Two legs that cross at one height are separated (the later one a layer up); the same legs
+    flown by UAVs 10 m apart in height that both descend to the mission height only at the end
+    cross clear of each other, and neither is sent up."""
+    a, b = Move(1, (50.0, 35.0), (1, 0)), Move(2, (50.0, 65.0), (0, 1))
+    level = assign([a, b], CELL_M, SPEED)
+    assert level[2].extra_alt_m > 0 or not level[2].centre
+    apart = assign([Move(1, a.start, a.target, 0.0), Move(2, b.start, b.target, 10.0)], CELL_M, SPEED)
+    assert apart[1].extra_alt_m == apart[2].extra_alt_m == 0.0 and apart[2].centre

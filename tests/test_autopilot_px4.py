@@ -158,23 +158,25 @@ def test_strict_vehicle_photographs_only_when_commanded(small) -> None:
 
 
 def test_planner_commands_the_photos_of_a_strict_fleet(small, tmp_path) -> None:
-    """Against vehicles that photograph only on command, the planner arms distance triggering:
-    the mission still reaches both thresholds, and every photo that covers a cell was taken over
-    its centre."""
+    """Against vehicles that photograph only on command, the planner sends IMAGE_START_CAPTURE when
+    a vehicle's telemetry shows it over its target at the mission height: the mission reaches both
+    thresholds, and every photo that covers a cell was taken within 1.5 m of its centre."""
+    from planner.service import ARRIVAL_M
+
     base, zport = 26140, 27720
     sim = SimulatedWorld(small, speedup=25, seed=2, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True)  # fmt: skip
     with sim:
         svc, s = serve_mission(small, base, zport, tmp_path)
-    assert s.success and s.coverage >= 0.8
-    assert all(link.stats["camera_trigger_ok"] >= 1 for link in svc.links.values())
+    assert s.success and s.coverage >= 0.8 and s.missed_photos == 0
+    assert all(link.stats["capture_ok"] >= 1 and not link.stats["camera_trigger_ok"] for link in svc.links.values())
     covering = [c for c in sim.fleet.captures if c.covers]
     photographed = sim.fleet.captured_cells | {small.uav.initial_cell}  # the model counts the launch cell
     assert len(photographed) >= 0.8 * small.area.rows * small.area.cols
     for c in covering:
-        x, y, _ = sim.fleet[0].frame.to_local(c.lat_deg, c.lon_deg)
+        x, y, z = sim.fleet[0].frame.to_local(c.lat_deg, c.lon_deg, c.alt_m)
         cx, cy = sim.fleet[0].grid.cell_center_local(c.row, c.col)
-        assert math.hypot(x - cx, y - cy) < 1.0
+        assert math.hypot(x - cx, y - cy) <= ARRIVAL_M and abs(z - small.uav.altitude_m) <= 0.5
 
 
 def test_each_port_answers_its_first_client_only(small) -> None:
@@ -465,16 +467,23 @@ def test_strict_fleet_on_a_lossy_link_still_completes(small, tmp_path) -> None:
     assert sim.separation.violations == 0, sim.separation.first_breaches
 
 
-def test_vehicles_without_distance_triggering_are_photographed_by_command(small, tmp_path, monkeypatch, caplog) -> None:
-    """Vehicles that refuse DO_SET_CAM_TRIGG_DIST: one log line each, then the planner sends
-    IMAGE_START_CAPTURE to their cameras at every cell reached, and the mission still completes."""
-    monkeypatch.setattr(SoftwareUav, "_cmd_trigger_distance", lambda self, d, once: m2.MAV_RESULT_UNSUPPORTED)
+def test_a_camera_the_autopilot_does_not_trigger_is_asked_itself(small, tmp_path, monkeypatch, caplog) -> None:
+    """Vehicles whose autopilot refuses IMAGE_START_CAPTURE as unsupported (a MAVLink camera of
+    its own takes the photos): one log line each, then the planner asks the camera (component
+    100), at once for the refused photo and at every cell after, and no photo is missed."""
+    refused = SoftwareUav._command
+
+    def no_capture(self, cmd, *args):
+        return m2.MAV_RESULT_UNSUPPORTED if cmd == m2.MAV_CMD_IMAGE_START_CAPTURE else refused(self, cmd, *args)
+
+    monkeypatch.setattr(SoftwareUav, "_command", no_capture)
     base, zport = 26250, 27800
     sim = SimulatedWorld(small, speedup=25, seed=5, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip
-    with caplog.at_level("WARNING", logger="planner"), sim:
+    with caplog.at_level("INFO", logger="planner"), sim:
         _, s = serve_mission(small, base, zport, tmp_path)
     assert s.success, s.text()
-    lines = [r.getMessage() for r in caplog.records if "no distance triggering" in r.getMessage()]
+    lines = [r.getMessage() for r in caplog.records if "takes no IMAGE_START_CAPTURE" in r.getMessage()]
     assert sorted(int(t.split()[1].rstrip(":")) for t in lines) == [1, 2]  # once per vehicle
-    assert sum(c.covers for c in sim.fleet.captures) >= 5  # no trigger: each photo was a commanded one
+    assert s.missed_photos == 0  # the refused first photo was asked again of the camera at once
+    assert sum(c.covers for c in sim.fleet.captures) >= 5  # each one taken by the camera component

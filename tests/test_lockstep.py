@@ -34,24 +34,23 @@ def fly(mission_name: str, method: str, seed: int, tmp_path, lockstep: bool = Tr
                            zenoh_listen=(f"tcp/127.0.0.1:{ZPORT}",), strict=True, launch_spacing_m=30.0,
                            lockstep=lockstep)  # fmt: skip
     result: dict = {}
-    with world:
-        with open_session(connect=[f"tcp/127.0.0.1:{ZPORT}"]) as session:
-            vehicles = {i + 1: f"udpout:127.0.0.1:{BASE + i}" for i in range(mission.uav.count)}
-            store = Store(tmp_path / f"{mission_name}-{method}-{seed}.sqlite", mission)
-            opts = ServiceOptions(speedup=SPEEDUP, slot_timeout_s=60.0, fallback=None, lockstep=lockstep)
-            svc = PlannerService(mission, planner, session, vehicles, store, opts, keys=Keys(mission.mission.name))
-            svc.start()
-            t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
-            try:
-                t.start()
-                if during is not None:
-                    during(svc, world)
-                t.join(timeout=240)
-            finally:
-                svc.stop_event.set()
-                t.join(timeout=10)
-                svc.close()
-                store.close()
+    with world, open_session(connect=[f"tcp/127.0.0.1:{ZPORT}"]) as session:
+        vehicles = {i + 1: f"udpout:127.0.0.1:{BASE + i}" for i in range(mission.uav.count)}
+        store = Store(tmp_path / f"{mission_name}-{method}-{seed}.sqlite", mission)
+        opts = ServiceOptions(speedup=SPEEDUP, slot_timeout_s=60.0, fallback=None, lockstep=lockstep)
+        svc = PlannerService(mission, planner, session, vehicles, store, opts, keys=Keys(mission.mission.name))
+        svc.start()
+        t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
+        try:
+            t.start()
+            if during is not None:
+                during(svc, world)
+            t.join(timeout=240)
+        finally:
+            svc.stop_event.set()
+            t.join(timeout=10)
+            svc.close()
+            store.close()
     assert "s" in result, "the service did not finish"
     return result["s"], world
 
@@ -84,3 +83,26 @@ def test_the_served_mission_is_the_models_episode(mission_name: str, method: str
     assert s.late_legs == 0 and s.missed_photos == 0
     assert world.separation.violations == 0, world.separation.text()
     assert not world.lockstep_released or "ended" in world.lockstep_released
+
+
+def test_a_vehicle_that_never_answers_stalls_nothing(tmp_path, caplog) -> None:
+    """Under lockstep, a vehicle whose autopilot stops answering its commands (its telemetry still
+    flows) is declared lost once its target has gone unanswered for the stated timeout: one log
+    line, it is flown around, and the simulator's clock goes on with the others to the end."""
+    import logging
+
+    from conftest import wait_until
+
+    def during(svc, world) -> None:
+        assert wait_until(lambda: svc.last_slot >= 2, 60)
+        v = world.fleet[1]  # system id 2: commands in, nothing out (a hung autopilot task)
+        with v._lock:
+            v._handlers["COMMAND_INT"] = v._handlers["COMMAND_LONG"] = lambda msg, sender: None
+
+    with caplog.at_level(logging.WARNING, logger="planner"):
+        s, world = fly("paper-default", "lawnmower", 1, tmp_path, during=during)
+    lines = [r.getMessage() for r in caplog.records if "declared lost" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].startswith("vehicle 2: no answer to its target"), lines
+    assert "declared lost" in s.released.get(2, "")
+    assert s.success, s.text()
+    assert "ended" in world.lockstep_released  # never released for a planner that went silent

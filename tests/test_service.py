@@ -12,7 +12,6 @@ import sys
 import threading
 import time
 
-import numpy as np
 import pytest
 from conftest import MISSIONS, ROOT, wait_for_slot, wait_until
 
@@ -44,13 +43,22 @@ def finish(proc: subprocess.Popen, timeout: float = 120) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.parametrize("sim_small", [(25400, 27610, 0, True)], indirect=True)
 def test_small_mission_end_to_end(sim_small, tmp_path) -> None:
-    """Simulator and service as separate processes over MAVLink and zenoh: the fleet takes off,
-    completes both thresholds, returns home and lands; the summary says so."""
-    base, zport, _ = sim_small
-    s = finish(serve(SMALL, base, zport, tmp_path / "m.sqlite"))
-    assert s["success"] and s["coverage"] >= 0.8 and s["communication"] >= 0.98
-    assert 10 <= s["completion_slot"] <= 20
+    """Simulator (in lockstep) and service as separate processes over MAVLink and zenoh: the fleet
+    takes off, completes both thresholds in the slot the world model does for the seed, returns
+    home and lands; the summary says so, with no late leg and no missed photo."""
+    from sim_bridge.mission import load_mission
+
+    base, zport, seed = sim_small
+    s = finish(serve(SMALL, base, zport, tmp_path / "m.sqlite", "--lockstep", "--fallback", "none"))
+    small = load_mission(SMALL)
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(small), small)
+    model = run_episodes(small, LearnedPlanner(agent, small), 1, seed)
+    assert s["success"] and s["completion_slot"] == int(model.completion_slot[0])
+    assert s["coverage"] == pytest.approx(float(model.coverage[0]), abs=1e-12)
+    assert s["communication"] == pytest.approx(float(model.communication[0]), abs=1e-9)
+    assert s["late_legs"] == 0 and s["missed_photos"] == 0
     assert s["lost_vehicles"] == []
     assert all(e > 0 for e in s["energy_used_j"].values())
     db = sqlite3.connect(tmp_path / "m.sqlite")
@@ -78,17 +86,18 @@ def test_paper_mission_demo(tmp_path) -> None:
 
 
 def test_served_missions_agree_with_evaluate(tmp_path) -> None:
-    """Same policy, same seeds: the flown missions' T and C(T), R(T) match `planner evaluate`."""
+    """Same policy, same seeds, three missions flown at once (a loaded machine): in lockstep each
+    flown mission's T, C(T) and R(T) are exactly `planner evaluate`'s."""
     from sim_bridge.mission import load_mission
 
     small = load_mission(SMALL)
     agent, _ = checkpoint.load_policy(checkpoint.shipped(small), small)
     seeds = (11, 12, 13)
-    # The three missions fly at once, each on its own ports (10x: slack for a loaded machine).
-    sims = [start_simulator(SMALL, 10, seed, 25500 + 20 * k, 27630 + k) for k, seed in enumerate(seeds)]
+    sims = [start_simulator(SMALL, 10, seed, 25500 + 20 * k, 27630 + k, ["--lockstep"]) for k, seed in enumerate(seeds)]
     procs: list[subprocess.Popen] = []
     try:
-        procs = [serve(SMALL, 25500 + 20 * k, 27630 + k, tmp_path / f"{seed}.sqlite") for k, seed in enumerate(seeds)]
+        procs = [serve(SMALL, 25500 + 20 * k, 27630 + k, tmp_path / f"{seed}.sqlite", "--lockstep", "--fallback",
+                       "none") for k, seed in enumerate(seeds)]  # fmt: skip
         served = [finish(p) for p in procs]
     finally:
         for p in procs:
@@ -96,19 +105,11 @@ def test_served_missions_agree_with_evaluate(tmp_path) -> None:
                 p.kill()
         for proc in sims:
             stop_process(proc)
-    offline = []
-    for seed in seeds:
+    for seed, s in zip(seeds, served, strict=True):
         r = run_episodes(small, LearnedPlanner(agent, small), 1, seed)
-        offline.append((int(r.completion_slot[0]), float(r.coverage[0]), float(r.communication[0])))
-    assert all(s["success"] for s in served)
-    # Medians: on a loaded machine one flown mission in three can lose slots to timing (a UAV
-    # late at its cell); agreement must hold for the typical mission, and every one must succeed.
-    t_served = np.median([s["completion_slot"] for s in served])
-    t_offline = np.median([o[0] for o in offline])
-    print("served T", [s["completion_slot"] for s in served], "offline T", [o[0] for o in offline])
-    assert abs(t_served - t_offline) <= 0.1 * t_offline, (served, offline)
-    assert abs(np.mean([s["coverage"] for s in served]) - np.mean([o[1] for o in offline])) <= 0.1
-    assert abs(np.mean([s["communication"] for s in served]) - np.mean([o[2] for o in offline])) <= 0.1
+        assert s["success"] and s["completion_slot"] == int(r.completion_slot[0]), (seed, s["completion_slot"])
+        assert s["coverage"] == pytest.approx(float(r.coverage[0]), abs=1e-12)
+        assert s["communication"] == pytest.approx(float(r.communication[0]), abs=1e-9)
 
 
 def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> None:
