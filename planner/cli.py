@@ -469,6 +469,12 @@ def _bench_fidelity(args: argparse.Namespace, mission) -> int:
         raise CliError(str(exc)) from None
     if stop.is_set():
         return 130
+    if args.plot:
+        from planner.fidelity import plot
+
+        mode = "lockstep" if args.lockstep else "free-running"
+        plot(rows, mission, Path(args.plot), f"{mission.mission.name}, {args.method or args.policy or 'hdwdrl'}, "
+             f"{mode} at {args.speedup:g}x: served against modelled")  # fmt: skip
     if args.json:
         print(json.dumps(as_json(rows, mission)))
         return 0
@@ -1242,6 +1248,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add(be, "--speedup", default=50.0, help="bench fidelity: the time warp")
     be.add_argument("--lockstep", action="store_true", help="bench fidelity: the simulator in lockstep")
     be.add_argument("--policy", metavar="FILE", help="bench fidelity: a checkpoint instead of --method")
+    be.add_argument("--plot", metavar="PNG", help="bench fidelity: draw C(t), R(t) and T, served against modelled")
     _add(be, "--base-port", default=24580, help="bench fidelity: UDP port of UAV 1")
     _add(be, "--episodes", help="training episodes (bench train; default: its own)")
     be.add_argument("--uavs", type=_positive_int, nargs="+", default=[6, 100], help="fleet sizes (bench decide)")

@@ -29,6 +29,7 @@ class Episode:
     coverage: list[float]
     communication: list[float]
     completion_slot: int
+    cells: list[list[int]] = field(default_factory=list)  # the cells photographed at the end, (row, col)
 
 
 @dataclass
@@ -57,7 +58,8 @@ def model_episode(mission: Mission, method: str | None, policy: str | None, seed
         world.step(planner.act(world))
         cov.append(float(world.state.coverage[0]))
         comm.append(float(np.clip(world.state.comm_ratio[0], 0.0, 1.0)))
-    return Episode(cov, comm, int(world.completion_slot[0]))
+    cells = [[int(r), int(c)] for r, c in np.argwhere(world.state.captured[0])]
+    return Episode(cov, comm, int(world.completion_slot[0]), cells)
 
 
 def _differing(a: Episode, b: Episode) -> int:
@@ -158,3 +160,45 @@ def summarise(rows: list[FidelityRow], mission: Mission) -> dict:
 
 def as_json(rows: list[FidelityRow], mission: Mission) -> dict:
     return {"rows": [asdict(r) for r in rows], "summary": summarise(rows, mission)}
+
+
+def plot(rows: list[FidelityRow], mission: Mission, path: Path, title: str = "") -> Path:
+    """C(t) and R(t) of every seed, the model's (lines) against the served mission's (dots), and
+    the served T against the model's T: what a reader checks at a glance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [2, 1]})
+    for k, r in enumerate(rows):
+        c = f"C{k % 10}"
+        t = np.arange(1, len(r.model.coverage) + 1)
+        ax.plot(t, r.model.coverage, "-", color=c, lw=1, alpha=0.8)
+        ax.plot(t, r.model.communication, "--", color=c, lw=1, alpha=0.8)
+        ts = np.arange(1, len(r.served.coverage) + 1)
+        ax.plot(ts, r.served.coverage, "o", color=c, ms=3)
+        ax.plot(ts, r.served.communication, "s", color=c, ms=3, mfc="none")
+    ax.axhline(mission.task.rho_c, color="k", lw=0.6, ls=":")
+    ax.axhline(mission.task.rho_r, color="k", lw=0.6, ls=":")
+    ax.set_xlabel("slot t")
+    ax.set_ylabel("C(t) (solid, dots), R(t) (dashed, squares)")
+    ax.set_ylim(0, 1.02)
+    ax.set_title("model: lines; served: markers (one colour per seed)", fontsize=9)
+    ok = [r for r in rows if r.model_T > 0 and r.served_T > 0]
+    mt, stt = [r.model_T for r in ok], [r.served_T for r in ok]
+    bx.scatter(mt, stt, c=[f"C{k % 10}" for k in range(len(ok))], zorder=3)
+    lo, hi = min(mt + stt, default=0) - 1, max(mt + stt, default=1) + 1
+    bx.plot([lo, hi], [lo, hi], "k-", lw=0.6)
+    bx.set_xlim(lo, hi)
+    bx.set_ylim(lo, hi)
+    bx.set_xlabel("model T (slots)")
+    bx.set_ylabel("served T (slots)")
+    bx.set_title("completion slot per seed", fontsize=9)
+    fig.suptitle(title or mission.mission.name, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

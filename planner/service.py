@@ -891,27 +891,38 @@ class PlannerService:
             self._extra_m[s] = p.extra_alt_m
 
     def _await_commands(self, slot: int) -> None:
-        """Wait until every target of the slot is answered on its link (accepted, refused, or
-        given up after the retries), then say "commanded". A vehicle that never answered it (after
-        its link's retries: 2 s at the defaults; at most ``command_timeout_s`` past one slot's hold)
-        is declared lost: one line, no more commands, planned around; the mission goes on (and a
-        lockstep simulator too)."""
+        """Wait until the slot's targets are answered on their links (accepted, refused, or given
+        up after the retries), then say "commanded".
+
+        In lockstep nothing moves until then, so every target is waited for, and a vehicle that
+        never answered its target (after its link's retries: 2 s at the defaults; at most
+        ``command_timeout_s`` past one slot's hold) is declared lost: one line, no more commands,
+        planned around; the mission goes on, and the simulator's clock with it. Free-running,
+        the vehicles fly meanwhile: the wait is one slot's length at most, a target still
+        unanswered keeps being retried by its link (a pilot or a failsafe may have the vehicle:
+        ``_check_modes`` tells), and its leg is watched for as long as the others."""
         legs = list(self._legs.values())
-        budget = self.opt.command_timeout_s + self.mission.slot.flight_s / max(self.opt.speedup, 1e-9)
+        warp = max(self.opt.speedup, 1e-9)
+        if self.opt.lockstep:
+            budget = self.opt.command_timeout_s + self.mission.slot.flight_s / warp
+        else:
+            budget = self.mission.slot.total_s / warp
         self._wait(lambda: all(self.links[g.sysid].answered(g.seq) for g in legs), budget, poll=0.001)
         for g in legs:
             link = self.links[g.sysid]
-            if not link.accepted(g.seq):
-                g.done = True  # nothing to wait for: it does not fly this leg
-                silent = not link.answered(g.seq) or g.seq in link.unanswered
-                if silent and not self.stop_event.is_set():
-                    why = "no answer to its target after every retry: declared lost"
-                    log.warning("vehicle %d: %s, planned around (slot %d)", g.sysid, why, slot + 1)
-                    self.state.release(g.sysid, why)
-                    link.let_go()
-                    self.store.event("released", f"{g.sysid} {why}")
-            elif g.seq in link.went_over:
-                g.photo, g.alt_amsl = False, g.alt_amsl + airspace.LAYER_M  # a layer higher, camera off
+            if link.accepted(g.seq):
+                if g.seq in link.went_over:
+                    g.photo, g.alt_amsl = False, g.alt_amsl + airspace.LAYER_M  # a layer higher, camera off
+                continue
+            silent = not link.answered(g.seq) or g.seq in link.unanswered
+            if not silent or self.opt.lockstep:
+                g.done = True  # refused, or given up on: it does not fly this leg
+            if silent and self.opt.lockstep and not self.stop_event.is_set():
+                why = "no answer to its target after every retry: declared lost"
+                log.warning("vehicle %d: %s, planned around (slot %d)", g.sysid, why, slot + 1)
+                self.state.release(g.sysid, why)
+                link.let_go()
+                self.store.event("released", f"{g.sysid} {why}")
         self._publish_status(slot, "commanded")
 
     def _fly_slot(self, slot: int) -> None:

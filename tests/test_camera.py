@@ -150,3 +150,63 @@ def test_the_services_tally_uses_the_rule_from_the_photos_height() -> None:
     assert st_.captured[0, 1]
     assert not st_.apply_capture(cap(2, None))  # the same image again counts once
     assert math.isclose(st_.coverage, 2 / 25)  # the launch cell and this one
+
+
+def _service(mission):
+    from planner.service import PlannerService
+    from planner.store import Store
+    from policies.planning import make_planner
+    from sim_bridge.bus import Keys
+
+    planner, _ = make_planner(mission, "lawnmower", None)
+    vehicles = {s: f"udpout:127.0.0.1:{25950 + s}" for s in range(1, mission.uav.count + 1)}  # never started
+    return PlannerService(mission, planner, None, vehicles, Store(":memory:", mission), keys=Keys(mission.mission.name))
+
+
+def test_the_stricter_count_ends_the_mission_and_every_disagreement_is_counted() -> None:
+    """Both counts must agree: the service's own tally meeting both thresholds does not end the
+    mission while the simulator reports it unmet (counted, once per slot), and a simulator's
+    claim the service does not share ends nothing either (counted as disputed)."""
+    from sim_bridge.bus import Status
+
+    m = variant("small")
+    svc = _service(m)
+    st_ = svc.state
+    truth = Status(source="simulator", slot=9, coverage=0.76, communication=1.0, completion_slot=-1, uavs=2, users=10)
+    st_.captured[:] = True  # the service's tally: everything
+    st_.gu_data[:] = 0.0
+    svc.sim_status = truth
+    assert not svc._check_completion(9) and not svc._check_completion(9)
+    assert st_.refused["completion_unconfirmed"] == 1 and svc.completion_slot == -1
+    claim = Status(source="simulator", slot=10, coverage=0.8, communication=1.0, completion_slot=10, uavs=2, users=10)
+    svc.sim_status = claim
+    assert svc._check_completion(10) and svc.completion_slot == 10  # both counts now agree
+    svc2 = _service(m)
+    svc2.sim_status = claim  # a claim, and the service has seen only the launch cell
+    assert not svc2._check_completion(10)
+    assert svc2.state.refused["completion_disputed"] == 1
+
+
+def test_a_service_fed_only_off_footprint_photos_never_counts_coverage() -> None:
+    """Photos from a launch layer, however many, and however close to the centres: nothing."""
+    m = variant("small")
+    st_ = MissionState(m, [1, 2])
+    for k, (r, c) in enumerate((r, c) for r in range(5) for c in range(5)):
+        la, lo, _ = st_.grid.frame.to_wgs84((c + 0.5) * 100.0, (r + 0.5) * 100.0, 0.0)
+        st_.apply_capture(Capture(sysid=1, image_index=k, lat=la, lon=lo, alt_m=0.0, time_s=1.0, rel_alt_m=70.0))
+    assert st_.coverage == pytest.approx(1 / 25) and st_.refused["capture_off_footprint"] == 25
+
+
+def test_a_cell_whose_photo_was_missed_stays_uncaptured_for_the_planner() -> None:
+    """The policy's view counts a cell only when a photo covered it: a vehicle sent to a cell and
+    over it (a separation detour a layer up, a refused photo) leaves it to be planned for again."""
+    m = variant("small")
+    svc = _service(m)
+    st_ = svc.state
+    la, lo, _ = st_.grid.frame.to_wgs84(150.0, 50.0, 0.0)
+    st_.commanded[1] = (0, 1)
+    st_.uavs[1].x, st_.uavs[1].y, st_.uavs[1].alive = 150.0, 50.0, True
+    fs, _, _ = st_.fleet_state()
+    assert not fs.captured[0, 0, 1]
+    st_.apply_capture(Capture(sysid=1, image_index=0, lat=la, lon=lo, alt_m=0.0, time_s=1.0, rel_alt_m=50.0))
+    assert st_.fleet_state()[0].captured[0, 0, 1]
