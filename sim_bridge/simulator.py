@@ -479,20 +479,24 @@ class SimulatedWorld:
                 return self._said_at_least("photographed", k) and time.monotonic() >= b + period
 
             def commanded(k: int = k) -> bool:
-                return self._said_at_least("commanded", k) or closes() or self._new_planner
+                return self._said_at_least("commanded", k) or closes() or self._new_planner or self._said["ended"] >= 0
 
             engaged = self._said["commanded"] >= 0 and self._said["ended"] < 0 and bool(self.planners)
             ok = self._await(
                 commanded, begun + (self.lockstep_timeout_s if engaged else self.slot_timeout_factor * period)
             )
-            if ok and not closes() and not self._new_planner:
+            if ok and not closes() and not self._new_planner and self._said["ended"] < 0:
                 ok = self._await(lambda: closes() or self._new_planner or not self.planners,
                                  time.monotonic() + self.lockstep_timeout_s)  # fmt: skip
+            elif self._said["ended"] >= 0:  # the planner is done: the world's own clock, one slot a length
+                self._await(lambda b=begun: time.monotonic() >= b + period, None)
             if self._new_planner:
                 continue  # closed at the top
             if self._stop.is_set():
                 break
-            self.timed_out_slots += not ok and self._said["ended"] < 0  # after the mission: no planner to wait for
+            if not ok and self._said["ended"] < 0:  # after the mission there is no planner to wait for
+                self.timed_out_slots += 1
+                log.info("slot %d closed on the time-up, without the planner's word", k + 1)
             self.close_slot()
             begun = time.monotonic()
 
