@@ -16,10 +16,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def serve_mission(mission: Mission, base: int, zport: int, tmp_path: Path, planner=None, during=None,
-                  timeout: float = 120.0, **options):  # fmt: skip
+                  timeout: float = 120.0, land: bool = True, **options):  # fmt: skip
     """The planner service, in this process, flying the vehicles on ``base``.. (zenoh on
     ``zport``) to the end with the shipped policy, or ``planner``; ``during(svc)`` runs in this
-    thread while the mission flies (the pilot, the radio cut). Returns the service and its summary."""
+    thread while the mission flies (the pilot, the radio cut); ``land=False`` returns once the
+    mission is over, without waiting for the fleet to land. Returns the service and its summary."""
     import threading
 
     from planner.service import Keys, PlannerService, ServiceOptions
@@ -41,7 +42,8 @@ def serve_mission(mission: Mission, base: int, zport: int, tmp_path: Path, plann
             if during is not None:
                 during(svc)
             t.join(timeout=timeout)
-            svc.wait_landed()
+            if land:
+                svc.wait_landed()
         finally:
             svc.stop_event.set()
             t.join(timeout=10)

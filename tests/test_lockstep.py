@@ -8,17 +8,12 @@ truth, are those of ``planner evaluate --episodes 1 --seed S``.
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import pytest
-from conftest import MISSIONS
+from conftest import MISSIONS, serve_mission
 
 from planner.fidelity import model_episode
-from planner.service import PlannerService, ServiceOptions
-from planner.store import Store
 from policies.planning import make_planner
-from sim_bridge.bus import Keys, open_session
 from sim_bridge.mission import load_mission
 from sim_bridge.simulator import SimulatedWorld
 
@@ -34,30 +29,15 @@ def fly(mission_name: str, method: str, seed: int, tmp_path, lockstep: bool = Tr
     world = SimulatedWorld(mission, speedup=SPEEDUP, seed=seed, base_port=BASE, base_client_port=BASE + 100,
                            zenoh_listen=(f"tcp/127.0.0.1:{ZPORT}",), strict=True, launch_spacing_m=30.0,
                            lockstep=lockstep)  # fmt: skip
-    result: dict = {}
-    with world, open_session(connect=[f"tcp/127.0.0.1:{ZPORT}"]) as session:
-        vehicles = {i + 1: f"udpout:127.0.0.1:{BASE + i}" for i in range(mission.uav.count)}
-        store = Store(tmp_path / f"{mission_name}-{method}-{seed}.sqlite", mission)
-        opts = ServiceOptions(speedup=SPEEDUP, slot_timeout_s=60.0, fallback=None, lockstep=lockstep)
-        svc = PlannerService(mission, planner, session, vehicles, store, opts, keys=Keys(mission.mission.name))
-        svc.start()
-        t = threading.Thread(target=lambda: result.update(s=svc.run()), daemon=True)
-        try:
-            t.start()
-            if during is not None:
-                during(svc, world)
-            t.join(timeout=240)
-        finally:
-            svc.stop_event.set()
-            t.join(timeout=10)
-            svc.close()
-            store.close()
-    assert "s" in result, "the service did not finish"
+    with world:
+        svc, s = serve_mission(mission, BASE, ZPORT, tmp_path, planner, (lambda svc: during(svc, world)) if during
+                               else None, timeout=240, land=False, speedup=SPEEDUP, fallback=None,
+                               lockstep=lockstep)  # fmt: skip
     cells = {  # the cells photographed: by the service's count, and by the simulator's truth
         "service": sorted(map(tuple, np.argwhere(svc.state.captured).tolist())),
         "truth": sorted(map(tuple, np.argwhere(world.gu.world.state.captured[0]).tolist())),
     }
-    return result["s"], world, cells
+    return s, world, cells
 
 
 CASES = [
