@@ -62,12 +62,15 @@ def two_sites(tmp_path):
         yield _config(tmp_path, "client-site-a.json5", a, b), _config(tmp_path, "client-site-b.json5", a, b)
 
 
-def _fly(site_a: str, site_b: str, base: int, prefix: str, db: Path) -> tuple[subprocess.Popen, subprocess.Popen]:
+def _fly(site_a: str, site_b: str, base: int, prefix: str, db: Path,
+         lockstep: bool = False) -> tuple[subprocess.Popen, subprocess.Popen]:  # fmt: skip
+    step = ["--lockstep"] if lockstep else []
+    alone = ["--fallback", "none"] if lockstep else []  # as `planner evaluate` flies it
     sim = _planner("sim", "--mission", SMALL, "--speedup", "50", "--base-port", str(base), "--base-client-port",
-                   str(base + 40), "--zenoh-config", site_a, "--key-prefix", prefix)  # fmt: skip
+                   str(base + 40), "--zenoh-config", site_a, "--key-prefix", prefix, *step)  # fmt: skip
     serve = _planner("serve", "--mission", SMALL, "--json", "--db", str(db), "--zenoh-config", site_b,
-                     "--key-prefix", prefix, "--slot-timeout", "30", "--vehicles",
-                     *[f"udpout:127.0.0.1:{base + i}" for i in range(2)])  # fmt: skip
+                     "--key-prefix", prefix, "--slot-timeout", "30", *step, *alone,
+                     "--vehicles", *[f"udpout:127.0.0.1:{base + i}" for i in range(2)])  # fmt: skip
     return sim, serve
 
 
@@ -91,15 +94,20 @@ def test_simulator_and_planner_at_two_sites_through_routers(two_sites, tmp_path)
 def test_two_missions_share_the_routers_without_crosstalk(two_sites, tmp_path) -> None:
     """The same mission flown twice at once on one zenoh network, under two key prefixes: each
     planner sees only its own fleet and users (same mission name, same system ids), and both
-    missions complete as they would alone."""
-    flights = [_fly(*two_sites, base=26600 + 100 * k, prefix=f"site{k}", db=tmp_path / f"{k}.sqlite") for k in (1, 2)]
+    missions complete as they would alone: in lockstep, each in the world model's T for the seed."""
+    from planner.fidelity import model_episode
+    from sim_bridge.mission import load_mission
+
+    flights = [_fly(*two_sites, base=26600 + 100 * k, prefix=f"site{k}", db=tmp_path / f"{k}.sqlite", lockstep=True)
+               for k in (1, 2)]  # fmt: skip
     try:
         results = [_summary(serve) for _, serve in flights]
     finally:
         for sim, _ in flights:
             stop_process(sim)
+    model = model_episode(load_mission(SMALL), None, None, 0)  # `planner sim`'s default seed
     for s in results:
-        assert s["success"] and s["lost_vehicles"] == [] and 10 <= s["completion_slot"] <= 20
+        assert s["success"] and s["lost_vehicles"] == [] and s["completion_slot"] == model.completion_slot
 
 
 @pytest.mark.parametrize("tls", [False, True], ids=["passwords", "mutual-tls"])
