@@ -1111,6 +1111,7 @@ class PlannerService:
                 break
             triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
             next_tick = time.monotonic() + period
+            at_close = (self.state.coverage, self.state.comm_ratio)  # C(slot), R(slot), before this slot's photos
             d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
             self._await_commands(slot)
             self._log_slot(slot, d)
@@ -1119,7 +1120,7 @@ class PlannerService:
             if slot == SPEED_CHECK_SLOT:
                 self._check_speed()
             self._fly_slot(slot)
-            self.store.save_slot(slot, self.state, d, self.rtl)
+            self.store.save_slot(slot, self.state, d, self.rtl, at_close)
             self._publish_status(slot)
             self.last_slot = slot
         if self._fleet_gone() and not self.stop_event.is_set():

@@ -146,17 +146,24 @@ class Store:
         with self._lock:
             self.db.execute("INSERT INTO events VALUES (?, ?, ?)", (time.time(), kind, detail))
 
-    def save_slot(self, slot: int, state: MissionState, decision: Decision | None, rtl: set[int]) -> None:
-        """One transaction: everything a restart needs to continue from this slot."""
+    def save_slot(
+        self,
+        slot: int,
+        state: MissionState,
+        decision: Decision | None,
+        rtl: set[int],
+        at_close: tuple[float, float] | None = None,
+    ) -> None:
+        """One transaction: everything a restart needs to continue from this slot. The slot's row
+        keeps C and R as they were when slot ``slot`` closed (``at_close``; default: now), so that
+        C(t) is the model's even when the state already holds the next slot's photos."""
         with self._lock, state._lock:
             cur = self.db.cursor()
             cur.execute("BEGIN")
             try:
                 lat = decision.latency_s if decision is not None else 0.0
-                cur.execute(
-                    "INSERT OR REPLACE INTO slots VALUES (?, ?, ?, ?, ?)",
-                    (slot, time.time(), state.coverage, state.comm_ratio, lat),
-                )
+                cov, comm = at_close if at_close is not None else (state.coverage, state.comm_ratio)
+                cur.execute("INSERT OR REPLACE INTO slots VALUES (?, ?, ?, ?, ?)", (slot, time.time(), cov, comm, lat))
                 if decision is not None:
                     rows = [
                         (

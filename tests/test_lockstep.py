@@ -8,6 +8,8 @@ truth, are those of ``planner evaluate --episodes 1 --seed S``.
 
 from __future__ import annotations
 
+import sqlite3
+
 import numpy as np
 import pytest
 from conftest import MISSIONS, serve_mission
@@ -65,6 +67,9 @@ def test_the_served_mission_is_the_models_episode(mission_name: str, method: str
     truth = {int(k): (c, r) for k, c, r in s.truth}
     for t in range(1, model.completion_slot + 1):
         assert truth[t] == pytest.approx((model.coverage[t - 1], model.communication[t - 1]), abs=1e-6), t
+    with sqlite3.connect(tmp_path / "m.sqlite") as db:  # what the flight plot and export-plan read
+        stored = dict(db.execute("SELECT slot, coverage FROM slots").fetchall())
+    assert [stored[t] for t in range(1, model.completion_slot + 1)] == pytest.approx(model.coverage, abs=1e-12)
     cells = sorted(map(tuple, model.cells))
     assert photographed["service"] == cells and photographed["truth"] == cells  # the same cells, not only as many
     assert s.late_legs == 0 and s.missed_photos == 0
