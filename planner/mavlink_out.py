@@ -78,8 +78,6 @@ class _Cmd:
     stamp: float | None = None
     compid: int = mav.MAV_COMP_ID_AUTOPILOT1  # target component (the camera's for IMAGE_START_CAPTURE)
     param_id: str | None = None  # a PARAM_SET of this parameter (params[0] the value), not a command
-    trigger_m: float | None = None  # goto: the distance trigger for this leg (None: the link's default)
-    capture_here: bool = False  # goto, "single" camera: photograph where the vehicle is before it leaves
     #: goto: held until this holds (the aircraft at its destination have left), for at most
     #: ``after_s``; past that it goes ``over_m`` higher with the camera off (see ``goto``)
     after: Callable[[], bool] | None = None
@@ -143,11 +141,10 @@ class VehicleLink:
         self.mode = "unknown"  # the vehicle's mode from its last HEARTBEAT (telemetry_bridge.mode_name)
         self.mode_seen = 0.0  # monotonic time of that HEARTBEAT
         self.identified = threading.Event()  # set at the first autopilot HEARTBEAT
-        # How the cells get photographed: "distance" (DO_SET_CAM_TRIGG_DIST, re-armed at each target
-        # so the trigger counts from the cell centre the vehicle is at), "single" (IMAGE_START_CAPTURE
-        # to the camera before each target), or "off".
+        # How the cells get photographed: "arrival" (IMAGE_START_CAPTURE when the service sees the
+        # vehicle over its target, planner.service._fly_slot), or "off".
         self.camera = "off"
-        self.trigger_distance_m = 0.0
+        self._last_capture: _Cmd | None = None
         self.capture_compid = mav.MAV_COMP_ID_AUTOPILOT1  # who takes IMAGE_START_CAPTURE (see capture())
 
     # -- lifecycle
@@ -284,8 +281,7 @@ class VehicleLink:
 
     @property
     def capture_result(self) -> int | None:
-        cmd = getattr(self, "_last_capture", None)
-        return None if cmd is None else cmd.result
+        return None if self._last_capture is None else self._last_capture.result
 
     def take_photos(self) -> list[tuple[int, float, float, float, float]]:
         """The photos heard since the last call (link thread -> caller, thread-safe)."""
@@ -340,8 +336,6 @@ class VehicleLink:
         lon: float,
         alt_amsl: float,
         stamp: float | None = None,
-        trigger_m: float | None = None,
-        capture_here: bool = False,
         after: Callable[[], bool] | None = None,
         after_s: float = 0.0,
         over_m: float = 0.0,
@@ -361,8 +355,6 @@ class VehicleLink:
             (self.speed_mps, float(mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0.0, float("nan"), lat, lon, alt_amsl),
             as_int=True,
             stamp=stamp,
-            trigger_m=trigger_m,
-            capture_here=capture_here,
             after=after,
             after_s=after_s,
             over_m=over_m,
@@ -480,16 +472,6 @@ class VehicleLink:
             self._execute(start)
         return mav.MAV_RESULT_ACCEPTED
 
-    def _before_target(self, goto: _Cmd) -> None:
-        """The camera command that goes out just before each guided target (no wait for its ACK:
-        the vehicle handles them in order, so it applies before the vehicle leaves the cell)."""
-        if self.camera == "distance":
-            dist = self.trigger_distance_m if goto.trigger_m is None else goto.trigger_m
-            self._send(_Cmd("camera_trigger", mav.MAV_CMD_DO_SET_CAM_TRIGG_DIST, (dist,) + (0.0,) * 6))
-        elif self.camera == "single" and goto.capture_here:
-            params = (0.0, 0.0, 1.0) + (0.0,) * 4
-            self._send(_Cmd("capture", mav.MAV_CMD_IMAGE_START_CAPTURE, params, compid=mav.MAV_COMP_ID_CAMERA))
-
     def _execute(self, cmd: _Cmd) -> None:
         if cmd.param_id is not None:
             self._finish(cmd, self._param_set(cmd))
@@ -497,8 +479,6 @@ class VehicleLink:
         if cmd.name == "goto" and self.hands_off.is_set():
             self._cancel(cmd)
             return
-        if cmd.name == "goto":
-            self._before_target(cmd)
         if cmd.name == "goto" and self.steering == "mission":
             if cmd.stamp is not None:
                 self.latencies.append(time.monotonic() - cmd.stamp)
@@ -582,7 +562,7 @@ class VehicleLink:
         self.went_over.add(cmd.seq)
         p = cmd.params
         cmd.params = (*p[:6], p[6] + cmd.over_m)
-        cmd.trigger_m, cmd.capture_here, cmd.after = 0.0, False, None
+        cmd.after = None  # the service flies this leg without its photo (``went_over``)
         return True
 
     def _run(self) -> None:

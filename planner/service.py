@@ -364,9 +364,7 @@ class PlannerService:
             if msg.source == "simulator" and last <= msg.slot <= min(last + 1000, reported):
                 self.sim_status = msg
                 self.truth[msg.slot] = (msg.coverage, msg.communication)
-                task = self.mission.task
-                own = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
-                if msg.completion_slot >= 0 and not own and self.completion_slot < 0:
+                if msg.completion_slot >= 0 and not self._own_met() and self.completion_slot < 0:
                     self._dispute(msg)
             elif msg.source == "simulator":
                 st.refused["implausible_slot"] += 1
@@ -1035,9 +1033,9 @@ class PlannerService:
         did not count), the mission goes on: logged once per slot and counted as
         ``completion_unconfirmed``. A service fed photos off the footprint never reports success.
         """
-        st, task = self.state, self.mission.task
+        st = self.state
         sim = self.sim_status if self.opt.sync == "sim" else None
-        own_met = st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
+        own_met = self._own_met()
         met, cov, comm = own_met, st.coverage, st.comm_ratio
         if sim is not None and sim.completion_slot >= 0 and not own_met:
             self._dispute(sim)
@@ -1056,6 +1054,11 @@ class PlannerService:
             self.at_completion = (cov, comm)
             log.info("slot %d: both thresholds met (C %.3f, R %.3f)", slot, cov, comm)
         return met
+
+    def _own_met(self) -> bool:
+        """Both thresholds met by this service's own count (its photos, its users' reports)."""
+        st, task = self.state, self.mission.task
+        return st.coverage >= task.rho_c - 1e-12 and st.comm_ratio >= task.rho_r - 1e-12
 
     def _dispute(self, claim: Status) -> None:
         """A simulator's status that claims completion this service's own count does not share:

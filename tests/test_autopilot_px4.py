@@ -308,7 +308,7 @@ def test_a_vehicle_already_returning_lands_first_and_the_other_waits(small, tmp_
 def test_a_target_held_for_a_leader_goes_when_it_has_left_or_else_a_layer_up(small) -> None:
     """A vehicle sent into the spot another one is leaving: its DO_REPOSITION waits on the link
     until the other is on its way, then goes as planned; if the other never leaves within the
-    wait, it goes anyway one layer higher, with its distance trigger off (no photo from there)."""
+    wait, it goes anyway one layer higher, marked on the link as flown without its photo."""
     from planner.airspace import LAYER_M
 
     uav = SoftwareUav(small, 1, port=26122, client=("127.0.0.1", 26123), speedup=10, strict=True)
@@ -316,12 +316,11 @@ def test_a_target_held_for_a_leader_goes_when_it_has_left_or_else_a_layer_up(sma
         link = VehicleLink("udpout:127.0.0.1:26122", 1, speed_mps=small.uav.speed_mps).start()
         try:
             _airborne(uav, link, small.uav.altitude_m)
-            assert link.trigger_distance(99.0, once=False) == OK
-            link.camera = "distance"  # as the service sets it up
+            link.camera = "arrival"  # as the service sets it up
             alt = uav.frame.alt0_m + small.uav.altitude_m
             gone = {"leader": False}
             lat, lon, _ = uav.grid.cell_center_wgs84(1, 1)
-            seq = link.goto(lat, lon, alt, trigger_m=140.0, after=lambda: gone["leader"], after_s=30.0, over_m=LAYER_M)
+            seq = link.goto(lat, lon, alt, after=lambda: gone["leader"], after_s=30.0, over_m=LAYER_M)
             assert _wait(lambda: link.stats["goto_waited"] == 1, 5.0)
             time.sleep(0.3)
             assert link.stats["goto_ok"] == 0 and uav.state().cell == (0, 0)  # still waiting
@@ -329,13 +328,13 @@ def test_a_target_held_for_a_leader_goes_when_it_has_left_or_else_a_layer_up(sma
             gone["leader"] = True
             assert _wait(lambda: link.stats["goto_ok"] == 1, 5.0) and link.accepted(seq)
             assert uav._hold_target is not None and abs(uav._hold_target[2] - small.uav.altitude_m) < 0.5
-            assert uav.trigger_distance_m == 140.0  # its photo, as planned
+            assert seq not in link.went_over  # its photo, as planned
             lat, lon, _ = uav.grid.cell_center_wgs84(2, 2)
-            link.goto(lat, lon, alt, trigger_m=99.0, after=lambda: False, after_s=0.3, over_m=LAYER_M)
+            over = link.goto(lat, lon, alt, after=lambda: False, after_s=0.3, over_m=LAYER_M)
             assert _wait(lambda: link.stats["goto_ok"] == 2, 5.0)
             assert link.stats["goto_over"] == 1 and link.stats["goto_waited"] == 2
             assert abs(uav._hold_target[2] - (small.uav.altitude_m + LAYER_M)) < 0.5
-            assert uav.trigger_distance_m == 0.0  # the camera is off for that leg
+            assert over in link.went_over  # the service flies that leg without its photo
         finally:
             link.stop()
 
