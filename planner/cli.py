@@ -627,6 +627,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         prefix=args.key_prefix,
         signing_key=_signing_key(args),
         lockstep=args.lockstep,
+        lockstep_timeout_s=args.lockstep_timeout,
     )
     try:
         world.start()
@@ -1121,6 +1122,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="simulated time runs only while the planner's targets of a slot are flown (as PX4 SITL "
                     "with its simulator): the served mission is the world model's episode of --seed at any speed "
                     "and load; the planner must say so too (serve --lockstep)")  # fmt: skip
+    sm.add_argument("--lockstep-timeout", type=_positive_float, default=30.0, metavar="S",
+                    help="how long a silent (or restarting) planner is waited for before the lockstep is released "
+                    "to the wall clock (and, free-running, before a planner that spoke the handshake is no "
+                    "longer waited for)")  # fmt: skip
     sm.set_defaults(func=_cmd_sim)
 
     sv = command("serve", "run the planner service against MAVLink vehicles and zenoh")

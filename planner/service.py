@@ -400,6 +400,9 @@ class PlannerService:
         sys.setswitchinterval(2e-4)
         self._claim_mission()
         self.intake.start()
+        # The token only once the intake listens: the simulator answers a new planner's token
+        # with the slot's status at once (a resume), which a planner not yet subscribed would miss.
+        self._token = self.session.liveliness().declare_token(self.keys.alive_planner(str(self.session.info.zid())))
         for link in self.links.values():
             link.start()
         self._status_pub = self.session.declare_publisher(self.keys.status)
@@ -412,7 +415,8 @@ class PlannerService:
             log.info("resuming from slot %d (%d cells captured)", last, int(self.state.captured.sum()))
 
     def _claim_mission(self, settle_s: float = 0.3) -> None:
-        """One planner per mission on a zenoh network: refuse if another holds the planner token.
+        """One planner per mission on a zenoh network: refuse if another holds the planner token
+        (``start`` declares this one's, once its intake listens).
 
         Tokens already declared arrive with the subscriber's history during its declaration;
         ``settle_s`` covers a peer still being routed. A rival that appears later is logged (it
@@ -436,7 +440,6 @@ class PlannerService:
             self._rival_sub = None
             raise ServiceError(f"another planner already serves mission '{self.mission.mission.name}' on this "
                                f"zenoh network ({sorted(rivals)[0]}); stop it first")  # fmt: skip
-        self._token = live.declare_token(mine)
 
     def close(self) -> None:
         if self._homecoming is not None:  # stopping before all came home: the rest return at once

@@ -478,14 +478,22 @@ class SimulatedWorld:
             def closes(k: int = k, b: float = begun) -> bool:
                 return self._said_at_least("photographed", k) and time.monotonic() >= b + period
 
-            def commanded(k: int = k) -> bool:
-                return self._said_at_least("commanded", k) or closes() or self._new_planner or self._said["ended"] >= 0
-
             engaged = self._said["commanded"] >= 0 and self._said["ended"] < 0 and bool(self.planners)
+
+            def commanded(k: int = k, engaged: bool = engaged) -> bool:
+                gone = engaged and not self.planners  # the planner died: no "commanded" is coming
+                return (self._said_at_least("commanded", k) or closes() or self._new_planner
+                        or self._said["ended"] >= 0 or gone)  # fmt: skip
+
             ok = self._await(
                 commanded, begun + (self.lockstep_timeout_s if engaged else self.slot_timeout_factor * period)
             )
-            if ok and not closes() and not self._new_planner and self._said["ended"] < 0:
+            if ok and engaged and not self.planners and not closes() and not self._new_planner:
+                # the planner died before commanding the slot: the world's blind clock, as for a
+                # client without the handshake, until a planner comes back (it closes the slot)
+                self._await(lambda: self._new_planner, begun + self.slot_timeout_factor * period)
+                ok = False
+            elif ok and not closes() and not self._new_planner and self._said["ended"] < 0:
                 ok = self._await(lambda: closes() or self._new_planner or not self.planners,
                                  time.monotonic() + self.lockstep_timeout_s)  # fmt: skip
             elif self._said["ended"] >= 0:  # the planner is done: the world's own clock, one slot a length

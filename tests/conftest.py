@@ -93,11 +93,13 @@ def sim_small(request):
     """`planner sim` on the small mission in its own process; stopped (SIGINT) afterwards.
 
     Parametrise indirectly with (base MAVLink port, zenoh port, seed) to run beside another one,
-    or (base, zenoh port, seed, True) for a simulator in lockstep (``planner sim --lockstep``)."""
+    or (base, zenoh port, seed, True) for a simulator in lockstep (``planner sim --lockstep``), or
+    (base, zenoh port, seed, [more `planner sim` arguments])."""
     from planner.demo import start_simulator, stop_process
 
-    base, zport, seed, *lockstep = request.param if hasattr(request, "param") else (25400, 27610, 0)
-    proc = start_simulator(str(MISSIONS / "small.toml"), 50, seed, base, zport, ["--lockstep"] if lockstep else None)
+    base, zport, seed, *more = request.param if hasattr(request, "param") else (25400, 27610, 0)
+    extra = (["--lockstep"] if more[0] is True else list(more[0])) if more else None
+    proc = start_simulator(str(MISSIONS / "small.toml"), 50, seed, base, zport, extra)
     yield base, zport, seed
     out = stop_process(proc)
     assert proc.returncode == 130, out[-2000:]  # stopped by SIGINT, as by Ctrl-C

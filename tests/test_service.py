@@ -112,12 +112,17 @@ def test_served_missions_agree_with_evaluate(tmp_path) -> None:
         assert s["communication"] == pytest.approx(float(r.communication[0]), abs=1e-9)
 
 
+#: In lockstep the vehicles hold while no planner answers (up to 120 s here, for a loaded machine):
+#: a restart costs them no battery, as it would not cost a real fleet hovering for a few seconds,
+#: where free-running at 50x a 20 s restart is 1,000 s of hover.
+@pytest.mark.parametrize("sim_small", [(25400, 27610, 0, ["--lockstep", "--lockstep-timeout", "120"])],
+                         indirect=True)  # fmt: skip
 def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> None:
     """kill -9 of the service mid-mission: restarted on the same database, it keeps every cell
     and user report it had, counts no cell twice, and still finishes the mission."""
     base, zport, _ = sim_small
     db = tmp_path / "m.sqlite"
-    proc = serve(SMALL, base, zport, db)
+    proc = serve(SMALL, base, zport, db, "--lockstep")
     try:
         wait_for_slot(db, 4)
         proc.send_signal(signal.SIGKILL)
@@ -133,17 +138,50 @@ def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> 
     refused = subprocess.run([sys.executable, "-m", "planner.cli", "serve", "--mission", SMALL, "--db", str(db)],
                              cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert refused.returncode == 2 and "--resume" in refused.stderr  # never resumed by accident
-    s = finish(serve(SMALL, base, zport, db, "--resume"))
+    s = finish(serve(SMALL, base, zport, db, "--resume", "--lockstep"))
     with sqlite3.connect(db) as c:
         after = set(c.execute("SELECT row, col FROM coverage").fetchall())
         data_after = dict(c.execute("SELECT gu, data_bits FROM users").fetchall())
         dup = c.execute("SELECT COUNT(*) - COUNT(DISTINCT row || ',' || col) FROM coverage").fetchone()[0]
     assert before <= after and dup == 0
     assert all(data_after[g] <= data_before[g] for g in data_before)
-    assert s["success"] and s["coverage"] >= 0.8
+    assert s["success"] and s["coverage"] >= 0.8, s
     cmd = [sys.executable, "-m", "planner.cli", "serve", "--mission", SMALL, "--db", str(db), "--resume"]
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "completed at slot" in again.stderr
+
+
+def test_a_killed_planner_does_not_stop_the_free_running_world(sim_small, tmp_path) -> None:
+    """Free-running (real vehicles' time), kill -9 of the service: the simulated world does not
+    wait for a planner that is gone; its slots go on closing on its own clock (one every three
+    slot lengths), as the vehicles' batteries go on draining, until a planner comes back."""
+    from sim_bridge.bus import Decoder, Status
+
+    base, zport, _ = sim_small
+    db = tmp_path / "m.sqlite"
+    proc = serve(SMALL, base, zport, db)
+    dec = Decoder()
+    slots: list[tuple[float, int]] = []
+
+    def heard(sample) -> None:  # zenoh's thread: append only
+        st = dec.decode(sample.payload.to_bytes(), Status)
+        if st is not None and st.source != "planner":
+            slots.append((time.monotonic(), st.slot))
+
+    with open_session(connect=[f"tcp/127.0.0.1:{zport}"]) as session:
+        sub = session.declare_subscriber(Keys("small").status, heard)
+        try:
+            assert wait_for_slot(db, 3)
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=10)
+            killed = time.monotonic()
+            # the token's end reaches the simulator within zenoh's lease (10 s by default); three
+            # slot lengths at 50x are 0.35 s: two more slots well within 20 s, not after 30 s
+            assert wait_until(lambda: sum(t > killed for t, _ in slots) >= 3, 20.0), slots[-5:]
+        finally:
+            sub.undeclare()
+            if proc.poll() is None:
+                proc.kill()
 
 
 def test_a_lost_vehicle_is_replanned_around(paper, tmp_path) -> None:
