@@ -607,9 +607,20 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     import time
 
     from sim_bridge.bus import ZenohError
+    from sim_bridge.firmware import FirmwareError, FirmwareFleet, fleet_firmwares
     from sim_bridge.simulator import SimulatedWorld
 
     mission = load_mission(args.mission)
+    fleet = None
+    if args.firmware:  # real autopilots (SITL) instead of the software vehicles
+        if args.lockstep:
+            raise CliError("--lockstep needs the software vehicles: real firmware runs on its own clock")
+        try:
+            kinds = fleet_firmwares(args.firmware, mission.uav.count)
+            fleet = FirmwareFleet(mission, kinds, speedup=args.speedup, base_port=args.base_port,
+                                  sitl={k: args.sitl for k in set(kinds)} if args.sitl else None)  # fmt: skip
+        except FirmwareError as exc:
+            raise CliError(str(exc)) from None
     stop = _stop_on_signals()
     world = SimulatedWorld(
         mission,
@@ -628,12 +639,16 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         signing_key=_signing_key(args),
         lockstep=args.lockstep,
         lockstep_timeout_s=args.lockstep_timeout,
+        fleet=fleet,
+        heartbeat_timeout_s=args.heartbeat_timeout,
     )
     try:
         world.start()
     except OSError as exc:
         raise CliError(f"cannot start the simulator: {exc.strerror or exc}") from None
     except ZenohError as exc:
+        raise CliError(str(exc)) from None
+    except FirmwareError as exc:  # a firmware that does not start or answer: its one line (all stopped)
         raise CliError(str(exc)) from None
     try:
         zenoh = " ".join(_zenoh_endpoints(args)) or args.zenoh_config
@@ -820,6 +835,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     db = out / f"{mission.mission.name}-demo.sqlite"
     planner, _ = _planner(args, mission)
+    if args.speedup is None:  # PX4's SIH runs in real time only; ArduCopter keeps 5x on a busy machine
+        args.speedup = (5.0 if args.firmware == "ardupilot-sitl" else 1.0) if args.firmware else 50.0
     for suffix in ("", "-wal", "-shm"):
         Path(str(db) + suffix).unlink(missing_ok=True)
     stop = _stop_on_signals()
@@ -830,7 +847,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                 stop, autopilot=args.autopilot, key_prefix=args.key_prefix,
                                 signing=_signing(args), web=view, auth_dir=out / "zenoh-auth",
                                 fallback=None if args.fallback == "none" else args.fallback,
-                                lockstep=not args.free_running)  # fmt: skip
+                                lockstep=not args.free_running, firmware=args.firmware, sitl=args.sitl)  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
         raise CliError(str(exc)) from None
     finally:
@@ -1122,6 +1139,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="simulated time runs only while the planner's targets of a slot are flown (as PX4 SITL "
                     "with its simulator): the served mission is the world model's episode of --seed at any speed "
                     "and load; the planner must say so too (serve --lockstep)")  # fmt: skip
+    sm.add_argument("--firmware", choices=["px4-sitl", "ardupilot-sitl", "mixed"],
+                    help="fly real autopilots instead of the software vehicles: PX4 v1.14 SITL (SIH; --speedup 1), "
+                    "ArduCopter 4.6 SITL, or alternating (docs/AUTOPILOTS.md, 'Real firmware')")  # fmt: skip
+    sm.add_argument("--sitl", metavar="PATH",
+                    help="--firmware: the folder holding arducopter or PX4's run.sh (default: $HDWDRL_ARDUPILOT_SITL "
+                    "/ $HDWDRL_PX4_SITL)")  # fmt: skip
+    sm.add_argument("--heartbeat-timeout", type=_positive_float, default=60.0, metavar="S",
+                    help="--firmware: every vehicle must heartbeat within this many seconds of its start")
     sm.add_argument("--lockstep-timeout", type=_positive_float, default=30.0, metavar="S",
                     help="how long a silent (or restarting) planner is waited for before the lockstep is released "
                     "to the wall clock (and, free-running, before a planner that spoke the handshake is no "
@@ -1200,7 +1225,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm = command("demo", "simulator + bridge + service on a mission, to the end, with a flight plot")
     _add(dm, "--mission", default="paper-default")
     _add_planner_args(dm, "the mission's shipped hdwdrl policy", fallback="greedy")
-    _add(dm, "--speedup", default=50.0)
+    _add(dm, "--speedup", default=None, help="time warp (simulated seconds per wall-clock second) (default: 50; "
+         "--firmware ardupilot-sitl: 5; px4-sitl and mixed: 1, as PX4's SIH runs in real time only)")
     _add(dm, "--seed")
     _add(dm, "--base-port")
     _add(dm, "--zenoh")
@@ -1211,6 +1237,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add(dm, "--web-host")
     _add(dm, "--autopilot")
     _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
+    dm.add_argument("--firmware", choices=["px4-sitl", "ardupilot-sitl", "mixed"],
+                    help="fly real autopilot firmware (SITL) instead of the software vehicles: free-running, at "
+                    "its launch spots (docs/AUTOPILOTS.md, 'Real firmware')")  # fmt: skip
+    dm.add_argument("--sitl", metavar="PATH",
+                    help="--firmware: the folder holding arducopter or PX4's run.sh (default: $HDWDRL_ARDUPILOT_SITL "
+                    "/ $HDWDRL_PX4_SITL)")  # fmt: skip
     dm.add_argument("--free-running", action="store_true",
                     help="no lockstep: simulated time follows the wall clock, as real vehicles fly (default: "
                     "lockstep, the flight is the world model's episode of --seed)")  # fmt: skip

@@ -196,14 +196,24 @@ def run_demo(
     auth_dir: Path | None = None,
     fallback: str | None = "greedy",
     lockstep: bool = True,
+    firmware: str | None = None,
+    sitl: str | None = None,
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator.
 
     With ``auth_dir``, zenoh is authenticated: credentials and access control generated there
     (sim_bridge.zenoh_auth), so no other process on the machine can feed the planner."""
     keys = Keys(mission.mission.name, key_prefix)
-    # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
-    extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot, "--key-prefix", key_prefix]
+    if firmware:  # real autopilots (sim_bridge.firmware): their own clock, their own ports
+        from sim_bridge.firmware import fleet_firmwares, service_urls
+
+        extra = ["--firmware", firmware, "--key-prefix", key_prefix, *(["--sitl", sitl] if sitl else [])]
+        urls = service_urls(fleet_firmwares(firmware, mission.uav.count), base_port)
+        lockstep = False
+    else:
+        # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
+        extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot, "--key-prefix", key_prefix]
+        urls = [f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)]
     if lockstep:  # simulated time runs only while the slot's targets are flown: the model's episode
         extra.append("--lockstep")
     auth = write_local_auth(auth_dir, _endpoint(zenoh), mission.mission.name, key_prefix) if auth_dir else None
@@ -213,9 +223,9 @@ def run_demo(
         extra += ["--zenoh-config", str(auth["sim"])]
     proc = start_simulator(mission_path, speedup, seed, base_port, zenoh, extra, signing=signing)
     try:
-        _wait_started(proc)
+        _wait_started(proc, timeout=180.0 if firmware else 60.0)  # firmware: every heartbeat first
         with open_session(connect=[_endpoint(zenoh)], config_file=auth and str(auth["planner"])) as session:
-            vehicles = {i + 1: f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)}
+            vehicles = {i + 1: url for i, url in enumerate(urls)}
             store = Store(db, mission)
             opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0, tlog_dir=str(Path(db).parent),
                                   signing_key=None if signing is None else signing_key(signing),

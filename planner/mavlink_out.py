@@ -38,6 +38,18 @@ log = logging.getLogger(__name__)
 mav = mavutil.mavlink
 PLANNER_SYSID = 190
 PX4_TAKEOFF = (2 << 24) | (4 << 16)  # AUTO.TAKEOFF custom mode
+#: How a photo is asked for, in this order, each tried until a vehicle refuses it (UNSUPPORTED)
+#: or never answers it: the autopilot's camera by IMAGE_START_CAPTURE (ArduPilot 4.6 with a
+#: camera configured), by DO_DIGICAM_CONTROL "shoot" (PX4's camera_trigger: v1.14 refuses
+#: IMAGE_START_CAPTURE as unsupported), then a MAVLink camera component of its own (100).
+CAPTURE_WAYS: tuple[tuple[str, int, tuple[float, ...], int], ...] = (
+    ("IMAGE_START_CAPTURE to the autopilot", mav.MAV_CMD_IMAGE_START_CAPTURE, (0, 0, 1, 0, 0, 0, 0),
+     mav.MAV_COMP_ID_AUTOPILOT1),
+    ("DO_DIGICAM_CONTROL to the autopilot", mav.MAV_CMD_DO_DIGICAM_CONTROL, (0, 0, 0, 0, 1, 0, 0),
+     mav.MAV_COMP_ID_AUTOPILOT1),
+    ("IMAGE_START_CAPTURE to its camera", mav.MAV_CMD_IMAGE_START_CAPTURE, (0, 0, 1, 0, 0, 0, 0),
+     mav.MAV_COMP_ID_CAMERA),
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -85,6 +97,7 @@ class _Cmd:
     over_m: float = 0.0
     held_since: float | None = None
     seq: int = 0  # goto: its number on this link (``VehicleLink.accepted``)
+    way: int = 0  # capture: which of CAPTURE_WAYS asked for it
 
 
 class VehicleLink:
@@ -145,7 +158,7 @@ class VehicleLink:
         # vehicle over its target, planner.service._fly_slot), or "off".
         self.camera = "off"
         self._last_capture: _Cmd | None = None
-        self.capture_compid = mav.MAV_COMP_ID_AUTOPILOT1  # who takes IMAGE_START_CAPTURE (see capture())
+        self.capture_way = 0  # CAPTURE_WAYS[capture_way]: how this vehicle's photos are asked for
 
     # -- lifecycle
     def start(self) -> VehicleLink:
@@ -195,12 +208,14 @@ class VehicleLink:
         """pymavlink calls this for every message it decodes, whichever wait consumed it."""
         if msg.get_srcSystem() != self.target:
             return
-        if msg.get_type() == "COMMAND_ACK" and msg.command == mav.MAV_CMD_IMAGE_START_CAPTURE:
+        if msg.get_type() == "COMMAND_ACK" and msg.command in (mav.MAV_CMD_IMAGE_START_CAPTURE,
+                                                                mav.MAV_CMD_DO_DIGICAM_CONTROL):  # fmt: skip
             if msg.result != mav.MAV_RESULT_ACCEPTED:
                 self.stats["capture_refused"] += 1
                 if self.stats["capture_refused"] == 1:
                     log.warning(
-                        "vehicle %d: its camera refuses IMAGE_START_CAPTURE (result %d)", self.target, msg.result
+                        "vehicle %d: its camera refuses a photo (command %d, result %d)", self.target, msg.command,
+                        msg.result
                     )
             return
         if msg.get_type() == "CAMERA_IMAGE_CAPTURED":  # from the camera or the autopilot component
@@ -208,6 +223,10 @@ class VehicleLink:
                 self._photos.put((int(msg.image_index), msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3,
                                   msg.relative_alt / 1e3))  # fmt: skip
                 self.photos_heard += 1
+            return
+        if msg.get_type() == "CAMERA_FEEDBACK":  # ArduPilot's camera library: one per photo taken
+            self._photos.put((int(msg.img_idx), msg.lat / 1e7, msg.lng / 1e7, float(msg.alt_msl), float(msg.alt_rel)))
+            self.photos_heard += 1
             return
         if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1:
             return
@@ -268,13 +287,13 @@ class VehicleLink:
         )
 
     def capture(self) -> threading.Event:
-        """IMAGE_START_CAPTURE (one photo, now); never blocks. The event is set once it is answered
-        or given up on (``capture_result`` then holds the result). It goes to the autopilot, which
-        triggers its camera (PX4's camera_trigger, ArduPilot's AP_Camera); one that refuses it as
-        unsupported or never answers it has its photos asked of its camera component (100) from
-        then on, as a MAVLink camera takes them."""
-        cmd = _Cmd("capture", mav.MAV_CMD_IMAGE_START_CAPTURE, (0.0, 0.0, 1.0) + (0.0,) * 4,
-                   compid=self.capture_compid, done=threading.Event())  # fmt: skip
+        """One photo, now; never blocks. The event is set once it is answered or given up on
+        (``capture_result`` then holds the result). It is asked for the way this vehicle takes
+        (``CAPTURE_WAYS``): a vehicle that refuses one as unsupported, or never answers it, has
+        its photos asked for the next way from then on."""
+        _, command, params, compid = CAPTURE_WAYS[self.capture_way]
+        cmd = _Cmd("capture", command, tuple(map(float, params)), compid=compid, done=threading.Event())
+        cmd.way = self.capture_way
         self._last_capture = cmd
         self._queue.put(cmd)
         return cmd.done
@@ -519,10 +538,11 @@ class VehicleLink:
 
     def _finish(self, cmd: _Cmd, result: int | None) -> None:
         cmd.result = result
-        if (cmd.name == "capture" and cmd.compid == mav.MAV_COMP_ID_AUTOPILOT1
+        if (cmd.name == "capture" and cmd.way == self.capture_way < len(CAPTURE_WAYS) - 1
                 and result in (None, mav.MAV_RESULT_UNSUPPORTED)):  # fmt: skip
-            log.info("vehicle %d: the autopilot takes no IMAGE_START_CAPTURE: asking its camera", self.target)
-            self.capture_compid = mav.MAV_COMP_ID_CAMERA
+            self.capture_way += 1
+            log.info("vehicle %d takes no %s: photos by %s", self.target, CAPTURE_WAYS[cmd.way][0],
+                     CAPTURE_WAYS[self.capture_way][0])  # fmt: skip
         if result is None:
             self.stats[f"{cmd.name}_no_ack"] += 1
             if cmd.name == "goto":

@@ -63,6 +63,9 @@ PHOTO_WAIT_S = 1.0
 #: if it never does (a poor GPS), it lands after the fly-home deadline anyway.
 HOME_ARRIVAL_M = 0.5
 SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
+#: Arming refusals that mean "not yet" (pre-arm checks failing while the estimator converges):
+#: ArduCopter answers FAILED, PX4 DENIED or TEMPORARILY_REJECTED.
+NOT_READY = (mav.MAV_RESULT_FAILED, mav.MAV_RESULT_DENIED, mav.MAV_RESULT_TEMPORARILY_REJECTED)
 STAGGER_TIMEOUT_S = 30.0  # take-off of the next UAV at the latest this long after the previous one
 
 
@@ -103,6 +106,9 @@ class ServiceOptions:
     command_timeout_s: float = 15.0
     #: Free-running: wall seconds of slack on top of a leg's flight time before its time is up.
     arrival_grace_s: float = 2.0
+    #: A vehicle that refuses arming as not ready (its estimator still converging after boot, as
+    #: real firmware does for tens of seconds) is asked again, once a second, for this long (wall s).
+    arm_wait_s: float = 90.0
 
 
 @dataclass
@@ -141,8 +147,8 @@ class _Leg:
     shot: threading.Event | None = None  # the capture command's completion
     photos_before: int = 0
     shot_at: float = 0.0  # monotonic time of the camera's answer
-    asked: int = 0  # the component the photo was asked of ...
-    retried: bool = False  # ... and whether it was asked again of the camera after a refusal
+    asked: int = 0  # the way (mavlink_out.CAPTURE_WAYS) the photo was asked for ...
+    retried: int = 0  # ... and how often it was asked again, the next way, after a refusal
     done: bool = False
 
 
@@ -557,6 +563,13 @@ class PlannerService:
             steps.insert(0, ("guided mode", lambda: link.command("guided", mav.MAV_CMD_DO_SET_MODE, *guided)))
         for what, send in steps:
             result = send()
+            if what == "arming" and result in NOT_READY:  # a pilot waits for "ready to arm" too
+                log.info("vehicle %d not ready to arm (MAV_RESULT %d): trying again for up to %.0f s", sysid, result,
+                         self.opt.arm_wait_s)  # fmt: skip
+                deadline = time.monotonic() + self.opt.arm_wait_s
+                while result in NOT_READY and time.monotonic() < deadline and not self.stop_event.is_set():
+                    self._wait(lambda: False, 1.0)  # the loop goes on (telemetry, statuses) meanwhile
+                    result = send()
             if result is None:
                 log.warning("vehicle %d did not answer %s", sysid, what)
             elif result != mav.MAV_RESULT_ACCEPTED:
@@ -966,13 +979,13 @@ class PlannerService:
                         g.done = True
                         continue
                     g.photos_before = self.links[g.sysid].photos_heard
-                    g.asked = self.links[g.sysid].capture_compid
+                    g.asked = self.links[g.sysid].capture_way
                     g.shot = self.links[g.sysid].capture()
                     continue
                 if g.shot is not None and g.shot.is_set():
                     link = self.links[g.sysid]
-                    if link.capture_compid != g.asked and not g.retried:  # the autopilot refused: its camera
-                        g.asked, g.retried, g.shot = link.capture_compid, True, link.capture()
+                    if link.capture_way != g.asked and g.retried < 2:  # refused: the next way (CAPTURE_WAYS)
+                        g.asked, g.retried, g.shot = link.capture_way, g.retried + 1, link.capture()
                         continue
                     if not g.shot_at:
                         g.shot_at = now

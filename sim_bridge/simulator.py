@@ -168,9 +168,13 @@ class SimulatedWorld:
         lockstep: bool = False,
         lockstep_timeout_s: float = 30.0,
         slot_timeout_factor: float = 3.0,
+        fleet=None,
+        heartbeat_timeout_s: float = 60.0,
     ) -> None:
         if not slot_timeout_factor >= 1.0:
             raise ValueError(f"slot_timeout_factor must be at least 1, got {slot_timeout_factor}")
+        if fleet is not None and lockstep:
+            raise ValueError("real firmware runs on its own clock: no lockstep")
         self.mission = mission
         self.lockstep = lockstep
         self.lockstep_timeout_s = lockstep_timeout_s
@@ -180,7 +184,10 @@ class SimulatedWorld:
         self.keys = Keys(mission.mission.name, prefix)
         self.clock = clock
         self.start_timeout_s = start_timeout_s
-        self.fleet = Fleet(
+        #: ``fleet``: vehicles of another kind (sim_bridge.firmware.FirmwareFleet: real autopilots),
+        #: else the software ones; the world asks their bridge links, positions and photos alike.
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.fleet = fleet if fleet is not None else Fleet(
             mission,
             base_port=base_port,
             base_client_port=base_client_port,
@@ -195,7 +202,7 @@ class SimulatedWorld:
             signing_key=signing_key,
             **self._instance_ports(strict, base_port),
         )
-        if Strict.of(strict).autopilot_speed:
+        if Strict.of(strict).autopilot_speed and fleet is None:
             # What a user does to a real PX4 for this mission: allow the mission's speed (its
             # default limit, 12 m/s, is below the paper's 20). The cruise stays at PX4's 5 m/s:
             # setting the mission speed is the planner's job.
@@ -246,10 +253,14 @@ class SimulatedWorld:
         return {"base_gcs_port": gcs, "base_onboard_port": onboard}
 
     @property
-    def bridge_ports(self) -> list[int]:
+    def bridge_urls(self) -> list[str]:
         """Where the telemetry bridge talks to each vehicle: its onboard link when it has one (a
-        strict vehicle answers one client per port, and the API port is the planner's)."""
-        return [v.instances[-1][0][1] if len(v.instances) > 2 else v.port for v in self.fleet]
+        strict vehicle answers one client per port, and the API port is the planner's); the
+        firmware's own (its GCS link or second serial port)."""
+        if hasattr(self.fleet, "bridge_urls"):
+            return self.fleet.bridge_urls
+        ports = [v.instances[-1][0][1] if len(v.instances) > 2 else v.port for v in self.fleet]
+        return [f"udpout:127.0.0.1:{port}" for port in ports]
 
     # -- lifecycle
     def start(self) -> SimulatedWorld:
@@ -266,11 +277,15 @@ class SimulatedWorld:
             self._token_sub = self.session.liveliness().declare_subscriber(
                 self.keys.alive_planner(), self._on_token, history=True
             )
+            if hasattr(self.fleet, "attach"):  # real firmware: positions and photos as the bridge reports them
+                self.fleet.attach(self.session, self.keys, self._on_capture)
             self.fleet.start()
             self._monitor_thread = threading.Thread(target=self.monitor.run, args=(self._stop,), daemon=True)
             self._monitor_thread.start()
-            conns = [f"udpout:127.0.0.1:{port}" for port in self.bridge_ports]
-            self.bridge = TelemetryBridge(self.session, self.keys, conns, signing_key=self.signing_key).start()
+            self.bridge = TelemetryBridge(self.session, self.keys, self.bridge_urls,
+                                          signing_key=self.signing_key).start()  # fmt: skip
+            if hasattr(self.fleet, "wait_heartbeats"):
+                self.fleet.wait_heartbeats(self.bridge.alive, self.heartbeat_timeout_s)
             if self.clock:
                 self._clock_thread = threading.Thread(target=self._run_clock, name="slot clock", daemon=True)
                 self._clock_thread.start()

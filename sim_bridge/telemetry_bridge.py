@@ -7,7 +7,8 @@ it hears (by system id) and republishes, over zenoh:
   vehicle's own rate, 10 Hz for PX4), combining the last HEARTBEAT (mode, armed),
   EXTENDED_SYS_STATE (landed state), SYS_STATUS / BATTERY_STATUS (battery) and
   MISSION_CURRENT / MISSION_ITEM_REACHED (progress);
-* ``Capture`` on ``<prefix>/uav/<sysid>/capture`` for each CAMERA_IMAGE_CAPTURED;
+* ``Capture`` on ``<prefix>/uav/<sysid>/capture`` for each CAMERA_IMAGE_CAPTURED (a MAVLink
+  camera, PX4's camera_trigger) or CAMERA_FEEDBACK (ArduPilot's camera library);
 * a liveliness token ``<prefix>/alive/uav/<sysid>`` from the first HEARTBEAT until heartbeats
   stop for ``heartbeat_timeout_s``, so subscribers learn at once that a vehicle is lost.
 
@@ -73,6 +74,15 @@ def px4_mode_name(base_mode: int, custom_mode: int) -> str:
     return _PX4_AUTO.get(sub, f"auto{sub}") if main == 4 else name
 
 
+#: What the bridge asks a vehicle to stream when it does not by itself: (message id, Hz).
+STREAMS = (
+    (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0),
+    (mav.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
+    (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+    (mav.MAVLINK_MSG_ID_MISSION_CURRENT, 1.0),
+)
+
+
 @dataclass
 class VehicleTrack:
     sysid: int
@@ -86,6 +96,8 @@ class VehicleTrack:
     captures: int = 0
     token: object | None = field(default=None, repr=False)
     lost: bool = False
+    last_position: float = 0.0  # monotonic time of its last GLOBAL_POSITION_INT
+    streams_asked: float = 0.0  # ... and of the bridge's last SET_MESSAGE_INTERVAL requests
 
 
 class TelemetryBridge:
@@ -108,6 +120,7 @@ class TelemetryBridge:
         self.source_system = source_system
         self.vehicles: dict[int, VehicleTrack] = {}
         self.bad_frames = 0
+        self.no_fix = 0  # positions not republished: (0, 0), a vehicle without a fix yet
         self.published = 0
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -177,6 +190,7 @@ class TelemetryBridge:
                     self.bad_frames += 1
                 if msg is not None:
                     self._handle(msg)
+                    self._ask_streams(conn, msg)
                 self._check_lost()
         finally:
             conn.close()
@@ -217,19 +231,14 @@ class TelemetryBridge:
             elif kind == "CAMERA_IMAGE_CAPTURED":
                 if msg.capture_result != 1:  # a failed photo covers nothing
                     return
-                v.captures += 1
-                # A camera that does not number its images (-1) gets numbers of our own, far from its.
-                index = int(msg.image_index) if msg.image_index >= 0 else 2**30 + v.captures
-                try:
-                    cap = Capture(sysid=sysid, image_index=index, lat=msg.lat / 1e7, lon=msg.lon / 1e7,
-                                  alt_m=msg.alt / 1e3, time_s=time.time(),
-                                  rel_alt_m=msg.relative_alt / 1e3)  # fmt: skip
-                except ValueError:  # "unknown" positions (INT32_MAX) and the like: counted, skipped
-                    self.bad_frames += 1
-                    return
-                self._publisher(self.keys.capture(sysid)).put(encode(cap))
-                self.published += 1
+                self._photo(v, int(msg.image_index), msg.lat, msg.lon, msg.alt / 1e3, msg.relative_alt / 1e3)
+            elif kind == "CAMERA_FEEDBACK":  # ArduPilot's report of each photo its camera took
+                self._photo(v, int(msg.img_idx), msg.lat, msg.lng, float(msg.alt_msl), float(msg.alt_rel))
             elif kind == "GLOBAL_POSITION_INT":
+                v.last_position = time.monotonic()
+                if msg.lat == 0 and msg.lon == 0:  # no position yet (ArduPilot before its EKF has an origin)
+                    self.no_fix += 1
+                    return
                 try:
                     tel = Telemetry(
                         sysid=sysid,
@@ -255,6 +264,35 @@ class TelemetryBridge:
                     return
                 self._publisher(self.keys.telemetry(sysid)).put(encode(tel))
                 self.published += 1
+
+    def _ask_streams(self, conn, msg) -> None:
+        """Ask a vehicle heard on ``conn`` for the messages the bridge republishes when they do not
+        come by themselves (ArduPilot streams nothing on a port until asked; PX4 streams at once):
+        SET_MESSAGE_INTERVAL per message, every few seconds until positions flow."""
+        with self._lock:
+            v = self.vehicles.get(msg.get_srcSystem())
+            now = time.monotonic()
+            if v is None or now - v.last_position < 2.0 or now - v.streams_asked < 3.0:
+                return
+            v.streams_asked = now
+        for msg_id, hz in STREAMS:
+            with contextlib.suppress(OSError):
+                conn.mav.command_long_send(v.sysid, mav.MAV_COMP_ID_AUTOPILOT1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                           msg_id, 1e6 / hz, 0, 0, 0, 0, 0)  # fmt: skip
+
+    def _photo(self, v: VehicleTrack, index: int, lat_e7: int, lon_e7: int, alt_m: float, rel_alt_m: float) -> None:
+        """Publish one photo of vehicle ``v`` (under the lock): where and how high it was taken."""
+        v.captures += 1
+        # A camera that does not number its images (-1) gets numbers of our own, far from its.
+        index = index if index >= 0 else 2**30 + v.captures
+        try:
+            cap = Capture(sysid=v.sysid, image_index=index, lat=lat_e7 / 1e7, lon=lon_e7 / 1e7, alt_m=alt_m,
+                          time_s=time.time(), rel_alt_m=rel_alt_m)  # fmt: skip
+        except ValueError:  # "unknown" positions (INT32_MAX) and the like: counted, skipped
+            self.bad_frames += 1
+            return
+        self._publisher(self.keys.capture(v.sysid)).put(encode(cap))
+        self.published += 1
 
     def _check_lost(self) -> None:
         now = time.monotonic()
