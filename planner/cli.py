@@ -1145,8 +1145,13 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--sitl", metavar="PATH",
                     help="--firmware: the folder holding arducopter or PX4's run.sh (default: $HDWDRL_ARDUPILOT_SITL "
                     "/ $HDWDRL_PX4_SITL)")  # fmt: skip
-    sm.add_argument("--heartbeat-timeout", type=_positive_float, default=60.0, metavar="S",
-                    help="--firmware: every vehicle must heartbeat within this many seconds of its start")
+    sm.add_argument(
+        "--heartbeat-timeout",
+        type=_positive_float,
+        default=60.0,
+        metavar="S",
+        help="--firmware: every vehicle must heartbeat within this many seconds of its start",
+    )
     sm.add_argument("--lockstep-timeout", type=_positive_float, default=30.0, metavar="S",
                     help="how long a silent (or restarting) planner is waited for before the lockstep is released "
                     "to the wall clock (and, free-running, before a planner that spoke the handshake is no "
@@ -1225,8 +1230,13 @@ def build_parser() -> argparse.ArgumentParser:
     dm = command("demo", "simulator + bridge + service on a mission, to the end, with a flight plot")
     _add(dm, "--mission", default="paper-default")
     _add_planner_args(dm, "the mission's shipped hdwdrl policy", fallback="greedy")
-    _add(dm, "--speedup", default=None, help="time warp (simulated seconds per wall-clock second) (default: 50; "
-         "--firmware ardupilot-sitl: 5; px4-sitl and mixed: 1, as PX4's SIH runs in real time only)")
+    _add(
+        dm,
+        "--speedup",
+        default=None,
+        help="time warp (simulated seconds per wall-clock second) (default: 50; "
+        "--firmware ardupilot-sitl: 5; px4-sitl and mixed: 1, as PX4's SIH runs in real time only)",
+    )
     _add(dm, "--seed")
     _add(dm, "--base-port")
     _add(dm, "--zenoh")

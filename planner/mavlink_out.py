@@ -214,8 +214,10 @@ class VehicleLink:
                 self.stats["capture_refused"] += 1
                 if self.stats["capture_refused"] == 1:
                     log.warning(
-                        "vehicle %d: its camera refuses a photo (command %d, result %d)", self.target, msg.command,
-                        msg.result
+                        "vehicle %d: its camera refuses a photo (command %d, result %d)",
+                        self.target,
+                        msg.command,
+                        msg.result,
                     )
             return
         if msg.get_type() == "CAMERA_IMAGE_CAPTURED":  # from the camera or the autopilot component

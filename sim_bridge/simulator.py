@@ -187,22 +187,27 @@ class SimulatedWorld:
         #: ``fleet``: vehicles of another kind (sim_bridge.firmware.FirmwareFleet: real autopilots),
         #: else the software ones; the world asks their bridge links, positions and photos alike.
         self.heartbeat_timeout_s = heartbeat_timeout_s
-        self.fleet = fleet if fleet is not None else Fleet(
-            mission,
-            base_port=base_port,
-            base_client_port=base_client_port,
-            speedup=speedup,
-            drop_rate=drop_rate,
-            seed=seed,
-            on_capture=self._on_capture,
-            strict=strict,
-            ground_alt_m=ground_alt_m,
-            launch_spacing_m=launch_spacing_m,
-            autopilots=fleet_autopilots(autopilot, mission.uav.count),
-            signing_key=signing_key,
-            **self._instance_ports(strict, base_port),
-        )
-        if Strict.of(strict).autopilot_speed and fleet is None:
+        if fleet is None:
+            fleet = Fleet(
+                mission,
+                base_port=base_port,
+                base_client_port=base_client_port,
+                speedup=speedup,
+                drop_rate=drop_rate,
+                seed=seed,
+                on_capture=self._on_capture,
+                strict=strict,
+                ground_alt_m=ground_alt_m,
+                launch_spacing_m=launch_spacing_m,
+                autopilots=fleet_autopilots(autopilot, mission.uav.count),
+                signing_key=signing_key,
+                **self._instance_ports(strict, base_port),
+            )
+            software = True
+        else:
+            software = False
+        self.fleet = fleet
+        if Strict.of(strict).autopilot_speed and software:
             # What a user does to a real PX4 for this mission: allow the mission's speed (its
             # default limit, 12 m/s, is below the paper's 20). The cruise stays at PX4's 5 m/s:
             # setting the mission speed is the planner's job.
