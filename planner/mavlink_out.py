@@ -159,6 +159,7 @@ class VehicleLink:
         self.camera = "off"
         self._last_capture: _Cmd | None = None
         self.capture_way = 0  # CAPTURE_WAYS[capture_way]: how this vehicle's photos are asked for
+        self._position_seen = self._positions_asked = 0.0  # monotonic times (see _ask_positions)
 
     # -- lifecycle
     def start(self) -> VehicleLink:
@@ -232,7 +233,9 @@ class VehicleLink:
             return
         if msg.get_srcComponent() != mav.MAV_COMP_ID_AUTOPILOT1:
             return
-        if msg.get_type() == "HEARTBEAT" and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
+        if msg.get_type() == "GLOBAL_POSITION_INT":
+            self._position_seen = time.monotonic()
+        elif msg.get_type() == "HEARTBEAT" and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
             self.autopilot = int(msg.autopilot)
             self.mode = mode_name(msg.autopilot, msg.base_mode, msg.custom_mode)
             self.mode_seen = time.monotonic()
@@ -587,6 +590,16 @@ class VehicleLink:
         cmd.after = None  # the service flies this leg without its photo (``went_over``)
         return True
 
+    def _ask_positions(self, now: float) -> None:
+        """ArduPilot streams nothing on a port until asked (as MAVProxy asks): its positions at
+        4 Hz on this link, for the flight log (the tracks of the flight plot), every 5 s until
+        they come. The service's state comes from the telemetry bridge, not from this."""
+        if (self.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA and now - self._position_seen > 3.0
+                and now - self._positions_asked > 5.0):  # fmt: skip
+            self._positions_asked = now
+            interval = (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 250_000, 0, 0, 0, 0, 0)
+            self._conn.mav.command_long_send(self.target, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, *interval)
+
     def _run(self) -> None:
         last_hb = 0.0
         while not self._stop.is_set():
@@ -594,6 +607,7 @@ class VehicleLink:
             if now - last_hb >= 1.0:  # a GCS heartbeat: PX4 and our vehicles learn the link
                 self._conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 last_hb = now
+                self._ask_positions(now)
             with self._goto_lock:
                 cmd, self._pending_goto = self._pending_goto, None
                 held = cmd is not None and not self._may_go(cmd, now)

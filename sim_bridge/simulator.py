@@ -544,10 +544,14 @@ class SimulatedWorld:
         and the least battery left: what a crew checks when the mission is over."""
         states = [(v, v.state()) for v in self.fleet]
         home = [s for v, s in states if not s.in_air and math.dist((s.x_m, s.y_m), v.home[:2]) <= 2.0]
-        away = [s.sysid for v, s in states if s.in_air or math.dist((s.x_m, s.y_m), v.home[:2]) > 2.0]
+        away = [
+            f"{s.sysid} " + ("in the air" if s.in_air else f"{math.dist((s.x_m, s.y_m), v.home[:2]):.1f} m from home")
+            for v, s in states
+            if s.in_air or math.dist((s.x_m, s.y_m), v.home[:2]) > 2.0
+        ]
         least = min(s.battery_fraction for _, s in states) if states else 1.0
         return (f"landed at home: {len(home)} of {len(states)} vehicles"
-                + (f" (not: {', '.join(map(str, away))})" if away else "")
+                + (f" (not: {', '.join(away)})" if away else "")
                 + f"; least battery left {100 * least:.0f} %")  # fmt: skip
 
     def status_line(self) -> str:
