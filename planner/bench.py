@@ -199,7 +199,7 @@ def bench_upload(mission: Mission, items: int = 100, repeats: int = 10, port: in
     from mavsdk.plugins.mission_raw import MissionItem, MissionRaw
 
     from sim_bridge.geo import Grid
-    from sim_bridge.vehicle import SoftwareUav
+    from sim_bridge.px4 import Px4Uav
 
     grid = Grid.from_mission(mission)
     cells = [(k // grid.cols % grid.rows, k % grid.cols) for k in range(items)]
@@ -211,7 +211,7 @@ def bench_upload(mission: Mission, items: int = 100, repeats: int = 10, port: in
                                 z=mission.uav.altitude_m, mission_type=0))  # fmt: skip
     mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.WARN)  # keep stdout clean
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-    uav = SoftwareUav(mission, 1, port=port, client=("127.0.0.1", port + 1))
+    uav = Px4Uav(mission, 1, port=port, client=("127.0.0.1", port + 1))
     try:
         sdk.add_any_connection(uav.connection_url)
         uav.start()

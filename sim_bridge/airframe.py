@@ -5,7 +5,8 @@ separates its simulator from the flight stack the same way). :class:`Airframe` k
 vehicle is, how fast it may move, how much energy it has spent (the paper's model: constant
 propulsion power while airborne) and which grid cells its downward camera has photographed. It
 knows nothing of MAVLink, modes or parameters: an autopilot personality
-(:class:`sim_bridge.vehicle.SoftwareUav` for PX4) subclasses it, decides where to fly
+(:class:`sim_bridge.vehicle.MavlinkVehicle`, under :class:`sim_bridge.px4.Px4Uav` or
+:class:`sim_bridge.ardupilot.ArduCopterUav`) subclasses it, decides where to fly
 (:meth:`Airframe._step`), and supplies the few numbers and reactions physics needs from it
 (climb / descent rates, what to do with a photo and with an empty battery).
 

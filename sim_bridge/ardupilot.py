@@ -1,13 +1,14 @@
 """The ArduCopter personality over the same airframe: what an ArduPilot multicopter does differently.
 
-:class:`ArduCopterUav` is a :class:`~sim_bridge.vehicle.SoftwareUav` that identifies itself as
+:class:`ArduCopterUav` is a :class:`~sim_bridge.vehicle.MavlinkVehicle` that identifies itself as
 ArduPilot (HEARTBEAT autopilot 3), uses ArduCopter's custom mode numbers (GUIDED 4, LOITER 5,
 AUTO 3, RTL 6, LAND 9, ...), ArduCopter's parameter names and units (WPNAV_SPEED and RTL_ALT in
 centimetres, plain floats on the wire), and its guided semantics: NAV_TAKEOFF only in GUIDED, with
 the altitude of a COMMAND_LONG above home; SET_POSITION_TARGET_GLOBAL_INT is a guided go-to
 (no setpoint stream needed). Everything physical (flight, energy, camera) is the airframe's, and
-the PX4-shaped internals of the base class stay as they are: ArduCopter's parameters are
-translated onto them, so both personalities fly alike.
+everything the personalities share is the base class's: ArduCopter's parameters are translated
+onto its tuning (:meth:`~sim_bridge.vehicle.MavlinkVehicle._tuning`), so both personalities fly
+alike. It is a sibling of :mod:`sim_bridge.px4`, and imports nothing of it.
 
 Missions are ArduPilot's (:class:`~sim_bridge.mavlink_mission.ArduPilotMissionServer` for the
 protocol): slot 0 is home and is never flown, AUTO starts at item 1 and is refused without a
@@ -28,10 +29,11 @@ from sim_bridge.mavlink_mission import (
     AP_SILENT_COMMANDS,
     ArduPilotMissionServer,
     MissionItem,
+    MissionServer,
     ardupilot_stored,
     ardupilot_validate,
 )
-from sim_bridge.vehicle import FlightMode, Param, SoftwareUav
+from sim_bridge.vehicle import FlightMode, MavlinkVehicle, Param
 
 m2 = mavlink2
 
@@ -53,30 +55,46 @@ _NAV_LAST = 95
 COPTER_WPNAV_SPEED_MPS = 10.0
 _BEHAVIOUR_MODE = {FlightMode.MISSION: AUTO, FlightMode.RTL: RTL, FlightMode.LAND: LAND, FlightMode.TAKEOFF: GUIDED}
 
-#: PX4-named internals of the base class -> (ArduCopter parameter, scale to the base's unit).
+#: The base class's shared tuning keys -> (ArduCopter parameter, scale to the key's SI unit).
 _PARAM_MAP: dict[str, tuple[str, float]] = {
-    "MIS_TAKEOFF_ALT": ("PILOT_TKOFF_ALT", 0.01),
-    "MPC_XY_CRUISE": ("WPNAV_SPEED", 0.01),
-    "MPC_XY_VEL_MAX": ("SIM_XY_VEL_MAX", 1.0),
-    "MPC_Z_VEL_MAX_UP": ("WPNAV_SPEED_UP", 0.01),
-    "MPC_Z_VEL_MAX_DN": ("WPNAV_SPEED_DN", 0.01),
-    "MPC_LAND_SPEED": ("LAND_SPEED", 0.01),
-    "RTL_RETURN_ALT": ("RTL_ALT", 0.01),
-    "COM_DISARM_LAND": ("DISARM_DELAY", 1.0),
-    "COM_DISARM_PRFLT": ("SIM_DISARM_PRFLT", 1.0),
-    "COM_OF_LOSS_T": ("SIM_GUID_TIMEOUT", 1.0),
+    "takeoff_alt": ("PILOT_TKOFF_ALT", 0.01),
+    "xy_cruise": ("WPNAV_SPEED", 0.01),
+    "xy_vel_max": ("SIM_XY_VEL_MAX", 1.0),
+    "z_vel_up": ("WPNAV_SPEED_UP", 0.01),
+    "z_vel_dn": ("WPNAV_SPEED_DN", 0.01),
+    "land_speed": ("LAND_SPEED", 0.01),
+    "rtl_alt": ("RTL_ALT", 0.01),
+    "disarm_land": ("DISARM_DELAY", 1.0),
+    "disarm_preflight": ("SIM_DISARM_PRFLT", 1.0),
+    "offboard_loss": ("SIM_GUID_TIMEOUT", 1.0),
 }
+#: The port layout and AUTOPILOT_VERSION these vehicles have always had here, PX4 SITL's (instance
+#: i listens on 14580 + i and sends to 14540 + i; GCS link to 14550, onboard link to 14030 + i) and
+#: PX4's v1.15.0 as flight_sw_version, so one fleet mixes both personalities on one layout.
+AP_VEHICLE_PORT, AP_CLIENT_PORT, AP_GCS_CLIENT_PORT, AP_ONBOARD_CLIENT_PORT = 14580, 14540, 14550, 14030
+AP_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
 
 
-class ArduCopterUav(SoftwareUav):
-    """A software quadrotor that a MAVLink client takes for ArduCopter (see the module docstring)."""
+class ArduCopterUav(MavlinkVehicle):
+    """A software quadrotor that a MAVLink client takes for ArduCopter (see the module docstring and,
+    for the arguments, :class:`~sim_bridge.vehicle.MavlinkVehicle`)."""
+
+    VEHICLE_PORT = AP_VEHICLE_PORT
+    CLIENT_PORT = AP_CLIENT_PORT
+    GCS_CLIENT_PORT = AP_GCS_CLIENT_PORT
+    ONBOARD_CLIENT_PORT = AP_ONBOARD_CLIENT_PORT
+    _SW_VERSION = AP_SW_VERSION
+    _SYSID_PARAM = "SYSID_THISMAV"
+    _TUNING_PARAMS = _PARAM_MAP
 
     def __init__(self, *args, **kwargs) -> None:
         self.copter_mode = LOITER
         self._nav_index_set = False  # MISSION_SET_CURRENT before the start loads AP_Mission's nav command
         super().__init__(*args, **kwargs)
-        base = self.mission_server  # the PX4 one the base class built: same limits, ArduPilot's protocol
-        self.mission_server = ArduPilotMissionServer(
+
+    def _make_mission_server(self, max_items: int, final_ack_repeats: int) -> MissionServer:
+        """ArduPilot's mission protocol: home in slot 0, guided go-tos as current = 2 items."""
+        return ArduPilotMissionServer(
             self.sysid,
             self._send_to,
             self._on_mission_changed,
@@ -85,8 +103,8 @@ class ArduCopterUav(SoftwareUav):
             guided=self._guided_item,
             running=lambda: self.mode == FlightMode.MISSION and self._mission_started and not self._mission_complete,
             status=lambda text: self._status(m2.MAV_SEVERITY_INFO, text),
-            max_items=base.max_items,
-            final_ack_repeats=base.final_ack_repeats,
+            max_items=max_items,
+            final_ack_repeats=final_ack_repeats,
         )
 
     # -- identity and modes
@@ -118,8 +136,8 @@ class ArduCopterUav(SoftwareUav):
             self.copter_mode = number
         return result
 
-    def _set_mode_px4(self, main: int, sub: int) -> int:  # DO_SET_MODE: param2 is the mode number
-        return self._set_copter_mode(main)
+    def _do_set_mode(self, custom_mode: int, custom_sub_mode: int) -> int:  # param2 is the mode number
+        return self._set_copter_mode(custom_mode)
 
     def _on_set_mode(self, msg, sender: Sender) -> None:
         result = self._set_copter_mode(msg.custom_mode)
@@ -255,15 +273,15 @@ class ArduCopterUav(SoftwareUav):
     # -- parameters: ArduCopter's names and units on the wire, the base's internals underneath
     def _param_table(self) -> list[Param]:
         f32 = m2.MAV_PARAM_TYPE_REAL32
-        base = {p.name: p for p in super()._param_table()}
+        base = {p.name: p for p in self._tuning()}
         out = [Param("SYSID_THISMAV", f32, self.sysid, 1, 250, "MAVLink system id (read-only here)"),
                Param("FRAME_CLASS", f32, 1, 0, 20, "1 = quad")]  # fmt: skip
-        for px4, (name, scale) in _PARAM_MAP.items():
-            p = base[px4]
+        for key, (name, scale) in _PARAM_MAP.items():
+            p = base[key]
             default = p.default
-            if px4 == "MPC_XY_CRUISE" and self.strict.autopilot_speed:
+            if key == "xy_cruise" and self.strict.autopilot_speed:
                 default = COPTER_WPNAV_SPEED_MPS
-            elif px4 == "MPC_XY_VEL_MAX":
+            elif key == "xy_vel_max":
                 default = p.high  # no separate speed limit to raise, unlike PX4's MPC_XY_VEL_MAX
             out.append(Param(name, f32, default / scale, p.low / scale, p.high / scale, p.doc))
         out.append(Param("SIM_SPEEDUP", f32, self.speedup, 0.01, 10000, "time warp of flight and energy"))
@@ -288,22 +306,11 @@ class ArduCopterUav(SoftwareUav):
     def _dll_engage(self, action: FlightMode) -> None:
         _ = self._set_copter_mode(17) if action == FlightMode.HOLD else self._set_mode(action)  # 17: BRAKE
 
-    def _p(self, name: str) -> float:
-        if name in _PARAM_MAP:
-            ap, scale = _PARAM_MAP[name]
-            return self._param_values[ap] * scale
-        return self._param_values[name]
-
     def _apply_param(self, name: str, value: float) -> None:
         if name == "WPNAV_SPEED":
             self.cruise_speed = self._speed_limited(value * 0.01)
         elif name == "SIM_SPEEDUP":
             self.speedup = value
-
-    def _set_param(self, name: str, value: float) -> str | None:
-        if name == "SYSID_THISMAV" and value != self.sysid:
-            return "SYSID_THISMAV is fixed in the simulator"
-        return super()._set_param(name, value)
 
     @staticmethod
     def _encode_param(value: float, ptype: int) -> float:

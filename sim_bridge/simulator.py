@@ -37,19 +37,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from sim_bridge.airframe import Capture
 from sim_bridge.bus import Decoder, Keys, Status, open_session
+from sim_bridge.fleet import Fleet
 from sim_bridge.gu_sim import GuChannelSim
 from sim_bridge.mission import Mission
+from sim_bridge.px4 import PX4_SITL_CLIENT_PORT, PX4_SITL_GCS_PORT, PX4_SITL_ONBOARD_PORT, PX4_SITL_VEHICLE_PORT
 from sim_bridge.telemetry_bridge import TelemetryBridge
-from sim_bridge.vehicle import (
-    PX4_SITL_CLIENT_PORT,
-    PX4_SITL_GCS_PORT,
-    PX4_SITL_ONBOARD_PORT,
-    PX4_SITL_VEHICLE_PORT,
-    Capture,
-    Fleet,
-    Strict,
-)
+from sim_bridge.vehicle import Strict
 
 log = logging.getLogger(__name__)
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"

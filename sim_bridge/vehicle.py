@@ -1,16 +1,23 @@
-"""Software multicopters that a MAVLink client accepts as PX4 vehicles.
+"""The autopilot-neutral MAVLink vehicle: what every software multicopter personality shares.
 
-:class:`SoftwareUav` is one quadrotor, in two layers as PX4 SITL separates its simulator from
-the flight stack: the airframe (:class:`sim_bridge.airframe.Airframe`: point-mass flight, the
-paper's energy model, the downward camera, the battery failsafe trigger) and, here, the
-autopilot personality on top of it, PX4's: identity and custom modes, parameters, command
-semantics, the telemetry streams, the full mission protocol (:mod:`sim_bridge.mavlink_mission`)
-and the ports, close enough to PX4 SITL for MAVSDK, QGroundControl, MAVProxy and plain
-pymavlink. :class:`Fleet` runs one per UAV of a :class:`~sim_bridge.mission.Mission`.
+:class:`MavlinkVehicle` is one quadrotor, in layers as PX4 SITL separates its simulator from the
+flight stack: the airframe (:class:`sim_bridge.airframe.Airframe`: point-mass flight, the paper's
+energy model, the downward camera, the battery failsafe trigger) and, here, the MAVLink vehicle on
+top of it that every autopilot personality shares: the UDP links and their receive loop, the
+message dispatch table, the heartbeat and stream scheduler, the generic part of the commands
+(arming, take-off, reposition, message intervals, home, camera), parameter storage and PARAM_*,
+the mission server's wiring and mission execution, the behaviours of :class:`FlightMode` and the
+GCS-loss failsafe machinery. A personality subclasses it and fills in the hooks (identity and
+custom modes, its parameter table and the names behind the shared tuning, command and mission
+semantics where they differ, the failsafe's settings and words, its default ports):
+:class:`sim_bridge.px4.Px4Uav` is PX4, :class:`sim_bridge.ardupilot.ArduCopterUav` ArduCopter,
+and :class:`sim_bridge.fleet.Fleet` runs one per UAV of a :class:`~sim_bridge.mission.Mission`.
+This module imports neither personality.
 
-Networking is PX4 SITL's offboard link: vehicle with system id ``s`` (instance ``s - 1``)
-listens on UDP ``14580 + s - 1`` and sends to ``127.0.0.1:14540 + s - 1``, so MAVSDK connects
-to it with ``udpin://127.0.0.1:14540+s-1`` (see :attr:`SoftwareUav.connection_url`). It also
+Networking is a SITL-style offboard link per vehicle: with system id ``s`` (instance ``s - 1``)
+it listens on UDP ``VEHICLE_PORT + s - 1`` and sends to ``127.0.0.1:CLIENT_PORT + s - 1`` (the
+personality's layout; PX4 SITL's 14580 / 14540 for both here), so MAVSDK connects to it with
+``udpin://127.0.0.1:CLIENT_PORT+s-1`` (see :attr:`MavlinkVehicle.connection_url`). It also
 answers every address it hears from, so several clients can share one vehicle.
 
 Time warp. ``speedup`` scales *simulated* time: flight, climb, hold times, energy and the
@@ -23,53 +30,47 @@ normal rates and timeouts while the mission of minutes flies in seconds.
 
 Threading. Each vehicle runs one background thread (``start()`` / ``stop()`` or a ``with``
 block) that owns the socket; all state is guarded by one lock, and the public accessors take
-it, so reading a vehicle from another thread is safe. :meth:`SoftwareUav.advance` steps the
+it, so reading a vehicle from another thread is safe. :meth:`MavlinkVehicle.advance` steps the
 model by hand when the thread is not running (deterministic unit tests).
 """
 
 from __future__ import annotations
 
+import abc
 import enum
 import logging
 import math
 import random
 import select
-import struct
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 from sim_bridge.airframe import Airframe, Capture
 from sim_bridge.mavlink_link import Address, MavlinkLink, Received, Sender, mavlink2
 from sim_bridge.mavlink_mission import GLOBAL_FRAMES, RELATIVE_FRAMES, MissionItem, MissionServer, mission_id
 from sim_bridge.mission import Mission
 
-__all__ = ["Capture", "Fleet", "FlightMode", "SoftwareUav", "UavState"]
+__all__ = ["FlightMode", "MavlinkVehicle", "Param", "Strict", "UavState", "launch_spots"]
 
 log = logging.getLogger(__name__)
 m2 = mavlink2
 
-#: PX4 SITL's offboard/API link: instance i listens here + i ...
-PX4_SITL_VEHICLE_PORT = 14580
-#: ... and sends to 127.0.0.1 here + i (where MAVSDK listens by default).
-PX4_SITL_CLIENT_PORT = 14540
-#: PX4 SITL's GCS link: instance i listens here + i and streams to 127.0.0.1:14550 (QGroundControl).
-PX4_SITL_GCS_PORT = 18570
-PX4_SITL_GCS_CLIENT_PORT = 14550
-#: PX4 SITL's onboard (companion computer) link: listens here + i, sends to 14030 + i.
-PX4_SITL_ONBOARD_PORT = 14280
-PX4_SITL_ONBOARD_CLIENT_PORT = 14030
 COMPID = m2.MAV_COMP_ID_AUTOPILOT1
 #: The camera's own MAVLink component (strict vehicles): IMAGE_START_CAPTURE goes to it.
 CAMERA_COMPID = m2.MAV_COMP_ID_CAMERA
-FORCE_MAGIC = 21196  # param2 of COMPONENT_ARM_DISARM that forces a disarm in the air (PX4 / MAVSDK kill)
+FORCE_MAGIC = 21196  # param2 of COMPONENT_ARM_DISARM that forces a disarm in the air (PX4 / ArduPilot / MAVSDK kill)
 INT32_MAX = 2**31 - 1
-_BOOT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
 
 
 class FlightMode(enum.Enum):
-    """PX4 modes this vehicle flies, as (main mode, sub mode) of PX4's custom_mode."""
+    """The behaviours a vehicle flies, whatever its personality calls them.
+
+    The values are PX4's (main mode, sub mode) of its custom_mode, which :mod:`sim_bridge.px4`
+    reports as they are; ArduCopter maps its own mode numbers onto these behaviours.
+    """
 
     MANUAL = (1, 0)
     ALTCTL = (2, 0)
@@ -105,7 +106,7 @@ _FLY_TO_COMMANDS = {
     m2.MAV_CMD_NAV_TAKEOFF,
 }
 
-#: Modes without stick input: with no RC they hold position, which is what PX4 does too.
+#: Modes without stick input: with no RC they hold position, which is what PX4 does too (and ArduCopter's LOITER).
 _POSITION_HOLD_MODES = {FlightMode.HOLD, FlightMode.POSCTL, FlightMode.ALTCTL, FlightMode.MANUAL}
 
 
@@ -131,11 +132,6 @@ class Strict:
         if isinstance(strict, Strict):
             return strict
         return cls() if strict else cls(autopilot_speed=False, photos_on_command=False, one_client_per_port=False)
-
-
-#: PX4's defaults (multicopter position control).
-PX4_XY_CRUISE_MPS = 5.0
-PX4_XY_VEL_MAX_MPS = 12.0
 
 
 @dataclass(frozen=True)
@@ -177,15 +173,19 @@ class UavState:
 _Stream = tuple[float | None, float]  # (interval_s or None when off, next due on the wall clock)
 
 
-class SoftwareUav(Airframe):
-    """One software quadrotor speaking PX4's MAVLink on UDP (see the module docstring).
+class MavlinkVehicle(Airframe, abc.ABC):
+    """One software quadrotor speaking MAVLink on UDP, less its personality (see the module docstring).
+
+    Abstract: construct a personality (:class:`sim_bridge.px4.Px4Uav`,
+    :class:`sim_bridge.ardupilot.ArduCopterUav`), which supplies the hooks below.
 
     Args:
         mission: the scenario; speeds, altitude, energy and the grid come from it.
         sysid: MAVLink system id (1..250); also the UAV's number, instance = sysid - 1.
         host: address to bind (loopback by default).
-        port: UDP port to listen on; None = PX4 SITL's 14580 + instance; 0 = any free port.
-        client: address the vehicle sends to unprompted; None = ("127.0.0.1", 14540 + instance).
+        port: UDP port to listen on; None = :attr:`VEHICLE_PORT` + instance (PX4 SITL's 14580 + instance);
+            0 = any free port.
+        client: address the vehicle sends to unprompted; None = ("127.0.0.1", :attr:`CLIENT_PORT` + instance).
         send_to_client: False to only answer peers (no unprompted traffic at all).
         speedup: time-warp factor for flight and energy (not for link timers).
         drop_rate: simulated packet loss on both directions, 0 <= p < 1.
@@ -201,14 +201,38 @@ class SoftwareUav(Airframe):
             link (drop_rate > 0), else 0.
         strict: which real-autopilot behaviours are on (:class:`Strict`; True = all, False = none).
         gcs_port: also listen here, PX4 SITL's GCS link (18570 + instance), streaming to
-            127.0.0.1:14550 where QGroundControl listens; None = no GCS link.
+            127.0.0.1::attr:`GCS_CLIENT_PORT` (14550, where QGroundControl listens); None = no GCS link.
         onboard_port: also listen here, PX4 SITL's onboard link (14280 + instance, sending to
-            14030 + instance) for a companion computer (our telemetry bridge); None = none.
+            :attr:`ONBOARD_CLIENT_PORT` + instance, 14030 + instance) for a companion computer (our
+            telemetry bridge); None = none.
         home_offset_m: its launch spot, (east, north) metres from the home cell's centre.
         ground_alt_m: elevation of the vehicle's home (and of the ground it flies over) above the
             mission origin's altitude: what a vehicle launched from higher ground, or with its own
             altitude reference, reports in HOME_POSITION.
     """
+
+    # ------------------------------------------------------------------ personality hooks (class level)
+    #: Default port layout: instance i listens on VEHICLE_PORT + i and sends to CLIENT_PORT + i; a
+    #: GCS link streams to GCS_CLIENT_PORT, an onboard link to ONBOARD_CLIENT_PORT + i.
+    VEHICLE_PORT: ClassVar[int]
+    CLIENT_PORT: ClassVar[int]
+    GCS_CLIENT_PORT: ClassVar[int]
+    ONBOARD_CLIENT_PORT: ClassVar[int]
+    #: AUTOPILOT_VERSION's flight_sw_version.
+    _SW_VERSION: ClassVar[int]
+    #: The parameter holding the system id (read-only here); None: none.
+    _SYSID_PARAM: ClassVar[str | None] = None
+    #: Shared tuning key (:meth:`_tuning`) -> (the personality's parameter, scale from its unit to
+    #: the key's SI unit): how :meth:`_p` reads the shared flight code's numbers.
+    _TUNING_PARAMS: ClassVar[dict[str, tuple[str, float]]] = {}
+    #: STATUSTEXTs of the data-link-loss failsafe, in the personality's words: link lost, link back,
+    #: the delayed action's announcement ({delay} in seconds; None: no delay) and the action's (None:
+    #: none); whether a Hold failsafe gives the vehicle back its mode when the link returns.
+    _DLL_LOST_TEXT: ClassVar[str]
+    _DLL_BACK_TEXT: ClassVar[str]
+    _DLL_DELAY_TEXT: ClassVar[str | None]
+    _DLL_ACTION_TEXT: ClassVar[str | None]
+    _DLL_RESTORES: ClassVar[bool]
 
     def __init__(
         self,
@@ -257,10 +281,10 @@ class SoftwareUav(Airframe):
         self.drop_rate = drop_rate
         self.tick_s = 1.0 / tick_hz
         self.on_capture = on_capture
-        self.bind: Address = (host, PX4_SITL_VEHICLE_PORT + self.instance if port is None else port)
+        self.bind: Address = (host, self.VEHICLE_PORT + self.instance if port is None else port)
         self.client: Address | None = None
         if send_to_client:
-            self.client = client if client is not None else ("127.0.0.1", PX4_SITL_CLIENT_PORT + self.instance)
+            self.client = client if client is not None else ("127.0.0.1", self.CLIENT_PORT + self.instance)
         self._rng = random.Random(seed)
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -270,23 +294,18 @@ class SoftwareUav(Airframe):
         self._rx_link: MavlinkLink | None = None  # the link whose message is being handled
         self.instances: list[tuple[Address, Address | None]] = [(self.bind, self.client)]
         if gcs_port is not None:
-            self.instances.append(((host, gcs_port), ("127.0.0.1", PX4_SITL_GCS_CLIENT_PORT)))
+            self.instances.append(((host, gcs_port), ("127.0.0.1", self.GCS_CLIENT_PORT)))
         if onboard_port is not None:
-            self.instances.append(((host, onboard_port), ("127.0.0.1", PX4_SITL_ONBOARD_CLIENT_PORT + self.instance)))
+            self.instances.append(((host, onboard_port), ("127.0.0.1", self.ONBOARD_CLIENT_PORT + self.instance)))
         self._enc = m2.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)  # message factory only
         self.handler_errors = 0  # messages whose handling raised (a bug, logged; the vehicle carries on)
 
         self.params: dict[str, Param] = {p.name: p for p in self._param_table()}
         self._param_values: dict[str, float] = {p.name: p.default for p in self.params.values()}
-        self.cruise_speed = self._p("MPC_XY_CRUISE")
+        self.cruise_speed = self._p("xy_cruise")
 
-        self.mission_server = MissionServer(
-            sysid,
-            self._send_to,
-            self._on_mission_changed,
-            lambda: self.current_seq,
-            max_items=max_mission_items,
-            final_ack_repeats=(2 if drop_rate > 0 else 0) if final_ack_repeats is None else final_ack_repeats,
+        self.mission_server = self._make_mission_server(
+            max_mission_items, (2 if drop_rate > 0 else 0) if final_ack_repeats is None else final_ack_repeats
         )
 
         self.home: tuple[float, float, float] = (self.x, self.y, self.ground_z)
@@ -307,7 +326,7 @@ class SoftwareUav(Airframe):
         self.data_link_lost = False
         self._dll_engaged: FlightMode | None = None  # the mode the failsafe put the vehicle in
         self._dll_prior: FlightMode | None = None  # ... and the one it left (a Hold returns to it)
-        self._dll_due: float | None = None  # PX4's delayed action: when it fires (wall)
+        self._dll_due: float | None = None  # a delayed action (PX4's): when it fires (wall)
         self.dll_events = 0  # failsafes that changed the mode
         # Mission execution
         self.current_seq = 0
@@ -366,7 +385,7 @@ class SoftwareUav(Airframe):
         }
 
     # ================================================================== lifecycle
-    def start(self) -> SoftwareUav:
+    def start(self) -> MavlinkVehicle:
         """Bind the socket and start the vehicle thread; the first HEARTBEAT goes out at once."""
         with self._lock:
             if self._thread is not None:
@@ -406,7 +425,7 @@ class SoftwareUav(Airframe):
             for link in self._links:
                 link.close()
 
-    def __enter__(self) -> SoftwareUav:
+    def __enter__(self) -> MavlinkVehicle:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -435,7 +454,7 @@ class SoftwareUav(Airframe):
         if self.client is not None:
             text += f", MAVSDK udpin://0.0.0.0:{self.client[1]}"
         for (_, port), client in self.instances[1:]:
-            if client is not None and client[1] == PX4_SITL_GCS_CLIENT_PORT:
+            if client is not None and client[1] == self.GCS_CLIENT_PORT:
                 text += f"; GCS link {port} -> QGroundControl on UDP {client[1]}"
             else:
                 text += f"; onboard link udpout:127.0.0.1:{port} (planner sim's bridge)"
@@ -585,14 +604,9 @@ class SoftwareUav(Airframe):
         return mission_id(self.mission_server.items)
 
     @property
+    @abc.abstractmethod
     def mission_state(self) -> int:
-        if not self.mission_server.items:
-            return m2.MISSION_STATE_NO_MISSION
-        if self._mission_complete:
-            return m2.MISSION_STATE_COMPLETE
-        if self.mode == FlightMode.MISSION and self._mission_started:
-            return m2.MISSION_STATE_ACTIVE
-        return m2.MISSION_STATE_PAUSED if self._mission_started else m2.MISSION_STATE_NOT_STARTED
+        """MISSION_CURRENT's mission_state (MISSION_STATE_*), as the personality reports it."""
 
     def param(self, name: str) -> float:
         """Current value of a parameter (KeyError for a name the vehicle does not have)."""
@@ -600,64 +614,50 @@ class SoftwareUav(Airframe):
             return self._param_values[name]
 
     # ================================================================== parameters
+    @abc.abstractmethod
     def _param_table(self) -> list[Param]:
+        """Every parameter the vehicle has, in PARAM_VALUE index order, with the personality's names."""
+
+    def _tuning(self) -> list[Param]:
+        """The shared flight code's tuning, by key, in SI units, with the simulated quadrotor's
+        defaults and ranges (PX4's numbers, which ArduCopter shares here): each personality
+        publishes these under its own names and units (:attr:`_TUNING_PARAMS`) in its table."""
         u = self.mission.uav
-        strict_speed = self.strict.autopilot_speed
-        f32, i32 = m2.MAV_PARAM_TYPE_REAL32, m2.MAV_PARAM_TYPE_INT32
+        f32 = m2.MAV_PARAM_TYPE_REAL32
         return [
-            Param("MAV_SYS_ID", i32, self.sysid, 1, 250, "MAVLink system id (read-only here)"),
-            Param("SYS_AUTOSTART", i32, 4001, 0, 9999999, "airframe: 4001 = PX4 SITL quadrotor x500"),
-            Param("MIS_TAKEOFF_ALT", f32, u.altitude_m, 0.5, 500, "takeoff altitude above home, m"),
-            Param(
-                "MPC_XY_CRUISE",
-                f32,
-                PX4_XY_CRUISE_MPS if strict_speed else u.speed_mps,
-                0.5,
-                50,
-                "horizontal cruise speed, m/s",
-            ),
-            Param(
-                "MPC_XY_VEL_MAX",
-                f32,
-                PX4_XY_VEL_MAX_MPS if strict_speed else 50.0,
-                0.5,
-                50,
-                "horizontal speed limit: no command flies faster, m/s",
-            ),
-            Param("MPC_Z_VEL_MAX_UP", f32, 3.0, 0.5, 10, "climb rate, m/s"),
-            Param("MPC_Z_VEL_MAX_DN", f32, 1.5, 0.5, 5, "descent rate, m/s"),
-            Param("MPC_LAND_SPEED", f32, 0.7, 0.2, 3, "descent rate of the last 10 m of a landing, m/s"),
-            Param("RTL_RETURN_ALT", f32, u.altitude_m, 0, 500, "minimum altitude above home on return, m"),
-            Param("COM_DISARM_LAND", f32, 2.0, -1, 20, "auto-disarm after landing, simulated s (<0: off)"),
-            Param("COM_DISARM_PRFLT", f32, 10.0, -1, 60, "auto-disarm when armed but not flying, wall s (<0: off)"),
-            Param("COM_OF_LOSS_T", f32, 1.0, 0, 60, "offboard setpoint timeout before Hold, wall s"),
-            # PX4's data-link-loss failsafe (commander dataLinkCheck + failsafe.cpp): off by default;
-            # 5 Terminate and 6 Disarm are not simulated.
-            Param("NAV_DLL_ACT", i32, 0, 0, 3, "GCS link loss action: 0 off, 1 Hold, 2 Return, 3 Land"),
-            Param("COM_DL_LOSS_T", i32, 10, 5, 300, "no GCS heartbeat this long = data link lost, wall s"),
-            Param("COM_FAIL_ACT_T", f32, 5.0, 0, 25, "Hold this long before a failsafe action, wall s"),
-            Param("SIM_SPEEDUP", f32, self.speedup, 0.01, 10000, "time warp of flight and energy (not of links)"),
+            Param("takeoff_alt", f32, u.altitude_m, 0.5, 500, "takeoff altitude above home, m"),
+            Param("xy_cruise", f32, u.speed_mps, 0.5, 50, "horizontal cruise speed, m/s"),
+            Param("xy_vel_max", f32, 50.0, 0.5, 50, "horizontal speed limit: no command flies faster, m/s"),
+            Param("z_vel_up", f32, 3.0, 0.5, 10, "climb rate, m/s"),
+            Param("z_vel_dn", f32, 1.5, 0.5, 5, "descent rate, m/s"),
+            Param("land_speed", f32, 0.7, 0.2, 3, "descent rate of the last 10 m of a landing, m/s"),
+            Param("rtl_alt", f32, u.altitude_m, 0, 500, "minimum altitude above home on return, m"),
+            Param("disarm_land", f32, 2.0, -1, 20, "auto-disarm after landing, simulated s (<0: off)"),
+            Param("disarm_preflight", f32, 10.0, -1, 60, "auto-disarm when armed but not flying, wall s (<0: off)"),
+            Param("offboard_loss", f32, 1.0, 0, 60, "offboard setpoint timeout before Hold, wall s"),
         ]
 
     def _p(self, name: str) -> float:
+        """A shared tuning key's value in SI units (read from the personality's parameter), or a
+        parameter of the personality's own by name."""
+        if name in self._TUNING_PARAMS:
+            param, scale = self._TUNING_PARAMS[name]
+            return self._param_values[param] * scale
         return self._param_values[name]
 
     def _speed_limited(self, speed: float) -> float:
-        """A commanded horizontal speed as PX4 flies it: never above MPC_XY_VEL_MAX."""
-        return min(speed, self._p("MPC_XY_VEL_MAX"))
+        """A commanded horizontal speed as PX4 flies it: never above the speed limit (MPC_XY_VEL_MAX)."""
+        return min(speed, self._p("xy_vel_max"))
 
     @staticmethod
+    @abc.abstractmethod
     def _encode_param(value: float, ptype: int) -> float:
-        """PX4 sends integer parameters bytewise in the float field (PARAM_ENCODE_BYTEWISE)."""
-        if ptype == m2.MAV_PARAM_TYPE_INT32:
-            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-        return float(value)
+        """A parameter's value as the personality puts it in PARAM_VALUE's float field."""
 
     @staticmethod
+    @abc.abstractmethod
     def _decode_param(raw: float, ptype: int) -> float:
-        if ptype == m2.MAV_PARAM_TYPE_INT32:
-            return float(struct.unpack("<i", struct.pack("<f", raw))[0])
-        return float(raw)
+        """PARAM_SET's float field as the personality reads it."""
 
     def _param_msg(self, name: str) -> mavlink2.MAVLink_param_value_message:
         p = self.params[name]
@@ -707,8 +707,8 @@ class SoftwareUav(Airframe):
 
     def _set_param(self, name: str, value: float) -> str | None:
         p = self.params[name]
-        if name == "MAV_SYS_ID" and value != self.sysid:
-            return "MAV_SYS_ID is fixed in the simulator"
+        if name == self._SYSID_PARAM and value != self.sysid:
+            return f"{name} is fixed in the simulator"
         if not (math.isfinite(value) and p.low <= value <= p.high):
             return f"param {name}: {value:g} outside [{p.low:g}, {p.high:g}]"
         self._param_values[name] = value
@@ -716,11 +716,8 @@ class SoftwareUav(Airframe):
         return None
 
     def _apply_param(self, name: str, value: float) -> None:
-        if name == "MPC_XY_CRUISE":
-            self.cruise_speed = self._speed_limited(value)
-        elif name == "MPC_XY_VEL_MAX":
-            self.cruise_speed = self._speed_limited(self.cruise_speed)
-        elif name == "SIM_SPEEDUP":
+        """A parameter just set takes effect (personalities add their own before this)."""
+        if name == "SIM_SPEEDUP":
             self.speedup = value
 
     # ================================================================== messages in
@@ -825,13 +822,9 @@ class SoftwareUav(Airframe):
     def _ack(self, command: int, result: int, sender: Sender) -> None:
         self._send_to(self._enc.command_ack_encode(command, result, 0, 0, sender.sysid, sender.compid), sender.address)
 
+    @abc.abstractmethod
     def _on_set_mode(self, msg, sender: Sender) -> None:
-        """The deprecated SET_MODE message (MAVProxy's ``mode``): PX4 answers it with an ACK of DO_SET_MODE."""
-        if not msg.base_mode & m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            result = m2.MAV_RESULT_DENIED
-        else:
-            result = self._set_mode_px4((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF)
-        self._ack(m2.MAV_CMD_DO_SET_MODE, result, sender)
+        """The deprecated SET_MODE message (MAVProxy's ``mode``): its custom_mode in the personality's numbers."""
 
     def _on_mission_set_current(self, msg, sender: Sender) -> None:
         if msg.target_component not in (0, COMPID):
@@ -840,13 +833,9 @@ class SoftwareUav(Airframe):
             self._status(m2.MAV_SEVERITY_WARNING, f"mission item {msg.seq} does not exist")
         self._send_to(self._msg_mission_current(), None)  # the answer, accepted or not
 
+    @abc.abstractmethod
     def _on_set_position_target_global_int(self, msg, sender: Sender) -> None:
-        """Position setpoints, followed in OFFBOARD mode (as PX4); they must keep coming (COM_OF_LOSS_T)."""
-        if msg.target_component not in (0, COMPID):
-            return
-        if (target := self._position_target(msg)) is not None:
-            self._offboard_sp = target
-            self._offboard_sp_wall = time.monotonic()
+        """A position setpoint: what it means is the personality's (PX4 offboard, ArduCopter guided)."""
 
     def _position_target(self, msg) -> tuple[float, float, float] | None:
         """A SET_POSITION_TARGET_GLOBAL_INT's position in the local frame (None: none usable;
@@ -860,26 +849,14 @@ class SoftwareUav(Airframe):
         return x, y, max(self.ground_z, z)
 
     # ================================================================== data-link-loss failsafe
-    #: STATUSTEXTs of the failsafe, PX4's words (commander's dataLinkCheck, the failsafe framework).
-    _DLL_LOST_TEXT = "Connection to ground station lost"
-    _DLL_BACK_TEXT = "GCS connection regained"
-    _DLL_DELAY_TEXT: str | None = "Failsafe activated: entering Hold for {delay:.0f} seconds"
-    _DLL_ACTION_TEXT: str | None = "Failsafe activated"  # then the mode change, in the HEARTBEAT
-    _DLL_RESTORES = True  # a Hold failsafe gives the vehicle back its mode when the link returns (PX4)
-
+    @abc.abstractmethod
     def _is_gcs_heartbeat(self, msg, sender: Sender) -> bool:
-        """Does this HEARTBEAT keep the data link alive? PX4 counts a heartbeat of type GCS from
-        another system, on any of its links (MAVSDK and our planner send MAV_TYPE_GCS; the
-        telemetry bridge says it is an onboard controller, so it does not count)."""
-        return msg.type == m2.MAV_TYPE_GCS and sender.sysid != self.sysid
+        """Does this HEARTBEAT keep the data link alive (the personality's rule)?"""
 
+    @abc.abstractmethod
     def _dll_settings(self) -> tuple[bool, FlightMode | None, float, float]:
-        """(check the link at all, the action or None, timeout, delay; wall seconds): NAV_DLL_ACT,
-        COM_DL_LOSS_T and COM_FAIL_ACT_T, PX4's wait in Hold before a failsafe action (0.1 s or
-        less: none). PX4 says the link is lost even with the action off."""
-        action = {1: FlightMode.HOLD, 2: FlightMode.RTL, 3: FlightMode.LAND}.get(int(self._p("NAV_DLL_ACT")))
-        delay = self._p("COM_FAIL_ACT_T")
-        return True, action, self._p("COM_DL_LOSS_T"), delay if delay > 0.1 else 0.0
+        """(check the link at all, the action or None, timeout, delay; wall seconds), from the
+        personality's parameters."""
 
     def _dll_engage(self, action: FlightMode) -> None:
         self._set_mode(action)
@@ -955,19 +932,19 @@ class SoftwareUav(Airframe):
     def _command(
         self, cmd: int, p: list[float], lat: float, lon: float, alt: float, frame: int, sender: Sender | None
     ) -> int:
+        """The commands every personality executes alike; a personality handles NAV_TAKEOFF and
+        MISSION_START (and whatever else it means differently) and passes the rest on here."""
         c = m2
         if cmd == c.MAV_CMD_COMPONENT_ARM_DISARM:
             return self._cmd_arm(p[0], p[1])
-        if cmd == c.MAV_CMD_NAV_TAKEOFF:
-            return self._cmd_takeoff(self._alt_to_local(alt, frame))
         if cmd == c.MAV_CMD_NAV_LAND:
             return self._set_mode(FlightMode.LAND)
         if cmd == c.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return self._set_mode(FlightMode.RTL)
         if cmd == c.MAV_CMD_DO_SET_MODE:
             if not _as_int(p[0], 0) & c.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return c.MAV_RESULT_DENIED  # only PX4 custom modes are meaningful for PX4
-            return self._set_mode_px4(_as_int(p[1]), _as_int(p[2], 0))
+                return c.MAV_RESULT_DENIED  # only custom modes mean anything to the personalities
+            return self._do_set_mode(_as_int(p[1]), _as_int(p[2], 0))
         if cmd == c.MAV_CMD_DO_REPOSITION:
             return self._cmd_reposition(p, lat, lon, alt, frame)
         if cmd == c.MAV_CMD_DO_CHANGE_SPEED:
@@ -975,14 +952,6 @@ class SoftwareUav(Airframe):
                 return c.MAV_RESULT_DENIED if math.isfinite(p[1]) and p[1] != -1 else c.MAV_RESULT_ACCEPTED
             self.cruise_speed = self._speed_limited(p[1])
             return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_MISSION_START:
-            if not self.mission_server.items:
-                self._status(c.MAV_SEVERITY_WARNING, "mission start denied: no mission")
-                return c.MAV_RESULT_DENIED
-            first = _as_int(p[0], 0)
-            if first != self.current_seq and not self._set_current(first):
-                return c.MAV_RESULT_DENIED
-            return self._set_mode(FlightMode.MISSION)
         if cmd == c.MAV_CMD_DO_SET_MISSION_CURRENT:
             ok = self._set_current(_as_int(p[0]))
             self._send_to(self._msg_mission_current(), None)
@@ -1045,7 +1014,7 @@ class SoftwareUav(Airframe):
             self._status(m2.MAV_SEVERITY_WARNING, "takeoff denied: disarmed")
             return m2.MAV_RESULT_DENIED
         self._takeoff_z = (
-            max(self.z, self.home[2] + self._p("MIS_TAKEOFF_ALT")) if z is None else max(self.ground_z + 0.5, z)
+            max(self.z, self.home[2] + self._p("takeoff_alt")) if z is None else max(self.ground_z + 0.5, z)
         )
         return self._set_mode(FlightMode.TAKEOFF, keep_takeoff_alt=True)
 
@@ -1067,7 +1036,7 @@ class SoftwareUav(Airframe):
         if math.isfinite(p[0]) and p[0] > 0:
             self.cruise_speed = self._speed_limited(p[0])
         elif self.strict.autopilot_speed:  # PX4: a reposition without a speed flies the default cruise
-            self.cruise_speed = self._speed_limited(self._p("MPC_XY_CRUISE"))
+            self.cruise_speed = self._speed_limited(self._p("xy_cruise"))
         if self.mode != FlightMode.HOLD:
             self._set_mode(FlightMode.HOLD)
         self._hold_target = (x, y, z)
@@ -1120,18 +1089,15 @@ class SoftwareUav(Airframe):
         return m2.MAV_RESULT_ACCEPTED
 
     # ================================================================== modes
-    def _set_mode_px4(self, main: int, sub: int) -> int:
-        mode = FlightMode.from_px4(main, sub)
-        if mode is None:
-            self._status(m2.MAV_SEVERITY_WARNING, f"mode {main}.{sub} not available")
-            return m2.MAV_RESULT_DENIED
-        return self._set_mode(mode)
+    @abc.abstractmethod
+    def _do_set_mode(self, custom_mode: int, custom_sub_mode: int) -> int:
+        """DO_SET_MODE's param2 / param3 in the personality's mode numbers -> MAV_RESULT."""
 
     def _set_mode(self, mode: FlightMode, keep_takeoff_alt: bool = False) -> int:
         if mode == FlightMode.MISSION and not self.mission_server.items:
             self._status(m2.MAV_SEVERITY_WARNING, "mission mode denied: no mission")
             return m2.MAV_RESULT_DENIED
-        if mode == FlightMode.OFFBOARD and time.monotonic() - self._offboard_sp_wall > self._p("COM_OF_LOSS_T"):
+        if mode == FlightMode.OFFBOARD and time.monotonic() - self._offboard_sp_wall > self._p("offboard_loss"):
             self._status(m2.MAV_SEVERITY_WARNING, "offboard denied: no setpoint stream")
             return m2.MAV_RESULT_DENIED
         previous = self.mode
@@ -1141,7 +1107,7 @@ class SoftwareUav(Airframe):
         if mode in _POSITION_HOLD_MODES:
             self._hold_target = None  # stop here
         elif mode == FlightMode.TAKEOFF and not keep_takeoff_alt:
-            self._takeoff_z = max(self.z, self.home[2] + self._p("MIS_TAKEOFF_ALT"))
+            self._takeoff_z = max(self.z, self.home[2] + self._p("takeoff_alt"))
         elif mode == FlightMode.RTL:
             self._rtl_phase = "climb"
         elif mode == FlightMode.MISSION and previous != FlightMode.MISSION:
@@ -1152,6 +1118,10 @@ class SoftwareUav(Airframe):
         return m2.MAV_RESULT_ACCEPTED
 
     # ================================================================== mission execution
+    @abc.abstractmethod
+    def _make_mission_server(self, max_items: int, final_ack_repeats: int) -> MissionServer:
+        """The personality's mission protocol, wired to this vehicle (called once, from ``__init__``)."""
+
     def _on_mission_changed(self, items: tuple[MissionItem, ...]) -> None:
         self.current_seq = 0
         self._mission_started = False
@@ -1315,12 +1285,12 @@ class SoftwareUav(Airframe):
         mission = self.mission_server.items
         if self.mode == FlightMode.MISSION and mission and not self._mission_complete and self._landed_at is None:
             if mission[self.current_seq].command != m2.MAV_CMD_NAV_TAKEOFF:
-                self._mission_takeoff_z = self.home[2] + self._p("MIS_TAKEOFF_ALT")
+                self._mission_takeoff_z = self.home[2] + self._p("takeoff_alt")
             self._mission_started = True
             self._lift_off()
             return 0.0
         if self._landed_at is not None:
-            delay = self._p("COM_DISARM_LAND")
+            delay = self._p("disarm_land")
             if delay >= 0:
                 left = self._landed_at + delay - self.sim_time
                 if left <= 1e-9:
@@ -1350,14 +1320,14 @@ class SoftwareUav(Airframe):
         slow_below = self.ground_z + 10.0  # PX4 slows to MPC_LAND_SPEED for the last metres
         if self.z > slow_below + 1e-9:
             return self._fly_to(self.x, self.y, slow_below, dt)[1]
-        arrived, used = self._fly_to(self.x, self.y, self.ground_z, dt, down_rate=self._p("MPC_LAND_SPEED"))
+        arrived, used = self._fly_to(self.x, self.y, self.ground_z, dt, down_rate=self._p("land_speed"))
         if arrived:
             self._touch_down(self.sim_time + used)
         return used
 
     def _step_rtl(self, dt: float) -> float:
         hx, hy, hz = self.home
-        cruise_z = max(self.z, hz + self._p("RTL_RETURN_ALT"))
+        cruise_z = max(self.z, hz + self._p("rtl_alt"))
         if self._rtl_phase == "climb":
             arrived, used = self._fly_to(self.x, self.y, cruise_z, dt)
             if arrived:
@@ -1372,10 +1342,10 @@ class SoftwareUav(Airframe):
 
     # ================================================================== what the airframe asks of the autopilot
     def _climb_rate(self) -> float:
-        return self._p("MPC_Z_VEL_MAX_UP")
+        return self._p("z_vel_up")
 
     def _descent_rate(self) -> float:
-        return self._p("MPC_Z_VEL_MAX_DN")
+        return self._p("z_vel_dn")
 
     def _on_battery_empty(self) -> None:
         self._status(m2.MAV_SEVERITY_EMERGENCY, "battery empty: landing")
@@ -1403,10 +1373,10 @@ class SoftwareUav(Airframe):
             and self.on_ground
             and not self._flew_since_arm
             and self._landed_at is None
-            and 0 <= self._p("COM_DISARM_PRFLT") < now - self._armed_wall
+            and 0 <= self._p("disarm_preflight") < now - self._armed_wall
         ):
             self._disarm("Disarmed by auto preflight disarming")
-        if self.mode == FlightMode.OFFBOARD and now - self._offboard_sp_wall > self._p("COM_OF_LOSS_T"):
+        if self.mode == FlightMode.OFFBOARD and now - self._offboard_sp_wall > self._p("offboard_loss"):
             self._status(m2.MAV_SEVERITY_WARNING, "offboard setpoints lost: Hold")
             self._set_mode(FlightMode.HOLD)
 
@@ -1442,9 +1412,9 @@ class SoftwareUav(Airframe):
         autopilot, mode = self._identity()
         return self._enc.heartbeat_encode(m2.MAV_TYPE_QUADROTOR, autopilot, base, mode, status, 3)
 
+    @abc.abstractmethod
     def _identity(self) -> tuple[int, int]:
-        """(HEARTBEAT autopilot, custom_mode): PX4's, main mode << 16 | sub mode << 24."""
-        return m2.MAV_AUTOPILOT_PX4, self.mode.custom_mode
+        """(HEARTBEAT autopilot, custom_mode) in the personality's numbers."""
 
     def _msg_global_position(self):
         lat, lon, alt = self.frame.to_wgs84(self.x, self.y, self.z)
@@ -1507,12 +1477,9 @@ class SoftwareUav(Airframe):
             int(time.time() * 1e6),
         )  # fmt: skip
 
+    @abc.abstractmethod
     def _msg_mission_current(self):
-        n = len(self.mission_server.items)
-        mode = 1 if self.mode == FlightMode.MISSION else 2
-        return self._enc.mission_current_encode(
-            min(self.current_seq, 65535), n if n else 65535, self.mission_state, mode
-        )
+        """MISSION_CURRENT as the personality counts its items and reports its mission mode."""
 
     def _msg_gps_raw(self):
         lat, lon, alt = self.frame.to_wgs84(self.x, self.y, self.z)
@@ -1538,7 +1505,7 @@ class SoftwareUav(Airframe):
             | m2.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
         )
         uid = (0x53494D << 40) | self.sysid  # "SIM" + the system id: unique per vehicle, stable across runs
-        return self._enc.autopilot_version_encode(caps, _BOOT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
+        return self._enc.autopilot_version_encode(caps, self._SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
 
 
 def _as_int(v: float, default: int = -1) -> int:
@@ -1562,105 +1529,3 @@ def launch_spots(n: int, spacing_m: float) -> list[tuple[float, float]]:
         ((c - (cols - 1) / 2) * spacing_m, (r - (rows - 1) / 2) * spacing_m) for r in range(rows) for c in range(cols)
     ]
     return sorted(spots, key=lambda p: (math.hypot(*p), p))[:n]
-
-
-class Fleet:
-    """The software UAVs of a mission: sysids 1..N on PX4 SITL's ports (or ``base_port`` / ``base_client_port``).
-
-    Vehicle ``i`` (0-based, sysid ``i + 1``) listens on ``base_port + i`` and sends to
-    ``(client_host, base_client_port + i)``; extra keyword arguments go to every
-    :class:`SoftwareUav`. ``seed`` seeds vehicle ``i`` with ``seed + i`` (independent losses);
-    ``ground_alt_m[i]`` is vehicle ``i``'s home elevation above the mission origin (default 0);
-    ``base_gcs_port`` / ``base_onboard_port`` add PX4 SITL's GCS and onboard links (18570 + i,
-    14280 + i there); ``launch_spacing_m`` > 0 stands the vehicles that far apart on a grid in the
-    launch cell (:func:`launch_spots`) instead of all on its centre; ``autopilots[i]`` picks vehicle
-    ``i``'s personality, "px4" (default) or "ardupilot" (:mod:`sim_bridge.ardupilot`).
-    """
-
-    def __init__(
-        self,
-        mission: Mission,
-        *,
-        count: int | None = None,
-        base_port: int = PX4_SITL_VEHICLE_PORT,
-        base_client_port: int = PX4_SITL_CLIENT_PORT,
-        client_host: str = "127.0.0.1",
-        seed: int | None = None,
-        ground_alt_m: Sequence[float] | None = None,
-        base_gcs_port: int | None = None,
-        base_onboard_port: int | None = None,
-        launch_spacing_m: float = 0.0,
-        autopilots: Sequence[str] | None = None,
-        **uav_kwargs,
-    ) -> None:
-        from sim_bridge.ardupilot import ArduCopterUav  # the personalities over one airframe
-
-        n = mission.uav.count if count is None else count
-        if n < 1:
-            raise ValueError("a fleet needs at least one vehicle")
-        kinds = {"px4": SoftwareUav, "ardupilot": ArduCopterUav}
-        names = list(autopilots) if autopilots is not None else ["px4"] * n
-        if len(names) != n or any(a not in kinds for a in names):
-            raise ValueError(f"autopilots must name {n} of {sorted(kinds)}, got {names}")
-        self.mission = mission
-        self.vehicles = [
-            kinds[names[i]](
-                mission, i + 1, port=base_port + i, client=(client_host, base_client_port + i),
-                seed=None if seed is None else seed + i,
-                ground_alt_m=0.0 if ground_alt_m is None else ground_alt_m[i],
-                gcs_port=None if base_gcs_port is None else base_gcs_port + i,
-                onboard_port=None if base_onboard_port is None else base_onboard_port + i,
-                home_offset_m=launch_spots(n, launch_spacing_m)[i], **uav_kwargs,
-            )
-            for i in range(n)
-        ]  # fmt: skip
-
-    def start(self) -> Fleet:
-        started: list[SoftwareUav] = []
-        try:
-            for v in self.vehicles:
-                started.append(v.start())
-        except BaseException:
-            for v in started:
-                v.stop()
-            raise
-        return self
-
-    def stop(self) -> None:
-        errors = []
-        for v in self.vehicles:
-            try:
-                v.stop()
-            except Exception as exc:  # pragma: no cover - stop every vehicle even if one misbehaves
-                errors.append(exc)
-        if errors:
-            raise errors[0]
-
-    def __enter__(self) -> Fleet:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def __len__(self) -> int:
-        return len(self.vehicles)
-
-    def __iter__(self) -> Iterator[SoftwareUav]:
-        return iter(self.vehicles)
-
-    def __getitem__(self, index: int) -> SoftwareUav:
-        return self.vehicles[index]
-
-    @property
-    def connection_urls(self) -> list[str]:
-        return [v.connection_url for v in self.vehicles]
-
-    @property
-    def captures(self) -> list[Capture]:
-        """Every vehicle's photos, in order of simulated time."""
-        out = [c for v in self.vehicles for c in list(v.captures)]
-        return sorted(out, key=lambda c: (c.sim_time_s, c.sysid, c.index))
-
-    @property
-    def captured_cells(self) -> set[tuple[int, int]]:
-        return set().union(*(set(v.captured_cells) for v in self.vehicles))

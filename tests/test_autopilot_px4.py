@@ -1,6 +1,6 @@
 """The strict software UAV behaves like PX4 where the service depends on it, and the service copes.
 
-Each test drives a strict vehicle (``SoftwareUav(strict=True)``) over real MAVLink on loopback,
+Each test drives a strict vehicle (``Px4Uav(strict=True)``) over real MAVLink on loopback,
 with the service's own command link (:class:`planner.mavlink_out.VehicleLink`) as the peer.
 """
 
@@ -21,8 +21,9 @@ from pymavlink import mavutil
 from planner.mavlink_out import VehicleLink
 from planner.service import PlannerService
 from sim_bridge.bus import Decoder, Keys, Telemetry, open_session
+from sim_bridge.px4 import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, Px4Uav
 from sim_bridge.simulator import SimulatedWorld
-from sim_bridge.vehicle import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, FlightMode, SoftwareUav
+from sim_bridge.vehicle import FlightMode, MavlinkVehicle
 
 m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED
@@ -32,13 +33,13 @@ def _wait(pred, timeout: float) -> bool:
     return wait_until(pred, timeout, poll=0.01)
 
 
-def _airborne(uav: SoftwareUav, link: VehicleLink, rel_alt: float) -> None:
+def _airborne(uav: Px4Uav, link: VehicleLink, rel_alt: float) -> None:
     assert link.arm() == OK
     assert link.takeoff(uav.frame.alt0_m + rel_alt) == OK
     assert _wait(lambda: uav.state().mode == FlightMode.HOLD and uav.state().in_air and not uav._taking_off, 20.0)
 
 
-def _ground_speed_on_the_way(uav: SoftwareUav) -> float:
+def _ground_speed_on_the_way(uav: Px4Uav) -> float:
     """The horizontal speed the airframe flies at, sampled while it travels."""
     assert _wait(lambda: math.hypot(uav.vx, uav.vy) > 0.1, 10.0)
     time.sleep(0.1)  # past the tick that took the command
@@ -49,7 +50,7 @@ def _ground_speed_on_the_way(uav: SoftwareUav) -> float:
 def test_strict_vehicle_cruises_at_px4_default_until_the_planner_sets_the_mission_speed(small) -> None:
     """A pilot flying a fresh PX4 with a plain go-to sees 5 m/s; the planner's targets carry the
     mission's 20 m/s (and it sends DO_CHANGE_SPEED), so its vehicles fly 20 m/s."""
-    uav = SoftwareUav(small, 1, port=26100, client=("127.0.0.1", 26101), speedup=10, strict=True)
+    uav = Px4Uav(small, 1, port=26100, client=("127.0.0.1", 26101), speedup=10, strict=True)
     assert uav.param("MPC_XY_CRUISE") == PX4_XY_CRUISE_MPS and uav.cruise_speed == PX4_XY_CRUISE_MPS
     uav.set_param("MPC_XY_VEL_MAX", small.uav.speed_mps)  # the user's set-up for this mission
     with uav:
@@ -72,7 +73,7 @@ def test_strict_vehicle_cruises_at_px4_default_until_the_planner_sets_the_missio
 def test_strict_vehicle_never_flies_faster_than_its_speed_limit(small) -> None:
     """As on PX4, a commanded speed above MPC_XY_VEL_MAX (12 m/s by default) is flown at the limit:
     a user must raise the limit for the paper's 20 m/s (docs/AUTOPILOTS.md)."""
-    uav = SoftwareUav(small, 1, strict=True)
+    uav = Px4Uav(small, 1, strict=True)
     assert uav.command(m2.MAV_CMD_DO_CHANGE_SPEED, 1, 20.0, -1) == OK
     assert uav.cruise_speed == PX4_XY_VEL_MAX_MPS
     uav.set_param("MPC_XY_VEL_MAX", 20.0)
@@ -127,7 +128,7 @@ def test_strict_vehicle_photographs_only_when_commanded(small) -> None:
     """Flying over cell centres takes no picture by itself; IMAGE_START_CAPTURE to the camera
     (component 100) takes one, answered by the camera; DO_SET_CAM_TRIGG_DIST at the cell size
     then photographs each centre the vehicle reaches."""
-    uav = SoftwareUav(small, 1, port=26130, client=("127.0.0.1", 26131), speedup=10, strict=True, gcs_port=26132)
+    uav = Px4Uav(small, 1, port=26130, client=("127.0.0.1", 26131), speedup=10, strict=True, gcs_port=26132)
     uav.set_param("MPC_XY_VEL_MAX", 20.0)
     with uav:
         link = VehicleLink("udpout:127.0.0.1:26130", 1, speed_mps=20.0).start()
@@ -183,7 +184,7 @@ def test_each_port_answers_its_first_client_only(small) -> None:
     """As PX4 SITL: the API port (14580 + i) serves the first client that talks to it; a second
     client there is heard but never answered, while the GCS port (18570 + i) and the onboard port
     (14280 + i) each serve a client of their own."""
-    uav = SoftwareUav(small, 1, port=26150, client=("127.0.0.1", 26151), strict=True, gcs_port=26152,
+    uav = Px4Uav(small, 1, port=26150, client=("127.0.0.1", 26151), strict=True, gcs_port=26152,
                       onboard_port=26153)  # fmt: skip
     with uav:
         first, second, gcs, onboard = _Gcs(26150), _Gcs(26150), _Gcs(26152), _Gcs(26153)
@@ -205,7 +206,7 @@ def test_standalone_bridge_and_planner_share_a_strict_vehicle_on_separate_ports(
     commands it on the API port: the telemetry shows it armed by the planner; Ctrl-C stops the
     bridge cleanly."""
     zport = 27740
-    uav = SoftwareUav(small, 1, port=26160, client=("127.0.0.1", 26161), strict=True, onboard_port=26162)
+    uav = Px4Uav(small, 1, port=26160, client=("127.0.0.1", 26161), strict=True, onboard_port=26162)
     got: list[Telemetry] = []
     dec = Decoder()
     cmd = [sys.executable, "-m", "planner.cli", "bridge", "--mission", str(MISSIONS / "small.toml"), "--vehicles",
@@ -311,7 +312,7 @@ def test_a_target_held_for_a_leader_goes_when_it_has_left_or_else_a_layer_up(sma
     wait, it goes anyway one layer higher, marked on the link as flown without its photo."""
     from planner.airspace import LAYER_M
 
-    uav = SoftwareUav(small, 1, port=26122, client=("127.0.0.1", 26123), speedup=10, strict=True)
+    uav = Px4Uav(small, 1, port=26122, client=("127.0.0.1", 26123), speedup=10, strict=True)
     with uav:
         link = VehicleLink("udpout:127.0.0.1:26122", 1, speed_mps=small.uav.speed_mps).start()
         try:
@@ -470,12 +471,12 @@ def test_a_camera_the_autopilot_does_not_trigger_is_asked_itself(small, tmp_path
     """Vehicles whose autopilot refuses IMAGE_START_CAPTURE as unsupported (a MAVLink camera of
     its own takes the photos): one log line each, then the planner asks the camera (component
     100), at once for the refused photo and at every cell after, and no photo is missed."""
-    refused = SoftwareUav._command
+    refused = MavlinkVehicle._command
 
     def no_capture(self, cmd, *args):
         return m2.MAV_RESULT_UNSUPPORTED if cmd == m2.MAV_CMD_IMAGE_START_CAPTURE else refused(self, cmd, *args)
 
-    monkeypatch.setattr(SoftwareUav, "_command", no_capture)
+    monkeypatch.setattr(MavlinkVehicle, "_command", no_capture)
     base, zport = 26250, 27800
     sim = SimulatedWorld(small, speedup=25, seed=5, base_port=base, base_client_port=base + 50,
                          zenoh_listen=(f"tcp/127.0.0.1:{zport}",), strict=True, launch_spacing_m=30.0)  # fmt: skip

@@ -17,7 +17,7 @@ from planner.state import MissionState
 from sim_bridge.bus import Capture
 from sim_bridge.camera import CameraRule
 from sim_bridge.mission import MissionError, load_mission, mission_from_dict
-from sim_bridge.vehicle import SoftwareUav
+from sim_bridge.px4 import Px4Uav
 
 PAPER = load_mission(MISSIONS / "paper-default.toml")
 RULE = PAPER.camera  # 90 x 90 degrees at 50 m: a 100 m square footprint over 100 m cells
@@ -112,8 +112,8 @@ def test_the_cli_refuses_a_bad_field_of_view_with_exit_2(tmp_path) -> None:
     assert len(lines) == 1 and "bad.toml" in lines[0] and "uav.camera_fov_deg" in lines[0], p.stderr
 
 
-def _vehicle(z: float, x: float, y: float) -> SoftwareUav:
-    uav = SoftwareUav(PAPER, 1, strict=True)  # photos only when commanded, as real autopilots
+def _vehicle(z: float, x: float, y: float) -> Px4Uav:
+    uav = Px4Uav(PAPER, 1, strict=True)  # photos only when commanded, as real autopilots
     uav.on_ground, uav.x, uav.y, uav.z = False, x, y, z
     return uav
 

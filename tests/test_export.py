@@ -18,7 +18,7 @@ from sim_bridge.geo import Grid  # noqa: E402
 
 jsonschema = pytest.importorskip("jsonschema")
 SCHEMA = json.loads((ROOT / "tests" / "qgc_plan.schema.json").read_text())
-from sim_bridge.vehicle import SoftwareUav  # noqa: E402
+from sim_bridge.px4 import Px4Uav  # noqa: E402
 
 
 def test_exported_plan_is_accepted_by_mavsdk_and_flies_the_route(small, tmp_path) -> None:
@@ -38,7 +38,7 @@ def test_exported_plan_is_accepted_by_mavsdk_and_flies_the_route(small, tmp_path
         jsonschema.validate(pl, SCHEMA)
     mavsdk.log_subscribe(lambda level, message, file, line: level < mavsdk.LogLevel.WARN)
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-    uav = SoftwareUav(small, 1, port=25900, client=("127.0.0.1", 25901))
+    uav = Px4Uav(small, 1, port=25900, client=("127.0.0.1", 25901))
     try:
         sdk.add_any_connection(uav.connection_url)
         uav.start()

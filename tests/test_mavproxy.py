@@ -16,7 +16,8 @@ import pytest
 from conftest import variant, wait_until
 
 from sim_bridge.mavlink_link import mavlink2 as m2
-from sim_bridge.vehicle import SoftwareUav
+from sim_bridge.px4 import Px4Uav
+from sim_bridge.vehicle import MavlinkVehicle
 
 # the script next to this interpreter (the project's venv), else one on PATH
 _HERE = Path(sys.executable).parent / "mavproxy.py"
@@ -28,7 +29,7 @@ def test_mavproxy_attaches_names_the_px4_mode_and_fetches_every_parameter(small,
     """Started non-interactively on the connection string `planner sim` prints for it, MAVProxy
     finds the vehicle (autopilot and camera), shows its PX4 mode by name, and downloads all of its
     parameters, the same number the vehicle holds."""
-    uav = SoftwareUav(small, 1, port=26999, client=("127.0.0.1", 27000), strict=True).start()
+    uav = Px4Uav(small, 1, port=26999, client=("127.0.0.1", 27000), strict=True).start()
     try:
         cmd = [MAVPROXY, "--master", "udpout:127.0.0.1:26999", "--non-interactive", "--state-basedir", str(tmp_path)]
         p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -112,7 +113,7 @@ _WP_LINE = re.compile(
 )
 
 
-def _waypoint_file(path: Path, uav: SoftwareUav, ardupilot: bool) -> int:
+def _waypoint_file(path: Path, uav: MavlinkVehicle, ardupilot: bool) -> int:
     """A QGC WPL 110 file (what `wp load` reads): a take-off, six waypoints, a loiter and RTL; for
     ArduCopter, line 0 is home, as its ground stations write it (a stale one here, 1 km off).
     Returns the number of items."""
@@ -146,7 +147,7 @@ def test_mavproxy_uploads_and_lists_the_mission_the_vehicle_holds(tmp_path, pers
     first line is the vehicle's home, whatever line 0 of the file said."""
     from sim_bridge.ardupilot import ArduCopterUav
 
-    cls = ArduCopterUav if personality == "arducopter" else SoftwareUav
+    cls = ArduCopterUav if personality == "arducopter" else Px4Uav
     uav = cls(variant("small"), 1, port=port, send_to_client=False, strict=True).start()
     plan = tmp_path / "survey.txt"
     n = _waypoint_file(plan, uav, personality == "arducopter")

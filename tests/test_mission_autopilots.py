@@ -13,12 +13,13 @@ from mission_client import MissionClient, m2
 
 from sim_bridge.ardupilot import AUTO, GUIDED, ArduCopterUav
 from sim_bridge.mavlink_mission import MissionItem
-from sim_bridge.vehicle import SoftwareUav
+from sim_bridge.px4 import Px4Uav
+from sim_bridge.vehicle import MavlinkVehicle
 
 REL = m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
 
-def wp(seq: int, uav: SoftwareUav, north_m: float, alt: float = 30.0, command: int = m2.MAV_CMD_NAV_WAYPOINT, **kw):
+def wp(seq: int, uav: MavlinkVehicle, north_m: float, alt: float = 30.0, command: int = m2.MAV_CMD_NAV_WAYPOINT, **kw):
     """An item ``north_m`` north of the vehicle's home (lat/lon 0 for a take-off: "here")."""
     lat, lon, _ = uav.frame.to_wgs84(uav.home[0], uav.home[1] + north_m, 0.0)
     x, y = (0, 0) if command == m2.MAV_CMD_NAV_TAKEOFF else (round(lat * 1e7), round(lon * 1e7))
@@ -26,7 +27,7 @@ def wp(seq: int, uav: SoftwareUav, north_m: float, alt: float = 30.0, command: i
     return MissionItem(seq, REL, command, 0, 1, p["param1"], p["param2"], p["param3"], p["param4"], x, y, alt)
 
 
-def survey(uav: SoftwareUav) -> list[MissionItem]:
+def survey(uav: MavlinkVehicle) -> list[MissionItem]:
     """Item 0 a waypoint 400 m away (PX4 flies it; ArduCopter takes it as home and never goes
     there), then a take-off to 20 m and two waypoints 30 and 60 m north."""
     return [
@@ -69,7 +70,7 @@ def statustext(c: MissionClient, words: str, timeout: float = 2.0) -> bool:
     return recv(c, "STATUSTEXT", timeout, lambda m: words in m.text) is not None
 
 
-def vehicle(cls, port: int) -> Iterator[tuple[SoftwareUav, MissionClient]]:
+def vehicle(cls, port: int) -> Iterator[tuple[MavlinkVehicle, MissionClient]]:
     uav = cls(_mission(), 1, port=port, send_to_client=False, strict=True, speedup=20.0).start()
     client = MissionClient(port)
     _TEXTS.clear()
@@ -94,12 +95,12 @@ def _mission():
 
 
 @pytest.fixture
-def px4() -> Iterator[tuple[SoftwareUav, MissionClient]]:
-    yield from vehicle(SoftwareUav, 32150)
+def px4() -> Iterator[tuple[MavlinkVehicle, MissionClient]]:
+    yield from vehicle(Px4Uav, 32150)
 
 
 @pytest.fixture
-def copter() -> Iterator[tuple[SoftwareUav, MissionClient]]:
+def copter() -> Iterator[tuple[MavlinkVehicle, MissionClient]]:
     yield from vehicle(ArduCopterUav, 32152)
 
 
@@ -154,7 +155,7 @@ def test_arducopter_keeps_only_the_fields_a_command_uses(copter) -> None:
 # ---------------------------------------------------------------------------------- AUTO
 
 
-def _fly(uav: SoftwareUav, c: MissionClient, start: int) -> tuple[list[int], list]:
+def _fly(uav: MavlinkVehicle, c: MissionClient, start: int) -> tuple[list[int], list]:
     """Start the uploaded mission and collect MISSION_ITEM_REACHED and MISSION_CURRENT until it completes."""
     reached: list[int] = []
     currents: list = []

@@ -15,7 +15,8 @@ from mission_client import LossyProxy, MissionClient, m2
 
 from sim_bridge.ardupilot import ArduCopterUav
 from sim_bridge.mavlink_mission import MissionItem
-from sim_bridge.vehicle import SoftwareUav
+from sim_bridge.px4 import Px4Uav
+from sim_bridge.vehicle import MavlinkVehicle
 
 ROUNDS = 6
 ITEMS = 50
@@ -33,7 +34,7 @@ def same(a: tuple[MissionItem, ...] | list[MissionItem], b: tuple[MissionItem, .
     return len(a) == len(b) and all(key(x) == key(y) for x, y in zip(a, b, strict=True))
 
 
-def plan(rng: random.Random, uav: SoftwareUav, ardupilot: bool) -> list[MissionItem]:
+def plan(rng: random.Random, uav: MavlinkVehicle, ardupilot: bool) -> list[MissionItem]:
     """A 50-item survey: a take-off, waypoints (some with a delay), speed changes, a loiter, RTL.
     For ArduPilot, item 0 is a home placeholder and every item is in the form ArduPilot stores
     (float-era frames, unused parameters 0, altitudes in quarter metres, which survive its
@@ -67,7 +68,7 @@ def plan(rng: random.Random, uav: SoftwareUav, ardupilot: bool) -> list[MissionI
 
 @pytest.mark.parametrize(
     ("personality", "vport", "pport", "seed"),
-    [(SoftwareUav, 32140, 32141, 1), (ArduCopterUav, 32142, 32143, 2)],
+    [(Px4Uav, 32140, 32141, 1), (ArduCopterUav, 32142, 32143, 2)],
     ids=["px4", "arducopter"],
 )
 def test_missions_round_trip_through_a_duplicating_reordering_link(small, personality, vport, pport, seed) -> None:
@@ -137,7 +138,7 @@ def test_mavsdk_missions_round_trip_through_the_same_link_on_px4(small) -> None:
 
     mavsdk.log_subscribe(lambda level, message, file, line: True)  # MAVSDK prints every debug line otherwise
     rng = random.Random(3)
-    uav = SoftwareUav(small, 1, port=32146, send_to_client=False, strict=True).start()
+    uav = Px4Uav(small, 1, port=32146, send_to_client=False, strict=True).start()
     try:
         with LossyProxy(32147, 32146, dup=0.05, reorder=0.05, seed=5) as proxy:
             sdk = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION))

@@ -19,7 +19,7 @@ from conftest import serve_mission, wait_until
 from planner.service import PlannerService
 from sim_bridge.mavlink_link import mavlink2 as m2
 from sim_bridge.simulator import SimulatedWorld
-from sim_bridge.vehicle import FlightMode, SoftwareUav
+from sim_bridge.vehicle import FlightMode, MavlinkVehicle
 
 
 @pytest.fixture(autouse=True)
@@ -144,9 +144,9 @@ def test_a_vehicle_that_takes_the_take_off_but_stays_down_is_flown_around(small,
     stuck motor): after the pre-flight wait, one line 'vehicle 2 accepted take-off but did not
     take off within N s: not flown, the mission goes on without it', a LAND to keep it down,
     and UAV 1 flies the mission to both thresholds alone."""
-    real = SoftwareUav._cmd_takeoff
+    real = MavlinkVehicle._cmd_takeoff
     monkeypatch.setattr(
-        SoftwareUav, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_ACCEPTED if self.sysid == 2 else real(self, z)
+        MavlinkVehicle, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_ACCEPTED if self.sysid == 2 else real(self, z)
     )
     base, zport = 31340, 31505
     sim = _world(small, base, zport, speedup=25, seed=14, start_timeout_s=2.0)
@@ -165,9 +165,9 @@ def test_a_vehicle_that_refuses_take_off_is_flown_around_at_once(small, tmp_path
     (MAV_RESULT 2): it never left its mode; not flown, the mission goes on without it', no wait
     for it to climb, UAV 1 flies the mission to both thresholds, UAV 2 is never sent home (it
     never left), and the summary names it."""
-    real = SoftwareUav._cmd_takeoff
+    real = MavlinkVehicle._cmd_takeoff
     monkeypatch.setattr(
-        SoftwareUav, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_DENIED if self.sysid == 2 else real(self, z)
+        MavlinkVehicle, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_DENIED if self.sysid == 2 else real(self, z)
     )
     base, zport = 31320, 31502
     # The simulator starts its slot clock when the whole fleet is up, or start_timeout_s after the

@@ -15,7 +15,7 @@ from pymavlink import mavutil
 from planner.demo import start_simulator, stop_process
 from planner.mavlink_out import VehicleLink
 from sim_bridge.mavlink_link import setup_signing, signing_key
-from sim_bridge.vehicle import SoftwareUav
+from sim_bridge.px4 import Px4Uav
 
 m2 = mavutil.mavlink
 KEY = signing_key("correct horse battery staple")
@@ -46,7 +46,7 @@ def _arm_with(port: int, key: bytes | None) -> list:
 def test_a_signing_vehicle_refuses_unsigned_and_wrongly_signed_commands(small, client_key) -> None:
     """A ground station without the key (or with another one) cannot arm the vehicle: no answer,
     the vehicle stays disarmed, and every refused frame is counted."""
-    uav = SoftwareUav(small, 1, port=26910, client=("127.0.0.1", 26911), signing_key=KEY).start()
+    uav = Px4Uav(small, 1, port=26910, client=("127.0.0.1", 26911), signing_key=KEY).start()
     try:
         assert _arm_with(26910, client_key) == []
         assert not uav.armed
@@ -58,7 +58,7 @@ def test_a_signing_vehicle_refuses_unsigned_and_wrongly_signed_commands(small, c
 def test_the_service_link_signs_and_is_obeyed(small) -> None:
     """The planner's link with the key arms the vehicle; the vehicle's own frames are signed, so
     the link hears them (its heartbeat tells it the autopilot)."""
-    uav = SoftwareUav(small, 1, port=26920, client=("127.0.0.1", 26921), signing_key=KEY).start()
+    uav = Px4Uav(small, 1, port=26920, client=("127.0.0.1", 26921), signing_key=KEY).start()
     link = VehicleLink("udpout:127.0.0.1:26920", 1, signing_key=KEY).start()
     try:
         assert link.arm() == OK

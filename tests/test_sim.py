@@ -17,9 +17,9 @@ from planner.mavlink_out import VehicleLink
 from policies.reference import make_planner
 from sim_bridge.bus import Decoder, GuReport, Keys, Telemetry, open_session
 from sim_bridge.geo import Grid
+from sim_bridge.px4 import Px4Uav
 from sim_bridge.simulator import SimulatedWorld
 from sim_bridge.telemetry_bridge import TelemetryBridge
-from sim_bridge.vehicle import SoftwareUav
 from sim_bridge.world import World
 
 _wait = wait_until
@@ -32,7 +32,7 @@ def test_bridge_republishes_a_vehicle_and_notices_its_loss(small) -> None:
     got: list[Telemetry] = []
     alive: list[tuple[str, str]] = []
     dec = Decoder()
-    uav = SoftwareUav(small, 1, port=25010, client=("127.0.0.1", 25011))
+    uav = Px4Uav(small, 1, port=25010, client=("127.0.0.1", 25011))
     with open_session(listen=["tcp/127.0.0.1:27510"]) as a, open_session(connect=["tcp/127.0.0.1:27510"]) as b:
         sub = b.declare_subscriber(keys.telemetry(), lambda s: got.append(dec.decode(s.payload.to_bytes(), Telemetry)))
         live = b.liveliness().declare_subscriber(

@@ -22,7 +22,8 @@ from pymavlink import mavutil
 from planner.mavlink_out import PLANNER_SYSID, VehicleLink
 from sim_bridge.ardupilot import ArduCopterUav
 from sim_bridge.mavlink_link import PEER_ACTIVE_S, MavlinkLink
-from sim_bridge.vehicle import FlightMode, SoftwareUav
+from sim_bridge.px4 import Px4Uav
+from sim_bridge.vehicle import FlightMode
 
 m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED
@@ -59,7 +60,7 @@ class _Observer:
         self.c.close()
 
 
-def _airborne(uav: SoftwareUav, link: VehicleLink) -> None:
+def _airborne(uav: Px4Uav, link: VehicleLink) -> None:
     assert link.arm() == OK
     assert link.takeoff(uav.frame.alt0_m + 20.0) == OK
     assert wait_until(lambda: uav.state().in_air and uav.state().agl_m > 19.9, 20.0, poll=0.01)
@@ -68,7 +69,7 @@ def _airborne(uav: SoftwareUav, link: VehicleLink) -> None:
 def test_px4_failsafe_is_off_by_default_and_only_says_the_link_is_lost(small) -> None:
     """A fresh PX4 (NAV_DLL_ACT 0, COM_DL_LOSS_T 10 s) whose ground station goes quiet keeps
     flying what it was flying; it only reports 'Connection to ground station lost'."""
-    uav = SoftwareUav(small, 1, send_to_client=False)
+    uav = Px4Uav(small, 1, send_to_client=False)
     assert uav.param("NAV_DLL_ACT") == 0 and uav.param("COM_DL_LOSS_T") == 10
     uav.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     uav.command(m2.MAV_CMD_NAV_TAKEOFF)
@@ -84,7 +85,7 @@ def test_px4_failsafe_acts_after_the_timeout_not_before_and_never_before_a_gcs_w
     keeps its mode until COM_DL_LOSS_T has passed without a GCS heartbeat, holds COM_FAIL_ACT_T
     (5 s by default) for the pilot to notice, then returns; with COM_FAIL_ACT_T 0 it returns at
     once. In Land the loss is ignored (the landing goes on)."""
-    uav = SoftwareUav(small, 1, send_to_client=False)
+    uav = Px4Uav(small, 1, send_to_client=False)
     uav.set_param("NAV_DLL_ACT", 2)
     uav.set_param("COM_DL_LOSS_T", 5)
     uav.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -101,7 +102,7 @@ def test_px4_failsafe_acts_after_the_timeout_not_before_and_never_before_a_gcs_w
     assert uav.mode == FlightMode.HOLD
     uav._check_data_link(110.02)
     assert uav.mode == FlightMode.RTL
-    at_once = SoftwareUav(small, 3, send_to_client=False)
+    at_once = Px4Uav(small, 3, send_to_client=False)
     at_once.set_param("NAV_DLL_ACT", 2)
     at_once.set_param("COM_FAIL_ACT_T", 0)
     at_once.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -110,7 +111,7 @@ def test_px4_failsafe_acts_after_the_timeout_not_before_and_never_before_a_gcs_w
     at_once._gcs_seen = 100.0
     at_once._check_data_link(110.01)
     assert at_once.mode == FlightMode.RTL
-    landing = SoftwareUav(small, 2, send_to_client=False)
+    landing = Px4Uav(small, 2, send_to_client=False)
     landing.set_param("NAV_DLL_ACT", 1)
     landing.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     landing.command(m2.MAV_CMD_NAV_TAKEOFF)
@@ -128,7 +129,7 @@ def test_px4_returns_when_the_planner_falls_silent_and_says_so(small) -> None:
     'Failsafe activated: entering Hold for 5 seconds', and after COM_FAIL_ACT_T the HEARTBEAT
     switches to AUTO.RTL: 10 s after the last heartbeat. The observer's own heartbeats (an onboard
     controller) keep no link alive."""
-    uav = SoftwareUav(small, 1, port=31100, client=("127.0.0.1", 31101), gcs_port=31102, speedup=10, strict=True)
+    uav = Px4Uav(small, 1, port=31100, client=("127.0.0.1", 31101), gcs_port=31102, speedup=10, strict=True)
     with uav:
         link = VehicleLink("udpout:127.0.0.1:31100", 1).start()
         obs = _Observer(31102)
@@ -165,7 +166,7 @@ def test_px4_hold_failsafe_gives_the_mission_back_when_the_link_returns(small) -
     'GCS connection regained' and back to Mission, as PX4 clears a Hold failsafe with its cause."""
     from sim_bridge.mavlink_mission import MissionItem
 
-    uav = SoftwareUav(small, 1, send_to_client=False)
+    uav = Px4Uav(small, 1, send_to_client=False)
     uav.set_param("NAV_DLL_ACT", 1)
     lat, lon, _ = uav.grid.cell_center_wgs84(3, 3)
     item = MissionItem(0, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m2.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, math.nan,
@@ -255,7 +256,7 @@ def test_strict_port_stays_with_its_silent_client_as_px4_does(small) -> None:
     """PX4's UDP link keeps its first partner for good (it never unsets _src_addr_initialized):
     when the planner goes silent past PEER_ACTIVE_S and another client talks, the newcomer's
     requests are heard but never answered, and the planner, talking again, is answered at once."""
-    uav = SoftwareUav(small, 1, port=31120, client=("127.0.0.1", 31121), strict=True)
+    uav = Px4Uav(small, 1, port=31120, client=("127.0.0.1", 31121), strict=True)
     with uav:
         first = mavutil.mavlink_connection("udpout:127.0.0.1:31120", source_system=245)
         second = mavutil.mavlink_connection("udpout:127.0.0.1:31120", source_system=246)
@@ -284,7 +285,7 @@ def test_a_udp_flood_from_many_ports_keeps_the_bridge_fed(small) -> None:
     """Over real sockets: 40 extra clients on a forgiving vehicle, each talking every 0.2 s, while
     the bridge-like client heartbeats at 1 Hz: the bridge receives the vehicle's 10 Hz position
     stream the whole time, and the table never holds more than 16."""
-    uav = SoftwareUav(small, 1, port=31130, client=None, send_to_client=False)
+    uav = Px4Uav(small, 1, port=31130, client=None, send_to_client=False)
     with uav:
         bridge = mavutil.mavlink_connection("udpout:127.0.0.1:31130", source_system=250)
         socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(40)]

@@ -19,7 +19,7 @@ from pymavlink.generator.mavcrc import x25crc
 from sim_bridge.mavlink_link import mavlink2 as m2
 from sim_bridge.mavlink_link import split_frames
 from sim_bridge.mission import load_mission
-from sim_bridge.vehicle import SoftwareUav
+from sim_bridge.px4 import Px4Uav
 
 MISSION = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper-default.toml")
 VPORT, CPORT, FUZZ_PORT = 24850, 24851, 24852  # this module's share of 24500-24999: 24850-24899
@@ -94,7 +94,7 @@ def test_split_frames_is_linear_and_never_raises() -> None:
 
 
 def test_fuzzed_port_keeps_the_vehicle_alive_and_counts_the_junk() -> None:
-    with SoftwareUav(MISSION, 1, port=VPORT, client=("127.0.0.1", CPORT), speedup=10.0) as uav:
+    with Px4Uav(MISSION, 1, port=VPORT, client=("127.0.0.1", CPORT), speedup=10.0) as uav:
         fuzz = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         fuzz.bind(("127.0.0.1", FUZZ_PORT))
         fuzz.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)  # replies pile up: we never read them

@@ -27,7 +27,7 @@ from mavsdk.plugins.telemetry import Telemetry  # noqa: E402
 
 from sim_bridge.geo import haversine_m  # noqa: E402
 from sim_bridge.mission import load_mission  # noqa: E402
-from sim_bridge.vehicle import SoftwareUav  # noqa: E402
+from sim_bridge.px4 import Px4Uav  # noqa: E402
 
 MISSION = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper-default.toml")
 ALT = MISSION.uav.altitude_m
@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 class Link:
     """A vehicle and a MAVSDK instance connected to it, with the plugins a script would use."""
 
-    uav: SoftwareUav
+    uav: Px4Uav
     sdk: Mavsdk
     system: System
     telemetry: Telemetry
@@ -75,13 +75,13 @@ def quiet_mavsdk() -> Iterator[None]:
 @pytest.fixture
 def connect() -> Iterator[Callable[..., Link]]:
     """``connect(speedup=..., drop_rate=...)``: start a vehicle, have MAVSDK discover it; all torn down after."""
-    made: list[tuple[Mavsdk, SoftwareUav]] = []
+    made: list[tuple[Mavsdk, Px4Uav]] = []
 
     def make(speedup: float = 50.0, drop_rate: float = 0.0, seed: int = 7) -> Link:
         vport, cport = next(_PORTS), next(_PORTS)
         sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         # MAVSDK listens where the vehicle sends first, exactly as with PX4 SITL on 14540.
-        uav = SoftwareUav(
+        uav = Px4Uav(
             MISSION, 1, port=vport, client=("127.0.0.1", cport), speedup=speedup, drop_rate=drop_rate, seed=seed
         )
         made.append((sdk, uav))
@@ -108,7 +108,7 @@ def connect() -> Iterator[Callable[..., Link]]:
         uav.stop()
 
 
-def raw_item(uav: SoftwareUav, seq: int, row: int, col: int) -> RawItem:
+def raw_item(uav: Px4Uav, seq: int, row: int, col: int) -> RawItem:
     lat, lon, _ = uav.grid.cell_center_wgs84(row, col)
     return RawItem(
         seq=seq, frame=6, command=16, current=int(seq == 0), autocontinue=1, param1=0.0, param2=1.0, param3=0.0,
@@ -116,7 +116,7 @@ def raw_item(uav: SoftwareUav, seq: int, row: int, col: int) -> RawItem:
     )  # fmt: skip
 
 
-def sweep(uav: SoftwareUav, n: int) -> list[RawItem]:
+def sweep(uav: Px4Uav, n: int) -> list[RawItem]:
     """A boustrophedon over the grid, n waypoints long."""
     cols = uav.grid.cols
     return [raw_item(uav, k, k // cols, k % cols if (k // cols) % 2 == 0 else cols - 1 - k % cols) for k in range(n)]

@@ -12,10 +12,12 @@ from pathlib import Path
 
 import pytest
 
+from sim_bridge.fleet import Fleet
 from sim_bridge.mavlink_link import mavlink2 as m2
 from sim_bridge.mavlink_mission import MissionItem
 from sim_bridge.mission import load_mission
-from sim_bridge.vehicle import Fleet, FlightMode, SoftwareUav
+from sim_bridge.px4 import Px4Uav
+from sim_bridge.vehicle import FlightMode
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 MISSION = load_mission(MISSIONS / "paper-default.toml")
@@ -30,7 +32,7 @@ ARM, TAKEOFF, LAND, RTL = (
 OK = m2.MAV_RESULT_ACCEPTED
 
 
-def waypoint(uav: SoftwareUav, seq: int, row: int, col: int, hold_s: float = 0.0) -> MissionItem:
+def waypoint(uav: Px4Uav, seq: int, row: int, col: int, hold_s: float = 0.0) -> MissionItem:
     lat, lon, _ = uav.grid.cell_center_wgs84(row, col)
     return MissionItem(
         seq, m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m2.MAV_CMD_NAV_WAYPOINT, int(seq == 0), 1,
@@ -38,7 +40,7 @@ def waypoint(uav: SoftwareUav, seq: int, row: int, col: int, hold_s: float = 0.0
     )  # fmt: skip
 
 
-def airborne(uav: SoftwareUav) -> SoftwareUav:
+def airborne(uav: Px4Uav) -> Px4Uav:
     assert uav.command(ARM, 1) == OK
     assert uav.command(TAKEOFF) == OK
     uav.advance(ALT / uav.param("MPC_Z_VEL_MAX_UP") + 0.01)
@@ -47,7 +49,7 @@ def airborne(uav: SoftwareUav) -> SoftwareUav:
 
 
 def test_takeoff_climbs_at_the_climb_rate_to_mission_altitude_and_holds() -> None:
-    uav = SoftwareUav(MISSION)
+    uav = Px4Uav(MISSION)
     assert uav.command(TAKEOFF) == m2.MAV_RESULT_DENIED  # disarmed: a pilot gets a clear no
     assert uav.command(ARM, 1) == OK
     assert uav.command(TAKEOFF) == OK
@@ -60,7 +62,7 @@ def test_takeoff_climbs_at_the_climb_rate_to_mission_altitude_and_holds() -> Non
 
 
 def test_energy_is_propulsion_power_times_airborne_seconds() -> None:
-    uav = SoftwareUav(MISSION)
+    uav = Px4Uav(MISSION)
     uav.command(ARM, 1)
     uav.advance(3.0)  # armed on the ground: the paper's model spends nothing
     assert uav.energy_used_j == 0.0
@@ -72,7 +74,7 @@ def test_energy_is_propulsion_power_times_airborne_seconds() -> None:
 
 
 def test_empty_battery_forces_a_landing_and_blocks_arming() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     flight_s = MISSION.uav.energy_budget_j / P
     uav.advance(flight_s - uav.sim_time + 1.0)
     assert uav.battery_fraction == 0.0 and uav.mode == FlightMode.LAND
@@ -82,14 +84,14 @@ def test_empty_battery_forces_a_landing_and_blocks_arming() -> None:
 
 
 def test_the_launch_cell_is_photographed_on_reaching_altitude() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     assert [(c.row, c.col) for c in uav.captures] == [tuple(MISSION.uav.initial_cell)]
     uav.advance(30.0)  # hovering does not take more photos
     assert len(uav.captures) == 1
 
 
 def test_a_row_sweep_photographs_each_cell_once_at_its_centre() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     uav.set_mission([waypoint(uav, k, 0, k) for k in range(10)])
     assert uav.command(m2.MAV_CMD_MISSION_START, 0, 0) == OK
     uav.advance(9 * 100.0 / MISSION.uav.speed_mps + 1.0)
@@ -105,7 +107,7 @@ def test_a_row_sweep_photographs_each_cell_once_at_its_centre() -> None:
 
 def test_time_warp_changes_only_the_step_size() -> None:
     """One big step or many small ones: same place, same energy, same photos (the warp is exact)."""
-    a, b = airborne(SoftwareUav(MISSION)), airborne(SoftwareUav(MISSION))
+    a, b = airborne(Px4Uav(MISSION)), airborne(Px4Uav(MISSION))
     for uav in (a, b):
         uav.set_mission([waypoint(uav, 0, 3, 0), waypoint(uav, 1, 3, 6, hold_s=7.0), waypoint(uav, 2, 8, 6)])
         uav.command(m2.MAV_CMD_MISSION_START, 0, 0)
@@ -118,7 +120,7 @@ def test_time_warp_changes_only_the_step_size() -> None:
 
 
 def test_waypoint_hold_time_is_simulated_seconds() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     uav.set_mission([waypoint(uav, 0, 0, 1, hold_s=10.0), waypoint(uav, 1, 0, 2)])
     uav.command(m2.MAV_CMD_MISSION_START, 0, 0)
     uav.advance(5.0 + 9.9)  # 100 m at 20 m/s, then 9.9 of the 10 s hold
@@ -128,7 +130,7 @@ def test_waypoint_hold_time_is_simulated_seconds() -> None:
 
 
 def test_reposition_flies_there_at_cruise_speed() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     lat, lon, alt = uav.grid.cell_center_wgs84(5, 0, ALT)
     assert uav.command(m2.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon, alt) == OK
     uav.advance(500.0 / MISSION.uav.speed_mps - 0.5)
@@ -138,7 +140,7 @@ def test_reposition_flies_there_at_cruise_speed() -> None:
 
 
 def test_rtl_returns_at_rtl_altitude_lands_and_disarms() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     lat, lon, _ = uav.grid.cell_center_wgs84(4, 4)
     uav.command(m2.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon, MISSION.mission.origin.altitude_m + 30)
     uav.advance(60.0)
@@ -152,7 +154,7 @@ def test_rtl_returns_at_rtl_altitude_lands_and_disarms() -> None:
 
 
 def test_land_descends_and_auto_disarms_after_com_disarm_land() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     assert uav.command(LAND) == OK
     uav.advance(40.0 / 1.5 + 10.0 / 0.7 + 0.01)
     assert uav.on_ground and uav.armed
@@ -161,13 +163,13 @@ def test_land_descends_and_auto_disarms_after_com_disarm_land() -> None:
 
 
 def test_disarm_in_the_air_needs_the_force_code() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     assert uav.command(ARM, 0) == m2.MAV_RESULT_DENIED and uav.armed
     assert uav.command(ARM, 0, 21196) == OK and not uav.armed and uav.on_ground
 
 
 def test_mission_mode_on_the_ground_takes_off_first() -> None:
-    uav = SoftwareUav(MISSION)
+    uav = Px4Uav(MISSION)
     uav.set_mission([waypoint(uav, 0, 0, 3)])
     uav.command(ARM, 1)
     assert uav.command(m2.MAV_CMD_MISSION_START, 0, 0) == OK
@@ -177,7 +179,7 @@ def test_mission_mode_on_the_ground_takes_off_first() -> None:
 
 
 def test_do_jump_repeats_a_leg() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     jump = MissionItem(2, m2.MAV_FRAME_MISSION, m2.MAV_CMD_DO_JUMP, 0, 1, 0, 2, 0, 0, 0, 0, 0.0)
     uav.set_mission([waypoint(uav, 0, 0, 1), waypoint(uav, 1, 0, 2), jump, waypoint(uav, 3, 0, 0)])
     uav.command(m2.MAV_CMD_MISSION_START, 0, 0)
@@ -186,7 +188,7 @@ def test_do_jump_repeats_a_leg() -> None:
 
 
 def test_mission_mode_without_a_mission_is_denied() -> None:
-    uav = SoftwareUav(MISSION)
+    uav = Px4Uav(MISSION)
     assert uav.command(m2.MAV_CMD_DO_SET_MODE, 1, 4, 4) == m2.MAV_RESULT_DENIED
     assert uav.command(m2.MAV_CMD_DO_SET_MODE, 1, 4, 5) == OK and uav.mode == FlightMode.RTL
     assert uav.command(m2.MAV_CMD_DO_SET_MODE, 1, 8, 0) == m2.MAV_RESULT_DENIED  # RATTITUDE: not flown here
@@ -194,7 +196,7 @@ def test_mission_mode_without_a_mission_is_denied() -> None:
 
 
 def test_set_param_checks_like_param_set() -> None:
-    uav = SoftwareUav(MISSION)
+    uav = Px4Uav(MISSION)
     uav.set_param("MPC_XY_CRUISE", 10)
     assert uav.cruise_speed == 10.0
     with pytest.raises(ValueError, match="outside"):
@@ -212,7 +214,7 @@ def test_fleet_follows_px4_sitl_numbering() -> None:
 
 
 def test_a_landed_vehicle_that_stays_armed_can_take_off_again() -> None:
-    uav = airborne(SoftwareUav(MISSION))
+    uav = airborne(Px4Uav(MISSION))
     uav.set_param("COM_DISARM_LAND", -1)  # auto-disarm off
     uav.command(LAND)
     uav.advance(120.0)

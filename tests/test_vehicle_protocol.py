@@ -17,7 +17,8 @@ import pytest
 from sim_bridge.geo import Grid
 from sim_bridge.mavlink_link import mavlink2 as m2
 from sim_bridge.mission import load_mission
-from sim_bridge.vehicle import FlightMode, SoftwareUav
+from sim_bridge.px4 import Px4Uav
+from sim_bridge.vehicle import FlightMode
 
 MISSION = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper-default.toml")
 _PORTS = itertools.count(24700)  # this module's share of 24500-24999: 24700-24849
@@ -89,15 +90,15 @@ GRID = Grid.from_mission(MISSION)
 
 
 @pytest.fixture
-def uav() -> Iterator[SoftwareUav]:
+def uav() -> Iterator[Px4Uav]:
     """A vehicle on its own ports, sending to a client port the ``gcs`` fixture listens on."""
     vport, cport = next(_PORTS), next(_PORTS)
-    with SoftwareUav(MISSION, 1, port=vport, client=("127.0.0.1", cport), speedup=20.0) as v:
+    with Px4Uav(MISSION, 1, port=vport, client=("127.0.0.1", cport), speedup=20.0) as v:
         yield v
 
 
 @pytest.fixture
-def gcs(uav: SoftwareUav) -> Iterator[RawPeer]:
+def gcs(uav: Px4Uav) -> Iterator[RawPeer]:
     peer = RawPeer(("127.0.0.1", uav.port), port=uav.client[1])
     peer.hello()
     yield peer
@@ -105,7 +106,7 @@ def gcs(uav: SoftwareUav) -> Iterator[RawPeer]:
 
 
 @pytest.fixture
-def other(uav: SoftwareUav) -> Iterator[RawPeer]:
+def other(uav: Px4Uav) -> Iterator[RawPeer]:
     """A second client (another sysid and port), e.g. a person's script beside the planner."""
     peer = RawPeer(("127.0.0.1", uav.port), port=next(_PORTS), sysid=254, compid=191)
     peer.hello()
@@ -126,7 +127,7 @@ def upload(peer: RawPeer, n: int, expect_result: int = m2.MAV_MISSION_ACCEPTED) 
 # ---------------------------------------------------------------------------------- identity
 
 
-def test_vehicle_announces_itself_as_a_px4_quadrotor(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_vehicle_announces_itself_as_a_px4_quadrotor(uav: Px4Uav, gcs: RawPeer) -> None:
     """A ground station sees a PX4 quad, system 1 component 1, in Hold, disarmed."""
     hb = gcs.recv("HEARTBEAT", 2.0)
     assert hb is not None
@@ -138,14 +139,14 @@ def test_vehicle_announces_itself_as_a_px4_quadrotor(uav: SoftwareUav, gcs: RawP
     assert hb.get_msgbuf()[0] == 0xFD  # MAVLink 2 on the wire
 
 
-def test_streams_reach_every_client_that_talks_to_the_vehicle(uav: SoftwareUav, gcs: RawPeer, other: RawPeer) -> None:
+def test_streams_reach_every_client_that_talks_to_the_vehicle(uav: Px4Uav, gcs: RawPeer, other: RawPeer) -> None:
     """Planner, bridge and a person's script share one vehicle: each gets the telemetry."""
     for peer in (gcs, other):
         for kind in ("GLOBAL_POSITION_INT", "EXTENDED_SYS_STATE", "SYS_STATUS", "BATTERY_STATUS", "HOME_POSITION"):
             assert peer.recv(kind, 2.5) is not None, kind
 
 
-def test_autopilot_version_via_request_message(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_autopilot_version_via_request_message(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     ack = gcs.ack(m2.MAV_CMD_REQUEST_MESSAGE)
     assert ack is not None and ack.result == m2.MAV_RESULT_ACCEPTED
@@ -157,14 +158,14 @@ def test_autopilot_version_via_request_message(uav: SoftwareUav, gcs: RawPeer) -
     assert ver.capabilities & need == need
 
 
-def test_request_message_of_something_we_do_not_produce_is_denied(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_request_message_of_something_we_do_not_produce_is_denied(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_CAMERA_INFORMATION)
     ack = gcs.ack(m2.MAV_CMD_REQUEST_MESSAGE)
     assert ack is not None and ack.result == m2.MAV_RESULT_DENIED
 
 
 @pytest.mark.parametrize("as_int", [False, True], ids=["COMMAND_LONG", "COMMAND_INT"])
-def test_unknown_command_is_unsupported_within_half_a_second(uav: SoftwareUav, gcs: RawPeer, as_int: bool) -> None:
+def test_unknown_command_is_unsupported_within_half_a_second(uav: Px4Uav, gcs: RawPeer, as_int: bool) -> None:
     gcs.drain()
     t0 = time.monotonic()
     if as_int:
@@ -176,13 +177,13 @@ def test_unknown_command_is_unsupported_within_half_a_second(uav: SoftwareUav, g
     assert ack.result == m2.MAV_RESULT_UNSUPPORTED
 
 
-def test_commands_for_another_system_are_ignored(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_commands_for_another_system_are_ignored(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=7)
     assert gcs.ack(m2.MAV_CMD_COMPONENT_ARM_DISARM, timeout=0.5) is None
     assert not uav.armed
 
 
-def test_mode_change_shows_in_the_heartbeat(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_mode_change_shows_in_the_heartbeat(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 5)  # AUTO.RTL
     ack = gcs.ack(m2.MAV_CMD_DO_SET_MODE)
     assert ack is not None and ack.result == m2.MAV_RESULT_ACCEPTED
@@ -192,7 +193,7 @@ def test_mode_change_shows_in_the_heartbeat(uav: SoftwareUav, gcs: RawPeer) -> N
     assert ack is not None and ack.result == m2.MAV_RESULT_DENIED
 
 
-def test_message_interval_can_silence_and_restore_a_stream(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_message_interval_can_silence_and_restore_a_stream(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.command(m2.MAV_CMD_SET_MESSAGE_INTERVAL, m2.MAVLINK_MSG_ID_HOME_POSITION, -1)
     assert gcs.ack(m2.MAV_CMD_SET_MESSAGE_INTERVAL).result == m2.MAV_RESULT_ACCEPTED
     time.sleep(0.1)
@@ -214,7 +215,7 @@ def _decode_int(raw: float) -> int:
     return struct.unpack("<i", struct.pack("<f", raw))[0]
 
 
-def test_param_read_set_and_list(uav: SoftwareUav, gcs: RawPeer, other: RawPeer) -> None:
+def test_param_read_set_and_list(uav: Px4Uav, gcs: RawPeer, other: RawPeer) -> None:
     gcs.send(gcs.mav.param_request_read_encode(1, 1, b"MPC_XY_CRUISE", -1))
     pv = gcs.recv("PARAM_VALUE", 2.0, lambda m: m.param_id == "MPC_XY_CRUISE")
     assert pv is not None and pv.param_value == pytest.approx(MISSION.uav.speed_mps)
@@ -237,7 +238,7 @@ def test_param_read_set_and_list(uav: SoftwareUav, gcs: RawPeer, other: RawPeer)
     assert len(names) == first.param_count
 
 
-def test_param_out_of_range_or_unknown_is_refused_with_a_reason(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_param_out_of_range_or_unknown_is_refused_with_a_reason(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.send(gcs.mav.param_set_encode(1, 1, b"MPC_XY_CRUISE", -3.0, m2.MAV_PARAM_TYPE_REAL32))
     pv = gcs.recv("PARAM_VALUE", 2.0, lambda m: m.param_id == "MPC_XY_CRUISE")
     assert pv is not None and pv.param_value == pytest.approx(MISSION.uav.speed_mps)  # unchanged
@@ -249,7 +250,7 @@ def test_param_out_of_range_or_unknown_is_refused_with_a_reason(uav: SoftwareUav
 # ---------------------------------------------------------------------------------- mission protocol
 
 
-def test_raw_upload_download_set_current_and_clear(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_raw_upload_download_set_current_and_clear(uav: Px4Uav, gcs: RawPeer) -> None:
     upload(gcs, 3)
     assert len(uav.mission_items) == 3
     gcs.send(gcs.mav.mission_request_list_encode(1, 1, 0))
@@ -267,13 +268,13 @@ def test_raw_upload_download_set_current_and_clear(uav: SoftwareUav, gcs: RawPee
     assert ack is not None and ack.type == m2.MAV_MISSION_ACCEPTED and uav.mission_items == ()
 
 
-def test_too_many_items_get_no_space(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_too_many_items_get_no_space(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.send(gcs.mav.mission_count_encode(1, 1, uav.mission_server.max_items + 1, 0))
     ack = gcs.mission_ack()
     assert ack is not None and ack.type == m2.MAV_MISSION_NO_SPACE
 
 
-def test_out_of_sequence_item_gets_invalid_sequence(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_out_of_sequence_item_gets_invalid_sequence(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.send(gcs.mav.mission_count_encode(1, 1, 3, 0))
     assert gcs.recv("MISSION_REQUEST_INT", 2.0, lambda m: m.seq == 0) is not None
     gcs.send(gcs.mav.mission_item_int_encode(*item(2)))
@@ -281,7 +282,7 @@ def test_out_of_sequence_item_gets_invalid_sequence(uav: SoftwareUav, gcs: RawPe
     assert ack is not None and ack.type == m2.MAV_MISSION_INVALID_SEQUENCE
 
 
-def test_local_frame_item_gets_unsupported_frame(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_local_frame_item_gets_unsupported_frame(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.send(gcs.mav.mission_count_encode(1, 1, 1, 0))
     assert gcs.recv("MISSION_REQUEST_INT", 2.0) is not None
     gcs.send(gcs.mav.mission_item_int_encode(*item(0, frame=m2.MAV_FRAME_LOCAL_NED)))
@@ -289,7 +290,7 @@ def test_local_frame_item_gets_unsupported_frame(uav: SoftwareUav, gcs: RawPeer)
     assert ack is not None and ack.type == m2.MAV_MISSION_UNSUPPORTED_FRAME
 
 
-def test_unknown_mission_command_gets_unsupported(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_unknown_mission_command_gets_unsupported(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.send(gcs.mav.mission_count_encode(1, 1, 2, 0))
     assert gcs.recv("MISSION_REQUEST_INT", 2.0) is not None
     gcs.send(gcs.mav.mission_item_int_encode(*item(0)))
@@ -299,7 +300,7 @@ def test_unknown_mission_command_gets_unsupported(uav: SoftwareUav, gcs: RawPeer
     assert ack is not None and ack.type == m2.MAV_MISSION_UNSUPPORTED
 
 
-def test_a_failed_upload_keeps_the_previous_mission(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_a_failed_upload_keeps_the_previous_mission(uav: Px4Uav, gcs: RawPeer) -> None:
     upload(gcs, 4)
     before = uav.mission_items
     gcs.send(gcs.mav.mission_count_encode(1, 1, 2, 0))
@@ -309,7 +310,7 @@ def test_a_failed_upload_keeps_the_previous_mission(uav: SoftwareUav, gcs: RawPe
     assert uav.mission_items == before
 
 
-def test_second_uploader_is_denied_while_the_first_finishes(uav: SoftwareUav, gcs: RawPeer, other: RawPeer) -> None:
+def test_second_uploader_is_denied_while_the_first_finishes(uav: Px4Uav, gcs: RawPeer, other: RawPeer) -> None:
     """Two clients must never interleave one plan: the second gets DENIED, the first completes."""
     gcs.send(gcs.mav.mission_count_encode(1, 1, 2, 0))
     assert gcs.recv("MISSION_REQUEST_INT", 2.0, lambda m: m.seq == 0) is not None
@@ -324,7 +325,7 @@ def test_second_uploader_is_denied_while_the_first_finishes(uav: SoftwareUav, gc
     assert len(uav.mission_items) == 2
 
 
-def test_abandoned_upload_then_one_of_the_same_size_stores_only_the_new(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_abandoned_upload_then_one_of_the_same_size_stores_only_the_new(uav: Px4Uav, gcs: RawPeer) -> None:
     """A client gives up an upload after 3 of 5 items and starts again with another plan of the
     same size: the vehicle restarts the transfer, and the mission it keeps is exactly the new
     one, never 3 old items followed by 2 new ones."""
@@ -350,7 +351,7 @@ def test_abandoned_upload_then_one_of_the_same_size_stores_only_the_new(uav: Sof
     assert uav.mission_server.stats.restarts == 1
 
 
-def test_clear_during_an_upload_is_denied(uav: SoftwareUav, gcs: RawPeer, other: RawPeer) -> None:
+def test_clear_during_an_upload_is_denied(uav: Px4Uav, gcs: RawPeer, other: RawPeer) -> None:
     upload(gcs, 2)
     gcs.send(gcs.mav.mission_count_encode(1, 1, 3, 0))
     assert gcs.recv("MISSION_REQUEST_INT", 2.0) is not None
@@ -360,7 +361,7 @@ def test_clear_during_an_upload_is_denied(uav: SoftwareUav, gcs: RawPeer, other:
     assert len(uav.mission_items) == 2 and uav.mission_server.uploading
 
 
-def test_vehicle_resends_its_request_when_an_item_is_lost(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_vehicle_resends_its_request_when_an_item_is_lost(uav: Px4Uav, gcs: RawPeer) -> None:
     """Like PX4 every 250 ms: the vehicle drives the upload, so it is the one that retries."""
     gcs.send(gcs.mav.mission_count_encode(1, 1, 2, 0))
     assert gcs.recv("MISSION_REQUEST_INT", 2.0, lambda m: m.seq == 0) is not None
@@ -369,7 +370,7 @@ def test_vehicle_resends_its_request_when_an_item_is_lost(uav: SoftwareUav, gcs:
     assert 0.15 < time.monotonic() - t0 < 1.0  # PX4's 0.25 s, give or take a loaded machine
 
 
-def test_fence_and_rally_are_always_empty(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_fence_and_rally_are_always_empty(uav: Px4Uav, gcs: RawPeer) -> None:
     for mtype in (m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
         gcs.send(gcs.mav.mission_request_list_encode(1, 1, mtype))
         count = gcs.recv("MISSION_COUNT", 2.0, lambda m, t=mtype: m.mission_type == t)
@@ -382,7 +383,7 @@ def test_fence_and_rally_are_always_empty(uav: SoftwareUav, gcs: RawPeer) -> Non
         assert gcs.mission_ack().type == m2.MAV_MISSION_ACCEPTED
 
 
-def test_item_without_an_upload_is_an_error(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_item_without_an_upload_is_an_error(uav: Px4Uav, gcs: RawPeer) -> None:
     gcs.send(gcs.mav.mission_item_int_encode(*item(0)))
     assert gcs.mission_ack().type == m2.MAV_MISSION_ERROR
 
@@ -400,7 +401,7 @@ def fly_up(gcs: RawPeer) -> None:
     assert gcs.recv("GLOBAL_POSITION_INT", 5.0, lambda m: m.relative_alt > 49_500) is not None
 
 
-def test_camera_reports_each_photo(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_camera_reports_each_photo(uav: Px4Uav, gcs: RawPeer) -> None:
     """Reaching 50 m over the launch cell takes its photo; a commanded photo is the next index."""
     fly_up(gcs)
     cap = gcs.recv("CAMERA_IMAGE_CAPTURED", 3.0)
@@ -415,7 +416,7 @@ def test_camera_reports_each_photo(uav: SoftwareUav, gcs: RawPeer) -> None:
     assert [c.index for c in uav.captures] == [0, 1]
 
 
-def test_offboard_follows_position_setpoints_and_holds_when_they_stop(uav: SoftwareUav, gcs: RawPeer) -> None:
+def test_offboard_follows_position_setpoints_and_holds_when_they_stop(uav: Px4Uav, gcs: RawPeer) -> None:
     """As on PX4: OFFBOARD needs a setpoint stream first, follows it, and falls back to Hold without it."""
     fly_up(gcs)
     offboard = (m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
@@ -439,7 +440,7 @@ def test_offboard_follows_position_setpoints_and_holds_when_they_stop(uav: Softw
 
 
 def test_fleet_runs_several_vehicles_and_frees_its_ports() -> None:
-    from sim_bridge.vehicle import Fleet
+    from sim_bridge.fleet import Fleet
 
     base, client_base = next(_PORTS), next(_PORTS) + 10
     for _ in range(12):
