@@ -116,7 +116,8 @@ class Strict:
 
     Off, the vehicle is the forgiving test double it used to be (it flies the mission's speed by
     itself, photographs every cell centre it passes, answers every client); on, it behaves as PX4
-    does, so that a service tested against it also works against PX4 SITL or a real vehicle.
+    does (and ArduCopter, with its own numbers), so that a service tested against it also works
+    against PX4 SITL or a real vehicle.
     """
 
     #: Start at PX4's default cruise (MPC_XY_CRUISE 5 m/s), cap at MPC_XY_VEL_MAX (12 m/s), and
@@ -201,7 +202,7 @@ class MavlinkVehicle(Airframe, abc.ABC):
             link (drop_rate > 0), else 0.
         strict: which real-autopilot behaviours are on (:class:`Strict`; True = all, False = none).
         gcs_port: also listen here, PX4 SITL's GCS link (18570 + instance), streaming to
-            127.0.0.1::attr:`GCS_CLIENT_PORT` (14550, where QGroundControl listens); None = no GCS link.
+            127.0.0.1 at :attr:`GCS_CLIENT_PORT` (14550, where QGroundControl listens); None = no GCS link.
         onboard_port: also listen here, PX4 SITL's onboard link (14280 + instance, sending to
             :attr:`ONBOARD_CLIENT_PORT` + instance, 14030 + instance) for a companion computer (our
             telemetry bridge); None = none.
