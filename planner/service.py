@@ -55,6 +55,10 @@ ARRIVAL_ALT_M = 0.5
 #: Planning the slot's time-up: the descent rate assumed for a leg that changes height (m/s;
 #: PX4's MPC_Z_VEL_MAX_DN and ArduCopter's WPNAV_SPEED_DN default to 1.5).
 LEG_DESCENT_MPS = 1.0
+#: Free-running, a leg's time-up allows this much (simulated s) beyond its flight time: a real
+#: multicopter accelerates, brakes and settles (PX4 v1.14 SIH: a 100 m leg planned at 20 m/s,
+#: 5 s, takes about 11 s; ArduCopter 4.6 about 12 s at its WPNAV_ACCEL limit).
+LEG_SETTLE_S = 10.0
 #: A photo's CAMERA_IMAGE_CAPTURED is waited for this long (wall s) after the camera's ACK.
 PHOTO_WAIT_S = 1.0
 #: Over its home when this close: NAV_LAND lands where the vehicle is, and a vehicle told to land
@@ -62,6 +66,9 @@ PHOTO_WAIT_S = 1.0
 #: 50x time warp on a loaded machine). It holds at the point it was sent to, so it gets this close;
 #: if it never does (a poor GPS), it lands after the fly-home deadline anyway.
 HOME_ARRIVAL_M = 0.5
+#: ... and moving no faster than this: a real autopilot lands where it stops, and ArduCopter
+#: 4.6 told to land while passing over its home at 2 m/s came down 2 m beyond it.
+HOME_SETTLED_MPS = 0.3
 SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
 #: Arming refusals that mean "not yet" (pre-arm checks failing while the estimator converges):
 #: ArduCopter answers FAILED, PX4 DENIED or TEMPORARILY_REJECTED.
@@ -743,7 +750,8 @@ class PlannerService:
 
         def over_home(s: int) -> bool:
             u = st.uavs[s]
-            return gone(s) or (at_layer(s) and math.dist((u.x, u.y), self.home_xy[s]) <= HOME_ARRIVAL_M)
+            here = math.dist((u.x, u.y), self.home_xy[s]) <= HOME_ARRIVAL_M and u.speed <= HOME_SETTLED_MPS
+            return gone(s) or (at_layer(s) and here)
 
         def returned(s: int) -> bool:  # on its own RTL: over its home (descending) or down
             u = st.uavs[s]
@@ -944,7 +952,7 @@ class PlannerService:
         height, wait for every leg to end or its time to be up, then say "photographed".
 
         Time-up: lockstep, ``lockstep_wait_s`` (wall time says nothing of simulated progress);
-        free-running, the slowest leg's flight time (warped) plus ``arrival_grace_s``. A vehicle
+        free-running, the slowest leg's flight time and LEG_SETTLE_S (warped) plus ``arrival_grace_s``. A vehicle
         not there by then flew a late leg; a photo due and not taken is a missed photo."""
         legs = [g for g in self._legs.values() if not g.done]
         warp = max(self.opt.speedup, 1e-9)
@@ -956,7 +964,8 @@ class PlannerService:
         if self.opt.lockstep:
             budget = self.opt.lockstep_wait_s
         else:
-            budget = max((g.flight_s for g in legs), default=0.0) / warp * 1.5 + self.opt.arrival_grace_s
+            flight = max((g.flight_s for g in legs), default=0.0)
+            budget = (flight * 1.5 + LEG_SETTLE_S) / warp + self.opt.arrival_grace_s
         late: set[int] = set()
 
         def progress() -> bool:

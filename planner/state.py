@@ -44,6 +44,7 @@ class UavTrack:
     landed: str = "unknown"
     battery_pct: float = -1.0
     max_speed: float = 0.0  # highest horizontal ground speed reported, m/s (did the speed command take?)
+    speed: float = 0.0  # horizontal ground speed, m/s, from the last telemetry
     seen: float = 0.0  # monotonic time of the last telemetry
     alive: bool = False
     lost: bool = False  # its liveliness ended (the bridge stopped hearing it)
@@ -109,7 +110,8 @@ class MissionState:
             u.x, u.y, u.rel_alt, u.lat, u.lon = float(x), float(y), t.rel_alt_m, t.lat, t.lon
             u.cell = self.grid.cell_of_local(float(x), float(y))
             u.armed, u.mode, u.landed, u.battery_pct = t.armed, t.mode, t.landed, t.battery_pct
-            u.max_speed = max(u.max_speed, math.hypot(t.vx, t.vy))
+            u.speed = math.hypot(t.vx, t.vy)
+            u.max_speed = max(u.max_speed, u.speed)
             u.seen = time.monotonic()
             u.alive = True
             if u.cell is not None and u.cell != self.launch and u.airborne:

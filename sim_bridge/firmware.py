@@ -160,6 +160,7 @@ class FirmwareVehicle:
         self._frame = frame
         self._lock = threading.Lock()
         self._state = VehicleState(self.sysid, self.home[0], self.home[1], 0.0, 0.0, False, 1.0)
+        self._flown = False
         self.service_url, self.bridge_url, self.ports = layout(kind, index, base_port)
         if kind == PX4:
             self.api_port, self.gcs_local, self.gcs_remote = self.ports
@@ -281,6 +282,11 @@ class FirmwareVehicle:
         x, y, z = self._frame.to_local(t.lat, t.lon, t.alt_m)
         in_air = t.landed in ("in_air", "takeoff", "landing") if t.landed != "unknown" else t.rel_alt_m > 1.0
         with self._lock:
+            # Its home is where it stood, as it reports it, until it first takes off (its estimate
+            # of the spot it was started on, a metre or two off on a GPS, as real vehicles are).
+            self._flown = self._flown or bool(in_air)
+            if not self._flown:
+                self.home = (float(x), float(y), float(z))
             self._state = VehicleState(self.sysid, float(x), float(y), float(z), float(t.rel_alt_m), bool(in_air),
                                        max(0.0, t.battery_pct) / 100)  # fmt: skip
 
@@ -303,6 +309,9 @@ class FirmwareFleet:
                  launch_spacing_m: float = LAUNCH_SPACING_M) -> None:  # fmt: skip
         from sim_bridge.vehicle import launch_spots
 
+        unknown = sorted(set(kinds) - set(ENV))
+        if unknown:
+            raise FirmwareError(f"unknown firmware {unknown[0]!r}: choose one of {', '.join(sorted(ENV))}")
         if len(kinds) != mission.uav.count:
             raise FirmwareError(f"{len(kinds)} firmwares for {mission.uav.count} UAVs")
         if PX4 in kinds and speedup != 1.0:
