@@ -50,8 +50,8 @@ log = logging.getLogger("planner")
 DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
 #: A vehicle is at its target (and may photograph) within this much horizontally ...
 ARRIVAL_M = 1.5
-#: ... and vertically (the camera rule allows a few metres either way; telemetry is exact here).
-ARRIVAL_ALT_M = 0.5
+#: ... and, for a leg without a photo, vertically (a photo's height is the camera rule's).
+ARRIVAL_ALT_M = 1.5
 #: Planning the slot's time-up: the descent rate assumed for a leg that changes height (m/s;
 #: PX4's MPC_Z_VEL_MAX_DN and ArduCopter's WPNAV_SPEED_DN default to 1.5).
 LEG_DESCENT_MPS = 1.0
@@ -947,6 +947,14 @@ class PlannerService:
                 self.store.event("released", f"{g.sysid} {why}")
         self._publish_status(slot, "commanded")
 
+    def _at_height(self, g: _Leg, u) -> bool:
+        """Whether the vehicle of leg ``g`` is high enough where it is: for a photo, where the
+        camera rule counts it for the leg's cell (a real autopilot holds its height a metre or
+        so off the target: PX4 SIH's held 1 m high); else within ARRIVAL_ALT_M of the target."""
+        if g.photo and g.cell is not None:
+            return g.cell in self.state.camera.cells(u.x, u.y, u.rel_alt)
+        return abs(self._amsl(g.sysid) - g.alt_amsl) <= ARRIVAL_ALT_M
+
     def _fly_slot(self, slot: int) -> None:
         """The slot's flight: photograph each cell when its vehicle is over it at the mission
         height, wait for every leg to end or its time to be up, then say "photographed".
@@ -979,7 +987,7 @@ class PlannerService:
                         g.done = True
                         continue
                     here = math.isfinite(u.x) and math.dist((u.x, u.y), (g.x, g.y)) <= ARRIVAL_M
-                    if not (here and abs(self._amsl(g.sysid) - g.alt_amsl) <= ARRIVAL_ALT_M):
+                    if not (here and self._at_height(g, u)):
                         continue
                     g.arrived = True
                     if not self.opt.lockstep and now > due[g.sysid]:

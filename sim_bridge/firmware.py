@@ -265,6 +265,9 @@ class FirmwareVehicle:
             "MPC_XY_VEL_MAX": m.uav.speed_mps,
             "MPC_XY_CRUISE": m.uav.speed_mps,
             "MPC_ACC_HOR": 5.0,  # m/s^2 (its maximum by default): slot-long legs
+            # SIH's airframe: 1 N/(m/s) of drag on 1 kg tops out at 10 m/s at the 45 deg tilt
+            # limit; a quarter of it is an airframe built for the mission's 20 m/s (27 deg there)
+            "SIH_KDV": 0.25,
             "RTL_RETURN_ALT": m.uav.altitude_m,
             "RTL_DESCEND_ALT": m.uav.altitude_m,
             "NAV_DLL_ACT": 0,
