@@ -7,7 +7,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-serial test-loaded chaos chaos-loaded lint bench clean
+.PHONY: install demo test test-serial test-loaded test-firmware chaos chaos-loaded lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -35,6 +35,14 @@ test: lint
 
 test-serial: lint
 	$(BIN)/pytest -q
+
+# The service against real autopilot firmware (docs/AUTOPILOTS.md, "Real firmware"): SITL=folder
+# holding ardupilot/arducopter and px4/run.sh, else HDWDRL_ARDUPILOT_SITL / HDWDRL_PX4_SITL as set;
+# the tests of a firmware that is not there skip, saying what to set.
+SITL ?=
+FIRMWARE_TESTS = tests/test_firmware_errors.py tests/test_firmware_ardupilot.py tests/test_firmware_px4.py
+test-firmware: $(STAMP)
+	$(if $(SITL),HDWDRL_ARDUPILOT_SITL=$(SITL)/ardupilot HDWDRL_PX4_SITL=$(SITL)/px4) $(BIN)/pytest -q -rs $(FIRMWARE_TESTS)
 
 # The fault suite alone (issue 12): forged status, frozen and dead simulator, floods, auth, soak.
 CHAOS_TESTS = tests/test_chaos.py tests/test_chaos_cli.py tests/test_vehicle_protocol.py

@@ -461,10 +461,17 @@ def _bench_fidelity(args: argparse.Namespace, mission) -> int:
 
     logging.getLogger("planner").setLevel(logging.ERROR)  # the demo's slot lines would drown the table
     seeds = list(range(args.seed, args.seed + args.seeds))
+    args.speedup = 50.0 if args.speedup_given is None else args.speedup_given
+    if args.firmware:  # real autopilots run on their own clock, PX4's SIH in real time only
+        if args.lockstep:
+            raise CliError("--lockstep needs the software vehicles: real firmware runs on its own clock")
+        if args.speedup_given is None:
+            args.speedup = 5.0 if args.firmware == "ardupilot-sitl" else 1.0
     stop = _stop_on_signals()
     try:
         rows = fidelity(mission, str(args.mission), seeds, args.method, args.policy, args.speedup, args.lockstep,
-                        args.base_port, f"tcp/127.0.0.1:{args.base_port - 130}", progress=line, stop=stop)  # fmt: skip
+                        args.base_port, f"tcp/127.0.0.1:{args.base_port - 130}", progress=line, stop=stop,
+                        firmware=args.firmware, sitl=args.sitl)  # fmt: skip
     except RuntimeError as exc:
         raise CliError(str(exc)) from None
     if stop.is_set():
@@ -1292,7 +1299,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     be.add_argument("--seeds", type=_positive_int, default=3, help="bench fidelity: this many seeds, from --seed")
     _add(be, "--seed", default=1, help="bench fidelity: the first seed")
-    _add(be, "--speedup", default=50.0, help="bench fidelity: the time warp")
+    _add(
+        be,
+        "--speedup",
+        default=None,
+        dest="speedup_given",
+        help="bench fidelity: the time warp (default 50; --firmware: 5 for ardupilot-sitl, else 1)",
+    )
+    be.add_argument(
+        "--firmware",
+        choices=["px4-sitl", "ardupilot-sitl", "mixed"],
+        help="bench fidelity: fly real autopilot SITL (docs/AUTOPILOTS.md, 'Real firmware')",
+    )
+    be.add_argument("--sitl", metavar="PATH", help="bench fidelity --firmware: the folder holding the firmware")
     be.add_argument("--lockstep", action="store_true", help="bench fidelity: the simulator in lockstep")
     be.add_argument("--policy", metavar="FILE", help="bench fidelity: a checkpoint instead of --method")
     be.add_argument("--plot", metavar="PNG", help="bench fidelity: draw C(t), R(t) and T, served against modelled")

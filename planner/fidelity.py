@@ -88,14 +88,17 @@ def served_episode(
     zenoh: str,
     out: Path,
     stop=None,
+    firmware: str | None = None,
+    sitl: str | None = None,
 ):
-    """``planner demo --seed seed`` (no fallback planner, as ``evaluate``), its Summary."""
+    """``planner demo --seed seed`` (no fallback planner, as ``evaluate``), its Summary; with
+    ``firmware``, the vehicles are real autopilot SITL processes (sim_bridge.firmware)."""
     from planner.demo import run_demo
 
     planner, _ = make_planner(mission, method, policy, seed=seed)
     summary, _ = run_demo(mission, mission_path, planner, speedup, seed, base_port, zenoh,
                           str(out / f"{mission.mission.name}-{seed}.sqlite"), out / f"flight-{seed}.png",
-                          stop=stop, fallback=None, lockstep=lockstep)  # fmt: skip
+                          stop=stop, fallback=None, lockstep=lockstep, firmware=firmware, sitl=sitl)  # fmt: skip
     return summary
 
 
@@ -112,6 +115,8 @@ def fidelity(
     out: Path | None = None,
     progress=None,
     stop=None,
+    firmware: str | None = None,
+    sitl: str | None = None,
 ) -> list[FidelityRow]:
     """One :class:`FidelityRow` per seed (``progress(row)`` after each, for a live line); a set
     ``stop`` (threading.Event: Ctrl-C) ends the flight under way and the run, with the rows so far."""
@@ -122,7 +127,7 @@ def fidelity(
         for seed in seeds:
             model = model_episode(mission, method, policy, seed)
             s = served_episode(mission, mission_path, method, policy, seed, speedup, lockstep, base_port, zenoh,
-                               folder, stop)  # fmt: skip
+                               folder, stop, firmware, sitl)  # fmt: skip
             if stop is not None and stop.is_set():
                 break
             served = Episode([h[1] for h in s.history], [h[2] for h in s.history], s.completion_slot)

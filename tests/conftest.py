@@ -138,6 +138,7 @@ NO_SOCKETS = frozenset(
         *("lookahead", "mission", "mobility", "observation", "optimum", "physics", "policy", "properties"),
         *("reference", "scenarios", "teacher", "torchrl_example", "training", "world", "cli", "airspace", "improve"),
         "camera",
+        "personalities",
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not
@@ -146,6 +147,7 @@ OWN_PORTS = frozenset(
     [
         *("service_modes", "chaos_cli", "mission_autopilots", "mavsdk_server_vehicle", "vehicle_failsafe"),
         *("stall_guard", "signing", "sim", "mission_lossy", "vehicle_protocol", "vehicle_fuzz", "web", "lockstep"),
+        *("firmware_errors", "firmware_ardupilot", "firmware_px4"),
     ]
 )
 
