@@ -50,7 +50,7 @@ log = logging.getLogger("planner")
 DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
 #: A vehicle is at its target (and may photograph) within this much horizontally ...
 ARRIVAL_M = 1.5
-#: ... and, for a leg without a photo, vertically (a photo's height is the camera rule's).
+#: ... and vertically (for a photo, also where the camera rule counts it).
 ARRIVAL_ALT_M = 1.5
 #: Planning the slot's time-up: the descent rate assumed for a leg that changes height (m/s;
 #: PX4's MPC_Z_VEL_MAX_DN and ArduCopter's WPNAV_SPEED_DN default to 1.5).
@@ -948,12 +948,13 @@ class PlannerService:
         self._publish_status(slot, "commanded")
 
     def _at_height(self, g: _Leg, u) -> bool:
-        """Whether the vehicle of leg ``g`` is high enough where it is: for a photo, where the
-        camera rule counts it for the leg's cell (a real autopilot holds its height a metre or
-        so off the target: PX4 SIH's held 1 m high); else within ARRIVAL_ALT_M of the target."""
+        """Whether the vehicle of leg ``g`` is at its height: within ARRIVAL_ALT_M of the target (a
+        real autopilot holds its height a metre or so off it: PX4 SIH's held 1 m high) and, for a
+        photo, where the camera rule counts one for the leg's cell."""
+        near = abs(self._amsl(g.sysid) - g.alt_amsl) <= ARRIVAL_ALT_M
         if g.photo and g.cell is not None:
-            return g.cell in self.state.camera.cells(u.x, u.y, u.rel_alt)
-        return abs(self._amsl(g.sysid) - g.alt_amsl) <= ARRIVAL_ALT_M
+            return near and g.cell in self.state.camera.cells(u.x, u.y, u.rel_alt)
+        return near
 
     def _fly_slot(self, slot: int) -> None:
         """The slot's flight: photograph each cell when its vehicle is over it at the mission

@@ -33,7 +33,7 @@ from sim_bridge.mavlink_mission import (
     ardupilot_stored,
     ardupilot_validate,
 )
-from sim_bridge.vehicle import FlightMode, MavlinkVehicle, Param
+from sim_bridge.vehicle import COMPID, FlightMode, MavlinkVehicle, Param
 
 m2 = mavlink2
 
@@ -106,6 +106,21 @@ class ArduCopterUav(MavlinkVehicle):
             max_items=max_items,
             final_ack_repeats=final_ack_repeats,
         )
+
+    # -- the camera
+    def _photo_taken(self, cap) -> None:
+        """ArduPilot's camera library reports each photo it triggers as CAMERA_FEEDBACK (its own
+        dialect's message: image index, where and how high, in metres), not as the camera
+        protocol's CAMERA_IMAGE_CAPTURED, which only a MAVLink camera component sends."""
+        if self._shutter_compid != COMPID:
+            return super()._photo_taken(cap)
+        from pymavlink.dialects.v20 import ardupilotmega
+
+        msg = ardupilotmega.MAVLink_camera_feedback_message(
+            int(cap.wall_time * 1e6), 0, 0, cap.index, round(cap.lat_deg * 1e7), round(cap.lon_deg * 1e7),
+            float(cap.alt_m), float(self.z - self.home[2]), 0.0, 0.0, 0.0, 0.0, 0, cap.index + 1,
+        )  # fmt: skip
+        self._send_to(msg, None, compid=COMPID)
 
     # -- identity and modes
     def _identity(self) -> tuple[int, int]:

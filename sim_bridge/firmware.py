@@ -231,6 +231,11 @@ class FirmwareVehicle:
             "LOIT_SPEED": 100 * m.uav.speed_mps,
             "RTL_ALT": 100 * m.uav.altitude_m,  # cm: come home at the mission height, no climb
             "FS_GCS_ENABLE": 0,  # the planner is not a GCS with a heartbeat the firmware must hear
+            "ANGLE_MAX": 4500,  # cdeg: SITL's quad tops out at 10 m/s at the default 30 deg
+            # the airframe carries the mission's energy budget, at SITL's 12.6 V pack (mAh): the
+            # stock 3300 mAh is 150 kJ, and six vehicles coming home in turn ran it flat
+            "BATT_CAPACITY": round(m.uav.energy_budget_j / (12.6 * 3.6)),
+            "SIM_BATT_CAP_AH": round(m.uav.energy_budget_j / (12.6 * 3600), 2),
         }
         (self.workdir / "hdwdrl.parm").write_text("".join(f"{k} {v:g}\n" for k, v in params.items()))
         lat, lon, alt = self.home_wgs84

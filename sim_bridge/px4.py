@@ -105,6 +105,14 @@ class Px4Uav(MavlinkVehicle):
             if first != self.current_seq and not self._set_current(first):
                 return c.MAV_RESULT_DENIED
             return self._set_mode(FlightMode.MISSION)
+        if cmd == c.MAV_CMD_IMAGE_START_CAPTURE and self.strict.photos_on_command:
+            # PX4 v1.14's autopilot takes no camera-protocol command (UNSUPPORTED, as its SITL
+            # answers); a MAVLink camera component does (CAMERA_COMPID, strict vehicles have one).
+            return c.MAV_RESULT_UNSUPPORTED
+        if cmd == c.MAV_CMD_DO_DIGICAM_CONTROL:  # camera_trigger: param 5 (here ``lat``) = 1, one photo now
+            if _as_int(lat, 0) == 1:
+                self._capture_here()
+            return c.MAV_RESULT_ACCEPTED
         return super()._command(cmd, p, lat, lon, alt, frame, sender)
 
     def _on_set_position_target_global_int(self, msg, sender: Sender) -> None:

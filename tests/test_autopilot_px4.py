@@ -161,8 +161,9 @@ def test_strict_vehicle_photographs_only_when_commanded(small) -> None:
 def test_planner_commands_the_photos_of_a_strict_fleet(small, tmp_path) -> None:
     """Against vehicles that photograph only on command, the planner sends IMAGE_START_CAPTURE when
     a vehicle's telemetry shows it over its target at the mission height: the mission reaches both
-    thresholds, and every photo that covers a cell was taken within 1.5 m of its centre."""
-    from planner.service import ARRIVAL_M
+    thresholds, and every photo that covers a cell was taken within 1.5 m of its centre and of the
+    mission height (a descending vehicle is photographed once it is that close)."""
+    from planner.service import ARRIVAL_ALT_M, ARRIVAL_M
 
     base, zport = 26140, 27720
     sim = SimulatedWorld(small, speedup=25, seed=2, base_port=base, base_client_port=base + 50,
@@ -177,7 +178,7 @@ def test_planner_commands_the_photos_of_a_strict_fleet(small, tmp_path) -> None:
     for c in covering:
         x, y, z = sim.fleet[0].frame.to_local(c.lat_deg, c.lon_deg, c.alt_m)
         cx, cy = sim.fleet[0].grid.cell_center_local(c.row, c.col)
-        assert math.hypot(x - cx, y - cy) <= ARRIVAL_M and abs(z - small.uav.altitude_m) <= 0.5
+        assert math.hypot(x - cx, y - cy) <= ARRIVAL_M and abs(z - small.uav.altitude_m) <= ARRIVAL_ALT_M + 0.1
 
 
 def test_each_port_answers_its_first_client_only(small) -> None:
