@@ -49,6 +49,10 @@ COPTER_MODES: dict[int, FlightMode] = {
     17: FlightMode.HOLD,  # BRAKE
 }
 GUIDED, LOITER, AUTO, RTL, LAND = 4, 5, 3, 6, 9
+_INT8, _INT16, _INT32 = m2.MAV_PARAM_TYPE_INT8, m2.MAV_PARAM_TYPE_INT16, m2.MAV_PARAM_TYPE_INT32
+#: The storage types ArduCopter 4.6 reports in PARAM_VALUE (read from its SITL; the value itself
+#: always travels as a plain float): the integers among the parameters modelled here.
+_PARAM_TYPES = {"LAND_SPEED": _INT16, "RTL_ALT": _INT32, "DISARM_DELAY": _INT8}
 #: MAV_CMD ids up to this one are navigation commands for AP_Mission (MAV_CMD_NAV_LAST).
 _NAV_LAST = 95
 #: ArduCopter's default waypoint / guided speed (WPNAV_SPEED 1000 cm/s): below the mission's 20.
@@ -278,6 +282,12 @@ class ArduCopterUav(MavlinkVehicle):
             result = self._cmd_takeoff(self._alt_to_local(alt, frame))
             self.copter_mode = GUIDED
             return result
+        if cmd == m2.MAV_CMD_DO_CHANGE_SPEED and self.copter_mode not in (GUIDED, AUTO):
+            return m2.MAV_RESULT_FAILED  # only GUIDED and AUTO take a speed (Mode::set_speed_xy), as its SITL
+        if cmd == m2.MAV_CMD_DO_DIGICAM_CONTROL:  # AP_Camera: param 5 (here ``lat``) = 1, one photo now
+            if round(lat) == 1:
+                self._capture_here()
+            return m2.MAV_RESULT_ACCEPTED
         return super()._command(cmd, p, lat, lon, alt, frame, sender)
 
     def _on_set_position_target_global_int(self, msg, sender: Sender) -> None:
@@ -289,8 +299,8 @@ class ArduCopterUav(MavlinkVehicle):
     def _param_table(self) -> list[Param]:
         f32 = m2.MAV_PARAM_TYPE_REAL32
         base = {p.name: p for p in self._tuning()}
-        out = [Param("SYSID_THISMAV", f32, self.sysid, 1, 250, "MAVLink system id (read-only here)"),
-               Param("FRAME_CLASS", f32, 1, 0, 20, "1 = quad")]  # fmt: skip
+        out = [Param("SYSID_THISMAV", _INT16, self.sysid, 1, 250, "MAVLink system id (read-only here)"),
+               Param("FRAME_CLASS", _INT8, 1, 0, 20, "1 = quad")]  # fmt: skip
         for key, (name, scale) in _PARAM_MAP.items():
             p = base[key]
             default = p.default
@@ -298,13 +308,14 @@ class ArduCopterUav(MavlinkVehicle):
                 default = COPTER_WPNAV_SPEED_MPS
             elif key == "xy_vel_max":
                 default = p.high  # no separate speed limit to raise, unlike PX4's MPC_XY_VEL_MAX
-            out.append(Param(name, f32, default / scale, p.low / scale, p.high / scale, p.doc))
+            ptype = _PARAM_TYPES.get(name, f32)
+            out.append(Param(name, ptype, default / scale, p.low / scale, p.high / scale, p.doc))
         out.append(Param("SIM_SPEEDUP", f32, self.speedup, 0.01, 10000, "time warp of flight and energy"))
         # GCS failsafe (ArduCopter/events.cpp failsafe_gcs_check): off by default; 1-4 and 6 return
         # (no SmartRTL or DO_LAND_START here), 5 lands, 7 brakes. Only SYSID_MYGCS's heartbeats count.
-        out += [Param("FS_GCS_ENABLE", f32, 0, 0, 7, "GCS failsafe: 0 off, 1 RTL, 5 Land, 7 Brake"),
+        out += [Param("FS_GCS_ENABLE", _INT8, 0, 0, 7, "GCS failsafe: 0 off, 1 RTL, 5 Land, 7 Brake"),
                 Param("FS_GCS_TIMEOUT", f32, 5, 2, 120, "GCS failsafe timeout, s"),
-                Param("SYSID_MYGCS", f32, 255, 1, 255, "system id of the GCS whose heartbeat counts")]  # fmt: skip
+                Param("SYSID_MYGCS", _INT16, 255, 1, 255, "system id of the GCS whose heartbeat counts")]  # fmt: skip
         return out
 
     _DLL_LOST_TEXT, _DLL_BACK_TEXT, _DLL_RESTORES = "GCS Failsafe", "GCS Failsafe Cleared", False

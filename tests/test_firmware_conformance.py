@@ -1,0 +1,199 @@
+"""Our software autopilots against the real ones: the same scripted MAVLink exchange, the same answer.
+
+Each row of docs/AUTOPILOTS.md's conformance table is one probe here: it speaks to a vehicle over
+pymavlink exactly as a ground station would and returns what came back, reduced to what the
+service relies on. It runs against our personality (``Px4Uav`` / ``ArduCopterUav``, strict) and
+against the firmware (PX4 v1.14 SITL, ArduCopter 4.6 SITL, configured as sim_bridge.firmware
+starts them), and the two answers must be equal, or differ only as the table says and why.
+Without the firmware (``HDWDRL_PX4_SITL`` / ``HDWDRL_ARDUPILOT_SITL``) the tests skip.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from conftest import variant
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+
+from sim_bridge.ardupilot import ArduCopterUav
+from sim_bridge.firmware import ARDUPILOT, PX4, FirmwareVehicle, available, locate
+from sim_bridge.px4 import Px4Uav
+
+m2 = mavutil.mavlink
+OURS_PORT, REAL_BASE = 39180, 39580  # this module's ports (tests/conftest.py OWN_PORTS)
+
+
+class Peer:
+    """A ground station's view of one vehicle: commands with their ACK, parameters, messages."""
+
+    def __init__(self, url: str, bytewise_ints: bool) -> None:
+        self.conn = mavutil.mavlink_connection(url, source_system=245, source_component=190)
+        self.bytewise_ints = bytewise_ints  # PX4 carries INT32 parameters' bytes in the float
+        self.target = 1
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def recv(self, kinds: list[str] | str, timeout: float, cond: Callable | None = None):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            msg = self.conn.recv_match(type=kinds, blocking=True, timeout=0.1)
+            if msg is not None and msg.get_srcSystem() == self.target and (cond is None or cond(msg)):
+                return msg
+        return None
+
+    def heartbeat(self, timeout: float = 30.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self.conn.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            hb = self.recv("HEARTBEAT", 0.5, lambda m: m.get_srcComponent() == 1)
+            if hb is not None:
+                return hb
+        return None
+
+    def command(self, cmd: int, *params: float, timeout: float = 3.0) -> int | None:
+        p = [*map(float, params), *[0.0] * (7 - len(params))]
+        for _ in range(3):
+            self.conn.mav.command_long_send(self.target, 1, cmd, 0, *p)
+            ack = self.recv("COMMAND_ACK", timeout / 3, lambda m: m.command == cmd)
+            if ack is not None:
+                return int(ack.result)
+        return None
+
+    def param(self, name: str) -> tuple[float, int] | None:
+        for _ in range(3):
+            self.conn.mav.param_request_read_send(self.target, 1, name.encode(), -1)
+            msg = self.recv("PARAM_VALUE", 1.0, lambda m: m.param_id == name)
+            if msg is not None:
+                value = msg.param_value
+                if self.bytewise_ints and msg.param_type == m2.MAV_PARAM_TYPE_INT32:
+                    value = struct.unpack("<i", struct.pack("<f", value))[0]
+                return float(value), int(msg.param_type)
+        return None
+
+
+def _real(kind: str, speedup: float) -> Iterator[Peer]:
+    mission = variant("small")
+    with tempfile.TemporaryDirectory(prefix="conformance-") as tmp:
+        v = FirmwareVehicle(kind, locate(kind), mission, 0, REAL_BASE, speedup, (0.0, 0.0), Path(tmp), sysid=1)
+        v.start()
+        peer = Peer(v.bridge_url if kind == ARDUPILOT else v.service_url, bytewise_ints=kind == PX4)
+        try:
+            assert peer.heartbeat() is not None, v.failure()
+            yield peer
+        finally:
+            peer.close()
+            v.stop()
+
+
+def _ours(cls) -> Iterator[Peer]:
+    uav = cls(variant("small"), 1, port=OURS_PORT, send_to_client=False, strict=True, speedup=5.0).start()
+    peer = Peer(f"udpout:127.0.0.1:{OURS_PORT}", bytewise_ints=cls is Px4Uav)
+    try:
+        assert peer.heartbeat() is not None
+        yield peer
+    finally:
+        peer.close()
+        uav.stop()
+
+
+@pytest.fixture(scope="module")
+def real_px4() -> Iterator[Peer]:
+    if not available(PX4):
+        pytest.skip("no PX4 SITL: set HDWDRL_PX4_SITL (docs/AUTOPILOTS.md)")
+    yield from _real(PX4, 1.0)
+
+
+@pytest.fixture(scope="module")
+def real_ardupilot() -> Iterator[Peer]:
+    if not available(ARDUPILOT):
+        pytest.skip("no ArduCopter SITL: set HDWDRL_ARDUPILOT_SITL (docs/AUTOPILOTS.md)")
+    yield from _real(ARDUPILOT, 5.0)
+
+
+@pytest.fixture(params=["px4", "ardupilot"])
+def vehicles(request) -> Iterator[tuple[Peer, Peer]]:
+    real = request.getfixturevalue(f"real_{request.param}")
+    cls = Px4Uav if request.param == "px4" else ArduCopterUav
+    for ours in _ours(cls):
+        yield ours, real
+
+
+# ------------------------------------------------------------------ probes: what comes back
+
+
+def identity(peer: Peer) -> dict:
+    hb = peer.heartbeat()
+    return {"autopilot": hb.autopilot, "type": hb.type, "custom_mode": bool(hb.base_mode & 1)}
+
+
+def unknown_command(peer: Peer) -> dict:
+    return {"result": peer.command(31999)}
+
+
+def failsafe_params(peer: Peer) -> dict:
+    names = ("NAV_DLL_ACT", "COM_DL_LOSS_T") if peer.bytewise_ints else ("FS_GCS_ENABLE",)
+    return {n: peer.param(n) for n in names}
+
+
+#: Parameters both personalities publish under the autopilot's own names (ours' SIM_* are ours).
+SHARED_PARAMS = {
+    "px4": ("MAV_SYS_ID", "MPC_XY_CRUISE", "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN",
+            "MIS_TAKEOFF_ALT", "RTL_RETURN_ALT", "NAV_DLL_ACT", "COM_DL_LOSS_T", "COM_FAIL_ACT_T"),
+    "ardupilot": ("SYSID_THISMAV", "FRAME_CLASS", "WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN",
+                  "LAND_SPEED", "RTL_ALT", "DISARM_DELAY", "FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "SYSID_MYGCS"),
+}  # fmt: skip
+
+
+def param_types(peer: Peer) -> dict:
+    """How each shared parameter is stored (PARAM_VALUE's type): what a ground station's
+    PARAM_SET must carry. The values are the vehicles' own (ours fly the mission's tuning)."""
+    names = SHARED_PARAMS["px4" if peer.bytewise_ints else "ardupilot"]
+    return {n: (got[1] if (got := peer.param(n)) else None) for n in names}
+
+
+def missing_param(peer: Peer) -> dict:
+    """A parameter the vehicle does not have: no PARAM_VALUE (both autopilots stay silent)."""
+    return {"NO_SUCH_PARAM": peer.param("NO_SUCH_PARAM")}
+
+
+def home_position(peer: Peer) -> dict:
+    """REQUEST_MESSAGE HOME_POSITION once the vehicle has a position: accepted and answered."""
+    result, home = None, None
+    end = time.monotonic() + 60
+    while time.monotonic() < end and home is None:
+        result = peer.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_HOME_POSITION)
+        home = peer.recv("HOME_POSITION", 2.0)
+    return {"result": result, "answered": home is not None}
+
+
+def camera(peer: Peer) -> dict:
+    return {
+        "image_start_capture": peer.command(m2.MAV_CMD_IMAGE_START_CAPTURE, 0, 0, 1),
+        "digicam_control": peer.command(m2.MAV_CMD_DO_DIGICAM_CONTROL, 0, 0, 0, 0, 1),
+    }
+
+
+def change_speed(peer: Peer) -> dict:
+    return {"result": peer.command(m2.MAV_CMD_DO_CHANGE_SPEED, 1, 15, -1)}
+
+
+PROBES = [identity, unknown_command, failsafe_params, param_types, missing_param, home_position, camera, change_speed]
+
+
+@pytest.mark.parametrize("probe", PROBES, ids=[p.__name__ for p in PROBES])
+def test_our_autopilot_answers_as_the_firmware_does(vehicles, probe) -> None:
+    """The probe's answer from our personality equals the firmware's (docs/AUTOPILOTS.md,
+    'Conformance': each row, and each deliberate difference with its reason)."""
+    ours, real = vehicles
+    got_ours, got_real = probe(ours), probe(real)
+    print(f"CONFORMANCE {probe.__name__}: ours {got_ours} real {got_real}")
+    assert got_ours == got_real
