@@ -274,6 +274,9 @@ class ArduCopterUav(MavlinkVehicle):
                 self._set_current(1)
             return self._set_copter_mode(AUTO)
         if cmd == m2.MAV_CMD_NAV_TAKEOFF:
+            if not self.armed:  # Mode::do_user_takeoff refuses a disarmed vehicle: FAILED, as its SITL
+                self._status(m2.MAV_SEVERITY_WARNING, "takeoff denied: disarmed")
+                return m2.MAV_RESULT_FAILED
             if self.copter_mode != GUIDED:
                 self._status(m2.MAV_SEVERITY_WARNING, "takeoff denied: not in GUIDED")
                 return m2.MAV_RESULT_FAILED

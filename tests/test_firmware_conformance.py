@@ -10,6 +10,7 @@ Without the firmware (``HDWDRL_PX4_SITL`` / ``HDWDRL_ARDUPILOT_SITL``) the tests
 
 from __future__ import annotations
 
+import math
 import os
 import struct
 import tempfile
@@ -182,11 +183,32 @@ def camera(peer: Peer) -> dict:
     }
 
 
+def guided_mode(peer: Peer) -> dict:
+    """DO_SET_MODE to the mode the service flies in (ArduCopter GUIDED, PX4 Hold), on the ground,
+    and the mode the next HEARTBEAT names; then NAV_TAKEOFF while still disarmed."""
+    from sim_bridge.telemetry_bridge import mode_name
+
+    px4 = peer.bytewise_ints
+    custom = (4, 4, 3) if px4 else (4, 0, 0)  # PX4: AUTO (4) . LOITER (3); ArduCopter: GUIDED (4)
+    result = peer.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *custom)
+    time.sleep(0.5)
+    hb = peer.heartbeat()
+    name = mode_name(hb.autopilot, hb.base_mode, hb.custom_mode)
+    takeoff = peer.command(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 20.0)
+    return {"set_mode": result, "mode": name, "takeoff_disarmed": takeoff}
+
+
 def change_speed(peer: Peer) -> dict:
     return {"result": peer.command(m2.MAV_CMD_DO_CHANGE_SPEED, 1, 15, -1)}
 
 
-PROBES = [identity, unknown_command, failsafe_params, param_types, missing_param, home_position, camera, change_speed]
+#: A difference not fixed yet (docs/AUTOPILOTS.md, 'Conformance'): PX4 v1.14 on the ground,
+#: disarmed, takes Hold and NAV_TAKEOFF (ACCEPTED; the take-off waits for arming), where our PX4
+#: refuses both (DENIED). The service arms before it takes off, so it never meets this.
+KNOWN_PX4_GROUND_MODES = "PX4 accepts Hold and NAV_TAKEOFF disarmed on the ground; ours denies both"
+
+PROBES = [identity, unknown_command, failsafe_params, param_types, missing_param, home_position, camera, change_speed,
+          guided_mode]  # fmt: skip
 
 
 @pytest.mark.parametrize("probe", PROBES, ids=[p.__name__ for p in PROBES])
@@ -194,6 +216,8 @@ def test_our_autopilot_answers_as_the_firmware_does(vehicles, probe) -> None:
     """The probe's answer from our personality equals the firmware's (docs/AUTOPILOTS.md,
     'Conformance': each row, and each deliberate difference with its reason)."""
     ours, real = vehicles
+    if probe is guided_mode and ours.bytewise_ints:
+        pytest.xfail(KNOWN_PX4_GROUND_MODES)
     got_ours, got_real = probe(ours), probe(real)
     print(f"CONFORMANCE {probe.__name__}: ours {got_ours} real {got_real}")
     assert got_ours == got_real
