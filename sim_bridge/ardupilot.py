@@ -321,6 +321,8 @@ class ArduCopterUav(MavlinkVehicle):
                 Param("SYSID_MYGCS", _INT16, 255, 1, 255, "system id of the GCS whose heartbeat counts")]  # fmt: skip
         return out
 
+    #: ArduPilot stores a PARAM_SET's float in the parameter's own type, whatever type it names.
+    _PARAM_SET_TYPE_CHECKED = False
     _DLL_LOST_TEXT, _DLL_BACK_TEXT, _DLL_RESTORES = "GCS Failsafe", "GCS Failsafe Cleared", False
     _DLL_DELAY_TEXT = _DLL_ACTION_TEXT = None  # no delay: the mode changes at once
 

@@ -684,13 +684,16 @@ class MavlinkVehicle(Airframe, abc.ABC):
         else:
             self._status(m2.MAV_SEVERITY_WARNING, f"unknown param {name[:30]}")
 
+    #: Whether a PARAM_SET must carry the parameter's own type (else its value is taken as sent).
+    _PARAM_SET_TYPE_CHECKED = True
+
     def _on_param_set(self, msg, sender: Sender) -> None:
         name = str(msg.param_id)
         p = self.params.get(name)
         if p is None:
             self._status(m2.MAV_SEVERITY_WARNING, f"unknown param {name[:30]}")
             return
-        if msg.param_type != p.type:
+        if msg.param_type != p.type and self._PARAM_SET_TYPE_CHECKED:
             self._status(m2.MAV_SEVERITY_WARNING, f"param {name}: wrong type {msg.param_type}")
         elif (why := self._set_param(name, self._decode_param(msg.param_value, p.type))) is not None:
             self._status(m2.MAV_SEVERITY_WARNING, why)

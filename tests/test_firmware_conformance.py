@@ -183,6 +183,20 @@ def camera(peer: Peer) -> dict:
     }
 
 
+def param_set_as_float(peer: Peer) -> dict:
+    """PARAM_SET of an integer parameter sent as REAL32 (what a ground station that always sends
+    floats does), then read back: ArduPilot stores the value in the parameter's own type."""
+    name, value = ("NAV_DLL_ACT", 1.0) if peer.bytewise_ints else ("RTL_ALT", 6200.0)
+    before = peer.param(name)
+    peer.conn.mav.param_set_send(peer.target, 1, name.encode(), value, m2.MAV_PARAM_TYPE_REAL32)
+    echo = peer.recv("PARAM_VALUE", 2.0, lambda m: m.param_id == name)
+    after = peer.param(name)
+    if before is not None:  # leave the vehicle as it was
+        peer.conn.mav.param_set_send(peer.target, 1, name.encode(), before[0], before[1])
+        peer.recv("PARAM_VALUE", 2.0, lambda m: m.param_id == name)
+    return {"echoed": echo is not None, "after": after}
+
+
 def guided_mode(peer: Peer) -> dict:
     """DO_SET_MODE to the mode the service flies in (ArduCopter GUIDED, PX4 Hold), on the ground,
     and the mode the next HEARTBEAT names; then NAV_TAKEOFF while still disarmed."""
@@ -207,8 +221,13 @@ def change_speed(peer: Peer) -> dict:
 #: refuses both (DENIED). The service arms before it takes off, so it never meets this.
 KNOWN_PX4_GROUND_MODES = "PX4 accepts Hold and NAV_TAKEOFF disarmed on the ground; ours denies both"
 
+#: A deliberate difference: PX4 stores a mistyped PARAM_SET's float bytes as the integer (1.0 as
+#: REAL32 makes NAV_DLL_ACT 1065353216: the firmware README saw TRIG_INTERFACE so); ours refuses it
+#: with a STATUSTEXT, so that a test double never hides a ground station's encoding bug.
+DELIBERATE_PX4_MISTYPED_SET = "PX4 takes a mistyped PARAM_SET's bytes; ours refuses it (deliberate)"
+
 PROBES = [identity, unknown_command, failsafe_params, param_types, missing_param, home_position, camera, change_speed,
-          guided_mode]  # fmt: skip
+          guided_mode, param_set_as_float]  # fmt: skip
 
 
 @pytest.mark.parametrize("probe", PROBES, ids=[p.__name__ for p in PROBES])
@@ -218,6 +237,8 @@ def test_our_autopilot_answers_as_the_firmware_does(vehicles, probe) -> None:
     ours, real = vehicles
     if probe is guided_mode and ours.bytewise_ints:
         pytest.xfail(KNOWN_PX4_GROUND_MODES)
+    if probe is param_set_as_float and ours.bytewise_ints:
+        pytest.xfail(DELIBERATE_PX4_MISTYPED_SET)
     got_ours, got_real = probe(ours), probe(real)
     print(f"CONFORMANCE {probe.__name__}: ours {got_ours} real {got_real}")
     assert got_ours == got_real
