@@ -480,6 +480,8 @@ def _bench_fidelity(args: argparse.Namespace, mission) -> int:
         from planner.fidelity import plot
 
         mode = "lockstep" if args.lockstep else "free-running"
+        if args.firmware:
+            mode += f" on {args.firmware}"
         plot(rows, mission, Path(args.plot), f"{mission.mission.name}, {args.method or args.policy or 'hdwdrl'}, "
              f"{mode} at {args.speedup:g}x: served against modelled")  # fmt: skip
     if args.json:
