@@ -273,6 +273,9 @@ class FirmwareVehicle:
             # SIH's airframe: 1 N/(m/s) of drag on 1 kg tops out at 10 m/s at the 45 deg tilt
             # limit; a quarter of it is an airframe built for the mission's 20 m/s (27 deg there)
             "SIH_KDV": 0.25,
+            # SIH's ground elevation (AMSL m): the mission origin's, as ArduCopter's --home, so a
+            # mixed fleet shares one ground (SIH's default put PX4 456 m below its ArduCopters)
+            "SIH_LOC_H0": self.home_wgs84[2],
             "RTL_RETURN_ALT": m.uav.altitude_m,
             "RTL_DESCEND_ALT": m.uav.altitude_m,
             "NAV_DLL_ACT": 0,
