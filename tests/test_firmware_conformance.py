@@ -197,6 +197,47 @@ def param_set_as_float(peer: Peer) -> dict:
     return {"echoed": echo is not None, "after": after}
 
 
+def mission_round_trip(peer: Peer) -> dict:
+    """Upload three waypoints (MISSION_COUNT, MISSION_REQUEST_INT answered item by item), then
+    download them: the ACK, the count that comes back, and whether item 0 is what was sent (PX4)
+    or the vehicle's home in its place (ArduPilot)."""
+    home = None
+    end = time.monotonic() + 60
+    while home is None and time.monotonic() < end:  # item 0 is compared with it: a home first
+        peer.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_HOME_POSITION)
+        home = peer.recv("HOME_POSITION", 2.0)
+    lat0, lon0 = home.latitude, home.longitude
+    items = [(lat0 + 4000 * (k + 1), lon0, 30.0) for k in range(3)]  # 44 m apart, north of home
+    frame, mtype = m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m2.MAV_MISSION_TYPE_MISSION
+    peer.conn.mav.mission_count_send(peer.target, 1, len(items), mtype)
+    ack, sent = None, set()
+    end = time.monotonic() + 15
+    while ack is None and time.monotonic() < end:
+        msg = peer.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 1.0)
+        if msg is None:
+            if not sent:
+                peer.conn.mav.mission_count_send(peer.target, 1, len(items), mtype)
+        elif msg.get_type() == "MISSION_ACK":
+            ack = msg.type
+        elif msg.seq < len(items):
+            lat, lon, alt = items[msg.seq]
+            peer.conn.mav.mission_item_int_send(peer.target, 1, msg.seq, frame, m2.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                                0, 0, 0, math.nan, lat, lon, alt, mtype)  # fmt: skip
+            sent.add(msg.seq)
+    peer.conn.mav.mission_request_list_send(peer.target, 1, mtype)
+    count = peer.recv("MISSION_COUNT", 3.0)
+    first = None
+    if count is not None and count.count:
+        for _ in range(3):
+            peer.conn.mav.mission_request_int_send(peer.target, 1, 0, mtype)
+            if (first := peer.recv("MISSION_ITEM_INT", 1.0, lambda m: m.seq == 0)) is not None:
+                break
+        peer.conn.mav.mission_ack_send(peer.target, 1, m2.MAV_MISSION_ACCEPTED, mtype)
+    item0 = None if first is None else ("as sent" if abs(first.x - items[0][0]) < 10 else
+                                        "home" if abs(first.x - lat0) < 10 else f"other {first.x}")  # fmt: skip
+    return {"ack": ack, "count": None if count is None else count.count, "item0": item0}
+
+
 def guided_mode(peer: Peer) -> dict:
     """DO_SET_MODE to the mode the service flies in (ArduCopter GUIDED, PX4 Hold), on the ground,
     and the mode the next HEARTBEAT names; then NAV_TAKEOFF while still disarmed."""
@@ -227,7 +268,7 @@ KNOWN_PX4_GROUND_MODES = "PX4 accepts Hold and NAV_TAKEOFF disarmed on the groun
 DELIBERATE_PX4_MISTYPED_SET = "PX4 takes a mistyped PARAM_SET's bytes; ours refuses it (deliberate)"
 
 PROBES = [identity, unknown_command, failsafe_params, param_types, missing_param, home_position, camera, change_speed,
-          guided_mode, param_set_as_float]  # fmt: skip
+          guided_mode, param_set_as_float, mission_round_trip]  # fmt: skip
 
 
 @pytest.mark.parametrize("probe", PROBES, ids=[p.__name__ for p in PROBES])
