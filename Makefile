@@ -40,8 +40,7 @@ test-serial: lint
 # holding ardupilot/arducopter and px4/run.sh, else HDWDRL_ARDUPILOT_SITL / HDWDRL_PX4_SITL as set;
 # the tests of a firmware that is not there skip, saying what to set.
 SITL ?=
-FIRMWARE_TESTS = tests/test_firmware_errors.py tests/test_firmware_conformance.py tests/test_firmware_ardupilot.py \
-    tests/test_firmware_px4.py
+FIRMWARE_TESTS = tests/test_firmware_errors.py tests/test_firmware_conformance.py tests/test_firmware_missions.py
 test-firmware: $(STAMP)
 	$(if $(SITL),HDWDRL_ARDUPILOT_SITL=$(SITL)/ardupilot HDWDRL_PX4_SITL=$(SITL)/px4) $(BIN)/pytest -q -rs $(FIRMWARE_TESTS)
 

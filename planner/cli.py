@@ -461,12 +461,9 @@ def _bench_fidelity(args: argparse.Namespace, mission) -> int:
 
     logging.getLogger("planner").setLevel(logging.ERROR)  # the demo's slot lines would drown the table
     seeds = list(range(args.seed, args.seed + args.seeds))
-    args.speedup = 50.0 if args.speedup_given is None else args.speedup_given
-    if args.firmware:  # real autopilots run on their own clock, PX4's SIH in real time only
-        if args.lockstep:
-            raise CliError("--lockstep needs the software vehicles: real firmware runs on its own clock")
-        if args.speedup_given is None:
-            args.speedup = 5.0 if args.firmware == "ardupilot-sitl" else 1.0
+    if args.firmware and args.lockstep:
+        raise CliError("--lockstep needs the software vehicles: real firmware runs on its own clock")
+    args.speedup = _demo_speedup(args)
     stop = _stop_on_signals()
     try:
         rows = fidelity(mission, str(args.mission), seeds, args.method, args.policy, args.speedup, args.lockstep,
@@ -834,6 +831,17 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 130 if stop.is_set() else 0 if summary.success else 1
 
 
+def _demo_speedup(args: argparse.Namespace) -> float:
+    """demo's and bench fidelity's time warp: as given, else 50 (software vehicles) or the firmware's."""
+    if args.speedup is not None:
+        return args.speedup
+    if args.firmware:
+        from sim_bridge.firmware import default_speedup
+
+        return default_speedup(args.firmware)
+    return 50.0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
@@ -844,8 +852,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     db = out / f"{mission.mission.name}-demo.sqlite"
     planner, _ = _planner(args, mission)
-    if args.speedup is None:  # PX4's SIH runs in real time only; ArduCopter keeps 5x on a busy machine
-        args.speedup = (5.0 if args.firmware == "ardupilot-sitl" else 1.0) if args.firmware else 50.0
+    args.speedup = _demo_speedup(args)
     for suffix in ("", "-wal", "-shm"):
         Path(str(db) + suffix).unlink(missing_ok=True)
     stop = _stop_on_signals()
@@ -943,6 +950,16 @@ _SHARED: dict[str, dict] = {
         "type": _port,
         "default": 14580,
         "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1",
+    },
+    "--firmware": {
+        "choices": ["px4-sitl", "ardupilot-sitl", "mixed"],
+        "help": "fly real autopilot firmware instead of the software vehicles: PX4 v1.14 SITL (SIH, real time only), "
+        "ArduCopter 4.6 SITL, or alternating; free-running, at the launch spots (docs/AUTOPILOTS.md, 'Real firmware')",
+    },
+    "--sitl": {
+        "metavar": "PATH",
+        "help": "--firmware: the folder holding arducopter or PX4's run.sh (default: $HDWDRL_ARDUPILOT_SITL / "
+        "$HDWDRL_PX4_SITL)",
     },
     "--autopilot": {
         "choices": ["px4", "ardupilot", "mixed"],
@@ -1148,12 +1165,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="simulated time runs only while the planner's targets of a slot are flown (as PX4 SITL "
                     "with its simulator): the served mission is the world model's episode of --seed at any speed "
                     "and load; the planner must say so too (serve --lockstep)")  # fmt: skip
-    sm.add_argument("--firmware", choices=["px4-sitl", "ardupilot-sitl", "mixed"],
-                    help="fly real autopilots instead of the software vehicles: PX4 v1.14 SITL (SIH; --speedup 1), "
-                    "ArduCopter 4.6 SITL, or alternating (docs/AUTOPILOTS.md, 'Real firmware')")  # fmt: skip
-    sm.add_argument("--sitl", metavar="PATH",
-                    help="--firmware: the folder holding arducopter or PX4's run.sh (default: $HDWDRL_ARDUPILOT_SITL "
-                    "/ $HDWDRL_PX4_SITL)")  # fmt: skip
+    _add(sm, "--firmware")
+    _add(sm, "--sitl")
     sm.add_argument(
         "--heartbeat-timeout",
         type=_positive_float,
@@ -1256,12 +1269,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add(dm, "--web-host")
     _add(dm, "--autopilot")
     _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
-    dm.add_argument("--firmware", choices=["px4-sitl", "ardupilot-sitl", "mixed"],
-                    help="fly real autopilot firmware (SITL) instead of the software vehicles: free-running, at "
-                    "its launch spots (docs/AUTOPILOTS.md, 'Real firmware')")  # fmt: skip
-    dm.add_argument("--sitl", metavar="PATH",
-                    help="--firmware: the folder holding arducopter or PX4's run.sh (default: $HDWDRL_ARDUPILOT_SITL "
-                    "/ $HDWDRL_PX4_SITL)")  # fmt: skip
+    _add(dm, "--firmware")
+    _add(dm, "--sitl")
     dm.add_argument("--free-running", action="store_true",
                     help="no lockstep: simulated time follows the wall clock, as real vehicles fly (default: "
                     "lockstep, the flight is the world model's episode of --seed)")  # fmt: skip
@@ -1305,15 +1314,10 @@ def build_parser() -> argparse.ArgumentParser:
         be,
         "--speedup",
         default=None,
-        dest="speedup_given",
         help="bench fidelity: the time warp (default 50; --firmware: 5 for ardupilot-sitl, else 1)",
     )
-    be.add_argument(
-        "--firmware",
-        choices=["px4-sitl", "ardupilot-sitl", "mixed"],
-        help="bench fidelity: fly real autopilot SITL (docs/AUTOPILOTS.md, 'Real firmware')",
-    )
-    be.add_argument("--sitl", metavar="PATH", help="bench fidelity --firmware: the folder holding the firmware")
+    _add(be, "--firmware")
+    _add(be, "--sitl")
     be.add_argument("--lockstep", action="store_true", help="bench fidelity: the simulator in lockstep")
     be.add_argument("--policy", metavar="FILE", help="bench fidelity: a checkpoint instead of --method")
     be.add_argument("--plot", metavar="PNG", help="bench fidelity: draw C(t), R(t) and T, served against modelled")

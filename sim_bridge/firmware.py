@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import os
 import shutil
 import signal
@@ -35,7 +34,7 @@ from pathlib import Path
 
 from sim_bridge.airframe import Capture as Photo
 from sim_bridge.bus import Capture, Decoder, Keys, Telemetry
-from sim_bridge.geo import LocalFrame
+from sim_bridge.geo import Grid, LocalFrame
 from sim_bridge.mission import Mission
 
 log = logging.getLogger(__name__)
@@ -104,14 +103,20 @@ def layout(kind: str, index: int, base_port: int) -> tuple[str, str, tuple[int, 
     return f"udpout:127.0.0.1:{api}", f"udpin:127.0.0.1:{gcs_remote}", (api, gcs_local, gcs_remote)
 
 
+def instance_numbers(kinds: list[str]) -> list[int]:
+    """Each vehicle's instance number among the fleet's vehicles of the same firmware (its ports)."""
+    return [kinds[:i].count(k) for i, k in enumerate(kinds)]
+
+
 def service_urls(kinds: list[str], base_port: int) -> list[str]:
     """Where the planner commands each vehicle of a fleet of ``kinds`` (as FirmwareFleet lays it out)."""
-    count: dict[str, int] = {}
-    urls = []
-    for k in kinds:
-        urls.append(layout(k, count.get(k, 0), base_port)[0])
-        count[k] = count.get(k, 0) + 1
-    return urls
+    return [layout(k, j, base_port)[0] for k, j in zip(kinds, instance_numbers(kinds), strict=True)]
+
+
+def default_speedup(kind: str) -> float:
+    """The time warp a firmware flies at unless told: ArduCopter keeps 5x on a busy machine, PX4's
+    SIH (and so a mixed fleet) runs in real time only."""
+    return 5.0 if kind == ARDUPILOT else 1.0
 
 
 def available(kind: str) -> bool:
@@ -162,8 +167,6 @@ class FirmwareVehicle:
         self._state = VehicleState(self.sysid, self.home[0], self.home[1], 0.0, 0.0, False, 1.0)
         self._flown = False
         self.service_url, self.bridge_url, self.ports = layout(kind, index, base_port)
-        if kind == PX4:
-            self.api_port, self.gcs_local, self.gcs_remote = self.ports
 
     # -- lifecycle
     def start(self) -> FirmwareVehicle:
@@ -255,12 +258,13 @@ class FirmwareVehicle:
         if not etc.exists():
             shutil.copytree(self.folder / "etc", etc)
         rc = etc / "init.d-posix"
+        api, gcs_local, gcs_remote = self.ports
         (rc / "px4-rc.mavlink").write_text(
             "#!/bin/sh\n# written by sim_bridge.firmware: one GCS link and one API link per vehicle\n"
-            f"mavlink start -x -u {self.gcs_local} -o {self.gcs_remote} -r 4000000 -f\n"
-            f"mavlink stream -r 10 -s GLOBAL_POSITION_INT -u {self.gcs_local}\n"
-            f"mavlink stream -r 2 -s EXTENDED_SYS_STATE -u {self.gcs_local}\n"
-            f"mavlink start -x -u {self.api_port} -r 4000000 -f -m onboard -o {self.api_port - 40}\n"
+            f"mavlink start -x -u {gcs_local} -o {gcs_remote} -r 4000000 -f\n"
+            f"mavlink stream -r 10 -s GLOBAL_POSITION_INT -u {gcs_local}\n"
+            f"mavlink stream -r 2 -s EXTENDED_SYS_STATE -u {gcs_local}\n"
+            f"mavlink start -x -u {api} -r 4000000 -f -m onboard -o {api - 40}\n"
         )  # fmt: skip
         m = self.mission
         params = {
@@ -329,18 +333,13 @@ class FirmwareFleet:
             raise FirmwareError(f"PX4 SITL (SIH) runs in real time only: --speedup 1, not {speedup:g}")
         folders = {k: locate(k, (sitl or {}).get(k)) for k in set(kinds)}
         self.mission = mission
-        self.kinds = list(kinds)
-        self.speedup = speedup
+        self.grid = Grid.from_mission(mission)
         self._tmp = Path(tempfile.mkdtemp(prefix="hdwdrl-sitl-"))
         spots = launch_spots(len(kinds), launch_spacing_m)
-        per_kind: dict[str, int] = {}
-        self.vehicles: list[FirmwareVehicle] = []
-        for i, k in enumerate(kinds):
-            j = per_kind.get(k, 0)  # the instance number among vehicles of the same firmware
-            per_kind[k] = j + 1
-            # system ids follow the mission's UAVs, whichever firmware flies them
-            self.vehicles.append(FirmwareVehicle(k, folders[k], mission, j, base_port, speedup, spots[i], self._tmp,
-                                                 sysid=i + 1))  # fmt: skip
+        # system ids follow the mission's UAVs, whichever firmware flies them
+        numbers = instance_numbers(kinds)
+        self.vehicles = [FirmwareVehicle(k, folders[k], mission, numbers[i], base_port, speedup, spots[i], self._tmp,
+                                         sysid=i + 1) for i, k in enumerate(kinds)]  # fmt: skip
         self.photos: list[Photo] = []
         self._decoder = Decoder()
         self._subs: list = []
@@ -407,14 +406,13 @@ class FirmwareFleet:
         c = self._decoder.decode(bytes(sample.payload.to_bytes()), Capture)
         if c is None or not 1 <= c.sysid <= len(self.vehicles):
             return
-        frame = self.vehicles[0]._frame
-        x, y, _ = frame.to_local(c.lat, c.lon, c.alt_m)
-        agl = c.rel_alt_m if c.rel_alt_m is not None else c.alt_m - self.vehicles[c.sysid - 1].home_wgs84[2]
-        if not (math.isfinite(float(x)) and math.isfinite(float(y))):
+        x, y, _ = (float(v) for v in self.grid.frame.to_local(c.lat, c.lon, c.alt_m))
+        cell = self.grid.cell_of_local(x, y)
+        if cell is None:  # off the area: it covers nothing (and has no cell to be filed under)
             return
-        cells = self.mission.camera.cells(float(x), float(y), float(agl))
-        L = self.mission.area.cell_m
-        row, col = int(float(y) // L), int(float(x) // L)
+        agl = c.rel_alt_m if c.rel_alt_m is not None else c.alt_m - self.vehicles[c.sysid - 1].home_wgs84[2]
+        cells = self.mission.camera.cells(x, y, float(agl))
+        row, col = cell
         photo = Photo(index=c.image_index, sysid=c.sysid, row=row, col=col, lat_deg=c.lat, lon_deg=c.lon,
                       alt_m=c.alt_m, sim_time_s=c.time_s, wall_time=time.time(), cells=cells)  # fmt: skip
         with self._lock:
@@ -436,11 +434,6 @@ class FirmwareFleet:
     def captures(self) -> list[Photo]:
         with self._lock:
             return list(self.photos)
-
-    @property
-    def service_urls(self) -> list[str]:
-        """Where the planner commands each vehicle (a link of its own, apart from the bridge's)."""
-        return [v.service_url for v in self.vehicles]
 
     @property
     def bridge_urls(self) -> list[str]:

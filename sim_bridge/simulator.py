@@ -182,7 +182,8 @@ class SimulatedWorld:
         #: ``fleet``: vehicles of another kind (sim_bridge.firmware.FirmwareFleet: real autopilots),
         #: else the software ones; the world asks their bridge links, positions and photos alike.
         self.heartbeat_timeout_s = heartbeat_timeout_s
-        if fleet is None:
+        software = fleet is None
+        if software:
             fleet = Fleet(
                 mission,
                 base_port=base_port,
@@ -198,9 +199,6 @@ class SimulatedWorld:
                 signing_key=signing_key,
                 **self._instance_ports(strict, base_port),
             )
-            software = True
-        else:
-            software = False
         self.fleet = fleet
         if Strict.of(strict).autopilot_speed and software:
             # What a user does to a real PX4 for this mission: allow the mission's speed (its
@@ -537,15 +535,11 @@ class SimulatedWorld:
     def landing_text(self) -> str:
         """Where the fleet ended: how many vehicles are on the ground at their homes (within 2 m),
         and the least battery left: what a crew checks when the mission is over."""
-        states = [(v, v.state()) for v in self.fleet]
-        home = [s for v, s in states if not s.in_air and math.dist((s.x_m, s.y_m), v.home[:2]) <= 2.0]
-        away = [
-            f"{s.sysid} " + ("in the air" if s.in_air else f"{math.dist((s.x_m, s.y_m), v.home[:2]):.1f} m from home")
-            for v, s in states
-            if s.in_air or math.dist((s.x_m, s.y_m), v.home[:2]) > 2.0
-        ]
-        least = min(s.battery_fraction for _, s in states) if states else 1.0
-        return (f"landed at home: {len(home)} of {len(states)} vehicles"
+        states = [(s, math.dist((s.x_m, s.y_m), v.home[:2])) for v in self.fleet for s in [v.state()]]
+        away = [f"{s.sysid} " + ("in the air" if s.in_air else f"{d:.1f} m from home")
+                for s, d in states if s.in_air or d > 2.0]  # fmt: skip
+        least = min(s.battery_fraction for s, _ in states) if states else 1.0
+        return (f"landed at home: {len(states) - len(away)} of {len(states)} vehicles"
                 + (f" (not: {', '.join(away)})" if away else "")
                 + f"; least battery left {100 * least:.0f} %")  # fmt: skip
 

@@ -190,7 +190,8 @@ class TelemetryBridge:
                     self.bad_frames += 1
                 if msg is not None:
                     self._handle(msg)
-                    self._ask_streams(conn, msg)
+                    if msg.get_type() == "HEARTBEAT":  # once a second a vehicle: not on every message
+                        self._ask_streams(conn, msg)
                 self._check_lost()
         finally:
             conn.close()

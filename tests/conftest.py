@@ -147,7 +147,7 @@ OWN_PORTS = frozenset(
     [
         *("service_modes", "chaos_cli", "mission_autopilots", "mavsdk_server_vehicle", "vehicle_failsafe"),
         *("stall_guard", "signing", "sim", "mission_lossy", "vehicle_protocol", "vehicle_fuzz", "web", "lockstep"),
-        *("firmware_errors", "firmware_ardupilot", "firmware_px4", "firmware_conformance"),
+        *("firmware_errors", "firmware_missions", "firmware_conformance"),
     ]
 )
 

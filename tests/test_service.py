@@ -176,7 +176,7 @@ def test_a_killed_planner_does_not_stop_the_free_running_world(sim_small, tmp_pa
             proc.wait(timeout=10)
             killed = time.monotonic()
             # the token's end reaches the simulator within zenoh's lease (10 s by default); three
-            # slot lengths at 50x are 0.35 s: two more slots well within 20 s, not after 30 s
+            # slot lengths at 50x are 0.35 s: three more slots well within 20 s, not after 30 s
             assert wait_until(lambda: sum(t > killed for t, _ in slots) >= 3, 20.0), slots[-5:]
         finally:
             sub.undeclare()
