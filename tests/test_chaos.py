@@ -158,17 +158,24 @@ def test_when_the_simulator_dies_the_service_sends_all_home_and_stops_truthfully
     with served(tmp_path, 2) as run:
         svc = run.svc
         assert wait_until(lambda: svc.last_slot >= 3, 90)
-        r_before = svc.state.comm_ratio
+        slot_killed, r_before = svc.last_slot, svc.state.comm_ratio
         run.sim.kill()
         killed = time.monotonic()
         s = run.summary(30)
         took = run.finished_at - killed
-    print(f"simulator killed: service stopped after {took:.1f} s, R {r_before:.3f} -> {s.communication:.3f}")
+    print(f"simulator killed at slot {slot_killed}: service stopped after {took:.1f} s, "
+          f"R {r_before:.3f} -> {s.communication:.3f} at slot {s.slots}")
     assert took < 10.0, took
     assert not s.success
     assert svc.rtl == set(svc.state.sysids)
     assert s.users_left == svc.mission.users.count
-    assert s.communication <= r_before + 0.05 and s.communication < svc.mission.task.rho_r
+    # The simulator closes a slot only once the planner has commanded the last one, so it can be
+    # one slot ahead when killed (its reports in flight, read after the kill): that slot, no more.
+    assert s.slots <= slot_killed + 1, (slot_killed, s.slots)
+    # R is what the users last reported, the users that left counted with the data they held:
+    # never recomputed over an empty set of users.
+    assert s.communication == pytest.approx(svc.state.comm_ratio_all)
+    assert r_before <= s.communication < svc.mission.task.rho_r
     assert s.lost_vehicles == sorted(svc.state.sysids)
     assert sum("return to launch" in r.getMessage() for r in caplog.records) >= len(svc.state.sysids)
 
