@@ -52,6 +52,12 @@ CAPTURE_WAYS: tuple[tuple[str, int, tuple[float, ...], int], ...] = (
 )  # fmt: skip
 
 
+#: How long a MISSION_START refused right after an upload is asked again (PX4 checks the mission
+#: first; its SITL refuses for about 60 ms).
+MISSION_CHECK_WAIT_S = 2.0
+_NOT_YET = (mav.MAV_RESULT_DENIED, mav.MAV_RESULT_TEMPORARILY_REJECTED)
+
+
 @dataclass(frozen=True)
 class Dialect:
     """How the service flies one autopilot: the one place that knows what differs between them."""
@@ -492,9 +498,15 @@ class VehicleLink:
         start = _Cmd("mission_start", mav.MAV_CMD_MISSION_START, (0.0,) * 7)
         if self.stats["mission_start_no_ack"] and not self.stats["mission_start_ok"]:
             self._send(start)  # it never answers: send once, do not spend the retries every slot
-        else:
+            return mav.MAV_RESULT_ACCEPTED
+        # PX4 refuses MISSION_START until its feasibility check of the new upload has run, some
+        # tens of ms after the ACK ("No valid mission"): ask again for a while before giving up.
+        end = time.monotonic() + MISSION_CHECK_WAIT_S
+        self._execute(start)
+        while start.result in _NOT_YET and time.monotonic() < end and not self.hands_off.is_set():
+            time.sleep(0.1)
             self._execute(start)
-        return mav.MAV_RESULT_ACCEPTED
+        return mav.MAV_RESULT_ACCEPTED if start.result is None else start.result
 
     def _execute(self, cmd: _Cmd) -> None:
         if cmd.param_id is not None:

@@ -96,10 +96,11 @@ class Px4Uav(MavlinkVehicle):
     ) -> int:
         c = m2
         if cmd == c.MAV_CMD_NAV_TAKEOFF:
-            return self._cmd_takeoff(self._alt_to_local(alt, frame))
+            # PX4 v1.14 (its SITL, probed) takes it disarmed: Takeoff mode, off once armed.
+            return self._cmd_takeoff(self._alt_to_local(alt, frame), while_disarmed=self.on_ground)
         if cmd == c.MAV_CMD_MISSION_START:
-            if not self.mission_server.items:
-                self._status(c.MAV_SEVERITY_WARNING, "mission start denied: no mission")
+            if not self.mission_server.items or time.monotonic() < self._mission_checked_at:
+                self._status(c.MAV_SEVERITY_CRITICAL, "Mission start denied! No valid mission")
                 return c.MAV_RESULT_DENIED
             first = _as_int(p[0], 0)
             if first != self.current_seq and not self._set_current(first):
@@ -133,6 +134,14 @@ class Px4Uav(MavlinkVehicle):
             max_items=max_items,
             final_ack_repeats=final_ack_repeats,
         )
+
+    def _on_mission_finished(self) -> None:
+        """PX4 switches to Hold (AUTO.LOITER) once the last item is done, as its SITL does."""
+        self._set_mode(FlightMode.HOLD)
+
+    def _on_disarmed_by_landing(self) -> None:
+        """PX4 v1.14 SITL names Hold once a landing (RTL, Land) has disarmed it."""
+        self._set_mode(FlightMode.HOLD)
 
     @property
     def mission_state(self) -> int:

@@ -127,12 +127,16 @@ class Strict:
     photos_on_command: bool = True
     #: Each MAVLink port locks onto the first client that talks to it and answers no other.
     one_client_per_port: bool = True
+    #: A new mission is usable only once the autopilot has checked it: PX4's navigator runs its
+    #: feasibility check after the upload's ACK and refuses MISSION_START until it has (real PX4
+    #: v1.14 SITL: "Mission start denied! No valid mission" for about 60 ms). Wall seconds.
+    mission_check_s: float = 0.1
 
     @classmethod
     def of(cls, strict: bool | Strict) -> Strict:
         if isinstance(strict, Strict):
             return strict
-        return cls() if strict else cls(autopilot_speed=False, photos_on_command=False, one_client_per_port=False)
+        return cls() if strict else cls(False, False, False, mission_check_s=0.0)
 
 
 @dataclass(frozen=True)
@@ -331,6 +335,7 @@ class MavlinkVehicle(Airframe, abc.ABC):
         self.dll_events = 0  # failsafes that changed the mode
         # Mission execution
         self.current_seq = 0
+        self._mission_checked_at = 0.0  # wall time from which the mission may start (Strict.mission_check_s)
         self._mission_started = False
         self._mission_complete = False
         self._item_phase = "travel"
@@ -1013,8 +1018,10 @@ class MavlinkVehicle(Airframe, abc.ABC):
         self._status(m2.MAV_SEVERITY_INFO, why)
         self._send_heartbeat_now()
 
-    def _cmd_takeoff(self, z: float | None) -> int:
-        if not self.armed:
+    def _cmd_takeoff(self, z: float | None, while_disarmed: bool = False) -> int:
+        """Take-off mode to ``z`` (None: the take-off altitude); disarmed, it is refused unless
+        ``while_disarmed`` (then it waits in Takeoff mode and goes once armed: ``_step_ground``)."""
+        if not self.armed and not while_disarmed:
             self._status(m2.MAV_SEVERITY_WARNING, "takeoff denied: disarmed")
             return m2.MAV_RESULT_DENIED
         self._takeoff_z = (
@@ -1127,6 +1134,7 @@ class MavlinkVehicle(Airframe, abc.ABC):
         """The personality's mission protocol, wired to this vehicle (called once, from ``__init__``)."""
 
     def _on_mission_changed(self, items: tuple[MissionItem, ...]) -> None:
+        self._mission_checked_at = time.monotonic() + self.strict.mission_check_s
         self.current_seq = 0
         self._mission_started = False
         self._mission_complete = False
@@ -1149,6 +1157,12 @@ class MavlinkVehicle(Airframe, abc.ABC):
         self._mission_complete = False
         return True
 
+    def _on_mission_finished(self) -> None:
+        """After the last item: the personality's mode (ArduCopter stays in AUTO, loitering)."""
+
+    def _on_disarmed_by_landing(self) -> None:
+        """At the auto-disarm of a landing: the personality's mode (ArduCopter keeps its own)."""
+
     def _item_reached(self, seq: int) -> None:
         self.reached.append(seq)
         self._send_to(self._enc.mission_item_reached_encode(seq), None)
@@ -1160,6 +1174,7 @@ class MavlinkVehicle(Airframe, abc.ABC):
             self._mission_complete = True
             self._hold_target = (self.x, self.y, self.z)
             self._status(m2.MAV_SEVERITY_INFO, "Mission finished, loitering")
+            self._on_mission_finished()
         else:
             self.current_seq += 1
         self._send_to(self._msg_mission_current(), None)
@@ -1298,6 +1313,7 @@ class MavlinkVehicle(Airframe, abc.ABC):
             if delay >= 0:
                 left = self._landed_at + delay - self.sim_time
                 if left <= 1e-9:
+                    self._on_disarmed_by_landing()
                     self._disarm("Disarmed by landing")
                     return 0.0
                 return min(dt, left)

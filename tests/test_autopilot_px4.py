@@ -437,6 +437,32 @@ def test_arducopter_steered_by_mission_gets_a_home_placeholder_in_slot_0(small) 
             link.stop()
 
 
+def test_px4_steered_by_mission_is_asked_again_while_it_checks_the_upload(small) -> None:
+    """Steered by one-waypoint missions, the service's MISSION_START reaches PX4 before its
+    feasibility check of the upload has run and is DENIED ("No valid mission", as PX4 v1.14
+    SITL answers); the link asks again until it is accepted, and the vehicle flies to the cell."""
+    from dataclasses import replace
+
+    from sim_bridge.px4 import Px4Uav
+
+    uav = Px4Uav(small, 1, port=26198, client=("127.0.0.1", 26199), strict=True, speedup=10)
+    uav.strict = replace(uav.strict, mission_check_s=0.5)  # longer than a loopback round trip, on any load
+    with uav:
+        link = VehicleLink("udpout:127.0.0.1:26198", 1, speed_mps=small.uav.speed_mps).start()
+        try:
+            assert link.identified.wait(5.0)
+            assert link.arm() == OK and link.takeoff(uav.frame.alt0_m + small.uav.altitude_m) == OK
+            assert _wait(lambda: uav.state().agl_m >= small.uav.altitude_m - 0.5, 30.0)
+            link.steering = "mission"  # as after a refused DO_REPOSITION
+            lat, lon, _ = uav.grid.cell_center_wgs84(1, 0)
+            link.goto(float(lat), float(lon), uav.frame.alt0_m + small.uav.altitude_m)
+            assert _wait(lambda: uav.state().cell == (1, 0), 60.0)
+            assert link.stats["mission_start_refused"] >= 1 and link.stats["mission_start_ok"] == 1
+            assert link.stats["goto_ok"] == 1
+        finally:
+            link.stop()
+
+
 def test_planner_flies_a_mixed_px4_and_arducopter_fleet(small, tmp_path) -> None:
     """One PX4 and one ArduCopter vehicle: the planner tells them apart by their HEARTBEAT, puts
     the ArduCopter in GUIDED for take-off, sets each one's return altitude in its own parameter,

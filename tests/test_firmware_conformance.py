@@ -17,6 +17,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 from conftest import variant
@@ -244,23 +245,161 @@ def guided_mode(peer: Peer) -> dict:
     from sim_bridge.telemetry_bridge import mode_name
 
     px4 = peer.bytewise_ints
-    custom = (4, 4, 3) if px4 else (4, 0, 0)  # PX4: AUTO (4) . LOITER (3); ArduCopter: GUIDED (4)
+    custom = (4, 3) if px4 else (4, 0)  # PX4: AUTO (4) . LOITER (3); ArduCopter: GUIDED (4)
     result = peer.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *custom)
     time.sleep(0.5)
     hb = peer.heartbeat()
     name = mode_name(hb.autopilot, hb.base_mode, hb.custom_mode)
     takeoff = peer.command(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 20.0)
-    return {"set_mode": result, "mode": name, "takeoff_disarmed": takeoff}
+    time.sleep(0.5)
+    hb = peer.heartbeat()
+    after = mode_name(hb.autopilot, hb.base_mode, hb.custom_mode)
+    peer.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *custom)  # as it was, for the next probe
+    return {"set_mode": result, "mode": name, "takeoff_disarmed": takeoff, "mode_after": after,
+            "armed_after": bool(hb.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED)}  # fmt: skip
 
 
 def change_speed(peer: Peer) -> dict:
     return {"result": peer.command(m2.MAV_CMD_DO_CHANGE_SPEED, 1, 15, -1)}
 
 
-#: A difference not fixed yet (docs/AUTOPILOTS.md, 'Conformance'): PX4 v1.14 on the ground,
-#: disarmed, takes Hold and NAV_TAKEOFF (ACCEPTED; the take-off waits for arming), where our PX4
-#: refuses both (DENIED). The service arms before it takes off, so it never meets this.
-KNOWN_PX4_GROUND_MODES = "PX4 accepts Hold and NAV_TAKEOFF disarmed on the ground; ours denies both"
+class Watch:
+    """What a ground station sees while a vehicle flies: its position, mode names in the order
+    they came (repeats folded), the mission items it reached and the ones it named current."""
+
+    KINDS: ClassVar[list[str]] = [
+        "HEARTBEAT",
+        "GLOBAL_POSITION_INT",
+        "MISSION_ITEM_REACHED",
+        "MISSION_CURRENT",
+        "COMMAND_ACK",
+    ]
+
+    def __init__(self, peer: Peer) -> None:
+        self.peer, self.pos, self.armed = peer, None, False
+        self.modes: list[str] = []
+        self.reached: list[int] = []
+        self.current: list[int] = []
+        self._beat = 0.0
+        for msgid, hz in ((m2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10), (m2.MAVLINK_MSG_ID_MISSION_CURRENT, 2)):
+            peer.command(m2.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, 1e6 / hz)
+
+    def until(self, done: Callable[[], bool], timeout: float) -> bool:
+        from sim_bridge.telemetry_bridge import mode_name
+
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if time.monotonic() - self._beat > 1.0:  # a ground station's heartbeat, once a second
+                self.peer.conn.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                self._beat = time.monotonic()
+            msg = self.peer.recv(self.KINDS, 0.2)
+            kind = None if msg is None else msg.get_type()
+            if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                self.armed = bool(msg.base_mode & m2.MAV_MODE_FLAG_SAFETY_ARMED)
+                name = mode_name(msg.autopilot, msg.base_mode, msg.custom_mode)
+                if not self.modes or self.modes[-1] != name:
+                    self.modes.append(name)
+            elif kind == "GLOBAL_POSITION_INT":
+                self.pos = msg
+            elif kind == "MISSION_ITEM_REACHED" and (not self.reached or self.reached[-1] != msg.seq):
+                self.reached.append(msg.seq)
+            elif kind == "MISSION_CURRENT" and (not self.current or self.current[-1] != msg.seq):
+                self.current.append(msg.seq)
+            if done():
+                return True
+        return False
+
+    def metres_from(self, lat: int, lon: int) -> float:
+        if self.pos is None:
+            return math.inf
+        north = (self.pos.lat - lat) * 1.113195e-2
+        east = (self.pos.lon - lon) * 1.113195e-2 * math.cos(math.radians(lat * 1e-7))
+        return math.hypot(north, east)
+
+    def phase(self) -> list[str]:
+        """The modes seen since the last call (the one it was in first)."""
+        out, self.modes = self.modes, self.modes[-1:]
+        return out
+
+
+def flight(peer: Peer) -> dict:
+    """A sortie flown as the service flies one (planner/mavlink_out.py): take-off to the mission
+    height, a DO_REPOSITION 40 m north, a two-waypoint mission started by MISSION_START (the
+    service's fallback steering, MISSION_START asked again while PX4 is still checking the upload),
+    then RTL until landed and disarmed. What is compared: each
+    command's ACK, whether the vehicle got where it was sent, the modes it named on the way, the
+    mission items it reported reached and current (numbered from the first uploaded waypoint),
+    and where it landed."""
+    px4 = peer.bytewise_ints
+    height = variant("small").uav.altitude_m
+    home = None
+    end = time.monotonic() + 60
+    while home is None and time.monotonic() < end:
+        peer.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_HOME_POSITION)
+        home = peer.recv("HOME_POSITION", 2.0)
+    lat0, lon0, alt0 = home.latitude, home.longitude, home.altitude / 1000.0
+    w = Watch(peer)
+    out: dict = {}
+    if not px4:
+        peer.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4)  # GUIDED
+    arm, end = None, time.monotonic() + 90
+    while arm != m2.MAV_RESULT_ACCEPTED and time.monotonic() < end:  # the firmware's estimator converging
+        arm = peer.command(m2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        if arm != m2.MAV_RESULT_ACCEPTED:
+            time.sleep(1.0)
+    w.until(lambda: w.armed, 5)
+    w.phase()
+    takeoff_alt = height if not px4 else alt0 + height  # above home (ArduCopter), AMSL (PX4)
+    takeoff = peer.command(m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, takeoff_alt)
+    # PX4 SIH ends its take-off about 2 m short of the target (the estimator's height above home)
+    up = lambda: w.pos is not None and w.pos.relative_alt > (height - 3.0) * 1000  # noqa: E731
+    climbed = w.until(lambda: up() and w.modes[-1] != "takeoff", 90)  # PX4 names Hold at the top
+    out["takeoff"] = {"arm": arm, "ack": takeoff, "climbed": climbed, "modes": w.phase()}
+
+    lat1 = lat0 + 3600  # 40 m north
+    peer.conn.mav.command_int_send(peer.target, 1, m2.MAV_FRAME_GLOBAL, m2.MAV_CMD_DO_REPOSITION, 0, 0,
+                                   10.0, float(m2.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), 0, math.nan,
+                                   lat1, lon0, alt0 + height)  # fmt: skip
+    ack = peer.recv("COMMAND_ACK", 3.0, lambda m: m.command == m2.MAV_CMD_DO_REPOSITION)
+    there = w.until(lambda: w.metres_from(lat1, lon0) < 2.0, 60)
+    held = w.pos is not None and abs(w.pos.relative_alt / 1000 - height) < 2.0
+    out["reposition"] = {"ack": None if ack is None else ack.result, "arrived": there, "height_held": held,
+                         "modes": w.phase()}  # fmt: skip
+
+    offset = 0 if px4 else 1  # ArduPilot's item 0 is home: the waypoints follow it
+    points = [(lat1 + 3600, lon0), (lat1 + 3600, lon0 + 4800)]
+    items = [(lat0, lon0)] * offset + points
+    mtype, frame = m2.MAV_MISSION_TYPE_MISSION, m2.MAV_FRAME_GLOBAL_INT
+    peer.conn.mav.mission_count_send(peer.target, 1, len(items), mtype)
+    upload, end = None, time.monotonic() + 15
+    while upload is None and time.monotonic() < end:
+        msg = peer.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 1.0)
+        if msg is None:
+            continue
+        if msg.get_type() == "MISSION_ACK":
+            upload = msg.type
+        elif msg.seq < len(items):
+            lat, lon = items[msg.seq]
+            peer.conn.mav.mission_item_int_send(peer.target, 1, msg.seq, frame, m2.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                                0, 0, 0, math.nan, lat, lon, alt0 + height, mtype)  # fmt: skip
+    w.reached, w.current = [], []
+    start, end = None, time.monotonic() + 2.0  # PX4 refuses it until it has checked the upload
+    while start != m2.MAV_RESULT_ACCEPTED and time.monotonic() < end:
+        start = peer.command(m2.MAV_CMD_MISSION_START, 0, 0)
+    last = len(items) - 1
+    flown = w.until(lambda: last in w.reached and w.metres_from(*points[-1]) < 3.0, 90)
+    w.until(lambda: False, 2)
+    out["mission"] = {"upload": upload, "start": start, "flown": flown, "modes": w.phase(),
+                      "reached": [s - offset for s in w.reached if s >= offset],
+                      "current": [s - offset for s in w.current if s >= offset]}  # fmt: skip
+
+    rtl = peer.command(m2.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+    landed = w.until(lambda: not w.armed, 180)
+    w.until(lambda: False, 2)  # the mode it names once disarmed
+    out["rtl"] = {"ack": rtl, "disarmed": landed, "home_within_3m": w.metres_from(lat0, lon0) < 3.0,
+                  "modes": w.phase()}  # fmt: skip
+    return out
+
 
 #: A deliberate difference: PX4 stores a mistyped PARAM_SET's float bytes as the integer (1.0 as
 #: REAL32 makes NAV_DLL_ACT 1065353216: the firmware README saw TRIG_INTERFACE so); ours refuses it
@@ -268,7 +407,7 @@ KNOWN_PX4_GROUND_MODES = "PX4 accepts Hold and NAV_TAKEOFF disarmed on the groun
 DELIBERATE_PX4_MISTYPED_SET = "PX4 takes a mistyped PARAM_SET's bytes; ours refuses it (deliberate)"
 
 PROBES = [identity, unknown_command, failsafe_params, param_types, missing_param, home_position, camera, change_speed,
-          guided_mode, param_set_as_float, mission_round_trip]  # fmt: skip
+          guided_mode, param_set_as_float, mission_round_trip, flight]  # fmt: skip
 
 
 @pytest.mark.parametrize("probe", PROBES, ids=[p.__name__ for p in PROBES])
@@ -276,8 +415,6 @@ def test_our_autopilot_answers_as_the_firmware_does(vehicles, probe) -> None:
     """The probe's answer from our personality equals the firmware's (docs/AUTOPILOTS.md,
     'Conformance': each row, and each deliberate difference with its reason)."""
     ours, real = vehicles
-    if probe is guided_mode and ours.bytewise_ints:
-        pytest.xfail(KNOWN_PX4_GROUND_MODES)
     if probe is param_set_as_float and ours.bytewise_ints:
         pytest.xfail(DELIBERATE_PX4_MISTYPED_SET)
     got_ours, got_real = probe(ours), probe(real)

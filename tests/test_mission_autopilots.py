@@ -3,6 +3,7 @@ ground station: where a ground station written for one would go wrong on the oth
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Iterator
@@ -14,7 +15,7 @@ from mission_client import MissionClient, m2
 from sim_bridge.ardupilot import AUTO, GUIDED, ArduCopterUav
 from sim_bridge.mavlink_mission import MissionItem
 from sim_bridge.px4 import Px4Uav
-from sim_bridge.vehicle import MavlinkVehicle
+from sim_bridge.vehicle import FlightMode, MavlinkVehicle
 
 REL = m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
@@ -160,6 +161,7 @@ def _fly(uav: MavlinkVehicle, c: MissionClient, start: int) -> tuple[list[int], 
     reached: list[int] = []
     currents: list = []
     assert command(c, m2.MAV_CMD_COMPONENT_ARM_DISARM, 1) == m2.MAV_RESULT_ACCEPTED
+    time.sleep(0.3)  # PX4 checks a new upload before it starts it (the test below)
     assert command(c, m2.MAV_CMD_MISSION_START, start, 0) == m2.MAV_RESULT_ACCEPTED
     end = time.monotonic() + 60
     while time.monotonic() < end:
@@ -183,6 +185,22 @@ def test_px4_flies_item_0(px4) -> None:
     reached, currents = _fly(uav, c, 0)
     assert reached == [0, 1, 2, 3]
     assert {m.total for m in currents} == {4}
+
+
+def test_px4_refuses_mission_start_until_it_has_checked_the_upload(px4) -> None:
+    """A MISSION_START sent the moment the upload is acknowledged is DENIED with PX4's words
+    ("No valid mission": its feasibility check has not run yet, as PX4 v1.14 SITL answers for
+    about 60 ms); asked again a moment later it is ACCEPTED and the vehicle enters mission mode."""
+    uav, c = px4
+    uav.strict = dataclasses.replace(uav.strict, mission_check_s=2.0)  # ample on a busy machine
+    assert command(c, m2.MAV_CMD_COMPONENT_ARM_DISARM, 1) == m2.MAV_RESULT_ACCEPTED
+    assert c.upload(survey(uav)) == m2.MAV_MISSION_ACCEPTED
+    assert command(c, m2.MAV_CMD_MISSION_START, 0, 0) == m2.MAV_RESULT_DENIED
+    assert statustext(c, "No valid mission")
+    assert uav.mode != FlightMode.MISSION
+    time.sleep(2.1)
+    assert command(c, m2.MAV_CMD_MISSION_START, 0, 0) == m2.MAV_RESULT_ACCEPTED
+    assert uav.mode == FlightMode.MISSION
 
 
 def test_arducopter_auto_skips_home_and_reports_items_as_arducopter_does(copter) -> None:

@@ -50,7 +50,6 @@ def airborne(uav: Px4Uav) -> Px4Uav:
 
 def test_takeoff_climbs_at_the_climb_rate_to_mission_altitude_and_holds() -> None:
     uav = Px4Uav(MISSION)
-    assert uav.command(TAKEOFF) == m2.MAV_RESULT_DENIED  # disarmed: a pilot gets a clear no
     assert uav.command(ARM, 1) == OK
     assert uav.command(TAKEOFF) == OK
     uav.advance(5.0)
@@ -81,6 +80,18 @@ def test_empty_battery_forces_a_landing_and_blocks_arming() -> None:
     uav.advance(120.0)
     assert uav.on_ground and not uav.armed
     assert uav.command(ARM, 1) == m2.MAV_RESULT_DENIED
+
+
+def test_a_takeoff_sent_disarmed_waits_in_takeoff_mode_until_armed() -> None:
+    """PX4 v1.14 takes NAV_TAKEOFF on the ground while disarmed (its SITL answers ACCEPTED and
+    names Takeoff): nothing moves until the pilot arms, then it climbs at once."""
+    uav = Px4Uav(MISSION)
+    assert uav.command(TAKEOFF) == OK
+    uav.advance(10.0)
+    assert uav.mode == FlightMode.TAKEOFF and uav.on_ground and uav.z == pytest.approx(uav.ground_z)
+    assert uav.command(ARM, 1) == OK
+    uav.advance(5.0)
+    assert uav.z == pytest.approx(15.0) and not uav.on_ground
 
 
 def test_the_launch_cell_is_photographed_on_reaching_altitude() -> None:
