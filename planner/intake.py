@@ -6,14 +6,18 @@ callback only puts the raw payload on a queue; the service's loop drains the que
 the mission state in its own thread. Keeping the callbacks this small also keeps them from
 competing for the interpreter while the loop computes a decision.
 
-Everything is bounded, because anyone on the zenoh network can publish on these keys: each key
-has its own queue of at most ``per_key`` payloads (the oldest is dropped when a new one does not
-fit), admission is rate-limited per key (a token bucket of ``rate_per_key`` messages/s, far above
-any honest publisher's rate; it bounds the decoding work, not who gets through: zenoh gives no
-publisher identity without authentication, so a flood on one key above the limit also drops
-that key's honest messages, see docs/RELIABILITY.md), and with the fleet's system ids and the user count given, a key
-naming an id outside the mission is refused before it is queued. Every drop is counted in
-``dropped``.
+Everything is bounded by the mission, never by what peers send, because anyone on the zenoh
+network can publish on these keys. A key is read once into its identity, (kind, id) with the id
+in its one canonical spelling and inside the mission (the fleet's system ids, the user count):
+``uav/001/...`` or ``uav/0_1/...`` is not vehicle 1 but refused, like an id outside the mission,
+and counted under one counter (``unknown_key``), never kept per spelling. Each identity has one
+queue of at most ``per_key`` payloads (the oldest is dropped when a new one does not fit) and
+one token bucket of ``rate_per_key`` messages/s, far above any honest publisher's rate (it
+bounds the decoding work, not who gets through: zenoh gives no publisher identity without
+authentication, so a flood on one identity above the limit also drops its honest messages, see
+docs/RELIABILITY.md); a payload over ``MAX_PAYLOAD`` is refused at the door, and all queued
+payloads together never exceed ``max_bytes``. A payload whose own id is not its key's is
+refused when drained. Every drop is counted in ``dropped`` or the decoder's ``errors``.
 
 Order matters: the simulator publishes a slot's user reports and then its status, and the loop
 decides as soon as the status is in, so the reports must be queued first. zenoh keeps one
@@ -37,11 +41,20 @@ from typing import Any
 
 import zenoh
 
-from sim_bridge.bus import Capture, Decoder, GuReport, Keys, Status, Telemetry
+from sim_bridge.bus import MAX_PAYLOAD, Capture, Decoder, GuReport, Keys, Status, Telemetry
 
 #: Drained in this order, so that a slot's status comes after the user reports it closes.
 KINDS = ("telemetry", "capture", "gu", "status")
 MODELS = {"telemetry": Telemetry, "capture": Capture, "gu": GuReport, "status": Status}
+#: Without a fleet given, the ids a vehicle key may name (MAVLink system ids) ...
+SYSIDS = range(1, 256)
+#: ... and without a user count, how many users' keys are kept apart.
+MAX_USERS = 4096
+#: All payloads queued at once, whatever their sizes: the intake's memory is bounded by this,
+#: not by what peers send (a full drain of an honest 6-UAV, 400-user slot is about 150 kB).
+MAX_QUEUED_BYTES = 16 * 2**20
+
+Identity = tuple[str, int | None]  # (kind, id): the one queue and rate bucket of a mission input
 
 
 class Intake:
@@ -55,41 +68,43 @@ class Intake:
         users: int | None = None,
         per_key: int = 256,
         rate_per_key: float = 10_000.0,
+        max_bytes: int = MAX_QUEUED_BYTES,
     ) -> None:
         self.session = session
         self.keys = keys
         self.decoder = Decoder()
-        self.sysids = None if sysids is None else frozenset(sysids)
-        self.users = users
+        self.sysids = frozenset(SYSIDS if sysids is None else sysids)
+        self.users = MAX_USERS if users is None else users
         self.per_key = per_key
         self.rate_per_key = rate_per_key
-        self._queues: dict[str, dict[str, deque[bytes]]] = {k: {} for k in KINDS}
+        self.max_bytes = max_bytes
+        self._queues: dict[Identity, deque[bytes]] = {}
+        self._bytes = 0  # payload bytes queued now (``max_bytes`` at most)
         self._events: deque[tuple[str, int]] = deque(maxlen=4 * per_key)  # liveliness changes
-        self._buckets: dict[str, list[float]] = {}  # key -> [tokens, monotonic time of the last refill]
+        self._buckets: dict[Identity, list[float]] = {}  # identity -> [tokens, monotonic time of the last refill]
         self._lock = threading.Lock()
         self.received: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
-        self.max_depth = 0  # the most payloads ever queued on one key
+        self.max_depth = 0  # the most payloads ever queued for one identity
         self._subs: list = []
         self.ignored = 0  # messages on keys under the root that are not inputs (plans, ...)
         self.last_status_arrival = 0.0
         self.wake = threading.Event()
 
-    def _known(self, kind: str, key: str) -> bool:
-        """Does the id in this key belong to the mission? (Cheap: before anything is queued.)"""
-        if kind in ("telemetry", "capture") and self.sysids is not None:
-            return Keys.last_id(key, -2) in self.sysids
-        if kind == "gu" and self.users is not None:
-            n = Keys.last_id(key, -2)
-            return n is not None and 0 <= n < self.users
+    def _member(self, kind: str, ident: int | None) -> bool:
+        """Does this id belong to the mission? (Cheap: before anything is queued.)"""
+        if kind in ("telemetry", "capture", "uav"):
+            return ident in self.sysids
+        if kind == "gu":
+            return ident is not None and 0 <= ident < self.users
         return True
 
-    def _admit(self, key: str) -> bool:
-        """Token bucket per key: a flood beyond ``rate_per_key`` is dropped at the door."""
+    def _admit(self, who: Identity) -> bool:
+        """Token bucket per identity: a flood beyond ``rate_per_key`` is dropped at the door."""
         now = time.monotonic()
-        b = self._buckets.get(key)
+        b = self._buckets.get(who)
         if b is None:
-            b = self._buckets[key] = [self.rate_per_key, now]
+            b = self._buckets[who] = [self.rate_per_key, now]
         b[0] = min(self.rate_per_key, b[0] + (now - b[1]) * self.rate_per_key)
         b[1] = now
         if b[0] < 1.0:
@@ -97,42 +112,60 @@ class Intake:
         b[0] -= 1.0
         return True
 
+    def _queue(self, who: Identity, payload: bytes) -> None:
+        """Queue one payload (under the lock): the identity's oldest goes when its queue is full;
+        one that would take the intake past ``max_bytes`` is dropped."""
+        q = self._queues.get(who)
+        if q is None:
+            q = self._queues[who] = deque()
+        if len(q) == self.per_key:
+            self._bytes -= len(q.popleft())
+            self.dropped["queue_full"] += 1
+        if self._bytes + len(payload) > self.max_bytes:
+            self.dropped["bytes_cap"] += 1
+            return
+        q.append(payload)
+        self._bytes += len(payload)
+        self.max_depth = max(self.max_depth, len(q))
+
+    def offer(self, key: str, payload: bytes | zenoh.ZBytes) -> None:
+        """One message as it arrives (the subscriber's callback, or a test): admitted and queued,
+        or refused and counted. Never blocks beyond the lock, never publishes."""
+        kind = self.keys.input_kind(key)
+        if kind is None:
+            self.ignored += 1
+            return
+        self.received[kind] += 1
+        who = self.keys.identity(key)
+        with self._lock:
+            if who is None or not self._member(*who):  # a respelt id or one outside the mission
+                self.dropped["unknown_key"] += 1
+                return
+            if not self._admit(who):
+                self.dropped["rate_limited"] += 1
+                return
+            data = payload if isinstance(payload, bytes) else payload.to_bytes()
+            if len(data) > MAX_PAYLOAD:  # the decoder would refuse it: never hold it
+                self.decoder.fault("too_large", f"{key[-80:]}: {len(data)} bytes")
+                return
+            self._queue(who, data)
+        if kind == "status":
+            self.last_status_arrival = time.monotonic()  # for end-to-end latency
+            self.wake.set()  # a slot may have closed: wake the loop now
+
     def start(self) -> Intake:
         s, k = self.session, self.keys
 
         def cb(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            kind = k.input_kind(key)
-            if kind is None:
-                self.ignored += 1
-                return
-            self.received[kind] += 1
-            with self._lock:
-                if not self._known(kind, key):
-                    self.dropped["unknown_key"] += 1
-                    return
-                if not self._admit(key):
-                    self.dropped["rate_limited"] += 1
-                    return
-                queues = self._queues[kind]
-                q = queues.get(key)
-                if q is None:
-                    q = queues[key] = deque(maxlen=self.per_key)
-                if len(q) == self.per_key:
-                    self.dropped["queue_full"] += 1
-                q.append(sample.payload.to_bytes())
-                self.max_depth = max(self.max_depth, len(q))
-            if kind == "status":
-                self.last_status_arrival = time.monotonic()  # for end-to-end latency
-                self.wake.set()  # a slot may have closed: wake the loop now
+            self.offer(str(sample.key_expr), sample.payload)
 
         self._subs.append(s.declare_subscriber(f"{k.root}/**", cb))  # one subscriber: one thread, in order
 
-        def alive(kind: str, index: int):
+        def alive(kind: str):
             def cb(sample: zenoh.Sample) -> None:
-                ident = Keys.last_id(str(sample.key_expr), index)
-                if ident is None:
-                    self.decoder.errors["bad_liveliness_key"] += 1
+                ident = Keys.canonical_id(str(sample.key_expr).rsplit("/", 1)[-1])
+                if ident is None or not self._member(kind, ident):
+                    self.decoder.fault("bad_liveliness_key", str(sample.key_expr)[-80:])
                     return
                 up = sample.kind == zenoh.SampleKind.PUT
                 with self._lock:
@@ -143,8 +176,8 @@ class Intake:
             return cb
 
         live = s.liveliness()
-        self._subs.append(live.declare_subscriber(k.alive_uav(), alive("uav", -1), history=True))
-        self._subs.append(live.declare_subscriber(k.alive_gu(), alive("gu", -1), history=True))
+        self._subs.append(live.declare_subscriber(k.alive_uav(), alive("uav"), history=True))
+        self._subs.append(live.declare_subscriber(k.alive_gu(), alive("gu"), history=True))
         return self
 
     def stop(self) -> None:
@@ -156,23 +189,42 @@ class Intake:
     def depth(self) -> int:
         """Payloads and events queued now."""
         with self._lock:
-            return len(self._events) + sum(len(q) for qs in self._queues.values() for q in qs.values())
+            return len(self._events) + sum(len(q) for q in self._queues.values())
+
+    @property
+    def queued_bytes(self) -> int:
+        with self._lock:
+            return self._bytes
 
     def drain(self) -> list[tuple[str, Any]]:
-        """Queued inputs, decoded: (kind, message) for payloads, (kind, id) for liveliness."""
+        """Queued inputs, decoded: (kind, message) for payloads, (kind, id) for liveliness. A
+        payload whose own id is not its key's (telemetry of vehicle 2 on vehicle 1's key) is
+        refused and counted as ``key_mismatch``: a key's id and its payload's must agree."""
         with self._lock:
-            raw = [(kind, list(q)) for kind in KINDS for q in self._queues[kind].values() if q]
-            for kind in KINDS:
-                for q in self._queues[kind].values():
-                    q.clear()
+            raw = [(who, list(q)) for who, q in self._queues.items() if q]
+            for q in self._queues.values():
+                q.clear()
+            self._bytes = 0
             events = list(self._events)
             self._events.clear()
+        raw.sort(key=lambda item: _ORDER[item[0][0]])
         out: list[tuple[str, Any]] = []
-        for kind, payloads in raw:
+        for (kind, ident), payloads in raw:
             model = MODELS[kind]
             for payload in payloads:
                 msg = self.decoder.decode(payload, model)
-                if msg is not None:
-                    out.append((kind, msg))
+                if msg is None:
+                    continue
+                if ident is not None and _payload_id(msg) != ident:
+                    self.decoder.fault("key_mismatch", f"{kind} of id {_payload_id(msg)} on the key of {ident}")
+                    continue
+                out.append((kind, msg))
         out.extend(events)
         return out
+
+
+_ORDER = {kind: n for n, kind in enumerate(KINDS)}
+
+
+def _payload_id(msg: Telemetry | Capture | GuReport | Status) -> int | None:
+    return msg.gu if isinstance(msg, GuReport) else getattr(msg, "sysid", None)

@@ -143,6 +143,25 @@ class Keys:
         keys = (("telemetry", self.telemetry()), ("capture", self.capture()), ("gu", self.gu_report()))
         return tuple((kind, *pattern.split("*")) for kind, pattern in keys)
 
+    def identity(self, key: str) -> tuple[str, int | None] | None:
+        """(kind, id) of an input key, the id in its one canonical spelling ("7", never "007",
+        "0_7" or " 7", which ``int`` would all read as 7): each id has one key, so that nothing
+        kept per key can be multiplied by respelling it. None for any other key."""
+        kind = self.input_kind(key)
+        if kind is None:
+            return None
+        if kind == "status":
+            return kind, None
+        ident = self.canonical_id(key.split("/")[-2])
+        return None if ident is None else (kind, ident)
+
+    @staticmethod
+    def canonical_id(text: str) -> int | None:
+        """The integer a key segment names, only if written as ``str(n)`` would write it."""
+        if not (text.isascii() and text.isdigit()) or len(text) > 10 or (text[0] == "0" and text != "0"):
+            return None
+        return int(text)
+
     @staticmethod
     def last_id(key: str, index: int) -> int | None:
         """The numeric id at position ``index`` from the end of a key, or None."""
@@ -267,29 +286,30 @@ class Decoder:
         self.first: dict[str, str] = {}
         self._lock = threading.Lock()
 
-    def _fault(self, kind: str, detail: str) -> None:
+    def fault(self, kind: str, detail: str) -> None:
+        """Count one refused input (and keep the first of its kind, for the log)."""
         with self._lock:
             self.errors[kind] += 1
             self.first.setdefault(kind, detail)
 
     def decode(self, payload: bytes, model: type[M]) -> M | None:
         if len(payload) > MAX_PAYLOAD:
-            self._fault("too_large", f"{model.__name__}: {len(payload)} bytes")
+            self.fault("too_large", f"{model.__name__}: {len(payload)} bytes")
             return None
         try:
             data = json.loads(payload)
         except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, huge ints, deep nesting
-            self._fault("not_json", f"{model.__name__}: {exc.__class__.__name__}")
+            self.fault("not_json", f"{model.__name__}: {exc.__class__.__name__}")
             return None
         if not isinstance(data, dict) or data.get("v") != VERSION:
             got = data.get("v") if isinstance(data, dict) else type(data).__name__
-            self._fault("bad_version", f"{model.__name__}: version {got!r}")
+            self.fault("bad_version", f"{model.__name__}: version {got!r}")
             return None
         try:
             return model.model_validate(data)
         except ValidationError as exc:  # (nesting is bounded: MAX_PAYLOAD keeps it below the recursion limit)
             e = exc.errors()[0]
-            self._fault("invalid", f"{model.__name__}: {'.'.join(map(str, e['loc']))}: {e['msg']}")
+            self.fault("invalid", f"{model.__name__}: {'.'.join(map(str, e['loc']))}: {e['msg']}")
             return None
 
     @property

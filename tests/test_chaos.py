@@ -163,8 +163,10 @@ def test_when_the_simulator_dies_the_service_sends_all_home_and_stops_truthfully
         killed = time.monotonic()
         s = run.summary(30)
         took = run.finished_at - killed
-    print(f"simulator killed at slot {slot_killed}: service stopped after {took:.1f} s, "
-          f"R {r_before:.3f} -> {s.communication:.3f} at slot {s.slots}")
+    print(
+        f"simulator killed at slot {slot_killed}: service stopped after {took:.1f} s, "
+        f"R {r_before:.3f} -> {s.communication:.3f} at slot {s.slots}"
+    )
     assert took < 10.0, took
     assert not s.success
     assert svc.rtl == set(svc.state.sysids)
@@ -220,32 +222,49 @@ def _rss_mb() -> float:
     return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def test_a_flood_of_invalid_messages_costs_at_most_a_slot(tmp_path) -> None:
-    """5,000 invalid zenoh messages per second through the whole mission (a hostile or broken
-    peer): every one is refused or dropped and counted, T stays within one slot of the same
-    mission without the flood, and memory stays within 100 MB of where it started."""
-    with served(tmp_path, 3, seed=1, speedup=2.5) as run:  # 2.5x: 0.3 s of slack per slot on a busy machine
+@pytest.fixture(scope="module")
+def unflooded(tmp_path_factory) -> Summary:
+    """The small mission, seed 1, at 2.5x (0.3 s of slack per slot on a busy machine), no flood:
+    what the flooded runs are held to."""
+    with served(tmp_path_factory.mktemp("baseline"), 3, seed=1, speedup=2.5) as run:
         baseline = run.summary(120)
     assert baseline.success
-    with served(tmp_path, 4, seed=1, speedup=2.5) as run:
+    return baseline
+
+
+@pytest.mark.parametrize(
+    ("flood", "k", "budget_mb"),
+    [([], 4, 100), (["--respell"], 8, 50)],
+    ids=["invalid-payloads", "fresh-key-spellings"],
+)
+def test_a_flood_costs_at_most_a_slot(tmp_path, unflooded: Summary, flood: list[str], k: int, budget_mb: int) -> None:
+    """5,000 hostile zenoh messages per second through the whole mission (up to 120 s) on the
+    open default: invalid payloads on the mission's keys, or every message on a key never seen
+    before that respells vehicle 1, 2 or user 0 (``uav/0_1``, ``uav/001``, ...). Every one is
+    refused or dropped and counted, T stays within one slot of the same mission without the
+    flood, and memory stays within the budget of where it started (50 MB for the spellings,
+    which once cost an intake a queue each: +850 MB and a failed mission)."""
+    with served(tmp_path, k, seed=1, speedup=2.5) as run:
         rss0 = _rss_mb()
-        flood = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
-                                  f"tcp/127.0.0.1:{_ZENOH + 4}", "--mission", "small", "--rate", "5000",
-                                  "--duration", "120"], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
+        proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("flood.py")), "--connect",
+                                 f"tcp/127.0.0.1:{_ZENOH + k}", "--mission", "small", "--rate", "5000",
+                                 "--duration", "120", *flood], cwd=ROOT, stdout=subprocess.PIPE, text=True)  # fmt: skip
         try:
             s = run.summary(120)
             grown = _rss_mb() - rss0
         finally:
-            flood.kill()
-            flood.wait(10)
+            proc.kill()
+            proc.wait(10)
         refused = sum(s.refused_inputs.values())
-    print(f"T {baseline.completion_slot} -> {s.completion_slot}, {refused} refused, RSS +{grown:.0f} MB")
+        intake = run.svc.intake
+    print(f"T {unflooded.completion_slot} -> {s.completion_slot}, {refused} refused, RSS +{grown:.0f} MB")
     # One-sided: the flood may not cost more than a slot. The same seed served twice varies by
     # up to 3 slots either way on a busy machine (a late decision holds a vehicle for a slot), so
     # a flooded run faster than its baseline is timing, not a fault (seen: T 13 -> 10).
-    assert s.success and s.completion_slot <= baseline.completion_slot + 1
-    assert refused >= 1000 and run.svc.intake.max_depth <= 256
-    assert grown < 100
+    assert s.success and s.completion_slot <= unflooded.completion_slot + 1
+    assert refused >= 1000 and intake.max_depth <= 256
+    assert len(intake._queues) <= len(run.svc.state.sysids) * 2 + run.svc.mission.users.count + 1
+    assert grown < budget_mb
 
 
 def test_with_mutual_tls_only_the_missions_certificates_connect(tmp_path) -> None:

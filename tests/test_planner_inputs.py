@@ -9,6 +9,8 @@ import time
 
 import pytest
 from conftest import wait_until
+from hypothesis import given
+from hypothesis.strategies import integers as st_ints
 
 from planner.intake import Intake
 from planner.mavlink_out import VehicleLink
@@ -78,6 +80,85 @@ def test_the_intake_reads_an_inputs_kind_off_the_key_formats() -> None:
     others = (k.plan(1), k.alive_uav(1), k.telemetry(1) + "/x", f"{k.root}/uav/1/2/telemetry",
               Keys("other").status, k.root)  # fmt: skip
     assert [k.input_kind(x) for x in others] == [None] * len(others)
+
+
+@given(st_ints(min_value=0, max_value=10**9))
+def test_an_id_has_one_spelling(n: int) -> None:
+    """Each id has exactly one key: ``str(n)``. Every other spelling that Python's ``int`` reads
+    as the same number (leading zeros, underscores, spaces, a sign, other scripts' digits) names
+    no identity, so a peer cannot multiply what the intake keeps by respelling one vehicle."""
+    k = Keys("small")
+    assert k.identity(k.telemetry(n)) == ("telemetry", n) and k.identity(k.gu_report(n)) == ("gu", n)
+    text = str(n)
+    arabic = text.translate(str.maketrans("0123456789", "".join(map(chr, range(0x660, 0x66A)))))
+    underscored = text[0] + "_" + text[1:] if len(text) > 1 else "0_" + text
+    for other in ("0" + text, underscored, f" {text}", f"+{text}", arabic):
+        assert int(other) == n  # what the old intake read
+        assert k.identity(k.telemetry(other)) is None and k.identity(k.capture(other)) is None
+    assert k.identity(k.status) == ("status", None)
+
+
+def _intake(small, **kw) -> Intake:
+    """An intake that is never started: fed by ``offer`` as its zenoh callback would feed it."""
+    return Intake(None, Keys("small"), sysids=[1, 2], users=small.users.count, **kw)  # type: ignore[arg-type]
+
+
+def test_a_flood_of_fresh_key_spellings_costs_the_intake_nothing(small) -> None:
+    """100,000 messages, each on a key never seen before that names vehicle 1 or user 0 in
+    another spelling (``uav/0_1``, ``uav/001``, ...): all refused under one counter, no queue or
+    rate bucket made for any of them, memory flat (under 1 MB) and an empty drain as fast as
+    before; vehicle 1's honest telemetry, sent after, is drained."""
+    import tracemalloc
+
+    intake, k = _intake(small), Keys("small")
+    honest = encode(_telemetry(small, 1))
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for i in range(100_000):
+        spelt = "0" * (1 + i % 200) + "_" + "0" * (i // 200) + "1"
+        intake.offer(k.telemetry(spelt) if i % 2 else k.gu_report(spelt[:-1] + "0"), honest)
+    grown = sum(d.size_diff for d in tracemalloc.take_snapshot().compare_to(before, "filename"))
+    tracemalloc.stop()
+    assert intake.dropped["unknown_key"] == 100_000 and intake.depth == 0
+    assert not intake._queues and not intake._buckets
+    assert grown < 1_000_000, grown
+    t0 = time.perf_counter()
+    assert intake.drain() == []
+    assert time.perf_counter() - t0 < 0.01
+    intake.offer(k.telemetry(1), honest)
+    assert [kind for kind, _ in intake.drain()] == ["telemetry"]
+
+
+def test_queued_bytes_are_capped_whatever_the_payload_sizes(small) -> None:
+    """Large payloads on every identity of the mission: what waits never exceeds the byte cap
+    (drops counted as bytes_cap), a payload over the message limit is refused at the door, and
+    after a drain the intake takes honest messages again."""
+    cap = 1_000_000
+    intake, k = _intake(small, max_bytes=cap), Keys("small")
+    blob = b"x" * 16_000
+    for _ in range(20):
+        for n in range(small.users.count):
+            intake.offer(k.gu_report(n), blob)
+        intake.offer(k.telemetry(2), blob)
+    intake.offer(k.telemetry(1), b"y" * 20_000)
+    assert intake.queued_bytes <= cap and intake.dropped["bytes_cap"] > 0
+    assert intake.decoder.errors["too_large"] == 1
+    intake.drain()  # all refused by the decoder (not JSON), and the queues emptied
+    assert intake.queued_bytes == 0
+    intake.offer(k.telemetry(1), encode(_telemetry(small, 1)))
+    assert [kind for kind, _ in intake.drain()] == ["telemetry"]
+
+
+def test_a_payload_must_name_the_id_of_its_key(small) -> None:
+    """Telemetry of vehicle 2 published on vehicle 1's key, or a user's report on another user's
+    key, is refused and counted as key_mismatch: a key and its payload must agree."""
+    intake, k = _intake(small), Keys("small")
+    intake.offer(k.telemetry(1), encode(_telemetry(small, 2)))
+    report = GuReport(gu=3, slot=0, x_m=10.0, y_m=10.0, lat=0.0, lon=0.0, data_bits=1e6, serving_sysid=0, gain=0.0)
+    intake.offer(k.gu_report(4), encode(report))
+    intake.offer(k.gu_report(3), encode(report))
+    assert [m for _, m in intake.drain()] == [report]
+    assert intake.decoder.errors["key_mismatch"] == 2
 
 
 def test_a_slots_user_reports_are_queued_before_its_status(small) -> None:
