@@ -677,15 +677,19 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_bridge(args: argparse.Namespace) -> int:
-    from sim_bridge.bus import Keys
+    from sim_bridge.bus import Keys, ZenohError
+    from sim_bridge.mavlink_link import ConnectionFailed
     from sim_bridge.telemetry_bridge import run_bridge
 
     _setup_logging(args)
     mission = load_mission(args.mission)
     stop = _stop_on_signals()
-    rc = run_bridge(Keys(mission.mission.name, args.key_prefix), args.vehicles, stop, listen=args.zenoh_listen,
-                    connect=_zenoh_endpoints(args), config_file=args.zenoh_config,
-                    signing_key=_signing_key(args))  # fmt: skip
+    try:
+        rc = run_bridge(Keys(mission.mission.name, args.key_prefix), args.vehicles, stop, listen=args.zenoh_listen,
+                        connect=_zenoh_endpoints(args), config_file=args.zenoh_config,
+                        signing_key=_signing_key(args))  # fmt: skip
+    except (ConnectionFailed, ZenohError) as exc:
+        raise CliError(str(exc)) from None
     return 130 if stop.is_set() else rc
 
 
@@ -778,6 +782,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         if (why := connection_error(c)) is not None:
             raise CliError(f"--vehicles {c!r}: {why}")
     db = Path(args.db or f"runs/{mission.mission.name}.sqlite")
+    if args.resume and not db.exists():
+        raise CliError(
+            f"--resume: {db} does not exist, so there is no mission to continue (without --resume a new one starts)"
+        )
     try:
         lock = DatabaseLock(db).acquire()  # before --fresh: never delete a database another service flies
     except StoreError as exc:
@@ -1346,6 +1354,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: Commands whose --out is a file (the rest: a folder).
+_OUT_IS_FILE = ("optimum",)
+
+
+def _check_out(args: argparse.Namespace) -> None:
+    """A command's --out is usable before any work starts (a training must not find out after
+    46 s that it cannot write): a folder that exists or can be made, and can be written to; for a
+    file, its folder so."""
+    out = getattr(args, "out", None)
+    if not out:
+        return
+    path = Path(out)
+    if args.command in _OUT_IS_FILE:
+        if path.is_dir():
+            raise CliError(f"--out {out}: is a folder; give a file name")
+        path = path.parent if str(path.parent) else Path(".")
+    elif path.exists() and not path.is_dir():
+        raise CliError(f"--out {out}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"--out {out}: cannot create the folder {path} ({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise CliError(f"--out {out}: the folder {path} is not writable")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     # `kill -USR1 <pid>` prints every thread's stack on stderr, without stopping the process:
     # what a hung command is doing (written by the C handler, so even if Python cannot run)
@@ -1366,6 +1400,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # (children of the forkserver) trained on, on every core, with no one to read their results
         signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
+        _check_out(args)
         return int(args.func(args) or 0)
     except (MissionError, CliError, CheckpointError) as exc:
         print(f"planner: error: {exc}", file=sys.stderr)

@@ -31,7 +31,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 from pymavlink import mavutil
 
-from sim_bridge.mavlink_link import setup_signing
+from sim_bridge.mavlink_link import SIGNING_ENV, open_connection, setup_signing
 from sim_bridge.telemetry_bridge import mode_name
 
 log = logging.getLogger(__name__)
@@ -169,7 +169,7 @@ class VehicleLink:
 
     # -- lifecycle
     def start(self) -> VehicleLink:
-        self._conn = mavutil.mavlink_connection(
+        self._conn = open_connection(  # ConnectionFailed: one line naming the URL
             self.connection, source_system=self.source_system, source_component=mav.MAV_COMP_ID_MISSIONPLANNER
         )
         self._conn.mav.robust_parsing = True
@@ -354,6 +354,26 @@ class VehicleLink:
 
     def rtl(self, wait: bool = False) -> int | None:
         return self.command("rtl", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, wait=wait)
+
+    def signing_problem(self) -> str | None:
+        """Why MAVLink 2 signing keeps this link deaf or mute, read off pymavlink's counters, or
+        None: with a key, every frame of the vehicle refused (signed with another key, or not
+        signed) and none accepted; without one, a vehicle that signs and answers nothing."""
+        if self._conn is None:
+            return None
+        sig = self._conn.mav.signing
+        if self.signing_key is not None:
+            if sig.reject_count and not self.identified.is_set():
+                how = "signed with another key" if sig.badsig_count else "not signed"
+                return (f"its frames fail the signature check ({sig.reject_count} refused: {how}) and none "
+                        f"passed: the signing keys of the service and the vehicle probably differ "
+                        f"(--signing-key or {SIGNING_ENV})")  # fmt: skip
+            return None
+        answered = any(k.endswith(("_ok", "_refused")) and v for k, v in self.stats.items())
+        if sig.sig_count and not answered:
+            return (f"it signs its frames and answers none of this service's unsigned commands: give "
+                    f"the service the fleet's signing key (--signing-key or {SIGNING_ENV})")  # fmt: skip
+        return None
 
     def land(self, wait: bool = False) -> int | None:
         """NAV_LAND where the vehicle is (no latitude/longitude: both autopilots land in place)."""

@@ -44,6 +44,7 @@ from planner.web import snapshot
 from policies.planning import Planner, StallGuard, guarded
 from policies.policy import PolicyMixin
 from sim_bridge.bus import Capture, Keys, Plan, Status, encode
+from sim_bridge.mavlink_link import SIGNING_ENV, ConnectionFailed
 from sim_bridge.mission import Mission
 
 log = logging.getLogger("planner")
@@ -69,6 +70,9 @@ HOME_ARRIVAL_M = 0.5
 #: ... and moving no faster than this: a real autopilot lands where it stops, and ArduCopter
 #: 4.6 told to land while passing over its home at 2 m/s came down 2 m beyond it.
 HOME_SETTLED_MPS = 0.3
+#: How long after its links start the service waits for every vehicle's HEARTBEAT on its own
+#: link before it blames MAVLink signing for one that never came (wall seconds).
+SIGNING_CHECK_S = 8.0
 SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
 #: Arming refusals that mean "not yet" (pre-arm checks failing while the estimator converges):
 #: ArduCopter answers FAILED, PX4 DENIED or TEMPORARILY_REJECTED.
@@ -273,6 +277,7 @@ class PlannerService:
         self._homecoming: _Homecoming | None = None  # the end of the mission, while the fleet comes home
         self._none_reachable_since: float | None = None
         self._token = self._rival_sub = None  # the planner's liveliness token, and its watch on rivals
+        self._links_started = 0.0  # monotonic time the MAVLink links were started (_check_signing)
         self._disputed: set = set()  # claimed completion slots (and unconfirmed ones) already logged
         self._launched = False  # preflight is over: a vehicle out of its flown modes was switched by someone
         self._flown_mode: dict[int, str] = {}  # per vehicle: the last mission mode it was seen in
@@ -416,8 +421,12 @@ class PlannerService:
         # The token only once the intake listens: the simulator answers a new planner's token
         # with the slot's status at once (a resume), which a planner not yet subscribed would miss.
         self._token = self.session.liveliness().declare_token(self.keys.alive_planner(str(self.session.info.zid())))
+        self._links_started = time.monotonic()
         for link in self.links.values():
-            link.start()
+            try:
+                link.start()
+            except ConnectionFailed as exc:  # a vehicle URL that cannot be opened: its one line
+                raise ServiceError(f"vehicle {link.target}: {exc}") from None
         self._status_pub = self.session.declare_publisher(self.keys.status)
         self._handshake_pub = self.session.declare_publisher(self.keys.handshake)
         self._plan_pubs = {s: self.session.declare_publisher(self.keys.plan(s)) for s in self.links}
@@ -491,7 +500,9 @@ class PlannerService:
         if self.stop_event.is_set():
             return  # an operator's stop: nothing to launch (and no 3 s wait for home positions)
         h = self.mission.uav.altitude_m
+        self._check_signing()
         self._read_homes()
+        self._check_signing(answered=True)
         ground = [s for s, u in st.uavs.items() if u.reachable and not u.airborne and s not in self.rtl]
         # The highest layer first: where the vehicles share one launch spot, each later one climbs
         # to a layer below those already up, never through them.
@@ -526,6 +537,32 @@ class PlannerService:
                 self.store.event("released", f"{u.sysid} {why}")
                 self.links[u.sysid].land()
         self._launched = True
+
+    def _check_signing(self, answered: bool = False) -> None:
+        """Stop before anything flies if MAVLink signing keeps a vehicle's link deaf or mute (keys
+        that differ, or one side without a key), naming the vehicle: otherwise each command would
+        go unacknowledged and the launch fail minutes later for no stated reason. First (before
+        the homes are read): wait until every link has heard its vehicle's HEARTBEAT, at most
+        ``SIGNING_CHECK_S`` from the links' start; then (``answered``, after the home requests
+        had their time): a vehicle that signs and answered nothing."""
+        if not answered:
+            end = self._links_started + SIGNING_CHECK_S
+            while time.monotonic() < end and not self.stop_event.is_set():
+                if all(link.identified.is_set() for link in self.links.values()):
+                    break
+                time.sleep(0.1)
+        for s, link in self.links.items():
+            why = link.signing_problem()
+            if why is None and not answered and not link.identified.is_set() and self.state.uavs[s].alive:
+                # Its telemetry arrives (the bridge hears it), its command link hears nothing: a
+                # vehicle that refuses a client's frames does not answer it at all.
+                cause = ("the signing keys probably differ" if link.signing_key is not None else
+                         f"does the fleet sign? give --signing-key or {SIGNING_ENV}")  # fmt: skip
+                why = (f"its telemetry arrives but its MAVLink link {link.connection} heard nothing in "
+                       f"{SIGNING_CHECK_S:g} s: a wrong --vehicles URL, or a vehicle that refuses this "
+                       f"service's frames ({cause})")  # fmt: skip
+            if why is not None and (answered or not link.identified.is_set()):
+                raise ServiceError(f"vehicle {s}: {why}")
 
     def _read_homes(self, timeout_s: float = 3.0) -> None:
         """Each vehicle's home altitude (HOME_POSITION): every height is commanded relative to it,

@@ -104,7 +104,12 @@ def _metadata(path: str | Path, mission: Mission | None) -> tuple[Path, Path, di
     try:
         info = json.loads(meta.read_text())
     except FileNotFoundError:
-        raise CheckpointError(f"{meta}: checkpoint metadata not found (expected beside {pt.name})") from None
+        if not pt.exists():
+            raise CheckpointError(f"{pt}: no such checkpoint") from None
+        raise CheckpointError(  # a lone .pt: from elsewhere, or its metadata lost
+            f"{pt}: not a usable checkpoint: {meta.name} is missing beside it "
+            f"(planner train writes {pt.stem}.pt, {pt.stem}.npz and {pt.stem}.json together)"
+        ) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"{meta}: unreadable checkpoint metadata ({exc.__class__.__name__})") from None
     if not isinstance(info, dict) or info.get("format") != FORMAT:

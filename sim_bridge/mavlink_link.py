@@ -62,6 +62,28 @@ def signing_key(passphrase: str) -> bytes:
     return hashlib.sha256(passphrase.encode()).digest()
 
 
+class ConnectionFailed(OSError):
+    """A MAVLink connection string that could not be opened; its message is the one line to show."""
+
+
+def open_connection(url: str, **kwargs):
+    """``mavutil.mavlink_connection(url, **kwargs)``, with a failure said in one line naming what
+    was tried (a TCP port nobody listens on, a serial device that is not there, an address that
+    cannot be bound) instead of pymavlink's or pyserial's traceback."""
+    import contextlib
+    import io
+
+    from pymavlink import mavutil
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # pymavlink prints each TCP retry ("... sleeping")
+            return mavutil.mavlink_connection(url, **kwargs)
+    except OSError as exc:  # ConnectionRefusedError, pyserial's SerialException, EADDRINUSE, ...
+        why = exc.strerror or str(exc) or type(exc).__name__
+        hint = " (is the vehicle, SITL or MAVLink router running?)" if url.startswith("tcp") else ""
+        raise ConnectionFailed(f"cannot open MAVLink connection {url!r}: {why}{hint}") from None
+
+
 def signing_timestamp() -> int:
     """Now, in MAVLink 2 signing's units (10 us since 2015-01-01)."""
     return int((time.time() - SIGNING_EPOCH_S) * 100_000)

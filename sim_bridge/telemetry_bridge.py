@@ -29,7 +29,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 from pymavlink import mavutil
 
 from sim_bridge.bus import Capture, Keys, Telemetry, encode
-from sim_bridge.mavlink_link import setup_signing
+from sim_bridge.mavlink_link import ConnectionFailed, open_connection, setup_signing
 
 log = logging.getLogger(__name__)
 mav = mavutil.mavlink
@@ -129,8 +129,18 @@ class TelemetryBridge:
 
     # -- lifecycle
     def start(self) -> TelemetryBridge:
-        for conn in self.connections:
-            t = threading.Thread(target=self._run, args=(conn,), name=f"bridge {conn}", daemon=True)
+        """Opens every connection here, so that one that cannot be opened is said at once
+        (``ConnectionFailed``, the others closed), then reads each on a thread of its own."""
+        opened = []
+        try:
+            for url in self.connections:
+                opened.append((url, self._open(url)))
+        except ConnectionFailed:
+            for _, conn in opened:
+                conn.close()
+            raise
+        for url, conn in opened:
+            t = threading.Thread(target=self._run, args=(conn,), name=f"bridge {url}", daemon=True)
             t.start()
             self._threads.append(t)
         return self
@@ -168,13 +178,14 @@ class TelemetryBridge:
             v.token.undeclare()
             v.token = None
 
-    def _run(self, conn_str: str) -> None:
-        conn = mavutil.mavlink_connection(
-            conn_str, source_system=self.source_system, source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER
-        )
+    def _open(self, url: str):
+        conn = open_connection(url, source_system=self.source_system, source_component=mav.MAV_COMP_ID_ONBOARD_COMPUTER)
         conn.mav.robust_parsing = True  # bad frames come back as BAD_DATA, never as exceptions
         if self.signing_key is not None:  # sign our heartbeats; frames not signed with the key are BAD_DATA
             setup_signing(conn.mav, self.signing_key, sign_outgoing=True)
+        return conn
+
+    def _run(self, conn) -> None:
         last_hb_out = 0.0
         try:
             while not self._stop.is_set():
@@ -326,7 +337,7 @@ def run_bridge(
     from sim_bridge.bus import open_session
 
     with open_session(listen=list(listen), connect=list(connect), config_file=config_file) as session:
-        bridge = TelemetryBridge(session, keys, connections, signing_key=signing_key).start()
+        bridge = TelemetryBridge(session, keys, connections, signing_key=signing_key).start()  # ConnectionFailed
         try:
             out(f"bridging {len(connections)} MAVLink connection(s) to zenoh under {keys.telemetry()}", flush=True)
             while not stop.wait(report_every_s):

@@ -1,7 +1,7 @@
 """`planner serve` and `planner sim` against operators' mistakes (issue 12): one service per
 mission, inputs that crashed or hung, signals, and a service with nobody to talk to.
 
-Everything runs on loopback; zenoh ports 29740-29769 are this module's.
+Everything runs on loopback; ports 29740-29769 (zenoh, and TCP ports nobody listens on) are this module's.
 """
 
 from __future__ import annotations
@@ -144,15 +144,55 @@ def test_a_mission_too_large_to_simulate_is_refused_within_seconds(tmp_path) -> 
         (["--vehicles", "notaconnection", "udpout:127.0.0.1:1"], ["notaconnection"]),
         (["--speedup", "inf"], ["--speedup"]),
         (["--speedup", "1e-300"], ["--speedup"]),
+        # nothing listens on these TCP ports (this module's own range): pymavlink's retries, then one line
+        (["--vehicles", "tcp:127.0.0.1:29760", "tcp:127.0.0.1:29761"], ["vehicle 1", "tcp:127.0.0.1:29760", "refused"]),
+        (["--vehicles", "/dev/ttyNOPE0", "/dev/ttyNOPE1"], ["vehicle 1", "/dev/ttyNOPE0"]),
+        (["--db", "{tmp}/never.sqlite", "--resume"], ["--resume", "never.sqlite", "does not exist"]),
     ],
-)
+)  # fmt: skip
 def test_bad_serve_inputs_get_one_line(tmp_path, args: list[str], words: list[str]) -> None:
     """Inputs that crashed or were accepted: an unwritable --db, a port above 65535, a connection
-    string that is not one, an infinite or vanishing --speedup: one line, exit 2."""
+    string that is not one, an infinite or vanishing --speedup, a TCP vehicle nobody serves, a
+    serial device that is not there, --resume of a database that does not exist (it used to
+    start a fresh one silently): one line, exit 2."""
+    args = [a.format(tmp=tmp_path) for a in args]
     base = ["serve", "--mission", SMALL, "--zenoh", f"tcp/127.0.0.1:{_ZENOH + 5}"]
     if "--db" not in args:
         base += ["--db", str(tmp_path / "m.sqlite")]
     one_error_line(planner(*base, *args), *words)
+
+
+def test_a_bridge_to_a_vehicle_nobody_serves_gets_one_line() -> None:
+    """`planner bridge` to a TCP vehicle with nothing listening: one line naming it, exit 2 (it
+    used to print a traceback per thread, then hang)."""
+    p = planner("bridge", "--mission", SMALL, "--vehicles", "tcp:127.0.0.1:29762", "--zenoh-listen",
+                f"tcp/127.0.0.1:{_ZENOH + 8}", timeout=30)  # fmt: skip
+    one_error_line(p, "tcp:127.0.0.1:29762", "refused")
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["export-plan", "--out", "/proc/nope"], ["--out /proc/nope", "cannot create"]),
+        (["export-plan", "--out", "{file}"], ["not a folder"]),
+        (["demo", "--out", "/proc/nope"], ["--out /proc/nope"]),
+        (["train", "--method", "hdwdrl", "--episodes", "3", "--out", "/proc/nope"], ["--out /proc/nope"]),
+        (["optimum", "--out", "/proc/nope/x.json"], ["/proc/nope"]),
+        (["evaluate", "--policy", "{tmp}/garbage.pt", "--episodes", "1"], ["garbage.pt", "not a usable checkpoint"]),
+    ],
+)  # fmt: skip
+def test_outputs_and_checkpoints_that_cannot_work_get_one_line_before_any_work(
+    tmp_path, args: list[str], words: list[str]
+) -> None:
+    """An --out folder that cannot be made or is a file, on every command that writes one (a
+    training used to find out after 46 s), and a checkpoint that is not one (it used to be
+    reported as a missing .json): one line, exit 2, in seconds."""
+    (tmp_path / "afile").write_text("not a folder")
+    (tmp_path / "garbage.pt").write_bytes(os.urandom(2000))
+    args = [a.format(tmp=tmp_path, file=tmp_path / "afile") for a in args]
+    t0 = time.monotonic()
+    one_error_line(planner(*args[:1], "--mission", SMALL, *args[1:]), *words)
+    assert time.monotonic() - t0 < 30
 
 
 @pytest.mark.parametrize(

@@ -81,3 +81,36 @@ def test_signed_mission_end_to_end(tmp_path) -> None:
     finally:
         out = stop_process(proc)
     assert s["success"] and s["lost_vehicles"] == [], out[-2000:]
+
+
+@pytest.mark.parametrize(
+    ("sim_key", "serve_key", "words", "base", "zport"),
+    [
+        ("correct horse battery staple", "a wrong passphrase", "signing keys probably differ", 26940, 28093),
+        ("correct horse battery staple", None, "does the fleet sign? give --signing-key", 26950, 28094),
+    ],
+    ids=["keys-differ", "service-without-key"],
+)  # fmt: skip
+def test_a_signing_mismatch_is_named_before_anything_flies(
+    tmp_path, sim_key: str, serve_key: str | None, words: str, base: int, zport: int
+) -> None:
+    """The simulator's vehicles sign with one passphrase and the service with another (or with
+    none): within seconds, before any take-off is commanded, one line names the vehicle and the
+    likely cause and the service exits 2 (not the minutes of unacknowledged commands and a false
+    'did not take off' that it used to give)."""
+    from test_service import SMALL, serve
+
+    proc = start_simulator(str(MISSIONS / "small.toml"), 20, 0, base, zport, signing=sim_key)
+    try:
+        extra = ("--signing-key", serve_key) if serve_key else ()
+        t0 = time.monotonic()
+        svc = serve(SMALL, base, zport, tmp_path / "m.sqlite", *extra)
+        _, err = svc.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        stop_process(proc)
+    lines = [x for x in err.strip().splitlines() if x.startswith("planner: error:")]
+    print(f"{took:.1f} s: {lines}")
+    assert svc.returncode == 2, err[-2000:]
+    assert len(lines) == 1 and "vehicle " in lines[0] and words in lines[0], err[-2000:]
+    assert took < 30
