@@ -70,6 +70,10 @@ HOME_ARRIVAL_M = 0.5
 #: ... and moving no faster than this: a real autopilot lands where it stops, and ArduCopter
 #: 4.6 told to land while passing over its home at 2 m/s came down 2 m beyond it.
 HOME_SETTLED_MPS = 0.3
+#: How long a photo heard only on zenoh waits for its vehicle's own report or its telemetry
+#: (wall seconds), and how many may wait at once.
+CAPTURE_CONFIRM_S = 3.0
+MAX_PENDING_CAPTURES = 1024
 #: How long after its links start the service waits for every vehicle's HEARTBEAT on its own
 #: link before it blames MAVLink signing for one that never came (wall seconds).
 SIGNING_CHECK_S = 8.0
@@ -278,6 +282,8 @@ class PlannerService:
         self._none_reachable_since: float | None = None
         self._token = self._rival_sub = None  # the planner's liveliness token, and its watch on rivals
         self._links_started = 0.0  # monotonic time the MAVLink links were started (_check_signing)
+        #: (sysid, image index) -> (photo, arrival): heard on zenoh, not yet counted (_settle_captures)
+        self._bus_captures: dict[tuple[int, int], tuple[Capture, float]] = {}
         self._disputed: set = set()  # claimed completion slots (and unconfirmed ones) already logged
         self._launched = False  # preflight is over: a vehicle out of its flown modes was switched by someone
         self._flown_mode: dict[int, str] = {}  # per vehicle: the last mission mode it was seen in
@@ -298,6 +304,7 @@ class PlannerService:
             except Exception as exc:  # a message that validated but still cannot be used: count, carry on
                 self.intake.decoder.errors["unusable"] += 1
                 self._once("unusable", f"refusing an input ({kind}): {exc.__class__.__name__}: {exc}")
+        self._settle_captures()  # after the telemetry that may corroborate them
         for kind, n in list(self.intake.decoder.errors.items()) + list(st.refused.items()):
             if n and kind not in ("completion_disputed", "completion_unconfirmed"):  # these have their own lines
                 self._once(kind, f"refusing inputs ({kind}): {self.intake.decoder.first.get(kind, kind)}")
@@ -319,6 +326,31 @@ class PlannerService:
         reachable = any(u.reachable for u in st.uavs.values())
         self._none_reachable_since = None if reachable else (self._none_reachable_since or now)
         self._check_modes()
+
+    def _settle_captures(self, final: bool = False) -> None:
+        """Photos heard only on zenoh (the bridge's copies, or anyone's on the open default):
+        one the vehicle also reported on its own MAVLink link has counted already; from a
+        vehicle whose link reports its photos, one it never reported within
+        ``CAPTURE_CONFIRM_S`` is refused (``capture_unreported``); from a vehicle whose link
+        reports none, one counts only where its telemetry track corroborates it
+        (``MissionState.corroborated``), else it is refused (``capture_uncorroborated``).
+        ``final``: the mission is over, whatever still waits was never confirmed."""
+        st, now = self.state, math.inf if final else time.monotonic()
+        for key, (cap, arrived) in list(self._bus_captures.items()):
+            if key in st.captures_seen:
+                del self._bus_captures[key]
+                continue
+            reports = self.links[cap.sysid].photos_heard > 0
+            if not reports and st.corroborated(cap):
+                st.apply_capture(cap)
+                del self._bus_captures[key]
+            elif now - arrived > CAPTURE_CONFIRM_S:
+                st.refused["capture_unreported" if reports else "capture_uncorroborated"] += 1
+                del self._bus_captures[key]
+        if len(self._bus_captures) > MAX_PENDING_CAPTURES:  # a flood of fresh image numbers
+            for key in list(self._bus_captures)[: len(self._bus_captures) - MAX_PENDING_CAPTURES]:
+                del self._bus_captures[key]
+                st.refused["capture_dropped"] += 1
 
     def _take_photos(self) -> None:
         """The photos each vehicle reported on its command link, into the state (the bridge's
@@ -369,7 +401,12 @@ class PlannerService:
         if kind == "telemetry":
             st.apply_telemetry(msg)
         elif kind == "capture":
-            st.apply_capture(msg)
+            # A photo heard only on zenoh is not believed at once: it waits until the vehicle
+            # reports it on its own link, or its telemetry corroborates it (``_settle_captures``).
+            if (msg.sysid, msg.image_index) not in st.captures_seen and msg.sysid in st.uavs:
+                self._bus_captures.setdefault((msg.sysid, msg.image_index), (msg, time.monotonic()))
+            elif msg.sysid not in st.uavs:
+                st.refused["unknown_sysid"] += 1
         elif kind == "gu":
             st.apply_gu(msg)
         elif kind == "status":
@@ -1238,6 +1275,7 @@ class PlannerService:
 
     def summary(self, slots: int) -> Summary:
         st = self.state
+        self._settle_captures(final=True)
         ok = self.completion_slot >= 0
         # Unfinished: R over every user, those that left with the data they held (never as served).
         cov, comm = self.at_completion if ok else (st.coverage, min(st.comm_ratio, st.comm_ratio_all))

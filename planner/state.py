@@ -15,8 +15,8 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import Counter
-from dataclasses import dataclass
+from collections import Counter, deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -27,6 +27,15 @@ from sim_bridge.world import FleetState
 
 #: How far outside the area a vehicle may report itself before the sample is refused (m).
 AREA_MARGIN_M = 500.0
+#: A photo reported only on zenoh (not by the vehicle on its own MAVLink link) counts where the
+#: vehicle's telemetry track passed within this of where the photo says it was taken (m,
+#: horizontally and vertically), in the last ``TRACK_S`` wall seconds.
+CORROBORATE_M = 5.0
+TRACK_S = 10.0
+#: Small-scale fading margin of the delivery bound: a user's report may not claim more than one
+#: sub-channel carries at this many times the mean channel power gain from the nearest UAV
+#: (Rician |h~|^2 exceeds 30 with probability below 1e-12 for any K >= 0).
+FADING_MARGIN = 30.0
 
 
 @dataclass
@@ -54,6 +63,9 @@ class UavTrack:
     #: Why the service no longer commands it ("" while it does): it left the mission's mode (a
     #: pilot or a failsafe switched it), or it refused to launch. Planned around, never fought.
     released: str = ""
+    #: (monotonic time, x, y, height above home) of its recent telemetry: what a photo reported
+    #: only on zenoh is checked against (``MissionState.corroborated``).
+    track: deque = field(default_factory=lambda: deque(maxlen=256), repr=False)
 
     @property
     def reachable(self) -> bool:
@@ -108,6 +120,7 @@ class MissionState:
                 u.link_lost = u.lost = False
                 self.reinstated.append(u.sysid)
             u.x, u.y, u.rel_alt, u.lat, u.lon = float(x), float(y), t.rel_alt_m, t.lat, t.lon
+            u.track.append((time.monotonic(), u.x, u.y, t.rel_alt_m))
             u.cell = self.grid.cell_of_local(float(x), float(y))
             u.armed, u.mode, u.landed, u.battery_pct = t.armed, t.mode, t.landed, t.battery_pct
             u.speed = math.hypot(t.vx, t.vy)
@@ -117,6 +130,44 @@ class MissionState:
             if u.cell is not None and u.cell != self.launch and u.airborne:
                 u.departed = True
         return True
+
+    def corroborated(self, c: Capture) -> bool:
+        """Whether the vehicle's own telemetry puts it where the photo says it was taken: some
+        leg between two of its positions of the last ``TRACK_S`` s passes within
+        ``CORROBORATE_M`` of the photo's point, at its height. (A leg, not a sample: at a high
+        time warp a vehicle crosses a cell between two telemetry messages.)"""
+        u = self.uavs.get(c.sysid)
+        if u is None or not u.track:
+            return False
+        x, y, _ = self.grid.frame.to_local(c.lat, c.lon)
+        home = self.home_amsl.get(c.sysid, self.mission.mission.origin.altitude_m)
+        agl = c.rel_alt_m if c.rel_alt_m is not None else c.alt_m - home
+        since = time.monotonic() - TRACK_S
+        pts = [(px, py, pz) for t, px, py, pz in u.track if t >= since]
+        if not pts:
+            return False
+        p = np.array([float(x), float(y)])
+        for (ax, ay, az), (bx, by, bz) in zip(pts, pts[1:] + pts[-1:], strict=True):
+            a, b = np.array([ax, ay]), np.array([bx, by])
+            ab = b - a
+            f = 0.0 if not ab.any() else float(np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+            z = az + f * (bz - az)
+            if np.hypot(*(a + f * ab - p)) <= CORROBORATE_M and abs(z - agl) <= CORROBORATE_M:
+                return True
+        return False
+
+    def delivery_bound_bits(self, n: int, slots: int) -> float:
+        """The most data user ``n`` can have sent in ``slots`` slots by the mission's channel:
+        one sub-channel at ``FADING_MARGIN`` times the mean gain from the nearest UAV the
+        telemetry places (two cells' slack on the distance; anywhere: distance 0)."""
+        from sim_bridge.world import large_scale_gain, rate_bps
+
+        gx, gy = self.gu_pos[n] if self.gu_reported[n] else (math.nan, math.nan)
+        ds = [math.hypot(u.x - gx, u.y - gy) for u in self.uavs.values() if math.isfinite(u.x)]
+        d = min(ds) if ds and math.isfinite(gx) and all(map(math.isfinite, ds)) else 0.0
+        d = max(0.0, d - 2.0 * self.mission.area.cell_m)
+        gain = FADING_MARGIN * float(large_scale_gain(self.mission, d))
+        return float(rate_bps(self.mission, gain)) * self.mission.slot.comm_s * max(slots, 1)
 
     def apply_capture(self, c: Capture) -> bool:
         """Mark the cells the photo covers by the camera rule (sim_bridge.camera: where it was
@@ -146,6 +197,8 @@ class MissionState:
         return True
 
     def apply_gu(self, r: GuReport) -> bool:
+        """One user's report, checked: older than its last, or more data delivered since its
+        last report than the channel could carry (``delivery_bound_bits``): refused, counted."""
         n = r.gu
         if n >= len(self.gu_data):
             self.refused["unknown_gu"] += 1
@@ -157,6 +210,10 @@ class MissionState:
         with self._lock:
             if r.slot < self.gu_slot[n]:
                 self.refused["stale_gu"] += 1
+                return False
+            delivered = self.gu_data[n] - r.data_bits
+            if delivered > 0 and delivered > self.delivery_bound_bits(n, int(r.slot - self.gu_slot[n])):
+                self.refused["gu_delivery_implausible"] += 1  # more than the channel can carry
                 return False
             self.gu_slot[n] = r.slot
             self.gu_pos[n] = (r.x_m, r.y_m)

@@ -19,6 +19,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import MISSIONS, ROOT, wait_until
 
@@ -127,6 +128,56 @@ def test_a_forged_completion_does_not_end_the_mission(tmp_path, caplog) -> None:
     assert completed == s.completion_slot
     lines = [r.getMessage() for r in caplog.records if "claims completion" in r.getMessage()]
     assert len(lines) == 1 and "not ending the mission" in lines[0]
+
+
+def test_a_forged_picture_on_the_open_default_gives_no_success(tmp_path) -> None:
+    """Someone on the open zenoh forges the whole picture at slot 3: a photo of every cell by
+    both vehicles (50 captures, well-formed, at the mission height), every user's report saying
+    all its data was delivered, and a completion Status. The photos are not believed (the
+    vehicles' own MAVLink links never reported them: ``capture_unreported``), nor a delivery
+    beyond what the channel carries in the slots since a user's last report (100 Mbit in one
+    slot: ``gu_delivery_implausible``), nor the completion (disputed); the mission ends only
+    where the simulator's own count meets both thresholds."""
+    from sim_bridge.bus import Capture, GuReport
+
+    with served(tmp_path, 9, speedup=2.5) as run:  # 2 s a slot: the forgery is heard mid-mission
+        svc, mission = run.svc, run.svc.mission
+        assert wait_until(lambda: svc.last_slot >= 3 and svc.state.sim_slot >= 3, 90)
+        forged_at, coverage_before = svc.last_slot + 1, svc.state.coverage
+        grid = svc.state.grid
+        with open_session(connect=[f"tcp/127.0.0.1:{_ZENOH + 9}"]) as rogue:
+
+            def forge() -> bool:  # until it is heard (a new session needs a moment to be routed)
+                slot = max(svc.state.sim_slot, svc.last_slot)
+                for k, (r, c) in enumerate(np.ndindex(mission.area.rows, mission.area.cols)):
+                    lat, lon, alt = grid.cell_center_wgs84(r, c, mission.uav.altitude_m)
+                    sysid = 1 + k % 2
+                    rogue.put(svc.keys.capture(sysid), encode(Capture(sysid=sysid, image_index=5000 + k, lat=lat,
+                              lon=lon, alt_m=alt, time_s=time.time(), rel_alt_m=mission.uav.altitude_m)))  # fmt: skip
+                for n in range(mission.users.count):
+                    x, y = svc.state.gu_pos[n]
+                    lat, lon, _ = grid.frame.to_wgs84(float(x), float(y))
+                    rogue.put(svc.keys.gu_report(n), encode(GuReport(gu=n, slot=slot + 1, x_m=float(x), y_m=float(y),
+                              lat=float(lat), lon=float(lon), data_bits=0.0, serving_sysid=1, gain=1.0)))  # fmt: skip
+                done = Status(source="simulator", slot=slot + 1, coverage=1.0, communication=1.0,
+                              completion_slot=forged_at, uavs=2, users=mission.users.count)  # fmt: skip
+                rogue.put(svc.keys.status, encode(done))
+                refused = svc.state.refused
+                return refused["capture_unreported"] >= 25 and refused["gu_delivery_implausible"] >= 5
+
+            assert wait_until(forge, 30, poll=0.5), (dict(svc.state.refused), dict(svc.intake.dropped))
+            assert svc.state.coverage < mission.task.rho_c  # not one forged photo counted
+        s = run.summary(120)
+    print(
+        f"forged at slot {forged_at} (C {coverage_before:.2f}); ended at {s.completion_slot}; "
+        f"refused {dict(s.refused_inputs)}"
+    )
+    assert s.completion_slot != forged_at and s.disputed_completions >= 1
+    if s.success:  # only where the world's own count agrees
+        truth = {int(k): (c, r) for k, c, r in s.truth}
+        c, r = truth[s.completion_slot]
+        assert c >= mission.task.rho_c and r >= mission.task.rho_r, (s.completion_slot, c, r)
+    assert s.refused_inputs["capture_unreported"] >= 25 and s.refused_inputs["gu_delivery_implausible"] >= 5
 
 
 def test_a_frozen_simulator_is_link_loss_not_vehicle_loss(tmp_path) -> None:
