@@ -49,16 +49,18 @@ CHAOS_TESTS = tests/test_chaos.py tests/test_chaos_cli.py tests/test_vehicle_pro
 chaos: $(STAMP)
 	$(BIN)/pytest -q $(CHAOS_TESTS)
 
-# The suite on a busy machine: two busy-loop processes beside it for the whole run, LOADED_RUNS
-# times in a row (3 for the issue's bar); the loops are stopped however the run ends.
+# The suite on a busy machine: LOADED_BUSY busy-loop processes (default 2) beside it for the
+# whole run, LOADED_RUNS times in a row (3 for the issue's bar); the loops are stopped however
+# the run ends.
 # LOADED_TESTS picks the tests (default: all), LOADED_WORKERS the pytest-xdist workers (2, as
 # `make test`; 0: none); `make chaos-loaded` is the fault suite so, on one process (CI).
+LOADED_BUSY ?= 2
 LOADED_RUNS ?= 1
 LOADED_TESTS ?=
 LOADED_WORKERS ?= 2
 test-loaded: $(STAMP)
-	@$(PY) -c 'while True: pass' & a=$$!; $(PY) -c 'while True: pass' & b=$$!; \
-	trap "kill $$a $$b 2>/dev/null" EXIT INT TERM; \
+	@pids=""; for i in $$(seq $(LOADED_BUSY)); do $(PY) -c 'while True: pass' & pids="$$pids $$!"; done; \
+	trap "kill $$pids 2>/dev/null" EXIT INT TERM; \
 	for i in $$(seq $(LOADED_RUNS)); do echo "loaded run $$i/$(LOADED_RUNS)"; \
 	  $(BIN)/pytest -q -n $(LOADED_WORKERS) $(LOADED_TESTS) || exit 1; done
 

@@ -310,3 +310,46 @@ def test_bridge_takes_camera_captures_from_a_camera_component_and_skips_bad_ones
     import json
 
     assert [json.loads(c)["image_index"] for c in caps] == [7, 2**30 + 3]
+
+
+def test_a_zenoh_photo_counts_only_where_the_vehicles_track_passed(small) -> None:
+    """A photo heard only on zenoh is checked against the vehicle's own telemetry: taken on the
+    leg it flew between two positions (even between two samples, as at a high time warp), at
+    its height, it is corroborated; 30 m off that leg, or 20 m above it, it is not."""
+    from sim_bridge.bus import Capture
+
+    st = MissionState(small, [1, 2])
+    grid = Grid.from_mission(small)
+    assert st.apply_telemetry(_telemetry(small, 1, 0, 1)) and st.apply_telemetry(_telemetry(small, 1, 0, 3))
+
+    def photo(north_m: float, east_of_col1_m: float, height: float = 50.0) -> Capture:
+        x, y = grid.cell_center_local(0, 1)
+        lat, lon, alt = grid.frame.to_wgs84(float(x) + east_of_col1_m, float(y) + north_m, height)
+        return Capture(sysid=1, image_index=1, lat=float(lat), lon=float(lon), alt_m=float(alt), time_s=0.0,
+                       rel_alt_m=height)  # fmt: skip
+
+    cell = small.area.cell_m
+    assert st.corroborated(photo(0.0, cell))  # the centre of (0, 2): between the two samples
+    assert st.corroborated(photo(3.0, 0.5 * cell))
+    assert not st.corroborated(photo(30.0, cell))
+    assert not st.corroborated(photo(0.0, cell, height=70.0))
+    assert not st.corroborated(photo(0.0, cell).model_copy(update={"sysid": 2}))  # vehicle 2 never flew there
+
+
+def test_a_user_cannot_report_more_delivered_than_the_channel_carries(small) -> None:
+    """By the mission's channel one sub-channel carries about 22 Mbit a slot at the best (28 with
+    the fading margin): a report of 100 Mbit delivered in one slot is refused and counted, 15
+    Mbit is taken, and 100 Mbit over five slots is too."""
+    st = MissionState(small, [1, 2])
+    assert st.apply_telemetry(_telemetry(small, 1, 0, 1))
+    d0 = small.users.initial_data_mbit * 1e6
+
+    def report(n: int, slot: int, left_mbit: float) -> GuReport:
+        return GuReport(gu=n, slot=slot, x_m=150.0, y_m=50.0, lat=0.0, lon=0.0, data_bits=left_mbit * 1e6,
+                        serving_sysid=1, gain=1.0)  # fmt: skip
+
+    assert st.apply_gu(report(0, 0, 100.0)) and st.apply_gu(report(1, 0, 100.0))
+    assert not st.apply_gu(report(0, 1, 0.0)) and st.refused["gu_delivery_implausible"] == 1
+    assert st.gu_data[0] == d0
+    assert st.apply_gu(report(0, 1, 85.0)) and st.gu_data[0] == 85e6
+    assert st.apply_gu(report(1, 5, 0.0)) and st.gu_data[1] == 0.0
