@@ -284,7 +284,9 @@ class Watch:
         for msgid, hz in ((m2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10), (m2.MAVLINK_MSG_ID_MISSION_CURRENT, 2)):
             peer.command(m2.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, 1e6 / hz)
 
-    def until(self, done: Callable[[], bool], timeout: float) -> bool:
+    def until(self, done: Callable[[], bool], timeout: float, tick: Callable[[], None] | None = None) -> bool:
+        """Read until ``done()`` (True) or ``timeout`` (False); ``tick`` is called about 5 times
+        a second meanwhile (a setpoint stream)."""
         from sim_bridge.telemetry_bridge import mode_name
 
         end = time.monotonic() + timeout
@@ -292,6 +294,8 @@ class Watch:
             if time.monotonic() - self._beat > 1.0:  # a ground station's heartbeat, once a second
                 self.peer.conn.mav.heartbeat_send(m2.MAV_TYPE_GCS, m2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 self._beat = time.monotonic()
+            if tick is not None:
+                tick()
             msg = self.peer.recv(self.KINDS, 0.2)
             kind = None if msg is None else msg.get_type()
             if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
@@ -324,7 +328,8 @@ class Watch:
 
 def flight(peer: Peer) -> dict:
     """A sortie flown as the service flies one (planner/mavlink_out.py): take-off to the mission
-    height, a DO_REPOSITION 40 m north, a two-waypoint mission started by MISSION_START (the
+    height, a DO_REPOSITION 40 m north, a SET_POSITION_TARGET_GLOBAL_INT stream 40 m east (in
+    the vehicle's mode, then PX4 in Offboard), a two-waypoint mission started by MISSION_START (the
     service's fallback steering, MISSION_START asked again while PX4 is still checking the upload),
     then RTL until landed and disarmed. What is compared: each
     command's ACK, whether the vehicle got where it was sent, the modes it named on the way, the
@@ -365,6 +370,27 @@ def flight(peer: Peer) -> dict:
     held = w.pos is not None and abs(w.pos.relative_alt / 1000 - height) < 2.0
     out["reposition"] = {"ack": None if ack is None else ack.result, "arrived": there, "height_held": held,
                          "modes": w.phase()}  # fmt: skip
+
+    # SET_POSITION_TARGET_GLOBAL_INT, a position-only stream at 5 Hz, 40 m east: first in the mode
+    # the vehicle is in (PX4 Hold ignores it; ArduCopter GUIDED flies it), then PX4 in Offboard.
+    lon2 = lon0 + round(3600 / math.cos(math.radians(lat1 * 1e-7)))
+    mask = 0b110111111000  # position only (velocity, acceleration, yaw, yaw rate ignored)
+
+    def setpoint() -> None:
+        target = (lat1, lon2, alt0 + height, 0, 0, 0, 0, 0, 0, 0, 0)
+        peer.conn.mav.set_position_target_global_int_send(0, peer.target, 1, m2.MAV_FRAME_GLOBAL_INT, mask, *target)
+
+    moved = w.until(lambda: w.metres_from(lat1, lon0) > 10.0, 4.0, tick=setpoint)
+    offboard = None
+    if px4 and not moved:
+        offboard = peer.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6)  # OFFBOARD
+    arrived = w.until(lambda: w.metres_from(lat1, lon2) < 2.0, 30.0, tick=setpoint)
+    out["position_target"] = {"moved_in_its_mode": moved, "offboard": offboard, "arrived": arrived,
+                              "modes": w.phase()}  # fmt: skip
+    if px4:  # back to Hold for the mission part, as the service would find it
+        peer.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3)
+        w.until(lambda: w.modes[-1] == "hold", 3.0)
+        w.phase()
 
     offset = 0 if px4 else 1  # ArduPilot's item 0 is home: the waypoints follow it
     points = [(lat1 + 3600, lon0), (lat1 + 3600, lon0 + 4800)]
