@@ -13,6 +13,7 @@ import math
 import os
 import re
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -1360,8 +1361,9 @@ _OUT_IS_FILE = ("optimum",)
 
 def _check_out(args: argparse.Namespace) -> None:
     """A command's --out is usable before any work starts (a training must not find out after
-    46 s that it cannot write): a folder that exists or can be made, and can be written to; for a
-    file, its folder so."""
+    46 s that it cannot write): a folder, or one that can be made (its nearest existing parent
+    a writable folder); for a file, its folder so. Nothing is created here: a command refused
+    for another reason leaves no empty folder behind."""
     out = getattr(args, "out", None)
     if not out:
         return
@@ -1369,15 +1371,17 @@ def _check_out(args: argparse.Namespace) -> None:
     if args.command in _OUT_IS_FILE:
         if path.is_dir():
             raise CliError(f"--out {out}: is a folder; give a file name")
-        path = path.parent if str(path.parent) else Path(".")
-    elif path.exists() and not path.is_dir():
-        raise CliError(f"--out {out}: exists and is not a folder")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
+        path = path.parent
+    if path.exists() and not path.is_dir():
+        raise CliError(f"--out {out}: {path} exists and is not a folder")
+    existing = next((p for p in (path, *path.absolute().parents) if p.exists()), Path("/"))
+    if not existing.is_dir():
+        raise CliError(f"--out {out}: cannot create the folder {path} ({existing} is not a folder)")
+    try:  # the one sure test (root passes os.access anywhere, yet cannot write /proc): try it
+        os.rmdir(tempfile.mkdtemp(prefix=".planner-out-check-", dir=existing))
     except OSError as exc:
-        raise CliError(f"--out {out}: cannot create the folder {path} ({exc.strerror or exc})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise CliError(f"--out {out}: the folder {path} is not writable")
+        what = "is not writable" if existing == path else f"cannot be created in {existing}"
+        raise CliError(f"--out {out}: the folder {path} {what} ({exc.strerror or exc})") from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:

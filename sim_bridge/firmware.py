@@ -377,6 +377,15 @@ class FirmwareFleet:
         self._subs = [session.declare_subscriber(keys.telemetry(), self._telemetry),
                       session.declare_subscriber(keys.capture(), self._capture)]  # fmt: skip
 
+    def unreachable(self, exc: Exception) -> FirmwareError:
+        """The bridge could not connect to a vehicle's MAVLink port (``ConnectionFailed``): which
+        firmware instance, and what it last said (a process that never opened its port)."""
+        v = next((v for v in self.vehicles if v.bridge_url in str(exc)), self.vehicles[0])
+        if not v.running:
+            return FirmwareError(v.failure())
+        return FirmwareError(f"{v.kind} {v.sysid}: no connection on {v.bridge_url} ({exc}; its last output: "
+                             f"{next(iter(reversed(v._out)), 'none')})")  # fmt: skip
+
     def wait_heartbeats(self, alive, timeout_s: float) -> None:
         """Wait until ``alive()`` (the bridge's live system ids) holds every vehicle; a process
         that ends or a vehicle silent past ``timeout_s`` is a FirmwareError."""

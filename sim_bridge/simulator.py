@@ -41,6 +41,7 @@ from sim_bridge.airframe import Capture
 from sim_bridge.bus import Decoder, Keys, Status, open_session
 from sim_bridge.fleet import Fleet
 from sim_bridge.gu_sim import GuChannelSim
+from sim_bridge.mavlink_link import ConnectionFailed
 from sim_bridge.mission import Mission
 from sim_bridge.px4 import PX4_SITL_CLIENT_PORT, PX4_SITL_GCS_PORT, PX4_SITL_ONBOARD_PORT, PX4_SITL_VEHICLE_PORT
 from sim_bridge.telemetry_bridge import TelemetryBridge
@@ -280,8 +281,11 @@ class SimulatedWorld:
             self.fleet.start()
             self._monitor_thread = threading.Thread(target=self.monitor.run, args=(self._stop,), daemon=True)
             self._monitor_thread.start()
-            self.bridge = TelemetryBridge(self.session, self.keys, self.bridge_urls,
-                                          signing_key=self.signing_key).start()  # fmt: skip
+            try:
+                self.bridge = TelemetryBridge(self.session, self.keys, self.bridge_urls,
+                                              signing_key=self.signing_key).start()  # fmt: skip
+            except ConnectionFailed as exc:
+                raise (self.fleet.unreachable(exc) if hasattr(self.fleet, "unreachable") else exc) from None
             if hasattr(self.fleet, "wait_heartbeats"):
                 self.fleet.wait_heartbeats(self.bridge.alive, self.heartbeat_timeout_s)
             if self.clock:

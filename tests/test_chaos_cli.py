@@ -173,7 +173,7 @@ def test_a_bridge_to_a_vehicle_nobody_serves_gets_one_line() -> None:
 @pytest.mark.parametrize(
     "args, words",
     [
-        (["export-plan", "--out", "/proc/nope"], ["--out /proc/nope", "cannot create"]),
+        (["export-plan", "--out", "/proc/nope"], ["--out /proc/nope", "cannot be created"]),
         (["export-plan", "--out", "{file}"], ["not a folder"]),
         (["demo", "--out", "/proc/nope"], ["--out /proc/nope"]),
         (["train", "--method", "hdwdrl", "--episodes", "3", "--out", "/proc/nope"], ["--out /proc/nope"]),

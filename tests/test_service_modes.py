@@ -128,7 +128,10 @@ def test_a_failsafe_return_is_not_fought_when_the_link_comes_back(small, tmp_pat
     with caplog.at_level(logging.INFO, logger="planner"), sim:
         svc, s = serve_mission(small, base, zport, tmp_path, during=radio_cut)
         assert wait_until(lambda: not uav2.state().in_air, 60.0)
-        assert uav2.mode == FlightMode.RTL and uav2.dll_events == 1
+        # landed in RTL; PX4 names Hold once the landing has disarmed it (as its SITL does)
+        assert (
+            uav2.mode == FlightMode.RTL or (uav2.mode == FlightMode.HOLD and not uav2.armed)
+        ) and uav2.dll_events == 1
         home = uav2.home
         assert math.hypot(uav2.x - home[0], uav2.y - home[1]) < 1.0
     assert _lines(caplog, "vehicle 2 left") == [
@@ -146,7 +149,9 @@ def test_a_vehicle_that_takes_the_take_off_but_stays_down_is_flown_around(small,
     and UAV 1 flies the mission to both thresholds alone."""
     real = MavlinkVehicle._cmd_takeoff
     monkeypatch.setattr(
-        MavlinkVehicle, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_ACCEPTED if self.sysid == 2 else real(self, z)
+        MavlinkVehicle,
+        "_cmd_takeoff",
+        lambda self, z, **kw: m2.MAV_RESULT_ACCEPTED if self.sysid == 2 else real(self, z, **kw),
     )
     base, zport = 31340, 31505
     sim = _world(small, base, zport, speedup=25, seed=14, start_timeout_s=2.0)
@@ -167,7 +172,9 @@ def test_a_vehicle_that_refuses_take_off_is_flown_around_at_once(small, tmp_path
     never left), and the summary names it."""
     real = MavlinkVehicle._cmd_takeoff
     monkeypatch.setattr(
-        MavlinkVehicle, "_cmd_takeoff", lambda self, z: m2.MAV_RESULT_DENIED if self.sysid == 2 else real(self, z)
+        MavlinkVehicle,
+        "_cmd_takeoff",
+        lambda self, z, **kw: m2.MAV_RESULT_DENIED if self.sysid == 2 else real(self, z, **kw),
     )
     base, zport = 31320, 31502
     # The simulator starts its slot clock when the whole fleet is up, or start_timeout_s after the

@@ -77,7 +77,7 @@ def test_corrupt_checkpoints_give_one_line(small, trained, tmp_path) -> None:
     with pytest.raises(CheckpointError, match="unreadable checkpoint metadata"):
         checkpoint.load(pt, small)
     meta.unlink()
-    with pytest.raises(CheckpointError, match="metadata not found"):
+    with pytest.raises(CheckpointError, match=r"not a usable checkpoint: p\.json is missing"):
         checkpoint.load(pt, small)
     # a .pt that is not a torch file but whose hash matches its metadata
     junk = tmp_path / "junk.pt"
@@ -150,7 +150,7 @@ def test_train_and_evaluate_from_the_command_line(tmp_path) -> None:
     [
         (["train", "--mission", "M", "--method", "ppo", "--out", "x"], "invalid choice: 'ppo'"),
         (["train", "--mission", "M", "--method", "hdwdrl", "--episodes", "0", "--out", "x"], "must be positive"),
-        (["evaluate", "--mission", "M", "--policy", "/nonexistent/p.pt"], "metadata not found"),
+        (["evaluate", "--mission", "M", "--policy", "/nonexistent/p.pt"], "no such checkpoint"),
         (["evaluate", "--mission", "M"], "give --method or --policy"),
     ],
 )

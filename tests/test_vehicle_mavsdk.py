@@ -196,7 +196,8 @@ def test_mission_raw_upload_download_and_clear(connect) -> None:
 
 
 def test_mission_flies_to_the_end_and_photographs_the_cells(connect) -> None:
-    """Arm, take off, start: progress goes 0..10 of 10, the mission finishes, each cell is photographed."""
+    """Arm, take off, start: progress goes 0..10 of 10, the mission finishes and the vehicle
+    holds (PX4 names Hold once a mission is done, as its SITL does), each cell photographed."""
     link = connect(speedup=50.0)
     items = sweep(link.uav, 10)
     link.mission_raw.upload_mission(items)
@@ -205,7 +206,7 @@ def test_mission_flies_to_the_end_and_photographs_the_cells(connect) -> None:
     take_off(link)
     link.mission_raw.start_mission()
     wait_for(link.mission_raw.is_mission_finished, 15.0, "mission finished")
-    assert link.telemetry.flight_mode() == TelemetryFlightMode.MISSION
+    wait_for(lambda: link.telemetry.flight_mode() == TelemetryFlightMode.HOLD, 3.0, "hold after the mission")
     wait_for(lambda: progress and progress[-1] == (10, 10), 2.0, "final progress")
     currents = [c for c, total in progress if total == 10]
     assert currents == sorted(currents) and currents[-1] == 10
