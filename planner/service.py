@@ -582,12 +582,9 @@ class PlannerService:
         the homes are read): wait until every link has heard its vehicle's HEARTBEAT, at most
         ``SIGNING_CHECK_S`` from the links' start; then (``answered``, after the home requests
         had their time): a vehicle that signs and answered nothing."""
-        if not answered:
-            end = self._links_started + SIGNING_CHECK_S
-            while time.monotonic() < end and not self.stop_event.is_set():
-                if all(link.identified.is_set() for link in self.links.values()):
-                    break
-                time.sleep(0.1)
+        if not answered:  # _wait pumps the intake meanwhile (a flood must not pile up for 8 s)
+            left = self._links_started + SIGNING_CHECK_S - time.monotonic()
+            self._wait(lambda: all(link.identified.is_set() for link in self.links.values()), max(left, 0.0))
         for s, link in self.links.items():
             why = link.signing_problem()
             if why is None and not answered and not link.identified.is_set() and self.state.uavs[s].alive:

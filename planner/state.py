@@ -164,7 +164,7 @@ class MissionState:
 
         gx, gy = self.gu_pos[n] if self.gu_reported[n] else (math.nan, math.nan)
         ds = [math.hypot(u.x - gx, u.y - gy) for u in self.uavs.values() if math.isfinite(u.x)]
-        d = min(ds) if ds and math.isfinite(gx) and all(map(math.isfinite, ds)) else 0.0
+        d = min(ds) if ds and math.isfinite(gx) else 0.0
         d = max(0.0, d - 2.0 * self.mission.area.cell_m)
         gain = FADING_MARGIN * float(large_scale_gain(self.mission, d))
         return float(rate_bps(self.mission, gain)) * self.mission.slot.comm_s * max(slots, 1)
