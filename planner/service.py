@@ -191,6 +191,7 @@ class Summary:
     fallback_slots: int = 0  # slots the fallback planner decided because the planner made no progress
     late_legs: int = 0  # legs whose vehicle was not at its target within the slot (or ever, in lockstep)
     missed_photos: int = 0  # cells a vehicle was sent to photograph that no photo of it covered
+    missed_slots: int = 0  # slots the simulator closed while no service decided them (a restart, free-running)
     fidelity: str = ""  # the simulator's line on how its slots were closed, where one ran (demo)
     #: Per slot k (after it closed): [k, C, R] as this service counted them ...
     history: list[list[float]] = field(default_factory=list)
@@ -222,6 +223,7 @@ class Summary:
         if self.fallback_slots:
             lines.append(f"fallback planner decided {self.fallback_slots} slots (the planner made no progress)")
         lines.append(f"late legs {self.late_legs}, missed photos {self.missed_photos}"
+                     + (f", missed slots {self.missed_slots}" if self.missed_slots else "")
                      + (f"; {self.fidelity}" if self.fidelity else ""))  # fmt: skip
         if self.separation:
             lines.append(self.separation)
@@ -276,6 +278,7 @@ class PlannerService:
         self.truth: dict[int, tuple[float, float]] = {}  # slot -> (C, R) the simulator reported
         self.late_legs = 0
         self.missed_photos = 0
+        self.missed_slots = 0  # closed by the simulator while this service was not running
         self._extra_m: dict[int, float] = {}  # ... and its height above the mission height (m)
         self.home_xy: dict[int, tuple[float, float]] = {}  # per vehicle: where it lands (local x, y)
         self._homecoming: _Homecoming | None = None  # the end of the mission, while the fleet comes home
@@ -554,6 +557,9 @@ class PlannerService:
                 stagger = min(STAGGER_TIMEOUT_S, self.opt.preflight_timeout_s)
                 self._wait(lambda u=u: u.rel_alt >= airspace.STAGGER_ALT_M or not u.alive, stagger)
         launched = set(ground)  # these climb to their launch layer; the others were up already
+        for s, u in st.uavs.items():  # up already (a resume): flown from here, photographing
+            if s not in launched and u.reachable and u.airborne and s not in self.rtl and not u.released:
+                self._configure(s)
 
         def up(u) -> bool:
             return u.rel_alt >= (h + airspace.launch_layer(u.index) - 1.0 if u.sysid in launched else 0.9 * h)
@@ -657,15 +663,22 @@ class PlannerService:
                 self.state.release(sysid, why)
                 self.store.event("released", f"{sysid} {why}")
                 return False
+        self._configure(sysid)
+        return True
+
+    def _configure(self, sysid: int) -> None:
+        """What the service sets on a vehicle it flies, once it is in the air: the mission's
+        speed, photos on arrival, and its own return altitude. Also for a vehicle found in the air
+        (a resumed mission): the camera is this service's, not a setting the vehicle keeps."""
+        link = self.links[sysid]
         if link.set_speed(self.mission.uav.speed_mps) != 0:  # every guided target carries it too
             log.warning("vehicle %d refused or did not answer DO_CHANGE_SPEED", sysid)
         self._start_camera(sysid)
         # Its own return altitude, so that the fleet comes home in layers (PX4's RTL climbs first).
         layer = airspace.return_layer(self.state.uavs[sysid].index, self.mission.uav.altitude_m)
-        name, unit = dialect.return_alt_param
+        name, unit = link.dialect.return_alt_param
         if link.set_param(name, layer * unit) != 0:
             log.warning("vehicle %d did not take %s %g: it returns at its own altitude", sysid, name, layer * unit)
-        return True
 
     def _start_camera(self, sysid: int) -> None:
         """Photos on arrival: the service sends IMAGE_START_CAPTURE to the vehicle's camera when
@@ -894,13 +907,21 @@ class PlannerService:
         d = self.decider.decide(fs, can_fly, blocking)
         self.latencies.append(d.latency_s)
         self._note_guard(slot)
+        self.store.save_commanded(slot, st.sysids, d, can_fly[0])  # before anything is sent
+        self._command(slot, d, can_fly, fs.cell[0], stamp)
+        return d
+
+    def _command(self, slot: int, d: Decision, can_fly: np.ndarray, start: np.ndarray, stamp: float | None) -> None:
+        """A decision out to the fleet: the vehicles' targets, the planned cells, the plans on
+        zenoh. ``start``: each vehicle's cell when the slot began (the first point of its track)."""
+        st = self.state
         self._send_targets(d, can_fly, stamp)
         for m, s in enumerate(st.sysids):
             if can_fly[0, m]:
                 st.commanded[s] = (int(d.cells[m, 0]), int(d.cells[m, 1]))
                 L = self.mission.area.cell_m
                 if not self.tracks[s]:
-                    r0, c0 = fs.cell[0, m]
+                    r0, c0 = start[m]
                     self.tracks[s].append(((c0 + 0.5) * L, (r0 + 0.5) * L))
                 self.tracks[s].append(((d.cells[m, 1] + 0.5) * L, (d.cells[m, 0] + 0.5) * L))
             r, c = d.cells[m]
@@ -909,7 +930,6 @@ class PlannerService:
                         lon=float(lon), alt_m=float(alt), w_cov=float(np.clip(d.weights[m, 0], 0, 1)),
                         w_comm=float(np.clip(d.weights[m, 1], 0, 1)))  # fmt: skip
             self._plan_pubs[s].put(encode(plan))
-        return d
 
     def _note_guard(self, slot: int) -> None:
         """Tell the operator when the fallback takes the decision over, and when it gives it back."""
@@ -1029,7 +1049,8 @@ class PlannerService:
 
     def _fly_slot(self, slot: int) -> None:
         """The slot's flight: photograph each cell when its vehicle is over it at the mission
-        height, wait for every leg to end or its time to be up, then say "photographed".
+        height, wait for every leg to end or its time to be up (``run`` then saves the slot and
+        says "photographed").
 
         Time-up: lockstep, ``lockstep_wait_s`` (wall time says nothing of simulated progress);
         free-running, the slowest leg's flight time and LEG_SETTLE_S (warped) plus ``arrival_grace_s``. A vehicle
@@ -1094,7 +1115,6 @@ class PlannerService:
                 self.missed_photos += 1
         if late:
             log.warning("slot %d: late legs: vehicles %s not at their targets in time", slot + 1, sorted(late))
-        self._publish_status(slot, "photographed")
 
     def _on_their_way(
         self, point: tuple[float, float], sysids: list[int], issued: dict[int, int]
@@ -1187,9 +1207,18 @@ class PlannerService:
         period = self.mission.slot.total_s / opt.speedup
         next_tick = time.monotonic()  # sync=timer: the slot's earliest end
         slot = self.last_slot
-        first = self.last_slot < 0  # a fresh mission: the first decision starts slot 1 at once
+        # A resume: the slot after the last saved one may have been decided and commanded before
+        # the restart (the write-ahead record): it is finished with that decision, not decided again.
+        pending = self.store.pending(self.state.sysids)
+        first = self.last_slot < 0 and pending is None  # a fresh mission: the first decision starts slot 1 at once
+        if self.last_slot >= 0:  # done with it: a lockstep simulator waiting for this word closes it
+            self._publish_status(self.last_slot, "photographed")
         while not self.stop_event.is_set():
-            if opt.sync == "sim" and first:
+            resumed, pending = pending, None
+            if resumed is not None:
+                slot = resumed[0]
+                log.info("resuming slot %d as it was commanded before the restart", slot)
+            elif opt.sync == "sim" and first:
                 slot, first = 0, False
                 self._await_users()
             elif opt.sync == "sim":
@@ -1200,6 +1229,7 @@ class PlannerService:
                 if not self._slot_ready():
                     break  # the fleet is gone (logged below)
                 slot = self.sim_status.slot
+                self._record_missed(slot)
             elif slot >= 0 or not first:  # timer: the fleet has photographed; not before the slot's length
                 self._wait(lambda t=next_tick: time.monotonic() >= t or self._fleet_gone(), None, poll=0.002)
                 slot += 1
@@ -1209,7 +1239,7 @@ class PlannerService:
                 break
             if slot > 0:
                 self.history.append([slot, self.state.coverage, float(np.clip(self.state.comm_ratio, 0, 1))])
-            if self._check_completion(slot):
+            if resumed is None and self._check_completion(slot):  # a resumed slot was checked when it began
                 self.store.save_slot(slot, self.state, None, self.rtl)
                 self.store.mark_completed(self.completion_slot)
                 break
@@ -1220,7 +1250,11 @@ class PlannerService:
             triggered = opt.sync == "sim" and self.sim_status is not None  # slot 0 has no trigger
             next_tick = time.monotonic() + period
             at_close = (self.state.coverage, self.state.comm_ratio)  # C(slot), R(slot), before this slot's photos
-            d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
+            if resumed is None:
+                d = self.step(slot, stamp=self.intake.last_status_arrival if triggered else None)
+            else:
+                d, flying_then = resumed[1], resumed[2][None]
+                self._command(slot, d, flying_then, self.state.fleet_state()[0].cell[0], None)
             self._await_commands(slot)
             self._log_slot(slot, d)
             if self.web is not None:
@@ -1229,6 +1263,7 @@ class PlannerService:
                 self._check_speed()
             self._fly_slot(slot)
             self.store.save_slot(slot, self.state, d, self.rtl, at_close)
+            self._publish_status(slot, "photographed")  # once saved: a kill from here on loses nothing
             self._publish_status(slot)
             self.last_slot = slot
         if self._fleet_gone() and not self.stop_event.is_set():
@@ -1243,6 +1278,20 @@ class PlannerService:
         self._come_home([s for s, u in self.state.uavs.items() if u.alive and not u.released], why)
         self._publish_status(slot)
         return self.summary(slot)
+
+    def _record_missed(self, slot: int) -> None:
+        """Slots the simulator closed while no service decided them (free-running, across a
+        restart; or on its time-up): one line, an event, and their rows in the database, with no
+        decision (the database has every slot, and says which were flown undecided)."""
+        missed = list(range(self.last_slot + 1, slot)) if self.last_slot >= 0 else []
+        if not missed:
+            return
+        self.missed_slots += len(missed)
+        log.warning("slot %s closed by the simulator without a decision of this service: recorded as missed",
+                    f"{missed[0]}" if len(missed) == 1 else f"{missed[0]}-{missed[-1]}")  # fmt: skip
+        self.store.event("slots_missed", f"{missed[0]} {missed[-1]}")
+        for k in missed:
+            self.store.save_slot(k, self.state, None, self.rtl)
 
     def _await_users(self, timeout_s: float = 10.0) -> None:
         """Before the first decision: every user's report of where it starts (the simulator
@@ -1307,6 +1356,7 @@ class PlannerService:
             fallback_slots=0 if self._guard is None else int(self._guard.slots[0]),
             late_legs=self.late_legs,
             missed_photos=self.missed_photos,
+            missed_slots=self.missed_slots,
             history=[list(h) for h in self.history],
             truth=[[k, c, r] for k, (c, r) in sorted(self.truth.items())],
             released={s: u.released for s, u in st.uavs.items() if u.released},

@@ -32,6 +32,8 @@ CREATE TABLE IF NOT EXISTS decisions (
     slot INTEGER NOT NULL, sysid INTEGER NOT NULL, action INTEGER NOT NULL, row INTEGER NOT NULL,
     col INTEGER NOT NULL, lat REAL NOT NULL, lon REAL NOT NULL, alt REAL NOT NULL,
     w_cov REAL NOT NULL, w_comm REAL NOT NULL, PRIMARY KEY (slot, sysid));
+CREATE TABLE IF NOT EXISTS commands (
+    slot INTEGER NOT NULL, sysid INTEGER NOT NULL, flying INTEGER NOT NULL, PRIMARY KEY (slot, sysid));
 CREATE TABLE IF NOT EXISTS coverage (row INTEGER NOT NULL, col INTEGER NOT NULL, PRIMARY KEY (row, col));
 CREATE TABLE IF NOT EXISTS captures (sysid INTEGER NOT NULL, image_index INTEGER NOT NULL,
     PRIMARY KEY (sysid, image_index));
@@ -165,19 +167,8 @@ class Store:
                 cov, comm = at_close if at_close is not None else (state.coverage, state.comm_ratio)
                 cur.execute("INSERT OR REPLACE INTO slots VALUES (?, ?, ?, ?, ?)", (slot, time.time(), cov, comm, lat))
                 if decision is not None:
-                    rows = [
-                        (
-                            slot,
-                            s,
-                            int(decision.actions[m]),
-                            int(decision.cells[m, 0]),
-                            int(decision.cells[m, 1]),
-                            *map(float, decision.waypoints[m]),
-                            *map(float, decision.weights[m]),
-                        )
-                        for m, s in enumerate(state.sysids)
-                    ]
-                    cur.executemany("INSERT OR REPLACE INTO decisions VALUES (?,?,?,?,?,?,?,?,?,?)", rows)
+                    cur.executemany("INSERT OR REPLACE INTO decisions VALUES (?,?,?,?,?,?,?,?,?,?)",
+                                    _decision_rows(slot, state.sysids, decision))  # fmt: skip
                 r, c = np.nonzero(state.captured)
                 cur.executemany(
                     "INSERT OR IGNORE INTO coverage VALUES (?, ?)", zip(r.tolist(), c.tolist(), strict=True)
@@ -207,6 +198,39 @@ class Store:
                 cur.execute("ROLLBACK")
                 raise
 
+    def save_commanded(self, slot: int, sysids: list[int], decision: Decision, flying: np.ndarray) -> None:
+        """The slot's decision, before any of it is sent (a write-ahead record): a service killed
+        while the slot flies resumes by finishing this slot with this decision (:meth:`pending`),
+        never by deciding it again from where the vehicles have got to meanwhile."""
+        with self._lock:
+            cur = self.db.cursor()
+            cur.execute("BEGIN")
+            try:
+                cur.executemany("INSERT OR REPLACE INTO decisions VALUES (?,?,?,?,?,?,?,?,?,?)",
+                                _decision_rows(slot, sysids, decision))  # fmt: skip
+                cur.executemany("INSERT OR REPLACE INTO commands VALUES (?, ?, ?)",
+                                [(slot, s, int(bool(flying[m]))) for m, s in enumerate(sysids)])  # fmt: skip
+                cur.execute("COMMIT")
+            except BaseException:
+                cur.execute("ROLLBACK")
+                raise
+
+    def pending(self, sysids: list[int]) -> tuple[int, Decision, np.ndarray] | None:
+        """The slot after the last saved one, if it was decided and commanded but never closed:
+        (slot, its decision, which vehicles it flew); None when there is none."""
+        slot = self.last_slot + 1
+        query = (
+            "SELECT d.sysid, d.action, d.row, d.col, d.lat, d.lon, d.alt, d.w_cov, d.w_comm, c.flying FROM decisions d "
+            "JOIN commands c ON c.slot = d.slot AND c.sysid = d.sysid WHERE d.slot = ?"
+        )
+        rows = {s: r for s, *r in self.db.execute(query, (slot,))}
+        if sorted(rows) != sorted(sysids):  # none, or written for another fleet: decided afresh
+            return None
+        r = np.array([rows[s] for s in sysids], dtype=float)
+        decision = Decision(actions=r[:, 0].astype(np.int64), cells=r[:, 1:3].astype(np.int64), waypoints=r[:, 3:6],
+                            weights=r[:, 6:8], latency_s=0.0)  # fmt: skip
+        return slot, decision, r[:, 8].astype(bool)
+
     def restore(self, state: MissionState) -> tuple[int, set[int]]:
         """Load a previous run into ``state``; returns (last slot, vehicles already sent home)."""
         with state._lock:
@@ -235,3 +259,10 @@ class Store:
 
     def slots(self) -> list[tuple]:
         return self.db.execute("SELECT * FROM slots ORDER BY slot").fetchall()
+
+
+def _decision_rows(slot: int, sysids: list[int], d: Decision) -> list[tuple]:
+    """A decision as rows of the ``decisions`` table, one per vehicle."""
+    cells, actions = d.cells.astype(int).tolist(), d.actions.astype(int).tolist()
+    return [(slot, s, actions[m], *cells[m], *map(float, d.waypoints[m]), *map(float, d.weights[m]))
+            for m, s in enumerate(sysids)]  # fmt: skip

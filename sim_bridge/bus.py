@@ -198,6 +198,9 @@ class Telemetry(_Msg):
     mission_seq: Annotated[int, Field(ge=-1, le=2**31 - 1)] = -1
     mission_reached: Annotated[int, Field(ge=-1, le=2**31 - 1)] = -1
     captures: Count = 0
+    #: The GPS's horizontal accuracy (GPS_RAW_INT h_acc), where the vehicle reports one: how far
+    #: the position above may be off. None: not reported (a simulated vehicle knows where it is).
+    h_acc_m: Annotated[float, Field(ge=0, le=10_000, allow_inf_nan=False)] | None = None
 
 
 class Capture(_Msg):

@@ -165,6 +165,7 @@ class FirmwareVehicle:
         self._frame = frame
         self._lock = threading.Lock()
         self._state = VehicleState(self.sysid, self.home[0], self.home[1], 0.0, 0.0, False, 1.0)
+        self._home_acc_m = self._acc_m = 0.0  # GPS accuracy at home and now (position_uncertainty_m)
         self._flown = False
         self.service_url, self.bridge_url, self.ports = layout(kind, index, base_port)
 
@@ -302,12 +303,23 @@ class FirmwareVehicle:
             self._flown = self._flown or bool(in_air)
             if not self._flown:
                 self.home = (float(x), float(y), float(z))
+                self._home_acc_m = t.h_acc_m or 0.0
+            self._acc_m = t.h_acc_m or 0.0
             self._state = VehicleState(self.sysid, float(x), float(y), float(z), float(t.rel_alt_m), bool(in_air),
                                        max(0.0, t.battery_pct) / 100)  # fmt: skip
 
     def state(self) -> VehicleState:
         with self._lock:
             return self._state
+
+    @property
+    def position_uncertainty_m(self) -> float:
+        """How far apart two of its position estimates may be for one spot: the GPS's stated
+        accuracy when its home was taken plus now (GPS_RAW_INT h_acc; PX4 SIH's is 0.9 m and its
+        estimate wanders by about that on the ground). Judging "landed at home" on estimates
+        needs this margin; a simulated vehicle's position is exact (0)."""
+        with self._lock:
+            return self._home_acc_m + self._acc_m
 
 
 class FirmwareFleet:

@@ -47,6 +47,7 @@ class GuChannelSim:
         self._tokens: list = []
         self._pubs: list = []
         self._status_pub = None
+        self._said: tuple[list[bytes], bytes] | None = None  # the last slot's reports and status, encoded
         if session is not None:
             live = session.liveliness()
             self._tokens = [live.declare_token(self.keys.alive_gu(n)) for n in range(mission.users.count)]
@@ -103,8 +104,6 @@ class GuChannelSim:
             self.slot = int(w.state.t[0])
             reports = self._reports() if self.session is not None else []
             m = w.metrics()
-        for pub, rep in zip(self._pubs, reports, strict=True):
-            pub.put(encode(rep))
         status = Status(
             source="simulator",
             slot=self.slot,
@@ -114,9 +113,21 @@ class GuChannelSim:
             uavs=self.mission.uav.count,
             users=self.mission.users.count,
         )
-        if self._status_pub is not None:
-            self._status_pub.put(encode(status))
+        self._said = ([encode(r) for r in reports], encode(status))
+        self.republish()
         return status.model_dump()
+
+    def republish(self) -> None:
+        """The last closed slot's reports and status again, unchanged: what a planner that
+        came back (a restart, a resume) starts the open slot from. Reports before the status,
+        as at the close, so the status never overtakes its users' reports."""
+        if self._said is None:
+            return
+        reports, status = self._said
+        for pub, rep in zip(self._pubs, reports, strict=True):
+            pub.put(rep)
+        if self._status_pub is not None:
+            self._status_pub.put(status)
 
     def publish_start(self) -> None:
         """The users as they are before the first slot (slot 0): where each starts, with all its

@@ -20,7 +20,10 @@ the latest ``slot_timeout_factor`` slot lengths after it began. With
 planner's "commanded" and its vehicles' arrival (at least one slot length, longer while a vehicle
 is still on its leg): at any time warp and any load, the served mission is the world model's
 episode of the same seed. A planner silent for ``lockstep_timeout_s`` (or that says "ended")
-releases the lockstep: the vehicles fly on free-running, so nothing stalls for ever.
+releases the lockstep: the vehicles fly on free-running, so nothing stalls for ever. One that
+comes back before then (a restarted or resumed service: a new liveliness token) finds the open
+slot still open and hears its start again (the users' reports and the status of the last close),
+so a planner killed mid-slot loses no slot of the world's.
 
 With ``clock=False`` no slot closes by itself: tests call :meth:`SimulatedWorld.close_slot`
 to move in lockstep with their own commands.
@@ -56,6 +59,8 @@ SEPARATION_VERTICAL_M = 5.0
 #: Lockstep: the longest a slot's flight is stretched (simulated seconds past its length) while
 #: a vehicle is still on its leg (a first leg that descends from a launch layer needs ~30 s).
 LOCKSTEP_MAX_EXTRA_S = 60.0
+#: A vehicle on the ground this near its home counts as landed at home (a landing pad's size).
+AT_HOME_M = 2.0
 #: Lockstep: simulated seconds granted at a time while a vehicle is still on its leg.
 LOCKSTEP_STEP_S = 0.25
 
@@ -472,17 +477,29 @@ class SimulatedWorld:
         self.clock_started.set()
         period = self.mission.slot.total_s / self.speedup
         begun = time.monotonic()
+        flown = -1  # the last slot whose flight was granted (lockstep): never flown twice
         while not self._stop.is_set() and not self.gu.done:
             k = self.slots_closed
+            if self.in_lockstep and self._new_planner:
+                # A planner came back (a restart, a resume): in lockstep nothing moved while it was
+                # gone, so the open slot stays open. It hears the slot's start again and finishes
+                # the slot (deciding it, or re-sending what it had decided and photographing).
+                self._new_planner = False
+                self.gu.republish()
+                log.info("slot %d: a planner came back; the slot stays open for it", k + 1)
             if self.in_lockstep and self._planner_wait("commanded", k):
-                self._fly_slot()
+                if flown < k:
+                    self._fly_slot()
+                    flown = k
                 if self._planner_wait("photographed", k):
                     self.close_slot()
                     begun = time.monotonic()
                     continue
             if self._stop.is_set():
                 break
-            if self._new_planner:  # a new planner: the slot closes now, with what was flown of it
+            if self.in_lockstep and self._new_planner:
+                continue  # the slot stays open (above)
+            if self._new_planner:  # free-running: the slot closes now, with what was flown of it
                 self._new_planner = False
                 self.close_slot()
                 begun = time.monotonic()
@@ -537,12 +554,14 @@ class SimulatedWorld:
         return text
 
     def landing_text(self) -> str:
-        """Where the fleet ended: how many vehicles are on the ground at their homes (within 2 m),
-        and the least battery left: what a crew checks when the mission is over."""
-        states = [(s, math.dist((s.x_m, s.y_m), v.home[:2])) for v in self.fleet for s in [v.state()]]
-        away = [f"{s.sysid} " + ("in the air" if s.in_air else f"{d:.1f} m from home")
-                for s, d in states if s.in_air or d > 2.0]  # fmt: skip
-        least = min(s.battery_fraction for s, _ in states) if states else 1.0
+        """Where the fleet ended: how many vehicles are on the ground at their homes (within
+        AT_HOME_M, plus the GPS accuracy of a vehicle whose positions are GPS estimates: real
+        firmware), and the least battery left: what a crew checks when the mission is over."""
+        states = [(s, math.dist((s.x_m, s.y_m), v.home[:2]), AT_HOME_M + getattr(v, "position_uncertainty_m", 0.0))
+                  for v in self.fleet for s in [v.state()]]  # fmt: skip
+        away = [f"{s.sysid} " + ("in the air" if s.in_air else f"{d:.1f} m from home (more than {tol:.1f} m)")
+                for s, d, tol in states if s.in_air or d > tol]  # fmt: skip
+        least = min(s.battery_fraction for s, _, _ in states) if states else 1.0
         return (f"landed at home: {len(states) - len(away)} of {len(states)} vehicles"
                 + (f" (not: {', '.join(away)})" if away else "")
                 + f"; least battery left {100 * least:.0f} %")  # fmt: skip

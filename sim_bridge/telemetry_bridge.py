@@ -80,6 +80,7 @@ STREAMS = (
     (mav.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
     (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
     (mav.MAVLINK_MSG_ID_MISSION_CURRENT, 1.0),
+    (mav.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0),
 )
 
 
@@ -94,6 +95,7 @@ class VehicleTrack:
     mission_seq: int = -1
     mission_reached: int = -1
     captures: int = 0
+    h_acc_m: float | None = None  # GPS_RAW_INT h_acc, where it reports one
     token: object | None = field(default=None, repr=False)
     lost: bool = False
     last_position: float = 0.0  # monotonic time of its last GLOBAL_POSITION_INT
@@ -236,6 +238,9 @@ class TelemetryBridge:
             elif kind in ("SYS_STATUS", "BATTERY_STATUS"):
                 if msg.battery_remaining >= 0:
                     v.battery_pct = float(msg.battery_remaining)
+            elif kind == "GPS_RAW_INT":
+                h_acc = getattr(msg, "h_acc", 0)  # a MAVLink 2 extension: 0 where not sent
+                v.h_acc_m = h_acc / 1e3 if 0 < h_acc <= 10_000_000 else None
             elif kind == "MISSION_CURRENT":
                 v.mission_seq = int(msg.seq)
             elif kind == "MISSION_ITEM_REACHED":
@@ -270,6 +275,7 @@ class TelemetryBridge:
                         mission_seq=v.mission_seq,
                         mission_reached=v.mission_reached,
                         captures=v.captures,
+                        h_acc_m=v.h_acc_m,
                     )
                 except ValueError:  # out-of-range values from a confused vehicle: skip the sample
                     self.bad_frames += 1

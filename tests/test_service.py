@@ -117,14 +117,22 @@ def test_served_missions_agree_with_evaluate(tmp_path) -> None:
 #: where free-running at 50x a 20 s restart is 1,000 s of hover.
 @pytest.mark.parametrize("sim_small", [(25400, 27610, 0, ["--lockstep", "--lockstep-timeout", "120"])],
                          indirect=True)  # fmt: skip
-def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> None:
-    """kill -9 of the service mid-mission: restarted on the same database, it keeps every cell
-    and user report it had, counts no cell twice, and still finishes the mission."""
-    base, zport, _ = sim_small
+@pytest.mark.parametrize("when", ["slot-saved", "mid-slot"])
+def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path, when: str) -> None:
+    """kill -9 of the service mid-mission (just after a slot was saved, or while a slot flies:
+    decided and commanded, not yet photographed): restarted on the same database, it keeps every
+    cell and user report it had, counts no cell twice, finishes the mission in the slot an
+    unkilled run of the seed does (the world model's T: in lockstep the world waited for it), and
+    the database has every slot of the mission, each with its decision."""
+    from sim_bridge.mission import load_mission
+
+    base, zport, seed = sim_small
     db = tmp_path / "m.sqlite"
-    proc = serve(SMALL, base, zport, db, "--lockstep")
+    proc = serve(SMALL, base, zport, db, "--lockstep", "--fallback", "none")
     try:
-        wait_for_slot(db, 4)
+        assert wait_for_slot(db, 3)
+        if when == "mid-slot":  # the next slot's decision written ahead, its slot not yet saved
+            assert wait_until(lambda: _commanded_unsaved(db), 60, poll=0.005)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
@@ -134,21 +142,38 @@ def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path) -> 
         before = set(c.execute("SELECT row, col FROM coverage").fetchall())
         slots_before = c.execute("SELECT MAX(slot) FROM slots").fetchone()[0]
         data_before = dict(c.execute("SELECT gu, data_bits FROM users").fetchall())
-    assert slots_before >= 4 and len(before) >= 5
+    assert slots_before >= 3 and len(before) >= 4
     refused = subprocess.run([sys.executable, "-m", "planner.cli", "serve", "--mission", SMALL, "--db", str(db)],
                              cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert refused.returncode == 2 and "--resume" in refused.stderr  # never resumed by accident
-    s = finish(serve(SMALL, base, zport, db, "--resume", "--lockstep"))
+    s = finish(serve(SMALL, base, zport, db, "--resume", "--lockstep", "--fallback", "none"))
     with sqlite3.connect(db) as c:
         after = set(c.execute("SELECT row, col FROM coverage").fetchall())
         data_after = dict(c.execute("SELECT gu, data_bits FROM users").fetchall())
         dup = c.execute("SELECT COUNT(*) - COUNT(DISTINCT row || ',' || col) FROM coverage").fetchone()[0]
+        slots = [k for (k,) in c.execute("SELECT slot FROM slots ORDER BY slot")]
+        decided = [k for (k,) in c.execute("SELECT DISTINCT slot FROM decisions ORDER BY slot")]
     assert before <= after and dup == 0
     assert all(data_after[g] <= data_before[g] for g in data_before)
     assert s["success"] and s["coverage"] >= 0.8, s
+    small = load_mission(SMALL)
+    agent, _ = checkpoint.load_policy(checkpoint.shipped(small), small)
+    model = run_episodes(small, LearnedPlanner(agent, small), 1, seed)
+    assert s["completion_slot"] == int(model.completion_slot[0]), (s["completion_slot"], model.completion_slot)
+    T = s["completion_slot"]
+    assert slots == list(range(T + 1)) and decided == list(range(T)), (slots, decided)
+    assert s["missed_slots"] == 0 and s["missed_photos"] == 0, s
     cmd = [sys.executable, "-m", "planner.cli", "serve", "--mission", SMALL, "--db", str(db), "--resume"]
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "completed at slot" in again.stderr
+
+
+def _commanded_unsaved(db) -> bool:
+    """A slot decided and commanded (its write-ahead decision) that is not yet saved."""
+    with sqlite3.connect(db) as c:
+        decided = c.execute("SELECT MAX(slot) FROM commands").fetchone()[0]
+        saved = c.execute("SELECT MAX(slot) FROM slots").fetchone()[0]
+    return decided is not None and saved is not None and decided > saved
 
 
 def test_a_killed_planner_does_not_stop_the_free_running_world(sim_small, tmp_path) -> None:

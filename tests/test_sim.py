@@ -47,6 +47,7 @@ def test_bridge_republishes_a_vehicle_and_notices_its_loss(small) -> None:
             lat, lon, _ = Grid.from_mission(small).cell_center_wgs84(0, 0)
             assert abs(t.lat - lat) < 1e-6 and abs(t.lon - lon) < 1e-6
             assert t.battery_pct == 100
+            assert t.h_acc_m is None  # a simulated vehicle states no GPS accuracy (it knows where it is)
             assert _wait(lambda: any("PUT" in k for _, k in alive), 3.0)
             uav.stop()
             t_stop = time.monotonic()
@@ -59,6 +60,62 @@ def test_bridge_republishes_a_vehicle_and_notices_its_loss(small) -> None:
             sub.undeclare()
             live.undeclare()
     assert dec.total == 0
+
+
+def test_a_firmwares_gps_accuracy_widens_where_it_counts_as_home(small, tmp_path) -> None:
+    """A real autopilot's position is a GPS estimate that wanders by its stated accuracy (PX4 SIH:
+    h_acc 0.9 m, up to 2 m apart between two moments on the ground): the bridge passes GPS_RAW_INT
+    h_acc on with the position, and a firmware vehicle landed 2.5 m from where it stood before
+    take-off counts as at home (2 m plus both estimates' accuracy), one landed 5 m away does not,
+    nor one without a stated accuracy at 2.5 m."""
+    import os
+    import types
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink.dialects.v20 import common as m2
+
+    from sim_bridge.firmware import PX4, FirmwareVehicle
+    from sim_bridge.geo import LocalFrame
+
+    keys, got, dec = Keys("gps-acc"), [], Decoder()
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=m2.MAV_COMP_ID_AUTOPILOT1)
+    frame = LocalFrame.from_mission(small)
+    home = small.launch_xy_m
+
+    def frames(x: float, h_acc_mm: int) -> list:
+        lat, lon, alt = frame.to_wgs84(home[0] + x, home[1], 0.0)
+        lat7, lon7 = round(float(lat) * 1e7), round(float(lon) * 1e7)
+        msgs = [m2.MAVLink_heartbeat_message(m2.MAV_TYPE_QUADROTOR, m2.MAV_AUTOPILOT_PX4, 0, 0, 3, 3),
+                m2.MAVLink_gps_raw_int_message(0, 3, lat7, lon7, 0, 80, 120, 0, 0, 14, h_acc=h_acc_mm),
+                m2.MAVLink_global_position_int_message(0, lat7, lon7, round(float(alt) * 1e3), *[0] * 5)]  # fmt: skip
+        for m in msgs:  # packed, as a vehicle sends them: the header carries its system and component
+            m.pack(mav)
+        return msgs
+
+    with open_session(listen=["tcp/127.0.0.1:27512"]) as a, open_session(connect=["tcp/127.0.0.1:27512"]) as b:
+        sub = b.declare_subscriber(keys.telemetry(), lambda s: got.append(dec.decode(s.payload.to_bytes(), Telemetry)))
+        bridge = TelemetryBridge(a, keys, [])
+        try:
+            for m in frames(0.0, 900) + frames(0.0, 0):
+                bridge._handle(m)
+            assert _wait(lambda: len(got) >= 2, 5.0), got
+        finally:
+            bridge.stop()
+            sub.undeclare()
+    assert got[0].h_acc_m == pytest.approx(0.9) and got[1].h_acc_m is None
+
+    def landed(x: float, h_acc_m: float | None) -> str:
+        v = FirmwareVehicle(PX4, tmp_path, small, 0, 39000, 1.0, (0.0, 0.0), tmp_path)
+        start = got[0].model_copy(update={"landed": "on_ground", "h_acc_m": h_acc_m})
+        v.report(start)
+        v.report(start.model_copy(update={"landed": "in_air", "rel_alt_m": 50.0}))
+        lat, lon, _ = frame.to_wgs84(v.home[0] + x, v.home[1], 0.0)
+        v.report(start.model_copy(update={"lat": float(lat), "lon": float(lon)}))
+        return SimulatedWorld.landing_text(types.SimpleNamespace(fleet=[v]))
+
+    assert landed(2.5, 0.9).startswith("landed at home: 1 of 1 vehicles")
+    assert "1 5.0 m from home (more than 3.8 m)" in landed(5.0, 0.9)
+    assert "1 2.5 m from home (more than 2.0 m)" in landed(2.5, None)
 
 
 def test_planner_sim_runs_and_stops_on_ctrl_c(small) -> None:
