@@ -183,7 +183,9 @@ def test_a_forged_picture_on_the_open_default_gives_no_success(tmp_path) -> None
 def test_a_frozen_simulator_is_link_loss_not_vehicle_loss(tmp_path) -> None:
     """The simulator (vehicles, bridge, users) is frozen for 4 s mid-mission (SIGSTOP): the
     vehicles are shown 'link lost', the service waits instead of giving up, reinstates them when
-    their telemetry returns, and completes the mission with no vehicle lost."""
+    their telemetry returns, and completes the mission with no vehicle lost. The world does not
+    run through the slots it lost to catch up: after the thaw its slots close no faster than
+    one every half slot length."""
     with served(tmp_path, 1) as run:
         svc = run.svc
         assert wait_until(lambda: svc.last_slot >= 3, 90)
@@ -195,10 +197,15 @@ def test_a_frozen_simulator_is_link_loss_not_vehicle_loss(tmp_path) -> None:
             assert run.thread.is_alive()
         finally:
             os.kill(run.sim.pid, signal.SIGCONT)
+            thawed = time.time()
         assert wait_until(lambda: svc.state.flying().all(), 20)  # reinstated
         s = run.summary(120)
+        # each slot's row is saved once it is flown; the completing slot's row when it is judged
+        saved = [t for k, t, *_ in svc.store.slots() if t > thawed and k < s.completion_slot]
     assert s.success and s.coverage >= 0.8
     assert s.lost_vehicles == []
+    gaps = np.diff(saved)
+    assert len(gaps) >= 3 and gaps.min() >= 0.5 * svc.mission.slot.total_s / 20, gaps  # no catch-up burst
 
 
 def test_when_the_simulator_dies_the_service_sends_all_home_and_stops_truthfully(tmp_path, caplog) -> None:

@@ -179,7 +179,9 @@ def _commanded_unsaved(db) -> bool:
 def test_a_killed_planner_does_not_stop_the_free_running_world(sim_small, tmp_path) -> None:
     """Free-running (real vehicles' time), kill -9 of the service: the simulated world does not
     wait for a planner that is gone; its slots go on closing on its own clock (one every three
-    slot lengths), as the vehicles' batteries go on draining, until a planner comes back."""
+    slot lengths), as the vehicles' batteries go on draining, until a planner comes back. The
+    resumed service says which slots closed without it (recorded as missed, in the database
+    without a decision) and finishes the mission with every slot in its database."""
     from sim_bridge.bus import Decoder, Status
 
     base, zport, _ = sim_small
@@ -207,6 +209,14 @@ def test_a_killed_planner_does_not_stop_the_free_running_world(sim_small, tmp_pa
             sub.undeclare()
             if proc.poll() is None:
                 proc.kill()
+    s = finish(serve(SMALL, base, zport, db, "--resume"))
+    with sqlite3.connect(db) as c:
+        saved = [k for (k,) in c.execute("SELECT slot FROM slots ORDER BY slot")]
+        decided = {k for (k,) in c.execute("SELECT DISTINCT slot FROM decisions")}
+        missed = c.execute("SELECT detail FROM events WHERE kind = 'slots_missed'").fetchall()
+    assert s["success"] and s["missed_slots"] >= 2 and len(missed) == 1, (s, missed)
+    assert saved == list(range(saved[-1] + 1)), saved  # every slot, decided or missed
+    assert len(set(saved[:-1]) - decided) == s["missed_slots"], (saved, decided)
 
 
 def test_a_lost_vehicle_is_replanned_around(paper, tmp_path) -> None:
