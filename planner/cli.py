@@ -806,6 +806,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise CliError(f"{db} holds a mission flown to slot {last}: --resume to continue it, --fresh to start over")
     endpoints = _zenoh_endpoints(args)
     opts = ServiceOptions(speedup=args.speedup, sync=args.sync, slot_timeout_s=args.slot_timeout,
+                          preflight_timeout_s=args.preflight_timeout,
                           tlog_dir=str(db.parent), tlog_append=args.resume, signing_key=_signing_key(args),
                           fallback=None if args.fallback == "none" else args.fallback, lockstep=args.lockstep,
                           zenoh_endpoints=", ".join(endpoints) or str(args.zenoh_config))  # fmt: skip
@@ -1216,6 +1217,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=120.0,
         help="give up after this many seconds without a slot from the simulator",
     )
+    sv.add_argument("--preflight-timeout", type=_positive_float, default=60.0, metavar="S",
+                    help="wait this long for every vehicle's telemetry, and again for each one to climb after its "
+                    "take-off, before flying without it (real vehicles may need longer for a GPS fix)")  # fmt: skip
     _add(sv, "--json")
     _add_log_args(sv)
     sv.set_defaults(func=_cmd_serve)
