@@ -108,15 +108,20 @@ def _method(text: str) -> str:
 
 def _add_planner_args(p: argparse.ArgumentParser, default: str, fallback: str = "none") -> None:
     """``--method`` / ``--policy`` / ``--fallback``, the same on every command that flies a planner."""
+    from policies.checkpoint import SHIPPED_DIR
+    from policies.methods import METHODS
     from policies.planning import planner_names
     from policies.reference import PLANNERS
 
+    # A learned method flies its shipped policy; one that ships none for any mission needs --policy.
+    bare = [m for m in METHODS if not any(SHIPPED_DIR.glob(f"*-{m}.pt"))]
     p.add_argument(
         "--method",
         type=_method,
         metavar="NAME",
         help=f"planner: {', '.join(planner_names())} (a learned method flies its shipped policy unless --policy "
-        f"is given), or your own as MODULE:NAME or FILE.py:NAME (docs/PLANNERS.md); default: {default}",
+        f"is given{'; ' + ', '.join(bare) + ' ship none: give --policy' if bare else ''}), or your own as "
+        f"MODULE:NAME or FILE.py:NAME (docs/PLANNERS.md); default: {default}",
     )
     p.add_argument("--policy", metavar="FILE", help="checkpoint (.pt) written by planner train, for this mission")
     p.add_argument(
