@@ -139,6 +139,7 @@ NO_SOCKETS = frozenset(
         *("reference", "scenarios", "teacher", "torchrl_example", "training", "world", "cli", "airspace", "improve"),
         "camera",
         "personalities",
+        "docs",
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not
