@@ -24,7 +24,7 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from policies.errors import CheckpointError
-from sim_bridge.mission import MissionError, load_mission, resolve_mission_path
+from sim_bridge.mission import LAUNCH_SPACING_M, MissionError, load_mission, resolve_mission_path
 from sim_bridge.zenoh_auth import DEFAULT_MAX_RATE_HZ
 
 #: Commands whose runs go to a process pool (policies.sweep.execute): Ctrl-C and SIGTERM end
@@ -774,7 +774,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     _setup_logging(args)
     mission = load_mission(args.mission)
     planner, _ = _planner(args, mission)
-    conns = args.vehicles or [f"udpout:127.0.0.1:{14580 + i}" for i in range(mission.uav.count)]
+    conns = args.vehicles or [f"udpout:127.0.0.1:{args.base_port + i}" for i in range(mission.uav.count)]
     sysids = args.sysids or list(range(1, len(conns) + 1))
     if len(sysids) != len(conns):
         raise CliError(f"{len(conns)} --vehicles but {len(sysids)} --sysids")
@@ -834,6 +834,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             summary = service.run()
             if not stop.is_set():
                 service.wait_landed()
+                summary.landing = service.landing_text()
         except ServiceError as exc:
             raise CliError(str(exc)) from None
         finally:
@@ -1167,8 +1168,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add(sm, "--base-port")
     sm.add_argument("--strict", action="store_true",
                     help="vehicles behave as PX4 does (default cruise 5 m/s, ...; docs/AUTOPILOTS.md)")  # fmt: skip
-    sm.add_argument("--launch-spacing", type=_nonneg_float, default=0.0,
-                    help="launch spots this far apart in the launch cell, m (0: all on its centre)")  # fmt: skip
+    sm.add_argument("--launch-spacing", type=_nonneg_float, default=LAUNCH_SPACING_M,
+                    help="launch spots this far apart in the launch cell, m (0: all on its centre, where they land "
+                    "one after another; 20 m or more apart they land together, as planner demo's)")  # fmt: skip
     _add(sm, "--autopilot")
     sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
     _add_zenoh_args(sm, legacy="--zenoh-listen", extra="--zenoh-connect")
@@ -1200,8 +1202,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_planner_args(sv, "the mission's shipped hdwdrl policy", fallback="greedy")
     _add(sv, "--seed", help="seed of a planner that draws (random)")
     sv.add_argument(
-        "--vehicles", nargs="+", metavar="URL", help="pymavlink connection per UAV (default: udpout:127.0.0.1:14580+i)"
-    )
+        "--vehicles", nargs="+", metavar="URL",
+        help="pymavlink connection per UAV (default: udpout:127.0.0.1:<--base-port>+i, as `planner sim` listens)",
+    )  # fmt: skip
+    _add(sv, "--base-port", help="UDP port of UAV 1's MAVLink where --vehicles is not given (PX4 SITL: 14580); "
+         "UAV i: +i-1")  # fmt: skip
     sv.add_argument("--sysids", type=_positive_int, nargs="+", help="system id of each vehicle (default: 1..M)")
     _add_zenoh_args(sv, legacy="--zenoh-connect", extra="--zenoh-listen")
     _add(sv, "--key-prefix")

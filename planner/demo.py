@@ -25,7 +25,7 @@ from planner.store import Store
 from policies.planning import Planner
 from sim_bridge.bus import DEFAULT_PREFIX, Keys, open_session
 from sim_bridge.mavlink_link import SIGNING_ENV, signing_key
-from sim_bridge.mission import Mission
+from sim_bridge.mission import LAUNCH_SPACING_M, Mission
 from sim_bridge.zenoh_auth import DEFAULT_MAX_RATE_HZ, add_rate_limits, write_local_auth
 
 log = logging.getLogger("planner")
@@ -212,7 +212,8 @@ def run_demo(
         lockstep = False
     else:
         # Vehicles as strict as PX4, standing apart at launch as a real fleet would.
-        extra = ["--strict", "--launch-spacing", "30", "--autopilot", autopilot, "--key-prefix", key_prefix]
+        extra = ["--strict", "--launch-spacing", f"{LAUNCH_SPACING_M:g}", "--autopilot", autopilot, "--key-prefix",
+                 key_prefix]  # fmt: skip
         urls = [f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)]
     if lockstep:  # simulated time runs only while the slot's targets are flown: the model's episode
         extra.append("--lockstep")

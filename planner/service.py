@@ -45,7 +45,7 @@ from policies.planning import Planner, StallGuard, guarded
 from policies.policy import PolicyMixin
 from sim_bridge.bus import Capture, Keys, Plan, Status, encode
 from sim_bridge.mavlink_link import SIGNING_ENV, ConnectionFailed
-from sim_bridge.mission import Mission
+from sim_bridge.mission import AT_HOME_M, Mission
 
 log = logging.getLogger("planner")
 DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
@@ -1318,6 +1318,28 @@ class PlannerService:
             ),
             self.opt.land_timeout_s + (0.0 if self._homecoming is None else self._wall(self._homecoming.expected_s)),
         )
+
+    def landing_text(self) -> str:
+        """Where the fleet ended, as this service's telemetry says: how many vehicles are on the
+        ground within AT_HOME_M of their homes (plus their GPS's stated accuracy, twice: the home
+        and the landing are two estimates), which are not and where, and the least battery left.
+        The simulator's ``landing_text`` says the same from the vehicles' true positions."""
+        st = self.state
+        heard = [u for u in st.uavs.values() if u.alive or u.lost or u.link_lost]
+        away = []
+        for u in heard:
+            home = self.home_xy.get(u.sysid)
+            d = math.dist((u.x, u.y), home) if home is not None and math.isfinite(u.x) else math.nan
+            if not u.reachable:
+                away.append(f"{u.sysid} silent")
+            elif u.landed != "on_ground":
+                away.append(f"{u.sysid} in the air")
+            elif not d <= AT_HOME_M + 2 * u.h_acc:  # an unknown home is not at home either
+                away.append(f"{u.sysid} " + ("home unknown" if math.isnan(d) else f"{d:.1f} m from home"))
+        batteries = [u.battery_pct for u in heard if u.battery_pct >= 0]
+        return (f"landed at home: {len(heard) - len(away)} of {len(heard)} vehicles"
+                + (f" (not: {', '.join(away)})" if away else "")
+                + (f"; least battery left {min(batteries):.0f} %" if batteries else ""))  # fmt: skip
 
     def summary(self, slots: int) -> Summary:
         st = self.state

@@ -54,6 +54,7 @@ class UavTrack:
     battery_pct: float = -1.0
     max_speed: float = 0.0  # highest horizontal ground speed reported, m/s (did the speed command take?)
     speed: float = 0.0  # horizontal ground speed, m/s, from the last telemetry
+    h_acc: float = 0.0  # its GPS's stated horizontal accuracy, m (0: none stated)
     seen: float = 0.0  # monotonic time of the last telemetry
     alive: bool = False
     lost: bool = False  # its liveliness ended (the bridge stopped hearing it)
@@ -124,6 +125,7 @@ class MissionState:
             u.cell = self.grid.cell_of_local(float(x), float(y))
             u.armed, u.mode, u.landed, u.battery_pct = t.armed, t.mode, t.landed, t.battery_pct
             u.speed = math.hypot(t.vx, t.vy)
+            u.h_acc = t.h_acc_m or 0.0
             u.max_speed = max(u.max_speed, u.speed)
             u.seen = time.monotonic()
             u.alive = True

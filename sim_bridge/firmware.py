@@ -35,7 +35,7 @@ from pathlib import Path
 from sim_bridge.airframe import Capture as Photo
 from sim_bridge.bus import Capture, Decoder, Keys, Telemetry
 from sim_bridge.geo import Grid, LocalFrame
-from sim_bridge.mission import Mission
+from sim_bridge.mission import LAUNCH_SPACING_M, Mission
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +54,6 @@ _BUILD = {
 ARDUPILOT_OFFSET = 100
 #: PX4 SITL lays out at most ten instances' ports without overlap.
 PX4_MAX_INSTANCES = 10
-#: How far apart the vehicles stand in the launch cell (m): real aircraft cannot share a spot.
-LAUNCH_SPACING_M = 30.0
 
 
 class FirmwareError(Exception):

@@ -23,6 +23,12 @@ Ratio = Annotated[float, Field(ge=0, le=1)]
 Count = Annotated[int, Field(gt=0)]
 
 
+#: A vehicle on the ground this near its home has landed at home (a landing pad's size): the
+#: simulator's and the service's end-of-mission line both judge by it.
+AT_HOME_M = 2.0
+#: How far apart the vehicles stand in the launch cell (m): real aircraft cannot share a spot,
+#: and 20 m or more apart (the separation floor) they take off and land together.
+LAUNCH_SPACING_M = 30.0
 MAX_CELLS = 10_000  # 100 x 100: arrays stay small enough for a laptop
 MAX_UAVS = 250  # MAVLink system ids
 #: Each user is a zenoh publisher and a liveliness token of the simulator; declaring them grows

@@ -45,7 +45,7 @@ from sim_bridge.bus import Decoder, Keys, Status, open_session
 from sim_bridge.fleet import Fleet
 from sim_bridge.gu_sim import GuChannelSim
 from sim_bridge.mavlink_link import ConnectionFailed
-from sim_bridge.mission import Mission
+from sim_bridge.mission import AT_HOME_M, Mission
 from sim_bridge.px4 import PX4_SITL_CLIENT_PORT, PX4_SITL_GCS_PORT, PX4_SITL_ONBOARD_PORT, PX4_SITL_VEHICLE_PORT
 from sim_bridge.telemetry_bridge import TelemetryBridge
 from sim_bridge.vehicle import Strict
@@ -59,8 +59,6 @@ SEPARATION_VERTICAL_M = 5.0
 #: Lockstep: the longest a slot's flight is stretched (simulated seconds past its length) while
 #: a vehicle is still on its leg (a first leg that descends from a launch layer needs ~30 s).
 LOCKSTEP_MAX_EXTRA_S = 60.0
-#: A vehicle on the ground this near its home counts as landed at home (a landing pad's size).
-AT_HOME_M = 2.0
 #: Lockstep: simulated seconds granted at a time while a vehicle is still on its leg.
 LOCKSTEP_STEP_S = 0.25
 

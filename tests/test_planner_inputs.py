@@ -353,3 +353,26 @@ def test_a_user_cannot_report_more_delivered_than_the_channel_carries(small) -> 
     assert st.gu_data[0] == d0
     assert st.apply_gu(report(0, 1, 85.0)) and st.gu_data[0] == 85e6
     assert st.apply_gu(report(1, 5, 0.0)) and st.gu_data[1] == 0.0
+
+
+def test_the_services_landing_line_names_each_vehicle_not_home(small) -> None:
+    """`serve`'s last line says where the fleet ended, from the vehicles' own telemetry: on the
+    ground within 2 m of home (plus twice the GPS's stated accuracy) is home; one down 40 m
+    away, one still in the air and a silent one are each named, with the least battery left."""
+    import types
+
+    from planner.service import PlannerService
+
+    st = MissionState(small, [1, 2, 3, 4, 5])
+    home = {s: (50.0 + 30 * s, 50.0) for s in st.uavs}
+    where = {1: (1.5, 0.0, 0.0, "on_ground"), 2: (3.0, 0.0, 0.9, "on_ground"), 3: (40.0, 0.0, 0.0, "on_ground"),
+             4: (0.0, 0.0, 0.0, "in_air")}  # fmt: skip
+    for s, u in st.uavs.items():
+        if s in where:
+            dx, dy, u.h_acc, u.landed = where[s]
+            u.x, u.y, u.alive, u.battery_pct = home[s][0] + dx, home[s][1] + dy, True, 80.0 - s
+        else:
+            u.alive, u.link_lost = True, True  # heard once, silent now
+    text = PlannerService.landing_text(types.SimpleNamespace(state=st, home_xy=home))
+    assert text == ("landed at home: 2 of 5 vehicles (not: 3 40.0 m from home, 4 in the air, 5 silent); "
+                    "least battery left 76 %"), text  # fmt: skip

@@ -120,6 +120,8 @@ def test_every_line_of_using_it_runs_as_written(repo_like: Path) -> None:
                 assert p.returncode == 0, (cmd, p.stdout[-1500:], p.stderr[-1500:])
                 assert "Traceback" not in p.stderr and "Warning" not in p.stderr, (cmd, p.stderr[-1500:])
                 if " serve " in f" {cmd} " and sim is not None:
+                    # every UAV back on the ground at its home, as the service's summary says
+                    assert "landed at home: 6 of 6 vehicles" in p.stdout, (cmd, p.stdout[-1500:])
                     os.killpg(sim.pid, signal.SIGINT)
                     assert sim.wait(timeout=30) == 130
                     sim = None

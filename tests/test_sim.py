@@ -95,18 +95,22 @@ def test_a_firmwares_gps_accuracy_widens_where_it_counts_as_home(small, tmp_path
     with open_session(listen=["tcp/127.0.0.1:27512"]) as a, open_session(connect=["tcp/127.0.0.1:27512"]) as b:
         sub = b.declare_subscriber(keys.telemetry(), lambda s: got.append(dec.decode(s.payload.to_bytes(), Telemetry)))
         bridge = TelemetryBridge(a, keys, [])
-        try:
-            for m in frames(0.0, 900) + frames(0.0, 0):
+
+        def sent(h_acc_mm: int, want) -> bool:  # until heard: a new session needs a moment to be routed
+            for m in frames(0.0, h_acc_mm):
                 bridge._handle(m)
-            assert _wait(lambda: len(got) >= 2, 5.0), got
+            return any(want(t) for t in got)
+
+        try:
+            assert _wait(lambda: sent(900, lambda t: t.h_acc_m == pytest.approx(0.9)), 10.0), got
+            assert _wait(lambda: sent(0, lambda t: t.h_acc_m is None), 10.0), got
         finally:
             bridge.stop()
             sub.undeclare()
-    assert got[0].h_acc_m == pytest.approx(0.9) and got[1].h_acc_m is None
 
     def landed(x: float, h_acc_m: float | None) -> str:
         v = FirmwareVehicle(PX4, tmp_path, small, 0, 39000, 1.0, (0.0, 0.0), tmp_path)
-        start = got[0].model_copy(update={"landed": "on_ground", "h_acc_m": h_acc_m})
+        start = got[-1].model_copy(update={"landed": "on_ground", "h_acc_m": h_acc_m})
         v.report(start)
         v.report(start.model_copy(update={"landed": "in_air", "rel_alt_m": 50.0}))
         lat, lon, _ = frame.to_wgs84(v.home[0] + x, v.home[1], 0.0)
