@@ -878,6 +878,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
                                 stop, autopilot=args.autopilot, key_prefix=args.key_prefix,
                                 signing=_signing(args), web=view, auth_dir=out / "zenoh-auth",
+                                zenoh_config=args.zenoh_config,
                                 fallback=None if args.fallback == "none" else args.fallback,
                                 lockstep=not args.free_running, firmware=args.firmware, sitl=args.sitl)  # fmt: skip
     except RuntimeError as exc:  # the simulator did not start: its own one-line reason
@@ -1285,6 +1286,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add(dm, "--seed")
     _add(dm, "--base-port")
     _add(dm, "--zenoh")
+    _add(dm, "--zenoh-config", help="a zenoh JSON5 configuration file for both the simulator and the service (a "
+         "router, TLS, ...) instead of the demo's own passwords on loopback")  # fmt: skip
     dm.add_argument("--zenoh-port", type=_port, help="deprecated: use --zenoh tcp/127.0.0.1:PORT")
     _add(dm, "--key-prefix")
     _add(dm, "--signing-key")

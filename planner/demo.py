@@ -198,11 +198,13 @@ def run_demo(
     lockstep: bool = True,
     firmware: str | None = None,
     sitl: str | None = None,
+    zenoh_config: str | None = None,
 ) -> tuple[Summary, Path]:
     """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator.
 
     With ``auth_dir``, zenoh is authenticated: credentials and access control generated there
-    (sim_bridge.zenoh_auth), so no other process on the machine can feed the planner."""
+    (sim_bridge.zenoh_auth), so no other process on the machine can feed the planner. With
+    ``zenoh_config`` both sides open zenoh by that file instead (a router, TLS: its own rules)."""
     keys = Keys(mission.mission.name, key_prefix)
     if firmware:  # real autopilots (sim_bridge.firmware): their own clock, their own ports
         from sim_bridge.firmware import fleet_firmwares, service_urls
@@ -217,15 +219,18 @@ def run_demo(
         urls = [f"udpout:127.0.0.1:{base_port + i}" for i in range(mission.uav.count)]
     if lockstep:  # simulated time runs only while the slot's targets are flown: the model's episode
         extra.append("--lockstep")
-    auth = write_local_auth(auth_dir, _endpoint(zenoh), mission.mission.name, key_prefix) if auth_dir else None
-    if auth:  # and per-publisher rate limits at the hub, as `planner zenoh-auth` writes them
+    auth = None
+    if auth_dir and not zenoh_config:
+        auth = write_local_auth(auth_dir, _endpoint(zenoh), mission.mission.name, key_prefix)
+        # and per-publisher rate limits at the hub, as `planner zenoh-auth` writes them
         add_rate_limits(auth, keys.root, mission.uav.count, mission.users.count, DEFAULT_MAX_RATE_HZ)
-    if auth:
-        extra += ["--zenoh-config", str(auth["sim"])]
+    planner_config = str(auth["planner"]) if auth else zenoh_config
+    if auth or zenoh_config:
+        extra += ["--zenoh-config", str(auth["sim"]) if auth else zenoh_config]
     proc = start_simulator(mission_path, speedup, seed, base_port, zenoh, extra, signing=signing)
     try:
         _wait_started(proc, timeout=180.0 if firmware else 60.0)  # firmware: every heartbeat first
-        with open_session(connect=[_endpoint(zenoh)], config_file=auth and str(auth["planner"])) as session:
+        with open_session(connect=[_endpoint(zenoh)], config_file=planner_config) as session:
             vehicles = {i + 1: url for i, url in enumerate(urls)}
             store = Store(db, mission)
             opts = ServiceOptions(speedup=speedup, slot_timeout_s=30.0, tlog_dir=str(Path(db).parent),

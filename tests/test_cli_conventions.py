@@ -53,6 +53,15 @@ def test_every_flag_has_help_and_shows_its_default() -> None:
         assert "--mission" in text or name in ("sweep", "router")  # a sweep names them in its file; a router serves any
 
 
+def test_every_command_on_zenoh_takes_a_zenoh_configuration() -> None:
+    """The README's convention: a command that opens zenoh (`--zenoh ENDPOINT`) also takes
+    `--zenoh-config FILE` (a router, TLS), demo included."""
+    on_zenoh = {n: {o for a in sp._actions for o in a.option_strings} for n, sp in _subcommands().items()}
+    on_zenoh = {n: flags for n, flags in on_zenoh.items() if "--zenoh" in flags}
+    assert {"sim", "serve", "demo", "bridge"} <= set(on_zenoh)
+    assert [n for n, flags in on_zenoh.items() if "--zenoh-config" not in flags] == []
+
+
 def test_a_flag_is_validated_the_same_on_every_command() -> None:
     """A flag several commands share (--seed, --episodes, --eval-every, ...) accepts and refuses the
     same values everywhere: `--eval-every 0` means 'never' on train and on compare alike."""
@@ -201,13 +210,21 @@ def test_serve_stops_on_ctrl_c_with_130(sim_small, tmp_path) -> None:
     assert "no slot from the simulator" not in err and "mission complete" not in err
 
 
-def test_demo_json_with_a_reference_planner(tmp_path) -> None:
+@pytest.mark.parametrize("config", [False, True], ids=["own-passwords", "zenoh-config"])
+def test_demo_json_with_a_reference_planner(tmp_path, config: bool) -> None:
     """`planner demo --method greedy --json` flies the greedy planner end to end and prints one
-    JSON object: the summary, where the flight plot and the database are."""
-    p = planner("demo", "--mission", "small", "--method", "greedy", "--base-port", "26200",
-                "--zenoh", "tcp/127.0.0.1:28020", "--out", str(tmp_path), "--json", "-q", timeout=240)  # fmt: skip
+    JSON object: the summary, where the flight plot and the database are. With `--zenoh-config
+    FILE` (a router's, TLS) both sides open zenoh by that file instead of the demo's own
+    passwords, and the demo writes none."""
+    extra = []
+    if config:
+        (tmp_path / "peer.json5").write_text('{ mode: "peer", scouting: { multicast: { enabled: false } } }\n')
+        extra = ["--zenoh-config", str(tmp_path / "peer.json5")]
+    p = planner("demo", "--mission", "small", "--method", "greedy", "--base-port", "26200", "--zenoh",
+                "tcp/127.0.0.1:28020", "--out", str(tmp_path), "--json", "-q", *extra, timeout=240)  # fmt: skip
     assert p.returncode == 0, p.stdout + p.stderr[-2000:]
     out = json.loads(p.stdout)
     assert out["success"] and out["mission"] == "small"
     assert os.path.getsize(out["flight_plot"]) > 10_000 and os.path.exists(out["database"])
     assert " INFO " not in p.stderr  # -q
+    assert (tmp_path / "zenoh-auth").exists() != config
