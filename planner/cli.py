@@ -896,7 +896,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_export_plan(args: argparse.Namespace) -> int:
-    from planner.export import routes_from_db, routes_from_rollout, write_plans
+    from planner.export import flown_from_db, routes_from_rollout, write_plans
 
     mission = load_mission(args.mission)
     if args.db and (args.method or args.policy):
@@ -908,14 +908,17 @@ def _cmd_export_plan(args: argparse.Namespace) -> int:
 
         try:
             Store(args.db, mission, read_only=True).close()  # refuses another mission's database
-            routes = routes_from_db(args.db)
+            routes, fleet = flown_from_db(args.db, mission)
         except StoreError as exc:
             raise CliError(str(exc)) from None
     else:
-        routes = routes_from_rollout(mission, _planner(args, mission)[0], args.seed)
-    if not routes:
+        routes, fleet = routes_from_rollout(mission, _planner(args, mission)[0], args.seed), None
+    if not any(any(step is not None for step in steps) for steps in routes.values()):
         raise CliError("no route to export")
-    files = write_plans(mission, routes, args.out)
+    # One folder per database (two exports never overwrite each other); planned routes by seed.
+    name = Path(args.db).stem if args.db else f"{mission.mission.name}-seed{args.seed}"
+    out = args.out or Path("runs/plans") / name
+    files = write_plans(mission, routes, out, fleet)
     if args.json:
         print(json.dumps({"mission": mission.mission.name, "plans": [str(p) for p in files]}))
     else:
@@ -1309,7 +1312,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--db", metavar="FILE", help="a service database: export the routes flown")
     _add_planner_args(ex, "the mission's shipped hdwdrl policy; without --db: the routes it plans in the world model")
     _add(ex, "--seed", help="seed of the world-model episode planned (without --db)")
-    _add(ex, "--out", default="runs/plans")
+    _add(ex, "--out", default=None, help="output folder (default: runs/plans/<database name>, or "
+         "runs/plans/<mission>-seed<seed> for planned routes)")  # fmt: skip
     _add(ex, "--json")
     ex.set_defaults(func=_cmd_export_plan)
 

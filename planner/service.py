@@ -543,6 +543,8 @@ class PlannerService:
         self._check_signing()
         self._read_homes()
         self._check_signing(answered=True)
+        self.store.save_fleet([(s, link.dialect.name, *(link.home_latlon or (None, None)), self.state.home_amsl[s])
+                               for s, link in self.links.items()])  # fmt: skip
         ground = [s for s, u in st.uavs.items() if u.reachable and not u.airborne and s not in self.rtl]
         # The highest layer first: where the vehicles share one launch spot, each later one climbs
         # to a layer below those already up, never through them.
@@ -1262,7 +1264,7 @@ class PlannerService:
             if slot == SPEED_CHECK_SLOT:
                 self._check_speed()
             self._fly_slot(slot)
-            self.store.save_slot(slot, self.state, d, self.rtl, at_close)
+            self.store.save_slot(slot, self.state, d, self.rtl, at_close, legs=self._leg_rows())
             self._publish_status(slot, "photographed")  # once saved: a kill from here on loses nothing
             self._publish_status(slot)
             self.last_slot = slot
@@ -1278,6 +1280,16 @@ class PlannerService:
         self._come_home([s for s, u in self.state.uavs.items() if u.alive and not u.released], why)
         self._publish_status(slot)
         return self.summary(slot)
+
+    def _leg_rows(self) -> list[tuple[int, float, float, float, bool]]:
+        """The slot's targets as flown (``Store.save_slot``'s legs): where each went, how high
+        above its home, and whether it photographed there."""
+        frame = self.state.grid.frame
+        rows = []
+        for g in self._legs.values():
+            lat, lon, _ = frame.to_wgs84(g.x, g.y, 0.0)
+            rows.append((g.sysid, float(lat), float(lon), g.alt_amsl - self._home_amsl(g.sysid), bool(g.photo)))
+        return rows
 
     def _record_missed(self, slot: int) -> None:
         """Slots the simulator closed while no service decided them (free-running, across a

@@ -34,6 +34,11 @@ CREATE TABLE IF NOT EXISTS decisions (
     w_cov REAL NOT NULL, w_comm REAL NOT NULL, PRIMARY KEY (slot, sysid));
 CREATE TABLE IF NOT EXISTS commands (
     slot INTEGER NOT NULL, sysid INTEGER NOT NULL, flying INTEGER NOT NULL, PRIMARY KEY (slot, sysid));
+CREATE TABLE IF NOT EXISTS legs (
+    slot INTEGER NOT NULL, sysid INTEGER NOT NULL, lat REAL NOT NULL, lon REAL NOT NULL, rel_alt REAL NOT NULL,
+    photo INTEGER NOT NULL, PRIMARY KEY (slot, sysid));
+CREATE TABLE IF NOT EXISTS fleet (
+    sysid INTEGER PRIMARY KEY, autopilot TEXT NOT NULL, home_lat REAL, home_lon REAL, home_amsl REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS coverage (row INTEGER NOT NULL, col INTEGER NOT NULL, PRIMARY KEY (row, col));
 CREATE TABLE IF NOT EXISTS captures (sysid INTEGER NOT NULL, image_index INTEGER NOT NULL,
     PRIMARY KEY (sysid, image_index));
@@ -155,10 +160,13 @@ class Store:
         decision: Decision | None,
         rtl: set[int],
         at_close: tuple[float, float] | None = None,
+        legs: list[tuple[int, float, float, float, bool]] = (),
     ) -> None:
         """One transaction: everything a restart needs to continue from this slot. The slot's row
         keeps C and R as they were when slot ``slot`` closed (``at_close``; default: now), so that
-        C(t) is the model's even when the state already holds the next slot's photos."""
+        C(t) is the model's even when the state already holds the next slot's photos. ``legs``:
+        (sysid, lat, lon, height above home, photographed) of each target the slot sent, as
+        flown (for plans of the flight, ``planner.export``)."""
         with self._lock, state._lock:
             cur = self.db.cursor()
             cur.execute("BEGIN")
@@ -166,6 +174,8 @@ class Store:
                 lat = decision.latency_s if decision is not None else 0.0
                 cov, comm = at_close if at_close is not None else (state.coverage, state.comm_ratio)
                 cur.execute("INSERT OR REPLACE INTO slots VALUES (?, ?, ?, ?, ?)", (slot, time.time(), cov, comm, lat))
+                cur.executemany("INSERT OR REPLACE INTO legs VALUES (?, ?, ?, ?, ?, ?)",
+                                [(slot, s, la, lo, h, int(ph)) for s, la, lo, h, ph in legs])  # fmt: skip
                 if decision is not None:
                     cur.executemany("INSERT OR REPLACE INTO decisions VALUES (?,?,?,?,?,?,?,?,?,?)",
                                     _decision_rows(slot, state.sysids, decision))  # fmt: skip
@@ -197,6 +207,12 @@ class Store:
             except BaseException:
                 cur.execute("ROLLBACK")
                 raise
+
+    def save_fleet(self, vehicles: list[tuple[int, str, float | None, float | None, float]]) -> None:
+        """The vehicles as the service met them: (sysid, autopilot, home latitude, longitude
+        (None: it reported none), home altitude AMSL)."""
+        with self._lock:
+            self.db.executemany("INSERT OR REPLACE INTO fleet VALUES (?, ?, ?, ?, ?)", vehicles)
 
     def save_commanded(self, slot: int, sysids: list[int], decision: Decision, flying: np.ndarray) -> None:
         """The slot's decision, before any of it is sent (a write-ahead record): a service killed

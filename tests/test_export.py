@@ -31,7 +31,8 @@ def test_exported_plan_is_accepted_by_mavsdk_and_flies_the_route(small, tmp_path
     assert [f.name for f in files] == ["small-uav1.plan", "small-uav2.plan"]
     plan = json.loads(files[0].read_text())
     assert plan["fileType"] == "Plan" and plan["mission"]["firmwareType"] == 12
-    route = [it for it in plan["mission"]["items"] if it["command"] == 16]
+    alt = small.uav.altitude_m  # the cells' waypoints; the others wait over home or come back
+    route = [it for it in plan["mission"]["items"] if it["command"] == 16 and it["Altitude"] == alt]
     assert len(route) >= 5
     plans = [json.loads(f.read_text()) for f in files]
     for pl in plans:
@@ -49,7 +50,7 @@ def test_exported_plan_is_accepted_by_mavsdk_and_flies_the_route(small, tmp_path
         items = list(imported.mission_items)
         assert len(items) == len(plan["mission"]["items"])
         grid = Grid.from_mission(small)
-        waypoints = [it for it in items if it.command == 16]
+        waypoints = [it for it in items if it.command == 16 and it.z == pytest.approx(alt)]
         for it, src in zip(waypoints, route, strict=True):
             cell = grid.cell_of_wgs84(it.x * 1e-7, it.y * 1e-7)
             lat, lon, _ = grid.cell_center_wgs84(*cell)
@@ -63,20 +64,70 @@ def test_exported_plan_is_accepted_by_mavsdk_and_flies_the_route(small, tmp_path
         uav.stop()
 
 
-def test_export_from_a_service_database(tmp_path) -> None:
-    """The routes flown, from the SQLite the service wrote, become plans too."""
+def test_plans_from_a_service_database_are_the_flight_as_flown(small, tmp_path) -> None:
+    """The routes flown, from the SQLite the service wrote, become one plan per vehicle as it
+    flew: from its own home (distinct homes, each a rally point), for its own autopilot
+    (ArduCopter's plan says ArduPilot), each target at the point and height the service sent
+    it to (a waiting point a layer up is not photographed), a slot it stayed holding its
+    waypoint a slot longer, and its own return layer home. An older database without legs
+    still exports its decisions' cells; a missing one is one line."""
     import sqlite3
 
-    from planner.export import routes_from_db
+    from planner.airspace import return_layer
+    from planner.export import flown_from_db, write_plans
+    from planner.state import MissionState
+    from planner.store import Store
 
+    grid, alt, slot_s = Grid.from_mission(small), small.uav.altitude_m, small.slot.total_s
+    homes = {1: grid.frame.to_wgs84(40.0, 50.0, 0.0)[:2], 2: grid.frame.to_wgs84(70.0, 50.0, 0.0)[:2]}
+    centre = {cell: grid.cell_center_wgs84(*cell)[:2] for cell in [(1, 0), (1, 1), (0, 0)]}
     db = tmp_path / "m.sqlite"
-    c = sqlite3.connect(db)
+    store, st = Store(db, small), MissionState(small, [1, 2])
+    store.save_fleet([(1, "px4", *homes[1], 100.0), (2, "arducopter", *homes[2], 102.0)])
+    from planner.decide import Decision
+
+    def decision(cells: list[tuple[int, int]]) -> Decision:
+        n = len(cells)
+        return Decision(np.zeros(n, np.int64), np.array(cells), np.zeros((n, 3)), np.full((n, 2), 0.5), 0.0)
+
+    # slot 0: both to cell (1, 0), UAV 2 to its waiting point a layer up; slot 1: UAV 1 stays, 2 moves
+    # on; slot 2: UAV 1 moves on, 2 stays (its last slot: no waypoint for it)
+    store.save_slot(0, st, decision([(1, 0), (1, 0)]), set(), legs=[(1, *centre[1, 0], alt, True),
+                    (2, *centre[1, 0], alt + 6.0, False)])  # fmt: skip
+    store.save_slot(1, st, decision([(1, 0), (1, 1)]), set(), legs=[(2, *centre[1, 1], alt, True)])
+    store.save_slot(2, st, decision([(0, 0), (1, 1)]), set(), legs=[(1, *centre[0, 0], alt, True)])
+    store.close()
+    routes, fleet = flown_from_db(db, small)
+    assert routes[1][1] is None and routes[2][0].rel_alt_m == alt + 6.0 and not routes[2][0].photo
+    files = write_plans(small, routes, tmp_path / "plans", fleet)
+    plans = [json.loads(f.read_text()) for f in files]
+    for k, plan in enumerate(plans):
+        jsonschema.validate(plan, SCHEMA)
+        m = plan["mission"]
+        assert m["plannedHomePosition"][:2] == pytest.approx(list(homes[k + 1]))
+        assert plan["rallyPoints"]["points"][0][:2] == pytest.approx(list(homes[k + 1]))
+        land = m["items"][-1]
+        assert land["command"] == 21 and land["params"][4:6] == pytest.approx(list(homes[k + 1]))
+        assert m["items"][-2]["Altitude"] == return_layer(k, alt)  # over home on its own layer
+    assert [p["mission"]["firmwareType"] for p in plans] == [12, 3]
+    wp1 = [it for it in plans[0]["mission"]["items"] if it["command"] == 16]
+    assert wp1[0]["params"][0] > slot_s  # it stayed a slot: its hold is that slot longer
+    wp2 = [(it["Altitude"], it["params"][0]) for it in plans[1]["mission"]["items"] if it["command"] == 16]
+    assert (
+        wp2[0][0] == alt + 6.0 and wp2[1][0] == alt and wp2[1][1] == pytest.approx(slot_s - 100 / small.uav.speed_mps)
+    )
+    cmds2 = [it["command"] for it in plans[1]["mission"]["items"]]
+    assert cmds2 == [22, 178, 16, 16, 2000, 16, 16, 21]  # no photo at the waiting point
+    # an older database: decisions only
+    old = tmp_path / "old.sqlite"
+    c = sqlite3.connect(old)
     c.execute("CREATE TABLE decisions (slot, sysid, action, row, col, lat, lon, alt, w_cov, w_comm)")
     c.executemany("INSERT INTO decisions VALUES (?,?,?,?,?,0,0,0,0,0)",
-                  [(1, 1, 2, 0, 1), (1, 2, 0, 1, 0), (2, 1, 2, 0, 2), (2, 2, -1, 1, 0)])  # fmt: skip
+                  [(0, 1, 2, 0, 1), (0, 2, 0, 1, 0), (1, 1, 2, 0, 2), (1, 2, -1, 1, 0)])  # fmt: skip
     c.commit()
     c.close()
-    assert routes_from_db(db) == {1: [(0, 1), (0, 2)], 2: [(1, 0)]}
+    routes, fleet = flown_from_db(old, small)
+    assert [step is None for step in routes[2]] == [False, True] and len(fleet) == 2
     cmd = [sys.executable, "-m", "planner.cli", "export-plan", "--mission", str(MISSIONS / "small.toml")]
     p = subprocess.run(
         [*cmd, "--db", str(tmp_path / "none.sqlite")], cwd=ROOT, capture_output=True, text=True, timeout=60
@@ -89,21 +140,23 @@ def test_exported_plans_carry_what_a_pilot_needs(small, tmp_path) -> None:
     its own launch layer, stays inside the survey area's fence, and tells QGC the real speed.
 
     Checked against QGroundControl's plan format (tests/qgc_plan.schema.json) and by hand."""
-    from planner.airspace import launch_layer
-    from planner.export import qgc_plan
+    from planner.airspace import launch_layer, return_layer
+    from planner.export import qgc_plan, steps_from_cells
 
     grid = Grid.from_mission(small)
     route = [(0, 1), (0, 2), (1, 2)]
-    plans = [qgc_plan(small, route, index=k) for k in range(2)]
+    plans = [qgc_plan(small, steps_from_cells(small, route), index=k) for k in range(2)]
     for k, plan in enumerate(plans):
         jsonschema.validate(plan, SCHEMA)
         items = plan["mission"]["items"]
         cmds = [it["command"] for it in items]
-        assert cmds == [22, 178] + [16, 2000] * len(route) + [20]
+        assert cmds == [22, 178] + [16, 2000] * len(route) + [16, 16, 21]  # climb in place, over home, land
         assert items[1]["params"][:2] == [1, small.uav.speed_mps]  # ground speed, the mission's
         assert all(it["params"][2] == 1 for it in items if it["command"] == 2000)  # one photo per cell
         assert items[0]["Altitude"] == small.uav.altitude_m + launch_layer(k)
-        assert all(it["Altitude"] == small.uav.altitude_m for it in items if it["command"] == 16)
+        cells = [it for it in items if it["command"] == 16][: len(route)]
+        assert all(it["Altitude"] == small.uav.altitude_m for it in cells)
+        assert [it["Altitude"] for it in items[-3:-1]] == [return_layer(k, small.uav.altitude_m)] * 2
         assert plan["mission"]["hoverSpeed"] == plan["mission"]["cruiseSpeed"] == small.uav.speed_mps
         fence = plan["geoFence"]["polygons"][0]
         assert fence["inclusion"]

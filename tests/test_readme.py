@@ -130,7 +130,8 @@ def test_every_line_of_using_it_runs_as_written(repo_like: Path) -> None:
         if sim is not None and sim.poll() is None:
             os.killpg(sim.pid, signal.SIGKILL)
     assert ran == len(lines) >= 15
-    assert len(list((cwd / "runs/plans").glob("paper-default-uav*.plan"))) == 6
+    for db in ("paper-default", "paper-default-demo"):  # one folder per database: neither overwrites the other
+        assert len(list((cwd / "runs/plans" / db).glob("paper-default-uav*.plan"))) == 6, db
 
 
 def test_python_example_runs_as_written(repo_like: Path) -> None:
