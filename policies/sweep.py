@@ -61,11 +61,15 @@ def execute(
     ray_address: str | None = None,
     progress: bool = True,
     desc: str = "runs",
+    episodes: Callable[[Any], tuple[int, int]] | None = None,
 ) -> list[dict[str, Any]]:
     """``[fn(t) for t in tasks]`` on Ray or a process pool, in the order of ``tasks``.
 
     ``backend``: "ray", "pool", or "auto" (Ray if installed, else the pool; a ``ray_address``
     asks for Ray). ``fn`` must be a module-level function (both executors pickle it).
+    ``episodes(task)``: (episodes done, episodes in all) of a training task, read from what it
+    writes as it goes: the bar then counts the episodes of every run together, with an ETA,
+    instead of sitting at 0 of 2 runs for half an hour.
     """
     from tqdm import tqdm
 
@@ -76,7 +80,20 @@ def execute(
     if backend == "ray" and not ray_available():
         raise ValueError("Ray is not installed: pip install '.[ray]' (or --backend pool)")
     results: list[dict[str, Any] | None] = [None] * len(tasks)
-    bar = tqdm(total=len(tasks), desc=f"{desc} ({backend})", disable=not progress)
+    if episodes is None:
+        bar = tqdm(total=len(tasks), desc=f"{desc} ({backend})", disable=not progress)
+    else:
+        total = sum(episodes(t)[1] for t in tasks)
+        bar = tqdm(total=total, desc=f"{len(tasks)} {desc} ({backend})", unit="ep", disable=not progress)
+
+    def tick(finished: int = 0) -> None:
+        """A run finished (counted by runs), or the episodes so far (counted by episodes)."""
+        if episodes is None:
+            bar.update(finished)
+        else:
+            done = sum(min(*episodes(t)) if results[k] is None else episodes(t)[1] for k, t in enumerate(tasks))
+            bar.update(done - bar.n)
+
     if backend == "ray":
         import ray
 
@@ -93,7 +110,7 @@ def execute(
                 done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
                 for ref in done:
                     results[index[ref]] = ray.get(ref)
-                    bar.update(1)
+                tick(len(done))
         except KeyboardInterrupt:
             for ref in pending:
                 ray.cancel(ref, force=True)
@@ -120,7 +137,7 @@ def execute(
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                 for f in done:
                     results[futures[f]] = f.result()
-                    bar.update(1)
+                tick(len(done))
         except KeyboardInterrupt:  # Ctrl-C: stop the workers now rather than after their runs
             workers = list(getattr(pool, "_processes", {}).values()) + multiprocessing.active_children()
             for proc in workers:
@@ -264,6 +281,16 @@ def run_label(run: dict[str, Any]) -> str:
     return f"{Path(run['mission']).stem}/{run['method']}" + (f"/{point}" if point else "")
 
 
+def episodes_done(folder: str | Path) -> int:
+    """Episodes a training run has finished so far: the rows of its ``episodes.csv`` (written
+    and flushed one per episode by ``policies.hdwdrl.train``); 0 before it starts."""
+    try:
+        with open(Path(folder) / "episodes.csv", "rb") as f:
+            return max(0, sum(1 for _ in f) - 1)
+    except OSError:
+        return 0
+
+
 def _train_run(task: tuple[dict[str, Any], str]) -> dict[str, Any]:
     """One sweep run (module level: Ray and the pool pickle it)."""
     from policies.compare import _train_one
@@ -287,7 +314,8 @@ def sweep(
     settings, runs = load_sweep(path)
     out_dir.mkdir(parents=True, exist_ok=True)
     tasks = [(r, str(out_dir.resolve() / _folder(run_label(r).replace("/", "__")) / f"seed{r['seed']}")) for r in runs]
-    results = execute(_train_run, tasks, jobs=jobs, backend=backend, ray_address=ray_address, progress=progress)
+    results = execute(_train_run, tasks, jobs=jobs, backend=backend, ray_address=ray_address, progress=progress,
+                      episodes=lambda t: (episodes_done(t[1]), int(t[0]["episodes"])))  # fmt: skip
     table = []
     for label in dict.fromkeys(r["label"] for r in results):
         mine = [r for r in results if r["label"] == label]
@@ -381,8 +409,14 @@ def train_best_of(
     import shutil
 
     tasks = [(mission_path, method, over, s, str(out / f"seed{s}")) for over, s in zip(overrides, seeds, strict=True)]
+    mission = load_mission(mission_path)
+
+    def episodes(task: tuple) -> tuple[int, int]:
+        cfg = Config.from_mission(mission, method, seed=task[3], **task[2])
+        return episodes_done(task[4]), cfg.episodes
+
     runs = execute(_train_seed, tasks, jobs=jobs, backend=backend, ray_address=ray_address, progress=progress,
-                   desc="seeds")  # fmt: skip
+                   desc="seeds", episodes=episodes)  # fmt: skip
     chosen = max(runs, key=_validation_key)
     for name in ("best", "policy"):
         for ext in (".pt", ".npz", ".json"):

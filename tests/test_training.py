@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -116,8 +117,11 @@ def test_train_and_evaluate_from_the_command_line(tmp_path) -> None:
         str(out),
         "--eval-every",
         "3",
+        "--progress",
     )
     assert p.returncode == 0, p.stderr
+    # the bar counts the episodes of both seeds together, to the last one
+    assert re.search(r"2 seeds \((pool|ray)\): 100%.*\| 6/6 ", p.stderr), p.stderr[-1500:]
     # by default two seeds: the first learns from the mission's best reference planner (and says
     # which), the second from scratch; the kept one's checkpoint records how it was trained
     kept = json.loads((out / "seeds.json").read_text())
