@@ -430,7 +430,8 @@ def _cmd_optimum(args: argparse.Namespace) -> int:
 
     mission = load_mission(args.mission)
     try:
-        res = solve(mission, time_limit_s=args.time_limit, workers=args.workers)
+        res = solve(mission, time_limit_s=args.time_limit, workers=args.workers,
+                    progress=lambda line: print(f"planner: optimum: {line}", file=sys.stderr, flush=True))  # fmt: skip
     except OptimumUnavailable as exc:
         raise CliError(str(exc)) from None
     except KeyboardInterrupt:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -359,9 +360,12 @@ def verify(mission: Mission, routes, actions, holds, slots: int, seed: int = 0) 
     }
 
 
-def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmetry: bool = True) -> OptimumResult:
+def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmetry: bool = True,
+          progress: Callable[[str], None] | None = None) -> OptimumResult:  # fmt: skip
     """Feasibility for T = bound, bound + 1, ... up to the energy budget; the first feasible T
-    is the optimum when all smaller T were proven infeasible.
+    is the optimum when all smaller T were proven infeasible. ``progress`` hears a line as each
+    attempt starts and ends: the T tried, its outcome, the best plan found and the proven bound
+    so far (a search of many minutes says where it stands).
 
     Each attempt of the upward search gets at most half of the time left, so that an attempt
     that times out (the lower bound stays there) still leaves time to find a plan at a larger
@@ -388,6 +392,8 @@ def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmet
 
     def attempt(slots: int, limit: float) -> str:
         t0 = time.perf_counter()
+        if progress is not None:
+            progress(f"T = {slots}: searching (up to {limit:.0f} s)")
         mm = build_model(mission, slots, symmetry=symmetry)
         solver = cp_model.CpSolver()
         solver.parameters.max_time_in_seconds = max(limit - (time.perf_counter() - t0), 0.01)
@@ -399,8 +405,15 @@ def solve(mission: Mission, time_limit_s: float = 60.0, workers: int = 2, symmet
         )
         if st in (cp_model.OPTIMAL, cp_model.FEASIBLE):
             res.slots, res.routes = slots, _extract(solver, mm, M)
-            return "feasible"
-        return "infeasible" if st == cp_model.INFEASIBLE else "unknown"
+            out = "feasible"
+        else:
+            out = "infeasible" if st == cp_model.INFEASIBLE else "unknown (time limit)"
+        if progress is not None:
+            # the bound as proven once this attempt is counted (the loops below raise it)
+            bound = res.lower_bound + (out == "infeasible" and slots == res.lower_bound)
+            best = f"T = {res.slots}" if res.slots is not None else "none yet"
+            progress(f"T = {slots}: {out} in {time.perf_counter() - t0:.0f} s; best plan {best}, proven T >= {bound}")
+        return out.split(" ")[0]
 
     proven = True  # every T below the current one is infeasible
     slots = lb

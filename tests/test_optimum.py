@@ -122,8 +122,13 @@ def test_cli_json_and_missing_ortools(small, tmp_path, capsys, monkeypatch) -> N
     path = str(MISSIONS / "small.toml")
     out = tmp_path / "routes.json"
     assert cli.main(["optimum", "--mission", path, "--json", "--out", str(out)]) == 0
-    printed = json.loads(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    printed = json.loads(cap.out)
     assert printed["status"] == "optimal" and printed["replay"]["ok"]
+    # as it goes, on stderr: each T tried, its outcome, the best plan and the proven bound
+    T = printed["slots"]
+    assert f"optimum: T = {T}: searching" in cap.err and f"T = {T}: feasible" in cap.err, cap.err
+    assert f"best plan T = {T}, proven T >= {T}" in cap.err, cap.err
     assert json.loads(out.read_text())["slots"] == printed["slots"]
     assert len(printed["actions"]) == small.uav.count and len(printed["actions"][0]) == printed["slots"]
     monkeypatch.setitem(sys.modules, "ortools.sat.python", None)
