@@ -150,7 +150,10 @@ def plot_flight(service: PlannerService, path: Path) -> Path:
     bar.set_ticklabels(["0 (all sent)", f"{data0 / 2:g}", f"{data0:g} (start)"])
     bar.set_label("user data left at the end (Mbit)")
     r0, c0 = m.uav.initial_cell
-    (launch,) = ax.plot((c0 + 0.5) * L, (r0 + 0.5) * L, "k*", ms=14, label="launch", zorder=6)
+    (launch,) = ax.plot((c0 + 0.5) * L, (r0 + 0.5) * L, "k*", ms=14, label="launch cell", zorder=6)
+    homes = [ax.plot(*service.home_xy[s], "^", ms=7, color=f"C{k % 10}", mec="k", mew=0.6, zorder=7,
+                     label="homes")[0] for k, s in enumerate(st.sysids) if s in service.home_xy]  # fmt: skip
+    handles += homes[:1]  # each vehicle's own home, its launch spot (they stand apart)
     summ = service.summary(service.last_slot)
     title = f"T = {summ.completion_slot} slots" if summ.success else "thresholds not met"
     ax.set_title(f"{m.mission.name}: {title}, C = {summ.coverage:.2f}, R = {summ.communication:.3f}")
