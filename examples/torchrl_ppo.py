@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -158,7 +159,10 @@ def train(cfg: Config) -> dict[str, Any]:
     critic = TensorDictModule(
         CentralCritic(state_dim, n_agents, cfg.hidden), in_keys=["state"], out_keys=[("agents", "state_value")]
     )
-    loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip, entropy_coeff=cfg.entropy_coef, normalize_advantage=True)
+    # The advantage is standardised per agent (its dimension, -2 of (batch, agent, 1), kept out of
+    # the statistics): one agent's scale does not set another's.
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip, entropy_coeff=cfg.entropy_coef, normalize_advantage=True,
+                       normalize_advantage_exclude_dims=(-2,))  # fmt: skip
     loss.set_keys(
         reward=("agents", "reward"),
         action=("agents", "action"),
@@ -232,4 +236,8 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:  # Ctrl-C: one line and the shell's status for it, no traceback
+        print("torchrl_ppo: interrupted", file=sys.stderr)
+        sys.exit(130)

@@ -23,7 +23,10 @@ def _load():
     return module
 
 
-@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::FutureWarning")
+# TorchRL's own warnings are not this test's business, except the one about normalising the
+# advantage across the agent dimension, which the example must not earn (the last filter wins).
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::FutureWarning",
+                            "error:You requested advantage normalization:UserWarning")  # fmt: skip
 def test_example_trains_and_evaluates(tmp_path: Path) -> None:
     ex = _load()
     out = tmp_path / "result.json"
