@@ -971,6 +971,10 @@ class PlannerService:
         photographed on arrival (``_fly_slot``); any other leg cannot photograph its cell, which
         stays uncaptured in the state, so the planner plans for it."""
         st, L = self.state, self.mission.area.cell_m
+        # A pilot who took a vehicle while the slot was decided: its mode (from the command
+        # link's own HEARTBEAT, sent at once on a mode change) is read again now, so that no
+        # target goes to it (a DO_REPOSITION would switch a vehicle in Position to Hold).
+        self._check_modes()
         moves = []
         self._legs = {}
         for m, s in enumerate(st.sysids):
