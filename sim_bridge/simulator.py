@@ -35,6 +35,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,6 +62,9 @@ SEPARATION_VERTICAL_M = 5.0
 LOCKSTEP_MAX_EXTRA_S = 60.0
 #: Lockstep: simulated seconds granted at a time while a vehicle is still on its leg.
 LOCKSTEP_STEP_S = 0.25
+#: Lockstep: the most simulated seconds the vehicles fly before they all wait for each other
+#: (and the separation is sampled, all at one simulated time): 20 m at the paper's 20 m/s.
+LOCKSTEP_SYNC_S = 1.0
 
 
 @dataclass
@@ -87,20 +91,31 @@ class Separation:
 
 
 class SeparationMonitor:
-    """Samples every vehicle's position and keeps the :class:`Separation` of the airborne ones."""
+    """Samples every vehicle's position and keeps the :class:`Separation` of the airborne ones.
 
-    def __init__(self, fleet: Fleet, period_s: float = 0.005) -> None:
+    Between two samples the relative motion of each pair is taken as linear. ``paused``: while
+    it holds, the sampling thread takes no sample (in lockstep, while the vehicles fly a step,
+    each on its own thread: their positions are then of different simulated times)."""
+
+    def __init__(self, fleet: Fleet, period_s: float = 0.005, paused: Callable[[], bool] | None = None) -> None:
         self.fleet = fleet
         self.period_s = period_s
+        self.paused = paused
         self.result = Separation()
         self._last: dict[int, tuple[float, float, float]] = {}
+        self._lock = threading.Lock()
 
     def run(self, stop: threading.Event) -> None:
         """Sample until ``stop`` is set (the world runs this on a thread of its own)."""
         while not stop.wait(self.period_s):
-            self.sample()
+            if self.paused is None or not self.paused():
+                self.sample()
 
     def sample(self) -> None:
+        with self._lock:
+            self._sample()
+
+    def _sample(self) -> None:
         now = {}
         for v in self.fleet:
             s = v.state()
@@ -241,7 +256,9 @@ class SimulatedWorld:
         self.stretched_s = 0.0
         self.timed_out_slots = 0
         self.lockstep_released = ""  # why the lockstep ended early ("" while it holds or never did)
-        self.monitor = SeparationMonitor(self.fleet)
+        self.monitor = SeparationMonitor(
+            self.fleet, paused=lambda: any(getattr(v, "time_left", 0.0) > 1e-9 for v in self.fleet)
+        )
         self._monitor_thread: threading.Thread | None = None
 
     @staticmethod
@@ -434,10 +451,21 @@ class SimulatedWorld:
         return True
 
     def _fly(self, seconds: float) -> None:
-        """Lockstep: grant every vehicle ``seconds`` of simulated time and wait until it is flown."""
-        for v in self.fleet:
-            v.grant(seconds)
-        self._await(lambda: all(v.time_left <= 1e-9 or not v.running for v in self.fleet), None)
+        """Lockstep: grant every vehicle ``seconds`` of simulated time and wait until it is flown,
+        LOCKSTEP_SYNC_S at a time for all together. Each vehicle flies its grant on a thread of
+        its own, so on a loaded machine one may have flown a whole slot while another has not
+        begun: a snapshot then puts side by side positions of different simulated times (a
+        breach of the separation floor the world never had). So in lockstep the separation is
+        sampled at the end of each step, when every vehicle is at the same simulated time, and
+        not while a step is being flown (``SeparationMonitor.paused``)."""
+        left = seconds
+        while left > 1e-9 and not self._stop.is_set():
+            step = min(LOCKSTEP_SYNC_S, left)
+            for v in self.fleet:
+                v.grant(step)
+            self._await(lambda: all(v.time_left <= 1e-9 or not v.running for v in self.fleet), None)
+            self.monitor.sample()
+            left -= step
 
     def _fly_slot(self) -> None:
         """Lockstep: one slot's flight, stretched while a vehicle is still on its leg."""
