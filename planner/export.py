@@ -4,8 +4,9 @@ A route is the cell each UAV was in, slot by slot: flown (from the service's SQL
 with the vehicles' homes and autopilots as the service met them) or planned (a rollout of the
 policy in the world model, from the launch spots a simulated fleet stands on). Each becomes one
 plan per UAV (:func:`qgc_plan`), flown as the service flew it: take-off over its own home to its
-launch layer, the mission speed, per cell a waypoint at the centre at mission height that holds
-until the slot's end (a slot spent waiting in a cell holds a slot longer) and a photo there,
+launch layer, the mission speed, per slot a waypoint at the point and height the service sent
+it to (a planned route: the cell's centre at mission height) that holds until the slot's end (a
+slot spent where it was holds a slot longer) and a photo there where one was taken,
 then the way home on its own return layer and a landing at its home; its home is the plan's
 home and a rally point, the survey area its geofence.
 """

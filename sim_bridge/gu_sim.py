@@ -47,7 +47,7 @@ class GuChannelSim:
         self._tokens: list = []
         self._pubs: list = []
         self._status_pub = None
-        self._said: tuple[list[bytes], bytes] | None = None  # the last slot's reports and status, encoded
+        self._last_close: tuple[list[bytes], bytes] | None = None  # the last slot's reports and status, encoded
         if session is not None:
             live = session.liveliness()
             self._tokens = [live.declare_token(self.keys.alive_gu(n)) for n in range(mission.users.count)]
@@ -113,7 +113,7 @@ class GuChannelSim:
             uavs=self.mission.uav.count,
             users=self.mission.users.count,
         )
-        self._said = ([encode(r) for r in reports], encode(status))
+        self._last_close = ([encode(r) for r in reports], encode(status))
         self.republish()
         return status.model_dump()
 
@@ -121,9 +121,9 @@ class GuChannelSim:
         """The last closed slot's reports and status again, unchanged: what a planner that
         came back (a restart, a resume) starts the open slot from. Reports before the status,
         as at the close, so the status never overtakes its users' reports."""
-        if self._said is None:
+        if self._last_close is None:
             return
-        reports, status = self._said
+        reports, status = self._last_close
         for pub, rep in zip(self._pubs, reports, strict=True):
             pub.put(rep)
         if self._status_pub is not None:
