@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 
-from policies.planning import Planner, PlanningView, move_toward
+from policies.planners.protocol import Planner, PlanningView, move_toward
 
 
 class NearestCell(Planner):
@@ -40,8 +40,8 @@ class NearestCell(Planner):
 
 if __name__ == "__main__":
     from planner.evaluate import format_summary, run_episodes, summarise
-    from policies.reference import make_planner
-    from sim_bridge.mission import load_mission
+    from policies.planners.reference import make_planner
+    from sim_bridge.world.mission import load_mission
 
     mission = load_mission(sys.argv[1] if len(sys.argv) > 1 else "missions/paper-default.toml")
     episodes = int(sys.argv[2]) if len(sys.argv) > 2 else 100

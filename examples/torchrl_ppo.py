@@ -3,7 +3,7 @@
     pip install '.[marl]'
     python examples/torchrl_ppo.py --mission small --frames 100000 --seed 0
 
-What it shows is the wiring, not a tuned learner: ``policies.env.parallel_env`` goes through
+What it shows is the wiring, not a tuned learner: ``policies.learner.env.parallel_env`` goes through
 TorchRL's own ``PettingZooWrapper`` (action masks from ``infos[agent]["action_mask"]``, the
 global ``state()`` for the critic), one policy network shared by all UAVs samples masked
 categorical moves, and a centralised critic on ``state()`` (MAPPO) is trained with
@@ -36,10 +36,10 @@ from torchrl.modules import MaskedCategorical, ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 from tqdm import tqdm
 
-from policies.env import CoverageCommEnv, parallel_env
-from policies.observation import local_states
-from policies.planning import Planner, PlanningView
-from policies.rollout import run_episodes
+from policies.learner.env import CoverageCommEnv, parallel_env
+from policies.learner.observation import local_states
+from policies.planners.protocol import Planner, PlanningView
+from policies.planners.rollout import run_episodes
 
 
 @dataclass

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from sim_bridge.mission import Mission
-from sim_bridge.world import World
+from sim_bridge.world.mission import Mission
+from sim_bridge.world.model import World
 
 
 def _rate(world: World, actions: np.ndarray, seconds: float) -> float:
@@ -39,7 +39,7 @@ def _rate(world: World, actions: np.ndarray, seconds: float) -> float:
 
 
 def baseline_module(ref: str, path: str) -> ModuleType | None:
-    """Module ``path`` (e.g. "sim_bridge/world.py") as it is at git revision ``ref``, for an A/B
+    """Module ``path`` (e.g. "sim_bridge/world/model.py") as it is at git revision ``ref``, for an A/B
     inside one run; None when there is no git checkout or no such revision.
 
     Its own imports resolve to the current tree, so only that one file is the old code: what
@@ -74,7 +74,7 @@ def bench_env(mission: Mission, envs: int = 256, seconds: float = 2.0, repeats: 
     m = mission.uav.count
     a1 = rng.integers(0, 4, (512, 1, m))
     ab = rng.integers(0, 4, (64, envs, m))
-    old = baseline_module(baseline, "sim_bridge/world.py") if baseline else None
+    old = baseline_module(baseline, "sim_bridge/world/model.py") if baseline else None
     variants = {"current": World} | ({"baseline": old.World} if old is not None else {})
     worlds = {k: (cls(mission, 1, seed=0), cls(mission, envs, seed=0)) for k, cls in variants.items()}
     for single, batched in worlds.values():
@@ -136,9 +136,9 @@ def bench_sim(mission: Mission, speedups: tuple[float, ...] = (1, 10, 50, 100, 2
     ``speedup / t_slot`` per second).
     """
     from planner.mavlink_out import VehicleLink
-    from sim_bridge.bus import open_session
-    from sim_bridge.mission import mission_from_dict, mission_to_dict
+    from sim_bridge.bus.contract import open_session
     from sim_bridge.simulator import SimulatedWorld
+    from sim_bridge.world.mission import mission_from_dict, mission_to_dict
 
     # A budget 1000 times the paper's, so that neither the batteries nor the world's 85-slot
     # energy horizon end the run at high time warps: the load is measured in steady state.
@@ -198,8 +198,8 @@ def bench_upload(mission: Mission, items: int = 100, repeats: int = 10, port: in
     from mavsdk import ComponentType, Configuration, Mavsdk
     from mavsdk.plugins.mission_raw import MissionItem, MissionRaw
 
-    from sim_bridge.geo import Grid
-    from sim_bridge.px4 import Px4Uav
+    from sim_bridge.vehicles.px4 import Px4Uav
+    from sim_bridge.world.geo import Grid
 
     grid = Grid.from_mission(mission)
     cells = [(k // grid.cols % grid.rows, k % grid.cols) for k in range(items)]
@@ -245,11 +245,12 @@ def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, s
     import torch
 
     from planner.decide import Decider
-    from policies import checkpoint
-    from policies.hdwdrl import Config, HdwdrlAgent
-    from policies.observation import local_state_dim
-    from policies.policy import NumpyPolicy
-    from sim_bridge.mission import mission_from_dict, mission_to_dict
+    from policies.learner import checkpoint
+    from policies.learner.config import Config
+    from policies.learner.networks import HdwdrlAgent
+    from policies.learner.observation import local_state_dim
+    from policies.learner.policy import NumpyPolicy
+    from sim_bridge.world.mission import mission_from_dict, mission_to_dict
 
     torch.set_num_threads(1)
     if uavs != mission.uav.count:
@@ -261,11 +262,11 @@ def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, s
         mission = mission_from_dict(d)
         cfg = Config.from_mission(mission, "hdwdrl", share_parameters=share)
         net = HdwdrlAgent(cfg, uavs, local_state_dim(mission))
-        # the service flies the numpy policy (policies/policy.py), so that is what is timed
+        # the service flies the numpy policy (policies/learner/policy.py), so that is what is timed
         agent = NumpyPolicy(cfg, uavs, local_state_dim(mission), {k: v.numpy() for k, v in net.state_dict().items()})
         policy = "untrained, " + ("one module shared by all UAVs" if share else "one module per UAV")
     elif method is not None:
-        from policies.planning import make_planner
+        from policies.registry import make_planner
 
         agent, info = make_planner(mission, method, seed=seed)
         policy = f"planner {info['method']}"
@@ -311,8 +312,8 @@ def bench_train(mission: Mission, episodes: int | None = None, seed: int = 0, te
     """
     import torch
 
-    from policies.hdwdrl import Config, LearnedPlanner, train
-    from policies.rollout import run_episodes
+    from policies.learner.hdwdrl import Config, LearnedPlanner, train
+    from policies.planners.rollout import run_episodes
 
     torch.set_num_threads(1)
     rows = []
@@ -429,7 +430,7 @@ def _median_us(fn: Any, seconds: float, repeats: int) -> list[float]:
 def scaled_mission(mission: Mission, uavs: int, users: int) -> Mission:
     """The mission with ``uavs`` UAVs and ``users`` users on a grid of at least 4 cells per UAV
     (at least the paper's 10 x 10), as ``bench_decide`` scales it."""
-    from sim_bridge.mission import mission_from_dict, mission_to_dict
+    from sim_bridge.world.mission import mission_from_dict, mission_to_dict
 
     d = mission_to_dict(mission)
     side = int(np.ceil(np.sqrt(max(4 * uavs, 100))))
@@ -483,17 +484,18 @@ def bench_scale(mission: Mission, uavs: tuple[int, ...] = (6, 24, 96), users: tu
     that state. The decision is the learned planner's with an untrained agent, one module per
     UAV as in the paper: step weights, Q-values and the masked priority-ordered choice, the
     observation excluded; the baseline decides through its world's loop (``decide_sequential``),
-    the current code through :func:`~sim_bridge.world.decide_greedy`.
+    the current code through :func:`~sim_bridge.world.model.decide_greedy`.
     """
     import torch
 
-    from policies.hdwdrl import Config, HdwdrlAgent
-    from policies.observation import local_state_dim, local_states
-    from policies.policy import NumpyPolicy
+    from policies.learner.config import Config
+    from policies.learner.networks import HdwdrlAgent
+    from policies.learner.observation import local_state_dim, local_states
+    from policies.learner.policy import NumpyPolicy
 
     torch.set_num_threads(1)
-    old_world = baseline_module(baseline, "sim_bridge/world.py") if baseline else None
-    old_obs = baseline_module(baseline, "policies/observation.py") if baseline else None
+    old_world = baseline_module(baseline, "sim_bridge/world/model.py") if baseline else None
+    old_obs = baseline_module(baseline, "policies/learner/observation.py") if baseline else None
     rows = []
     for m in uavs:
         for n in users:

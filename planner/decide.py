@@ -1,8 +1,8 @@
 """The decision stage: fleet state -> planner -> masked action -> target cell -> waypoint.
 
-The planner is any :class:`~policies.planning.Planner` — the learned policy, a reference
+The planner is any :class:`~policies.planners.protocol.Planner` — the learned policy, a reference
 planner, a user's own — and it runs exactly as offline: it reads a
-:class:`~policies.planning.FleetView` of the service's fleet state (the structure the world
+:class:`~policies.planners.protocol.FleetView` of the service's fleet state (the structure the world
 model produces) and decides through the same priority-ordered masking. Only the source of the
 fleet state differs (zenoh instead of the world model). Waypoints are looked up in a table of
 cell centres computed once, so a decision costs no geodesy.
@@ -15,12 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from policies.actions import MOVES
-from policies.planning import FleetView, Planner, as_planner
-from policies.policy import PolicyMixin
-from sim_bridge.geo import Grid
-from sim_bridge.mission import Mission
-from sim_bridge.world import FleetState, warm_kernels
+from policies.learner.policy import PolicyMixin
+from policies.planners.actions import MOVES
+from policies.planners.protocol import FleetView, Planner
+from policies.registry import as_planner
+from sim_bridge.world.geo import Grid
+from sim_bridge.world.mission import Mission
+from sim_bridge.world.model import FleetState, warm_kernels
 
 #: Reported as w_t by a planner that keeps no task weighting of its own.
 NEUTRAL_WEIGHTS = (0.5, 0.5)

@@ -22,11 +22,11 @@ import numpy as np
 
 from planner.service import PlannerService, ServiceOptions, Summary
 from planner.store import Store
-from policies.planning import Planner
-from sim_bridge.bus import DEFAULT_PREFIX, Keys, open_session
-from sim_bridge.mavlink_link import SIGNING_ENV, signing_key
-from sim_bridge.mission import LAUNCH_SPACING_M, Mission
-from sim_bridge.zenoh_auth import DEFAULT_MAX_RATE_HZ, add_rate_limits, write_local_auth
+from policies.planners.protocol import Planner
+from sim_bridge.bus.auth import DEFAULT_MAX_RATE_HZ, add_rate_limits, write_local_auth
+from sim_bridge.bus.contract import DEFAULT_PREFIX, Keys, open_session
+from sim_bridge.bus.mavlink import SIGNING_ENV, signing_key
+from sim_bridge.world.mission import LAUNCH_SPACING_M, Mission
 
 log = logging.getLogger("planner")
 
@@ -203,14 +203,14 @@ def run_demo(
     sitl: str | None = None,
     zenoh_config: str | None = None,
 ) -> tuple[Summary, Path]:
-    """Fly ``planner`` (any planner: policies.planning.make_planner) against a fresh simulator.
+    """Fly ``planner`` (any planner: policies.registry.make_planner) against a fresh simulator.
 
     With ``auth_dir``, zenoh is authenticated: credentials and access control generated there
-    (sim_bridge.zenoh_auth), so no other process on the machine can feed the planner. With
+    (sim_bridge.bus.auth), so no other process on the machine can feed the planner. With
     ``zenoh_config`` both sides open zenoh by that file instead (a router, TLS: its own rules)."""
     keys = Keys(mission.mission.name, key_prefix)
-    if firmware:  # real autopilots (sim_bridge.firmware): their own clock, their own ports
-        from sim_bridge.firmware import fleet_firmwares, service_urls
+    if firmware:  # real autopilots (sim_bridge.vehicles.firmware): their own clock, their own ports
+        from sim_bridge.vehicles.firmware import fleet_firmwares, service_urls
 
         extra = ["--firmware", firmware, "--key-prefix", key_prefix, *(["--sitl", sitl] if sitl else [])]
         urls = service_urls(fleet_firmwares(firmware, mission.uav.count), base_port)

@@ -5,7 +5,7 @@ C >= rho_c and R >= rho_r (docs/PAPER.md); an episode that never gets there with
 energy budget is a failure, and its C and R are taken at the end. T's mean and std are
 over the successful episodes only (and ``null`` when there are none). ``lower_bound_slots`` is
 provable; ``estimate_slots`` and ``estimate_episode_slots`` assume mean channel gain and are
-beaten by fading in some episodes (policies/bound.py).
+beaten by fading in some episodes (policies/planners/bound.py).
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from policies.bound import mission_bound
-from policies.rollout import EpisodeResults, run_episodes
-from sim_bridge.mission import Mission
+from policies.planners.bound import mission_bound
+from policies.planners.rollout import EpisodeResults, run_episodes
+from sim_bridge.world.mission import Mission
 
 __all__ = ["format_summary", "run_episodes", "summarise"]
 

@@ -19,8 +19,8 @@ import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim_bridge.geo import Grid
-from sim_bridge.mission import LAUNCH_SPACING_M, Mission
+from sim_bridge.world.geo import Grid
+from sim_bridge.world.mission import LAUNCH_SPACING_M, Mission
 
 MAV_CMD_NAV_WAYPOINT = 16
 MAV_CMD_NAV_LAND = 21
@@ -65,7 +65,7 @@ Steps = list[Leg | None]
 def simulated_fleet(mission: Mission, spacing_m: float = LAUNCH_SPACING_M) -> dict[int, Vehicle]:
     """The homes of a simulated fleet (``planner sim`` / ``demo``: launch spots ``spacing_m``
     apart in the launch cell), by system id: what a planned route takes off from."""
-    from sim_bridge.vehicle import launch_spots
+    from sim_bridge.vehicles.vehicle import launch_spots
 
     grid = Grid.from_mission(mission)
     r0, c0 = mission.uav.initial_cell
@@ -98,7 +98,7 @@ def qgc_plan(mission: Mission, steps: Steps, index: int = 0, vehicle: Vehicle | 
     from ``vehicle``'s home (default: the launch cell's centre, PX4).
 
     What a pilot gets: a take-off over its home to the UAV's own launch layer
-    (``planner.airspace``: UAVs wait over their launch spots at distinct heights), held there
+    (``planner.airspace.rules``: UAVs wait over their launch spots at distinct heights), held there
     for the slots it waited in the launch queue; the mission ground speed (DO_CHANGE_SPEED: PX4
     and ArduPilot otherwise cruise at their defaults); per leg a waypoint at its point and
     height, holding until its slot is over (the slot's length less the leg's flight; a slot more
@@ -109,7 +109,7 @@ def qgc_plan(mission: Mission, steps: Steps, index: int = 0, vehicle: Vehicle | 
     ``hoverSpeed`` are the mission speed (QGC's time estimate of a multicopter uses hoverSpeed);
     the geofence is the survey area as an inclusion polygon; its home is a rally point.
     """
-    from planner.airspace import launch_layer, return_layer
+    from planner.airspace.rules import launch_layer, return_layer
 
     grid = Grid.from_mission(mission)
     alt = mission.uav.altitude_m
@@ -220,7 +220,7 @@ def flown_from_db(path: str | Path, mission: Mission) -> tuple[dict[int, Steps],
 def routes_from_rollout(mission: Mission, planner, seed: int) -> dict[int, Steps]:
     """Each UAV's steps in one episode of the world model (system id = index + 1): its cell at
     the end of every slot, as legs to cell centres (``steps_from_cells``)."""
-    from sim_bridge.world import World
+    from sim_bridge.world.model import World
 
     w = World(mission, 1, seed=seed)
     planner.reset(w)

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from policies.planning import make_planner
-from sim_bridge.mission import Mission
-from sim_bridge.world import World
+from policies.registry import make_planner
+from sim_bridge.world.mission import Mission
+from sim_bridge.world.model import World
 
 
 @dataclass
@@ -92,7 +92,7 @@ def served_episode(
     sitl: str | None = None,
 ):
     """``planner demo --seed seed`` (no fallback planner, as ``evaluate``), its Summary; with
-    ``firmware``, the vehicles are real autopilot SITL processes (sim_bridge.firmware)."""
+    ``firmware``, the vehicles are real autopilot SITL processes (sim_bridge.vehicles.firmware)."""
     from planner.demo import run_demo
 
     planner, _ = make_planner(mission, method, policy, seed=seed)

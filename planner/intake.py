@@ -2,7 +2,7 @@
 
 Zenoh calls back on its own threads, and a callback must neither block nor publish. So each
 callback only puts the raw payload on a queue; the service's loop drains the queue, decodes
-(:class:`~sim_bridge.bus.Decoder` refuses and counts bad payloads) and applies the messages to
+(:class:`~sim_bridge.bus.contract.Decoder` refuses and counts bad payloads) and applies the messages to
 the mission state in its own thread. Keeping the callbacks this small also keeps them from
 competing for the interpreter while the loop computes a decision.
 
@@ -41,7 +41,7 @@ from typing import Any
 
 import zenoh
 
-from sim_bridge.bus import MAX_PAYLOAD, Capture, Decoder, GuReport, Keys, Status, Telemetry
+from sim_bridge.bus.contract import MAX_PAYLOAD, Capture, Decoder, GuReport, Keys, Status, Telemetry
 
 #: Drained in this order, so that a slot's status comes after the user reports it closes.
 KINDS = ("telemetry", "capture", "gu", "status")

@@ -31,8 +31,8 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 from pymavlink import mavutil
 
-from sim_bridge.mavlink_link import SIGNING_ENV, open_connection, setup_signing
-from sim_bridge.telemetry_bridge import mode_name
+from sim_bridge.bus.bridge import mode_name
+from sim_bridge.bus.mavlink import SIGNING_ENV, open_connection, setup_signing
 
 log = logging.getLogger(__name__)
 mav = mavutil.mavlink
@@ -70,7 +70,7 @@ class Dialect:
     takeoff_above_home: bool
     #: The return altitude parameter above home and its unit per metre.
     return_alt_param: tuple[str, float]
-    #: The modes (sim_bridge.telemetry_bridge.mode_name) the service flies a vehicle in: one seen
+    #: The modes (sim_bridge.bus.bridge.mode_name) the service flies a vehicle in: one seen
     #: in any other mode was switched by a pilot or a failsafe, and is left alone.
     flown_modes: frozenset[str] = frozenset()
     #: Mission item 0 is the vehicle's home (ArduPilot): an upload starts with a placeholder for

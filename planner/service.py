@@ -10,7 +10,7 @@ it: the planner decides, sends each UAV its target and waits until the vehicles 
 them (a vehicle that never answers is declared lost and flown around), says so on zenoh
 (``Status.phase = "commanded"``), then watches the telemetry and photographs each cell when its
 vehicle is over it at the mission height (IMAGE_START_CAPTURE; the camera rule of
-``sim_bridge.camera`` decides what the photo covers), and says "photographed" once every moved
+``sim_bridge.world.camera`` decides what the photo covers), and says "photographed" once every moved
 vehicle has arrived and shot, or its time is up (late legs and missed photos are counted). With
 ``sync="sim"`` the next decision follows the simulator's status that closes the slot (a lockstep
 simulator runs simulated time only between the two words, so the served mission is the model's
@@ -34,18 +34,19 @@ from typing import Literal
 import numpy as np
 import zenoh
 
-from planner import airspace
+from planner.airspace import rules as airspace
 from planner.decide import Decider, Decision
 from planner.intake import Intake
 from planner.mavlink_out import VehicleLink, mav
 from planner.state import MissionState
 from planner.store import Store
 from planner.web import snapshot
-from policies.planning import Planner, StallGuard, guarded
-from policies.policy import PolicyMixin
-from sim_bridge.bus import Capture, Keys, Plan, Status, encode
-from sim_bridge.mavlink_link import SIGNING_ENV, ConnectionFailed
-from sim_bridge.mission import AT_HOME_M, Mission
+from policies.learner.policy import PolicyMixin
+from policies.planners.protocol import Planner, StallGuard
+from policies.registry import guarded
+from sim_bridge.bus.contract import Capture, Keys, Plan, Status, encode
+from sim_bridge.bus.mavlink import SIGNING_ENV, ConnectionFailed
+from sim_bridge.world.mission import AT_HOME_M, Mission
 
 log = logging.getLogger("planner")
 DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
@@ -99,7 +100,7 @@ class ServiceOptions:
     land_timeout_s: float = 60.0
     tlog_dir: str | None = None  # a <mission>-uav<sysid>.tlog per vehicle here (None: no flight logs)
     tlog_append: bool = False  # a resumed mission adds to its logs
-    signing_key: bytes | None = None  # MAVLink 2 signing of every command (sim_bridge.mavlink_link.signing_key)
+    signing_key: bytes | None = None  # MAVLink 2 signing of every command (sim_bridge.bus.mavlink.signing_key)
     #: With no vehicle's telemetry for this long (after telemetry_timeout_s), the mission is given
     #: up: every vehicle is sent home and the service stops (a SIGSTOP of a few seconds is not).
     fleet_giveup_s: float = 6.0
@@ -109,7 +110,7 @@ class ServiceOptions:
     zenoh_endpoints: str = ""
     no_telemetry_warn_s: float = 5.0
     #: The reference planner that decides while the fleet makes no progress (a policy flying in a
-    #: circle; policies.planning.StallGuard); None: the planner alone, whatever it does.
+    #: circle; policies.planners.protocol.StallGuard); None: the planner alone, whatever it does.
     fallback: str | None = "greedy"
     #: The simulator runs in lockstep (sync="sim"): wall time says nothing of a leg's progress, so
     #: a leg is late only when its vehicle never arrives; the time-up is ``lockstep_wait_s``.
@@ -738,7 +739,7 @@ class PlannerService:
         return self.mission.mission.origin.altitude_m + self.mission.uav.altitude_m
 
     def _come_home(self, sysids: list[int], why: str = "mission complete") -> None:
-        """The end of the mission (:class:`planner.airspace.HomePlan`): every vehicle climbs in
+        """The end of the mission (:class:`planner.airspace.rules.HomePlan`): every vehicle climbs in
         place to its own layer, then all fly at once to the point above their homes, and each
         lands there when the vehicles of lower layers have arrived and those sharing its landing
         spot are down. With homes 20 m apart or more the whole fleet lands at once; with one
@@ -965,7 +966,7 @@ class PlannerService:
                 log.debug("slot %d: vehicle %d move %d -> cell %s", slot, s, d.actions[m], tuple(d.cells[m]))
 
     def _send_targets(self, d: Decision, can_fly: np.ndarray, stamp: float | None) -> None:
-        """The slot's guided targets, separated (``planner.airspace``): the first UAV into a cell
+        """The slot's guided targets, separated (``planner.airspace.rules``): the first UAV into a cell
         flies to its centre at the mission height over its home, later ones to a waiting point or
         a layer up. Each becomes a :class:`_Leg`; a leg to a centre at the mission height is
         photographed on arrival (``_fly_slot``); any other leg cannot photograph its cell, which

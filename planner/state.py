@@ -1,7 +1,7 @@
 """The service's picture of the mission, built only from what arrives over zenoh.
 
 :class:`MissionState` turns validated telemetry, camera captures and GU reports into the
-same :class:`~sim_bridge.world.FleetState` the training environment produces, so the
+same :class:`~sim_bridge.world.model.FleetState` the training environment produces, so the
 observation builder sees in service exactly what it saw in training. It also keeps what the
 policy does not see but the operator needs: which vehicles and users are alive, energy, and
 counters of every input it refused (unknown system id, a position outside the area, a GU
@@ -20,10 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim_bridge.bus import Capture, GuReport, Telemetry
-from sim_bridge.geo import Grid
-from sim_bridge.mission import Mission
-from sim_bridge.world import FleetState
+from sim_bridge.bus.contract import Capture, GuReport, Telemetry
+from sim_bridge.world.geo import Grid
+from sim_bridge.world.mission import Mission
+from sim_bridge.world.model import FleetState
 
 #: How far outside the area a vehicle may report itself before the sample is refused (m).
 AREA_MARGIN_M = 500.0
@@ -100,7 +100,7 @@ class MissionState:
         self.refused: Counter[str] = Counter()
         self.captures_seen: set[tuple[int, int]] = set()
         self.commanded: dict[int, tuple[int, int]] = {}  # last target cell sent to each vehicle
-        self.camera = mission.camera  # the one camera rule (sim_bridge.camera)
+        self.camera = mission.camera  # the one camera rule (sim_bridge.world.camera)
         self.home_amsl: dict[int, float] = {}  # each vehicle's home altitude (HOME_POSITION), for photo heights
         self.reinstated: list[int] = []  # vehicles whose telemetry came back, for the service to log
         self._lock = threading.RLock()
@@ -162,7 +162,7 @@ class MissionState:
         """The most data user ``n`` can have sent in ``slots`` slots by the mission's channel:
         one sub-channel at ``FADING_MARGIN`` times the mean gain from the nearest UAV the
         telemetry places (two cells' slack on the distance; anywhere: distance 0)."""
-        from sim_bridge.world import large_scale_gain, rate_bps
+        from sim_bridge.world.model import large_scale_gain, rate_bps
 
         gx, gy = self.gu_pos[n] if self.gu_reported[n] else (math.nan, math.nan)
         ds = [math.hypot(u.x - gx, u.y - gy) for u in self.uavs.values() if math.isfinite(u.x)]
@@ -172,7 +172,7 @@ class MissionState:
         return float(rate_bps(self.mission, gain)) * self.mission.slot.comm_s * max(slots, 1)
 
     def apply_capture(self, c: Capture) -> bool:
-        """Mark the cells the photo covers by the camera rule (sim_bridge.camera: where it was
+        """Mark the cells the photo covers by the camera rule (sim_bridge.world.camera: where it was
         taken and how high above the vehicle's home); a repeated (vehicle, image) is ignored, so
         none counts twice. A photo that covers no cell (too high, too low, off a centre) is
         counted as refused: ``capture_off_footprint``."""

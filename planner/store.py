@@ -21,7 +21,7 @@ import numpy as np
 
 from planner.decide import Decision
 from planner.state import MissionState
-from sim_bridge.mission import Mission, mission_to_dict
+from sim_bridge.world.mission import Mission, mission_to_dict
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);

@@ -8,7 +8,7 @@ the planner's first plan on zenoh once the fleet is in the air (so that slot 1 i
 slot flown, as in the model), or ``start_timeout_s`` after take-off when no planner speaks.
 Captures reach the GU simulator straight from the vehicles' cameras (coverage truth).
 
-The slot (the planner's handshake, :class:`sim_bridge.bus.Status` ``phase``): after the
+The slot (the planner's handshake, :class:`sim_bridge.bus.contract.Status` ``phase``): after the
 simulator closes slot k, the planner decides, its vehicles acknowledge their targets
 ("commanded"), they fly, each photographs its cell on arrival, and the planner says so
 ("photographed"); then the simulator closes slot k + 1 at the vehicles' positions. Free-running
@@ -41,15 +41,20 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from sim_bridge.airframe import Capture
-from sim_bridge.bus import Decoder, Keys, Status, open_session
-from sim_bridge.fleet import Fleet
-from sim_bridge.gu_sim import GuChannelSim
-from sim_bridge.mavlink_link import ConnectionFailed
-from sim_bridge.mission import AT_HOME_M, Mission
-from sim_bridge.px4 import PX4_SITL_CLIENT_PORT, PX4_SITL_GCS_PORT, PX4_SITL_ONBOARD_PORT, PX4_SITL_VEHICLE_PORT
-from sim_bridge.telemetry_bridge import TelemetryBridge
-from sim_bridge.vehicle import Strict
+from sim_bridge.bus.bridge import TelemetryBridge
+from sim_bridge.bus.contract import Decoder, Keys, Status, open_session
+from sim_bridge.bus.mavlink import ConnectionFailed
+from sim_bridge.vehicles.airframe import Capture
+from sim_bridge.vehicles.fleet import Fleet
+from sim_bridge.vehicles.px4 import (
+    PX4_SITL_CLIENT_PORT,
+    PX4_SITL_GCS_PORT,
+    PX4_SITL_ONBOARD_PORT,
+    PX4_SITL_VEHICLE_PORT,
+)
+from sim_bridge.vehicles.vehicle import Strict
+from sim_bridge.world.gu_sim import GuChannelSim
+from sim_bridge.world.mission import AT_HOME_M, Mission
 
 log = logging.getLogger(__name__)
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -198,7 +203,7 @@ class SimulatedWorld:
         self.keys = Keys(mission.mission.name, prefix)
         self.clock = clock
         self.start_timeout_s = start_timeout_s
-        #: ``fleet``: vehicles of another kind (sim_bridge.firmware.FirmwareFleet: real autopilots),
+        #: ``fleet``: vehicles of another kind (sim_bridge.vehicles.firmware.FirmwareFleet: real autopilots),
         #: else the software ones; the world asks their bridge links, positions and photos alike.
         self.heartbeat_timeout_s = heartbeat_timeout_s
         software = fleet is None

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.mission import Mission, mission_from_dict
+from sim_bridge.world.mission import Mission, mission_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,8 +25,8 @@ def serve_mission(mission: Mission, base: int, zport: int, tmp_path: Path, plann
 
     from planner.service import Keys, PlannerService, ServiceOptions
     from planner.store import Store
-    from policies import checkpoint
-    from sim_bridge.bus import open_session
+    from policies.learner import checkpoint
+    from sim_bridge.bus.contract import open_session
 
     agent = planner if planner is not None else checkpoint.load_policy(checkpoint.shipped(mission), mission)[0]
     result: dict = {}

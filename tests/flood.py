@@ -17,7 +17,7 @@ import argparse
 import itertools
 import time
 
-from sim_bridge.bus import Keys, open_session
+from sim_bridge.bus.contract import Keys, open_session
 
 PAYLOADS = (
     b"\x00\xff not json",

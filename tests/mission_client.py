@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # after MAVLINK20 is set: pymavlink reads it on import
 
-from sim_bridge.mavlink_mission import MissionItem
+from sim_bridge.vehicles.mission_protocol import MissionItem
 
 m2 = mavutil.mavlink
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.planning import Planner, PlanningView
+from policies.planners.protocol import Planner, PlanningView
 
 
 class Shuttle(Planner):

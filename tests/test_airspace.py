@@ -1,4 +1,4 @@
-"""Separation of the fleet's legs (``planner.airspace``), checked on the geometry itself.
+"""Separation of the fleet's legs (``planner.airspace.rules``), checked on the geometry itself.
 
 A pilot watching the fleet should never see two aircraft closer than the simulator's floor
 (20 m horizontally, unless 5 m apart vertically), even when a command reaches one vehicle late
@@ -17,10 +17,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.airspace import CLIMB_MPS, LAYER_M, Move, Point, assign, launch_layer, waits_for
+from planner.airspace.rules import CLIMB_MPS, LAYER_M, Move, Point, assign, launch_layer, waits_for
 from sim_bridge.simulator import SEPARATION_HORIZONTAL_M, SEPARATION_VERTICAL_M
-from sim_bridge.vehicle import launch_spots
-from sim_bridge.world import MOVES, decide_sequential
+from sim_bridge.vehicles.vehicle import launch_spots
+from sim_bridge.world.model import MOVES, decide_sequential
 
 CELL_M, SPEED = 100.0, 20.0
 

@@ -20,10 +20,10 @@ from pymavlink import mavutil
 
 from planner.mavlink_out import VehicleLink
 from planner.service import PlannerService
-from sim_bridge.bus import Decoder, Keys, Telemetry, open_session
-from sim_bridge.px4 import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, Px4Uav
+from sim_bridge.bus.contract import Decoder, Keys, Telemetry, open_session
 from sim_bridge.simulator import SimulatedWorld
-from sim_bridge.vehicle import FlightMode, MavlinkVehicle
+from sim_bridge.vehicles.px4 import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, Px4Uav
+from sim_bridge.vehicles.vehicle import FlightMode, MavlinkVehicle
 
 m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED
@@ -265,7 +265,7 @@ def test_a_fleet_sharing_one_landing_spot_lands_one_after_another(small, tmp_pat
     """Two strict vehicles that stand on one spot: at the end each climbs to its own layer and
     waits over the spot; the lower lands first, the other only once it is down, so the
     separation holds to the ground."""
-    from planner.airspace import LAYER_M, plan_homecoming
+    from planner.airspace.rules import LAYER_M, plan_homecoming
 
     plan = plan_homecoming({1: 150.0, 2: 150.0}, {1: (0.0, 0.0), 2: (0.0, 0.0)}, 150.0)
     assert plan.after == {1: frozenset(), 2: frozenset({1})} and plan.layer_amsl[2] - plan.layer_amsl[1] == LAYER_M
@@ -287,7 +287,7 @@ def test_a_vehicle_already_returning_lands_first_and_the_other_waits(small, tmp_
     is down. Both end at home, with no breach of the separation floor."""
     import logging
 
-    from policies.planning import make_planner
+    from policies.registry import make_planner
 
     # Two cells before the coverage threshold: its way home and its descent outlast the mission
     # (the lawnmower: UAV 1 goes on sweeping alone, as the shipped policy for two may not).
@@ -311,7 +311,7 @@ def test_a_target_held_for_a_leader_goes_when_it_has_left_or_else_a_layer_up(sma
     """A vehicle sent into the spot another one is leaving: its DO_REPOSITION waits on the link
     until the other is on its way, then goes as planned; if the other never leaves within the
     wait, it goes anyway one layer higher, marked on the link as flown without its photo."""
-    from planner.airspace import LAYER_M
+    from planner.airspace.rules import LAYER_M
 
     uav = Px4Uav(small, 1, port=26122, client=("127.0.0.1", 26123), speedup=10, strict=True)
     with uav:
@@ -378,7 +378,7 @@ def test_arducopter_takes_off_in_guided_to_an_altitude_above_home(small) -> None
     """An ArduCopter personality: HEARTBEAT autopilot 3 in LOITER; NAV_TAKEOFF is refused outside
     GUIDED; in GUIDED its altitude is above home (20 m up from ground 30 m above the origin); a
     SET_POSITION_TARGET_GLOBAL_INT is a guided go-to; RTL_ALT reads in centimetres."""
-    from sim_bridge.ardupilot import GUIDED, LOITER, ArduCopterUav
+    from sim_bridge.vehicles.ardupilot import GUIDED, LOITER, ArduCopterUav
 
     uav = ArduCopterUav(small, 1, port=26190, client=("127.0.0.1", 26191), strict=True, ground_alt_m=30.0, speedup=10)
     with uav:
@@ -415,7 +415,7 @@ def test_arducopter_steered_by_mission_gets_a_home_placeholder_in_slot_0(small) 
     ArduCopter, whose mission slot 0 is its home, the upload puts a placeholder there: the
     vehicle keeps its own home in slot 0, holds the target in slot 1, and flies to it in AUTO."""
     from planner.mavlink_out import ARDUCOPTER
-    from sim_bridge.ardupilot import AUTO, ArduCopterUav
+    from sim_bridge.vehicles.ardupilot import AUTO, ArduCopterUav
 
     uav = ArduCopterUav(small, 1, port=26196, client=("127.0.0.1", 26197), strict=True, speedup=10)
     with uav:
@@ -443,7 +443,7 @@ def test_px4_steered_by_mission_is_asked_again_while_it_checks_the_upload(small)
     SITL answers); the link asks again until it is accepted, and the vehicle flies to the cell."""
     from dataclasses import replace
 
-    from sim_bridge.px4 import Px4Uav
+    from sim_bridge.vehicles.px4 import Px4Uav
 
     uav = Px4Uav(small, 1, port=26198, client=("127.0.0.1", 26199), strict=True, speedup=10)
     uav.strict = replace(uav.strict, mission_check_s=0.5)  # longer than a loopback round trip, on any load

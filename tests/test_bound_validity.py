@@ -14,10 +14,10 @@ from conftest import variant
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from policies.bound import communication_estimate, episode_estimates, mission_bound
-from policies.reference import make_planner
-from sim_bridge.mission import Mission
-from sim_bridge.world import World
+from policies.planners.bound import communication_estimate, episode_estimates, mission_bound
+from policies.planners.reference import make_planner
+from sim_bridge.world.mission import Mission
+from sim_bridge.world.model import World
 
 THRESHOLDS = {"termination": "thresholds"}  # episodes end at T: only T is checked
 

@@ -1,4 +1,4 @@
-"""The one camera rule (sim_bridge.camera): what a photo covers, the same for the world model, the
+"""The one camera rule (sim_bridge.world.camera): what a photo covers, the same for the world model, the
 software vehicles and the service. No sockets."""
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner.state import MissionState
-from sim_bridge.bus import Capture
-from sim_bridge.camera import CameraRule
-from sim_bridge.mission import MissionError, load_mission, mission_from_dict
-from sim_bridge.px4 import Px4Uav
+from sim_bridge.bus.contract import Capture
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.world.camera import CameraRule
+from sim_bridge.world.mission import MissionError, load_mission, mission_from_dict
 
 PAPER = load_mission(MISSIONS / "paper-default.toml")
 RULE = PAPER.camera  # 90 x 90 degrees at 50 m: a 100 m square footprint over 100 m cells
@@ -155,8 +155,8 @@ def test_the_services_tally_uses_the_rule_from_the_photos_height() -> None:
 def _service(mission):
     from planner.service import PlannerService
     from planner.store import Store
-    from policies.planning import make_planner
-    from sim_bridge.bus import Keys
+    from policies.registry import make_planner
+    from sim_bridge.bus.contract import Keys
 
     planner, _ = make_planner(mission, "lawnmower", None)
     vehicles = {s: f"udpout:127.0.0.1:{25950 + s}" for s in range(1, mission.uav.count + 1)}  # never started
@@ -167,7 +167,7 @@ def test_the_stricter_count_ends_the_mission_and_every_disagreement_is_counted()
     """Both counts must agree: the service's own tally meeting both thresholds does not end the
     mission while the simulator reports it unmet (counted, once per slot), and a simulator's
     claim the service does not share ends nothing either (counted as disputed)."""
-    from sim_bridge.bus import Status
+    from sim_bridge.bus.contract import Status
 
     m = variant("small")
     svc = _service(m)

@@ -27,11 +27,11 @@ from planner.demo import start_simulator, stop_process
 from planner.intake import Intake
 from planner.service import PlannerService, ServiceOptions, Summary
 from planner.store import Store
-from policies import checkpoint
-from sim_bridge.bus import Keys, Status, encode, open_session
-from sim_bridge.mission import load_mission
+from policies.learner import checkpoint
+from sim_bridge.bus.auth import rate_limits, write_local_auth
+from sim_bridge.bus.contract import Keys, Status, encode, open_session
 from sim_bridge.simulator import SimulatedWorld
-from sim_bridge.zenoh_auth import rate_limits, write_local_auth
+from sim_bridge.world.mission import load_mission
 
 SMALL = str(MISSIONS / "small.toml")
 #: This module's ports: MAVLink 29100-29499 (+1000 for the vehicles' clients), zenoh 29700-29739.
@@ -80,7 +80,7 @@ def in_thread(mission, session, vehicles: dict[int, str], store: Store, sim, **o
 @contextmanager
 def served(tmp_path, k: int, seed: int = 0, speedup: float = 20, auth: dict | None = None, **opts) -> Iterator[Served]:
     """The small mission: simulator process k, service in a thread of this process (with
-    ``auth``, the configs of :func:`~sim_bridge.zenoh_auth.write_local_auth` for both)."""
+    ``auth``, the configs of :func:`~sim_bridge.bus.auth.write_local_auth` for both)."""
     mission = load_mission(SMALL)
     base, zport = _BASE + 40 * k, _ZENOH + k
     extra = ["--zenoh-config", str(auth["sim"])] if auth else []
@@ -138,7 +138,7 @@ def test_a_forged_picture_on_the_open_default_gives_no_success(tmp_path) -> None
     beyond what the channel carries in the slots since a user's last report (100 Mbit in one
     slot: ``gu_delivery_implausible``), nor the completion (disputed); the mission ends only
     where the simulator's own count meets both thresholds."""
-    from sim_bridge.bus import Capture, GuReport
+    from sim_bridge.bus.contract import Capture, GuReport
 
     with served(tmp_path, 9, speedup=2.5) as run:  # 2 s a slot: the forgery is heard mid-mission
         svc, mission = run.svc, run.svc.mission
@@ -398,7 +398,7 @@ def test_the_hub_limits_each_publisher_per_key(tmp_path) -> None:
 
 
 def test_with_authentication_strangers_and_observers_cannot_publish(tmp_path) -> None:
-    """With the generated credentials and access control (sim_bridge.zenoh_auth), the mission
+    """With the generated credentials and access control (sim_bridge.bus.auth), the mission
     flies as before; a peer without credentials is refused at connection, and an authenticated
     observer that publishes a forged completion and telemetry reaches nothing: the service
     receives none of it and completes on the truth."""

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from conftest import MISSIONS, ROOT, wait_until
 
-from sim_bridge.bus import open_session
+from sim_bridge.bus.contract import open_session
 
 SMALL = str(MISSIONS / "small.toml")
 _ZENOH = 29740

@@ -7,7 +7,7 @@ import json
 import pytest
 from conftest import MISSIONS
 
-from policies.compare import compare, parse_variant
+from policies.experiments.compare import compare, parse_variant
 
 
 def test_variant_specs() -> None:
@@ -17,9 +17,9 @@ def test_variant_specs() -> None:
 
 
 def test_variants_and_sweep_grids_accept_the_same_settings() -> None:
-    """One table of settings (policies.config.setting_types) for `compare` variants and sweep
+    """One table of settings (policies.learner.config.setting_types) for `compare` variants and sweep
     grids: every scalar Config field but the run's own method, seed and lengths."""
-    from policies.config import RUN_FIELDS, setting_types
+    from policies.learner.config import RUN_FIELDS, setting_types
 
     types = setting_types()
     assert not RUN_FIELDS & set(types) and {"delta_0", "teacher", "share_parameters"} <= set(types)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from planner.decide import Decider
-from policies import checkpoint
-from policies.hdwdrl import LearnedPlanner
-from sim_bridge.geo import Grid
-from sim_bridge.world import World
+from policies.learner import checkpoint
+from policies.learner.hdwdrl import LearnedPlanner
+from sim_bridge.world.geo import Grid
+from sim_bridge.world.model import World
 
 
 def test_service_decisions_equal_training_decisions(paper) -> None:

@@ -19,7 +19,7 @@ import pytest
 from conftest import MISSIONS, ROOT
 
 from planner.demo import stop_process
-from sim_bridge.bus import Keys, Status, encode, open_session
+from sim_bridge.bus.contract import Keys, Status, encode, open_session
 
 SMALL = str(MISSIONS / "small.toml")
 DEPLOY = ROOT / "deploy"
@@ -96,7 +96,7 @@ def test_two_missions_share_the_routers_without_crosstalk(two_sites, tmp_path) -
     planner sees only its own fleet and users (same mission name, same system ids), and both
     missions complete as they would alone: in lockstep, each in the world model's T for the seed."""
     from planner.fidelity import model_episode
-    from sim_bridge.mission import load_mission
+    from sim_bridge.world.mission import load_mission
 
     flights = [_fly(*two_sites, base=26600 + 100 * k, prefix=f"site{k}", db=tmp_path / f"{k}.sqlite", lockstep=True)
                for k in (1, 2)]  # fmt: skip

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from policies.env import CoverageCommEnv, VectorEnv
-from policies.observation import local_state_dim
+from policies.learner.env import CoverageCommEnv, VectorEnv
+from policies.learner.observation import local_state_dim
 
 
 def test_pettingzoo_parallel_api(paper) -> None:
@@ -110,7 +110,7 @@ def test_global_state_for_centralised_critics(small) -> None:
 
 def test_render_returns_an_rgb_picture(small) -> None:
     """`render_mode="rgb_array"`: `render()` returns an image with the UAVs drawn where they are."""
-    from policies.env import parallel_env
+    from policies.learner.env import parallel_env
 
     env = parallel_env("small", seed=0, render_mode="rgb_array")
     env.reset()
@@ -122,8 +122,8 @@ def test_render_returns_an_rgb_picture(small) -> None:
 
 
 def test_parallel_env_factory_passes_pettingzoo_api_test() -> None:
-    """`policies.env.parallel_env(name)` builds the environment like PettingZoo's own factories."""
-    from policies.env import parallel_env
+    """`policies.learner.env.parallel_env(name)` builds the environment like PettingZoo's own factories."""
+    from policies.learner.env import parallel_env
 
     env = parallel_env("small", seed=0)
     parallel_api_test(env, num_cycles=100)

@@ -14,11 +14,11 @@ mavsdk = pytest.importorskip("mavsdk")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.mission_raw import MissionRaw  # noqa: E402
 
-from sim_bridge.geo import Grid  # noqa: E402
+from sim_bridge.world.geo import Grid  # noqa: E402
 
 jsonschema = pytest.importorskip("jsonschema")
 SCHEMA = json.loads((ROOT / "tests" / "qgc_plan.schema.json").read_text())
-from sim_bridge.px4 import Px4Uav  # noqa: E402
+from sim_bridge.vehicles.px4 import Px4Uav  # noqa: E402
 
 
 def test_exported_plan_is_accepted_by_mavsdk_and_flies_the_route(small, tmp_path) -> None:
@@ -73,7 +73,7 @@ def test_plans_from_a_service_database_are_the_flight_as_flown(small, tmp_path) 
     still exports its decisions' cells; a missing one is one line."""
     import sqlite3
 
-    from planner.airspace import return_layer
+    from planner.airspace.rules import return_layer
     from planner.export import flown_from_db, write_plans
     from planner.state import MissionState
     from planner.store import Store
@@ -140,7 +140,7 @@ def test_exported_plans_carry_what_a_pilot_needs(small, tmp_path) -> None:
     its own launch layer, stays inside the survey area's fence, and tells QGC the real speed.
 
     Checked against QGroundControl's plan format (tests/qgc_plan.schema.json) and by hand."""
-    from planner.airspace import launch_layer, return_layer
+    from planner.airspace.rules import launch_layer, return_layer
     from planner.export import qgc_plan, steps_from_cells
 
     grid = Grid.from_mission(small)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from conftest import variant
 
-from policies import checkpoint
-from policies.observation import layout, local_states
-from policies.planning import FleetView
-from policies.policy import LearnedPlanner
-from sim_bridge.world import World, _load_kernels, decide_greedy, decide_sequential
+from policies.learner import checkpoint
+from policies.learner.observation import layout, local_states
+from policies.learner.policy import LearnedPlanner
+from policies.planners.protocol import FleetView
+from sim_bridge.world.model import World, _load_kernels, decide_greedy, decide_sequential
 
 
 def _loop(cell, blocking, can_fly, shape, scores, launch):

@@ -1,4 +1,4 @@
-"""The compiled world (sim_bridge/_kernels.py) against the numpy reference, bit for bit.
+"""The compiled world (sim_bridge/world/_kernels.py) against the numpy reference, bit for bit.
 
 The numba kernels exist only for speed; they may never change an episode. Every test here
 steps a numba World and a numpy World from one seed with the same actions and asserts that
@@ -18,12 +18,12 @@ from conftest import ROOT, variant
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from policies.observation import guidance
-from sim_bridge import world as world_module
-from sim_bridge.mission import Mission, load_mission
-from sim_bridge.world import HOLD, World, _load_kernels, associate, associate_fleet, kernel_for
+from policies.learner.observation import guidance
+from sim_bridge.world import model as world_module
+from sim_bridge.world.mission import Mission, load_mission
+from sim_bridge.world.model import HOLD, World, _load_kernels, associate, associate_fleet, kernel_for
 
-pytest.importorskip("sim_bridge._kernels", reason="numba (the 'fast' extra) is not installed")
+pytest.importorskip("sim_bridge.world._kernels", reason="numba (the 'fast' extra) is not installed")
 
 STATE = ("cell", "departed", "energy_j", "captured", "gu_pos", "gu_data", "assoc", "gain", "t")
 RESULT = ("reward", "done", "new_cells", "uploaded_bits", "hovered")
@@ -171,7 +171,7 @@ def test_bad_actions_are_refused_without_a_change() -> None:
 
 def test_kernel_association_matches_reference_functions() -> None:
     """The kernel's matching on random gains equals :func:`associate` / :func:`associate_fleet`."""
-    from sim_bridge import _kernels
+    from sim_bridge.world import _kernels
 
     rng = np.random.default_rng(0)
     for trial in range(200):
@@ -262,7 +262,7 @@ def test_local_state_kernel_identical(
     service's stale report) takes the numpy path and gives numpy's answer, as does a state held
     in float32 (whose arithmetic numpy rounds in float32); the data terms come in buffers of any
     size (``_TERMS_BUFFER``) with the same sums."""
-    from policies import observation
+    from policies.learner import observation
 
     rng = np.random.default_rng(seed)
     cell = np.stack([rng.integers(0, h, (envs, uavs)), rng.integers(0, w, (envs, uavs))], axis=-1)
@@ -329,8 +329,9 @@ def test_short_runs_do_not_load_the_kernels(monkeypatch) -> None:
 def test_a_paper_evaluation_never_imports_numba() -> None:
     """What a user sees: `planner evaluate` of 100 paper-default episodes starts no compiler."""
     code = (
-        "import sys; from sim_bridge.mission import load_mission; from policies.rollout import run_episodes;"
-        "from policies.reference import LawnmowerPlanner; m = load_mission('missions/paper-default.toml');"
+        "import sys; from sim_bridge.world.mission import load_mission;"
+        "from policies.planners.rollout import run_episodes;"
+        "from policies.planners.reference import LawnmowerPlanner; m = load_mission('missions/paper-default.toml');"
         "r = run_episodes(m, LawnmowerPlanner(), 100, 2026); assert 'numba' not in sys.modules;"
         "print(r.completion_slot.mean())"
     )

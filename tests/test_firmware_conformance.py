@@ -3,7 +3,7 @@
 Each row of docs/AUTOPILOTS.md's conformance table is one probe here: it speaks to a vehicle over
 pymavlink exactly as a ground station would and returns what came back, reduced to what the
 service relies on. It runs against our personality (``Px4Uav`` / ``ArduCopterUav``, strict) and
-against the firmware (PX4 v1.14 SITL, ArduCopter 4.6 SITL, configured as sim_bridge.firmware
+against the firmware (PX4 v1.14 SITL, ArduCopter 4.6 SITL, configured as sim_bridge.vehicles.firmware
 starts them), and the two answers must be equal, or differ only as the table says and why.
 Without the firmware (``HDWDRL_PX4_SITL`` / ``HDWDRL_ARDUPILOT_SITL``) the tests skip.
 """
@@ -25,9 +25,9 @@ from conftest import variant
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-from sim_bridge.ardupilot import ArduCopterUav
-from sim_bridge.firmware import ARDUPILOT, PX4, FirmwareVehicle, available, locate
-from sim_bridge.px4 import Px4Uav
+from sim_bridge.vehicles.ardupilot import ArduCopterUav
+from sim_bridge.vehicles.firmware import ARDUPILOT, PX4, FirmwareVehicle, available, locate
+from sim_bridge.vehicles.px4 import Px4Uav
 
 m2 = mavutil.mavlink
 OURS_PORT, REAL_BASE = 39180, 39580  # this module's ports (tests/conftest.py OWN_PORTS)
@@ -242,7 +242,7 @@ def mission_round_trip(peer: Peer) -> dict:
 def guided_mode(peer: Peer) -> dict:
     """DO_SET_MODE to the mode the service flies in (ArduCopter GUIDED, PX4 Hold), on the ground,
     and the mode the next HEARTBEAT names; then NAV_TAKEOFF while still disarmed."""
-    from sim_bridge.telemetry_bridge import mode_name
+    from sim_bridge.bus.bridge import mode_name
 
     px4 = peer.bytewise_ints
     custom = (4, 3) if px4 else (4, 0)  # PX4: AUTO (4) . LOITER (3); ArduCopter: GUIDED (4)
@@ -287,7 +287,7 @@ class Watch:
     def until(self, done: Callable[[], bool], timeout: float, tick: Callable[[], None] | None = None) -> bool:
         """Read until ``done()`` (True) or ``timeout`` (False); ``tick`` is called about 5 times
         a second meanwhile (a setpoint stream)."""
-        from sim_bridge.telemetry_bridge import mode_name
+        from sim_bridge.bus.bridge import mode_name
 
         end = time.monotonic() + timeout
         while time.monotonic() < end:

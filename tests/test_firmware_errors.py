@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, wait_until
 
-from sim_bridge.firmware import ENV, FirmwareError, FirmwareFleet, available, locate
-from sim_bridge.mission import load_mission
+from sim_bridge.vehicles.firmware import ENV, FirmwareError, FirmwareFleet, available, locate
+from sim_bridge.world.mission import load_mission
 
 BASE, ZPORT = 36580, 36950  # this module's ports (tests/conftest.py OWN_PORTS)
 SMALL = str(ROOT / "missions" / "small.toml")
@@ -114,7 +114,7 @@ def test_a_port_in_use_stops_every_instance() -> None:
     passes its line on (exit 2), and UAV 1's firmware, already running, is stopped too."""
     busy = socket.socket()
     busy.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    busy.bind(("0.0.0.0", BASE + 110))  # UAV 2's SERIAL0 (sim_bridge.firmware.layout)
+    busy.bind(("0.0.0.0", BASE + 110))  # UAV 2's SERIAL0 (sim_bridge.vehicles.firmware.layout)
     busy.listen(1)
     try:
         p = sim("--firmware", "ardupilot-sitl", "--speedup", "5")

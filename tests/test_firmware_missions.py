@@ -20,8 +20,8 @@ import pytest
 from conftest import ROOT
 
 from planner.fidelity import model_episode
-from sim_bridge.firmware import ARDUPILOT, PX4, available
-from sim_bridge.mission import load_mission
+from sim_bridge.vehicles.firmware import ARDUPILOT, PX4, available
+from sim_bridge.world.mission import load_mission
 
 #: Per firmware: this module's ports (tests/conftest.py OWN_PORTS), the flight's time limit, and
 #: a command-line pattern that only its firmware processes of this test carry.

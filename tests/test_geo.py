@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim_bridge.geo import Grid, LocalFrame, haversine_m
-from sim_bridge.mission import load_mission
+from sim_bridge.world.geo import Grid, LocalFrame, haversine_m
+from sim_bridge.world.mission import load_mission
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 

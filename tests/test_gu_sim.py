@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.reference import make_planner
-from sim_bridge.gu_sim import GuChannelSim
-from sim_bridge.world import World
+from policies.planners.reference import make_planner
+from sim_bridge.world.gu_sim import GuChannelSim
+from sim_bridge.world.model import World
 
 
 def _record(mission, seed: int, slots: int):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from policies.hdwdrl import (
+from policies.learner.hdwdrl import (
     Config,
     EpisodeActor,
     EpisodeCritic,
@@ -16,9 +16,9 @@ from policies.hdwdrl import (
     epsilon_at,
     train,
 )
-from policies.methods import METHODS
-from policies.observation import local_state_dim
-from policies.weighting import fuse, mixing_coefficient, normalize, step_target
+from policies.learner.methods import METHODS
+from policies.learner.observation import local_state_dim
+from policies.learner.weighting import fuse, mixing_coefficient, normalize, step_target
 
 
 def test_every_hyper_parameter_comes_from_the_mission(paper) -> None:
@@ -217,7 +217,7 @@ def test_vectorised_learner_runs_its_episodes_reproducibly(small) -> None:
 
 def test_dynamic_weights_forget_only_the_reset_environment() -> None:
     """A new episode in one environment resets its history and leaves the others' alone."""
-    from policies.weighting import DynamicWeights
+    from policies.learner.weighting import DynamicWeights
 
     d = DynamicWeights(2, ema=0.25)
     d.weights(np.array([0.0, 0.0]), np.array([0.0, 0.0]))
@@ -231,7 +231,7 @@ def test_dynamic_weights_forget_only_the_reset_environment() -> None:
 
 def test_n_step_transitions_by_hand(small) -> None:
     """A 4-slot episode with n = 3: returns r_t + g r_t+1 + g^2 r_t+2, cut and terminal at the end."""
-    from policies.hdwdrl import Learner
+    from policies.learner.hdwdrl import Learner
 
     cfg = Config.from_mission(small, "static", seed=0, episodes=1, eval_every=0, n_step=3, n_envs=1)
     ln = Learner(small, cfg)
@@ -264,8 +264,8 @@ def test_n_step_transitions_by_hand(small) -> None:
 def test_dynamic_history_folds_each_slot_once_with_several_environments(small) -> None:
     """When one environment's episode ends and it is reset, the others' progress history still
     takes exactly one EMA step for that slot (a second, zero-progress fold would decay it)."""
-    from policies.hdwdrl import Learner
-    from policies.weighting import normalize
+    from policies.learner.hdwdrl import Learner
+    from policies.learner.weighting import normalize
 
     cfg = Config.from_mission(small, "dynamic", seed=2, episodes=50, eval_every=0, n_envs=3, learning_starts=10**9)
     ln = Learner(small, cfg)

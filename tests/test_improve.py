@@ -1,4 +1,4 @@
-"""Rollout policy iteration (policies/improve.py): the costs it measures, the fit, the selection.
+"""Rollout policy iteration (policies/experiments/improve.py): the costs it measures, the fit, the selection.
 
 On the ``small`` mission (2 UAVs, 5 x 5 cells) so that rollouts take seconds.
 """
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from planner.cli import main
-from policies import checkpoint
-from policies.improve import ImproveConfig, fit, improve, rollout_costs, validation_T
-from policies.lookahead import DEFICIT_PENALTY
-from sim_bridge.mission import load_mission
+from policies.experiments.improve import ImproveConfig, fit, improve, rollout_costs, validation_T
+from policies.learner import checkpoint
+from policies.learner.lookahead import DEFICIT_PENALTY
+from sim_bridge.world.mission import load_mission
 
 MISSION = "missions/small.toml"
 

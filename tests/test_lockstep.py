@@ -15,9 +15,9 @@ import pytest
 from conftest import MISSIONS, serve_mission
 
 from planner.fidelity import model_episode
-from policies.planning import make_planner
-from sim_bridge.mission import load_mission
+from policies.registry import make_planner
 from sim_bridge.simulator import SimulatedWorld
+from sim_bridge.world.mission import load_mission
 
 BASE, ZPORT = 32600, 32950  # this module's ports (its GCS links: +3990, onboard: -300; tests/conftest.py OWN_PORTS)
 SPEEDUP = 100.0

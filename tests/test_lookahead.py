@@ -1,4 +1,4 @@
-"""The look-ahead planner (policies/lookahead.py): rollouts in the world model improve a base
+"""The look-ahead planner (policies/learner/lookahead.py): rollouts in the world model improve a base
 planner, with the same futures for every candidate."""
 
 from __future__ import annotations
@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from conftest import variant
 
-from policies.lookahead import LookaheadPlanner
-from policies.planning import FleetView, make_planner
-from policies.reference import make_planner as make_reference
-from policies.rollout import run_episodes
-from sim_bridge.world import World
+from policies.learner.lookahead import LookaheadPlanner
+from policies.planners.protocol import FleetView
+from policies.planners.reference import make_planner as make_reference
+from policies.planners.rollout import run_episodes
+from policies.registry import make_planner
+from sim_bridge.world.model import World
 
 
 def test_world_load_copies_an_episode_exactly(small) -> None:
@@ -89,7 +90,7 @@ def test_lookahead_flies_in_the_service_view(small) -> None:
 def test_lookahead_teaches_the_learner(small) -> None:
     """`planner train --teacher lookahead`: the look-ahead flies the teacher's episodes, stored
     in the learner's permanent replay like a reference planner's."""
-    from policies.hdwdrl import Config, Learner
+    from policies.learner.hdwdrl import Config, Learner
 
     cfg = Config.from_mission(small, "hdwdrl", seed=0, episodes=2, teacher="lookahead", teacher_episodes=4,
                               teacher_pretrain_updates=5)  # fmt: skip

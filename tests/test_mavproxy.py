@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 from conftest import variant, wait_until
 
-from sim_bridge.mavlink_link import mavlink2 as m2
-from sim_bridge.px4 import Px4Uav
-from sim_bridge.vehicle import MavlinkVehicle
+from sim_bridge.vehicles.link import mavlink2 as m2
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.vehicles.vehicle import MavlinkVehicle
 
 # the script next to this interpreter (the project's venv), else one on PATH
 _HERE = Path(sys.executable).parent / "mavproxy.py"
@@ -145,7 +145,7 @@ def test_mavproxy_uploads_and_lists_the_mission_the_vehicle_holds(tmp_path, pers
     MISSION_REQUEST_INT), and the list MAVProxy prints is, line for line, the mission the vehicle
     holds (command, frame, position to 1e-7 degree, altitude, parameters). On ArduCopter its
     first line is the vehicle's home, whatever line 0 of the file said."""
-    from sim_bridge.ardupilot import ArduCopterUav
+    from sim_bridge.vehicles.ardupilot import ArduCopterUav
 
     cls = ArduCopterUav if personality == "arducopter" else Px4Uav
     uav = cls(variant("small"), 1, port=port, send_to_client=False, strict=True).start()
@@ -195,7 +195,7 @@ def test_mavproxy_guided_flies_an_arducopter_there_both_ways(tmp_path) -> None:
     the vehicle flies there, whether MAVProxy sends it as DO_REPOSITION (its default) or, with
     `set guided_use_reposition 0`, as ArduPilot's guided mission item (current = 2); the stored
     mission stays empty."""
-    from sim_bridge.ardupilot import GUIDED, ArduCopterUav
+    from sim_bridge.vehicles.ardupilot import GUIDED, ArduCopterUav
 
     uav = ArduCopterUav(variant("small"), 1, port=32164, send_to_client=False, strict=True, speedup=20.0).start()
     guided_items: list = []  # which of MAVProxy's two forms reached the mission server

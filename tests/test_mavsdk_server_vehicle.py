@@ -21,13 +21,13 @@ from mavsdk.plugins import action_server as act  # noqa: E402
 from mavsdk.plugins import mission_raw_server as mrs  # noqa: E402
 from mavsdk.plugins import telemetry_server as tel  # noqa: E402
 
-from planner.airspace import launch_layer  # noqa: E402
+from planner.airspace.rules import launch_layer  # noqa: E402
 from planner.service import PlannerService, ServiceOptions  # noqa: E402
 from planner.store import Store  # noqa: E402
-from policies import checkpoint  # noqa: E402
-from sim_bridge.bus import Keys, open_session  # noqa: E402
-from sim_bridge.geo import Grid  # noqa: E402
-from sim_bridge.telemetry_bridge import TelemetryBridge  # noqa: E402
+from policies.learner import checkpoint  # noqa: E402
+from sim_bridge.bus.bridge import TelemetryBridge  # noqa: E402
+from sim_bridge.bus.contract import Keys, open_session  # noqa: E402
+from sim_bridge.world.geo import Grid  # noqa: E402
 
 log = logging.getLogger(__name__)
 

@@ -8,7 +8,7 @@ import tomllib
 import pytest
 from conftest import MISSIONS, mission_dict
 
-from sim_bridge.mission import MissionError, load_mission, mission_from_dict
+from sim_bridge.world.mission import MissionError, load_mission, mission_from_dict
 
 
 @pytest.mark.parametrize("name", ["paper-default", "small", "large", "clustered", "paper-fleet-band"])

@@ -13,10 +13,10 @@ from dataclasses import astuple
 import pytest
 from mission_client import LossyProxy, MissionClient, m2
 
-from sim_bridge.ardupilot import ArduCopterUav
-from sim_bridge.mavlink_mission import MissionItem
-from sim_bridge.px4 import Px4Uav
-from sim_bridge.vehicle import MavlinkVehicle
+from sim_bridge.vehicles.ardupilot import ArduCopterUav
+from sim_bridge.vehicles.mission_protocol import MissionItem
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.vehicles.vehicle import MavlinkVehicle
 
 ROUNDS = 6
 ITEMS = 50

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from conftest import variant
 
-from sim_bridge.world import World
+from sim_bridge.world.model import World
 
 
 def _run(mission, envs: int, slots: int, seed: int = 0):

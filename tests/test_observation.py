@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.observation import EpisodeTracker, global_context, guidance, layout, local_state_dim, local_states
-from sim_bridge.world import World
+from policies.learner.observation import EpisodeTracker, global_context, guidance, layout, local_state_dim, local_states
+from sim_bridge.world.model import World
 
 
 def test_local_state_size(paper, small) -> None:

@@ -1,4 +1,4 @@
-"""The coverage optimum (policies/optimum.py) against an exhaustive search over World states,
+"""The coverage optimum (policies/experiments/optimum.py) against an exhaustive search over World states,
 its replay in the World, and its place between the lower bound and the lawnmower."""
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ import pytest
 from conftest import MISSIONS, variant
 
 from planner import cli
-from policies.bound import coverage_bound
-from policies.optimum import replay, requested_actions, solve, target_cells
-from policies.reference import make_planner
-from policies.rollout import run_episodes
-from sim_bridge.world import N_ACTIONS, World
+from policies.experiments.optimum import replay, requested_actions, solve, target_cells
+from policies.planners.bound import coverage_bound
+from policies.planners.reference import make_planner
+from policies.planners.rollout import run_episodes
+from sim_bridge.world.model import N_ACTIONS, World
 
 pytest.importorskip("ortools")  # the optional extra 'optimum' (part of 'dev')
 

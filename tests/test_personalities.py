@@ -1,8 +1,8 @@
 """The layering of the software vehicles: the personalities are siblings over a shared base.
 
-``sim_bridge.vehicle`` (the autopilot-neutral MAVLink vehicle) imports neither personality,
-``sim_bridge.px4`` and ``sim_bridge.ardupilot`` import each other not at all, and only the fleet
-builder (``sim_bridge.fleet``) sees both. Each import runs in a fresh interpreter, so what
+``sim_bridge.vehicles.vehicle`` (the autopilot-neutral MAVLink vehicle) imports neither personality,
+``sim_bridge.vehicles.px4`` and ``sim_bridge.vehicles.ardupilot`` import each other not at all, and only the fleet
+builder (``sim_bridge.vehicles.fleet``) sees both. Each import runs in a fresh interpreter, so what
 another test imported does not count.
 """
 
@@ -14,12 +14,12 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.ardupilot import ArduCopterUav
-from sim_bridge.px4 import Px4Uav
-from sim_bridge.vehicle import MavlinkVehicle
+from sim_bridge.vehicles.ardupilot import ArduCopterUav
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.vehicles.vehicle import MavlinkVehicle
 
 ROOT = Path(__file__).resolve().parents[1]
-PERSONALITIES = ("sim_bridge.px4", "sim_bridge.ardupilot")
+PERSONALITIES = ("sim_bridge.vehicles.px4", "sim_bridge.vehicles.ardupilot")
 
 
 def _imported_by(module: str) -> set[str]:
@@ -32,19 +32,22 @@ def _imported_by(module: str) -> set[str]:
 @pytest.mark.parametrize(
     ("module", "absent"),
     [
-        ("sim_bridge.vehicle", {"sim_bridge.px4", "sim_bridge.ardupilot", "sim_bridge.fleet"}),
-        ("sim_bridge.px4", {"sim_bridge.ardupilot", "sim_bridge.fleet"}),
-        ("sim_bridge.ardupilot", {"sim_bridge.px4", "sim_bridge.fleet"}),
+        (
+            "sim_bridge.vehicles.vehicle",
+            {"sim_bridge.vehicles.px4", "sim_bridge.vehicles.ardupilot", "sim_bridge.vehicles.fleet"},
+        ),
+        ("sim_bridge.vehicles.px4", {"sim_bridge.vehicles.ardupilot", "sim_bridge.vehicles.fleet"}),
+        ("sim_bridge.vehicles.ardupilot", {"sim_bridge.vehicles.px4", "sim_bridge.vehicles.fleet"}),
     ],
 )
 def test_a_layer_does_not_import_what_is_beside_or_above_it(module: str, absent: set[str]) -> None:
     loaded = _imported_by(module)
-    assert module in loaded and "sim_bridge.vehicle" in loaded
+    assert module in loaded and "sim_bridge.vehicles.vehicle" in loaded
     assert not loaded & absent, f"{module} imports {sorted(loaded & absent)}"
 
 
 def test_the_fleet_builder_sees_both_personalities() -> None:
-    assert set(PERSONALITIES) <= _imported_by("sim_bridge.fleet")
+    assert set(PERSONALITIES) <= _imported_by("sim_bridge.vehicles.fleet")
 
 
 def test_the_personalities_are_siblings_over_an_abstract_base() -> None:

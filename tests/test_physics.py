@@ -10,7 +10,7 @@ from conftest import variant
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_bridge.world import World, associate, bits_per_slot, large_scale_gain, qos_radius_m, rate_bps
+from sim_bridge.world.model import World, associate, bits_per_slot, large_scale_gain, qos_radius_m, rate_bps
 
 # Hand computation, paper section IV: B_s = 16 MHz / 10 = 1.6 MHz, h = 50 m,
 # alpha_mn = 5e-5, K_ps = 2, p_tx = 0.18 W, sigma^2 = 1e-14 W.

@@ -15,8 +15,8 @@ from hypothesis.strategies import integers as st_ints
 from planner.intake import Intake
 from planner.mavlink_out import VehicleLink
 from planner.state import MissionState
-from sim_bridge.bus import GuReport, Keys, Status, Telemetry, encode, open_session
-from sim_bridge.geo import Grid
+from sim_bridge.bus.contract import GuReport, Keys, Status, Telemetry, encode, open_session
+from sim_bridge.world.geo import Grid
 
 
 def _telemetry(small, sysid: int, row: int = 0, col: int = 1, **kw) -> Telemetry:
@@ -231,7 +231,7 @@ def test_a_uav_is_sent_home_when_its_energy_would_not_cover_the_way_back(paper) 
 
     from planner.service import PlannerService
     from planner.store import Store
-    from policies import checkpoint
+    from policies.learner import checkpoint
 
     agent, _ = checkpoint.load_policy(checkpoint.shipped(paper), paper)
     vehicles = {s: f"udpout:127.0.0.1:{25950 + s}" for s in range(1, 7)}
@@ -290,7 +290,7 @@ def test_bridge_takes_camera_captures_from_a_camera_component_and_skips_bad_ones
     positions are skipped without stopping the bridge."""
     from pymavlink.dialects.v20 import common as mav
 
-    from sim_bridge.telemetry_bridge import TelemetryBridge
+    from sim_bridge.bus.bridge import TelemetryBridge
 
     sess = _FakeSession()
     bridge = TelemetryBridge(sess, Keys("m"), [])
@@ -316,7 +316,7 @@ def test_a_zenoh_photo_counts_only_where_the_vehicles_track_passed(small) -> Non
     """A photo heard only on zenoh is checked against the vehicle's own telemetry: taken on the
     leg it flew between two positions (even between two samples, as at a high time warp), at
     its height, it is corroborated; 30 m off that leg, or 20 m above it, it is not."""
-    from sim_bridge.bus import Capture
+    from sim_bridge.bus.contract import Capture
 
     st = MissionState(small, [1, 2])
     grid = Grid.from_mission(small)

@@ -12,10 +12,10 @@ from conftest import MISSIONS, ROOT
 from test_service import finish, serve
 
 from planner.decide import Decider
-from policies import checkpoint
-from policies.planning import PlannerError, make_planner, planner_names
-from policies.reference import PLANNERS
-from sim_bridge.world import World
+from policies.learner import checkpoint
+from policies.planners.reference import PLANNERS
+from policies.registry import PlannerError, make_planner, planner_names
+from sim_bridge.world.model import World
 
 SMALL = str(MISSIONS / "small.toml")
 EXAMPLE = "examples/custom_planner.py:NearestCell"
@@ -30,7 +30,7 @@ def planner(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 def test_one_registry_of_names() -> None:
     """`--method` accepts every reference planner, the look-ahead and every learned method, from one list."""
-    from policies.methods import METHODS, MISSION_PLANNERS
+    from policies.learner.methods import METHODS, MISSION_PLANNERS
 
     assert planner_names() == [*sorted(PLANNERS), *MISSION_PLANNERS, *METHODS]
 
@@ -148,7 +148,7 @@ def test_the_guide_example_is_a_working_planner(small) -> None:
     """The planner written out in docs/PLANNERS.md runs as shown: collision-free, every UAV east."""
     import re
 
-    from policies.rollout import run_episodes
+    from policies.planners.rollout import run_episodes
 
     code = re.search(r"```python\n(.*?)```", (ROOT / "docs/PLANNERS.md").read_text(), re.S).group(1)
     space: dict = {}

@@ -11,14 +11,15 @@ import pytest
 import torch
 from conftest import MISSIONS, ROOT, variant
 
-from policies import checkpoint
-from policies import policy as policy_module
-from policies.errors import CheckpointError
-from policies.hdwdrl import Config, HdwdrlAgent
-from policies.methods import METHODS
-from policies.observation import global_context, layout, local_state_dim, local_states
-from policies.policy import FleetLayer, LearnedPlanner, NumpyPolicy
-from sim_bridge.world import World
+from policies.learner import checkpoint
+from policies.learner import policy as policy_module
+from policies.learner.config import Config
+from policies.learner.errors import CheckpointError
+from policies.learner.methods import METHODS
+from policies.learner.networks import HdwdrlAgent
+from policies.learner.observation import global_context, layout, local_state_dim, local_states
+from policies.learner.policy import FleetLayer, LearnedPlanner, NumpyPolicy
+from sim_bridge.world.model import World
 
 
 def _pair(mission, method: str, share: bool = False, seed: int = 0) -> tuple[HdwdrlAgent, NumpyPolicy]:

@@ -7,7 +7,7 @@ from conftest import variant
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sim_bridge.world import World
+from sim_bridge.world.model import World
 
 SMALL_CROWDED = variant("small", uav={"count": 6})  # 6 UAVs on 25 cells: many conflicts
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import variant
 
-from policies.bound import (
+from policies.planners.bound import (
     communication_bound,
     communication_estimate,
     coverage_bound,
@@ -15,10 +15,10 @@ from policies.bound import (
     mission_bound,
     service_slots_estimate,
 )
-from policies.reference import PLANNERS, make_planner, serpentine
-from policies.rollout import run_episodes
-from sim_bridge.mission import load_mission
-from sim_bridge.world import World
+from policies.planners.reference import PLANNERS, make_planner, serpentine
+from policies.planners.rollout import run_episodes
+from sim_bridge.world.mission import load_mission
+from sim_bridge.world.model import World
 
 BEST = 22.1492e6  # bits_per_slot(paper, 0): 1.6 MHz log2(1 + 360000) 0.75 s, test_physics
 

@@ -9,7 +9,7 @@ from conftest import variant
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_bridge.world import World, associate_fleet
+from sim_bridge.world.model import World, associate_fleet
 
 
 def test_default_layout_draws_exactly_what_it_always_drew(paper) -> None:

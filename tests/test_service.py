@@ -18,10 +18,10 @@ from conftest import MISSIONS, ROOT, wait_for_slot, wait_until
 from planner.demo import start_simulator, stop_process
 from planner.service import PlannerService, ServiceOptions
 from planner.store import Store
-from policies import checkpoint
-from policies.hdwdrl import LearnedPlanner
-from policies.rollout import run_episodes
-from sim_bridge.bus import Keys, open_session
+from policies.learner import checkpoint
+from policies.learner.hdwdrl import LearnedPlanner
+from policies.planners.rollout import run_episodes
+from sim_bridge.bus.contract import Keys, open_session
 from sim_bridge.simulator import SimulatedWorld
 
 SMALL = str(MISSIONS / "small.toml")
@@ -48,7 +48,7 @@ def test_small_mission_end_to_end(sim_small, tmp_path) -> None:
     """Simulator (in lockstep) and service as separate processes over MAVLink and zenoh: the fleet
     takes off, completes both thresholds in the slot the world model does for the seed, returns
     home and lands; the summary says so, with no late leg and no missed photo."""
-    from sim_bridge.mission import load_mission
+    from sim_bridge.world.mission import load_mission
 
     base, zport, seed = sim_small
     s = finish(serve(SMALL, base, zport, tmp_path / "m.sqlite", "--lockstep", "--fallback", "none"))
@@ -88,7 +88,7 @@ def test_paper_mission_demo(tmp_path) -> None:
 def test_served_missions_agree_with_evaluate(tmp_path) -> None:
     """Same policy, same seeds, three missions flown at once (a loaded machine): in lockstep each
     flown mission's T, C(T) and R(T) are exactly `planner evaluate`'s."""
-    from sim_bridge.mission import load_mission
+    from sim_bridge.world.mission import load_mission
 
     small = load_mission(SMALL)
     agent, _ = checkpoint.load_policy(checkpoint.shipped(small), small)
@@ -124,7 +124,7 @@ def test_killed_planner_resumes_without_losing_anything(sim_small, tmp_path, whe
     cell and user report it had, counts no cell twice, finishes the mission in the slot an
     unkilled run of the seed does (the world model's T: in lockstep the world waited for it), and
     the database has every slot of the mission, each with its decision."""
-    from sim_bridge.mission import load_mission
+    from sim_bridge.world.mission import load_mission
 
     base, zport, seed = sim_small
     db = tmp_path / "m.sqlite"
@@ -182,7 +182,7 @@ def test_a_killed_planner_does_not_stop_the_free_running_world(sim_small, tmp_pa
     slot lengths), as the vehicles' batteries go on draining, until a planner comes back. The
     resumed service says which slots closed without it (recorded as missed, in the database
     without a decision) and finishes the mission with every slot in its database."""
-    from sim_bridge.bus import Decoder, Status
+    from sim_bridge.bus.contract import Decoder, Status
 
     base, zport, _ = sim_small
     db = tmp_path / "m.sqlite"
@@ -287,8 +287,8 @@ def test_served_mission_writes_a_flight_log_per_vehicle(sim_small, tmp_path) -> 
         assert stamps == sorted(stamps) and stamps[-1] - stamps[0] > 1.0
         # the flight plot's track: the whole flight, from the ground to mission height and back down
         from planner.demo import tlog_track
-        from sim_bridge.geo import Grid
-        from sim_bridge.mission import load_mission
+        from sim_bridge.world.geo import Grid
+        from sim_bridge.world.mission import load_mission
 
         small = load_mission(SMALL)
         track = tlog_track(tmp_path / f"small-uav{sysid}.tlog", sysid, Grid.from_mission(small))

@@ -17,9 +17,9 @@ import pytest
 from conftest import serve_mission, wait_until
 
 from planner.service import PlannerService
-from sim_bridge.mavlink_link import mavlink2 as m2
 from sim_bridge.simulator import SimulatedWorld
-from sim_bridge.vehicle import FlightMode, MavlinkVehicle
+from sim_bridge.vehicles.link import mavlink2 as m2
+from sim_bridge.vehicles.vehicle import FlightMode, MavlinkVehicle
 
 
 @pytest.fixture(autouse=True)
@@ -76,7 +76,7 @@ def test_an_arducopter_switched_to_loiter_is_left_alone(small, tmp_path, caplog)
     """A mixed fleet (UAV 1 PX4, UAV 2 ArduCopter): the pilot of the ArduCopter switches it from
     GUIDED to LOITER at slot 3. The service reads ArduCopter's mode numbers: 'vehicle 2 left
     guided for loiter'; UAV 2 stays in LOITER (mode 5) and airborne, UAV 1 completes the mission."""
-    from sim_bridge.ardupilot import LOITER
+    from sim_bridge.vehicles.ardupilot import LOITER
 
     base, zport = 31330, 31503
     sim = _world(small, base, zport, speedup=10, seed=14, autopilot="mixed")

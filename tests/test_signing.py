@@ -14,8 +14,8 @@ from pymavlink import mavutil
 
 from planner.demo import start_simulator, stop_process
 from planner.mavlink_out import VehicleLink
-from sim_bridge.mavlink_link import setup_signing, signing_key
-from sim_bridge.px4 import Px4Uav
+from sim_bridge.bus.mavlink import setup_signing, signing_key
+from sim_bridge.vehicles.px4 import Px4Uav
 
 m2 = mavutil.mavlink
 KEY = signing_key("correct horse battery staple")

@@ -14,13 +14,13 @@ import pytest
 from conftest import MISSIONS, ROOT, wait_until
 
 from planner.mavlink_out import VehicleLink
-from policies.reference import make_planner
-from sim_bridge.bus import Decoder, GuReport, Keys, Telemetry, open_session
-from sim_bridge.geo import Grid
-from sim_bridge.px4 import Px4Uav
+from policies.planners.reference import make_planner
+from sim_bridge.bus.bridge import TelemetryBridge
+from sim_bridge.bus.contract import Decoder, GuReport, Keys, Telemetry, open_session
 from sim_bridge.simulator import SimulatedWorld
-from sim_bridge.telemetry_bridge import TelemetryBridge
-from sim_bridge.world import World
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.world.geo import Grid
+from sim_bridge.world.model import World
 
 _wait = wait_until
 
@@ -74,8 +74,8 @@ def test_a_firmwares_gps_accuracy_widens_where_it_counts_as_home(small, tmp_path
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink.dialects.v20 import common as m2
 
-    from sim_bridge.firmware import PX4, FirmwareVehicle
-    from sim_bridge.geo import LocalFrame
+    from sim_bridge.vehicles.firmware import PX4, FirmwareVehicle
+    from sim_bridge.world.geo import LocalFrame
 
     keys, got, dec = Keys("gps-acc"), [], Decoder()
     mav = m2.MAVLink(None, srcSystem=1, srcComponent=m2.MAV_COMP_ID_AUTOPILOT1)
@@ -144,7 +144,7 @@ def test_planner_sim_runs_and_stops_on_ctrl_c(small) -> None:
                     assert link.takeoff(small.mission.origin.altitude_m + 50.0) == 0
                 # the slot clock starts with a planner's first plan once both are up: then
                 # 10 users report each slot
-                from sim_bridge.bus import Plan, encode
+                from sim_bridge.bus.contract import Plan, encode
 
                 time.sleep(1.0)
                 plan = Plan(

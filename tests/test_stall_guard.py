@@ -1,4 +1,4 @@
-"""The stall guard (policies.planning.StallGuard): a planner that stops making progress hands
+"""The stall guard (policies.planners.protocol.StallGuard): a planner that stops making progress hands
 the decision to a reference planner until the fleet makes progress again."""
 
 from __future__ import annotations
@@ -9,11 +9,12 @@ from conftest import MISSIONS
 from shuttle_planner import Shuttle
 from test_service import finish, serve
 
-from policies import checkpoint
-from policies.planning import FleetView, PlannerError, StallGuard, as_planner, guarded
-from policies.reference import make_planner
-from policies.rollout import run_episodes
-from sim_bridge.world import MOVES, World
+from policies.learner import checkpoint
+from policies.planners.protocol import FleetView, StallGuard
+from policies.planners.reference import make_planner
+from policies.planners.rollout import run_episodes
+from policies.registry import PlannerError, as_planner, guarded
+from sim_bridge.world.model import MOVES, World
 
 SMALL = str(MISSIONS / "small.toml")
 

@@ -9,7 +9,8 @@ import sys
 import pytest
 from conftest import MISSIONS, ROOT
 
-from policies.sweep import SweepError, execute, load_sweep, ray_available, sweep
+from policies.experiments.runs import execute, ray_available
+from policies.experiments.sweep import SweepError, load_sweep, sweep
 
 SMALL = str(MISSIONS / "small.toml")
 

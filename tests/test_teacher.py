@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from policies.hdwdrl import TEACHER_CANDIDATES, Config, Learner, best_reference
-from policies.policy import LearnedPlanner
-from policies.reference import make_planner
-from policies.rollout import run_episodes
-from sim_bridge.world import World
+from policies.learner.hdwdrl import TEACHER_CANDIDATES, Config, Learner, best_reference
+from policies.learner.policy import LearnedPlanner
+from policies.planners.reference import make_planner
+from policies.planners.rollout import run_episodes
+from sim_bridge.world.model import World
 
 
 def _teacher_learner(mission, **over) -> Learner:

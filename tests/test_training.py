@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 from conftest import MISSIONS, ROOT, variant
 
-from policies import checkpoint
-from policies.errors import CheckpointError
-from policies.hdwdrl import Config, LearnedPlanner, train
-from policies.methods import TEACHER_CANDIDATES
-from policies.reference import make_planner
-from policies.rollout import run_episodes
-from sim_bridge.world import World
+from policies.learner import checkpoint
+from policies.learner.errors import CheckpointError
+from policies.learner.hdwdrl import Config, LearnedPlanner, train
+from policies.learner.methods import TEACHER_CANDIDATES
+from policies.planners.reference import make_planner
+from policies.planners.rollout import run_episodes
+from sim_bridge.world.model import World
 
 
 @pytest.fixture(scope="module")

@@ -20,10 +20,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from planner.mavlink_out import PLANNER_SYSID, VehicleLink
-from sim_bridge.ardupilot import ArduCopterUav
-from sim_bridge.mavlink_link import PEER_ACTIVE_S, MavlinkLink
-from sim_bridge.px4 import Px4Uav
-from sim_bridge.vehicle import FlightMode
+from sim_bridge.vehicles.ardupilot import ArduCopterUav
+from sim_bridge.vehicles.link import PEER_ACTIVE_S, MavlinkLink
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.vehicles.vehicle import FlightMode
 
 m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED
@@ -164,7 +164,7 @@ def test_px4_returns_when_the_planner_falls_silent_and_says_so(small) -> None:
 def test_px4_hold_failsafe_gives_the_mission_back_when_the_link_returns(small) -> None:
     """NAV_DLL_ACT 1 on a vehicle flying a mission: link lost -> Hold; a GCS heartbeat again ->
     'GCS connection regained' and back to Mission, as PX4 clears a Hold failsafe with its cause."""
-    from sim_bridge.mavlink_mission import MissionItem
+    from sim_bridge.vehicles.mission_protocol import MissionItem
 
     uav = Px4Uav(small, 1, send_to_client=False)
     uav.set_param("NAV_DLL_ACT", 1)
@@ -189,7 +189,7 @@ def test_arducopter_gcs_failsafe_counts_only_its_gcs_and_returns(small) -> None:
     SYSID_MYGCS (255 by default, so the planner, system 190, must be named there); after
     FS_GCS_TIMEOUT (5 s by default) without one: 'GCS Failsafe' and RTL (mode 6), which stays
     when the link returns ('GCS Failsafe Cleared')."""
-    from sim_bridge.ardupilot import GUIDED, RTL
+    from sim_bridge.vehicles.ardupilot import GUIDED, RTL
 
     uav = ArduCopterUav(small, 1, send_to_client=False)
     assert uav.param("FS_GCS_ENABLE") == 0 and uav.param("FS_GCS_TIMEOUT") == 5 and uav.param("SYSID_MYGCS") == 255

@@ -16,10 +16,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.generator.mavcrc import x25crc
 
-from sim_bridge.mavlink_link import mavlink2 as m2
-from sim_bridge.mavlink_link import split_frames
-from sim_bridge.mission import load_mission
-from sim_bridge.px4 import Px4Uav
+from sim_bridge.vehicles.link import mavlink2 as m2
+from sim_bridge.vehicles.link import split_frames
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.world.mission import load_mission
 
 MISSION = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper-default.toml")
 VPORT, CPORT, FUZZ_PORT = 24850, 24851, 24852  # this module's share of 24500-24999: 24850-24899

@@ -25,9 +25,9 @@ from mavsdk.plugins.param import Param  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode as TelemetryFlightMode  # noqa: E402
 from mavsdk.plugins.telemetry import Telemetry  # noqa: E402
 
-from sim_bridge.geo import haversine_m  # noqa: E402
-from sim_bridge.mission import load_mission  # noqa: E402
-from sim_bridge.px4 import Px4Uav  # noqa: E402
+from sim_bridge.vehicles.px4 import Px4Uav  # noqa: E402
+from sim_bridge.world.geo import haversine_m  # noqa: E402
+from sim_bridge.world.mission import load_mission  # noqa: E402
 
 MISSION = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper-default.toml")
 ALT = MISSION.uav.altitude_m

@@ -12,12 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.fleet import Fleet
-from sim_bridge.mavlink_link import mavlink2 as m2
-from sim_bridge.mavlink_mission import MissionItem
-from sim_bridge.mission import load_mission
-from sim_bridge.px4 import Px4Uav
-from sim_bridge.vehicle import FlightMode
+from sim_bridge.vehicles.fleet import Fleet
+from sim_bridge.vehicles.link import mavlink2 as m2
+from sim_bridge.vehicles.mission_protocol import MissionItem
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.vehicles.vehicle import FlightMode
+from sim_bridge.world.mission import load_mission
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"
 MISSION = load_mission(MISSIONS / "paper-default.toml")

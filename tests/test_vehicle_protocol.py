@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.geo import Grid
-from sim_bridge.mavlink_link import mavlink2 as m2
-from sim_bridge.mission import load_mission
-from sim_bridge.px4 import Px4Uav
-from sim_bridge.vehicle import FlightMode
+from sim_bridge.vehicles.link import mavlink2 as m2
+from sim_bridge.vehicles.px4 import Px4Uav
+from sim_bridge.vehicles.vehicle import FlightMode
+from sim_bridge.world.geo import Grid
+from sim_bridge.world.mission import load_mission
 
 MISSION = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper-default.toml")
 _PORTS = itertools.count(24700)  # this module's share of 24500-24999: 24700-24849
@@ -440,7 +440,7 @@ def test_offboard_follows_position_setpoints_and_holds_when_they_stop(uav: Px4Ua
 
 
 def test_fleet_runs_several_vehicles_and_frees_its_ports() -> None:
-    from sim_bridge.fleet import Fleet
+    from sim_bridge.vehicles.fleet import Fleet
 
     base, client_base = next(_PORTS), next(_PORTS) + 10
     for _ in range(12):

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from conftest import variant
 
-from policies.actions import MOVES
-from sim_bridge.world import World, decide_sequential
+from policies.planners.actions import MOVES
+from sim_bridge.world.model import World, decide_sequential
 
 N, S, E, Wst = 0, 1, 2, 3
 
@@ -167,7 +167,7 @@ def test_reset_with_seed_replays(paper) -> None:
 def test_threshold_termination_and_completion_slot() -> None:
     """With termination = thresholds the episode ends at T, the first slot with C>=0.8, R>=0.98."""
     m = variant("small", task={"termination": "thresholds"})
-    from policies.reference import make_planner
+    from policies.planners.reference import make_planner
 
     w = World(m, 16, seed=0)
     p = make_planner("lawnmower")
