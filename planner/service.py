@@ -16,6 +16,12 @@ vehicle has arrived and shot, or its time is up (late legs and missed photos are
 simulator runs simulated time only between the two words, so the served mission is the model's
 episode); with ``sync="timer"`` (real vehicles, no simulator) the next slot begins when the
 fleet has photographed, but not before the slot's length ``t_slot / speedup``.
+
+One file of about 900 lines, on purpose: the phases of a slot (decide, command, fly, photograph,
+close) are one state machine over one slot's state (its legs, the photos pending evidence, the
+handshake with the simulator), and cutting it between modules would make every phase read the
+others' private fields. What stands apart does: the launch and the homecoming
+(``planner.airspace``), the options and the summary (``planner.options``).
 """
 
 from __future__ import annotations
@@ -27,17 +33,20 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import zenoh
 
 from planner.airspace import rules as airspace
+from planner.airspace.homecoming import FleetReturn, Homecoming
+from planner.airspace.launch import LaunchSequence
 from planner.decide import Decider, Decision
+from planner.errors import ServiceError
 from planner.intake import Intake
 from planner.mavlink_out import VehicleLink, mav
+from planner.options import ServiceOptions, Summary
 from planner.state import MissionState
 from planner.store import Store
 from planner.web import snapshot
@@ -45,11 +54,10 @@ from policies.learner.policy import PolicyMixin
 from policies.planners.protocol import Planner, StallGuard
 from policies.registry import guarded
 from sim_bridge.bus.contract import Capture, Keys, Plan, Status, encode
-from sim_bridge.bus.mavlink import SIGNING_ENV, ConnectionFailed
-from sim_bridge.world.mission import AT_HOME_M, Mission
+from sim_bridge.bus.mavlink import ConnectionFailed
+from sim_bridge.world.mission import Mission
 
 log = logging.getLogger("planner")
-DESCENT_MPS = 1.0  # conservative landing speed for the energy-to-home estimate
 #: A vehicle is at its target (and may photograph) within this much horizontally ...
 ARRIVAL_M = 1.5
 #: ... and vertically (for a photo, also where the camera rule counts it).
@@ -64,86 +72,14 @@ LEG_SETTLE_S = 10.0
 #: A photo's CAMERA_IMAGE_CAPTURED is waited for this long (wall s) after the camera's ACK.
 PHOTO_WAIT_S = 1.0
 #: Over its home when this close: NAV_LAND lands where the vehicle is, and a vehicle told to land
-#: at 3 m while still closing in came down 2.2 m from its home (telemetry a slot-fraction old at
-#: 50x time warp on a loaded machine). It holds at the point it was sent to, so it gets this close;
-#: if it never does (a poor GPS), it lands after the fly-home deadline anyway.
-HOME_ARRIVAL_M = 0.5
 #: ... and moving no faster than this: a real autopilot lands where it stops, and ArduCopter
-#: 4.6 told to land while passing over its home at 2 m/s came down 2 m beyond it.
-HOME_SETTLED_MPS = 0.3
 #: How long a photo heard only on zenoh waits for its vehicle's own report or its telemetry
 #: (wall seconds), and how many may wait at once.
 CAPTURE_CONFIRM_S = 3.0
 MAX_PENDING_CAPTURES = 1024
 #: How long after its links start the service waits for every vehicle's HEARTBEAT on its own
-#: link before it blames MAVLink signing for one that never came (wall seconds).
-SIGNING_CHECK_S = 8.0
 SPEED_CHECK_SLOT = 10  # by then every vehicle has flown several legs at full speed
 #: Arming refusals that mean "not yet" (pre-arm checks failing while the estimator converges):
-#: ArduCopter answers FAILED, PX4 DENIED or TEMPORARILY_REJECTED.
-NOT_READY = (mav.MAV_RESULT_FAILED, mav.MAV_RESULT_DENIED, mav.MAV_RESULT_TEMPORARILY_REJECTED)
-STAGGER_TIMEOUT_S = 30.0  # take-off of the next UAV at the latest this long after the previous one
-
-
-class ServiceError(RuntimeError):
-    """The service cannot fly this mission (e.g. another planner already does); one line."""
-
-
-@dataclass
-class ServiceOptions:
-    speedup: float = 1.0
-    sync: Literal["sim", "timer"] = "sim"
-    telemetry_timeout_s: float = 3.0
-    preflight_timeout_s: float = 60.0
-    slot_timeout_s: float | None = None  # sync=sim: give up waiting for the simulator after this
-    max_slots: int | None = None  # default: the energy budget's slots
-    land_timeout_s: float = 60.0
-    tlog_dir: str | None = None  # a <mission>-uav<sysid>.tlog per vehicle here (None: no flight logs)
-    tlog_append: bool = False  # a resumed mission adds to its logs
-    signing_key: bytes | None = None  # MAVLink 2 signing of every command (sim_bridge.bus.mavlink.signing_key)
-    #: With no vehicle's telemetry for this long (after telemetry_timeout_s), the mission is given
-    #: up: every vehicle is sent home and the service stops (a SIGSTOP of a few seconds is not).
-    fleet_giveup_s: float = 6.0
-    #: One vehicle silent this long is given up: sent home (best effort) and no longer planned for.
-    vehicle_giveup_s: float = 30.0
-    #: How the zenoh session was configured, for the operator when no telemetry arrives.
-    zenoh_endpoints: str = ""
-    no_telemetry_warn_s: float = 5.0
-    #: The reference planner that decides while the fleet makes no progress (a policy flying in a
-    #: circle; policies.planners.protocol.StallGuard); None: the planner alone, whatever it does.
-    fallback: str | None = "greedy"
-    #: The simulator runs in lockstep (sync="sim"): wall time says nothing of a leg's progress, so
-    #: a leg is late only when its vehicle never arrives; the time-up is ``lockstep_wait_s``.
-    lockstep: bool = False
-    lockstep_wait_s: float = 30.0
-    #: A vehicle whose target goes unanswered after every retry of its link (4 x 0.5 s, and the
-    #: mission-upload fallback where that applies), or is still unanswered after this many wall
-    #: seconds, is declared lost (not commanded any more, flown around).
-    command_timeout_s: float = 15.0
-    #: Free-running: wall seconds of slack on top of a leg's flight time before its time is up.
-    arrival_grace_s: float = 2.0
-    #: A vehicle that refuses arming as not ready (its estimator still converging after boot, as
-    #: real firmware does for tens of seconds) is asked again, once a second, for this long (wall s).
-    arm_wait_s: float = 90.0
-
-
-@dataclass
-class _Homecoming:
-    """The fleet's way home at the end of the mission (``Service._come_home``)."""
-
-    why: str
-    plan: airspace.HomePlan
-    group: list[int]  # watched: climbed, flown over their homes and landed by the service
-    later: list[int]  # silent or homeless: an RTL once the group is down
-    returning: list[int] = field(default_factory=list)  # on their own RTL since before the end
-    phase: str = "climb"  # ("wait" for the returning ones first), then "fly": over the homes, landing as each may
-    climb_s: float = 0.0  # simulated seconds of the longest climb
-    deadline: float = 0.0  # monotonic: the phase's end at the latest
-    expected_s: float = 0.0  # simulated seconds until the last touchdown
-    sent: set[int] = field(default_factory=set)  # told to land (or to return)
-    landing_s: float = 0.0  # simulated seconds of landings one after another (shared spots)
-    final: float = math.inf  # monotonic: after this nobody waits for a landing spot
-    warned: set[str] = field(default_factory=set)
 
 
 @dataclass
@@ -168,72 +104,7 @@ class _Leg:
     done: bool = False
 
 
-@dataclass
-class Summary:
-    mission: str
-    slots: int
-    completion_slot: int  # T, -1 when the thresholds were not met
-    coverage: float  # C(T) (or at the end)
-    communication: float  # R(T) (or at the end)
-    success: bool
-    energy_used_j: dict[int, float] = field(default_factory=dict)
-    lost_vehicles: list[int] = field(default_factory=list)  # silent at the end (link lost or gone)
-    users_left: int = 0  # users whose liveliness ended: counted with the data they held, never as served
-    disputed_completions: int = 0  # completion claims that disagreed with what this service saw
-    refused_inputs: dict[str, int] = field(default_factory=dict)
-    command_stats: dict[str, int] = field(default_factory=dict)
-    decision_latency_ms_p50: float = 0.0
-    decision_latency_ms_p99: float = 0.0
-    end_to_end_ms_p50: float = 0.0  # simulator's slot message on zenoh -> guided target on the wire
-    end_to_end_ms_p99: float = 0.0
-    max_rss_mb: float = 0.0
-    separation: str = ""  # the simulator's minimum separation line, where one measured it (demo)
-    landing: str = ""  # the simulator's line on where the vehicles ended (demo)
-    fallback_slots: int = 0  # slots the fallback planner decided because the planner made no progress
-    late_legs: int = 0  # legs whose vehicle was not at its target within the slot (or ever, in lockstep)
-    missed_photos: int = 0  # cells a vehicle was sent to photograph that no photo of it covered
-    missed_slots: int = 0  # slots the simulator closed while no service decided them (a restart, free-running)
-    fidelity: str = ""  # the simulator's line on how its slots were closed, where one ran (demo)
-    #: Per slot k (after it closed): [k, C, R] as this service counted them ...
-    history: list[list[float]] = field(default_factory=list)
-    #: ... and [k, C, R] as the simulator reported them (its truth), where one reports.
-    truth: list[list[float]] = field(default_factory=list)
-    #: Vehicles the service stopped commanding and flew around: sysid -> why ("hold -> posctl", a refusal).
-    released: dict[int, str] = field(default_factory=dict)
-
-    def text(self) -> str:
-        t = f"T = {self.completion_slot} slots" if self.success else "thresholds NOT met"
-        lines = [
-            f"mission {self.mission}: {t}; C(T) = {self.coverage:.3f}, R(T) = {self.communication:.3f}, "
-            f"{self.slots} slots flown",
-            "energy used per UAV (kJ): "
-            + ", ".join(f"{s}: {e / 1e3:.1f}" for s, e in sorted(self.energy_used_j.items())),
-            f"decision latency p50 {self.decision_latency_ms_p50:.2f} ms, p99 {self.decision_latency_ms_p99:.2f} ms; "
-            f"zenoh input to MAVLink command p50 {self.end_to_end_ms_p50:.2f} ms, p99 {self.end_to_end_ms_p99:.2f} ms; "
-            f"memory {self.max_rss_mb:.0f} MB",
-        ]
-        if self.lost_vehicles:
-            lines.append(f"lost vehicles: {self.lost_vehicles}")
-        if self.users_left:
-            lines.append(f"users that left (not served): {self.users_left}")
-        if self.released:
-            lines.append("not commanded, flown around: " + ", ".join(f"vehicle {s} ({why})" for s, why in
-                                                                   sorted(self.released.items())))  # fmt: skip
-        if self.refused_inputs:
-            lines.append("refused inputs: " + ", ".join(f"{k} {v}" for k, v in sorted(self.refused_inputs.items())))
-        if self.fallback_slots:
-            lines.append(f"fallback planner decided {self.fallback_slots} slots (the planner made no progress)")
-        lines.append(f"late legs {self.late_legs}, missed photos {self.missed_photos}"
-                     + (f", missed slots {self.missed_slots}" if self.missed_slots else "")
-                     + (f"; {self.fidelity}" if self.fidelity else ""))  # fmt: skip
-        if self.separation:
-            lines.append(self.separation)
-        if self.landing:
-            lines.append(self.landing)
-        return "\n".join(lines)
-
-
-class PlannerService:
+class PlannerService(LaunchSequence, Homecoming):
     def __init__(
         self,
         mission: Mission,
@@ -282,7 +153,7 @@ class PlannerService:
         self.missed_slots = 0  # closed by the simulator while this service was not running
         self._extra_m: dict[int, float] = {}  # ... and its height above the mission height (m)
         self.home_xy: dict[int, tuple[float, float]] = {}  # per vehicle: where it lands (local x, y)
-        self._homecoming: _Homecoming | None = None  # the end of the mission, while the fleet comes home
+        self._homecoming: FleetReturn | None = None  # the end of the mission, while the fleet comes home
         self._none_reachable_since: float | None = None
         self._token = self._rival_sub = None  # the planner's liveliness token, and its watch on rivals
         self._links_started = 0.0  # monotonic time the MAVLink links were started (_check_signing)
@@ -523,173 +394,6 @@ class PlannerService:
                 p.undeclare()
         self._plan_pubs, self._status_pub, self._handshake_pub = {}, None, None
 
-    def preflight(self) -> None:
-        """Wait for every vehicle's telemetry, then arm and take off those still on the ground."""
-        st = self.state
-        every = lambda: all(u.alive for u in st.uavs.values())  # noqa: E731
-        warn = min(self.opt.no_telemetry_warn_s, self.opt.preflight_timeout_s)
-        if not self._wait(every, warn) and not any(u.alive for u in st.uavs.values()):
-            peers = len(list(self.session.info.peers_zid())) + len(list(self.session.info.routers_zid()))
-            log.warning("no telemetry from any vehicle after %.0f s on zenoh %s (%d peers connected, key %s): "
-                        "is the simulator or a telemetry bridge running?", warn, self.opt.zenoh_endpoints or "config",
-                        peers, self.keys.telemetry())  # fmt: skip
-        if not self._wait(every, max(self.opt.preflight_timeout_s - warn, 0.0)) and not self.stop_event.is_set():
-            missing = [s for s, u in st.uavs.items() if not u.alive]
-            log.warning("no telemetry from vehicles %s: starting without them", missing)
-            for s in missing:
-                st.vehicle_gone(s)
-        if self.stop_event.is_set():
-            return  # an operator's stop: nothing to launch (and no 3 s wait for home positions)
-        h = self.mission.uav.altitude_m
-        self._check_signing()
-        self._read_homes()
-        self._check_signing(answered=True)
-        self.store.save_fleet([(s, link.dialect.name, *(link.home_latlon or (None, None)), self.state.home_amsl[s])
-                               for s, link in self.links.items()])  # fmt: skip
-        ground = [s for s, u in st.uavs.items() if u.reachable and not u.airborne and s not in self.rtl]
-        # The highest layer first: where the vehicles share one launch spot, each later one climbs
-        # to a layer below those already up, never through them.
-        ground.sort(key=lambda s: -st.uavs[s].index)
-        for k, s in enumerate(ground):  # staggered: the next one waits until this one has climbed
-            # Each waits over its launch spot on its own layer until its first target (the lowest
-            # layer is the mission height): movers leaving the launch cell pass the others apart.
-            if not self._launch(s, self.flight_amsl[s] + airspace.launch_layer(st.uavs[s].index)):
-                continue  # it refused: nothing to wait for
-            if k + 1 < len(ground):
-                u = st.uavs[s]
-                stagger = min(STAGGER_TIMEOUT_S, self.opt.preflight_timeout_s)
-                self._wait(lambda u=u: u.rel_alt >= airspace.STAGGER_ALT_M or not u.alive, stagger)
-        launched = set(ground)  # these climb to their launch layer; the others were up already
-        for s, u in st.uavs.items():  # up already (a resume): flown from here, photographing
-            if s not in launched and u.reachable and u.airborne and s not in self.rtl and not u.released:
-                self._configure(s)
-
-        def up(u) -> bool:
-            return u.rel_alt >= (h + airspace.launch_layer(u.index) - 1.0 if u.sysid in launched else 0.9 * h)
-
-        def flown(u) -> bool:
-            return u.reachable and u.sysid not in self.rtl and not u.released
-
-        t0 = time.monotonic()
-        self._wait(lambda: all(up(u) for u in st.uavs.values() if flown(u)), self.opt.preflight_timeout_s)
-        for u in st.uavs.values():
-            if flown(u) and u.sysid in launched and not u.airborne and not self.stop_event.is_set():
-                # It took the take-off but stayed on the ground (a pre-flight check after the ACK,
-                # a stuck motor): left on the ground, told to land (disarm), never commanded.
-                why = f"did not take off within {time.monotonic() - t0:.0f} s"
-                log.warning("vehicle %d accepted take-off but %s: not flown, the mission goes on without it",
-                            u.sysid, why)  # fmt: skip
-                st.release(u.sysid, why)
-                self.store.event("released", f"{u.sysid} {why}")
-                self.links[u.sysid].land()
-        self._launched = True
-
-    def _check_signing(self, answered: bool = False) -> None:
-        """Stop before anything flies if MAVLink signing keeps a vehicle's link deaf or mute (keys
-        that differ, or one side without a key), naming the vehicle: otherwise each command would
-        go unacknowledged and the launch fail minutes later for no stated reason. First (before
-        the homes are read): wait until every link has heard its vehicle's HEARTBEAT, at most
-        ``SIGNING_CHECK_S`` from the links' start; then (``answered``, after the home requests
-        had their time): a vehicle that signs and answered nothing."""
-        if not answered:  # _wait pumps the intake meanwhile (a flood must not pile up for 8 s)
-            left = self._links_started + SIGNING_CHECK_S - time.monotonic()
-            self._wait(lambda: all(link.identified.is_set() for link in self.links.values()), max(left, 0.0))
-        for s, link in self.links.items():
-            why = link.signing_problem()
-            if why is None and not answered and not link.identified.is_set() and self.state.uavs[s].alive:
-                # Its telemetry arrives (the bridge hears it), its command link hears nothing: a
-                # vehicle that refuses a client's frames does not answer it at all.
-                cause = ("the signing keys probably differ" if link.signing_key is not None else
-                         f"does the fleet sign? give --signing-key or {SIGNING_ENV}")  # fmt: skip
-                why = (f"its telemetry arrives but its MAVLink link {link.connection} heard nothing in "
-                       f"{SIGNING_CHECK_S:g} s: a wrong --vehicles URL, or a vehicle that refuses this "
-                       f"service's frames ({cause})")  # fmt: skip
-            if why is not None and (answered or not link.identified.is_set()):
-                raise ServiceError(f"vehicle {s}: {why}")
-
-    def _read_homes(self, timeout_s: float = 3.0) -> None:
-        """Each vehicle's home altitude (HOME_POSITION): every height is commanded relative to it,
-        so a vehicle whose home is above or below the mission origin still flies at the mission's
-        height above its ground. A vehicle that reports none flies relative to the origin."""
-        origin = self.mission.mission.origin.altitude_m
-        for link in self.links.values():
-            if not link.home_seen.is_set():
-                link.request_home()
-        deadline = time.monotonic() + timeout_s
-        for s, link in self.links.items():
-            link.identified.wait(max(0.0, deadline - time.monotonic()))  # its dialect, from the HEARTBEAT
-            link.home_seen.wait(max(0.0, deadline - time.monotonic()))
-            home = link.home_amsl_m
-            if home is None:
-                log.warning("vehicle %d reports no HOME_POSITION: flying %g m above the mission origin's "
-                            "altitude (%g m)", s, self.mission.uav.altitude_m, origin)  # fmt: skip
-            self.flight_amsl[s] = (origin if home is None else home) + self.mission.uav.altitude_m
-            self.state.home_amsl[s] = origin if home is None else home  # the height of its photos
-            u = self.state.uavs[s]
-            if link.home_latlon is not None:
-                x, y, _ = self.state.grid.frame.to_local(*link.home_latlon)
-                self.home_xy[s] = (float(x), float(y))
-            elif not u.airborne and math.isfinite(u.x):  # still on the ground: where it stands
-                self.home_xy[s] = (u.x, u.y)
-
-    def _launch(self, sysid: int, alt: float) -> bool:
-        """Arm and take off to ``alt`` (AMSL) the way the vehicle's autopilot wants it (its dialect,
-        from the HEARTBEAT: ArduCopter takes off in GUIDED, to an altitude above home).
-
-        A vehicle that refuses (a COMMAND_ACK other than ACCEPTED: its mode change, arming or the
-        take-off denied) never leaves its mode: one line, it is not flown, the mission goes on with
-        the others; False. Silence is not a refusal (a lossy link loses ACKs): the next step is tried.
-        """
-        link = self.links[sysid]
-        dialect = link.dialect
-        log.info("vehicle %d: %s", sysid, dialect.name)
-        home = self.flight_amsl[sysid] - self.mission.uav.altitude_m
-        takeoff_alt = alt - home if dialect.takeoff_above_home else alt
-        steps = [("arming", link.arm), ("take-off", lambda: link.takeoff(takeoff_alt))]
-        if (guided := dialect.guided_mode) is not None:
-            steps.insert(0, ("guided mode", lambda: link.command("guided", mav.MAV_CMD_DO_SET_MODE, *guided)))
-        for what, send in steps:
-            result = send()
-            if what == "arming" and result in NOT_READY:  # a pilot waits for "ready to arm" too
-                log.info("vehicle %d not ready to arm (MAV_RESULT %d): trying again for up to %.0f s", sysid, result,
-                         self.opt.arm_wait_s)  # fmt: skip
-                deadline = time.monotonic() + self.opt.arm_wait_s
-                while result in NOT_READY and time.monotonic() < deadline and not self.stop_event.is_set():
-                    self._wait(lambda: False, 1.0)  # the loop goes on (telemetry, statuses) meanwhile
-                    result = send()
-            if result is None:
-                log.warning("vehicle %d did not answer %s", sysid, what)
-            elif result != mav.MAV_RESULT_ACCEPTED:
-                why = f"refused {what} (MAV_RESULT {result})"
-                log.warning("vehicle %d %s: it never left its mode; not flown, the mission goes on without it",
-                            sysid, why)  # fmt: skip
-                self.state.release(sysid, why)
-                self.store.event("released", f"{sysid} {why}")
-                return False
-        self._configure(sysid)
-        return True
-
-    def _configure(self, sysid: int) -> None:
-        """What the service sets on a vehicle it flies, once it is in the air: the mission's
-        speed, photos on arrival, and its own return altitude. Also for a vehicle found in the air
-        (a resumed mission): the camera is this service's, not a setting the vehicle keeps."""
-        link = self.links[sysid]
-        if link.set_speed(self.mission.uav.speed_mps) != 0:  # every guided target carries it too
-            log.warning("vehicle %d refused or did not answer DO_CHANGE_SPEED", sysid)
-        self._start_camera(sysid)
-        # Its own return altitude, so that the fleet comes home in layers (PX4's RTL climbs first).
-        layer = airspace.return_layer(self.state.uavs[sysid].index, self.mission.uav.altitude_m)
-        name, unit = link.dialect.return_alt_param
-        if link.set_param(name, layer * unit) != 0:
-            log.warning("vehicle %d did not take %s %g: it returns at its own altitude", sysid, name, layer * unit)
-
-    def _start_camera(self, sysid: int) -> None:
-        """Photos on arrival: the service sends IMAGE_START_CAPTURE to the vehicle's camera when
-        its telemetry shows it over its target at the mission height (``_fly_slot``), as a ground
-        station does with a guided vehicle. No distance triggering: a photo counted from where a
-        late command found the vehicle falls short of the centre."""
-        self.links[sysid].camera = "arrival"
-
     def _check_speed(self) -> None:
         """The slot timing needs the mission's speed: say so, once per vehicle, if one flies slower
         (an autopilot that caps it, e.g. PX4's MPC_XY_VEL_MAX below the mission speed)."""
@@ -698,34 +402,6 @@ class PlannerService:
             if u.alive and not u.lost and u.departed and u.max_speed < 0.8 * want:
                 self._once(f"slow {s}", f"vehicle {s} flies at most {u.max_speed:.1f} m/s, not the mission's "
                            f"{want:g} m/s: check its speed limit (PX4 MPC_XY_VEL_MAX)")  # fmt: skip
-
-    def _energy_left(self, sysid: int) -> float:
-        pct = self.state.uavs[sysid].battery_pct
-        return self.mission.uav.energy_budget_j * (pct / 100 if pct >= 0 else 1.0)
-
-    def _needs_home(self, sysid: int) -> bool:
-        """Energy would not cover the way back (plus one slot of margin)."""
-        u, m = self.state.uavs[sysid], self.mission
-        r0, c0 = m.uav.initial_cell
-        hx, hy = (c0 + 0.5) * m.area.cell_m, (r0 + 0.5) * m.area.cell_m
-        dist = math.hypot(u.x - hx, u.y - hy) if math.isfinite(u.x) else 0.0
-        need = (
-            dist / m.uav.speed_mps + m.uav.altitude_m / DESCENT_MPS
-        ) * m.uav.propulsion_power_w + 2 * m.energy_per_slot_j
-        return self._energy_left(sysid) < need
-
-    def _stop_work(self, s: int, why: str) -> None:
-        """No more targets or photos for vehicle ``s``: it is on its way home."""
-        self.rtl.add(s)
-        self.links[s].camera = "off"  # no photos on the way home
-        self.store.event("rtl", f"{s} {why}")
-
-    def _send_home(self, sysids, why: str) -> None:
-        for s in sysids:
-            if s not in self.rtl:
-                self._stop_work(s, why)
-                self.links[s].rtl()
-                log.info("vehicle %d: return to launch (%s)", s, why)
 
     def _home_amsl(self, s: int) -> float:
         """Vehicle ``s``'s home altitude (HOME_POSITION; the mission origin's if it reported none)."""
@@ -738,162 +414,9 @@ class PlannerService:
     def _origin_flight_amsl(self) -> float:
         return self.mission.mission.origin.altitude_m + self.mission.uav.altitude_m
 
-    def _come_home(self, sysids: list[int], why: str = "mission complete") -> None:
-        """The end of the mission (:class:`planner.airspace.rules.HomePlan`): every vehicle climbs in
-        place to its own layer, then all fly at once to the point above their homes, and each
-        lands there when the vehicles of lower layers have arrived and those sharing its landing
-        spot are down. With homes 20 m apart or more the whole fleet lands at once; with one
-        landing spot they land one after another, the lowest first, the others waiting above it.
-
-        A vehicle whose energy would not last until its turn lands where it is, now (said once).
-        Silent vehicles and those with no known home get an RTL when the others are down: no
-        one can watch them. Vehicles already on their way home by RTL (energy, a resumed
-        mission) keep it: the others wait at the mission height, below the return layers, until
-        those are over their homes, then take layers above theirs."""
-        st, m = self.state, self.mission
-        group, later, returning = [], [], []
-        for s in sorted(sysids, key=lambda s: st.uavs[s].index):
-            u = st.uavs[s]
-            if u.reachable and not u.airborne:
-                self.rtl.add(s)  # on the ground already: nothing to do
-            elif u.reachable and s in self.home_xy and math.isfinite(u.rel_alt) and math.isfinite(u.x):
-                (returning if s in self.rtl else group).append(s)
-            else:
-                later.append(s)
-        base = max((self._home_amsl(s) + m.uav.altitude_m for s in group), default=0.0)
-        for s in returning:  # above their RTL layers (RTL_RETURN_ALT, set at preflight)
-            base = max(base, self._home_amsl(s) + airspace.return_layer(st.uavs[s].index, m.uav.altitude_m))
-        plan = airspace.plan_homecoming({s: self._amsl(s) for s in group}, {s: self.home_xy[s] for s in group}, base)
-        hc = _Homecoming(why, plan, group, later, returning)
-        self._homecoming = hc
-        for s in group + later:
-            if s not in self.rtl:
-                self._stop_work(s, why)
-        # Time to each one's touchdown (simulated seconds), for the energy check and the deadlines.
-        climb = max((abs(plan.layer_amsl[s] - self._amsl(s)) / airspace.CLIMB_MPS for s in group), default=0.0)
-        fly = max((math.dist((st.uavs[s].x, st.uavs[s].y), self.home_xy[s]) / m.uav.speed_mps for s in group),
-                  default=0.0)  # fmt: skip
-        descent = {s: plan.descent_m(s, self._home_amsl(s)) / DESCENT_MPS for s in group}
-        down: dict[int, float] = {}  # touchdown per vehicle, lowest layer first (after[s] is below s)
-        for s in sorted(group, key=plan.layer_amsl.get):
-            down[s] = max((down[t] for t in plan.after[s]), default=climb + fly) + descent[s]
-        touchdown = down.__getitem__
-
-        hc.expected_s = max((touchdown(s) for s in group), default=0.0)
-        hc.landing_s = hc.expected_s - climb - fly
-        for s in list(group):
-            need = touchdown(s) * m.uav.propulsion_power_w + m.energy_per_slot_j
-            if self._energy_left(s) < need:
-                log.warning("vehicle %d: its energy (%.0f kJ) does not last until its turn to land (%.0f s away): "
-                            "landing where it is", s, self._energy_left(s) / 1e3, touchdown(s))  # fmt: skip
-                self.links[s].land()
-                hc.sent.add(s)
-                self.store.event("land", f"{s} energy for its turn")
-        shared = any(plan.after.values())
-        log.info("coming home (%s): %d vehicles on layers %s m, %s", why, len(group),
-                 "/".join(f"{plan.layer_amsl[s] - base:.0f}" for s in group),
-                 "sharing landing spots: one after another" if shared else "landing together")  # fmt: skip
-        hc.climb_s = climb
-        if returning:
-            hc.phase = "wait"
-            far = max(math.dist((st.uavs[s].x, st.uavs[s].y), self.home_xy[s]) for s in returning)
-            hc.deadline = time.monotonic() + self._wall(far / m.uav.speed_mps + 60.0)
-            log.info("coming home: vehicles %s are returning already; the others wait for them", returning)
-        else:
-            self._climb(hc)
-        self._next_home()
-
-    def _climb(self, hc: _Homecoming) -> None:
-        """Every vehicle of the group climbs (or descends) in place to its return layer."""
-        st = self.state
-        hc.phase = "climb"
-        for s in hc.group:
-            u = st.uavs[s]
-            if s not in hc.sent and u.reachable and u.landed != "on_ground":
-                self._goto_local(s, u.x, u.y, hc.plan.layer_amsl[s])
-        hc.deadline = time.monotonic() + self._wall(hc.climb_s)
-
     def _wall(self, sim_s: float) -> float:
         """A generous wall-clock allowance for ``sim_s`` simulated seconds of flight."""
         return 10.0 + 3.0 * sim_s / max(self.opt.speedup, 1e-9)
-
-    def _goto_local(self, s: int, x: float, y: float, alt_amsl: float) -> None:
-        lat, lon, _ = self.state.grid.frame.to_wgs84(x, y, 0.0)
-        self.links[s].goto(float(lat), float(lon), float(alt_amsl))
-
-    def _next_home(self) -> bool:
-        """Advance the homecoming; True when every vehicle has been told to land or return."""
-        hc = self._homecoming
-        if hc is None:
-            return True
-        st, plan, now = self.state, hc.plan, time.monotonic()
-
-        def gone(s: int) -> bool:  # nothing more to wait for
-            u = st.uavs[s]
-            return s in hc.sent or not u.reachable or u.landed == "on_ground"
-
-        def at_layer(s: int) -> bool:
-            return gone(s) or abs(self._amsl(s) - plan.layer_amsl[s]) <= 1.5
-
-        def over_home(s: int) -> bool:
-            u = st.uavs[s]
-            here = math.dist((u.x, u.y), self.home_xy[s]) <= HOME_ARRIVAL_M and u.speed <= HOME_SETTLED_MPS
-            return gone(s) or (at_layer(s) and here)
-
-        def returned(s: int) -> bool:  # on its own RTL: over its home (descending) or down
-            u = st.uavs[s]
-            return not u.reachable or u.landed == "on_ground" or math.dist((u.x, u.y), self.home_xy[s]) <= 3.0
-
-        if hc.phase == "wait":
-            if not all(returned(s) for s in hc.returning) and now < hc.deadline:
-                return False
-            if late := [s for s in hc.returning if not returned(s)]:
-                log.warning("vehicles %s are not home yet: the others climb to their layers anyway", late)
-            self._climb(hc)
-        if hc.phase == "climb":
-            if not all(at_layer(s) for s in hc.group) and now < hc.deadline:
-                return False
-            late = [s for s in hc.group if not at_layer(s)]
-            if late:
-                log.warning("vehicles %s did not reach their return layers in time: flying home anyway", late)
-            hc.phase = "fly"
-            fly = max((math.dist((st.uavs[s].x, st.uavs[s].y), self.home_xy[s]) / self.mission.uav.speed_mps
-                       for s in hc.group if not gone(s)), default=0.0)  # fmt: skip
-            hc.deadline = now + self._wall(fly)
-            hc.final = hc.deadline + self._wall(hc.landing_s) + self.opt.land_timeout_s
-            for s in hc.group:
-                if not gone(s):
-                    self._goto_local(s, *self.home_xy[s], plan.layer_amsl[s])
-        # Late: the others' arrival is no longer waited for; very late: nothing is (the batteries).
-        late, very_late = now >= hc.deadline, now >= hc.final
-        for s in hc.group:
-            if s in hc.sent or (not over_home(s) and not late):
-                continue
-            below = [t for t in hc.group if plan.layer_amsl[t] < plan.layer_amsl[s]]
-            arrived = late or all(over_home(t) for t in below)
-            near = airspace.HORIZONTAL_FLOOR_M
-            shares = [*plan.after[s], *(t for t in hc.returning if math.dist(self.home_xy[t], self.home_xy[s]) < near)]
-            spot_free = all(st.uavs[t].landed == "on_ground" or not st.uavs[t].reachable for t in shares)
-            if very_late or (arrived and spot_free):
-                self.links[s].land()
-                hc.sent.add(s)
-                log.info("vehicle %d: landing at home (%s)", s, hc.why)
-        for flag, what in ((late, "not over their homes in time: landing without waiting for them"),
-                           (very_late, "landing spot still taken in time: landing anyway")):  # fmt: skip
-            if flag and what not in hc.warned and not all(s in hc.sent for s in hc.group):
-                hc.warned.add(what)
-                log.warning("coming home: vehicles %s %s", [s for s in hc.group if s not in hc.sent], what)
-        if not all(s in hc.sent for s in hc.group):
-            return False
-        if hc.later and not all(st.uavs[s].landed == "on_ground" or not st.uavs[s].reachable for s in hc.group):
-            return False
-        for s in hc.later:  # silent or homeless: the autopilot's own RTL, now that the others are down
-            if s not in hc.sent:
-                self.links[s].rtl()
-                hc.sent.add(s)
-                log.info("vehicle %d: return to launch (%s; %s)", s, hc.why,
-                         "no telemetry" if not st.uavs[s].reachable else "home unknown")  # fmt: skip
-        return True
 
     def _slot_ready(self) -> bool:
         return self.sim_status is not None and self.sim_status.slot > self.last_slot
@@ -1320,43 +843,6 @@ class PlannerService:
             if missing and not self.stop_event.is_set():
                 log.warning("no start report from %d of %d users after %.0f s: deciding without them", missing,
                             len(st.gu_reported), timeout_s)  # fmt: skip
-
-    def _fleet_gone(self) -> bool:
-        """No vehicle's telemetry for telemetry_timeout_s + fleet_giveup_s: give the mission up."""
-        since = self._none_reachable_since
-        return since is not None and time.monotonic() - since > self.opt.fleet_giveup_s
-
-    def wait_landed(self) -> bool:
-        st = self.state
-        return self._wait(
-            lambda: (
-                self._next_home()
-                and all(u.landed == "on_ground" for u in st.uavs.values() if u.reachable and not u.released)
-            ),
-            self.opt.land_timeout_s + (0.0 if self._homecoming is None else self._wall(self._homecoming.expected_s)),
-        )
-
-    def landing_text(self) -> str:
-        """Where the fleet ended, as this service's telemetry says: how many vehicles are on the
-        ground within AT_HOME_M of their homes (plus their GPS's stated accuracy, twice: the home
-        and the landing are two estimates), which are not and where, and the least battery left.
-        The simulator's ``landing_text`` says the same from the vehicles' true positions."""
-        st = self.state
-        heard = [u for u in st.uavs.values() if u.alive or u.lost or u.link_lost]
-        away = []
-        for u in heard:
-            home = self.home_xy.get(u.sysid)
-            d = math.dist((u.x, u.y), home) if home is not None and math.isfinite(u.x) else math.nan
-            if not u.reachable:
-                away.append(f"{u.sysid} silent")
-            elif u.landed != "on_ground":
-                away.append(f"{u.sysid} in the air")
-            elif not d <= AT_HOME_M + 2 * u.h_acc:  # an unknown home is not at home either
-                away.append(f"{u.sysid} " + ("home unknown" if math.isnan(d) else f"{d:.1f} m from home"))
-        batteries = [u.battery_pct for u in heard if u.battery_pct >= 0]
-        return (f"landed at home: {len(heard) - len(away)} of {len(heard)} vehicles"
-                + (f" (not: {', '.join(away)})" if away else "")
-                + (f"; least battery left {min(batteries):.0f} %" if batteries else ""))  # fmt: skip
 
     def summary(self, slots: int) -> Summary:
         st = self.state

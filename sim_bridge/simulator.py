@@ -45,6 +45,7 @@ from sim_bridge.bus.bridge import TelemetryBridge
 from sim_bridge.bus.contract import Decoder, Keys, Status, open_session
 from sim_bridge.bus.mavlink import ConnectionFailed
 from sim_bridge.vehicles.airframe import Capture
+from sim_bridge.vehicles.common import Strict
 from sim_bridge.vehicles.fleet import Fleet
 from sim_bridge.vehicles.px4 import (
     PX4_SITL_CLIENT_PORT,
@@ -52,7 +53,6 @@ from sim_bridge.vehicles.px4 import (
     PX4_SITL_ONBOARD_PORT,
     PX4_SITL_VEHICLE_PORT,
 )
-from sim_bridge.vehicles.vehicle import Strict
 from sim_bridge.world.gu_sim import GuChannelSim
 from sim_bridge.world.mission import AT_HOME_M, Mission
 

@@ -22,8 +22,9 @@ from planner.mavlink_out import VehicleLink
 from planner.service import PlannerService
 from sim_bridge.bus.contract import Decoder, Keys, Telemetry, open_session
 from sim_bridge.simulator import SimulatedWorld
+from sim_bridge.vehicles.common import FlightMode
 from sim_bridge.vehicles.px4 import PX4_XY_CRUISE_MPS, PX4_XY_VEL_MAX_MPS, Px4Uav
-from sim_bridge.vehicles.vehicle import FlightMode, MavlinkVehicle
+from sim_bridge.vehicles.vehicle import MavlinkVehicle
 
 m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED

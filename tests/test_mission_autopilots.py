@@ -13,9 +13,10 @@ from conftest import wait_until
 from mission_client import MissionClient, m2
 
 from sim_bridge.vehicles.ardupilot import AUTO, GUIDED, ArduCopterUav
+from sim_bridge.vehicles.common import FlightMode
 from sim_bridge.vehicles.mission_protocol import MissionItem
 from sim_bridge.vehicles.px4 import Px4Uav
-from sim_bridge.vehicles.vehicle import FlightMode, MavlinkVehicle
+from sim_bridge.vehicles.vehicle import MavlinkVehicle
 
 REL = m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 

@@ -18,8 +18,9 @@ from conftest import serve_mission, wait_until
 
 from planner.service import PlannerService
 from sim_bridge.simulator import SimulatedWorld
+from sim_bridge.vehicles.common import FlightMode
 from sim_bridge.vehicles.link import mavlink2 as m2
-from sim_bridge.vehicles.vehicle import FlightMode, MavlinkVehicle
+from sim_bridge.vehicles.vehicle import MavlinkVehicle
 
 
 @pytest.fixture(autouse=True)

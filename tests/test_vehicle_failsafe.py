@@ -21,9 +21,9 @@ from pymavlink import mavutil
 
 from planner.mavlink_out import PLANNER_SYSID, VehicleLink
 from sim_bridge.vehicles.ardupilot import ArduCopterUav
+from sim_bridge.vehicles.common import FlightMode
 from sim_bridge.vehicles.link import PEER_ACTIVE_S, MavlinkLink
 from sim_bridge.vehicles.px4 import Px4Uav
-from sim_bridge.vehicles.vehicle import FlightMode
 
 m2 = mavutil.mavlink
 OK = m2.MAV_RESULT_ACCEPTED

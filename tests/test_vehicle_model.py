@@ -12,11 +12,11 @@ from pathlib import Path
 
 import pytest
 
+from sim_bridge.vehicles.common import FlightMode
 from sim_bridge.vehicles.fleet import Fleet
 from sim_bridge.vehicles.link import mavlink2 as m2
 from sim_bridge.vehicles.mission_protocol import MissionItem
 from sim_bridge.vehicles.px4 import Px4Uav
-from sim_bridge.vehicles.vehicle import FlightMode
 from sim_bridge.world.mission import load_mission
 
 MISSIONS = Path(__file__).resolve().parents[1] / "missions"

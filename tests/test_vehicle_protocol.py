@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
+from sim_bridge.vehicles.common import FlightMode
 from sim_bridge.vehicles.link import mavlink2 as m2
 from sim_bridge.vehicles.px4 import Px4Uav
-from sim_bridge.vehicles.vehicle import FlightMode
 from sim_bridge.world.geo import Grid
 from sim_bridge.world.mission import load_mission
 

@@ -6,5 +6,5 @@ training environments), ``weighting`` (episode- and step-level weights, fusion),
 (the multi-head Q, the weighting nets, the agent), ``hdwdrl`` (the learner and training loop),
 ``policy`` (the trained agent flying in numpy), ``checkpoint`` (weights with their mission) and
 ``lookahead`` (rollouts over a policy at decision time). Imports :mod:`policies.planners` and
-:mod:`sim_bridge.world`; only ``networks`` and ``hdwdrl`` import torch.
+:mod:`sim_bridge.world`; only ``networks`` and ``hdwdrl`` import torch at module level.
 """

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import struct
 
+from sim_bridge.vehicles.common import COMPID, FlightMode, Param
 from sim_bridge.vehicles.link import Sender, mavlink2
 from sim_bridge.vehicles.mission_protocol import (
     AP_SILENT_COMMANDS,
@@ -33,7 +34,7 @@ from sim_bridge.vehicles.mission_protocol import (
     ardupilot_stored,
     ardupilot_validate,
 )
-from sim_bridge.vehicles.vehicle import COMPID, FlightMode, MavlinkVehicle, Param
+from sim_bridge.vehicles.vehicle import MavlinkVehicle
 
 m2 = mavlink2
 

@@ -18,9 +18,10 @@ from __future__ import annotations
 import struct
 import time
 
+from sim_bridge.vehicles.common import COMPID, FlightMode, Param, _as_int
 from sim_bridge.vehicles.link import Sender, mavlink2
 from sim_bridge.vehicles.mission_protocol import MissionServer
-from sim_bridge.vehicles.vehicle import COMPID, FlightMode, MavlinkVehicle, Param, _as_int
+from sim_bridge.vehicles.vehicle import MavlinkVehicle
 
 __all__ = ["PX4_XY_CRUISE_MPS", "PX4_XY_VEL_MAX_MPS", "Px4Uav"]
 

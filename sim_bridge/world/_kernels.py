@@ -17,6 +17,12 @@ They must stay bit-identical to the numpy reference (tests/test_fast_world.py), 
 * ties are broken exactly as ``argmax`` (first maximum) and stable ``argsort`` do.
 
 Importing this module raises ImportError without numba; the world then stays on numpy.
+
+One file of about 960 lines, on purpose: the kernels are cached on disk (``cache=True``), and
+numba's cache invalidation does not see changes in jitted functions defined in another file (a
+documented limitation of its caching), so a kernel split from the random generator or the
+association it calls could keep running stale compiled code after an edit; here every change
+to any kernel invalidates them all.
 """
 
 from __future__ import annotations

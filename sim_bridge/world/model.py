@@ -15,6 +15,12 @@ code. The physics of one slot, in the order the paper's slot decomposition gives
 and, over the whole slot, the GUs move by Gauss-Markov mobility and every flying UAV
 spends ``p_prop * t_slot`` of its energy budget. Interpretations of the paper are listed
 in ``docs/PAPER.md``.
+
+One file of about 930 lines, on purpose: the slot of :class:`World` is one pass over the state
+arrays of B environments, and the free functions above it (physics, association, the masked
+move resolution) are its own steps, kept at module level so that the single-environment views
+of the planners and the service call the very same code; the compiled kernels mirror them one
+for one (``_kernels``), and the equivalence tests read the two side by side.
 """
 
 from __future__ import annotations
