@@ -8,6 +8,9 @@ has to untangle. Imports under ``if TYPE_CHECKING:`` are not counted (they never
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -178,3 +181,21 @@ def test_no_room_is_too_big(module: str) -> None:
     if lines > EXPLAIN_FROM:
         doc = ast.get_docstring(ast.parse(path.read_text())) or ""
         assert "on purpose" in doc, f"{path.relative_to(ROOT)}: {lines} lines and no word on why it is one file"
+
+
+def test_a_planner_written_against_the_old_path_still_imports_and_is_told_where_it_moved() -> None:
+    """docs/PLANNERS.md said ``from policies.planning import Planner`` for a long time: such a
+    planner still loads, and the warning names the new home."""
+    code = (
+        "import warnings; warnings.simplefilter('error', DeprecationWarning)\n"
+        "try:\n    import policies.planning\nexcept DeprecationWarning as w:\n    print(w)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert "policies.planners.protocol" in out.stdout, out.stderr
+    from policies.planners.protocol import Planner
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import policies.planning as old
+
+    assert old.Planner is Planner
