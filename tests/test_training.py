@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 from conftest import MISSIONS, ROOT, variant
 
 from policies.learner import checkpoint
@@ -225,3 +226,92 @@ def test_set_reaches_the_run_and_refuses_what_it_cannot_set(tmp_path) -> None:
                      "--out", str(tmp_path / "x"))  # fmt: skip
         assert p.returncode == 2 and says in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
         assert not (tmp_path / "x").exists()
+
+
+def test_an_interrupted_training_resumes_exactly_where_it_stopped(small, tmp_path) -> None:
+    """What a user sees after Ctrl-C (or a reboot) and ``--resume``: the run goes on from its last
+    snapshot and ends with the very episodes, evaluations and weights of a run never stopped."""
+    from policies.learner import hdwdrl
+
+    cfg = Config.from_mission(small, "hdwdrl", seed=3, episodes=12, eval_every=4, eval_episodes=4, teacher="none")
+    whole = train(small, cfg, out_dir=tmp_path / "whole", progress=False)
+
+    def stop_at(k: int, row: dict) -> None:
+        if k == 9:  # after the snapshot of episode 8's evaluation, before the end
+            raise KeyboardInterrupt
+
+    out = tmp_path / "stopped"
+    with pytest.raises(KeyboardInterrupt):
+        train(small, cfg, out_dir=out, progress=False, on_episode=stop_at)
+    assert (out / hdwdrl.SNAPSHOT).exists()
+    assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 9  # the interrupted run wrote episode 9
+    resumed = train(small, cfg, out_dir=out, progress=False, resume=True)
+
+    def same(a: list[dict], b: list[dict]) -> bool:  # as JSON: NaN (no completion) equals NaN
+        def text(rows: list[dict]) -> str:
+            return json.dumps([{k: v for k, v in r.items() if k != "wall_s"} for r in rows], sort_keys=True)
+
+        return text(a) == text(b)
+
+    assert same(resumed.episodes, whole.episodes) and len(resumed.episodes) == 12
+    assert same(resumed.evaluations, whole.evaluations) and resumed.best_episode == whole.best_episode
+    a, b = whole.agent.state_dict(), resumed.agent.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 12  # episode 9 once, not twice
+    # other settings than the snapshot's: refused, not mixed
+    other = Config.from_mission(small, "hdwdrl", seed=4, episodes=12, eval_every=4, eval_episodes=4, teacher="none")
+    (out / hdwdrl.SNAPSHOT).write_bytes(b"")
+    with pytest.raises(ValueError, match="not a usable training snapshot"):
+        train(small, other, out_dir=out, progress=False, resume=True)
+
+
+@pytest.mark.parametrize(
+    ("args", "expect"),
+    [
+        (["train", "--resume", "NOWHERE"], "no train.json there"),
+        (["train", "--resume", "TMP", "--mission", "M"], "drop --mission"),
+        (["train", "--method", "hdwdrl"], "required: --mission, --out (or --resume DIR)"),
+    ],
+)
+def test_resume_bad_input(args: list[str], expect: str, tmp_path) -> None:
+    """--resume of a folder no train wrote, or with settings of its own: one line, exit 2."""
+    subst = {"M": str(MISSIONS / "small.toml"), "NOWHERE": str(tmp_path / "nowhere"), "TMP": str(tmp_path)}
+    p = _planner(*[subst.get(a, a) for a in args])
+    assert p.returncode == 2
+    assert len(p.stderr.strip().splitlines()) == 1 and expect in p.stderr, p.stderr
+
+
+def test_train_stopped_with_ctrl_c_goes_on_with_resume(tmp_path) -> None:
+    """What a user sees: Ctrl-C during ``planner train``, later ``planner train --resume DIR``, and
+    the policy is the one an uninterrupted train makes (same weights), its bar starting where the
+    run stopped."""
+    import signal
+    import time
+
+    common = ["--mission", str(MISSIONS / "small.toml"), "--method", "hdwdrl", "--episodes", "30", "--seed", "5",
+              "--eval-every", "5", "--eval-episodes", "4", "--teacher", "none", "--seeds", "1"]  # fmt: skip
+    whole = _planner("train", *common, "--out", str(tmp_path / "whole"))
+    assert whole.returncode == 0, whole.stderr
+    out = tmp_path / "stopped"
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "train", *common, "--out", str(out)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.monotonic() + 240
+    while not (out / "resume.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:  # it finished before the signal (a very fast machine): nothing to resume
+        pytest.skip("the training ended before it could be interrupted")
+    assert proc.returncode == 130, err
+    assert not (out / "policy.pt").exists()
+    again = _planner("train", "--resume", str(out), "--progress")
+    assert again.returncode == 0, again.stderr
+    assert re.search(r"hdwdrl:\s+100%.*\| 30/30 ", again.stderr), again.stderr[-800:]
+    a = torch.load(tmp_path / "whole" / "policy.pt", weights_only=True)
+    b = torch.load(out / "policy.pt", weights_only=True)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert not (out / "resume.pt").exists()  # finished: the checkpoints are the run
+    # resuming a finished run trains nothing again
+    t0 = time.monotonic()
+    assert _planner("train", "--resume", str(out), "--json").returncode == 0
+    assert time.monotonic() - t0 < 60

@@ -103,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             faulthandler.register(signal.SIGUSR1, all_threads=True)
     parser = build_parser()
     args = parser.parse_args(argv)
-    if hasattr(args, "mission"):
+    if getattr(args, "mission", None) is not None:  # (train --resume reads it from its folder)
         args.mission = resolve_mission_path(args.mission)
     if args.command in POOL_COMMANDS:
         # SIGTERM as Ctrl-C: its default would end this process alone, and the pool's workers

@@ -40,13 +40,20 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     )
     ev.set_defaults(func=_cmd_evaluate)
     tr = command("train", "train a policy offline on a mission")
-    _add(tr, "--mission", required=True)
+    _add(tr, "--mission", help="mission TOML file, or the name of a shipped one (required unless --resume)")
     tr.add_argument(
-        "--method", required=True, type=_method, metavar="NAME", help=f"learned method: {', '.join(METHODS)}"
+        "--method",
+        type=_method,
+        metavar="NAME",
+        help=f"learned method: {', '.join(METHODS)} (required unless --resume)",
     )
     _add(tr, "--episodes", default=2500, help="training episodes (2500: a policy to fly; planner compare uses 300)")
     _add(tr, "--seed")
-    _add(tr, "--out", required=True, help="output folder: checkpoints, episodes.csv, TensorBoard")
+    _add(tr, "--out", help="output folder: checkpoints, episodes.csv, TensorBoard (required unless --resume)")
+    tr.add_argument("--resume", metavar="DIR",
+                    help="go on with an interrupted train in DIR, with the settings it was started with "
+                    "(DIR/train.json): each run from its last snapshot, finished runs kept; --jobs, --backend, "
+                    "--progress and --json still apply")  # fmt: skip
     _add(tr, "--eval-every", default=50)
     tr.add_argument(
         "--eval-episodes",
@@ -156,9 +163,40 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0 if summary["success_rate"] == 1.0 else 1  # 1: the mission was missed in some episode
 
 
+#: The file in a train's --out that says how it was started, and what it holds: the arguments
+#: that define its runs (not where or how visibly they run).
+TRAIN_FILE = "train.json"
+RUN_ARGS = ("mission", "method", "seed", "seeds", "episodes", "eval_every", "eval_episodes", "train_until", "teacher",
+            "set")  # fmt: skip
+
+
+def _resumed(args: argparse.Namespace) -> None:
+    """``--resume DIR``: the run-defining arguments from DIR/train.json, --out = DIR."""
+    given = [f for f, v in (("--mission", args.mission), ("--method", args.method), ("--out", args.out)) if v]
+    if given:
+        raise CliError(f"--resume takes the run's settings from its {TRAIN_FILE}: drop {', '.join(given)}")
+    folder = Path(args.resume)
+    try:
+        saved = json.loads((folder / TRAIN_FILE).read_text())
+        if not isinstance(saved, dict) or set(saved) != set(RUN_ARGS):
+            raise ValueError("not the arguments of a train")
+    except FileNotFoundError:
+        raise CliError(f"--resume {folder}: no {TRAIN_FILE} there (not a folder planner train wrote)") from None
+    except (OSError, ValueError) as exc:
+        raise CliError(f"--resume {folder}: unreadable {TRAIN_FILE} ({exc})") from None
+    for key, value in saved.items():
+        setattr(args, key, value)
+    args.out = str(folder)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from policies.learner.methods import METHODS
 
+    if args.resume is not None:
+        _resumed(args)
+    missing = [f for f, v in (("--mission", args.mission), ("--method", args.method), ("--out", args.out)) if v is None]
+    if missing:
+        raise CliError(f"the following arguments are required: {', '.join(missing)} (or --resume DIR)")
     if args.method not in METHODS:  # before torch is imported: a usage error should be instant
         raise CliError(f"--method {args.method} is not a learned method; train one of {', '.join(METHODS)}")
     from policies.experiments.sweep import VALIDATION_EPISODES as VALIDATION
@@ -191,6 +229,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     out = Path(args.out)
+    resume = args.resume is not None
+    if not resume:  # what --resume needs to train the same runs again
+        out.mkdir(parents=True, exist_ok=True)
+        started = {k: str(Path(v).resolve()) if k == "mission" else v for k, v in vars(args).items() if k in RUN_ARGS}
+        (out / TRAIN_FILE).write_text(json.dumps(started, indent=1))
     over = {k: getattr(cfg, k) for k in TRAIN_OPTIONS}
     over.update(sets)
     if args.seeds > 1:
@@ -202,11 +245,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
         overs = [{**over, "teacher": teachers[k]} if teachers else over for k in range(args.seeds)]
         run, runs = train_best_of(str(args.mission), args.method, overs, seeds, out, jobs=args.jobs,
                                   backend=args.backend, ray_address=args.ray_address,
-                                  progress=sys.stderr.isatty() or args.progress)  # fmt: skip
+                                  progress=sys.stderr.isatty() or args.progress, resume=resume)  # fmt: skip
     else:
         from policies.learner.hdwdrl import train_to_folder
 
-        run, runs = train_to_folder(mission, cfg, out, progress=sys.stderr.isatty() or args.progress), []
+        run, runs = train_to_folder(mission, cfg, out, progress=sys.stderr.isatty() or args.progress, resume=resume), []
     if args.json:
         print(json.dumps({**run, "seeds": [r["seed"] for r in runs] or [args.seed],
                           "validation": {r["seed"]: r["validation"] for r in runs}}, default=float))  # fmt: skip

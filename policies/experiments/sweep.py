@@ -211,8 +211,9 @@ VALIDATION_SEED = 7777
 VALIDATION_EPISODES = 100
 
 
-def _train_seed(task: tuple[str, str, dict[str, Any], int, str]) -> dict[str, Any]:
-    """One seed of ``train_best_of``: train into its folder, then validate its best checkpoint."""
+def _train_seed(task: tuple[str, str, dict[str, Any], int, str, bool]) -> dict[str, Any]:
+    """One seed of ``train_best_of``: train into its folder (``resume``: go on from where it
+    stopped, or reuse it if it finished), then validate its best checkpoint."""
     import torch
 
     from policies.learner import checkpoint
@@ -221,10 +222,10 @@ def _train_seed(task: tuple[str, str, dict[str, Any], int, str]) -> dict[str, An
     from policies.planners.rollout import run_episodes
 
     torch.set_num_threads(1)
-    mission_path, method, over, seed, out = task
+    mission_path, method, over, seed, out, resume = task
     mission = load_mission(mission_path)
     cfg = Config.from_mission(mission, method, seed=seed, **over)
-    run = train_to_folder(mission, cfg, Path(out))
+    run = train_to_folder(mission, cfg, Path(out), resume=resume)
     agent, _ = checkpoint.load_policy(run["best"] or run["checkpoint"], mission)
     run["validation"] = run_episodes(
         mission, LearnedPlanner(agent, mission), VALIDATION_EPISODES, VALIDATION_SEED
@@ -248,6 +249,7 @@ def train_best_of(
     backend: str = "auto",
     ray_address: str | None = None,
     progress: bool = True,
+    resume: bool = False,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Train one policy per seed (in parallel), keep the one with the best validation T.
 
@@ -257,10 +259,13 @@ def train_best_of(
     Each run goes to ``out/seed<k>``; the chosen run's ``best.*`` and ``policy.*`` files are
     copied into ``out`` and ``out/seeds.json`` lists every run with its validation figures
     (``VALIDATION_EPISODES`` episodes of ``VALIDATION_SEED``). Returns (chosen run, all runs).
+    ``resume``: each seed goes on from its snapshot (``planner train --resume``).
     """
     import shutil
 
-    tasks = [(mission_path, method, over, s, str(out / f"seed{s}")) for over, s in zip(overrides, seeds, strict=True)]
+    tasks = [
+        (mission_path, method, over, s, str(out / f"seed{s}"), resume) for over, s in zip(overrides, seeds, strict=True)
+    ]
     mission = load_mission(mission_path)
 
     def episodes(task: tuple) -> tuple[int, int]:

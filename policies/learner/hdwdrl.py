@@ -34,6 +34,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import random
 import time
 from collections.abc import Callable
@@ -293,7 +294,9 @@ class Learner:
 
     def _episode_update(self, s_ep: np.ndarray, alpha: float, ret: float) -> tuple[float, float]:
         """Critic regresses the episode return; the actor climbs V(s, f_phi(s))."""
-        self.episode_buffer.append((s_ep, alpha, ret))
+        # A copy: s_ep is a row of self.s_ep, which the environment's next episode overwrites; kept
+        # as a view, every stored episode of that environment would read the latest start state.
+        self.episode_buffer.append((np.array(s_ep, copy=True), alpha, ret))
         s = torch.as_tensor(np.array([e[0] for e in self.episode_buffer]), dtype=torch.float32)
         a = torch.as_tensor([e[1] for e in self.episode_buffer], dtype=torch.float32)
         r = torch.as_tensor([e[2] for e in self.episode_buffer], dtype=torch.float32)
@@ -543,15 +546,42 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _episodes(learner: Learner, n: int):
-    """(k, row) for the first n episodes to finish, k = 1..n, in the order they finish."""
-    k = 0
+def _episodes(learner: Learner, n: int, k: int = 0):
+    """(k, row, whole) for the episodes k+1..n, in the order they finish; ``whole``: the last
+    row of a slot, where the learner is between slots and a snapshot is exact."""
     while k < n:
-        for row in learner.step():
+        rows = learner.step()
+        for j, row in enumerate(rows):
             k += 1
-            yield k, row
+            yield k, row, j == len(rows) - 1 or k == n
             if k == n:
                 return
+
+
+#: A run folder's snapshot of its training (``planner train --resume``): the learner whole (networks,
+#: optimisers, replay, environments mid-episode, random generators) and the loop's records, written
+#: between slots at most every SNAPSHOT_EVERY episodes (and at each greedy evaluation).
+SNAPSHOT = "resume.pt"
+SNAPSHOT_EVERY = 50
+
+
+def _save_snapshot(path: Path, state: dict) -> None:
+    """Write atomically: a kill while writing leaves the previous snapshot, never half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _load_snapshot(path: Path, cfg: Config) -> dict:
+    """This run's snapshot (a file the run wrote itself: it is unpickled whole), refused when it
+    belongs to other settings than ``cfg``."""
+    try:
+        state = torch.load(path, weights_only=False, map_location="cpu")
+    except Exception as exc:  # truncated, or not ours: torch raises many kinds
+        raise ValueError(f"{path}: not a usable training snapshot ({str(exc).splitlines()[0][:120]})") from None
+    if state.get("config") != dataclasses.asdict(cfg):
+        raise ValueError(f"{path}: a snapshot of a run with other settings than these")
+    return state
 
 
 def train(
@@ -560,33 +590,59 @@ def train(
     out_dir: Path | None = None,
     progress: bool = True,
     on_episode: Callable[[int, dict[str, float]], None] | None = None,
+    resume: bool = False,
 ) -> TrainResult:
-    """Train one method for ``cfg.episodes`` episodes; write CSV, TensorBoard and checkpoints."""
+    """Train one method for ``cfg.episodes`` episodes; write CSV, TensorBoard and checkpoints.
+
+    With ``out_dir``, a snapshot (:data:`SNAPSHOT`) is kept there; ``resume`` goes on from it
+    where it was taken, exactly: the resumed run's episodes, evaluations and weights are those
+    of a run never interrupted (tests/test_training.py). Without a snapshot it starts afresh.
+    """
     from tqdm import tqdm
 
-    seed_everything(cfg.seed)
+    snap_path = out_dir / SNAPSHOT if out_dir is not None else None
+    snap = _load_snapshot(snap_path, cfg) if resume and snap_path is not None and snap_path.exists() else None
     torch.set_num_threads(1)  # small networks: threads cost more than they give, and break bit-reproducibility
-    t0 = time.perf_counter()  # the teacher's episodes and pre-training count as training time
-    learner = Learner(mission, cfg)
-    learner.pretrain(progress)
-    result = TrainResult(agent=learner.agent, teacher=learner.teacher_name)
+    best_eval: dict[str, float] = {}
+    fields: list[str] | None = None
+    k0 = 0
+    if snap is None:
+        seed_everything(cfg.seed)
+        t0 = time.perf_counter()  # the teacher's episodes and pre-training count as training time
+        learner = Learner(mission, cfg)
+        learner.pretrain(progress)
+        result = TrainResult(agent=learner.agent, teacher=learner.teacher_name)
+    else:
+        learner, result, best_eval, fields, k0 = (
+            snap[key] for key in ("learner", "result", "best_eval", "fields", "k")
+        )
+        random.setstate(snap["rng"][0])
+        np.random.set_state(snap["rng"][1])
+        torch.set_rng_state(snap["rng"][2])
+        t0 = time.perf_counter() - snap["wall_s"]
     writer = csv_file = csv_writer = None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(out_dir / "tb"))
+        # purge_step: a resumed run's TensorBoard drops what the interrupted one wrote after the snapshot
+        writer = SummaryWriter(str(out_dir / "tb"), purge_step=k0 + 1 if snap is not None else None)
         csv_file = open(out_dir / "episodes.csv", "w", newline="")  # noqa: SIM115 - closed below
+        if fields is not None:  # the snapshot's rows again, none of the interrupted run's later ones
+            csv_writer = csv.DictWriter(csv_file, fieldnames=fields, restval="")
+            csv_writer.writeheader()
+            csv_writer.writerows(result.episodes)
+            csv_file.flush()
         (out_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-    best_eval: dict[str, float] = {}
-    if learner.teacher is not None and cfg.eval_every:
+    if snap is None and learner.teacher is not None and cfg.eval_every:
         # The pre-trained policy is a candidate too: training must improve on what it learnt.
         best_eval = greedy_evaluation(learner.agent, mission, cfg.eval_episodes, cfg.eval_seed)
         result.evaluations.append({"episode": 0, **best_eval})
         result.best, result.best_episode = copy.deepcopy(learner.agent), 0
-    bar = tqdm(total=cfg.episodes, desc=cfg.method, unit="ep", disable=not progress)
+    bar = tqdm(total=cfg.episodes, initial=k0, desc=cfg.method, unit="ep", disable=not progress)
+    last_snap, due = k0, False
     try:
-        for k, finished in _episodes(learner, cfg.episodes):
+        for k, finished, whole in _episodes(learner, cfg.episodes, k0):
             bar.update(1)
             row = {"episode": k, **finished}
             if cfg.eval_every and (k % cfg.eval_every == 0 or k == cfg.episodes):
@@ -618,6 +674,16 @@ def train(
                 T=row["completion_slot"],
                 eps=f"{row['epsilon']:.2f}",
             )
+            # due at an evaluation or every SNAPSHOT_EVERY episodes, taken at the next slot's end
+            due = due or bool(cfg.eval_every and k % cfg.eval_every == 0) or k - last_snap >= SNAPSHOT_EVERY
+            if snap_path is not None and whole and due and k < cfg.episodes:
+                _save_snapshot(snap_path, {
+                    "config": dataclasses.asdict(cfg), "learner": learner, "result": result, "best_eval": best_eval,
+                    "fields": csv_writer.fieldnames if csv_writer is not None else None, "k": k,
+                    "wall_s": time.perf_counter() - t0,
+                    "rng": (random.getstate(), np.random.get_state(), torch.get_rng_state()),
+                })  # fmt: skip
+                last_snap, due = k, False
             if on_episode is not None:
                 on_episode(k, row)
     finally:
@@ -631,20 +697,31 @@ def train(
     return result
 
 
-def train_to_folder(mission: Mission, cfg: Config, out: Path, progress: bool = False) -> dict:
+def train_to_folder(mission: Mission, cfg: Config, out: Path, progress: bool = False, resume: bool = False) -> dict:
     """:func:`train`, then ``policy.pt`` (the last agent) and ``best.pt`` (the best evaluated one)
-    in ``out``; returns the run's summary (what ``planner train`` prints)."""
+    in ``out``; returns the run's summary (what ``planner train`` prints, kept as ``run.json``).
+
+    ``resume``: a run that finished already is not trained again (its summary is returned), an
+    interrupted one goes on from its snapshot, one without a snapshot starts afresh."""
     from policies.learner import checkpoint
 
-    res = train(mission, cfg, out_dir=out, progress=progress)
+    done = out / "run.json"
+    if resume and done.exists() and checkpoint.paths(out / "policy.pt")[0].exists():
+        summary = json.loads(done.read_text())
+        if summary.get("config") == json.loads(json.dumps(dataclasses.asdict(cfg), default=float)):
+            return summary["run"]
+    res = train(mission, cfg, out_dir=out, progress=progress, resume=resume)
     meta = {"trained_episodes": cfg.episodes, "seed": cfg.seed, "teacher": res.teacher}
     pt = checkpoint.save(out / "policy.pt", res.agent, mission, meta)
     best = None
     if res.best is not None:
         best = checkpoint.save(out / "best.pt", res.best, mission, {**meta, "selected_at_episode": res.best_episode})
-    return {
+    run = {
         "mission": mission.mission.name, "method": cfg.method, "episodes": cfg.episodes, "seed": cfg.seed,
         "slots": res.slots, "wall_s": res.wall_s, "checkpoint": str(pt), "teacher": res.teacher,
         "best": str(best) if best else None, "best_episode": res.best_episode,
         "last_evaluation": res.evaluations[-1] if res.evaluations else None, "last_episode": res.episodes[-1],
     }  # fmt: skip
+    done.write_text(json.dumps({"config": dataclasses.asdict(cfg), "run": run}, default=float))
+    (out / SNAPSHOT).unlink(missing_ok=True)  # finished: the checkpoints are the run now
+    return run

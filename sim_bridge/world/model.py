@@ -523,6 +523,19 @@ class World:
         self.reset()
 
     # ------------------------------------------------------------------ reset
+    def __getstate__(self) -> dict:
+        """A World pickles (a training snapshot: ``planner train --resume``) without its kernel
+        module, which a module cannot be; the copy loads the kernels again on unpickling."""
+        state = self.__dict__.copy()
+        state["_k"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self.kernel == "numba":  # the same arithmetic either way (bit-identical), so no kernel is no harm
+            self._k = _load_kernels()
+            self.kernel = "numpy" if self._k is None else "numba"
+
     def reset(self, seed: int | None = None, envs: np.ndarray | None = None) -> None:
         """Start new episodes in ``envs`` (a (B,) bool mask; all when None)."""
         if seed is not None:
