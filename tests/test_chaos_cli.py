@@ -85,6 +85,9 @@ def test_a_second_service_for_the_same_mission_on_the_zenoh_network_refuses(tmp_
             def token() -> bool:
                 return any(r.ok for r in hub.liveliness().get("hdw/small/alive/planner/*", timeout=1.0))
 
+            # started (its database locked: the interpreter and imports are done, which on a busy
+            # machine alone can take most of half a minute), then its token on the network
+            assert wait_until(lambda: Path(f"{tmp_path / 'a.sqlite'}.lock").exists(), 90)
             assert wait_until(token, 30)
             p = planner(*serve_args(tmp_path / "b.sqlite", _ZENOH + 2))
             one_error_line(p, "another planner already serves mission 'small'")
@@ -100,6 +103,9 @@ def test_with_no_peers_the_service_says_what_it_tried_within_10_s(tmp_path) -> N
     reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
     reader.start()
     try:
+        # the 10 s count from the service's start (its database locked), not from the interpreter's:
+        # beside busy loops, Python and its imports alone took more than 10 s
+        assert wait_until(lambda: Path(f"{tmp_path / 'm.sqlite'}.lock").exists(), 90), lines
         assert wait_until(lambda: any("no telemetry" in x for x in lines), 10), lines
         said = next(x for x in lines if "no telemetry" in x)
         assert f"tcp/127.0.0.1:{_ZENOH + 3}" in said, said

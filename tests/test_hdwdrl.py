@@ -6,17 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from policies.learner.hdwdrl import (
-    Config,
-    EpisodeActor,
-    EpisodeCritic,
-    HdwdrlAgent,
-    MultiHeadQ,
-    StepWeightNet,
-    epsilon_at,
-    train,
-)
+from policies.learner.config import Config
+from policies.learner.hdwdrl import epsilon_at, train
 from policies.learner.methods import METHODS
+from policies.learner.networks import EpisodeActor, EpisodeCritic, HdwdrlAgent, MultiHeadQ, StepWeightNet
 from policies.learner.observation import local_state_dim
 from policies.learner.weighting import fuse, mixing_coefficient, normalize, step_target
 

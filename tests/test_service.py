@@ -176,6 +176,10 @@ def _commanded_unsaved(db) -> bool:
     return decided is not None and saved is not None and decided > saved
 
 
+#: At 10x, not 50x: the world's clock runs on while the planner restarts, and a restart beside
+#: busy loops took 7 s of wall time, 62 slot lengths of battery at 50x (the fleet then had to
+#: come home before the mission could end); at 10x it is 12.
+@pytest.mark.parametrize("sim_small", [(25400, 27610, 0, ["--speedup", "10"])], indirect=True)
 def test_a_killed_planner_does_not_stop_the_free_running_world(sim_small, tmp_path) -> None:
     """Free-running (real vehicles' time), kill -9 of the service: the simulated world does not
     wait for a planner that is gone; its slots go on closing on its own clock (one every three
@@ -203,8 +207,9 @@ def test_a_killed_planner_does_not_stop_the_free_running_world(sim_small, tmp_pa
             proc.wait(timeout=10)
             killed = time.monotonic()
             # the token's end reaches the simulator within zenoh's lease (10 s by default); three
-            # slot lengths at 50x are 0.35 s: three more slots well within 20 s, not after 30 s
-            assert wait_until(lambda: sum(t > killed for t, _ in slots) >= 3, 20.0), slots[-5:]
+            # slot lengths at 10x are 1.8 s: three more slots within 10 + 5.3 s, well before the
+            # 30 s a waiting simulator would give a silent planner
+            assert wait_until(lambda: sum(t > killed for t, _ in slots) >= 3, 25.0), slots[-5:]
         finally:
             sub.undeclare()
             if proc.poll() is None:
