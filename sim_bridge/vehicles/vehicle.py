@@ -14,6 +14,13 @@ semantics where they differ, the failsafe's settings and words, its default port
 and :class:`sim_bridge.vehicles.fleet.Fleet` runs one per UAV of a :class:`~sim_bridge.world.mission.Mission`.
 This module imports neither personality.
 
+The class is one, its capabilities are not: each lives in a module of its own, as a mixin this
+class is made of (MAVSDK-Python's one module per capability): ``commands`` (COMMAND_LONG/INT,
+arming, take-off, reposition, modes, the camera), ``params`` (parameters and PARAM_*), ``auto``
+(the mission server's wiring and mission execution), ``failsafe`` (the GCS-loss failsafe) and
+``streams`` (heartbeat and telemetry messages); ``common`` holds what they share. Here: the
+links and their receive loop, the dispatch table, the clock and the flight step.
+
 Networking is a SITL-style offboard link per vehicle: with system id ``s`` (instance ``s - 1``)
 it listens on UDP ``VEHICLE_PORT + s - 1`` and sends to ``127.0.0.1:CLIENT_PORT + s - 1`` (the
 personality's layout; PX4 SITL's 14580 / 14540 for both here), so MAVSDK connects to it with
