@@ -98,6 +98,15 @@ def test_json_for_scripts(tmp_path) -> None:
     assert len(json.loads(ex.stdout)["plans"]) == 2
 
 
+def test_a_reader_that_leaves_the_pipe_early_gets_no_traceback() -> None:
+    """`planner bound --mission small | true`: the reader is gone before anything is written; the
+    command ends quietly with SIGPIPE's status, as shell tools do, not with a BrokenPipeError."""
+    cmd = f'{sys.executable} -m planner.cli bound --mission {SMALL} --json | true; echo "rc=${{PIPESTATUS[0]}}" >&2'
+    p = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+    assert "rc=141" in p.stderr, p.stderr
+
+
 def test_compare_with_one_seed_reads_cleanly(tmp_path) -> None:
     """`compare --seeds 1`: '1 seed', a value without '+-', no numpy warnings, no 'nan'."""
     # The pool, not a local Ray (tests/test_sweep.py runs Ray): Ray's start-up on a busy

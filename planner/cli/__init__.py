@@ -115,6 +115,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (MissionError, CliError, CheckpointError) as exc:
         print(f"planner: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader of stdout left (`planner evaluate --json | head -c 100`): what a shell tool
+        # does, quietly, with SIGPIPE's status; the rest of the output goes nowhere, so the flush
+        # at exit cannot fail again.
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except KeyboardInterrupt:
         print("planner: interrupted", file=sys.stderr, flush=True)
         if args.command in POOL_COMMANDS:
