@@ -293,16 +293,17 @@ def test_train_stopped_with_ctrl_c_goes_on_with_resume(tmp_path) -> None:
     whole = _planner("train", *common, "--out", str(tmp_path / "whole"))
     assert whole.returncode == 0, whole.stderr
     out = tmp_path / "stopped"
+    # SIGINT as a terminal delivers it, even where the suite itself runs in the background (a
+    # shell starts background jobs with SIGINT ignored, and Python keeps an ignored SIGINT ignored)
     proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "train", *common, "--out", str(out)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     deadline = time.monotonic() + 240
     while not (out / "resume.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    if proc.returncode == 0:  # it finished before the signal (a very fast machine): nothing to resume
-        pytest.skip("the training ended before it could be interrupted")
-    assert proc.returncode == 130, err
+    assert proc.returncode == 130, err  # stopped after its first snapshot (it cannot end that soon)
     assert not (out / "policy.pt").exists()
     again = _planner("train", "--resume", str(out), "--progress")
     assert again.returncode == 0, again.stderr

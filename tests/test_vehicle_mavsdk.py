@@ -270,7 +270,9 @@ def test_return_to_launch_lands_at_home_and_disarms(connect) -> None:
     wait_for(lambda: not link.telemetry.armed(), 5.0, "auto-disarm")
     home = link.telemetry.home()
     assert distance_to(link, home.latitude_deg, home.longitude_deg) < 0.5
-    assert link.telemetry.position().relative_altitude_m == pytest.approx(0.0, abs=0.05)
+    # on the ground by the next position report (the last one MAVSDK holds may be from the final
+    # metres of the descent: at 50x beside busy loops it read 0.12 m just after the disarm)
+    wait_for(lambda: abs(link.telemetry.position().relative_altitude_m) <= 0.05, 3.0, "height 0 after landing")
 
 
 def test_mission_transfer_survives_a_lossy_link(connect) -> None:
