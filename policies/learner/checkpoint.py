@@ -35,7 +35,8 @@ POLICY_SECTIONS = ("area", "uav", "slot", "users", "channel", "task")
 SHIPPED_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all (a kill while writing leaves the old file)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
@@ -80,9 +81,9 @@ def save(path: str | Path, agent, mission: Mission, extra: dict[str, Any] | None
         "arrays_sha256": hashlib.sha256(nblob).hexdigest(),
         **(extra or {}),
     }
-    _atomic_write(pt, blob)
-    _atomic_write(pt.with_suffix(".npz"), nblob)
-    _atomic_write(meta, (json.dumps(info, indent=2) + "\n").encode())
+    atomic_write(pt, blob)
+    atomic_write(pt.with_suffix(".npz"), nblob)
+    atomic_write(meta, (json.dumps(info, indent=2) + "\n").encode())
     return pt
 
 

@@ -32,9 +32,9 @@ from __future__ import annotations
 import copy
 import csv
 import dataclasses
+import io
 import json
 import math
-import os
 import random
 import time
 from collections.abc import Callable
@@ -566,10 +566,12 @@ SNAPSHOT_EVERY = 50
 
 
 def _save_snapshot(path: Path, state: dict) -> None:
-    """Write atomically: a kill while writing leaves the previous snapshot, never half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    """Written whole or not at all (checkpoint.atomic_write): a kill while writing leaves the previous one."""
+    from policies.learner.checkpoint import atomic_write
+
+    blob = io.BytesIO()
+    torch.save(state, blob)
+    atomic_write(path, blob.getvalue())
 
 
 def _load_snapshot(path: Path, cfg: Config) -> dict:
