@@ -23,7 +23,7 @@ import queue
 import struct
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -159,6 +159,11 @@ class VehicleLink:
         self.autopilot: int | None = None  # HEARTBEAT autopilot field: picks the dialect
         self.mode = "unknown"  # the vehicle's mode from its last HEARTBEAT (telemetry_bridge.mode_name)
         self.mode_seen = 0.0  # monotonic time of that HEARTBEAT
+        #: Every change of mode heard, (monotonic time, name, base_mode, custom_mode), taken off
+        #: by the service (``mode_changes``): a pilot's switch undone within a second by a target
+        #: already on its way (PX4 turns a DO_REPOSITION in Position into Hold) is seen all the same.
+        self._mode_log: deque[tuple[float, str, int, int]] = deque(maxlen=64)
+        self.last_goto_sent = 0.0  # monotonic time a guided target last went out on the link
         self.identified = threading.Event()  # set at the first autopilot HEARTBEAT
         # How the cells get photographed: "arrival" (IMAGE_START_CAPTURE when the service sees the
         # vehicle over its target, planner.service._fly_slot), or "off".
@@ -243,8 +248,10 @@ class VehicleLink:
             self._position_seen = time.monotonic()
         elif msg.get_type() == "HEARTBEAT" and msg.autopilot != mav.MAV_AUTOPILOT_INVALID:
             self.autopilot = int(msg.autopilot)
-            self.mode = mode_name(msg.autopilot, msg.base_mode, msg.custom_mode)
-            self.mode_seen = time.monotonic()
+            mode, self.mode_seen = mode_name(msg.autopilot, msg.base_mode, msg.custom_mode), time.monotonic()
+            if mode != self.mode:
+                self._mode_log.append((self.mode_seen, mode, int(msg.base_mode), int(msg.custom_mode)))
+            self.mode = mode
             self.identified.set()
         elif msg.get_type() == "HOME_POSITION":
             alt = msg.altitude / 1e3
@@ -430,6 +437,26 @@ class VehicleLink:
         unanswered after every retry (or dropped because the vehicle is no longer ours)."""
         return self._goto_answered >= seq or self._goto_accepted >= seq
 
+    def mode_changes(self) -> list[tuple[float, str, int, int]]:
+        """The changes of mode heard since the last call: (monotonic time, name, base_mode,
+        custom_mode), oldest first."""
+        out = []
+        while self._mode_log:
+            out.append(self._mode_log.popleft())
+        return out
+
+    def restore_mode(self, custom_mode: int) -> None:
+        """Put the vehicle back into a mode it reported (its HEARTBEAT's numbers), without waiting:
+        DO_SET_MODE in the vehicle's dialect (PX4 takes main and sub mode apart, ArduPilot the
+        mode number); of the HEARTBEAT's base mode only "custom mode" goes out, its armed and
+        other flags are not the service's to set."""
+        if self.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            main, sub = float(custom_mode), 0.0
+        else:
+            main, sub = float((custom_mode >> 16) & 0xFF), float((custom_mode >> 24) & 0xFF)
+        base = float(mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+        self.command("restore_mode", mav.MAV_CMD_DO_SET_MODE, base, main, sub, wait=False)
+
     def let_go(self) -> None:
         """Stop steering the vehicle (someone else flies it): drop the pending target, stop retrying."""
         self.hands_off.set()
@@ -536,6 +563,7 @@ class VehicleLink:
             self._cancel(cmd)
             return
         if cmd.name == "goto" and self.steering == "mission":
+            self.last_goto_sent = time.monotonic()
             if cmd.stamp is not None:
                 self.latencies.append(time.monotonic() - cmd.stamp)
             self._finish(cmd, self._goto_by_mission(cmd))
@@ -548,6 +576,8 @@ class VehicleLink:
             if attempt:
                 self.stats["retries"] += 1
             self._send(cmd)
+            if cmd.name == "goto":
+                self.last_goto_sent = time.monotonic()
             if attempt == 0 and cmd.stamp is not None:
                 self.latencies.append(time.monotonic() - cmd.stamp)
             result = self._await_ack(cmd)

@@ -71,8 +71,9 @@ LEG_DESCENT_MPS = 1.0
 LEG_SETTLE_S = 10.0
 #: A photo's CAMERA_IMAGE_CAPTURED is waited for this long (wall s) after the camera's ACK.
 PHOTO_WAIT_S = 1.0
-#: Over its home when this close: NAV_LAND lands where the vehicle is, and a vehicle told to land
-#: ... and moving no faster than this: a real autopilot lands where it stops, and ArduCopter
+#: A pilot's (or a failsafe's) mode undone by a target sent within this long (wall s) before the
+#: switch was heard is put back (``_check_modes``): the target was on its way as they switched.
+MODE_UNDONE_S = 1.0
 #: How long a photo heard only on zenoh waits for its vehicle's own report or its telemetry
 #: (wall seconds), and how many may wait at once.
 CAPTURE_CONFIRM_S = 3.0
@@ -252,23 +253,39 @@ class PlannerService(LaunchSequence, Homecoming):
         """A vehicle in the air that leaves the modes the service flies it in (HEARTBEAT custom_mode:
         a pilot took it to Position or Loiter, a failsafe to Hold, Return or Land) is no longer
         commanded: one line, its cell keeps blocking while it flies, the others go on. The service
-        never switches it back (that would fight the pilot)."""
+        never switches it back (that would fight the pilot).
+
+        Every change of mode its link heard counts, not only the last: a target already on its
+        way when the pilot switched (PX4 takes a DO_REPOSITION in Position as "go there and
+        Hold") turns the vehicle back into a mode the service flies within a second. Then the
+        service's own target undid the pilot's choice, and it puts the pilot's mode back."""
+        changes = {s: link.mode_changes() for s, link in self.links.items()}
         if not self._launched:
             return
         for s, u in self.state.uavs.items():
             if u.released or s in self.rtl or not u.reachable or not u.airborne:
                 continue
-            mode, flown = self._vehicle_mode(s), self.links[s].dialect.flown_modes
-            if mode == "unknown" or mode in flown:
-                self._flown_mode[s] = mode
+            link = self.links[s]
+            flown = link.dialect.flown_modes
+            left = next(((t, m, c) for t, m, _, c in changes.get(s, ()) if m != "unknown" and m not in flown), None)
+            mode = self._vehicle_mode(s)
+            if left is None and (mode == "unknown" or mode in flown):
+                if mode != "unknown":
+                    self._flown_mode[s] = mode
                 continue
             was = self._flown_mode.get(s, "its mission mode")
+            taken = left[1] if left is not None else mode
             log.warning("vehicle %d left %s for %s (pilot or failsafe): no longer commanded, planned around",
-                        s, was, mode)  # fmt: skip
-            self.state.release(s, f"{was} -> {mode}")
-            self.links[s].let_go()  # not even a retry of the last target
-            self.links[s].camera = "off"  # no more photos commanded either
-            self.store.event("released", f"{s} {was}->{mode}")
+                        s, was, taken)  # fmt: skip
+            self.state.release(s, f"{was} -> {taken}")
+            link.let_go()  # not even a retry of the last target
+            link.camera = "off"  # no more photos commanded either
+            self.store.event("released", f"{s} {was}->{taken}")
+            if left is not None and link.mode in flown and link.last_goto_sent > left[0] - MODE_UNDONE_S:
+                log.warning("vehicle %d: a target sent as it switched put it in %s; back to %s",
+                            s, link.mode, taken)  # fmt: skip
+                link.restore_mode(left[2])
+                self.store.event("mode_restored", f"{s} {taken}")
 
     def _apply(self, kind: str, msg) -> None:
         """One decoded input into the state (the loop's thread)."""

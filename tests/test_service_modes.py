@@ -73,6 +73,40 @@ def test_a_pilot_who_takes_a_vehicle_keeps_it_and_the_mission_goes_on(small, tmp
     assert not any("vehicle 2: return to launch" in m for m in _lines(caplog, "return to launch"))
 
 
+def test_a_target_on_its_way_as_the_pilot_switches_does_not_undo_the_switch(small, tmp_path, caplog) -> None:
+    """The pilot of UAV 2 flips to Position just as the slot's target reaches it: PX4 takes that
+    DO_REPOSITION as "fly there and Hold", so the vehicle is back in Hold a millisecond after the
+    pilot's switch and its HEARTBEATs say posctl, then hold. The operator reads 'vehicle 2 left
+    hold for posctl', then 'a target sent as it switched put it in hold; back to posctl': the
+    service puts the pilot's mode back, commands UAV 2 no more, and UAV 1 completes alone. (The
+    late target is sent here by hand right after the switch, so the race happens every time.)"""
+    base, zport = 31345, 31506
+    sim = _world(small, base, zport, speedup=10, seed=11)
+
+    def pilot(svc: PlannerService) -> None:
+        assert wait_until(lambda: svc.last_slot >= 3, 60.0)
+        link, uav2 = svc.links[2], sim.fleet[1]
+        sent = link.last_goto_sent
+        assert wait_until(lambda: link.last_goto_sent > sent, 10.0)  # the next slot's target went out
+        assert uav2.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0) == 0  # POSCTL
+        flag = m2.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+        assert uav2.command(m2.MAV_CMD_DO_REPOSITION, -1, flag, 0, math.nan, math.nan, math.nan, math.nan) == 0
+        assert uav2.mode == FlightMode.HOLD  # the late target undid the switch
+        assert wait_until(lambda: svc.state.uavs[2].released, 5.0)
+        assert wait_until(lambda: uav2.mode == FlightMode.POSCTL, 5.0)
+
+    with caplog.at_level(logging.INFO, logger="planner"), sim:
+        _, s = serve_mission(small, base, zport, tmp_path, during=pilot)
+        assert sim.fleet[1].mode == FlightMode.POSCTL and sim.fleet[1].state().in_air
+    assert _lines(caplog, "vehicle 2 left") == [
+        "vehicle 2 left hold for posctl (pilot or failsafe): no longer commanded, planned around"
+    ]
+    restored = "vehicle 2: a target sent as it switched put it in hold; back to posctl"
+    assert _lines(caplog, "back to posctl") == [restored]
+    assert s.success, s.text()
+    assert s.released == {2: "hold -> posctl"}
+
+
 def test_an_arducopter_switched_to_loiter_is_left_alone(small, tmp_path, caplog) -> None:
     """A mixed fleet (UAV 1 PX4, UAV 2 ArduCopter): the pilot of the ArduCopter switches it from
     GUIDED to LOITER at slot 3. The service reads ArduCopter's mode numbers: 'vehicle 2 left
