@@ -108,17 +108,45 @@ def test_global_state_for_centralised_critics(small) -> None:
     assert s1[: H * W].sum() > s0[: H * W].sum()  # a cell more photographed
 
 
-def test_render_returns_an_rgb_picture(small) -> None:
-    """`render_mode="rgb_array"`: `render()` returns an image with the UAVs drawn where they are."""
+def test_render_draws_the_world_with_a_legend(small) -> None:
+    """`render_mode="rgb_array"`: `render()` returns the 640 x 520 figure as an RGB picture, with
+    a legend (photographed, not yet, UAV, waiting to launch, launch cell, user), the data colour
+    bar and a title naming the slot and C/R against the thresholds; a step changes it. None
+    without a render mode; an unknown mode is refused."""
     from policies.learner.env import parallel_env
 
     env = parallel_env("small", seed=0, render_mode="rgb_array")
     env.reset()
     before = env.render()
-    assert before.dtype == np.uint8 and before.shape == (small.area.rows * 16, small.area.cols * 16, 3)
+    assert before.dtype == np.uint8 and before.shape == (520, 640, 3)
+    texts = [t.get_text() for t in env._fig.legends[0].get_texts()]
+    assert texts == ["photographed", "not yet", "UAV (number)", "waiting to launch", "launch cell", "user"]
+    assert env._fig.axes[0].get_title().startswith("slot 0: C 0.0") and "(needs 0.8)" in env._fig.axes[0].get_title()
+    assert env._fig.axes[1].get_ylabel() == "user data left"
     env.step(dict.fromkeys(env.agents, 0))
-    assert not np.array_equal(before, env.render())
+    after = env.render()
+    assert not np.array_equal(before, after) and env._fig.axes[0].get_title().startswith("slot 1")
     assert CoverageCommEnv(small).render() is None  # no render mode: nothing drawn
+    with pytest.raises(ValueError, match="render_mode"):
+        CoverageCommEnv(small, render_mode="ansi")
+
+
+def test_render_human_draws_in_a_window_and_returns_nothing(small, monkeypatch) -> None:
+    """`render_mode="human"`: each `render()` redraws one pyplot window at render_fps and returns
+    None, as Gymnasium's human mode does; `close()` closes it. (Here on Agg: no screen, the
+    figure is drawn all the same.)"""
+    import matplotlib.pyplot as plt
+
+    paused: list[float] = []
+    monkeypatch.setattr(plt, "pause", paused.append)
+    env = CoverageCommEnv(small, seed=0, render_mode="human")
+    env.reset()
+    assert env.render() is None and env.render() is None
+    assert paused == [1 / env.metadata["render_fps"]] * 2
+    fig = env._fig
+    assert plt.fignum_exists(fig.number) and fig.axes[0].get_title().startswith("slot 0")
+    env.close()
+    assert not plt.fignum_exists(fig.number) and env._fig is None
 
 
 def test_parallel_env_factory_passes_pettingzoo_api_test() -> None:

@@ -34,13 +34,14 @@ class CoverageCommEnv(ParallelEnv):
 
     metadata: ClassVar[dict[str, Any]] = {
         "name": "hdwdrl_coverage_comm_v0",
-        "render_modes": ["rgb_array"],
+        "render_modes": ["rgb_array", "human"],
+        "render_fps": 4,
         "is_parallelizable": True,
     }
 
     def __init__(self, mission: Mission, seed: int | None = None, render_mode: str | None = None) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if render_mode not in (None, "rgb_array", "human"):
+            raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
         self.mission = mission
         self.world = World(mission, 1, seed=seed)
         self.possible_agents = [f"uav_{m}" for m in range(mission.uav.count)]
@@ -50,6 +51,7 @@ class CoverageCommEnv(ParallelEnv):
         self._act_space = spaces.Discrete(N_ACTIONS + 1)  # the four moves, then HOLD
         self._rew_space = spaces.Box(0.0, 1.0, (2,), np.float32)
         self.render_mode = render_mode
+        self._fig = None  # the render figure (made at the first render)
         H, W, M, N = mission.area.rows, mission.area.cols, mission.uav.count, mission.users.count
         self.state_space = spaces.Box(0.0, 1.0, (H * W + 4 * M + 4 * N + 3,), np.float32)
 
@@ -93,25 +95,88 @@ class CoverageCommEnv(ParallelEnv):
         return np.clip(np.concatenate([np.asarray(x, np.float64).ravel() for x in parts]), 0, 1).astype(np.float32)
 
     def render(self) -> np.ndarray | None:
-        """``render_mode="rgb_array"``: an (H*16, W*16, 3) uint8 picture, north up: captured cells
-        green, the rest grey, UAVs as blue squares (red: in the launch queue), users as dots from
-        yellow (data left) to black (done). None without a render mode, as PettingZoo expects."""
+        """The world now, drawn with matplotlib: the grid north up, photographed cells green and
+        the rest light grey, users coloured by the data they still hold (colour bar), each UAV
+        in its own colour (a red outline: waiting in the launch queue), the launch cell, a
+        legend and a title with the slot, C(t) and R(t) against the thresholds.
+
+        ``render_mode="rgb_array"``: an (h, w, 3) uint8 picture, about 100 px per inch of a
+        6.4 x 5.2 inch figure; ``"human"``: the same figure in a window, redrawn at
+        ``metadata["render_fps"]`` (None returned, as Gymnasium's human mode does; on a display-
+        less backend such as Agg nothing is shown). None without a render mode."""
         if self.render_mode is None:
             return None
-        k, m, s = 16, self.mission, self.world.state
-        H, W = m.area.rows, m.area.cols
-        cells = np.where(s.captured[0][..., None], [[[120, 190, 120]]], [[[200, 200, 200]]]).astype(np.uint8)
-        img = np.repeat(np.repeat(cells, k, axis=0), k, axis=1)
-        img[::k, :] = img[:, ::k] = 255  # grid lines
-        left = s.gu_data[0] / (m.users.initial_data_mbit * 1e6)
-        px = (s.gu_pos[0] / m.area.cell_m * k).astype(int)
-        for (x, y), f in zip(px, left, strict=True):
-            x, y = min(max(x, 1), W * k - 2), min(max(y, 1), H * k - 2)
-            img[y - 1 : y + 2, x - 1 : x + 2] = (np.array([255, 220, 0]) * f).astype(np.uint8)
-        for (r, c), up in zip(s.cell[0], s.departed[0], strict=True):
-            y, x = r * k + k // 2, c * k + k // 2
-            img[y - 4 : y + 4, x - 4 : x + 4] = (40, 80, 220) if up else (220, 40, 40)
-        return img[::-1].copy()  # row 0 is the south edge: flip so north is up
+        fig = self._draw()
+        if self.render_mode == "rgb_array":
+            fig.canvas.draw()
+            return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+        import matplotlib.pyplot as plt
+
+        plt.pause(1.0 / self.metadata["render_fps"])  # shows the figure and runs its event loop
+        return None
+
+    def close(self) -> None:
+        """Close the rendering window (PettingZoo's API)."""
+        if self._fig is not None:
+            if self.render_mode == "human":
+                import matplotlib.pyplot as plt
+
+                plt.close(self._fig)
+            self._fig = None
+
+    def _draw(self):
+        """The render figure (made once, redrawn each call)."""
+        from matplotlib.colors import ListedColormap
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Patch
+
+        m, st = self.mission, self.world.state
+        H, W, L = m.area.rows, m.area.cols, m.area.cell_m
+        if self._fig is None:
+            if self.render_mode == "human":
+                import matplotlib.pyplot as plt
+
+                self._fig = plt.figure(figsize=(6.4, 5.2), dpi=100)
+            else:
+                from matplotlib.backends.backend_agg import FigureCanvasAgg
+                from matplotlib.figure import Figure
+
+                self._fig = Figure(figsize=(6.4, 5.2), dpi=100)
+                FigureCanvasAgg(self._fig)
+        fig = self._fig
+        fig.clf()
+        ax = fig.add_axes((0.1, 0.1, 0.62, 0.8))
+        cells = ListedColormap(["#e6e6e6", "#8fd19e"])
+        ax.imshow(st.captured[0].astype(float), origin="lower", extent=(0, W * L, 0, H * L), cmap=cells,
+                  vmin=0, vmax=1, interpolation="nearest")  # fmt: skip
+        for k in range(W + 1):
+            ax.axvline(k * L, color="white", lw=0.8)
+        for k in range(H + 1):
+            ax.axhline(k * L, color="white", lw=0.8)
+        present = np.ones(st.gu_data.shape[1], bool) if st.present is None else st.present[0]
+        left = st.gu_data[0] / (m.users.initial_data_mbit * 1e6)
+        users = ax.scatter(st.gu_pos[0, present, 0], st.gu_pos[0, present, 1], c=left[present], cmap="RdYlGn_r",
+                           vmin=0, vmax=1, s=14, edgecolors="k", linewidths=0.3, zorder=3)  # fmt: skip
+        cax = fig.add_axes((0.75, 0.1, 0.025, 0.5))
+        fig.colorbar(users, cax=cax).set_label("user data left")
+        r0, c0 = m.uav.initial_cell
+        ax.plot((c0 + 0.5) * L, (r0 + 0.5) * L, "k*", ms=12, zorder=4)
+        for k, ((r, c), up) in enumerate(zip(st.cell[0], st.departed[0], strict=True)):
+            ax.plot((c + 0.5) * L, (r + 0.5) * L, "o", ms=10, color=f"C{k % 10}", mec="k" if up else "red",
+                    mew=0.8 if up else 2.0, zorder=5)  # fmt: skip
+            ax.annotate(str(k + 1), ((c + 0.5) * L, (r + 0.5) * L), ha="center", va="center", fontsize=7,
+                        color="white", zorder=6)  # fmt: skip
+        ax.set(xlim=(0, W * L), ylim=(0, H * L), xlabel="east (m)", ylabel="north (m)", aspect="equal")
+        c, r = float(st.coverage[0]), float(np.clip(st.comm_ratio[0], 0, 1))
+        ax.set_title(f"slot {int(st.t[0])}: C {c:.3f} (needs {m.task.rho_c:g}), R {r:.3f} (needs {m.task.rho_r:g})",
+                     fontsize=9)  # fmt: skip
+        handles = [Patch(color="#8fd19e", label="photographed"), Patch(color="#e6e6e6", label="not yet"),
+                   Line2D([], [], marker="o", ls="", color="C0", mec="k", label="UAV (number)"),
+                   Line2D([], [], marker="o", ls="", color="C0", mec="red", mew=2, label="waiting to launch"),
+                   Line2D([], [], marker="*", ls="", color="k", ms=10, label="launch cell"),
+                   Line2D([], [], marker="o", ls="", color="#d73027", mec="k", ms=5, label="user")]  # fmt: skip
+        fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.73, 0.92), fontsize=7, frameon=False)
+        return fig
 
     def _observe(self) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         obs = local_states(self.world.state, self.mission)[0]
