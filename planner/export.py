@@ -107,9 +107,10 @@ def qgc_plan(mission: Mission, steps: Steps, index: int = 0, vehicle: Vehicle | 
     way home: a climb in place to its return layer, the point above its home at that layer, a
     landing there. Heights are relative to its home (AltitudeMode 1). ``cruiseSpeed`` and
     ``hoverSpeed`` are the mission speed (QGC's time estimate of a multicopter uses hoverSpeed);
-    the geofence is the survey area as an inclusion polygon; its home is a rally point.
+    the geofence is the service's (the survey area and the home, wider by the stopping distance
+    from the mission speed: ``fence_polygon``) as an inclusion polygon; its home is a rally point.
     """
-    from planner.airspace.rules import launch_layer, return_layer
+    from planner.airspace.rules import fence_margin, fence_polygon, launch_layer, return_layer
 
     grid = Grid.from_mission(mission)
     alt = mission.uav.altitude_m
@@ -163,7 +164,8 @@ def qgc_plan(mission: Mission, steps: Steps, index: int = 0, vehicle: Vehicle | 
     item(MAV_CMD_NAV_WAYPOINT, [0, 0, 0, None, home[0], home[1], back], altitude=back)
     item(MAV_CMD_NAV_LAND, [0, 0, 0, None, home[0], home[1], 0], altitude=0.0)
     w, h = mission.area.width_m, mission.area.height_m
-    corners = [grid.frame.to_wgs84(x, y, 0.0)[:2] for x, y in ((0, 0), (w, 0), (w, h), (0, h))]
+    fence = fence_polygon(w, h, [local(home[0], home[1])], fence_margin(speed))  # as the service uploads it
+    corners = [grid.frame.to_wgs84(x, y, 0.0)[:2] for x, y in fence]
     return {
         "fileType": "Plan",
         "version": 1,

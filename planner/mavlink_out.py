@@ -104,6 +104,7 @@ class _Cmd:
     held_since: float | None = None
     seq: int = 0  # goto: its number on this link (``VehicleLink.accepted``)
     way: int = 0  # capture: which of CAPTURE_WAYS asked for it
+    fence: list[tuple[float, float]] | None = None  # a geofence upload: its polygon's vertices (lat, lon)
 
 
 class VehicleLink:
@@ -513,12 +514,19 @@ class VehicleLink:
             self.target, 1, len(items), mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_WAYPOINT, 1, 1,
             0, 0, 0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_amsl, mav.MAV_MISSION_TYPE_MISSION,
         ))  # fmt: skip
+        return self._upload(items, mav.MAV_MISSION_TYPE_MISSION)
+
+    def _upload(self, items: list, mission_type: int) -> int | None:
+        """The mission protocol's upload of ``items`` (encoded MISSION_ITEM_INTs) as a plan of
+        ``mission_type``: count, the items as the vehicle asks for them, its ACK (retried as the
+        link's commands are); returns the MAV_MISSION_RESULT, None if it never answered."""
+        c = self._conn
         for attempt in range(self.retries + 1):
             if self._stop.is_set():
                 return None
             if attempt:
                 self.stats["retries"] += 1
-            c.mav.mission_count_send(self.target, 1, len(items), mav.MAV_MISSION_TYPE_MISSION)
+            c.mav.mission_count_send(self.target, 1, len(items), mission_type)
             deadline = time.monotonic() + self.ack_timeout_s
             while time.monotonic() < deadline and not self._stop.is_set():
                 try:
@@ -530,12 +538,30 @@ class VehicleLink:
                     continue
                 if msg.get_type() not in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
                     continue
+                if getattr(msg, "mission_type", mission_type) != mission_type:
+                    continue  # an answer about another plan
                 if msg.get_type() == "MISSION_ACK":
                     return int(msg.type)
                 if 0 <= msg.seq < len(items):
                     c.mav.send(items[msg.seq])
                     deadline = time.monotonic() + self.ack_timeout_s
         return None
+
+    def upload_fence(self, polygon: list[tuple[float, float]], timeout: float = 15.0) -> int | None:
+        """The geofence as one inclusion polygon (MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+        its vertices (lat, lon) in order) by the mission protocol with MAV_MISSION_TYPE_FENCE,
+        waited for: the MAV_MISSION_RESULT, None if never answered."""
+        cmd = _Cmd("fence", 0, (0.0,) * 7, done=threading.Event(), fence=list(polygon))
+        self._queue.put(cmd)
+        cmd.done.wait(timeout)
+        return cmd.result
+
+    def _fence_items(self, polygon: list[tuple[float, float]]) -> list:
+        n = len(polygon)
+        return [self._conn.mav.mission_item_int_encode(
+            self.target, 1, k, mav.MAV_FRAME_GLOBAL_INT, mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0, 1,
+            float(n), 0, 0, 0, round(lat * 1e7), round(lon * 1e7), 0.0, mav.MAV_MISSION_TYPE_FENCE,
+        ) for k, (lat, lon) in enumerate(polygon)]  # fmt: skip
 
     def _goto_by_mission(self, cmd: _Cmd) -> int | None:
         p = cmd.params
@@ -558,6 +584,9 @@ class VehicleLink:
     def _execute(self, cmd: _Cmd) -> None:
         if cmd.param_id is not None:
             self._finish(cmd, self._param_set(cmd))
+            return
+        if cmd.fence is not None:
+            self._finish(cmd, self._upload(self._fence_items(cmd.fence), mav.MAV_MISSION_TYPE_FENCE))
             return
         if cmd.name == "goto" and self.hands_off.is_set():
             self._cancel(cmd)

@@ -159,6 +159,7 @@ class PlannerService(LaunchSequence, Homecoming):
         self.missed_slots = 0  # closed by the simulator while this service was not running
         self._extra_m: dict[int, float] = {}  # ... and its height above the mission height (m)
         self.home_xy: dict[int, tuple[float, float]] = {}  # per vehicle: where it lands (local x, y)
+        self.fence_xy: list[tuple[float, float]] = []  # the geofence uploaded before take-off (local x, y)
         self._homecoming: FleetReturn | None = None  # the end of the mission, while the fleet comes home
         self._none_reachable_since: float | None = None
         self._token = self._rival_sub = None  # the planner's liveliness token, and its watch on rivals

@@ -137,7 +137,7 @@ def test_plans_from_a_service_database_are_the_flight_as_flown(small, tmp_path) 
 
 def test_exported_plans_carry_what_a_pilot_needs(small, tmp_path) -> None:
     """Each plan photographs every cell it visits, flies the mission speed from the start, waits at
-    its own launch layer, stays inside the survey area's fence, and tells QGC the real speed.
+    its own launch layer, stays inside the service's geofence, and tells QGC the real speed.
 
     Checked against QGroundControl's plan format (tests/qgc_plan.schema.json) and by hand."""
     from planner.airspace.rules import launch_layer, return_layer
@@ -160,8 +160,9 @@ def test_exported_plans_carry_what_a_pilot_needs(small, tmp_path) -> None:
         assert plan["mission"]["hoverSpeed"] == plan["mission"]["cruiseSpeed"] == small.uav.speed_mps
         fence = plan["geoFence"]["polygons"][0]
         assert fence["inclusion"]
-        # the fence is the survey area: its corners map back to the area's corners, within 1 cm
-        w, h = small.area.width_m, small.area.height_m
+        # the fence is the one the service uploads: the survey area and the home (inside it here),
+        # wider by the stopping distance from 20 m/s at 2 m/s^2, 100 m; its corners map back within 1 cm
+        w, h, d = small.area.width_m, small.area.height_m, 100.0
         back = [grid.frame.to_local(lat, lon, small.mission.origin.altitude_m)[:2] for lat, lon in fence["polygon"]]
-        assert np.allclose(back, [(0, 0), (w, 0), (w, h), (0, h)], atol=0.01)
+        assert np.allclose(back, [(-d, -d), (w + d, -d), (w + d, h + d), (-d, h + d)], atol=0.01)
     assert plans[0]["mission"]["items"][0]["Altitude"] != plans[1]["mission"]["items"][0]["Altitude"]

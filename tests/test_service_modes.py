@@ -107,6 +107,41 @@ def test_a_target_on_its_way_as_the_pilot_switches_does_not_undo_the_switch(smal
     assert s.released == {2: "hold -> posctl"}
 
 
+def test_every_vehicle_gets_the_missions_geofence_before_take_off(small, tmp_path) -> None:
+    """Before any take-off the service uploads the mission's geofence to each vehicle of a mixed
+    fleet (UAV 1 PX4, UAV 2 ArduCopter): the rectangle around the area and the homes, wider on
+    each side by the stopping distance from the mission's 20 m/s at 2 m/s^2 (100 m); the
+    ArduCopter also gets it switched on (FENCE_TYPE 4, the polygon only; FENCE_ENABLE 1). The
+    mission then flies to success inside it: no breach."""
+    from planner.airspace.rules import fence_margin, fence_polygon
+
+    base, zport = 31325, 31507
+    sim = _world(small, base, zport, speedup=10, seed=15, autopilot="mixed")
+    seen: dict[int, list] = {}
+
+    def look(svc: PlannerService) -> None:
+        assert wait_until(lambda: svc.last_slot >= 1, 60.0)
+        for v in sim.fleet:
+            seen[v.sysid] = [list(p) for p in v.fence_shapes[0]]
+
+    with sim:
+        svc, s = serve_mission(small, base, zport, tmp_path, during=look)
+        homes = list(svc.home_xy.values())
+        breaches = [v.fence_breaches for v in sim.fleet]
+        copter = sim.fleet[1]
+        enabled = (copter.param("FENCE_ENABLE"), copter.param("FENCE_TYPE"))
+    w, h = small.area.width_m, small.area.height_m
+    expected = fence_polygon(w, h, homes, fence_margin(small.uav.speed_mps))
+    assert expected[0][0] == -100.0 and expected[2][1] == h + 100.0  # homes inside the area here
+    for sysid in (1, 2):
+        assert len(seen[sysid]) == 1, seen
+        got = seen[sysid][0]
+        assert len(got) == 4 and all(math.dist(a, b) < 0.05 for a, b in zip(got, expected, strict=True)), got
+    assert enabled == (1, 4)
+    assert s.success, s.text()
+    assert breaches == [0, 0]
+
+
 def test_an_arducopter_switched_to_loiter_is_left_alone(small, tmp_path, caplog) -> None:
     """A mixed fleet (UAV 1 PX4, UAV 2 ArduCopter): the pilot of the ArduCopter switches it from
     GUIDED to LOITER at slot 3. The service reads ArduCopter's mode numbers: 'vehicle 2 left

@@ -313,3 +313,68 @@ def test_a_udp_flood_from_many_ports_keeps_the_bridge_fed(small) -> None:
             bridge.close()
             for s in socks:
                 s.close()
+
+
+def _fence_around(uav, half_m: float) -> list[tuple[float, float]]:
+    """A square fence ``half_m`` each side of the vehicle's home: its corners (lat, lon)."""
+    hx, hy, _ = uav.home
+    square = ((-half_m, -half_m), (half_m, -half_m), (half_m, half_m), (-half_m, half_m))
+    return [tuple(float(v) for v in uav.frame.to_wgs84(hx + dx, hy + dy, 0.0)[:2]) for dx, dy in square]
+
+
+def _target_east(uav, east_m: float) -> tuple[float, float, float]:
+    hx, hy, _ = uav.home
+    lat, lon, _ = uav.frame.to_wgs84(hx + east_m, hy, 0.0)
+    return float(lat), float(lon), uav.frame.alt0_m + 20.0
+
+
+def test_px4_holds_at_its_geofence(small) -> None:
+    """The planner's link uploads a square fence 100 m around home (`VehicleLink.upload_fence`,
+    the service's own upload): ACCEPTED. A guided target 250 m east follows: the pilot sees the
+    vehicle fly east, read 'Geofence violated' as it crosses the fence, and stop there (PX4's
+    default GF_ACTION 2: Hold where it is), 100-110 m east of home instead of 250 m; one breach."""
+    uav = Px4Uav(small, 1, port=31140, client=("127.0.0.1", 31141), gcs_port=31142, speedup=10, strict=True)
+    assert uav.param("GF_ACTION") == 2
+    with uav:
+        link = VehicleLink("udpout:127.0.0.1:31140", 1).start()
+        obs = _Observer(31142)
+        try:
+            assert link.upload_fence(_fence_around(uav, 100.0)) == m2.MAV_MISSION_ACCEPTED
+            assert len(uav.fence_shapes[0]) == 1
+            _airborne(uav, link)
+            link.goto(*_target_east(uav, 250.0))
+            assert obs.until(lambda: uav.fence_breaches == 1, 60.0)
+            assert obs.until(lambda: math.hypot(uav.vx, uav.vy) < 0.2, 20.0)
+            east = uav.x - uav.home[0]
+            assert 100.0 <= east <= 110.0, east
+            assert uav.mode == FlightMode.HOLD and not uav.on_ground and uav.fence_breaches == 1
+            assert obs.until(lambda: "Geofence violated" in obs.texts, 3.0), obs.texts
+        finally:
+            obs.close()
+            link.stop()
+
+
+def test_arducopter_fence_is_off_until_enabled_then_returns_home(small) -> None:
+    """ArduCopter stores the uploaded polygon but enforces nothing until FENCE_ENABLE 1 (its
+    default 0): a guided target 250 m east, beyond a fence 100 m around home, is flown to. With
+    FENCE_TYPE 4 (the polygon) and FENCE_ENABLE 1 set as the service sets them, the vehicle, now
+    outside, says 'Fence Breached' and returns (its default FENCE_ACTION 1: RTL)."""
+    uav = ArduCopterUav(small, 1, port=31150, client=("127.0.0.1", 31151), speedup=10, strict=True)
+    assert uav.param("FENCE_ENABLE") == 0 and uav.param("FENCE_ACTION") == 1
+    with uav:
+        link = VehicleLink("udpout:127.0.0.1:31150", 1).start()
+        try:
+            assert link.identified.wait(5.0)
+            assert link.upload_fence(_fence_around(uav, 100.0)) == m2.MAV_MISSION_ACCEPTED
+            assert link.command("guided", m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4) == OK
+            assert link.arm() == OK
+            assert link.command("takeoff", m2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 20.0) == OK
+            assert wait_until(lambda: uav.state().agl_m > 19.5, 30.0, poll=0.01)
+            link.goto(*_target_east(uav, 250.0))
+            assert wait_until(lambda: uav.x - uav.home[0] > 200.0, 60.0, poll=0.01)
+            assert uav.fence_breaches == 0 and uav.mode != FlightMode.RTL  # not enforced yet
+            assert link.set_param("FENCE_TYPE", 4) == OK and link.set_param("FENCE_ENABLE", 1) == OK
+            assert wait_until(lambda: uav.mode == FlightMode.RTL, 5.0, poll=0.01)
+            assert uav.fence_breaches == 1
+        finally:
+            link.stop()

@@ -370,17 +370,57 @@ def test_vehicle_resends_its_request_when_an_item_is_lost(uav: Px4Uav, gcs: RawP
     assert 0.15 < time.monotonic() - t0 < 1.0  # PX4's 0.25 s, give or take a loaded machine
 
 
-def test_fence_and_rally_are_always_empty(uav: Px4Uav, gcs: RawPeer) -> None:
-    for mtype in (m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
-        gcs.send(gcs.mav.mission_request_list_encode(1, 1, mtype))
-        count = gcs.recv("MISSION_COUNT", 2.0, lambda m, t=mtype: m.mission_type == t)
-        assert count is not None and count.count == 0
-        gcs.send(gcs.mav.mission_count_encode(1, 1, 0, mtype))
-        assert gcs.mission_ack().type == m2.MAV_MISSION_ACCEPTED
-        gcs.send(gcs.mav.mission_count_encode(1, 1, 3, mtype))
-        assert gcs.mission_ack().type == m2.MAV_MISSION_UNSUPPORTED
-        gcs.send(gcs.mav.mission_clear_all_encode(1, 1, mtype))
-        assert gcs.mission_ack().type == m2.MAV_MISSION_ACCEPTED
+def test_rally_points_are_always_empty(uav: Px4Uav, gcs: RawPeer) -> None:
+    """Rally plans: a download counts 0, an empty upload and a clear are accepted, a non-empty
+    upload is unsupported (so no client stalls on them)."""
+    mtype = m2.MAV_MISSION_TYPE_RALLY
+    gcs.send(gcs.mav.mission_request_list_encode(1, 1, mtype))
+    count = gcs.recv("MISSION_COUNT", 2.0, lambda m: m.mission_type == mtype)
+    assert count is not None and count.count == 0
+    gcs.send(gcs.mav.mission_count_encode(1, 1, 0, mtype))
+    assert gcs.mission_ack().type == m2.MAV_MISSION_ACCEPTED
+    gcs.send(gcs.mav.mission_count_encode(1, 1, 3, mtype))
+    assert gcs.mission_ack().type == m2.MAV_MISSION_UNSUPPORTED
+    gcs.send(gcs.mav.mission_clear_all_encode(1, 1, mtype))
+    assert gcs.mission_ack().type == m2.MAV_MISSION_ACCEPTED
+
+
+def _fence_item(seq: int, lat: float, lon: float, n: float = 4) -> object:
+    vertex, fence = m2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, m2.MAV_MISSION_TYPE_FENCE
+    x, y = round(lat * 1e7), round(lon * 1e7)
+    return m2.MAVLink_mission_item_int_message(1, 1, seq, m2.MAV_FRAME_GLOBAL, vertex, 0, 1, n, 0, 0, 0, x, y, 0, fence)
+
+
+def test_a_geofence_is_stored_beside_the_mission_and_comes_back(uav: Px4Uav, gcs: RawPeer) -> None:
+    """A fence plan (an inclusion polygon of four vertices, MAV_MISSION_TYPE_FENCE) is uploaded by
+    the mission protocol, leaves the mission alone, downloads as sent, and clears on its own; a
+    polygon of two vertices is refused (MAV_MISSION_INVALID_PARAM1) and the stored one stays."""
+    lat0, lon0 = uav.frame.lat0_deg, uav.frame.lon0_deg
+    corners = [(lat0, lon0), (lat0, lon0 + 0.005), (lat0 + 0.004, lon0 + 0.005), (lat0 + 0.004, lon0)]
+    mission_before = uav.mission_server.items
+    gcs.send(gcs.mav.mission_count_encode(1, 1, 4, m2.MAV_MISSION_TYPE_FENCE))
+    for k, (la, lo) in enumerate(corners):
+        req = gcs.recv("MISSION_REQUEST_INT", 2.0, lambda m, k=k: m.seq == k and m.mission_type == 1)
+        assert req is not None, k
+        gcs.send(_fence_item(k, la, lo))
+    assert gcs.mission_ack().type == m2.MAV_MISSION_ACCEPTED
+    assert len(uav.mission_server.fence) == 4 and uav.mission_server.items == mission_before
+    inc, exc, circles = uav.fence_shapes
+    assert len(inc) == 1 and len(inc[0]) == 4 and not exc and not circles
+    gcs.send(gcs.mav.mission_request_list_encode(1, 1, m2.MAV_MISSION_TYPE_FENCE))
+    count = gcs.recv("MISSION_COUNT", 2.0, lambda m: m.mission_type == m2.MAV_MISSION_TYPE_FENCE)
+    assert count is not None and count.count == 4
+    gcs.send(gcs.mav.mission_request_int_encode(1, 1, 2, m2.MAV_MISSION_TYPE_FENCE))
+    item = gcs.recv("MISSION_ITEM_INT", 2.0, lambda m: m.mission_type == m2.MAV_MISSION_TYPE_FENCE)
+    assert item is not None and (item.x, item.y) == (round(corners[2][0] * 1e7), round(corners[2][1] * 1e7))
+    gcs.send(gcs.mav.mission_count_encode(1, 1, 2, m2.MAV_MISSION_TYPE_FENCE))
+    assert gcs.recv("MISSION_REQUEST_INT", 2.0, lambda m: m.seq == 0 and m.mission_type == 1) is not None
+    gcs.send(_fence_item(0, *corners[0], n=2))  # a "polygon" of two vertices
+    assert gcs.mission_ack().type == m2.MAV_MISSION_INVALID_PARAM1
+    assert len(uav.mission_server.fence) == 4
+    gcs.send(gcs.mav.mission_clear_all_encode(1, 1, m2.MAV_MISSION_TYPE_FENCE))
+    assert gcs.mission_ack().type == m2.MAV_MISSION_ACCEPTED
+    assert uav.mission_server.fence == () and uav.fence_shapes == ([], [], [])
 
 
 def test_item_without_an_upload_is_an_error(uav: Px4Uav, gcs: RawPeer) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 
 from planner.airspace import rules as airspace
@@ -58,6 +59,7 @@ class LaunchSequence:
         self._check_signing(answered=True)
         self.store.save_fleet([(s, link.dialect.name, *(link.home_latlon or (None, None)), self.state.home_amsl[s])
                                for s, link in self.links.items()])  # fmt: skip
+        self._upload_fences()
         ground = [s for s, u in st.uavs.items() if u.reachable and not u.airborne and s not in self.rtl]
         self.phase = "take-off"
         # The highest layer first: where the vehicles share one launch spot, each later one climbs
@@ -181,6 +183,42 @@ class LaunchSequence:
                 return False
         self._configure(sysid)
         return True
+
+    def _upload_fences(self) -> None:
+        """The mission's geofence (``airspace.fence_polygon``: the area and the homes, wider by
+        the stopping distance from the mission speed, at least 30 m: ``fence_margin``)
+        on every vehicle before any take-off, by the mission protocol (MAV_MISSION_TYPE_FENCE),
+        all at once. PX4 enforces an uploaded fence by its GF_ACTION (Hold by default);
+        ArduCopter needs it switched on: FENCE_TYPE 4 (the polygon only: its default 7 adds a
+        300 m circle and a 100 m ceiling a large area or a high layer would break) and
+        FENCE_ENABLE 1, with its FENCE_ACTION as the operator set it. A vehicle that refuses or
+        does not answer flies without one: one line."""
+        m = self.mission
+        homes = list(self.home_xy.values())
+        self.fence_xy = airspace.fence_polygon(m.area.cols * m.area.cell_m, m.area.rows * m.area.cell_m, homes,
+                                               airspace.fence_margin(m.uav.speed_mps))  # fmt: skip
+        frame = self.state.grid.frame
+        polygon = [(float(lat), float(lon)) for lat, lon, _ in (frame.to_wgs84(x, y, 0.0) for x, y in self.fence_xy)]
+        links = {s: link for s, link in self.links.items() if self.state.uavs[s].reachable}
+        results: dict[int, int | None] = {}
+        threads = [threading.Thread(target=lambda s=s, link=link: results.__setitem__(s, link.upload_fence(polygon)),
+                                    daemon=True) for s, link in links.items()]  # fmt: skip
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for s, link in links.items():
+            result = results.get(s)
+            if result != 0:
+                why = "no answer" if result is None else f"MAV_MISSION_RESULT {result}"
+                log.warning("vehicle %d refused the geofence (%s): it flies without one", s, why)
+                self.store.event("fence_refused", f"{s} {why}")
+                continue
+            if link.dialect.name == "arducopter":
+                for name, value in (("FENCE_TYPE", 4), ("FENCE_ENABLE", 1)):
+                    if link.set_param(name, value) != 0:
+                        log.warning("vehicle %d did not take %s %d: its fence may be off", s, name, value)
+            self.store.event("fence", f"{s} {len(polygon)} vertices")
 
     def _configure(self, sysid: int) -> None:
         """What the service sets on a vehicle it flies, once it is in the air: the mission's

@@ -257,6 +257,31 @@ def waits_for(moves: list[Move], points: dict[int, Point], extra_m: dict[int, fl
     return out
 
 
+#: The geofence lies at least this far outside the area and the homes (m) ...
+FENCE_MARGIN_M = 30.0
+#: ... and far enough for a vehicle at the mission speed to stop braking at this rate (m/s^2):
+#: PX4's predictive fence (GF_PREDICT) triggers when the stopping distance reaches the fence.
+FENCE_BRAKE_MPS2 = 2.0
+
+
+def fence_margin(speed_mps: float) -> float:
+    """How far the fence lies outside what the service flies: 30 m, or the stopping distance
+    from ``speed_mps`` at 2 m/s^2 if longer (100 m at the paper's 20 m/s)."""
+    return max(FENCE_MARGIN_M, speed_mps**2 / (2 * FENCE_BRAKE_MPS2))
+
+
+def fence_polygon(width_m: float, height_m: float, homes: list[tuple[float, float]],
+                  margin_m: float = FENCE_MARGIN_M) -> list[tuple[float, float]]:  # fmt: skip
+    """The mission's geofence in the local frame: the rectangle around the area and every home,
+    ``margin_m`` wider on each side (``fence_margin``), its corners counter-clockwise from the
+    south-west. Every point the service commands (cell centres, waiting points in a cell, homes
+    and the layers above them) lies inside it."""
+    xs = [0.0, width_m, *(h[0] for h in homes)]
+    ys = [0.0, height_m, *(h[1] for h in homes)]
+    x0, x1, y0, y1 = min(xs) - margin_m, max(xs) + margin_m, min(ys) - margin_m, max(ys) + margin_m
+    return [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+
+
 def launch_layer(index: int) -> float:
     """UAV ``index``'s waiting height over its launch spot, above the mission height (m)."""
     return LAUNCH_LAYER_M * index

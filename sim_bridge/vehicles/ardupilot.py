@@ -320,7 +320,34 @@ class ArduCopterUav(MavlinkVehicle):
         out += [Param("FS_GCS_ENABLE", _INT8, 0, 0, 7, "GCS failsafe: 0 off, 1 RTL, 5 Land, 7 Brake"),
                 Param("FS_GCS_TIMEOUT", f32, 5, 2, 120, "GCS failsafe timeout, s"),
                 Param("SYSID_MYGCS", _INT16, 255, 1, 255, "system id of the GCS whose heartbeat counts")]  # fmt: skip
+        # The fence (AC_Fence): off until FENCE_ENABLE; FENCE_TYPE bits 1 max altitude, 2 circle
+        # around home, 4 the uploaded polygons (8, a minimum altitude, is not simulated).
+        out += [Param("FENCE_ENABLE", _INT8, 0, 0, 1, "fence on"),
+                Param("FENCE_TYPE", _INT8, 7, 0, 15, "fences enforced: 1 max altitude, 2 circle, 4 polygon"),
+                Param("FENCE_ACTION", _INT8, 1, 0, 5, "breach: 0 report, 1 RTL or land, 2 land, 3/5 RTL, 4 brake"),
+                Param("FENCE_ALT_MAX", f32, 100, 10, 1000, "maximum height above home, m"),
+                Param("FENCE_RADIUS", f32, 300, 30, 10000, "circle around home, m")]  # fmt: skip
         return out
+
+    _FENCE_TEXT = "Fence Breached"
+
+    def _fence_check(self) -> tuple[bool, FlightMode | None]:
+        p = self._param_values
+        if not int(p["FENCE_ENABLE"]):
+            return False, None
+        kind, hx, hy, hz = int(p["FENCE_TYPE"]), *self.home
+        breach = bool(kind & 1) and self.z - hz > p["FENCE_ALT_MAX"]
+        breach |= bool(kind & 2) and math.hypot(self.x - hx, self.y - hy) > p["FENCE_RADIUS"]
+        breach |= bool(kind & 4) and self.outside_fence(self.x, self.y)
+        action = {0: None, 2: FlightMode.LAND, 4: FlightMode.HOLD}.get(int(p["FENCE_ACTION"]), FlightMode.RTL)
+        return breach, action
+
+    def _fence_engage(self, action: FlightMode) -> None:
+        if action == FlightMode.HOLD:  # FENCE_ACTION 4: BRAKE, where it is
+            self._set_copter_mode(17)
+            self._hold_target = (self.x, self.y, self.z)
+        else:
+            self._set_mode(action)
 
     #: ArduPilot stores a PARAM_SET's float in the parameter's own type, whatever type it names.
     _PARAM_SET_TYPE_CHECKED = False

@@ -1,11 +1,14 @@
-"""The data-link-loss failsafe: a ground station's heartbeats watched, and the personality's
-action (hold, return, land) when they stop, with its words (STATUSTEXT) and its delay.
+"""The failsafes of the software vehicle: the data-link-loss failsafe (a ground station's
+heartbeats watched, and the personality's action, hold, return or land, when they stop, with its
+words and its delay) and the geofence (the MAV_MISSION_TYPE_FENCE plan enforced: a vehicle that
+leaves an inclusion polygon or circle, or enters an exclusion, takes the personality's action).
 """
 
 from __future__ import annotations
 
 import abc
 import logging
+import math
 import time
 
 from sim_bridge.vehicles.common import (
@@ -81,3 +84,77 @@ class DataLinkFailsafe(abc.ABC):
             self._status(m2.MAV_SEVERITY_CRITICAL, self._DLL_ACTION_TEXT)
         if self.mode != action:
             self._dll_engage(action)
+
+
+def inside_polygon(x: float, y: float, poly: list[tuple[float, float]]) -> bool:
+    """Ray casting: whether (x, y) lies inside the polygon (vertices in order, either way round)."""
+    inside = False
+    for (x0, y0), (x1, y1) in zip(poly, poly[1:] + poly[:1], strict=True):
+        if (y0 > y) != (y1 > y) and x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+            inside = not inside
+    return inside
+
+
+class Geofence(abc.ABC):
+    """The geofence of :class:`~sim_bridge.vehicles.vehicle.MavlinkVehicle`: the fence plan its
+    mission server stores (polygons and circles, inclusion and exclusion, in the local frame),
+    checked on the wall timers while the vehicle is armed and in the air. A breach is said once
+    (STATUSTEXT, the personality's words) and acted on once (the personality's action: hold,
+    return or land), until the vehicle is back inside."""
+
+    _FENCE_TEXT = "Geofence violated"
+
+    def _on_fence(self, items) -> None:
+        """A fence plan arrived (or was cleared): its shapes in the local frame."""
+        inc, exc, circles = [], [], []
+        k = 0
+        while k < len(items):
+            it = items[k]
+            x, y, _ = self.frame.to_local(it.lat_deg, it.lon_deg)
+            if it.command in (m2.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, m2.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION):
+                circles.append((it.command == m2.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, float(x), float(y), it.param1))
+                k += 1
+                continue
+            n = max(int(it.param1), 1)
+            poly = []
+            for v in items[k : k + n]:
+                vx, vy, _ = self.frame.to_local(v.lat_deg, v.lon_deg)
+                poly.append((float(vx), float(vy)))
+            (inc if it.command == m2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION else exc).append(poly)
+            k += n
+        self.fence_shapes = (inc, exc, circles)
+        self.fence_breached = False
+
+    def outside_fence(self, x: float, y: float) -> bool:
+        """Whether a point breaks the fence plan: outside an inclusion, or inside an exclusion."""
+        inc, exc, circles = self.fence_shapes
+        if any(not inside_polygon(x, y, p) for p in inc) or any(inside_polygon(x, y, p) for p in exc):
+            return True
+        return any((math.hypot(x - cx, y - cy) <= r) != inclusion for inclusion, cx, cy, r in circles)
+
+    @abc.abstractmethod
+    def _fence_check(self) -> tuple[bool, FlightMode | None]:
+        """(the vehicle is breaching the fences its personality enforces, the action or None)."""
+
+    def _check_fence(self) -> None:
+        if not self.armed or self.on_ground:
+            self.fence_breached = False
+            return
+        breach, action = self._fence_check()
+        if not breach:
+            self.fence_breached = False
+            return
+        if self.fence_breached:
+            return
+        self.fence_breached = True
+        self.fence_breaches += 1
+        self._status(m2.MAV_SEVERITY_CRITICAL, self._FENCE_TEXT)
+        if action is not None and self.mode not in (FlightMode.LAND, FlightMode.RTL):
+            self._fence_engage(action)  # a return or a landing already under way goes on
+
+    def _fence_engage(self, action: FlightMode) -> None:
+        """The breach action; a Hold stops where the vehicle is (not at a target beyond the fence)."""
+        if self.mode != action:
+            self._set_mode(action)
+        if action == FlightMode.HOLD:
+            self._hold_target = (self.x, self.y, self.z)

@@ -20,9 +20,11 @@ that a ground station tested against the simulator meets each autopilot's habits
   item 0 (the client gave up and began again), so a stored mission is never spliced from two
   uploads; before the first item, a repeated count only repeats the first request. Each item
   must arrive within ``timeout_s`` of the last, or the transfer is abandoned.
-* Mission types: only MAV_MISSION_TYPE_MISSION is stored. Fence and rally plans are always
-  empty: their download answers count 0, their clear and an empty upload are accepted and a
-  non-empty upload gets MAV_MISSION_UNSUPPORTED (so MAVSDK / QGC never stall on them).
+* Mission types: the mission and the geofence (MAV_MISSION_TYPE_FENCE: polygon and circle
+  inclusion and exclusion items, ``fence``) are stored, uploaded, downloaded and cleared each
+  on its own. Rally plans are always empty: their download answers count 0, their clear and an
+  empty upload are accepted and a non-empty upload gets MAV_MISSION_UNSUPPORTED (so MAVSDK /
+  QGC never stall on them).
 
 The final ACCEPTED of an upload is the one message the client never asks for again (MAVSDK's
 client does not re-send the last item on timeout), so on a link configured as lossy the
@@ -77,6 +79,14 @@ DO_COMMANDS = {
     m2.MAV_CMD_VIDEO_STOP_CAPTURE,
 }
 SUPPORTED_COMMANDS = NAV_COMMANDS | DO_COMMANDS
+#: The items of a geofence plan: polygon vertices (param1: the polygon's vertex count) and
+#: circles (param1: radius, m), each inclusion or exclusion.
+FENCE_COMMANDS = {
+    m2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+    m2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION,
+    m2.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION,
+    m2.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION,
+}
 
 
 @dataclass(frozen=True)
@@ -130,6 +140,8 @@ class MissionItem:
 
     def validate(self) -> int:
         """MAV_MISSION_ACCEPTED or the MAV_MISSION_RESULT explaining what is wrong with this item."""
+        if self.mission_type == m2.MAV_MISSION_TYPE_FENCE:
+            return self._validate_fence()
         if self.command not in SUPPORTED_COMMANDS:
             return m2.MAV_MISSION_UNSUPPORTED
         if self.is_nav:
@@ -148,6 +160,21 @@ class MissionItem:
             return m2.MAV_MISSION_INVALID_PARAM1
         if self.command == m2.MAV_CMD_DO_JUMP and not (self.param1 >= 0):
             return m2.MAV_MISSION_INVALID_PARAM1
+        return m2.MAV_MISSION_ACCEPTED
+
+    def _validate_fence(self) -> int:
+        if self.command not in FENCE_COMMANDS:
+            return m2.MAV_MISSION_UNSUPPORTED
+        if self.frame not in GLOBAL_FRAMES:
+            return m2.MAV_MISSION_UNSUPPORTED_FRAME
+        if not -900_000_000 <= self.x <= 900_000_000:
+            return m2.MAV_MISSION_INVALID_PARAM5_X
+        if not -1_800_000_000 <= self.y <= 1_800_000_000:
+            return m2.MAV_MISSION_INVALID_PARAM6_Y
+        polygon = self.command in (m2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                                   m2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION)  # fmt: skip
+        if not (self.param1 >= 3 if polygon else self.param1 > 0) or not math.isfinite(self.param1):
+            return m2.MAV_MISSION_INVALID_PARAM1  # a polygon of under 3 vertices, a circle of no radius
         return m2.MAV_MISSION_ACCEPTED
 
     def to_msg(self, target: Sender, current: bool) -> mavlink2.MAVLink_mission_item_int_message:
@@ -248,6 +275,8 @@ class MissionServer:
         self.final_ack_repeats = final_ack_repeats
         self._clock = clock
         self.items: tuple[MissionItem, ...] = ()
+        self.fence: tuple[MissionItem, ...] = ()  # the geofence plan (MAV_MISSION_TYPE_FENCE)
+        self.on_fence: Callable[[tuple[MissionItem, ...]], None] = lambda items: None
         self.stats = MissionStats()
         self._upload: _Upload | None = None
         self._finished: _Finished | None = None
@@ -340,8 +369,8 @@ class MissionServer:
         if mtype not in (m2.MAV_MISSION_TYPE_MISSION, m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
             self._ack(sender, m2.MAV_MISSION_UNSUPPORTED, mtype)
             return
-        if mtype != m2.MAV_MISSION_TYPE_MISSION:
-            # No fence / rally storage: an empty plan is what we already have.
+        if mtype == m2.MAV_MISSION_TYPE_RALLY:
+            # No rally storage: an empty plan is what we already have.
             self._ack(sender, m2.MAV_MISSION_ACCEPTED if msg.count == 0 else m2.MAV_MISSION_UNSUPPORTED, mtype)
             return
         if msg.count > self.max_items:
@@ -394,10 +423,15 @@ class MissionServer:
     _on_mission_item = _on_mission_item_int
 
     def _commit(self, items: tuple[MissionItem, ...], sender: Sender, mtype: int, last_seq: int = -1) -> None:
-        self.items = items
+        if mtype == m2.MAV_MISSION_TYPE_FENCE:
+            self.fence = items
+            self.on_fence(items)
+        else:
+            self.items = items
         self.stats.uploads_ok += 1
         self._finished = _Finished(sender, mtype, last_seq, self._clock()) if last_seq >= 0 else None
-        self._on_change(items)
+        if mtype != m2.MAV_MISSION_TYPE_FENCE:
+            self._on_change(items)
         self._ack(sender, m2.MAV_MISSION_ACCEPTED, mtype)
         now = self._clock()
         for k in range(self.final_ack_repeats):
@@ -406,19 +440,24 @@ class MissionServer:
     # ------------------------------------------------------------------ download
     def _on_mission_request_list(self, msg, sender: Sender) -> None:
         mtype = msg.mission_type
-        count = len(self.items) if mtype == m2.MAV_MISSION_TYPE_MISSION else 0
+        count = len(self._plan(mtype))
         if mtype not in (m2.MAV_MISSION_TYPE_MISSION, m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
             self._ack(sender, m2.MAV_MISSION_UNSUPPORTED, mtype)
             return
         self.stats.downloads += 1
         self._send(m2.MAVLink_mission_count_message(sender.sysid, sender.compid, count, mtype), sender.address)
 
+    def _plan(self, mtype: int) -> tuple[MissionItem, ...]:
+        """The stored plan of a mission type (rally plans: always empty)."""
+        return {m2.MAV_MISSION_TYPE_MISSION: self.items, m2.MAV_MISSION_TYPE_FENCE: self.fence}.get(mtype, ())
+
     def _on_mission_request_int(self, msg, sender: Sender) -> None:
-        if msg.mission_type != m2.MAV_MISSION_TYPE_MISSION or not 0 <= msg.seq < len(self.items):
+        plan = self._plan(msg.mission_type)
+        if not 0 <= msg.seq < len(plan):
             self._ack(sender, m2.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)
             return
-        item = self.items[msg.seq]
-        self._send(item.to_msg(sender, current=msg.seq == self._get_current()), sender.address)
+        current = msg.mission_type == m2.MAV_MISSION_TYPE_MISSION and msg.seq == self._get_current()
+        self._send(plan[msg.seq].to_msg(sender, current=current), sender.address)
 
     _on_mission_request = _on_mission_request_int  # the deprecated request gets the INT item, per the spec
 
@@ -442,9 +481,12 @@ class MissionServer:
             self._finished = None
             self._on_change(())
             self._ack(sender, m2.MAV_MISSION_ACCEPTED, mtype)
-        elif mtype in (m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_RALLY):
+        if mtype in (m2.MAV_MISSION_TYPE_FENCE, m2.MAV_MISSION_TYPE_ALL):
+            self.fence = ()
+            self.on_fence(())
+        if mtype == m2.MAV_MISSION_TYPE_FENCE or mtype == m2.MAV_MISSION_TYPE_RALLY:
             self._ack(sender, m2.MAV_MISSION_ACCEPTED, mtype)
-        else:
+        elif mtype not in (m2.MAV_MISSION_TYPE_MISSION, m2.MAV_MISSION_TYPE_ALL):
             self._ack(sender, m2.MAV_MISSION_UNSUPPORTED, mtype)
 
 
@@ -606,6 +648,8 @@ class ArduPilotMissionServer(MissionServer):
     def _on_mission_count(self, msg, sender: Sender) -> None:
         before = self._upload
         super()._on_mission_count(msg, sender)
+        if msg.mission_type == m2.MAV_MISSION_TYPE_FENCE:
+            return  # the fence has its own storage (AC_PolyFence_loader): the mission is untouched
         up = self._upload
         if up is not None and up is not before:  # a transfer (re)started: ArduPilot truncates now
             kept = self._storage if self._storage is not None else list(self.items)
@@ -670,17 +714,19 @@ class ArduPilotMissionServer(MissionServer):
             return
         up.last_activity = self._clock()
         item = MissionItem.from_msg(msg)
-        result = ardupilot_validate(item, up.count)
+        fence = up.mission_type == m2.MAV_MISSION_TYPE_FENCE
+        result = item.validate() if fence else ardupilot_validate(item, up.count)
         if result != m2.MAV_MISSION_ACCEPTED:
             self._fail(result, f"item {msg.seq} (command {item.command}, frame {item.frame}) rejected: result {result}")
             return
-        up.items.append(ardupilot_stored(item))
-        self._store(up.items[-1])
+        up.items.append(item if fence else ardupilot_stored(item))
+        if not fence:
+            self._store(up.items[-1])
         if up.next_seq < up.count:
             self._request(up)
             return
         self._upload = None
-        self._text("Flight plan received")
+        self._text("Fence received" if fence else "Flight plan received")
         self._commit(tuple(up.items), sender, up.mission_type)
 
     _on_mission_item = _on_mission_item_int
@@ -695,6 +741,8 @@ class ArduPilotMissionServer(MissionServer):
 
     def _item_for(self, msg, sender: Sender) -> MissionItem | None:
         """The item a request asks for, or None once the error is answered (as ``get_item``)."""
+        if msg.mission_type == m2.MAV_MISSION_TYPE_FENCE and 0 <= msg.seq < len(self.fence):
+            return self.fence[msg.seq]
         if msg.mission_type != m2.MAV_MISSION_TYPE_MISSION:
             self._ack(sender, m2.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type)
             return None

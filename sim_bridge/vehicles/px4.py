@@ -183,8 +183,19 @@ class Px4Uav(MavlinkVehicle):
             Param("COM_DL_LOSS_T", i32, 10, 5, 300, "no GCS heartbeat this long = data link lost, wall s"),
             Param("COM_FAIL_ACT_T", f32, 5.0, 0, 25, "Hold this long before a failsafe action, wall s"),
             Param("SIM_SPEEDUP", f32, self.speedup, 0.01, 10000, "time warp of flight and energy (not of links)"),
+            # PX4's geofence (navigator/geofence.cpp): an uploaded fence plan is enforced with this
+            # action; 4 Terminate is flown as Land here.
+            Param("GF_ACTION", i32, 2, 0, 5, "geofence breach action: 0 none, 1 warning, 2 Hold, 3 Return, 5 Land"),
         ]
         return out
+
+    def _fence_check(self) -> tuple[bool, FlightMode | None]:
+        """PX4 enforces whatever fence plan it holds (GF_ACTION says how)."""
+        inc, exc, circles = self.fence_shapes
+        if not (inc or exc or circles):
+            return False, None
+        action = {2: FlightMode.HOLD, 3: FlightMode.RTL, 4: FlightMode.LAND, 5: FlightMode.LAND}
+        return self.outside_fence(self.x, self.y), action.get(int(self._p("GF_ACTION")))
 
     @staticmethod
     def _encode_param(value: float, ptype: int) -> float:

@@ -65,7 +65,7 @@ from sim_bridge.vehicles.common import (
     UavState,
     m2,
 )
-from sim_bridge.vehicles.failsafe import DataLinkFailsafe
+from sim_bridge.vehicles.failsafe import DataLinkFailsafe, Geofence
 from sim_bridge.vehicles.link import Address, MavlinkLink, Received, Sender, mavlink2
 from sim_bridge.vehicles.params import Parameters
 from sim_bridge.vehicles.streams import Streams
@@ -79,7 +79,7 @@ log = logging.getLogger(__name__)
 _Stream = tuple[float | None, float]  # (interval_s or None when off, next due on the wall clock)
 
 
-class MavlinkVehicle(Commands, Parameters, MissionFlight, DataLinkFailsafe, Streams, Airframe, abc.ABC):
+class MavlinkVehicle(Commands, Parameters, MissionFlight, DataLinkFailsafe, Geofence, Streams, Airframe, abc.ABC):
     """One software quadrotor speaking MAVLink on UDP, less its personality (see the module docstring).
 
     Abstract: construct a personality (:class:`sim_bridge.vehicles.px4.Px4Uav`,
@@ -213,6 +213,12 @@ class MavlinkVehicle(Commands, Parameters, MissionFlight, DataLinkFailsafe, Stre
         self.mission_server = self._make_mission_server(
             max_mission_items, (2 if drop_rate > 0 else 0) if final_ack_repeats is None else final_ack_repeats
         )
+        #: The geofence as uploaded (failsafe.Geofence): (inclusion polygons, exclusion polygons,
+        #: circles as (inclusion, x, y, radius)), local metres; breaches counted.
+        self.fence_shapes: tuple[list, list, list] = ([], [], [])
+        self.fence_breached = False
+        self.fence_breaches = 0
+        self.mission_server.on_fence = self._on_fence
 
         self.home: tuple[float, float, float] = (self.x, self.y, self.ground_z)
         self.armed = False
@@ -651,6 +657,7 @@ class MavlinkVehicle(Commands, Parameters, MissionFlight, DataLinkFailsafe, Stre
     # ================================================================== wall-clock timers and streams
     def _wall_timers(self, now: float) -> None:
         self._check_data_link(now)
+        self._check_fence()
         if self.strict.photos_on_command and now >= self._camera_hb_due:
             hb = self._enc.heartbeat_encode(m2.MAV_TYPE_CAMERA, m2.MAV_AUTOPILOT_INVALID, 0, 0, m2.MAV_STATE_ACTIVE, 3)
             self._send_to(hb, None, compid=CAMERA_COMPID)  # the camera announces itself, as a MAVLink camera does
