@@ -140,6 +140,7 @@ NO_SOCKETS = frozenset(
         "camera",
         "personalities",
         "docs",
+        "generator",
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not

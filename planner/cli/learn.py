@@ -1,5 +1,5 @@
 """The offline commands: ``evaluate``, ``train``, ``improve``, ``compare``, ``sweep``, ``bound``,
-``optimum`` (the world model, the learner and the experiments; nothing here flies)."""
+``generate``, ``optimum`` (the world model, the learner and the experiments; nothing here flies)."""
 
 from __future__ import annotations
 
@@ -132,6 +132,15 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     _add(bd, "--mission", required=True)
     _add(bd, "--json")
     bd.set_defaults(func=_cmd_bound)
+    ge = command("generate", "missions from the generator's distribution (policies/experiments/generator.py)")
+    ge.add_argument("--seed", type=_nonneg_int, default=0,
+                    help="the first generator seed (from 1000000 on: held out, never trained on)")  # fmt: skip
+    ge.add_argument("--count", type=_positive_int, default=1, help="this many missions, seeds --seed onwards")
+    _add(ge, "--out", default="runs/generated", help="folder of the mission files (gen-<seed>.toml)")
+    ge.add_argument("--check", action="store_true",
+                    help="also fly the reference planners on each (4 episodes): does one complete it?")  # fmt: skip
+    _add(ge, "--json")
+    ge.set_defaults(func=_cmd_generate)
     op = command("optimum", "exact coverage optimum (fewest slots to C >= rho_c) by CP-SAT, replayed in the World")
     _add(op, "--mission", required=True)
     op.add_argument("--time-limit", type=_positive_float, default=600.0, help="seconds for all solves together")
@@ -361,6 +370,44 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     print(format_summary(summary), end="")
     print(f"written: {out / 'summary.md'}, {out / 'summary.json'}, one folder per run under {out}")
     return 0
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {v}")
+    return v
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from policies.experiments.generator import check, draw, split, to_toml
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for seed in range(args.seed, args.seed + args.count):
+        m = draw(seed)
+        path = out / f"{m.mission.name}.toml"
+        path.write_text(to_toml(m), encoding="utf-8")
+        row = {"seed": seed, "split": split(seed), "file": str(path), "description": m.mission.description,
+               "slots_per_budget": m.slots_per_budget}  # fmt: skip
+        if args.check:
+            row |= check(m)
+        rows.append(row)
+        if not args.json:
+            extra = ""
+            if args.check:
+                ok = "feasible" if row["feasible"] else "NOT completed by any reference planner"
+                best = min((row[f"{n}_T"] for n in ("lawnmower", "greedy", "coverage", "comm")
+                            if row[f"{n}_success"] == 1.0), default=float("nan"))  # fmt: skip
+                extra = f"; {ok}, best reference T {best:.1f}"
+            print(f"{path}: {m.mission.description}, {m.slots_per_budget} slots of energy{extra}", flush=True)
+    if args.json:
+        print(json.dumps(rows))
+    return 0 if not args.check or all(r["feasible"] for r in rows) else 1
 
 
 def _cmd_bound(args: argparse.Namespace) -> int:
