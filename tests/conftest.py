@@ -141,6 +141,7 @@ NO_SOCKETS = frozenset(
         "personalities",
         "docs",
         "generator",
+        "general_obs",
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not

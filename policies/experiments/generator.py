@@ -94,11 +94,12 @@ def draw(seed: int, ranges: Ranges = RANGES) -> Mission:
             "layout": "clusters", "clusters": k, "cluster_spread_m": round(float(rng.uniform(*ranges.spread_m)), 1),
             "cluster_min_distance_m": round(min(math.hypot(w, h) / 3, 0.6 * far), 1),
         }  # fmt: skip
+    band = "fleet-wide" if scope == "fleet" else "per-UAV"
     data = {
         "mission": {
             "name": f"gen-{seed}",
             "description": f"generated ({split(seed)} seed {seed}): {fleet} UAVs, {users} users "
-            f"({'clustered' if clustered else 'uniform'}), {rows}x{cols} cells, {'fleet-wide' if scope == 'fleet' else 'per-UAV'} band",
+            f"({'clustered' if clustered else 'uniform'}), {rows}x{cols} cells, {band} band",
             "origin": {"latitude_deg": 47.397742, "longitude_deg": 8.545594, "altitude_m": 488.0},
         },
         "area": {"width_m": cols * CELL_M, "height_m": rows * CELL_M, "cell_m": CELL_M},

@@ -1,0 +1,170 @@
+"""A size-free observation for one policy over every mission (issue 25; layout ``LAYOUT``).
+
+The paper's local state (``policies.learner.observation``) has a length set by the fleet, the
+users and the sub-channels, so its networks fit one mission. This one has the same shapes for
+any grid, fleet and user count, per UAV:
+
+* ``local`` (C_L, K, K): an egocentric window of K x K cells centred on the UAV, north up:
+  uncaptured cells, cells outside the grid, the users' data left per cell (relative to the
+  mission's mean data per cell), the other airborne UAVs;
+* ``global`` (C_G, G, G): the whole grid resampled to G x G blocks (area-weighted): the share of
+  cells uncaptured, the users' data left and the other UAVs (each relative to its mission
+  mean), and where this UAV is;
+* ``scalars`` (S,): the mission's parameters and progress: rho_c, rho_r, C, R, what each still
+  lacks, the budget used and left, the fleet and user densities, the band (per UAV or fleet-wide,
+  sub-channels per user), the grid's size, the UAV's own position, energy and take-off flag;
+* ``others`` (M, 4) and ``users`` (N, 4) with masks: every other UAV and every user relative to
+  this UAV (dx, dy in cells over the grid's longer side, and flags or data), for
+  permutation-invariant pooling or attention; their lengths are the mission's, masks say which
+  rows are real (this UAV's own row in ``others`` is masked).
+
+Everything is float32 in [-1, 1] (maps and scalars in [0, 1]); relative densities saturate at
+``DENSITY_CAP`` times the mission mean. The layout's version is ``LAYOUT``: a checkpoint records
+it, and one of another layout is refused by name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from sim_bridge.world.mission import Mission
+from sim_bridge.world.model import FleetState
+
+#: The observation layout's version (a checkpoint of another one is refused).
+LAYOUT = "general-1"
+LOCAL_K = 9  # egocentric window, cells a side (odd: the UAV's own cell in the middle)
+GLOBAL_G = 8  # the resampled whole grid, blocks a side
+LOCAL_CHANNELS = ("uncaptured", "outside", "user_data", "uavs")
+GLOBAL_CHANNELS = ("uncaptured", "user_data", "uavs", "self")
+SCALARS = (
+    "rho_c", "rho_r", "coverage", "communication", "coverage_lack", "communication_lack", "budget_used",
+    "budget_left", "fleet_density", "user_density", "band_fleet", "subchannels_per_user", "rows", "cols",
+    "own_row", "own_col", "energy_left", "departed",
+)  # fmt: skip
+#: Relative densities (data, UAVs per cell over the mission's mean) are clipped at this, then / it.
+DENSITY_CAP = 4.0
+#: Grid sides are given as a share of this (the generator's largest grid).
+SIDE_SCALE = 20.0
+
+
+@dataclass
+class GeneralObs:
+    """One observation of B environments x M UAVs (module docstring); arrays, batch first."""
+
+    local: np.ndarray  # (B, M, C_L, K, K)
+    global_: np.ndarray  # (B, M, C_G, G, G)
+    scalars: np.ndarray  # (B, M, S)
+    others: np.ndarray  # (B, M, M, 4): dx, dy, departed, is-self
+    others_mask: np.ndarray  # (B, M, M) bool: a real other UAV
+    users: np.ndarray  # (B, M, N, 4): dx, dy, data left, present
+    users_mask: np.ndarray  # (B, M, N) bool: a user taking part
+
+
+@lru_cache(maxsize=64)
+def _block_weights(n: int, g: int) -> np.ndarray:
+    """(g, n) area weights resampling n cells onto g blocks, each row summing to 1."""
+    edges = np.linspace(0.0, n, g + 1)
+    w = np.zeros((g, n))
+    for b in range(g):
+        lo, hi = edges[b], edges[b + 1]
+        for c in range(int(np.floor(lo)), min(int(np.ceil(hi)), n)):
+            w[b, c] = max(0.0, min(hi, c + 1) - max(lo, c))
+    w /= w.sum(axis=1, keepdims=True)
+    w.setflags(write=False)
+    return w
+
+
+def resample(maps: np.ndarray, g: int = GLOBAL_G) -> np.ndarray:
+    """(..., H, W) maps as (..., g, g) area-weighted block means (exact for any H, W; a grid
+    smaller than g is spread over the blocks it covers)."""
+    H, W = maps.shape[-2:]
+    return np.einsum("gh,...hw,kw->...gk", _block_weights(H, g), maps, _block_weights(W, g), optimize=True)
+
+
+def _users_per_cell(state: FleetState, mission: Mission) -> tuple[np.ndarray, np.ndarray]:
+    """(B, H, W) the users' data left per cell (share of one user's initial data), and each
+    user's (row, col)."""
+    B = state.captured.shape[0]
+    H, W, L = mission.area.rows, mission.area.cols, mission.area.cell_m
+    rc = np.stack([np.clip((state.gu_pos[..., 1] // L).astype(int), 0, H - 1),
+                   np.clip((state.gu_pos[..., 0] // L).astype(int), 0, W - 1)], axis=-1)  # fmt: skip
+    d0 = state.data0_total / state.gu_data.shape[1]
+    left = state.gu_data / d0
+    if state.present is not None:
+        left = left * state.present
+    per = np.zeros((B, H * W))
+    np.add.at(per, (np.repeat(np.arange(B), left.shape[1]), (rc[..., 0] * W + rc[..., 1]).ravel()), left.ravel())
+    return per.reshape(B, H, W), rc
+
+
+def observe(state: FleetState, mission: Mission, k: int = LOCAL_K, g: int = GLOBAL_G) -> GeneralObs:
+    """The size-free observation of every UAV in every environment (module docstring)."""
+    B, M = state.cell.shape[:2]
+    H, W = mission.area.rows, mission.area.cols
+    N = state.gu_data.shape[1]
+    cells = H * W
+    h = k // 2
+    uncaptured = (~state.captured).astype(np.float64)
+    data, _ = _users_per_cell(state, mission)
+    data_rel = np.minimum(data / max(N / cells, 1e-9), DENSITY_CAP) / DENSITY_CAP
+    up = state.departed
+    occupancy = np.zeros((B, H, W))
+    bi = np.repeat(np.arange(B), M)
+    np.add.at(occupancy, (bi, state.cell[..., 0].ravel(), state.cell[..., 1].ravel()), up.ravel().astype(float))
+    # Egocentric windows: the maps padded by h on every side (outside: captured, no users, no UAVs).
+    pad = lambda a, v: np.pad(a, ((0, 0), (h, h), (h, h)), constant_values=v)  # noqa: E731
+    planes = np.stack([pad(uncaptured, 0.0), pad(np.zeros((B, H, W)), 1.0), pad(data_rel, 0.0),
+                       pad(occupancy, 0.0)], axis=1)  # (B, 4, H + 2h, W + 2h)  # fmt: skip
+    r = state.cell[..., 0][:, :, None, None] + np.arange(k)[None, None, :, None]  # rows of the window (south first)
+    c = state.cell[..., 1][:, :, None, None] + np.arange(k)[None, None, None, :]
+    local = planes[np.arange(B)[:, None, None, None, None], np.arange(4)[None, None, :, None, None],
+                   r[:, :, None], c[:, :, None]]  # (B, M, 4, k, k)  # fmt: skip
+    own = np.zeros((B, M, H, W))
+    own[np.arange(B)[:, None], np.arange(M)[None, :], state.cell[..., 0], state.cell[..., 1]] = 1.0
+    # The others, excluding the UAV itself when it is up (its own cell is the window's centre).
+    local[:, :, 3, h, h] -= up
+    local[:, :, 3] = np.minimum(local[:, :, 3], DENSITY_CAP) / DENSITY_CAP
+    local = local[:, :, :, ::-1, :]  # rows north to south, as a map is read
+    others_map = occupancy[:, None] - own * up[..., None, None]
+    glob = np.stack([
+        np.broadcast_to(resample(uncaptured, g)[:, None], (B, M, g, g)),
+        np.broadcast_to(resample(data_rel, g)[:, None], (B, M, g, g)),
+        np.minimum(resample(others_map, g) / max(M / cells, 1e-9), DENSITY_CAP) / DENSITY_CAP,
+        resample(own, g) / np.maximum(resample(own, g).max(axis=(-2, -1), keepdims=True), 1e-12),
+    ], axis=2)[:, :, :, ::-1, :]  # fmt: skip
+    cov, comm = state.coverage, np.clip(state.comm_ratio, 0.0, 1.0)
+    t = (state.t if state.t is not None else np.zeros(B)) / max(mission.slots_per_budget, 1)
+    per_env = np.stack([
+        np.full(B, mission.task.rho_c), np.full(B, mission.task.rho_r), cov, comm,
+        np.clip(mission.task.rho_c - cov, 0, 1), np.clip(mission.task.rho_r - comm, 0, 1), np.clip(t, 0, 1),
+        np.clip(1 - t, 0, 1), np.full(B, min(M / cells, 1.0)), np.full(B, min(N / cells / DENSITY_CAP, 1.0)),
+        np.full(B, float(mission.channel.subchannel_scope == "fleet")),
+        np.full(B, min(mission.channel.subchannels / max(N, 1), 1.0)),
+        np.full(B, min(H / SIDE_SCALE, 1.0)), np.full(B, min(W / SIDE_SCALE, 1.0)),
+    ], axis=-1)  # fmt: skip
+    per_uav = np.stack([
+        (state.cell[..., 0] + 0.5) / H, (state.cell[..., 1] + 0.5) / W,
+        np.clip(state.energy_j / mission.uav.energy_budget_j, 0, 1), up.astype(float),
+    ], axis=-1)  # fmt: skip
+    scalars = np.concatenate([np.broadcast_to(per_env[:, None], (B, M, per_env.shape[-1])), per_uav], axis=-1)
+    span = float(max(H, W))
+    xy = (state.cell[..., ::-1] + 0.5).astype(np.float64)  # (col, row) = (x, y) in cells
+    rel = (xy[:, None, :, :] - xy[:, :, None, :]) / span  # (B, M, M, 2): others relative to each UAV
+    eye = np.eye(M, dtype=bool)[None]
+    others = np.concatenate([rel, np.broadcast_to(up[:, None, :, None], (B, M, M, 1)),
+                             np.broadcast_to(eye[..., None], (B, M, M, 1))], axis=-1)  # fmt: skip
+    others_mask = np.broadcast_to(~eye, (B, M, M)).copy()
+    uxy = state.gu_pos / mission.area.cell_m  # (B, N, 2) in cells
+    urel = (uxy[:, None, :, :] - xy[:, :, None, :]) / span  # (B, M, N, 2)
+    d0 = state.data0_total / max(N, 1)
+    present = np.ones((B, N), bool) if state.present is None else state.present
+    ufeat = np.stack([np.clip(state.gu_data / d0, 0, 1), present.astype(float)], axis=-1)
+    users = np.concatenate([urel, np.broadcast_to(ufeat[:, None], (B, M, N, 2))], axis=-1)
+    users_mask = np.broadcast_to(present[:, None], (B, M, N)).copy()
+    f32 = np.float32
+    return GeneralObs(np.ascontiguousarray(local, f32), np.ascontiguousarray(glob, f32),
+                      np.ascontiguousarray(scalars, f32), np.clip(others, -1, 1).astype(f32), others_mask,
+                      np.clip(users, -1, 1).astype(f32), users_mask)  # fmt: skip
