@@ -104,3 +104,35 @@ def test_resampling_keeps_the_mean_of_any_map(h: int, w: int, seed: int) -> None
     x = np.random.default_rng(seed).random((2, h, w))
     assert np.allclose(resample(x).mean(axis=(-2, -1)), x.mean(axis=(-2, -1)))
     assert np.allclose(resample(np.full((h, w), 0.3)), 0.3)
+
+
+def test_one_network_reads_every_mission_and_ignores_order_and_padding() -> None:
+    """The shared networks (`general_net`): one module gives Q values (2 tasks x 4 moves) and
+    step weights (summing to 1) for small's 2 UAVs and large's 24 alike; shuffling the users and
+    the other UAVs, or writing garbage into masked rows, changes nothing; the weights take under
+    5 MB (the issue's budget for the general checkpoint)."""
+    import torch
+
+    from policies.learner.general_net import GeneralAgentNets, as_tensors
+
+    torch.manual_seed(0)
+    net = GeneralAgentNets().eval()
+    assert sum(p.numel() for p in net.parameters()) * 4 < 5e6
+    for name in ("small", "large"):
+        m = variant(name)
+        o = observe(_world(m).state, m)
+        with torch.no_grad():
+            q, w = net(as_tensors(o))
+            assert q.shape == (2, m.uav.count, 2, 4) and w.shape == (2, m.uav.count, 2)
+            assert torch.allclose(w.sum(dim=-1), torch.ones(2, m.uav.count))
+            t = as_tensors(o)
+            perm_u = torch.randperm(t["users"].shape[2])
+            perm_o = torch.randperm(t["others"].shape[2])
+            t["users"], t["users_mask"] = t["users"][:, :, perm_u], t["users_mask"][:, :, perm_u]
+            t["others"], t["others_mask"] = t["others"][:, :, perm_o], t["others_mask"][:, :, perm_o]
+            q2, w2 = net(t)
+            assert torch.allclose(q, q2, atol=1e-5) and torch.allclose(w, w2, atol=1e-5)
+            t = as_tensors(o)
+            t["others"] = torch.where(t["others_mask"].unsqueeze(-1), t["others"], torch.full_like(t["others"], 7.0))
+            q3, _ = net(t)
+            assert torch.allclose(q, q3, atol=1e-5)  # a UAV's own (masked) row never counts
