@@ -239,6 +239,44 @@ def mission_round_trip(peer: Peer) -> dict:
     return {"ack": ack, "count": None if count is None else count.count, "item0": item0}
 
 
+def fence_round_trip(peer: Peer) -> dict:
+    """The service's geofence upload as a ground station makes it: a four-vertex inclusion
+    polygon 300 m around home by the mission protocol (MAV_MISSION_TYPE_FENCE); the ACK, the
+    count a download gives back, and the settings that decide what a breach does (PX4:
+    GF_ACTION; ArduCopter: FENCE_ENABLE, FENCE_TYPE, FENCE_ACTION)."""
+    home = None
+    end = time.monotonic() + 60
+    while home is None and time.monotonic() < end:
+        peer.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_HOME_POSITION)
+        home = peer.recv("HOME_POSITION", 2.0)
+    d = 27000  # degE7: about 300 m of latitude
+    corners = [(home.latitude - d, home.longitude - 2 * d), (home.latitude - d, home.longitude + 2 * d),
+               (home.latitude + d, home.longitude + 2 * d), (home.latitude + d, home.longitude - 2 * d)]  # fmt: skip
+    mtype, vertex = m2.MAV_MISSION_TYPE_FENCE, m2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+    peer.conn.mav.mission_count_send(peer.target, 1, len(corners), mtype)
+    ack, sent = None, set()
+    end = time.monotonic() + 15
+    while ack is None and time.monotonic() < end:
+        msg = peer.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 1.0,
+                        lambda m: m.mission_type == mtype)  # fmt: skip
+        if msg is None:
+            if not sent:
+                peer.conn.mav.mission_count_send(peer.target, 1, len(corners), mtype)
+        elif msg.get_type() == "MISSION_ACK":
+            ack = msg.type
+        elif msg.seq < len(corners):
+            lat, lon = corners[msg.seq]
+            peer.conn.mav.mission_item_int_send(peer.target, 1, msg.seq, m2.MAV_FRAME_GLOBAL, vertex, 0, 1,
+                                                len(corners), 0, 0, 0, lat, lon, 0, mtype)  # fmt: skip
+            sent.add(msg.seq)
+    peer.conn.mav.mission_request_list_send(peer.target, 1, mtype)
+    count = peer.recv("MISSION_COUNT", 3.0, lambda m: m.mission_type == mtype)
+    if count is not None:
+        peer.conn.mav.mission_ack_send(peer.target, 1, m2.MAV_MISSION_ACCEPTED, mtype)
+    names = ("GF_ACTION",) if peer.bytewise_ints else ("FENCE_ENABLE", "FENCE_TYPE", "FENCE_ACTION")
+    return {"ack": ack, "count": None if count is None else count.count, **{n: peer.param(n) for n in names}}
+
+
 def guided_mode(peer: Peer) -> dict:
     """DO_SET_MODE to the mode the service flies in (ArduCopter GUIDED, PX4 Hold), on the ground,
     and the mode the next HEARTBEAT names; then NAV_TAKEOFF while still disarmed."""
@@ -433,7 +471,7 @@ def flight(peer: Peer) -> dict:
 DELIBERATE_PX4_MISTYPED_SET = "PX4 takes a mistyped PARAM_SET's bytes; ours refuses it (deliberate)"
 
 PROBES = [identity, unknown_command, failsafe_params, param_types, missing_param, home_position, camera, change_speed,
-          guided_mode, param_set_as_float, mission_round_trip, flight]  # fmt: skip
+          guided_mode, param_set_as_float, mission_round_trip, fence_round_trip, flight]  # fmt: skip
 
 
 @pytest.mark.parametrize("probe", PROBES, ids=[p.__name__ for p in PROBES])
