@@ -197,14 +197,15 @@ class _Tiles:
 
 @pytest.fixture(scope="module")
 def flown(browser, tmp_path_factory):
-    """One demo of the small mission with `--web`, watched from outside:
+    """One demo of the small mission with `--web` at 2x (about 30 s of mission: time for a
+    browser to start twice mid-mission beside busy loops), watched from outside:
     /state polled ten times a second (the phases seen, in order), and the page in Chromium at
     take-off, mid-mission and after landing (DOM and screenshot). Then Ctrl-C."""
     out = tmp_path_factory.mktemp("web")
     port = 28112
     url = f"http://127.0.0.1:{port}/"
     cmd = [sys.executable, "-m", "planner.cli", "demo", "--mission", str(MISSIONS / "small.toml"), "--web", str(port),
-           "--base-port", "26960", "--zenoh", "tcp/127.0.0.1:28113", "--out", str(out), "--speedup", "4"]  # fmt: skip
+           "--base-port", "26960", "--zenoh", "tcp/127.0.0.1:28113", "--out", str(out), "--speedup", "2"]  # fmt: skip
     demo = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
     seen: list[str] = []
@@ -213,9 +214,11 @@ def flown(browser, tmp_path_factory):
     states: dict[str, dict] = {}
 
     def look(name: str, state: dict) -> None:
+        # The DOM first (the assertions read it), then the picture: on a busy machine each
+        # browser start takes seconds, and the phase must still be the one asked for.
+        doms[name] = _chromium(browser, url + "?still")
         shots[name] = out / f"live-{name}.png"
         _chromium(browser, url + "?still", screenshot=shots[name])
-        doms[name] = _chromium(browser, url + "?still")
         states[name] = state
 
     try:
