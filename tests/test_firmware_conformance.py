@@ -198,6 +198,26 @@ def param_set_as_float(peer: Peer) -> dict:
     return {"echoed": echo is not None, "after": after}
 
 
+def _upload(peer: Peer, count: int, mtype: int, send: Callable[[int], None]) -> int | None:
+    """The mission protocol's upload as a ground station runs it: MISSION_COUNT (again while no
+    item was asked for), each requested item by ``send(seq)``, until the MISSION_ACK (its type)."""
+    peer.conn.mav.mission_count_send(peer.target, 1, count, mtype)
+    sent: set[int] = set()
+    end = time.monotonic() + 15
+    while time.monotonic() < end:
+        msg = peer.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 1.0,
+                        lambda m: m.mission_type == mtype)  # fmt: skip
+        if msg is None:
+            if not sent:
+                peer.conn.mav.mission_count_send(peer.target, 1, count, mtype)
+        elif msg.get_type() == "MISSION_ACK":
+            return msg.type
+        elif msg.seq < count:
+            send(msg.seq)
+            sent.add(msg.seq)
+    return None
+
+
 def mission_round_trip(peer: Peer) -> dict:
     """Upload three waypoints (MISSION_COUNT, MISSION_REQUEST_INT answered item by item), then
     download them: the ACK, the count that comes back, and whether item 0 is what was sent (PX4)
@@ -210,21 +230,13 @@ def mission_round_trip(peer: Peer) -> dict:
     lat0, lon0 = home.latitude, home.longitude
     items = [(lat0 + 4000 * (k + 1), lon0, 30.0) for k in range(3)]  # 44 m apart, north of home
     frame, mtype = m2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, m2.MAV_MISSION_TYPE_MISSION
-    peer.conn.mav.mission_count_send(peer.target, 1, len(items), mtype)
-    ack, sent = None, set()
-    end = time.monotonic() + 15
-    while ack is None and time.monotonic() < end:
-        msg = peer.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 1.0)
-        if msg is None:
-            if not sent:
-                peer.conn.mav.mission_count_send(peer.target, 1, len(items), mtype)
-        elif msg.get_type() == "MISSION_ACK":
-            ack = msg.type
-        elif msg.seq < len(items):
-            lat, lon, alt = items[msg.seq]
-            peer.conn.mav.mission_item_int_send(peer.target, 1, msg.seq, frame, m2.MAV_CMD_NAV_WAYPOINT, 0, 1,
-                                                0, 0, 0, math.nan, lat, lon, alt, mtype)  # fmt: skip
-            sent.add(msg.seq)
+
+    def send(seq: int) -> None:
+        lat, lon, alt = items[seq]
+        peer.conn.mav.mission_item_int_send(peer.target, 1, seq, frame, m2.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                            0, 0, 0, math.nan, lat, lon, alt, mtype)  # fmt: skip
+
+    ack = _upload(peer, len(items), mtype, send)
     peer.conn.mav.mission_request_list_send(peer.target, 1, mtype)
     count = peer.recv("MISSION_COUNT", 3.0)
     first = None
@@ -249,26 +261,17 @@ def fence_round_trip(peer: Peer) -> dict:
     while home is None and time.monotonic() < end:
         peer.command(m2.MAV_CMD_REQUEST_MESSAGE, m2.MAVLINK_MSG_ID_HOME_POSITION)
         home = peer.recv("HOME_POSITION", 2.0)
-    d = 27000  # degE7: about 300 m of latitude
+    d = round(300.0 / 111_320.0 * 1e7)  # degE7: about 300 m of latitude
     corners = [(home.latitude - d, home.longitude - 2 * d), (home.latitude - d, home.longitude + 2 * d),
                (home.latitude + d, home.longitude + 2 * d), (home.latitude + d, home.longitude - 2 * d)]  # fmt: skip
     mtype, vertex = m2.MAV_MISSION_TYPE_FENCE, m2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
-    peer.conn.mav.mission_count_send(peer.target, 1, len(corners), mtype)
-    ack, sent = None, set()
-    end = time.monotonic() + 15
-    while ack is None and time.monotonic() < end:
-        msg = peer.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 1.0,
-                        lambda m: m.mission_type == mtype)  # fmt: skip
-        if msg is None:
-            if not sent:
-                peer.conn.mav.mission_count_send(peer.target, 1, len(corners), mtype)
-        elif msg.get_type() == "MISSION_ACK":
-            ack = msg.type
-        elif msg.seq < len(corners):
-            lat, lon = corners[msg.seq]
-            peer.conn.mav.mission_item_int_send(peer.target, 1, msg.seq, m2.MAV_FRAME_GLOBAL, vertex, 0, 1,
-                                                len(corners), 0, 0, 0, lat, lon, 0, mtype)  # fmt: skip
-            sent.add(msg.seq)
+
+    def send(seq: int) -> None:
+        lat, lon = corners[seq]
+        peer.conn.mav.mission_item_int_send(peer.target, 1, seq, m2.MAV_FRAME_GLOBAL, vertex, 0, 1,
+                                            len(corners), 0, 0, 0, lat, lon, 0, mtype)  # fmt: skip
+
+    ack = _upload(peer, len(corners), mtype, send)
     peer.conn.mav.mission_request_list_send(peer.target, 1, mtype)
     count = peer.recv("MISSION_COUNT", 3.0, lambda m: m.mission_type == mtype)
     if count is not None:

@@ -4,7 +4,7 @@ alone (never switched back), flown around, and the mission carried on by the oth
 
 Each test serves the `small` mission in this process against a strict :class:`SimulatedWorld`
 (PX4-like vehicles on loopback). Ports: MAVLink 31300-31399 (vehicles' clients and extra
-instances 31350-31399 and 32300-32499), zenoh 31500-31509.
+instances 31350-31399, 32200-32246 and 32400-32446), zenoh 31500-31509.
 """
 
 from __future__ import annotations
@@ -26,8 +26,9 @@ from sim_bridge.vehicles.vehicle import MavlinkVehicle
 @pytest.fixture(autouse=True)
 def _own_instance_ports(monkeypatch) -> None:
     """Strict vehicles get PX4's GCS and onboard instances at PX4's offsets from the API port
-    (+3990, -300): here they move to +1000 and +1100, inside this module's port range."""
-    ports = staticmethod(lambda strict, base: {"base_gcs_port": base + 1000, "base_onboard_port": base + 1100})
+    (+3990, -300): here they move to +900 and +1100, inside this module's port range
+    (test_lockstep's world has its onboard links on 32300-32305)."""
+    ports = staticmethod(lambda strict, base: {"base_gcs_port": base + 900, "base_onboard_port": base + 1100})
     monkeypatch.setattr(SimulatedWorld, "_instance_ports", ports)
 
 
