@@ -108,6 +108,26 @@ class DatabaseLock:
             self._fd = None
 
 
+def stored_mission(path: str | Path) -> Mission:
+    """The mission a database was flown for (its ``meta`` row), or a one-line StoreError."""
+    from sim_bridge.world.mission import MissionError, mission_from_dict
+
+    try:
+        db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        try:
+            row = db.execute("SELECT value FROM meta WHERE key = 'mission'").fetchone()
+        finally:
+            db.close()
+    except sqlite3.DatabaseError as exc:
+        raise StoreError(f"{path}: not a planner database ({exc})") from None
+    if row is None:
+        raise StoreError(f"{path}: not a planner database (no mission recorded)")
+    try:
+        return mission_from_dict(json.loads(row[0]), source=f"{path}'s mission")
+    except (MissionError, ValueError) as exc:
+        raise StoreError(f"{path}: its stored mission is unreadable ({exc})") from None
+
+
 class Store:
     def __init__(self, path: str | Path, mission: Mission, read_only: bool = False) -> None:
         self.path = str(path)

@@ -197,15 +197,16 @@ class _Tiles:
 
 @pytest.fixture(scope="module")
 def flown(browser, tmp_path_factory):
-    """One demo of the small mission with `--web` at 2x (about 30 s of mission: time for a
-    browser to start twice mid-mission beside busy loops), watched from outside:
+    """One demo of the small mission with `--web` at 3x (about 20 s of mission: time for a
+    browser to start mid-mission beside busy loops), watched from outside:
     /state polled ten times a second (the phases seen, in order), and the page in Chromium at
-    take-off, mid-mission and after landing (DOM and screenshot). Then Ctrl-C."""
+    take-off, mid-mission and after landing (its DOM; a screenshot too with
+    HDWDRL_SCREENSHOTS). Then Ctrl-C."""
     out = tmp_path_factory.mktemp("web")
     port = 28112
     url = f"http://127.0.0.1:{port}/"
     cmd = [sys.executable, "-m", "planner.cli", "demo", "--mission", str(MISSIONS / "small.toml"), "--web", str(port),
-           "--base-port", "26960", "--zenoh", "tcp/127.0.0.1:28113", "--out", str(out), "--speedup", "2"]  # fmt: skip
+           "--base-port", "26960", "--zenoh", "tcp/127.0.0.1:28113", "--out", str(out), "--speedup", "3"]  # fmt: skip
     demo = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
     seen: list[str] = []
@@ -213,13 +214,16 @@ def flown(browser, tmp_path_factory):
     shots: dict[str, Path] = {}
     states: dict[str, dict] = {}
 
+    keep = os.environ.get("HDWDRL_SCREENSHOTS")
+
     def look(name: str, state: dict) -> None:
-        # The DOM first (the assertions read it), then the picture: on a busy machine each
-        # browser start takes seconds, and the phase must still be the one asked for.
+        # The DOM (what the assertions read), then, for the docs, the picture: on a busy machine
+        # each browser start takes seconds, and the phase must still be the one asked for.
         doms[name] = _chromium(browser, url + "?still")
-        shots[name] = out / f"live-{name}.png"
-        _chromium(browser, url + "?still", screenshot=shots[name])
         states[name] = state
+        if keep:
+            shots[name] = out / f"live-{name}.png"
+            _chromium(browser, url + "?still", screenshot=shots[name])
 
     try:
         end = time.monotonic() + 240
@@ -234,7 +238,7 @@ def flown(browser, tmp_path_factory):
                 seen.append(phase)
             if phase == "take-off" and "take-off" not in doms:
                 look("take-off", s)
-            elif phase == "mission" and (s.get("slot") or 0) >= 3 and "mission" not in doms:
+            elif phase == "mission" and (s.get("slot") or 0) >= 2 and "mission" not in doms:
                 look("mission", s)
             elif phase == "landed":
                 time.sleep(1.0)
@@ -245,7 +249,6 @@ def flown(browser, tmp_path_factory):
         page_after_landing = _get(url).decode() if alive_after_landing else ""
     finally:
         output = stop_process(demo, timeout=30)
-    keep = os.environ.get("HDWDRL_SCREENSHOTS")
     if keep:
         Path(keep).mkdir(parents=True, exist_ok=True)
         for p in shots.values():
@@ -259,8 +262,10 @@ def test_the_live_view_shows_each_phase_as_it_happens(flown) -> None:
     """An operator with the page open sees pre-flight, take-off, mission, homecoming and landed,
     in that order, each when it happens (the page is never blank while the fleet arms)."""
     assert flown["seen"] == list(PHASES), (flown["seen"], flown["output"][-3000:])
-    for name in ("take-off", "mission", "landed"):
-        assert flown["shots"][name].stat().st_size > 20_000, name  # a screenshot, not an empty page
+    assert {"take-off", "mission", "landed"} <= set(flown["doms"])
+    assert all('id="map"' in dom and "plotly" in dom for dom in flown["doms"].values())  # drawn at each
+    for name, shot in flown["shots"].items():  # with HDWDRL_SCREENSHOTS (docs/results/live-*.png)
+        assert shot.stat().st_size > 20_000, name  # a picture, not an empty page
 
 
 def test_mid_mission_the_page_shows_map_vehicles_and_curves(flown) -> None:
@@ -270,7 +275,7 @@ def test_mid_mission_the_page_shows_map_vehicles_and_curves(flown) -> None:
     thresholds, and a row per vehicle with its true flight mode (PX4's guided go-to is Hold)."""
     dom, state = flown["doms"]["mission"], flown["states"]["mission"]
     slot = int(dom.split('id="slot">', 1)[1].split("<", 1)[0].split()[1])
-    assert slot >= state["slot"] >= 3
+    assert slot >= state["slot"] >= 2
     assert '<span class="now">mission</span>' in dom and '<span class="done">take-off</span>' in dom
     xticks, yticks = _texts(dom, "xtick"), _texts(dom, "ytick")
     assert any("°E" in t for t in xticks) and any("°N" in t for t in yticks), (xticks, yticks)
@@ -323,14 +328,15 @@ def test_after_landing_the_finished_mission_stays_on_screen(flown) -> None:
 
 
 def test_a_stored_mission_is_one_page_that_opens_offline(flown, browser, tmp_path) -> None:
-    """`planner report` writes one HTML file of the demo's database: plotly.js and the data
+    """`planner report --db` writes one HTML file of the demo's database (of the mission the
+    database holds, as no --mission is given): plotly.js and the data
     inside, no script or style from anywhere; opened from disk, it shows the last slot, the phase
     'landed', the map with its ticks and the landing line, and a slider over pre-flight, every
     slot and the end."""
     db = flown["out"] / "small-demo.sqlite"
     html = tmp_path / "report.html"
-    p = subprocess.run([sys.executable, "-m", "planner.cli", "report", "--mission", "small", "--db", str(db),
-                        "--out", str(html)], cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    report = [sys.executable, "-m", "planner.cli", "report", "--db", str(db), "--out", str(html)]  # its own mission
+    p = subprocess.run(report, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     text = html.read_text()
     assert not re.search(r"<(script|link)[^>]+(src|href)=", text)  # self-contained
@@ -344,13 +350,14 @@ def test_a_stored_mission_is_one_page_that_opens_offline(flown, browser, tmp_pat
 
 
 def test_a_report_of_the_wrong_database_is_one_line(flown, tmp_path) -> None:
-    """`planner report` with another mission's database, a missing one, or a folder as --out:
-    one line, exit 2."""
+    """`planner report` with another mission's database, a missing one, a file that is no
+    database, or a folder as --out: one line, exit 2."""
     db = str(flown["out"] / "small-demo.sqlite")
     cases = {
         "holds mission 'small'": ["--mission", "paper-default", "--db", db],
         "no such database": ["--mission", "small", "--db", str(tmp_path / "none.sqlite")],
         "is a folder": ["--mission", "small", "--db", db, "--out", str(tmp_path)],
+        "not a planner database": ["--db", __file__],
     }
     for why, args in cases.items():
         p = subprocess.run([sys.executable, "-m", "planner.cli", "report", *args], cwd=ROOT, capture_output=True,

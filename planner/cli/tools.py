@@ -38,8 +38,8 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     _add(ex, "--json")
     ex.set_defaults(func=_cmd_export_plan)
     rp = command("report", "one self-contained HTML page of a stored mission (map, C(t), R(t), per slot)")
-    _add(rp, "--mission", required=True)
-    rp.add_argument("--db", metavar="FILE", required=True, help="the service's database of that mission")
+    _add(rp, "--mission", help="the mission the database must hold (default: the one it holds)")
+    rp.add_argument("--db", metavar="FILE", required=True, help="the service's database of the mission")
     rp.add_argument("--out", metavar="FILE", help="the page to write (default: runs/reports/<database name>.html)")
     rp.set_defaults(func=_cmd_report)
     be = command("bench", "speed benchmarks")
@@ -256,11 +256,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_report(args: argparse.Namespace) -> int:
     from planner.report import write_report
-    from planner.store import StoreError
+    from planner.store import StoreError, stored_mission
 
-    mission = load_mission(args.mission)
     if not Path(args.db).is_file():
         raise CliError(f"--db {args.db}: no such database")
+    try:
+        mission = load_mission(args.mission) if args.mission else stored_mission(args.db)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
     out = Path(args.out) if args.out else Path("runs/reports") / f"{Path(args.db).stem}.html"
     try:
         out = write_report(args.db, mission, out)
