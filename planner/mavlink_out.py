@@ -547,12 +547,17 @@ class VehicleLink:
                     deadline = time.monotonic() + self.ack_timeout_s
         return None
 
-    def upload_fence(self, polygon: list[tuple[float, float]], timeout: float = 15.0) -> int | None:
-        """The geofence as one inclusion polygon (MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
-        its vertices (lat, lon) in order) by the mission protocol with MAV_MISSION_TYPE_FENCE,
-        waited for: the MAV_MISSION_RESULT, None if never answered."""
+    def send_fence(self, polygon: list[tuple[float, float]]) -> _Cmd:
+        """Queue the geofence as one inclusion polygon (MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+        its vertices (lat, lon) in order) for the mission protocol with MAV_MISSION_TYPE_FENCE;
+        the returned command's ``done`` is set with its ``result`` (None: never answered)."""
         cmd = _Cmd("fence", 0, (0.0,) * 7, done=threading.Event(), fence=list(polygon))
         self._queue.put(cmd)
+        return cmd
+
+    def upload_fence(self, polygon: list[tuple[float, float]], timeout: float = 15.0) -> int | None:
+        """``send_fence``, waited for: the MAV_MISSION_RESULT, None if never answered."""
+        cmd = self.send_fence(polygon)
         cmd.done.wait(timeout)
         return cmd.result
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 
 from planner.airspace import rules as airspace
@@ -21,6 +20,8 @@ from planner.mavlink_out import mav
 from sim_bridge.bus.mavlink import SIGNING_ENV
 
 log = logging.getLogger("planner")
+#: The geofence uploads (all vehicles at once) are waited for this long (wall s), retries included.
+FENCE_TIMEOUT_S = 15.0
 
 #: link before it blames MAVLink signing for one that never came (wall seconds).
 SIGNING_CHECK_S = 8.0
@@ -200,15 +201,11 @@ class LaunchSequence:
         frame = self.state.grid.frame
         polygon = [(float(lat), float(lon)) for lat, lon, _ in (frame.to_wgs84(x, y, 0.0) for x, y in self.fence_xy)]
         links = {s: link for s, link in self.links.items() if self.state.uavs[s].reachable}
-        results: dict[int, int | None] = {}
-        threads = [threading.Thread(target=lambda s=s, link=link: results.__setitem__(s, link.upload_fence(polygon)),
-                                    daemon=True) for s, link in links.items()]  # fmt: skip
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        sent = {s: link.send_fence(polygon) for s, link in links.items()}  # each on its own link thread
+        deadline = time.monotonic() + FENCE_TIMEOUT_S
         for s, link in links.items():
-            result = results.get(s)
+            sent[s].done.wait(max(0.0, deadline - time.monotonic()))
+            result = sent[s].result
             if result != 0:
                 why = "no answer" if result is None else f"MAV_MISSION_RESULT {result}"
                 log.warning("vehicle %d refused the geofence (%s): it flies without one", s, why)
