@@ -11,12 +11,15 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import logging
 import sys
 from pathlib import Path
 from typing import Any
 
 from policies.planners.protocol import Planner, StallGuard
 from sim_bridge.world.mission import Mission
+
+log = logging.getLogger("planner")
 
 
 def guarded(planner: Any, mission: Mission, fallback: str | None, seed: int = 0) -> Planner:
@@ -121,12 +124,29 @@ def make_planner(
     from policies.learner.policy import LearnedPlanner
 
     path = policy or checkpoint.shipped(mission, method or "hdwdrl")
+    if policy is not None and checkpoint.is_general(policy):
+        return _general(mission, policy, method)
     if policy is None and not checkpoint.paths(path)[0].exists():
+        if method in (None, "hdwdrl") and checkpoint.paths(checkpoint.shipped_general())[0].exists():
+            log.info("no shipped hdwdrl policy for mission '%s': flying the general policy (any mission)",
+                     mission.mission.name)  # fmt: skip
+            return _general(mission, checkpoint.shipped_general(), method)
         raise PlannerError(f"no shipped {method} policy for mission '{mission.mission.name}'; give --policy PATH")
     agent, info = checkpoint.load_policy(path, mission)
     if method is not None and method != info["method"]:
         raise PlannerError(f"{path} is a {info['method']} policy, not {method}")
     return LearnedPlanner(agent, mission), {"method": info["method"], "policy": str(path)}
+
+
+def _general(mission: Mission, path: str | Path, method: str | None) -> tuple[Planner, dict[str, Any]]:
+    """The mission-agnostic HDWDRL policy at ``path`` as a planner for ``mission``."""
+    from policies.learner import checkpoint
+    from policies.learner.general_policy import GeneralPlanner
+
+    if method not in (None, "hdwdrl"):
+        raise PlannerError(f"{path} is the general hdwdrl policy, not {method}")
+    policy, _ = checkpoint.load_general(path)
+    return GeneralPlanner(policy, mission), {"method": "hdwdrl", "policy": str(path), "general": True}
 
 
 def _call_factory(factory: Any, mission: Mission, seed: int) -> Any:

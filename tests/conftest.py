@@ -142,6 +142,7 @@ NO_SOCKETS = frozenset(
         "docs",
         "generator",
         "general_obs",
+        "general_policy",
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not

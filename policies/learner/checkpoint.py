@@ -30,6 +30,8 @@ from policies.learner.policy import NumpyPolicy
 from sim_bridge.world.mission import Mission, mission_from_dict, mission_to_dict
 
 FORMAT = 1
+#: ``kind`` of a checkpoint of the mission-agnostic policy (policies/learner/general_policy.py).
+GENERAL = "general"
 #: Mission sections that change what a policy sees or what it is asked to do.
 POLICY_SECTIONS = ("area", "uav", "slot", "users", "channel", "task")
 SHIPPED_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
@@ -115,6 +117,8 @@ def _metadata(path: str | Path, mission: Mission | None) -> tuple[Path, Path, di
         raise CheckpointError(f"{meta}: unreadable checkpoint metadata ({exc.__class__.__name__})") from None
     if not isinstance(info, dict) or info.get("format") != FORMAT:
         raise CheckpointError(f"{meta}: not a checkpoint of format {FORMAT}")
+    if info.get("kind") == GENERAL:
+        raise CheckpointError(f"{pt}: the general policy (any mission), not a per-mission one (load_general)")
     try:
         trained_on = mission_from_dict(info["mission"], source=str(meta))
         cfg = Config(**info["config"])
@@ -181,6 +185,91 @@ def load_policy(path: str | Path, mission: Mission | None = None) -> tuple[Numpy
     except KeyError as exc:
         raise CheckpointError(f"{npz}: weights lack {exc.args[0]!r}") from None
     return policy, info
+
+
+def save_general(path: str | Path, policy, extra: dict[str, Any] | None = None) -> Path:
+    """Write ``NAME.pt`` (the networks' and the episode actor's tensors, ``nets.*`` and
+    ``actor.*``) and ``NAME.json`` (the observation layout, the networks' sizes, the fusion and
+    ``extra``: how it was trained) for a :class:`~policies.learner.general_policy.GeneralPolicy`."""
+    import torch
+
+    pt, meta = paths(path)
+    state = {f"nets.{k}": v.detach().clone() for k, v in policy.nets.state_dict().items()}
+    if policy.actor is not None:
+        state |= {f"actor.{k}": v.detach().clone() for k, v in policy.actor.state_dict().items()}
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    blob = buf.getvalue()
+    info = {
+        "format": FORMAT,
+        "kind": GENERAL,
+        "method": "hdwdrl",
+        "layout": policy.layout,
+        "hidden": policy.nets.hidden,
+        "tau": policy.nets.tau,
+        "actor_hidden": None if policy.actor is None else policy.actor[0].out_features,
+        "fusion": dataclasses.asdict(policy.fusion),
+        "weights_sha256": hashlib.sha256(blob).hexdigest(),
+        **(extra or {}),
+    }
+    atomic_write(pt, blob)
+    atomic_write(meta, (json.dumps(info, indent=2) + "\n").encode())
+    return pt
+
+
+def load_general(path: str | Path):
+    """Load the general policy: a :class:`~policies.learner.general_policy.GeneralPolicy` and its
+    metadata. Refused with one line: a file that is not one, corrupt weights, and a checkpoint
+    of another observation layout (its version and this one's named)."""
+    import torch
+
+    from policies.learner.general_net import GeneralAgentNets, episode_actor
+    from policies.learner.general_obs import LAYOUT
+    from policies.learner.general_policy import Fusion, GeneralPolicy
+
+    pt, meta = paths(path)
+    try:
+        info = json.loads(meta.read_text())
+    except FileNotFoundError:
+        why = f"{meta.name} is missing beside it" if pt.exists() else "no such checkpoint"
+        raise CheckpointError(f"{pt}: {why}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{meta}: unreadable checkpoint metadata ({exc.__class__.__name__})") from None
+    if not isinstance(info, dict) or info.get("format") != FORMAT or info.get("kind") != GENERAL:
+        raise CheckpointError(f"{pt}: not a general policy (a per-mission checkpoint flies only its own mission)")
+    if info.get("layout") != LAYOUT:
+        raise CheckpointError(
+            f"{pt}: observation layout {info.get('layout')!r}, but this version reads {LAYOUT!r}: retrain it"
+        )
+    blob = _read_checked(pt, info.get("weights_sha256"), meta)
+    try:
+        nets = GeneralAgentNets(hidden=int(info["hidden"]), tau=float(info["tau"]))
+        actor = None if info.get("actor_hidden") is None else episode_actor(int(info["actor_hidden"]))
+        fusion = Fusion(**info["fusion"])
+        state = torch.load(io.BytesIO(blob), weights_only=True, map_location="cpu")
+        nets.load_state_dict({k[5:]: v for k, v in state.items() if k.startswith("nets.")})
+        if actor is not None:
+            actor.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("actor.")})
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{meta}: invalid general checkpoint ({str(exc).splitlines()[0][:120]})") from None
+    except Exception as exc:  # torch raises many kinds for a bad file; all mean the same here
+        raise CheckpointError(f"{pt}: unusable weights ({str(exc).splitlines()[0][:120]})") from None
+    nets.eval()
+    return GeneralPolicy(nets, actor, fusion, LAYOUT), info
+
+
+def is_general(path: str | Path) -> bool:
+    """Whether the checkpoint at ``path`` is a general policy (its metadata says so)."""
+    try:
+        info = json.loads(paths(path)[1].read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(info, dict) and info.get("kind") == GENERAL
+
+
+def shipped_general() -> Path:
+    """The general policy shipped with the project (policies/checkpoints/general.pt)."""
+    return SHIPPED_DIR / "general.pt"
 
 
 def shipped(mission: Mission, method: str = "hdwdrl") -> Path:

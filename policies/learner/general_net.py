@@ -87,13 +87,21 @@ class GeneralAgentNets(nn.Module):
         head = lambda out: nn.Sequential(nn.Linear(hidden, hidden // 2), nn.ReLU(), nn.Linear(hidden // 2, out))  # noqa: E731
         self.q_heads = nn.ModuleList([head(N_ACTIONS) for _ in range(2)])
         self.weight_net = head(2)
-        self.tau = tau
+        self.hidden, self.tau = hidden, tau
 
     def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.encoder(obs)
         q = torch.stack([head(h) for head in self.q_heads], dim=-2)
         w = torch.softmax(self.weight_net(h) / self.tau, dim=-1)
         return q, w
+
+
+def episode_actor(hidden: int = 32) -> nn.Sequential:
+    """The episode-level actor: the mission's parameters
+    (:data:`policies.learner.general_policy.EPISODE_FEATURES`) to the logit of alpha_k."""
+    from policies.learner.general_policy import EPISODE_FEATURES
+
+    return nn.Sequential(nn.Linear(len(EPISODE_FEATURES), hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
 
 def as_tensors(obs) -> dict[str, torch.Tensor]:

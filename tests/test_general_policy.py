@@ -1,0 +1,159 @@
+"""The mission-agnostic policy as it flies (issue 25): one set of weights on any mission, its
+checkpoint written and read back exactly, and everything else refused with one line."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+import torch
+from conftest import variant
+
+from policies import registry
+from policies.experiments.generator import draw
+from policies.learner import checkpoint
+from policies.learner.errors import CheckpointError
+from policies.learner.general_net import GeneralAgentNets, episode_actor
+from policies.learner.general_policy import GeneralPlanner, GeneralPolicy, outside_ranges
+from policies.planners.rollout import run_episodes
+from sim_bridge.world.mission import mission_from_dict, mission_to_dict
+from sim_bridge.world.model import World
+
+
+def _policy(seed: int = 0) -> GeneralPolicy:
+    torch.manual_seed(seed)
+    return GeneralPolicy(GeneralAgentNets(hidden=64).eval(), episode_actor(16))
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory) -> tuple[GeneralPolicy, object]:
+    policy = _policy()
+    path = checkpoint.save_general(tmp_path_factory.mktemp("general") / "general.pt", policy, {"trained": "test"})
+    return policy, path
+
+
+def test_one_network_flies_missions_of_every_size() -> None:
+    """The same weights fly the small mission (2 UAVs, 5 x 5) and two generated ones to the end
+    of their budgets in the world model: every slot a move per UAV, and the weights w_t each
+    UAV decided with are a distribution over the two tasks."""
+    policy = _policy()
+    for m in (variant("small"), draw(3), draw(11)):
+        planner = GeneralPlanner(policy, m)
+        world = World(m, 2, seed=1)
+        planner.reset(world)
+        for _ in range(4):
+            acts = planner.act(world)
+            assert acts.shape == (2, m.uav.count) and set(np.unique(acts)) <= {0, 1, 2, 3}
+            w = planner.weights
+            assert w.shape == (2, m.uav.count, 2) and np.allclose(w.sum(-1), 1.0) and (w >= 0).all()
+            world.step(acts)
+        r = run_episodes(m, planner, 2, seed=5)
+        assert r.completion_slot.shape == (2,)
+
+
+def test_the_move_is_the_best_legal_one_on_the_fused_scores() -> None:
+    """What the planner flies is, UAV by UAV in priority order, the legal move with the highest
+    <w_t, Q>: recomputed from the scores and the masks the view offered."""
+    m = draw(7)
+    planner = GeneralPlanner(_policy(2), m)
+    world = World(m, 3, seed=2)
+    planner.reset(world)
+    world.step(planner.act(world))
+    scores = planner.scores(world)
+    offered: list[np.ndarray] = []
+
+    def record(k: int, mask: np.ndarray) -> np.ndarray:
+        offered.append(mask.copy())
+        return np.where(mask, scores[:, k], -np.inf).argmax(axis=1)
+
+    expected = world.decide(record)
+    assert np.array_equal(planner.act(world), expected)
+    for k, mask in enumerate(offered):
+        assert mask[np.arange(3), expected[:, k]].all()  # never a move the mask forbids
+
+
+def test_a_saved_general_policy_reads_back_the_same(saved) -> None:
+    """save_general then load_general: the same Q-values, step weights and alpha_k."""
+    policy, path = saved
+    back, info = checkpoint.load_general(path)
+    assert info["kind"] == "general" and info["trained"] == "test" and checkpoint.is_general(path)
+    m = draw(5)
+    world = World(m, 2, seed=0)
+    alpha = policy.alpha(m)
+    assert back.alpha(m) == pytest.approx(alpha, abs=1e-7)
+    for a, b in zip(policy.q_and_weights(world.state, m, alpha), back.q_and_weights(world.state, m, alpha),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+
+
+def test_a_checkpoint_of_another_layout_is_refused_by_name(saved, tmp_path) -> None:
+    """A general checkpoint written for another observation layout: one line naming its layout
+    and the one this version reads."""
+    _, path = saved
+    pt, meta = checkpoint.paths(path)
+    old = tmp_path / "old.pt"
+    old.write_bytes(pt.read_bytes())
+    info = json.loads(meta.read_text()) | {"layout": "general-0"}
+    old.with_suffix(".json").write_text(json.dumps(info))
+    with pytest.raises(CheckpointError, match=r"layout 'general-0', but this version reads 'general-1'") as exc:
+        checkpoint.load_general(old)
+    assert "\n" not in str(exc.value)
+
+
+def test_general_and_per_mission_checkpoints_are_never_mixed_up(saved) -> None:
+    """A general checkpoint given where a per-mission one is read, and the other way round: one
+    line each saying which it is."""
+    _, path = saved
+    small = variant("small")
+    with pytest.raises(CheckpointError, match="the general policy"):
+        checkpoint.load_policy(path, small)
+    with pytest.raises(CheckpointError, match="not a general policy"):
+        checkpoint.load_general(checkpoint.shipped(small))
+
+
+def test_corrupt_general_weights_are_refused(saved, tmp_path) -> None:
+    """Weights that do not match their metadata's digest: refused, one line."""
+    _, path = saved
+    pt, meta = checkpoint.paths(path)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(pt.read_bytes()[:-10] + b"0123456789")
+    bad.with_suffix(".json").write_text(meta.read_text())
+    with pytest.raises(CheckpointError, match="do not match"):
+        checkpoint.load_general(bad)
+
+
+def test_a_mission_without_a_policy_flies_the_general_one(saved, monkeypatch, caplog) -> None:
+    """`--method hdwdrl` on a mission no policy was shipped for: the general policy, and one log
+    line saying so; `--policy general.pt` on any mission: the same planner."""
+    _, path = saved
+    monkeypatch.setattr(checkpoint, "shipped_general", lambda: path)
+    m = draw(21)
+    with caplog.at_level(logging.INFO, logger="planner"):
+        planner, info = registry.make_planner(m, "hdwdrl")
+    assert isinstance(planner, GeneralPlanner) and info["general"] and info["policy"] == str(path)
+    assert sum("flying the general policy" in r.getMessage() for r in caplog.records) == 1
+    planner, info = registry.make_planner(variant("small"), policy=str(path))
+    assert isinstance(planner, GeneralPlanner)
+    with pytest.raises(registry.PlannerError, match="not static"):
+        registry.make_planner(m, "static", policy=str(path))
+
+
+def test_a_mission_outside_the_trained_ranges_flies_and_says_so_once(caplog) -> None:
+    """A 30 x 30 grid with 40 UAVs is outside the generator's ranges: the planner names what is
+    outside, once, and flies it all the same."""
+    d = mission_to_dict(draw(2))
+    d["area"] |= {"width_m": 3000.0, "height_m": 3000.0}
+    d["uav"]["count"] = 40
+    m = mission_from_dict(d)
+    assert {s.split(" ")[0] for s in outside_ranges(m)} >= {"grid", "fleet"}
+    assert outside_ranges(draw(2)) == []
+    with caplog.at_level(logging.WARNING, logger="planner"):
+        planner = GeneralPlanner(_policy(), m)
+        world = World(m, 1, seed=0)
+        planner.reset(world)
+        for _ in range(2):
+            world.step(planner.act(world))
+    lines = [r.getMessage() for r in caplog.records if "outside what the general policy" in r.getMessage()]
+    assert len(lines) == 1 and "fleet 40 (trained 2-24)" in lines[0]
