@@ -143,6 +143,7 @@ NO_SOCKETS = frozenset(
         "generator",
         "general_obs",
         "general_policy",
+        "general_training",
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not

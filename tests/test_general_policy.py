@@ -71,7 +71,8 @@ def test_the_move_is_the_best_legal_one_on_the_fused_scores() -> None:
     expected = world.decide(record)
     assert np.array_equal(planner.act(world), expected)
     for k, mask in enumerate(offered):
-        assert mask[np.arange(3), expected[:, k]].all()  # never a move the mask forbids
+        can = mask.any(axis=1)  # a UAV waiting on the ground is offered nothing (it holds)
+        assert mask[np.arange(3), expected[:, k]][can].all()  # never a move the mask forbids
 
 
 def test_a_saved_general_policy_reads_back_the_same(saved) -> None:

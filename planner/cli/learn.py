@@ -106,6 +106,20 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     im.add_argument("--progress", action="store_true", help="show progress bars even when not on a terminal")
     _add(im, "--json")
     im.set_defaults(func=_cmd_improve)
+    tg = command("train-general", "train the one policy for every mission on generated missions "
+                 "(policies/experiments/general.py)")  # fmt: skip
+    _add(tg, "--out", required=True, help="output folder: general.pt, round<r>.pt, train-general.csv/.json, tb/")
+    tg.add_argument("--missions", type=_positive_int, default=48, help="generated training missions per round")
+    tg.add_argument("--rounds", type=_positive_int, default=2, help="rounds of rollouts and fitting")
+    _add(tg, "--episodes", default=2, help="rollout episodes per mission")
+    tg.add_argument("--steps", type=_positive_int, default=3000, help="fitting updates per round")
+    tg.add_argument("--val-missions", type=_positive_int, default=12,
+                    help="validation missions (generator seeds from 900000, never trained on)")  # fmt: skip
+    _add(tg, "--seed")
+    tg.add_argument("--jobs", type=_positive_int, default=2, help="processes for the rollouts")
+    tg.add_argument("--progress", action="store_true", help="show progress bars even when not on a terminal")
+    _add(tg, "--json")
+    tg.set_defaults(func=_cmd_train_general)
     cp = command("compare", "train every method on several seeds and compare (the paper's Fig. 2)")
     _add(cp, "--mission", required=True)
     cp.add_argument("--seeds", type=_positive_int, default=5, help="training seeds per method")
@@ -315,6 +329,26 @@ def _cmd_improve(args: argparse.Namespace) -> int:
               f"({'kept' if r['kept'] else 'no gain: stopped'}), rollouts {r['rollout_s']:.0f} s, "
               f"fit {r['fit_s']:.0f} s")  # fmt: skip
     print(f"  the policy to fly: {s['best']} (validations: improve.csv, improve.png, TensorBoard tb/ in {args.out})")
+    return 0
+
+
+def _cmd_train_general(args: argparse.Namespace) -> int:
+    from policies.experiments.general import GeneralConfig, train_general
+
+    try:
+        cfg = GeneralConfig(missions=args.missions, rounds=args.rounds, episodes=args.episodes, steps=args.steps,
+                            val_missions=args.val_missions, seed=args.seed)  # fmt: skip
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    s = train_general(Path(args.out), cfg, jobs=args.jobs, progress=sys.stderr.isatty() or args.progress)
+    if args.json:
+        print(json.dumps(s, default=float))
+        return 0
+    print(f"general policy: {s['best']} in {s['wall_s']:.0f} s; validation margin T - T(best reference) over "
+          f"{cfg.val_missions} missions: {s['validation_margin']:+.2f} slots")  # fmt: skip
+    for r in s["rounds"]:
+        print(f"  round {r['round']}: {r['rows']} rows, margin {r['validation_margin']:+.2f} "
+              f"({'kept' if r['kept'] else 'no gain: stopped'})")  # fmt: skip
     return 0
 
 

@@ -37,10 +37,10 @@ EPISODE_FEATURES = ("rho_c", "rho_r", "band_fleet", "fleet_density", "user_densi
 class Fusion:
     """The paper's delta_t = clip(delta_0 + beta |(1 - C) - (1 - R)|, delta_min, delta_max)."""
 
-    delta_0: float = 0.5
-    beta: float = 0.5
-    delta_min: float = 0.1
-    delta_max: float = 0.9
+    delta_0: float = 0.45  # the paper's mission's (missions/paper-default.toml [training])
+    beta: float = 0.20
+    delta_min: float = 0.15
+    delta_max: float = 0.45
 
     def delta(self, coverage: np.ndarray, comm: np.ndarray) -> np.ndarray:
         d = np.abs((1 - coverage) - (1 - comm))

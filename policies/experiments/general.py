@@ -1,0 +1,324 @@
+"""Training the mission-agnostic policy (issue 25): rollout policy iteration across generated missions.
+
+The per-mission learner (policies/learner/hdwdrl.py) trains one network on one mission's
+replay; the general network must see many missions, whose observations differ in the length
+of their sets (other UAVs, users). Policy iteration suits that: it needs no replay of
+transitions and no target network, only, for states of many missions, how good each move is.
+
+Each round (as policies/experiments/improve.py does for one mission; Lagoudakis and Parr,
+ICML 2003; Lazaric, Ghavamzadeh and Munos, JMLR 2016):
+
+1. **Costs by rollout**, mission by mission (``missions`` generator training seeds, in
+   ``jobs`` processes): the look-ahead (policies/learner/lookahead.py) over a base planner flies
+   ``episodes`` episodes; in every slot it prices, for ``deviators`` UAVs drawn at random, each
+   of their four moves by the mean simulated completion slot of the mission when that UAV
+   makes that move and everyone flies the base afterwards. The base is, in round 0, the best
+   reference planner of that mission (by ``policies.experiments.generator.check``), and from
+   round 1 on the general policy of the round before. Each priced UAV is a row: its
+   size-free observation, the moves it was offered, their costs, and C, R and its rewards.
+2. **Cost-sensitive fit** of the shared network: on the fused score <w_t, Q> the policy acts on
+   (w_t from the network's own step weights, fused with alpha_k by the paper's delta_t), the
+   cheapest move must lead every move dearer by ``g`` slots by ``cost_per_slot * min(g,
+   cost_cap_slots)`` (moves within ``min_gap_slots`` of the cheapest are free); the step-level
+   head is fitted to HDWDRL's step target (policies/learner/weighting.py ``step_target``).
+   A minibatch is ``batch_rows`` rows of each of ``batch_missions`` missions (rows of one
+   mission share their set lengths).
+3. **Selection.** Every ``eval_every`` updates the policy flies ``val_missions`` validation
+   missions (generator training-side seeds from ``val_first_seed``, none trained on); the
+   measure is the mean margin T(policy) - T(best reference) over them; a round keeps its best
+   state, and a round that does not improve it ends the iteration.
+
+The episode level is alpha_k = 0.5 here (the actor on the mission's parameters is flown when
+a checkpoint has one, but this trainer does not fit it yet). ``planner train-general`` runs it.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies.experiments.generator import draw
+from policies.learner.general_obs import observe
+from policies.learner.lookahead import LookaheadPlanner
+from sim_bridge.world.mission import Mission
+from sim_bridge.world.model import N_ACTIONS, World
+
+OBS_FIELDS = ("local", "global", "scalars", "others", "others_mask", "users", "users_mask")
+ROW_FIELDS = (*OBS_FIELDS, "mask", "cost", "coverage", "comm", "reward")
+REFERENCES = ("lawnmower", "greedy", "coverage", "comm")
+
+
+@dataclass
+class GeneralConfig:
+    """Every setting of the general policy's training (module docstring)."""
+
+    rounds: int = 2
+    missions: int = 48  # training missions a round (generator seeds first_seed ...)
+    first_seed: int = 0
+    episodes: int = 2  # rollout episodes per mission
+    samples: int = 2  # simulated futures per candidate move
+    deviators: int = 4  # UAVs whose moves are priced each slot
+    margin: float = 0.25  # the look-ahead's threshold for flying a deviation while rolling out
+    steps: int = 3000  # fitting updates a round
+    batch_missions: int = 4
+    batch_rows: int = 64
+    lr: float = 1e-3
+    cost_per_slot: float = 1.0
+    cost_cap_slots: float = 1.0
+    min_gap_slots: float = 0.05
+    step_weight_loss: float = 1.0  # weight of the step-level head's squared error to its target
+    lambda_reward: float = 0.4  # the step target's lambdas (the paper's mission's)
+    lambda_deficit: float = 0.4
+    lambda_episode: float = 0.2
+    eval_every: int = 500
+    val_missions: int = 12
+    val_first_seed: int = 900_000  # training side of the split, never among the training missions
+    val_episodes: int = 4
+    hidden: int = 128
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("rounds", "missions", "episodes", "samples", "deviators", "steps", "batch_missions",
+                     "batch_rows", "eval_every", "val_missions", "val_episodes", "hidden"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.first_seed + self.missions > self.val_first_seed:
+            raise ValueError("the training missions would reach the validation seeds: lower --missions")
+
+
+# --------------------------------------------------------------------------- bases
+def best_reference(mission: Mission, episodes: int = 4, seed: int = 0) -> tuple[str, float]:
+    """The reference planner with the lowest mean T on ``mission`` (a miss counts as the budget's
+    end + 1), and that T."""
+    from policies.planners.reference import make_planner
+
+    scores = {name: mean_T(mission, make_planner(name, seed), episodes, seed) for name in REFERENCES}
+    name = min(scores, key=scores.get)
+    return name, scores[name]
+
+
+def mean_T(mission: Mission, planner: Any, episodes: int, seed: int) -> float:
+    """Mean completion slot over ``episodes`` world-model episodes; a miss: budget + 1."""
+    from policies.planners.rollout import run_episodes
+
+    r = run_episodes(mission, planner, episodes, seed)
+    return float(np.where(r.completion_slot >= 0, r.completion_slot, mission.slots_per_budget + 1).mean())
+
+
+class PricedLookahead(LookaheadPlanner):
+    """The look-ahead with deviations of ``deviators`` UAVs drawn each slot instead of all of
+    them (the cost of a slot then grows with that number, not with the fleet)."""
+
+    def __init__(self, mission: Mission, base, deviators: int, **kw) -> None:
+        super().__init__(mission, base=base, **kw)
+        self.n_dev = min(deviators, mission.uav.count)
+        self.priced = np.zeros(0, np.int64)
+
+    def candidates(self, base_acts: np.ndarray) -> np.ndarray:
+        M = base_acts.shape[1]
+        self.priced = np.sort(self.rng.choice(M, self.n_dev, replace=False))
+        cand = np.repeat(base_acts[:, None, :], 1 + 3 * self.n_dev, axis=1)
+        for k, m in enumerate(self.priced):
+            for j in range(3):
+                cand[:, 1 + 3 * k + j, m] = (base_acts[:, m] + 1 + j) % N_ACTIONS
+        return cand
+
+
+# --------------------------------------------------------------------------- 1. costs by rollout
+def rollout_rows(mission: Mission, base, cfg: GeneralConfig, seed: int) -> dict[str, np.ndarray]:
+    """One mission's rows (module docstring, step 1); ``base``: a factory of base planners."""
+    from policies.experiments.improve import _offered
+
+    planner = PricedLookahead(mission, base, cfg.deviators, samples=cfg.samples, margin=cfg.margin, seed=seed)
+    world = World(mission, cfg.episodes, seed=seed, stop_at_completion=True)
+    planner.reset(world)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ROW_FIELDS}
+    while not world.done.all():
+        obs = observe(world.state, mission)
+        live = ~world.done
+        cov, comm = world.state.coverage.copy(), np.clip(world.state.comm_ratio, 0.0, 1.0)
+        acts = planner.act(world)
+        base, sc, priced = planner.base_acts, planner.candidate_scores, planner.priced
+        mask = _offered(world, base)[:, priced]  # (B, k, 4)
+        B = base.shape[0]
+        cost = np.empty((B, len(priced), 4))
+        for k, m in enumerate(priced):
+            cost[np.arange(B), k, base[:, m]] = sc[:, 0]
+            for j in range(3):
+                cost[np.arange(B), k, (base[:, m] + 1 + j) % 4] = sc[:, 1 + 3 * k + j]
+        result = world.step(acts)
+        sel = live[:, None] & (mask.sum(-1) >= 2)  # (B, k)
+        b_idx, k_idx = np.nonzero(sel)
+        m_idx = priced[k_idx]
+        for f in OBS_FIELDS:
+            rows[f].append(getattr(obs, "global_" if f == "global" else f)[b_idx, m_idx])
+        rows["mask"].append(mask[b_idx, k_idx])
+        rows["cost"].append(cost[b_idx, k_idx].astype(np.float32))
+        rows["coverage"].append(cov[b_idx].astype(np.float32))
+        rows["comm"].append(comm[b_idx].astype(np.float32))
+        rows["reward"].append(result.reward[b_idx, m_idx].astype(np.float32))
+    return {k: np.concatenate(v) for k, v in rows.items()}
+
+
+def _rows_task(task: tuple[int, GeneralConfig, str | None, int]) -> dict[str, Any]:
+    """One mission's rollouts in a worker: generator seed, settings, the base (None: the best
+    reference; else a general checkpoint), the rollout seed."""
+    import torch
+
+    from policies.learner import checkpoint
+    from policies.learner.general_policy import GeneralPlanner
+    from policies.planners.reference import make_planner
+
+    torch.set_num_threads(1)
+    gen_seed, cfg, base_path, seed = task
+    m = draw(gen_seed)
+    if base_path is None:
+        name, _ = best_reference(m, seed=seed)
+        base = lambda: make_planner(name, seed)  # noqa: E731
+    else:
+        policy, _ = checkpoint.load_general(base_path)
+        base = lambda: GeneralPlanner(policy, m)  # noqa: E731
+        name = "general"
+    return {"seed": gen_seed, "base": name, "rows": rollout_rows(m, base, cfg, seed)}
+
+
+# --------------------------------------------------------------------------- 2. the fit
+def _tensors(rows: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, Any]:
+    import torch
+
+    return {k: torch.as_tensor(rows[k][idx]) for k in ROW_FIELDS}
+
+
+def fit_step(policy, batch: list[dict[str, Any]], cfg: GeneralConfig, opt) -> dict[str, float]:
+    """One update on minibatches of several missions (module docstring, step 2)."""
+    import torch
+
+    from policies.learner.weighting import step_target
+
+    hinge_sum, weight_sum = 0.0, 0.0
+    opt.zero_grad(set_to_none=True)
+    for b in batch:
+        q, w_st = policy.nets({k: b[k] for k in OBS_FIELDS})
+        cov, comm = b["coverage"].double(), b["comm"].double()
+        f = policy.fusion
+        delta = torch.clamp(f.delta_0 + f.beta * (cov - comm).abs(), f.delta_min, f.delta_max)[:, None]
+        w_ep = torch.tensor([0.5, 0.5], dtype=torch.float64)
+        w = (1 - delta) * w_ep + delta * w_st.detach().double()
+        w = (w / w.sum(-1, keepdim=True)).float()
+        s = torch.einsum("nh,nha->na", w, q)
+        mask, cost = b["mask"], b["cost"]
+        cost = torch.where(mask, cost, torch.full_like(cost, float("inf")))
+        best = cost.argmin(-1, keepdim=True)
+        gap = torch.where(mask, cost - cost.gather(1, best), torch.zeros_like(cost))
+        need = cfg.cost_per_slot * gap.clamp(max=cfg.cost_cap_slots)
+        counted = mask & (gap > cfg.min_gap_slots)
+        hinge = (torch.relu(s - s.gather(1, best) + need) * counted).sum(-1).mean()
+        lam = _Lambdas(cfg.lambda_reward, cfg.lambda_deficit, cfg.lambda_episode)
+        target = step_target(lam, b["reward"].numpy().astype(np.float64), cov.numpy(), comm.numpy(),
+                             np.array([0.5, 0.5]))  # fmt: skip
+        weight = ((w_st - torch.as_tensor(target, dtype=torch.float32)) ** 2).sum(-1).mean()
+        loss = (hinge + cfg.step_weight_loss * weight) / len(batch)
+        loss.backward()
+        hinge_sum += float(hinge.detach())
+        weight_sum += float(weight.detach())
+    opt.step()
+    return {"hinge": hinge_sum / len(batch), "step_weight": weight_sum / len(batch)}
+
+
+@dataclass(frozen=True)
+class _Lambdas:
+    """The three fields of a Config that ``step_target`` reads."""
+
+    lambda_reward: float = 0.4
+    lambda_deficit: float = 0.4
+    lambda_episode: float = 0.2
+
+
+# --------------------------------------------------------------------------- 3. the iteration
+def validation(policy, missions: list[Mission], refs: list[float], cfg: GeneralConfig) -> float:
+    """Mean margin T(policy) - T(best reference) over the validation missions (slots; < 0: better)."""
+    from policies.learner.general_policy import GeneralPlanner
+
+    ts = [mean_T(m, GeneralPlanner(policy, m), cfg.val_episodes, 0) for m in missions]
+    return float(np.mean(np.array(ts) - np.array(refs)))
+
+
+def train_general(out: str | Path, cfg: GeneralConfig | None = None, jobs: int = 2, backend: str = "pool",
+                  progress: bool = True) -> dict[str, Any]:  # fmt: skip
+    """Rounds of rollouts and fits (module docstring); writes ``out/general.pt`` (the best
+    policy), ``out/train-general.csv`` (validations), ``out/train-general.json`` (the summary) and
+    TensorBoard scalars in ``out/tb``; returns the summary."""
+    import torch
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import trange
+
+    from policies.experiments.runs import execute
+    from policies.learner import checkpoint
+    from policies.learner.general_net import GeneralAgentNets
+    from policies.learner.general_policy import GeneralPolicy
+
+    cfg = cfg or GeneralConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    policy = GeneralPolicy(GeneralAgentNets(hidden=cfg.hidden))
+    val = [draw(cfg.val_first_seed + k) for k in range(cfg.val_missions)]
+    refs = [best_reference(m, cfg.val_episodes)[1] for m in val]
+    writer = SummaryWriter(str(out / "tb"))
+    summary: dict[str, Any] = {"config": dataclasses.asdict(cfg), "val_reference_T": refs, "rounds": []}
+    best_margin, base_path = float("inf"), None
+    with open(out / "train-general.csv", "w", newline="") as fh:
+        table = csv.writer(fh)
+        table.writerow(["round", "step", "validation_margin", "hinge", "step_weight"])
+        for r in range(cfg.rounds):
+            tasks = [(cfg.first_seed + k, cfg, base_path, cfg.seed * 1000 + 100 * r + k) for k in range(cfg.missions)]
+            parts = execute(_rows_task, tasks, jobs=jobs, backend=backend, progress=progress,
+                            desc=f"round {r} missions")  # fmt: skip
+            data = [p["rows"] for p in parts if len(p["rows"]["cost"])]
+            opt = torch.optim.Adam(policy.nets.parameters(), lr=cfg.lr)
+            round_best = (validation(policy, val, refs, cfg) if r else float("inf"), None)
+            stats: dict[str, float] = {}
+            policy.nets.train()
+            for step in trange(1, cfg.steps + 1, desc=f"round {r} fit", disable=not progress):
+                picks = rng.choice(len(data), min(cfg.batch_missions, len(data)), replace=False)
+                batch = [_tensors(data[i], rng.integers(len(data[i]["cost"]), size=cfg.batch_rows)) for i in picks]
+                stats = fit_step(policy, batch, cfg, opt)
+                if step % cfg.eval_every == 0 or step == cfg.steps:
+                    policy.nets.eval()
+                    margin = validation(policy, val, refs, cfg)
+                    policy.nets.train()
+                    table.writerow([r, step, margin, stats["hinge"], stats["step_weight"]])
+                    fh.flush()
+                    writer.add_scalar("general/validation_margin", margin, r * cfg.steps + step)
+                    writer.add_scalar("general/hinge", stats["hinge"], r * cfg.steps + step)
+                    if margin < round_best[0]:
+                        round_best = (margin, {k: v.clone() for k, v in policy.nets.state_dict().items()})
+            policy.nets.eval()
+            kept = round_best[1] is not None and round_best[0] < best_margin
+            summary["rounds"].append({"round": r, "rows": int(sum(len(d["cost"]) for d in data)),
+                                      "bases": [p["base"] for p in parts], "validation_margin": round_best[0],
+                                      "kept": kept})  # fmt: skip
+            if not kept:
+                if base_path is not None:
+                    policy = checkpoint.load_general(base_path)[0]
+                break
+            policy.nets.load_state_dict(round_best[1])
+            best_margin = round_best[0]
+            base_path = str(checkpoint.save_general(out / f"round{r}.pt", policy, {"validation_margin": best_margin}))
+    writer.close()
+    extra = {"trained": {"generator_seeds": [cfg.first_seed, cfg.first_seed + cfg.missions - 1],
+                         "validation_seeds": [cfg.val_first_seed, cfg.val_first_seed + cfg.val_missions - 1],
+                         "validation_margin": best_margin, "config": dataclasses.asdict(cfg)}}  # fmt: skip
+    path = checkpoint.save_general(out / "general.pt", policy, extra)
+    summary.update(best=str(path), validation_margin=best_margin, wall_s=time.perf_counter() - t0)
+    (out / "train-general.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    return summary

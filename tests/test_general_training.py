@@ -1,0 +1,88 @@
+"""Training the general policy (issue 25): the rows the rollouts give are what the fit needs, the
+fit lowers its loss, and a whole (tiny) run writes a general checkpoint that flies any mission."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from policies.experiments.general import (
+    GeneralConfig,
+    PricedLookahead,
+    _tensors,
+    fit_step,
+    rollout_rows,
+    train_general,
+)
+from policies.experiments.generator import draw
+from policies.learner import checkpoint
+from policies.learner.general_net import GeneralAgentNets
+from policies.learner.general_policy import GeneralPlanner, GeneralPolicy
+from policies.planners.reference import make_planner
+from sim_bridge.world.model import World
+
+TINY = dict(rounds=1, missions=2, first_seed=16, episodes=1, samples=1, deviators=2, steps=6, eval_every=3,
+            batch_missions=2, batch_rows=16, val_missions=1, val_first_seed=900_002, val_episodes=1,
+            hidden=32)  # fmt: skip
+
+
+def test_the_priced_lookahead_deviates_only_the_drawn_uavs() -> None:
+    """Each slot the look-ahead's candidates are the base's joint move and three other moves of
+    each drawn UAV, no other UAV's move changed."""
+    m = draw(18)
+    la = PricedLookahead(m, lambda: make_planner("lawnmower"), deviators=3, samples=1)
+    base = np.zeros((2, m.uav.count), np.int64)
+    cand = la.candidates(base)
+    assert cand.shape == (2, 1 + 3 * 3, m.uav.count) and len(set(la.priced)) == 3
+    changed = np.nonzero((cand != base[:, None, :]).any(axis=(0, 1)))[0]
+    assert set(changed) == set(la.priced)
+    assert (cand[:, 0] == base).all()
+
+
+def test_rollout_rows_price_every_offered_move() -> None:
+    """One mission's rows: every row's offered moves have finite costs (mean completion slots
+    within the budget's reach), at least two moves are offered, and the observation arrays are
+    as long as the mission's sets."""
+    m = draw(18)
+    cfg = GeneralConfig(**TINY)
+    rows = rollout_rows(m, lambda: make_planner("lawnmower"), cfg, seed=3)
+    n = len(rows["cost"])
+    assert n > 0 and rows["users"].shape == (n, m.users.count, 4) and rows["others"].shape == (n, m.uav.count, 4)
+    offered = rows["mask"]
+    assert (offered.sum(-1) >= 2).all()
+    c = rows["cost"][offered]
+    assert np.isfinite(c).all() and (c >= 1).all() and (c <= m.slots_per_budget + 1 + 20).all()
+
+
+def test_the_fit_lowers_its_loss_on_fixed_rows() -> None:
+    """Fifty updates on the same rows of one mission lower the hinge (the cheapest moves come to
+    lead) and the step head's error."""
+    m = draw(18)
+    cfg = GeneralConfig(**(TINY | {"lr": 3e-3}))
+    rows = rollout_rows(m, lambda: make_planner("lawnmower"), cfg, seed=4)
+    torch.manual_seed(0)
+    policy = GeneralPolicy(GeneralAgentNets(hidden=32))
+    opt = torch.optim.Adam(policy.nets.parameters(), lr=cfg.lr)
+    batch = [_tensors(rows, np.arange(len(rows["cost"])))]
+    first = fit_step(policy, batch, cfg, opt)
+    for _ in range(50):
+        last = fit_step(policy, batch, cfg, opt)
+    assert last["hinge"] < first["hinge"] and last["step_weight"] < first["step_weight"]
+
+
+def test_a_tiny_training_writes_a_general_checkpoint_that_flies_unseen_missions(tmp_path) -> None:
+    """`train_general` with tiny settings: its checkpoint loads as a general policy, names the
+    seeds it was trained and validated on, and flies a held-out mission of another size."""
+    summary = train_general(tmp_path, GeneralConfig(**TINY), jobs=1, progress=False)
+    policy, info = checkpoint.load_general(summary["best"])
+    assert info["trained"]["generator_seeds"] == [16, 17] and info["trained"]["validation_seeds"] == [900_002] * 2
+    assert json.loads((tmp_path / "train-general.json").read_text())["rounds"][0]["bases"][0] in (
+        "lawnmower", "greedy", "coverage", "comm")  # fmt: skip
+    held_out = draw(1_000_005)
+    world = World(held_out, 1, seed=0)
+    planner = GeneralPlanner(policy, held_out)
+    planner.reset(world)
+    acts = planner.act(world)
+    assert acts.shape == (1, held_out.uav.count)
