@@ -40,7 +40,7 @@ def start_simulator(mission_path: str, speedup: float, seed: int, base_port: int
                     extra: list[str] | None = None, signing: str | None = None) -> subprocess.Popen:  # fmt: skip
     """``planner sim`` in its own process, listening on ``zenoh`` (an endpoint, or a loopback port)."""
     cmd = [sys.executable, "-m", "planner.cli", "sim", "--mission", str(mission_path), "--speedup", f"{speedup:g}",
-           "--seed", str(seed), "--base-port", str(base_port), "--base-client-port", str(base_port + 1000),
+           "--seed", str(seed), "--base-port", str(base_port),
            "--zenoh", _endpoint(zenoh), *(extra or [])]  # fmt: skip
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     if signing is not None:  # the passphrase by environment, never on a command line others can read

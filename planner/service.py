@@ -74,6 +74,8 @@ PHOTO_WAIT_S = 1.0
 #: A pilot's (or a failsafe's) mode undone by a target sent within this long (wall s) before the
 #: switch was heard is put back (``_check_modes``): the target was on its way as they switched.
 MODE_UNDONE_S = 1.0
+#: Between slots (and before the first, and on the way home) the live view is redrawn this often (wall s).
+WEB_PERIOD_S = 0.5
 #: How long a photo heard only on zenoh waits for its vehicle's own report or its telemetry
 #: (wall seconds), and how many may wait at once.
 CAPTURE_CONFIRM_S = 3.0
@@ -134,6 +136,9 @@ class PlannerService(LaunchSequence, Homecoming):
         self.intake = Intake(session, self.keys, sysids=list(vehicles), users=mission.users.count)
         self.stop_event = stop or threading.Event()
         self.web = None  # a planner.web.LiveView to publish each slot to (serve/demo --web)
+        self.phase = "pre-flight"  # planner.web.PHASES: what the live view says the mission is doing
+        self._web_shown = 0.0  # monotonic time of the live view's last snapshot between slots
+        self._decision: Decision | None = None  # the last slot's decision (the live view's targets)
         self.rtl: set[int] = set()
         self.sim_status: Status | None = None
         self.completion_slot = -1
@@ -202,6 +207,14 @@ class PlannerService(LaunchSequence, Homecoming):
         reachable = any(u.reachable for u in st.uavs.values())
         self._none_reachable_since = None if reachable else (self._none_reachable_since or now)
         self._check_modes()
+        if self.web is not None and now - self._web_shown >= WEB_PERIOD_S:
+            self._show()
+
+    def _show(self) -> None:
+        """The live view's picture now (this thread owns the state; the HTTP threads read copies)."""
+        self._web_shown = time.monotonic()
+        closed = int(self.history[-1][0]) if self.history else -1  # the completing slot is closed, not flown
+        self.web.publish(snapshot(self, max(self.last_slot, closed), self._decision))
 
     def _settle_captures(self, final: bool = False) -> None:
         """Photos heard only on zenoh (the bridge's copies, or anyone's on the open default):
@@ -750,6 +763,7 @@ class PlannerService(LaunchSequence, Homecoming):
         """The whole mission: preflight, one decision per slot until done, RTL, summary."""
         opt = self.opt
         self.preflight()
+        self.phase = "mission"
         max_slots = opt.max_slots or self.mission.slots_per_budget
         period = self.mission.slot.total_s / opt.speedup
         next_tick = time.monotonic()  # sync=timer: the slot's earliest end
@@ -804,6 +818,7 @@ class PlannerService(LaunchSequence, Homecoming):
                 self._command(slot, d, flying_then, self.state.fleet_state()[0].cell[0], None)
             self._await_commands(slot)
             self._log_slot(slot, d)
+            self._decision = d
             if self.web is not None:
                 self.web.publish(snapshot(self, slot, d))
             if slot == SPEED_CHECK_SLOT:

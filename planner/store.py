@@ -49,6 +49,11 @@ CREATE TABLE IF NOT EXISTS vehicles (
     sysid INTEGER PRIMARY KEY, departed INTEGER NOT NULL, lost INTEGER NOT NULL, rtl INTEGER NOT NULL,
     target_row INTEGER, target_col INTEGER);
 CREATE TABLE IF NOT EXISTS events (wall_time REAL NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS captured_at (row INTEGER NOT NULL, col INTEGER NOT NULL, slot INTEGER NOT NULL,
+    PRIMARY KEY (row, col));
+CREATE TABLE IF NOT EXISTS fleet_slots (
+    slot INTEGER NOT NULL, sysid INTEGER NOT NULL, x REAL, y REAL, rel_alt REAL, battery REAL NOT NULL,
+    mode TEXT NOT NULL, link TEXT NOT NULL, PRIMARY KEY (slot, sysid));
 """
 
 
@@ -183,6 +188,9 @@ class Store:
                 cur.executemany(
                     "INSERT OR IGNORE INTO coverage VALUES (?, ?)", zip(r.tolist(), c.tolist(), strict=True)
                 )
+                # ... and the slot each cell was first seen photographed in (planner report's replay)
+                cur.executemany("INSERT OR IGNORE INTO captured_at VALUES (?, ?, ?)",
+                                [(rr, cc, slot) for rr, cc in zip(r.tolist(), c.tolist(), strict=True)])  # fmt: skip
                 cur.executemany("INSERT OR IGNORE INTO captures VALUES (?, ?)", sorted(state.captures_seen))
                 users = [
                     (
@@ -203,6 +211,10 @@ class Store:
                     for s, u in state.uavs.items()
                 ]
                 cur.executemany("INSERT OR REPLACE INTO vehicles VALUES (?,?,?,?,?,?)", vehicles)
+                cur.executemany("INSERT OR REPLACE INTO fleet_slots VALUES (?,?,?,?,?,?,?,?)", [
+                    (slot, s, _finite(u.x), _finite(u.y), _finite(u.rel_alt), float(u.battery_pct), u.mode,
+                     "lost" if u.lost else "lost for now" if u.link_lost else "ok" if u.alive else "waiting")
+                    for s, u in state.uavs.items()])  # fmt: skip
                 cur.execute("COMMIT")
             except BaseException:
                 cur.execute("ROLLBACK")
@@ -275,6 +287,10 @@ class Store:
 
     def slots(self) -> list[tuple]:
         return self.db.execute("SELECT * FROM slots ORDER BY slot").fetchall()
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
 
 
 def _decision_rows(slot: int, sysids: list[int], d: Decision) -> list[tuple]:

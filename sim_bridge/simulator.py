@@ -47,12 +47,7 @@ from sim_bridge.bus.mavlink import ConnectionFailed
 from sim_bridge.vehicles.airframe import Capture
 from sim_bridge.vehicles.common import Strict
 from sim_bridge.vehicles.fleet import Fleet
-from sim_bridge.vehicles.px4 import (
-    PX4_SITL_CLIENT_PORT,
-    PX4_SITL_GCS_PORT,
-    PX4_SITL_ONBOARD_PORT,
-    PX4_SITL_VEHICLE_PORT,
-)
+from sim_bridge.vehicles.px4 import PX4_SITL_CLIENT_PORT, PX4_SITL_VEHICLE_PORT, port_layout
 from sim_bridge.world.gu_sim import GuChannelSim
 from sim_bridge.world.mission import AT_HOME_M, Mission
 
@@ -268,13 +263,14 @@ class SimulatedWorld:
 
     @staticmethod
     def _instance_ports(strict: bool | Strict, base_port: int) -> dict[str, int]:
-        """Strict vehicles have PX4 SITL's three MAVLink instances, at PX4's offsets from the API
-        port (14580 -> GCS 18570, onboard 14280): one client each, so each user gets its own."""
+        """Strict vehicles have PX4 SITL's three MAVLink instances (``port_layout``: PX4's own
+        ports at its base 14580, elsewhere within 1,000 of the base): one client each, so each
+        user gets its own."""
         if not Strict.of(strict).one_client_per_port:
             return {}
-        gcs = base_port + PX4_SITL_GCS_PORT - PX4_SITL_VEHICLE_PORT
-        onboard = base_port + PX4_SITL_ONBOARD_PORT - PX4_SITL_VEHICLE_PORT
-        return {"base_gcs_port": gcs, "base_onboard_port": onboard}
+        layout = port_layout(base_port)
+        keys = ("base_gcs_port", "gcs_client_port", "base_onboard_port", "base_onboard_client_port")
+        return {k: layout[k] for k in keys}
 
     @property
     def bridge_urls(self) -> list[str]:

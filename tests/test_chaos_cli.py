@@ -86,9 +86,10 @@ def test_a_second_service_for_the_same_mission_on_the_zenoh_network_refuses(tmp_
                 return any(r.ok for r in hub.liveliness().get("hdw/small/alive/planner/*", timeout=1.0))
 
             # started (its database locked: the interpreter and imports are done, which on a busy
-            # machine alone can take most of half a minute), then its token on the network
+            # machine alone can take most of half a minute), then its token on the network (the
+            # policy loaded, zenoh open: beside four busy loops and a package install, over 30 s)
             assert wait_until(lambda: Path(f"{tmp_path / 'a.sqlite'}.lock").exists(), 90)
-            assert wait_until(token, 30)
+            assert wait_until(token, 120)
             p = planner(*serve_args(tmp_path / "b.sqlite", _ZENOH + 2))
             one_error_line(p, "another planner already serves mission 'small'")
         finally:

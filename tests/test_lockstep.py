@@ -19,7 +19,7 @@ from policies.registry import make_planner
 from sim_bridge.simulator import SimulatedWorld
 from sim_bridge.world.mission import load_mission
 
-BASE, ZPORT = 32600, 32950  # this module's ports (its GCS links: +3990, onboard: -300; tests/conftest.py OWN_PORTS)
+BASE, ZPORT = 32600, 32950  # this module's ports (its GCS links: +500, onboard: -300; tests/conftest.py OWN_PORTS)
 SPEEDUP = 100.0
 
 

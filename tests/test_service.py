@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -83,6 +84,74 @@ def test_paper_mission_demo(tmp_path) -> None:
     assert (tmp_path / "paper-default-flight.png").stat().st_size > 10_000
     ps = subprocess.run(["pgrep", "-f", "planner.cli sim .*25450"], capture_output=True, text=True)
     assert ps.stdout.strip() == ""
+
+
+#: Appended to tests/portmap.py's socket logger: the port the OS gave each socket that sent or
+#: connected before it was bound. A peer's reply goes to that port (the vehicles answer whoever
+#: spoke to them): the OS's choice, not a port the demo picked.
+OS_CHOSEN = """
+def _own(name):
+    orig = getattr(socket.socket, name)
+    def f(self, *a):
+        try:
+            fresh = self.getsockname()[1] == 0
+        except OSError:
+            fresh = False
+        r = orig(self, *a)
+        if fresh:
+            with open(_LOG, "a") as out:
+                out.write("- ephemeral %d\\n" % self.getsockname()[1])
+        return r
+    setattr(socket.socket, name, f)
+for _n in ("connect", "sendto"):
+    _own(_n)
+"""
+
+
+def test_a_demo_on_its_own_base_port_keeps_to_the_band_around_it(tmp_path) -> None:
+    """`planner demo --base-port 35000`: every port its processes (the simulator with strict PX4
+    vehicles, their GCS and onboard links, the telemetry bridge, the service, zenoh) bind, listen
+    on, connect to or send to lies in 34000-36000, so two demos on bases 2,000 apart never meet
+    and none lands on QGroundControl's 14550 or PX4's own. Python's sockets are recorded as they
+    are used (a sitecustomize, as tests/portmap.py does); zenoh's, opened in Rust, are listed
+    from the processes while the mission flies (psutil). The ports the OS picks for a socket that
+    sends first (the far end of each link) are the OS's, not the demo's: not counted."""
+    import psutil
+    from portmap import LOGGER
+
+    base, lo, hi = 35000, 34000, 36000
+    (tmp_path / "sitecustomize.py").write_text(LOGGER + OS_CHOSEN)
+    log = tmp_path / "ports.log"
+    path = f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
+    env = {**os.environ, "PORTMAP_LOG": str(log), "PYTHONPATH": path}
+    cmd = [sys.executable, "-m", "planner.cli", "demo", "--mission", SMALL, "--base-port", str(base), "--speedup", "20",
+           "--out", str(tmp_path / "out")]  # fmt: skip
+    demo = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    listening: set[int] = set()
+    connected: set[tuple[int, int]] = set()
+    try:
+        while demo.poll() is None:
+            with contextlib.suppress(psutil.Error):
+                procs = [psutil.Process(demo.pid), *psutil.Process(demo.pid).children(recursive=True)]
+                for proc in procs:
+                    for c in proc.net_connections(kind="tcp"):
+                        if c.status == psutil.CONN_LISTEN:
+                            listening.add(c.laddr.port)
+                        elif c.raddr:
+                            connected.add((c.laddr.port, c.raddr.port))
+            time.sleep(0.2)
+    finally:
+        out = stop_process(demo, timeout=60)
+    assert demo.returncode == 0, out[-3000:]
+    rows = [line.split() for line in log.read_text().splitlines()]
+    os_chosen = {int(port) for _, kind, port in rows if kind == "ephemeral"}
+    python = {int(port) for _, kind, port in rows if kind != "ephemeral"} - os_chosen
+    assert python and listening and connected, (python, listening, connected)
+    outside = sorted(p for p in python | listening if not lo <= p <= hi)
+    assert not outside, f"ports outside {lo}-{hi}: {outside}"
+    assert all(lo <= a <= hi or lo <= b <= hi for a, b in connected), connected  # one end is the demo's
+    assert base + 900 in listening  # zenoh, without --zenoh, at the base + 900
+    assert {base, base + 1, base + 500, base + 501, base - 300, base - 299} <= python  # API, GCS, onboard links
 
 
 def test_served_missions_agree_with_evaluate(tmp_path) -> None:

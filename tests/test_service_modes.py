@@ -26,7 +26,7 @@ from sim_bridge.vehicles.vehicle import MavlinkVehicle
 @pytest.fixture(autouse=True)
 def _own_instance_ports(monkeypatch) -> None:
     """Strict vehicles get PX4's GCS and onboard instances at PX4's offsets from the API port
-    (+3990, -300): here they move to +1000 and +1100, inside this module's port range."""
+    (+500, -300): here they move to +1000 and +1100, inside this module's port range."""
     ports = staticmethod(lambda strict, base: {"base_gcs_port": base + 1000, "base_onboard_port": base + 1100})
     monkeypatch.setattr(SimulatedWorld, "_instance_ports", ports)
 

@@ -95,6 +95,7 @@ class Homecoming:
         mission) keep it: the others wait at the mission height, below the return layers, until
         those are over their homes, then take layers above theirs."""
         st, m = self.state, self.mission
+        self.phase = "homecoming"
         group, later, returning = [], [], []
         for s in sorted(sysids, key=lambda s: st.uavs[s].index):
             u = st.uavs[s]
@@ -241,14 +242,24 @@ class Homecoming:
         return since is not None and time.monotonic() - since > self.opt.fleet_giveup_s
 
     def wait_landed(self) -> bool:
+        """Until every vehicle the service flies home is on the ground (True), or the homecoming's
+        deadline passes; then the live view says "landed" and shows where they are."""
         st = self.state
-        return self._wait(
+        down = self._wait(
             lambda: (
                 self._next_home()
                 and all(u.landed == "on_ground" for u in st.uavs.values() if u.reachable and not u.released)
             ),
             self.opt.land_timeout_s + (0.0 if self._homecoming is None else self._wall(self._homecoming.expected_s)),
         )
+        self.phase = "landed" if down else "homecoming"
+        for s, u in st.uavs.items():  # where each one ended, for `planner report`
+            if math.isfinite(u.x) and math.isfinite(u.y):
+                self.store.event("ended_at", f"{s} {u.x:.2f} {u.y:.2f} {u.rel_alt:.2f} {u.landed}")
+        self.store.event("landed" if down else "not_landed", self.landing_text())
+        if self.web is not None:
+            self._show()
+        return down
 
     def landing_text(self) -> str:
         """Where the fleet ended, as this service's telemetry says: how many vehicles are on the

@@ -59,6 +59,7 @@ class LaunchSequence:
         self.store.save_fleet([(s, link.dialect.name, *(link.home_latlon or (None, None)), self.state.home_amsl[s])
                                for s, link in self.links.items()])  # fmt: skip
         ground = [s for s, u in st.uavs.items() if u.reachable and not u.airborne and s not in self.rtl]
+        self.phase = "take-off"
         # The highest layer first: where the vehicles share one launch spot, each later one climbs
         # to a layer below those already up, never through them.
         ground.sort(key=lambda s: -st.uavs[s].index)

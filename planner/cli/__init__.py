@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: Commands whose --out is a file (the rest: a folder).
-_OUT_IS_FILE = ("optimum",)
+_OUT_IS_FILE = ("optimum", "report")
 
 
 def _check_out(args: argparse.Namespace) -> None:

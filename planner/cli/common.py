@@ -131,6 +131,10 @@ def _planner(args: argparse.Namespace, mission):
 
 
 DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
+#: UAV 1's MAVLink port by default: PX4 SITL's first instance.
+DEFAULT_BASE_PORT = 14580
+#: `demo --base-port B` without --zenoh: zenoh on B + 900 (every port within 1,000 of B).
+DEMO_ZENOH_OFFSET = 900
 
 
 def _zenoh_endpoints(args: argparse.Namespace) -> list[str]:
@@ -151,7 +155,11 @@ def _demo_endpoint(args: argparse.Namespace) -> str:
     if args.zenoh is None and args.zenoh_port is not None:
         print("planner: warning: --zenoh-port is deprecated; use --zenoh ENDPOINT", file=sys.stderr)
         return f"tcp/127.0.0.1:{args.zenoh_port}"
-    return args.zenoh or DEFAULT_ZENOH
+    if args.zenoh:
+        return args.zenoh
+    base = getattr(args, "base_port", DEFAULT_BASE_PORT)
+    # Away from PX4's ports the demo keeps to the band around its base (no port of zenoh's default)
+    return DEFAULT_ZENOH if base == DEFAULT_BASE_PORT else f"tcp/127.0.0.1:{base + DEMO_ZENOH_OFFSET}"
 
 
 def _signing(args: argparse.Namespace) -> str | None:
@@ -172,18 +180,38 @@ def _signing_key(args: argparse.Namespace) -> bytes | None:
     return None if p is None else signing_key(p)
 
 
-def _live_view(args: argparse.Namespace):
-    """The browser view of --web PORT (None without it), started; a taken port is a usage error."""
+def _live_view(args: argparse.Namespace, mission):
+    """The browser view of --web PORT (None without it), started; a taken port, or a tile URL
+    that does not answer, is a usage error."""
     if args.web is None:
+        if args.web_tiles:
+            raise CliError("--web-tiles draws the live view's map: give --web PORT too")
         return None
-    from planner.web import LiveView
+    from planner.web import LiveView, WebError, check_tiles
+    from sim_bridge.world.geo import Grid
 
+    tiles = None
+    if args.web_tiles:
+        a = mission.area
+        try:
+            tiles = check_tiles(args.web_tiles, Grid.from_mission(mission).frame, a.cols * a.cell_m, a.rows * a.cell_m)
+        except WebError as exc:
+            raise CliError(str(exc)) from None
     try:
-        view = LiveView(args.web, args.web_host).__enter__()
+        view = LiveView(args.web, args.web_host, tiles=tiles).__enter__()
     except OSError as exc:
         raise CliError(f"cannot serve the live view on {args.web_host}:{args.web}: {exc.strerror or exc}") from None
     print(f"live view: {view.url}", file=sys.stderr, flush=True)
     return view
+
+
+def _linger(view, stop) -> None:
+    """After the mission, the live view stays up (the finished mission can still be looked at)
+    until Ctrl-C."""
+    if view is None or stop.is_set():
+        return
+    print(f"live view still at {view.url}: Ctrl-C to end", file=sys.stderr, flush=True)
+    stop.wait()
 
 
 def _stop_on_signals():
@@ -256,8 +284,9 @@ _SHARED: dict[str, dict] = {
     "--speedup": {"type": _speedup, "help": "time warp (simulated seconds per wall-clock second)"},
     "--base-port": {
         "type": _port,
-        "default": 14580,
-        "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1",
+        "default": DEFAULT_BASE_PORT,
+        "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1. Away from 14580 every other port "
+        "of the simulated vehicles (and demo's zenoh, without --zenoh) moves with it, within 1000 of it",
     },
     "--firmware": {
         "choices": ["px4-sitl", "ardupilot-sitl", "mixed"],
@@ -282,6 +311,11 @@ _SHARED: dict[str, dict] = {
     },
     "--web": {"type": _port, "metavar": "PORT", "help": "serve a live view of the mission in the browser on this port"},
     "--web-host": {"default": "127.0.0.1", "help": "address of the live view (loopback: this machine only)"},
+    "--web-tiles": {
+        "metavar": "URL",
+        "help": "the live view's map over these tiles, e.g. https://tile.openstreetmap.org/{z}/{x}/{y}.png "
+        "(the browser fetches them; default: no tiles, nothing fetched)",
+    },
     "--key-prefix": {
         "type": _key_prefix,
         "default": "hdw",

@@ -18,6 +18,7 @@ from planner.cli.common import (
     _add_zenoh_args,
     _demo_endpoint,
     _demo_speedup,
+    _linger,
     _live_view,
     _nonneg_float,
     _planner,
@@ -49,7 +50,8 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
                     help="launch spots this far apart in the launch cell, m (0: all on its centre, where they land "
                     "one after another; 20 m or more apart they land together, as planner demo's)")  # fmt: skip
     _add(sm, "--autopilot")
-    sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
+    sm.add_argument("--base-client-port", type=_port, default=None,
+                    help="where UAV 1 sends first (default: 14540 at base 14580, else the base - 800)")  # fmt: skip
     _add_zenoh_args(sm, legacy="--zenoh-listen", extra="--zenoh-connect")
     _add(sm, "--key-prefix")
     _add(sm, "--signing-key")
@@ -89,6 +91,7 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     _add(sv, "--signing-key")
     _add(sv, "--web")
     _add(sv, "--web-host")
+    _add(sv, "--web-tiles")
     sv.add_argument("--db", metavar="FILE", help="SQLite file of the mission (default: runs/<mission>.sqlite)")
     sv.add_argument("--fresh", action="store_true", help="delete the database first")
     sv.add_argument("--resume", action="store_true", help="continue the mission the database holds (same simulator)")
@@ -164,6 +167,7 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     _add(dm, "--signing-key")
     _add(dm, "--web")
     _add(dm, "--web-host")
+    _add(dm, "--web-tiles")
     _add(dm, "--autopilot")
     _add(dm, "--out", default="runs/demo", help="output folder: flight plot and mission database")
     _add(dm, "--firmware")
@@ -182,6 +186,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from sim_bridge.bus.contract import ZenohError
     from sim_bridge.simulator import SimulatedWorld
     from sim_bridge.vehicles.firmware import FirmwareError, FirmwareFleet, fleet_firmwares
+    from sim_bridge.vehicles.px4 import port_layout
 
     mission = load_mission(args.mission)
     fleet = None
@@ -200,7 +205,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         speedup=args.speedup,
         seed=args.seed,
         base_port=args.base_port,
-        base_client_port=args.base_client_port,
+        base_client_port=port_layout(args.base_port)["base_client_port"]
+        if args.base_client_port is None
+        else args.base_client_port,
         zenoh_listen=tuple(_zenoh_endpoints(args)),
         zenoh_connect=tuple(args.zenoh_connect),
         zenoh_config=args.zenoh_config,
@@ -358,7 +365,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                           fallback=None if args.fallback == "none" else args.fallback, lockstep=args.lockstep,
                           zenoh_endpoints=", ".join(endpoints) or str(args.zenoh_config))  # fmt: skip
     try:
-        view = _live_view(args)  # a taken web port: refused before anything connects
+        view = _live_view(args, mission)  # a taken web port: refused before anything connects
         session = open_session(connect=endpoints, listen=args.zenoh_listen, config_file=args.zenoh_config)
     except (ZenohError, CliError) as exc:
         store.close()
@@ -377,16 +384,22 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             if not stop.is_set():
                 service.wait_landed()
                 summary.landing = service.landing_text()
-        except ServiceError as exc:
-            raise CliError(str(exc)) from None
+        except BaseException as exc:
+            if view is not None:
+                view.close()
+            if isinstance(exc, ServiceError):
+                raise CliError(str(exc)) from None
+            raise
         finally:
             service.close()
             store.close()
             lock.release()
-            if view is not None:
-                view.close()
     print(json.dumps(asdict(summary)) if args.json else summary.text(), flush=True)
-    return 130 if stop.is_set() else 0 if summary.success else 1
+    stopped = stop.is_set()
+    if view is not None:
+        _linger(view, stop)
+        view.close()
+    return 130 if stopped else 0 if summary.success else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -403,7 +416,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     for suffix in ("", "-wal", "-shm"):
         Path(str(db) + suffix).unlink(missing_ok=True)
     stop = _stop_on_signals()
-    view = _live_view(args)
+    view = _live_view(args, mission)
     try:
         summary, png = run_demo(mission, str(args.mission), planner, args.speedup, args.seed, args.base_port,
                                 _demo_endpoint(args), str(db), out / f"{mission.mission.name}-flight.png",
@@ -412,15 +425,21 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                 zenoh_config=args.zenoh_config,
                                 fallback=None if args.fallback == "none" else args.fallback,
                                 lockstep=not args.free_running, firmware=args.firmware, sitl=args.sitl)  # fmt: skip
-    except RuntimeError as exc:  # the simulator did not start: its own one-line reason
-        raise CliError(str(exc)) from None
-    finally:
+    except BaseException as exc:
         if view is not None:
             view.close()
+        if isinstance(exc, RuntimeError):  # the simulator did not start: its own one-line reason
+            raise CliError(str(exc)) from None
+        raise
     if args.json:
         print(json.dumps({**asdict(summary), "flight_plot": str(png), "database": str(db)}), flush=True)
     else:
         print(summary.text())
         print(f"flight plot: {png}; mission database: {db}")
         print(f"as QGroundControl plans: planner export-plan --mission {args.mission} --db {db}")
-    return 130 if stop.is_set() else 0 if summary.success else 1
+        print(f"as one page: planner report --mission {args.mission} --db {db}", flush=True)
+    stopped = stop.is_set()
+    if view is not None:
+        _linger(view, stop)
+        view.close()
+    return 130 if stopped else 0 if summary.success else 1

@@ -1,5 +1,6 @@
 """The commands about a mission rather than of it: ``export-plan`` (routes as QGroundControl
-plans) and ``bench`` (speed and fidelity benchmarks)."""
+plans), ``report`` (a stored mission as one HTML page) and ``bench`` (speed and fidelity
+benchmarks)."""
 
 from __future__ import annotations
 
@@ -36,6 +37,11 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
          "runs/plans/<mission>-seed<seed> for planned routes)")  # fmt: skip
     _add(ex, "--json")
     ex.set_defaults(func=_cmd_export_plan)
+    rp = command("report", "one self-contained HTML page of a stored mission (map, C(t), R(t), per slot)")
+    _add(rp, "--mission", required=True)
+    rp.add_argument("--db", metavar="FILE", required=True, help="the service's database of that mission")
+    rp.add_argument("--out", metavar="FILE", help="the page to write (default: runs/reports/<database name>.html)")
+    rp.set_defaults(func=_cmd_report)
     be = command("bench", "speed benchmarks")
     be.add_argument(
         "what",
@@ -245,6 +251,24 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return 0
     print(f"  single environment : {r['single_slots_per_s']:,.0f} slots/s")
     print(f"  {r['envs']} environments   : {r['batched_uav_steps_per_s']:,.0f} UAV-steps/s")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from planner.report import write_report
+    from planner.store import StoreError
+
+    mission = load_mission(args.mission)
+    if not Path(args.db).is_file():
+        raise CliError(f"--db {args.db}: no such database")
+    out = Path(args.out) if args.out else Path("runs/reports") / f"{Path(args.db).stem}.html"
+    try:
+        out = write_report(args.db, mission, out)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"--out {out}: cannot write the page ({exc.strerror or exc})") from None
+    print(out)
     return 0
 
 

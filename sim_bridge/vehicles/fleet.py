@@ -30,10 +30,11 @@ class Fleet:
     personality. ``seed`` seeds vehicle ``i`` with ``seed + i`` (independent losses);
     ``ground_alt_m[i]`` is vehicle ``i``'s home elevation above the mission origin (default 0);
     ``base_gcs_port`` / ``base_onboard_port`` add PX4 SITL's GCS and onboard links (18570 + i,
-    14280 + i there); ``launch_spacing_m`` > 0 stands the vehicles that far apart on a grid in the
-    launch cell (:func:`launch_spots`) instead of all on its centre; ``autopilots[i]`` picks vehicle
-    ``i``'s personality, "px4" (default, :mod:`sim_bridge.vehicles.px4`) or "ardupilot"
-    (:mod:`sim_bridge.vehicles.ardupilot`).
+    14280 + i there), sending to ``gcs_client_port`` and ``base_onboard_client_port`` + i (14550
+    and 14030 + i by default; ``sim_bridge.vehicles.px4.port_layout``); ``launch_spacing_m`` > 0
+    stands the vehicles that far apart on a grid in the launch cell (:func:`launch_spots`)
+    instead of all on its centre; ``autopilots[i]`` picks vehicle ``i``'s personality, "px4"
+    (default, :mod:`sim_bridge.vehicles.px4`) or "ardupilot" (:mod:`sim_bridge.vehicles.ardupilot`).
     """
 
     def __init__(
@@ -48,6 +49,8 @@ class Fleet:
         ground_alt_m: Sequence[float] | None = None,
         base_gcs_port: int | None = None,
         base_onboard_port: int | None = None,
+        gcs_client_port: int | None = None,
+        base_onboard_client_port: int | None = None,
         launch_spacing_m: float = 0.0,
         autopilots: Sequence[str] | None = None,
         **uav_kwargs,
@@ -67,6 +70,8 @@ class Fleet:
                 ground_alt_m=0.0 if ground_alt_m is None else ground_alt_m[i],
                 gcs_port=None if base_gcs_port is None else base_gcs_port + i,
                 onboard_port=None if base_onboard_port is None else base_onboard_port + i,
+                gcs_client_port=gcs_client_port,
+                onboard_client_port=None if base_onboard_client_port is None else base_onboard_client_port + i,
                 home_offset_m=launch_spots(n, launch_spacing_m)[i], **uav_kwargs,
             )
             for i in range(n)

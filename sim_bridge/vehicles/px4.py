@@ -37,6 +37,29 @@ PX4_SITL_GCS_CLIENT_PORT = 14550
 #: PX4 SITL's onboard (companion computer) link: listens here + i, sends to 14030 + i.
 PX4_SITL_ONBOARD_PORT = 14280
 PX4_SITL_ONBOARD_CLIENT_PORT = 14030
+#: Away from PX4's own ports, a fleet's GCS links listen this far above its API ports (PX4's
+#: +3990 would leave the 2,000-port band around the base that a user gives a simulator), and
+#: its clients are this far below (PX4's -40 would meet the API ports of a fleet of over 40).
+MOVED_GCS_OFFSET, MOVED_CLIENT_OFFSET = 500, -800
+
+
+def port_layout(base_port: int) -> dict[str, int]:
+    """Every port of a software fleet whose API links listen from ``base_port``: PX4 SITL's own
+    layout at PX4's base (14580: clients at 14540 + i, GCS links 18570 + i streaming to 14550,
+    onboard links 14280 + i sending to 14030 + i); at any other base the same offsets from it,
+    except the GCS links at +500 and the clients at -800, so that every port lies within 1,000
+    of the base (for fleets of up to 250) and two simulators on bases 2,000 apart never meet."""
+    b, stock = base_port, base_port == PX4_SITL_VEHICLE_PORT
+    gcs = PX4_SITL_GCS_PORT if stock else b + MOVED_GCS_OFFSET
+    return {
+        "base_client_port": PX4_SITL_CLIENT_PORT if stock else b + MOVED_CLIENT_OFFSET,
+        "base_gcs_port": gcs,
+        "gcs_client_port": b + PX4_SITL_GCS_CLIENT_PORT - PX4_SITL_VEHICLE_PORT,
+        "base_onboard_port": b + PX4_SITL_ONBOARD_PORT - PX4_SITL_VEHICLE_PORT,
+        "base_onboard_client_port": b + PX4_SITL_ONBOARD_CLIENT_PORT - PX4_SITL_VEHICLE_PORT,
+    }
+
+
 PX4_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
 
 #: PX4's defaults (multicopter position control).

@@ -111,6 +111,8 @@ class MavlinkVehicle(Commands, Parameters, MissionFlight, DataLinkFailsafe, Stre
         onboard_port: also listen here, PX4 SITL's onboard link (14280 + instance, sending to
             :attr:`ONBOARD_CLIENT_PORT` + instance, 14030 + instance) for a companion computer (our
             telemetry bridge); None = none.
+        gcs_client_port, onboard_client_port: where those links send (default: PX4's, 14550 and
+            14030 + instance; sim_bridge.vehicles.px4.port_layout moves them with the base port).
         home_offset_m: its launch spot, (east, north) metres from the home cell's centre.
         ground_alt_m: elevation of the vehicle's home (and of the ground it flies over) above the
             mission origin's altitude: what a vehicle launched from higher ground, or with its own
@@ -163,6 +165,8 @@ class MavlinkVehicle(Commands, Parameters, MissionFlight, DataLinkFailsafe, Stre
         ground_alt_m: float = 0.0,
         gcs_port: int | None = None,
         onboard_port: int | None = None,
+        gcs_client_port: int | None = None,
+        onboard_client_port: int | None = None,
         home_offset_m: tuple[float, float] = (0.0, 0.0),
         signing_key: bytes | None = None,
     ) -> None:
@@ -199,10 +203,16 @@ class MavlinkVehicle(Commands, Parameters, MissionFlight, DataLinkFailsafe, Stre
         self._links: list[MavlinkLink] = []  # every instance: API first, then GCS and onboard
         self._rx_link: MavlinkLink | None = None  # the link whose message is being handled
         self.instances: list[tuple[Address, Address | None]] = [(self.bind, self.client)]
+        self.gcs_instance: int | None = None  # which of ``instances`` is the GCS link
         if gcs_port is not None:
-            self.instances.append(((host, gcs_port), ("127.0.0.1", self.GCS_CLIENT_PORT)))
+            gcs_to = self.GCS_CLIENT_PORT if gcs_client_port is None else gcs_client_port
+            self.gcs_instance = len(self.instances)
+            self.instances.append(((host, gcs_port), ("127.0.0.1", gcs_to)))
         if onboard_port is not None:
-            self.instances.append(((host, onboard_port), ("127.0.0.1", self.ONBOARD_CLIENT_PORT + self.instance)))
+            onboard_to = onboard_client_port
+            if onboard_to is None:
+                onboard_to = self.ONBOARD_CLIENT_PORT + self.instance
+            self.instances.append(((host, onboard_port), ("127.0.0.1", onboard_to)))
         self._enc = m2.MAVLink(None, srcSystem=sysid, srcComponent=COMPID)  # message factory only
         self.handler_errors = 0  # messages whose handling raised (a bug, logged; the vehicle carries on)
 
@@ -360,8 +370,8 @@ class MavlinkVehicle(Commands, Parameters, MissionFlight, DataLinkFailsafe, Stre
         text = f"pymavlink/MAVProxy/planner udpout:127.0.0.1:{self.port}"
         if self.client is not None:
             text += f", MAVSDK udpin://0.0.0.0:{self.client[1]}"
-        for (_, port), client in self.instances[1:]:
-            if client is not None and client[1] == self.GCS_CLIENT_PORT:
+        for k, ((_, port), client) in enumerate(self.instances[1:], start=1):
+            if client is not None and k == self.gcs_instance:
                 text += f"; GCS link {port} -> QGroundControl on UDP {client[1]}"
             else:
                 text += f"; onboard link udpout:127.0.0.1:{port} (planner sim's bridge)"
