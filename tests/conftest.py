@@ -140,6 +140,8 @@ NO_SOCKETS = frozenset(
         "camera",
         "personalities",
         "docs",
+        "generator",
+        "general_obs",
     ]
 )
 #: Loopback modules on ports no other module uses (Ray's, test_sweep, are chosen natively: not
