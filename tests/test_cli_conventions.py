@@ -50,7 +50,8 @@ def test_every_flag_has_help_and_shows_its_default() -> None:
             assert a.help, f"{name} {a.option_strings or a.dest}: no help text"
             if a.option_strings and not (a.default is None or a.default is False or a.default == []):
                 assert "default" in sp._get_formatter()._get_help_string(a), (name, a.option_strings)
-        assert "--mission" in text or name in ("sweep", "router")  # a sweep names them in its file; a router serves any
+        # a sweep names them in its file; a router serves any; generate makes them
+        assert "--mission" in text or name in ("sweep", "router", "generate")
 
 
 def test_every_command_on_zenoh_takes_a_zenoh_configuration() -> None:

@@ -45,6 +45,7 @@ class MavsdkServerVehicle:
         self.armed = False
         self.took_off = False
         self.missions: list[list] = []
+        self.fences: list[list] = []
         self.results: list = []
         self.sdk = Mavsdk(Configuration.create_manual(sysid, 1, True))
         self.sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
@@ -72,6 +73,9 @@ class MavsdkServerVehicle:
         items = list(plan.mission_items)
         self.results.append((str(result), len(items)))
         if not items:
+            return
+        if any(it.mission_type != 0 for it in items):  # MissionRawServer takes every plan type
+            self.fences.append(items)  # the service's geofence (MAV_MISSION_TYPE_FENCE): no route to fly
             return
         self.missions.append(items)
         if items:
@@ -137,6 +141,7 @@ def test_planner_reads_and_steers_a_mavsdk_server_vehicle(small, tmp_path) -> No
     for v in vehicles:
         assert v.armed and v.took_off, "arming and take-off reached the MAVSDK vehicle"
         assert v.missions, f"the planner's targets reached the MAVSDK vehicle as missions {v.results}"
+        assert v.fences and len(v.fences[0]) == 4, "the geofence reached it before the take-off"
     grid = Grid.from_mission(small)
     for v in vehicles:
         cells = [grid.cell_of_wgs84(m[-1].x * 1e-7, m[-1].y * 1e-7) for m in v.missions]

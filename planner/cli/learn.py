@@ -133,8 +133,7 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     _add(bd, "--json")
     bd.set_defaults(func=_cmd_bound)
     ge = command("generate", "missions from the generator's distribution (policies/experiments/generator.py)")
-    ge.add_argument("--seed", type=_nonneg_int, default=0,
-                    help="the first generator seed (from 1000000 on: held out, never trained on)")  # fmt: skip
+    _add(ge, "--seed", default=0, help="the first generator seed (from 1000000 on: held out, never trained on)")
     ge.add_argument("--count", type=_positive_int, default=1, help="this many missions, seeds --seed onwards")
     _add(ge, "--out", default="runs/generated", help="folder of the mission files (gen-<seed>.toml)")
     ge.add_argument("--check", action="store_true",
@@ -370,16 +369,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     print(format_summary(summary), end="")
     print(f"written: {out / 'summary.md'}, {out / 'summary.json'}, one folder per run under {out}")
     return 0
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {v}")
-    return v
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
