@@ -47,7 +47,7 @@ from sim_bridge.bus.mavlink import ConnectionFailed
 from sim_bridge.vehicles.airframe import Capture
 from sim_bridge.vehicles.common import Strict
 from sim_bridge.vehicles.fleet import Fleet
-from sim_bridge.vehicles.px4 import PX4_SITL_CLIENT_PORT, PX4_SITL_VEHICLE_PORT, port_layout
+from sim_bridge.vehicles.px4 import PX4_SITL_VEHICLE_PORT, port_layout
 from sim_bridge.world.gu_sim import GuChannelSim
 from sim_bridge.world.mission import AT_HOME_M, Mission
 
@@ -159,6 +159,11 @@ def fleet_autopilots(kind: str, n: int) -> list[str]:
 
 
 class SimulatedWorld:
+    """Software fleet, users and channel, and the telemetry bridge, on one mission. Vehicle i's
+    API link listens on ``base_port`` + i - 1 and sends first to ``base_client_port`` + i - 1
+    (default: ``sim_bridge.vehicles.px4.port_layout``, PX4's 14540 at its base 14580, else the
+    base + 1000), so every port a world opens moves with its base."""
+
     def __init__(
         self,
         mission: Mission,
@@ -166,7 +171,7 @@ class SimulatedWorld:
         speedup: float = 1.0,
         seed: int = 0,
         base_port: int = PX4_SITL_VEHICLE_PORT,
-        base_client_port: int = PX4_SITL_CLIENT_PORT,
+        base_client_port: int | None = None,
         zenoh_listen: tuple[str, ...] = (DEFAULT_ZENOH_ENDPOINT,),
         zenoh_connect: tuple[str, ...] = (),
         zenoh_config: str | None = None,
@@ -206,7 +211,9 @@ class SimulatedWorld:
             fleet = Fleet(
                 mission,
                 base_port=base_port,
-                base_client_port=base_client_port,
+                base_client_port=port_layout(base_port)["base_client_port"]
+                if base_client_port is None
+                else base_client_port,
                 speedup=speedup,
                 drop_rate=drop_rate,
                 seed=seed,

@@ -111,15 +111,17 @@ for _n in ("connect", "sendto"):
 def test_a_demo_on_its_own_base_port_keeps_to_the_band_around_it(tmp_path) -> None:
     """`planner demo --base-port 35000`: every port its processes (the simulator with strict PX4
     vehicles, their GCS and onboard links, the telemetry bridge, the service, zenoh) bind, listen
-    on, connect to or send to lies in 34000-36000, so two demos on bases 2,000 apart never meet
-    and none lands on QGroundControl's 14550 or PX4's own. Python's sockets are recorded as they
-    are used (a sitecustomize, as tests/portmap.py does); zenoh's, opened in Rust, are listed
-    from the processes while the mission flies (psutil). The ports the OS picks for a socket that
-    sends first (the far end of each link) are the OS's, not the demo's: not counted."""
+    on, connect to or send to lies within 1,000 of the base (the clients from the base + 1000 on,
+    one each), so two demos on bases 2,000 apart never meet and none lands on QGroundControl's
+    port or PX4's own. Python's sockets are recorded as they are used (a sitecustomize, as
+    tests/portmap.py does); zenoh's, opened in Rust, are listed from the processes while the
+    mission flies (psutil). The ports the OS picks for a socket that sends first (the far end of
+    each link) are the OS's, not the demo's: not counted."""
     import psutil
     from portmap import LOGGER
 
-    base, lo, hi = 35000, 34000, 36000
+    base = 35000
+    lo, hi = base - 1000, base + 1001  # two UAVs: clients base + 1000 and + 1001
     (tmp_path / "sitecustomize.py").write_text(LOGGER + OS_CHOSEN)
     log = tmp_path / "ports.log"
     path = f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
@@ -151,7 +153,8 @@ def test_a_demo_on_its_own_base_port_keeps_to_the_band_around_it(tmp_path) -> No
     assert not outside, f"ports outside {lo}-{hi}: {outside}"
     assert all(lo <= a <= hi or lo <= b <= hi for a, b in connected), connected  # one end is the demo's
     assert base + 900 in listening  # zenoh, without --zenoh, at the base + 900
-    assert {base, base + 1, base + 500, base + 501, base - 300, base - 299} <= python  # API, GCS, onboard links
+    api, clients, gcs, onboard = {base, base + 1}, {base + 1000, base + 1001}, {base + 500, base + 501}, {base - 300}
+    assert api | clients | gcs | onboard | {base - 30, base - 550} <= python  # with GCS and onboard far ends
 
 
 def test_served_missions_agree_with_evaluate(tmp_path) -> None:

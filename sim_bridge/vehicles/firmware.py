@@ -34,6 +34,7 @@ from pathlib import Path
 
 from sim_bridge.bus.contract import Capture, Decoder, Keys, Telemetry
 from sim_bridge.vehicles.airframe import Capture as Photo
+from sim_bridge.vehicles.px4 import port_layout
 from sim_bridge.world.geo import Grid, LocalFrame
 from sim_bridge.world.mission import LAUNCH_SPACING_M, Mission
 
@@ -48,8 +49,9 @@ _BUILD = {
     PX4: "build it from PX4 v1.14 with `make px4_sitl_default`",
 }
 #: Ports, from the fleet's base port P (default 14580, PX4 SITL's API port): PX4 instance j has
-#: its API link on P + j, its GCS link from P + 3990 + j to P - 30 + j (PX4's stock 14580,
-#: 18570, 14550 + j at the default); ArduCopter instance j has SERIAL0..2 on TCP P + 100 + 10 j
+#: its API link on P + j, its GCS link from P + 3990 + j to P - 30 + j at the default (PX4's
+#: stock 14580, 18570, 14550 + j), from P + 500 + j elsewhere (``px4.port_layout``: every port
+#: within 1,000 of the base); ArduCopter instance j has SERIAL0..2 on TCP P + 100 + 10 j
 #: + 0, 2, 3 and RC input on UDP P + 105 + 10 j.
 ARDUPILOT_OFFSET = 100
 #: PX4 SITL lays out at most ten instances' ports without overlap.
@@ -96,7 +98,8 @@ def layout(kind: str, index: int, base_port: int) -> tuple[str, str, tuple[int, 
         return f"tcp:127.0.0.1:{p + 2}", f"tcp:127.0.0.1:{p}", (p, p + 2, p + 3)
     if index >= PX4_MAX_INSTANCES:
         raise FirmwareError(f"{kind}: at most {PX4_MAX_INSTANCES} instances on one machine")
-    api, gcs_local, gcs_remote = base_port + index, base_port + 3990 + index, base_port - 30 + index
+    api, gcs_remote = base_port + index, base_port - 30 + index
+    gcs_local = port_layout(base_port)["base_gcs_port"] + index
     # the API link (PX4's offboard instance) is the planner's; the GCS link sends to the bridge
     return f"udpout:127.0.0.1:{api}", f"udpin:127.0.0.1:{gcs_remote}", (api, gcs_local, gcs_remote)
 
