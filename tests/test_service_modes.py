@@ -27,8 +27,8 @@ from sim_bridge.vehicles.vehicle import MavlinkVehicle
 def _own_instance_ports(monkeypatch) -> None:
     """Strict vehicles get PX4's GCS and onboard instances at PX4's offsets from the API port
     (+500, -300, sending to -30 and -550): here they move to +900 and +1100, sending to +950
-    and +1050, inside this module's port range (test_lockstep's world has its onboard links
-    on 32300-32305)."""
+    and +1050, inside this module's port range (clear of test_lockstep's onboard links, 300
+    below its base)."""
     ports = staticmethod(lambda strict, base: {"base_gcs_port": base + 900, "gcs_client_port": base + 950,
                                                "base_onboard_port": base + 1100,
                                                "base_onboard_client_port": base + 1050})  # fmt: skip

@@ -96,7 +96,7 @@ def test_bad_fallback_is_refused(small) -> None:
     assert not isinstance(guarded(as_planner(Shuttle(), small), small, None), StallGuard)
 
 
-@pytest.mark.parametrize("sim_small", [(30400, 30460, 0)], indirect=True)
+@pytest.mark.parametrize("sim_small", [(33270, 33330, 0)], indirect=True)
 def test_served_mission_with_a_looping_planner_completes(sim_small, tmp_path) -> None:
     """`planner serve` with a planner that flies in a circle: the operator sees 'made no
     progress ... greedy decides', the mission still reaches both thresholds, and the summary
