@@ -46,9 +46,9 @@ def _arm_with(port: int, key: bytes | None) -> list:
 def test_a_signing_vehicle_refuses_unsigned_and_wrongly_signed_commands(small, client_key) -> None:
     """A ground station without the key (or with another one) cannot arm the vehicle: no answer,
     the vehicle stays disarmed, and every refused frame is counted."""
-    uav = Px4Uav(small, 1, port=26910, client=("127.0.0.1", 26911), signing_key=KEY).start()
+    uav = Px4Uav(small, 1, port=33510, client=("127.0.0.1", 33511), signing_key=KEY).start()
     try:
-        assert _arm_with(26910, client_key) == []
+        assert _arm_with(33510, client_key) == []
         assert not uav.armed
         assert uav.refused_unsigned >= 3
     finally:
@@ -58,8 +58,8 @@ def test_a_signing_vehicle_refuses_unsigned_and_wrongly_signed_commands(small, c
 def test_the_service_link_signs_and_is_obeyed(small) -> None:
     """The planner's link with the key arms the vehicle; the vehicle's own frames are signed, so
     the link hears them (its heartbeat tells it the autopilot)."""
-    uav = Px4Uav(small, 1, port=26920, client=("127.0.0.1", 26921), signing_key=KEY).start()
-    link = VehicleLink("udpout:127.0.0.1:26920", 1, signing_key=KEY).start()
+    uav = Px4Uav(small, 1, port=33520, client=("127.0.0.1", 33521), signing_key=KEY).start()
+    link = VehicleLink("udpout:127.0.0.1:33520", 1, signing_key=KEY).start()
     try:
         assert link.arm() == OK
         assert uav.armed and uav.refused_unsigned == 0
@@ -75,9 +75,9 @@ def test_signed_mission_end_to_end(tmp_path) -> None:
     from test_service import SMALL, finish, serve
 
     passphrase = "correct horse battery staple"
-    proc = start_simulator(str(MISSIONS / "small.toml"), 50, 0, 26930, 28090, signing=passphrase)
+    proc = start_simulator(str(MISSIONS / "small.toml"), 50, 0, 33530, 33690, signing=passphrase)
     try:
-        s = finish(serve(SMALL, 26930, 28090, tmp_path / "m.sqlite", "--signing-key", passphrase))
+        s = finish(serve(SMALL, 33530, 33690, tmp_path / "m.sqlite", "--signing-key", passphrase))
     finally:
         out = stop_process(proc)
     assert s["success"] and s["lost_vehicles"] == [], out[-2000:]
@@ -86,8 +86,8 @@ def test_signed_mission_end_to_end(tmp_path) -> None:
 @pytest.mark.parametrize(
     ("sim_key", "serve_key", "words", "base", "zport"),
     [
-        ("correct horse battery staple", "a wrong passphrase", "signing keys probably differ", 26940, 28093),
-        ("correct horse battery staple", None, "does the fleet sign? give --signing-key", 26950, 28094),
+        ("correct horse battery staple", "a wrong passphrase", "signing keys probably differ", 33540, 33693),
+        ("correct horse battery staple", None, "does the fleet sign? give --signing-key", 33550, 33694),
     ],
     ids=["keys-differ", "service-without-key"],
 )  # fmt: skip

@@ -131,6 +131,10 @@ def _planner(args: argparse.Namespace, mission):
 
 
 DEFAULT_ZENOH = "tcp/127.0.0.1:7447"
+#: UAV 1's MAVLink port by default: PX4 SITL's first instance.
+DEFAULT_BASE_PORT = 14580
+#: `demo --base-port B` without --zenoh: zenoh on B + 900 (every port within 1,000 of B).
+DEMO_ZENOH_OFFSET = 900
 
 
 def _zenoh_endpoints(args: argparse.Namespace) -> list[str]:
@@ -151,7 +155,11 @@ def _demo_endpoint(args: argparse.Namespace) -> str:
     if args.zenoh is None and args.zenoh_port is not None:
         print("planner: warning: --zenoh-port is deprecated; use --zenoh ENDPOINT", file=sys.stderr)
         return f"tcp/127.0.0.1:{args.zenoh_port}"
-    return args.zenoh or DEFAULT_ZENOH
+    if args.zenoh:
+        return args.zenoh
+    base = getattr(args, "base_port", DEFAULT_BASE_PORT)
+    # Away from PX4's ports the demo keeps to the band around its base (no port of zenoh's default)
+    return DEFAULT_ZENOH if base == DEFAULT_BASE_PORT else f"tcp/127.0.0.1:{base + DEMO_ZENOH_OFFSET}"
 
 
 def _signing(args: argparse.Namespace) -> str | None:
@@ -276,8 +284,10 @@ _SHARED: dict[str, dict] = {
     "--speedup": {"type": _speedup, "help": "time warp (simulated seconds per wall-clock second)"},
     "--base-port": {
         "type": _port,
-        "default": 14580,
-        "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1",
+        "default": DEFAULT_BASE_PORT,
+        "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1. Away from 14580 every other port "
+        "of the simulated vehicles (and demo's zenoh, without --zenoh) moves with it, to within 1000 of it "
+        "(the clients from base + 1000)",
     },
     "--firmware": {
         "choices": ["px4-sitl", "ardupilot-sitl", "mixed"],

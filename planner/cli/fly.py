@@ -50,7 +50,8 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
                     help="launch spots this far apart in the launch cell, m (0: all on its centre, where they land "
                     "one after another; 20 m or more apart they land together, as planner demo's)")  # fmt: skip
     _add(sm, "--autopilot")
-    sm.add_argument("--base-client-port", type=_port, default=14540, help="where UAV 1 sends first (MAVSDK: 14540)")
+    sm.add_argument("--base-client-port", type=_port, default=None,
+                    help="where UAV 1 sends first (default: 14540 at base 14580, else the base + 1000)")  # fmt: skip
     _add_zenoh_args(sm, legacy="--zenoh-listen", extra="--zenoh-connect")
     _add(sm, "--key-prefix")
     _add(sm, "--signing-key")
@@ -185,6 +186,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from sim_bridge.bus.contract import ZenohError
     from sim_bridge.simulator import SimulatedWorld
     from sim_bridge.vehicles.firmware import FirmwareError, FirmwareFleet, fleet_firmwares
+    from sim_bridge.vehicles.px4 import port_layout
 
     mission = load_mission(args.mission)
     fleet = None
@@ -203,7 +205,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         speedup=args.speedup,
         seed=args.seed,
         base_port=args.base_port,
-        base_client_port=args.base_client_port,
+        base_client_port=port_layout(args.base_port)["base_client_port"]
+        if args.base_client_port is None
+        else args.base_client_port,
         zenoh_listen=tuple(_zenoh_endpoints(args)),
         zenoh_connect=tuple(args.zenoh_connect),
         zenoh_config=args.zenoh_config,
