@@ -150,7 +150,7 @@ NO_SOCKETS = frozenset(
 #: listed). Their own tests reuse their ports, so each module stays on one worker, in order.
 OWN_PORTS = frozenset(
     [
-        *("service_modes", "chaos_cli", "mission_autopilots", "mavsdk_server_vehicle", "vehicle_failsafe"),
+        *("service_modes", "chaos", "chaos_cli", "mission_autopilots", "mavsdk_server_vehicle", "vehicle_failsafe"),
         *("stall_guard", "signing", "sim", "mission_lossy", "vehicle_protocol", "vehicle_fuzz", "web", "lockstep"),
         *("firmware_errors", "firmware_missions", "firmware_conformance"),
     ]
