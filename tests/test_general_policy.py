@@ -12,6 +12,7 @@ import torch
 from conftest import variant
 
 from policies import registry
+from policies.experiments.general import trained_ranges
 from policies.experiments.generator import draw
 from policies.learner import checkpoint
 from policies.learner.errors import CheckpointError
@@ -148,10 +149,13 @@ def test_a_mission_outside_the_trained_ranges_flies_and_says_so_once(caplog) -> 
     d["area"] |= {"width_m": 3000.0, "height_m": 3000.0}
     d["uav"]["count"] = 40
     m = mission_from_dict(d)
-    assert {s.split(" ")[0] for s in outside_ranges(m)} >= {"grid", "fleet"}
-    assert outside_ranges(draw(2)) == []
+    ranges = trained_ranges()
+    assert {s.split(" ")[0] for s in outside_ranges(m, ranges)} >= {"grid", "fleet"}
+    assert outside_ranges(draw(2), ranges) == [] and outside_ranges(m, None) == []
+    policy = _policy()
+    policy.ranges = ranges
     with caplog.at_level(logging.WARNING, logger="planner"):
-        planner = GeneralPlanner(_policy(), m)
+        planner = GeneralPlanner(policy, m)
         world = World(m, 1, seed=0)
         planner.reset(world)
         for _ in range(2):

@@ -93,6 +93,15 @@ class GeneralConfig:
             raise ValueError("the training missions would reach the validation seeds: lower --missions")
 
 
+def trained_ranges() -> dict[str, list[float]]:
+    """The generator's ranges, as a general checkpoint records them (``outside_ranges``)."""
+    from policies.experiments.generator import CELL_M, RANGES
+
+    r = RANGES
+    return {"side": list(r.side), "fleet": list(r.fleet), "users": list(r.users), "rho_c": list(r.rho_c),
+            "rho_r": list(r.rho_r), "cell_m": [CELL_M, CELL_M]}  # fmt: skip
+
+
 # --------------------------------------------------------------------------- bases
 def best_reference(mission: Mission, episodes: int = 4, seed: int = 0) -> tuple[str, float]:
     """The reference planner with the lowest mean T on ``mission`` (a miss counts as the budget's
@@ -270,7 +279,7 @@ def train_general(out: str | Path, cfg: GeneralConfig | None = None, jobs: int =
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
-    policy = GeneralPolicy(GeneralAgentNets(hidden=cfg.hidden))
+    policy = GeneralPolicy(GeneralAgentNets(hidden=cfg.hidden), ranges=trained_ranges())
     val = [draw(cfg.val_first_seed + k) for k in range(cfg.val_missions)]
     refs = [best_reference(m, cfg.val_episodes)[1] for m in val]
     writer = SummaryWriter(str(out / "tb"))

@@ -209,6 +209,7 @@ def save_general(path: str | Path, policy, extra: dict[str, Any] | None = None) 
         "tau": policy.nets.tau,
         "actor_hidden": None if policy.actor is None else policy.actor[0].out_features,
         "fusion": dataclasses.asdict(policy.fusion),
+        "ranges": policy.ranges,
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
         **(extra or {}),
     }
@@ -255,7 +256,7 @@ def load_general(path: str | Path):
     except Exception as exc:  # torch raises many kinds for a bad file; all mean the same here
         raise CheckpointError(f"{pt}: unusable weights ({str(exc).splitlines()[0][:120]})") from None
     nets.eval()
-    return GeneralPolicy(nets, actor, fusion, LAYOUT), info
+    return GeneralPolicy(nets, actor, fusion, LAYOUT, info.get("ranges")), info
 
 
 def is_general(path: str | Path) -> bool:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from policies.learner.general_obs import GLOBAL_CHANNELS, GLOBAL_G, LOCAL_CHANNELS, LOCAL_K, SCALARS
+from policies.learner.general_obs import EPISODE_FEATURES, GLOBAL_CHANNELS, GLOBAL_G, LOCAL_CHANNELS, LOCAL_K, SCALARS
 from sim_bridge.world.model import N_ACTIONS
 
 SET_FEATURES = 4  # others: dx, dy, departed, is-self; users: dx, dy, data left, present
@@ -98,9 +98,7 @@ class GeneralAgentNets(nn.Module):
 
 def episode_actor(hidden: int = 32) -> nn.Sequential:
     """The episode-level actor: the mission's parameters
-    (:data:`policies.learner.general_policy.EPISODE_FEATURES`) to the logit of alpha_k."""
-    from policies.learner.general_policy import EPISODE_FEATURES
-
+    (:data:`policies.learner.general_obs.EPISODE_FEATURES`) to the logit of alpha_k."""
     return nn.Sequential(nn.Linear(len(EPISODE_FEATURES), hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
 

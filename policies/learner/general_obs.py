@@ -168,3 +168,17 @@ def observe(state: FleetState, mission: Mission, k: int = LOCAL_K, g: int = GLOB
     return GeneralObs(np.ascontiguousarray(local, f32), np.ascontiguousarray(glob, f32),
                       np.ascontiguousarray(scalars, f32), np.clip(others, -1, 1).astype(f32), others_mask,
                       np.clip(users, -1, 1).astype(f32), users_mask)  # fmt: skip
+
+
+#: The mission's parameters the episode-level actor reads (size-free: no count, no side).
+EPISODE_FEATURES = ("rho_c", "rho_r", "band_fleet", "fleet_density", "user_density", "budget_per_cell")
+
+
+def episode_features(mission: Mission) -> np.ndarray:
+    """(len(EPISODE_FEATURES),) float32 in [0, 1]: what alpha_k is a function of."""
+    cells = mission.area.rows * mission.area.cols
+    M, N = mission.uav.count, mission.users.count
+    return np.array([
+        mission.task.rho_c, mission.task.rho_r, float(mission.channel.subchannel_scope == "fleet"),
+        min(M / cells, 1.0), min(N / cells / 4.0, 1.0), min(mission.slots_per_budget * M / cells / 10.0, 1.0),
+    ], np.float32)  # fmt: skip

@@ -10,9 +10,8 @@ planning view (the world model offline, the service's fleet view in flight), as
 :class:`policies.learner.policy.LearnedPlanner` flies a per-mission policy.
 
 Nothing here depends on the mission's sizes: the same object flies 2 UAVs on 6 x 6 cells and
-100 on 20 x 20. A mission outside the generator's ranges
-(:data:`policies.experiments.generator.RANGES`) still flies; the planner logs once that it is
-outside what was trained.
+100 on 20 x 20. A mission outside the ranges the checkpoint was
+trained on (its ``ranges``) still flies; the planner logs once that it is outside them.
 """
 
 from __future__ import annotations
@@ -22,15 +21,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from policies.learner.general_obs import LAYOUT, observe
+from policies.learner.general_obs import LAYOUT, episode_features, observe
 from policies.learner.weighting import fuse
 from policies.planners.protocol import Planner, PlanningView
 from sim_bridge.world.mission import Mission
 
 log = logging.getLogger("planner")
-
-#: The mission's parameters the episode-level actor reads (size-free: no count, no side).
-EPISODE_FEATURES = ("rho_c", "rho_r", "band_fleet", "fleet_density", "user_density", "budget_per_cell")
 
 
 @dataclass(frozen=True)
@@ -47,31 +43,22 @@ class Fusion:
         return np.minimum(np.maximum(self.delta_0 + self.beta * d, self.delta_min), self.delta_max)
 
 
-def episode_features(mission: Mission) -> np.ndarray:
-    """(len(EPISODE_FEATURES),) float32 in [0, 1]: what alpha_k is a function of."""
-    cells = mission.area.rows * mission.area.cols
-    M, N = mission.uav.count, mission.users.count
-    return np.array([
-        mission.task.rho_c, mission.task.rho_r, float(mission.channel.subchannel_scope == "fleet"),
-        min(M / cells, 1.0), min(N / cells / 4.0, 1.0), min(mission.slots_per_budget * M / cells / 10.0, 1.0),
-    ], np.float32)  # fmt: skip
-
-
-def outside_ranges(mission: Mission) -> list[str]:
-    """What of ``mission`` lies outside the generator's ranges (empty: inside what was trained)."""
-    from policies.experiments.generator import CELL_M, RANGES
-
+def outside_ranges(mission: Mission, ranges: dict | None) -> list[str]:
+    """What of ``mission`` lies outside ``ranges`` (a general checkpoint's ``ranges``: name ->
+    [low, high] of side, fleet, users, rho_c, rho_r, cell_m; None: nothing to compare with)."""
+    if not ranges:
+        return []
     a, out = mission.area, []
     checks = (
-        ("grid rows", a.rows, RANGES.side), ("grid columns", a.cols, RANGES.side),
-        ("fleet", mission.uav.count, RANGES.fleet), ("users", mission.users.count, RANGES.users),
-        ("rho_c", mission.task.rho_c, RANGES.rho_c), ("rho_r", mission.task.rho_r, RANGES.rho_r),
+        ("grid rows", a.rows, "side"), ("grid columns", a.cols, "side"), ("fleet", mission.uav.count, "fleet"),
+        ("users", mission.users.count, "users"), ("rho_c", mission.task.rho_c, "rho_c"),
+        ("rho_r", mission.task.rho_r, "rho_r"), ("cell", a.cell_m, "cell_m"),
     )  # fmt: skip
-    for name, value, (lo, hi) in checks:
-        if not lo <= value <= hi:
-            out.append(f"{name} {value:g} (trained {lo:g}-{hi:g})")
-    if a.cell_m != CELL_M:
-        out.append(f"cell {a.cell_m:g} m (trained {CELL_M:g} m)")
+    for name, value, key in checks:
+        if key in ranges:
+            lo, hi = ranges[key]
+            if not lo <= value <= hi:
+                out.append(f"{name} {value:g} (trained {lo:g}-{hi:g})")
     return out
 
 
@@ -85,6 +72,7 @@ class GeneralPolicy:
     actor: object | None = None
     fusion: Fusion = field(default_factory=Fusion)
     layout: str = LAYOUT
+    ranges: dict | None = None  # what it was trained on (outside_ranges)
 
     def alpha(self, mission: Mission) -> float:
         """alpha_k, the episode-level coverage weight, for this mission."""
@@ -117,7 +105,7 @@ class GeneralPlanner(Planner):
     def __init__(self, policy: GeneralPolicy, mission: Mission, name: str = "hdwdrl-general") -> None:
         self.policy, self.mission, self.name = policy, mission, name
         self.alpha = policy.alpha(mission)
-        outside = outside_ranges(mission)
+        outside = outside_ranges(mission, policy.ranges)
         if outside:
             log.warning("mission '%s' lies outside what the general policy was trained on: %s; it flies all the same",
                         mission.mission.name, ", ".join(outside))  # fmt: skip
