@@ -209,18 +209,16 @@ def fit_step(policy, batch: list[dict[str, Any]], cfg: GeneralConfig, opt) -> di
     """One update on minibatches of several missions (module docstring, step 2)."""
     import torch
 
-    from policies.learner.weighting import step_target
+    from policies.learner.weighting import fuse, step_target
 
     hinge_sum, weight_sum = 0.0, 0.0
     opt.zero_grad(set_to_none=True)
     for b in batch:
         q, w_st = policy.nets({k: b[k] for k in OBS_FIELDS})
-        cov, comm = b["coverage"].double(), b["comm"].double()
-        f = policy.fusion
-        delta = torch.clamp(f.delta_0 + f.beta * (cov - comm).abs(), f.delta_min, f.delta_max)[:, None]
-        w_ep = torch.tensor([0.5, 0.5], dtype=torch.float64)
-        w = (1 - delta) * w_ep + delta * w_st.detach().double()
-        w = (w / w.sum(-1, keepdim=True)).float()
+        cov, comm = b["coverage"].numpy().astype(np.float64), b["comm"].numpy().astype(np.float64)
+        # w_t as the planner flies it (no gradient through it: the step head has its own target)
+        w_np = fuse(np.array([0.5, 0.5]), w_st.detach().numpy().astype(np.float64), policy.fusion.delta(cov, comm))
+        w = torch.as_tensor(w_np, dtype=torch.float32)
         s = torch.einsum("nh,nha->na", w, q)
         mask, cost = b["mask"], b["cost"]
         cost = torch.where(mask, cost, torch.full_like(cost, float("inf")))
@@ -230,8 +228,7 @@ def fit_step(policy, batch: list[dict[str, Any]], cfg: GeneralConfig, opt) -> di
         counted = mask & (gap > cfg.min_gap_slots)
         hinge = (torch.relu(s - s.gather(1, best) + need) * counted).sum(-1).mean()
         lam = _Lambdas(cfg.lambda_reward, cfg.lambda_deficit, cfg.lambda_episode)
-        target = step_target(lam, b["reward"].numpy().astype(np.float64), cov.numpy(), comm.numpy(),
-                             np.array([0.5, 0.5]))  # fmt: skip
+        target = step_target(lam, b["reward"].numpy().astype(np.float64), cov, comm, np.array([0.5, 0.5]))
         weight = ((w_st - torch.as_tensor(target, dtype=torch.float32)) ** 2).sum(-1).mean()
         loss = (hinge + cfg.step_weight_loss * weight) / len(batch)
         loss.backward()
