@@ -426,6 +426,9 @@ def flight(peer: Peer) -> dict:
     if px4 and not moved:
         offboard = peer.command(m2.MAV_CMD_DO_SET_MODE, m2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6)  # OFFBOARD
     arrived = w.until(lambda: w.metres_from(lat1, lon2) < 2.0, 30.0, tick=setpoint)
+    # the stream goes on past a heartbeat: the mode it flew in is named whether the 40 m took
+    # more or less than one heartbeat period (a fast leg on an idle machine named none)
+    w.until(lambda: False, 2.0, tick=setpoint)
     out["position_target"] = {"moved_in_its_mode": moved, "offboard": offboard, "arrived": arrived,
                               "modes": w.phase()}  # fmt: skip
     if px4:  # back to Hold for the mission part, as the service would find it
