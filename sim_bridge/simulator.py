@@ -162,7 +162,7 @@ class SimulatedWorld:
     """Software fleet, users and channel, and the telemetry bridge, on one mission. Vehicle i's
     API link listens on ``base_port`` + i - 1 and sends first to ``base_client_port`` + i - 1
     (default: ``sim_bridge.vehicles.px4.port_layout``, PX4's 14540 at its base 14580, else the
-    base + 1000), so every port a world opens moves with its base."""
+    base + 700), so every port a world opens moves with its base."""
 
     def __init__(
         self,

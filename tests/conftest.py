@@ -129,7 +129,7 @@ def wait_for_slot(db, slot: int, timeout: float = 60.0) -> bool:
 #: ``socket.socket``, under the ``PYTEST_CURRENT_TEST`` of the test that started the process),
 #: with every port literal of the module for what zenoh and MAVSDK open natively
 #: (docs/BENCHMARKS.md, "The suite on two workers"). The other modules share ports with one
-#: another (a simulator's clients lie 1000 above its base, its PX4 GCS ports 500 above; the
+#: another (a simulator's clients lie 700 above its base, its PX4 GCS ports 500 above; the
 #: README's walk-through uses PX4's and zenoh's defaults), so they run together on one worker,
 #: in file order. A new module joins them until it is listed here.
 NO_SOCKETS = frozenset(

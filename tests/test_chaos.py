@@ -34,7 +34,7 @@ from sim_bridge.simulator import SimulatedWorld
 from sim_bridge.world.mission import load_mission
 
 SMALL = str(MISSIONS / "small.toml")
-#: This module's ports: MAVLink 29100-29499 (+1000 for the vehicles' clients), zenoh 29700-29739.
+#: This module's ports: MAVLink 29100-29499 (+700 for the vehicles' clients), zenoh 29700-29739.
 _BASE, _ZENOH = 29100, 29700
 
 

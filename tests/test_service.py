@@ -111,7 +111,7 @@ for _n in ("connect", "sendto"):
 def test_a_demo_on_its_own_base_port_keeps_to_the_band_around_it(tmp_path) -> None:
     """`planner demo --base-port 35000`: every port its processes (the simulator with strict PX4
     vehicles, their GCS and onboard links, the telemetry bridge, the service, zenoh) bind, listen
-    on, connect to or send to lies within 1,000 of the base (the clients from the base + 1000 on,
+    on, connect to or send to lies within 1,000 of the base (the clients from the base + 700 on,
     one each), so two demos on bases 2,000 apart never meet and none lands on QGroundControl's
     port or PX4's own. Python's sockets are recorded as they are used (a sitecustomize, as
     tests/portmap.py does); zenoh's, opened in Rust, are listed from the processes while the
@@ -121,7 +121,7 @@ def test_a_demo_on_its_own_base_port_keeps_to_the_band_around_it(tmp_path) -> No
     from portmap import LOGGER
 
     base = 35000
-    lo, hi = base - 1000, base + 1001  # two UAVs: clients base + 1000 and + 1001
+    lo, hi = base - 1000, base + 1000  # the criterion's band, every UAV's ports inside it
     (tmp_path / "sitecustomize.py").write_text(LOGGER + OS_CHOSEN)
     log = tmp_path / "ports.log"
     path = f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
@@ -153,7 +153,7 @@ def test_a_demo_on_its_own_base_port_keeps_to_the_band_around_it(tmp_path) -> No
     assert not outside, f"ports outside {lo}-{hi}: {outside}"
     assert all(lo <= a <= hi or lo <= b <= hi for a, b in connected), connected  # one end is the demo's
     assert base + 900 in listening  # zenoh, without --zenoh, at the base + 900
-    api, clients, gcs, onboard = {base, base + 1}, {base + 1000, base + 1001}, {base + 500, base + 501}, {base - 300}
+    api, clients, gcs, onboard = {base, base + 1}, {base + 700, base + 701}, {base + 500, base + 501}, {base - 300}
     assert api | clients | gcs | onboard | {base - 30, base - 550} <= python  # with GCS and onboard far ends
 
 

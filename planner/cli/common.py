@@ -287,7 +287,7 @@ _SHARED: dict[str, dict] = {
         "default": DEFAULT_BASE_PORT,
         "help": "UDP port of UAV 1's MAVLink (PX4 SITL: 14580); UAV i: +i-1. Away from 14580 every other port "
         "of the simulated vehicles (and demo's zenoh, without --zenoh) moves with it, to within 1000 of it "
-        "(the clients from base + 1000)",
+        "(the clients from base + 700)",
     },
     "--firmware": {
         "choices": ["px4-sitl", "ardupilot-sitl", "mixed"],

@@ -51,7 +51,7 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
                     "one after another; 20 m or more apart they land together, as planner demo's)")  # fmt: skip
     _add(sm, "--autopilot")
     sm.add_argument("--base-client-port", type=_port, default=None,
-                    help="where UAV 1 sends first (default: 14540 at base 14580, else the base + 1000)")  # fmt: skip
+                    help="where UAV 1 sends first (default: 14540 at base 14580, else the base + 700)")  # fmt: skip
     _add_zenoh_args(sm, legacy="--zenoh-listen", extra="--zenoh-connect")
     _add(sm, "--key-prefix")
     _add(sm, "--signing-key")

@@ -39,9 +39,9 @@ PX4_SITL_ONBOARD_PORT = 14280
 PX4_SITL_ONBOARD_CLIENT_PORT = 14030
 #: Away from PX4's own ports, a fleet's GCS links listen this far above its API ports (PX4's
 #: +3990 would leave the band around the base that a user gives a simulator), and its clients
-#: (MAVSDK's end) are this far above (PX4's -40 would meet the API ports of a fleet of over 40;
-#: +1000 is where ``planner demo`` has always put them).
-MOVED_GCS_OFFSET, MOVED_CLIENT_OFFSET = 500, 1000
+#: (MAVSDK's end) are this far above (PX4's -40 would meet the API ports of a fleet of over 40,
+#: and PX4's GCS end at -30 of one over 10; +700 keeps a fleet of 200 inside the band).
+MOVED_GCS_OFFSET, MOVED_CLIENT_OFFSET = 500, 700
 
 
 def port_layout(base_port: int) -> dict[str, int]:
@@ -49,8 +49,9 @@ def port_layout(base_port: int) -> dict[str, int]:
     layout at PX4's base (14580: clients at 14540 + i, GCS links 18570 + i streaming to 14550,
     onboard links 14280 + i sending to 14030 + i); at any other base B the same offsets from it
     (GCS to B - 30, onboard links B - 300 + i sending to B - 550 + i), except the GCS links at
-    B + 500 + i and the clients at B + 1000 + i. Every port lies in [B - 550, B + 1000 + n) for
-    a fleet of n (up to 250 without overlap), so simulators on bases 2,000 apart never meet."""
+    B + 500 + i and the clients at B + 700 + i. Every port lies in [B - 550, B + 900) for a
+    fleet of up to 200 (no group meets another; a demo's zenoh is at B + 900), so simulators on
+    bases 2,000 apart never meet."""
     b, stock = base_port, base_port == PX4_SITL_VEHICLE_PORT
     gcs = PX4_SITL_GCS_PORT if stock else b + MOVED_GCS_OFFSET
     return {
