@@ -97,9 +97,9 @@ def test_a_checkpoint_of_another_layout_is_refused_by_name(saved, tmp_path) -> N
     pt, meta = checkpoint.paths(path)
     old = tmp_path / "old.pt"
     old.write_bytes(pt.read_bytes())
-    info = json.loads(meta.read_text()) | {"layout": "general-0"}
+    info = json.loads(meta.read_text()) | {"layout": "general-1"}
     old.with_suffix(".json").write_text(json.dumps(info))
-    with pytest.raises(CheckpointError, match=r"layout 'general-0', but this version reads 'general-1'") as exc:
+    with pytest.raises(CheckpointError, match=r"layout 'general-1', but this version reads 'general-2'") as exc:
         checkpoint.load_general(old)
     assert "\n" not in str(exc.value)
 
@@ -162,3 +162,62 @@ def test_a_mission_outside_the_trained_ranges_flies_and_says_so_once(caplog) -> 
             world.step(planner.act(world))
     lines = [r.getMessage() for r in caplog.records if "outside what the general policy" in r.getMessage()]
     assert len(lines) == 1 and "fleet 40 (trained 2-24)" in lines[0]
+
+
+def test_an_anchored_policy_flies_its_anchor_until_a_move_leads_it_by_the_margin() -> None:
+    """Anchored on the lawnmower with a margin no score reaches, the policy flies the lawnmower's
+    episodes slot for slot (the same T, no deviation); with a margin of 0 an untrained network
+    leaves it somewhere, and each move it flew instead led the lawnmower's by more than 0."""
+    from policies.planners.reference import make_planner
+
+    m = draw(7)
+    ref = run_episodes(m, make_planner("lawnmower", 0), 3, seed=2).completion_slot
+    never = GeneralPlanner(GeneralPolicy(_policy().nets, anchor_margin=1e6), m, anchor="lawnmower")
+    np.testing.assert_array_equal(run_episodes(m, never, 3, seed=2).completion_slot, ref)
+    assert never.anchor_name == "lawnmower" and never.deviations == 0
+    eager = GeneralPlanner(GeneralPolicy(_policy().nets, anchor_margin=0.0), m, anchor="lawnmower")
+    world = World(m, 2, seed=1)
+    masks = np.zeros((2, m.uav.count, 4), bool)
+    decide = world.decide
+
+    def recording(choose):  # the masks of the policy's own decision (the anchor's come first)
+        def c(k, mask):
+            masks[:, k] = mask
+            return choose(k, mask)
+
+        return decide(c)
+
+    world.decide = recording
+    eager.reset(world)
+    deviated = 0
+    for _ in range(6):
+        acts = eager.act(world)
+        base = eager.last_anchor
+        scores = eager.scores(world, base)
+        lead = scores - np.take_along_axis(scores, base[..., None], -1)
+        flown = np.take_along_axis(lead, acts[..., None], -1)[..., 0]
+        legal = np.take_along_axis(masks, base[..., None], -1)[..., 0]
+        moved = (acts != base) & legal  # where the anchor's move was offered and not flown
+        assert (flown[moved] > 0).all()
+        deviated += int(moved.sum())
+        world.step(acts)
+    assert deviated > 0 and eager.deviations >= deviated
+
+
+def test_the_anchor_is_the_best_reference_on_the_mission() -> None:
+    """`choose_anchor` flies each reference planner in the world model and picks the lowest mean T."""
+    from policies.learner.general_policy import ANCHORS, choose_anchor
+
+    name, scores = choose_anchor(draw(7), episodes=2)
+    assert set(scores) == set(ANCHORS) and scores[name] == min(scores.values())
+
+
+def test_a_general_checkpoint_keeps_its_anchor_margin_and_refuses_a_bad_one(tmp_path) -> None:
+    """The margin validated in training is written and read back; a negative one is refused."""
+    policy = GeneralPolicy(_policy().nets, anchor_margin=0.5)
+    path = checkpoint.save_general(tmp_path / "anchored.pt", policy)
+    assert checkpoint.load_general(path)[0].anchor_margin == 0.5
+    meta = checkpoint.paths(path)[1]
+    meta.write_text(json.dumps(json.loads(meta.read_text()) | {"anchor_margin": -1}))
+    with pytest.raises(CheckpointError, match="anchor_margin -1"):
+        checkpoint.load_general(path)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from policies.experiments.general import (
@@ -86,3 +87,21 @@ def test_a_tiny_training_writes_a_general_checkpoint_that_flies_unseen_missions(
     planner.reset(world)
     acts = planner.act(world)
     assert acts.shape == (1, held_out.uav.count)
+
+
+def test_the_deviation_loss_reads_a_score_lead_as_slots_saved() -> None:
+    """Anchored, a move's score over the anchor's must equal the slots it saves (clipped to the
+    cap, 0 inside the noise band): zero loss there; a move no better than the anchor's that
+    leads it, or a saving move that does not lead, costs; a move not offered costs nothing."""
+    from policies.experiments.general import _deviation_loss
+
+    cfg = GeneralConfig(cost_cap_slots=1.0, min_gap_slots=0.05)
+    base = torch.tensor([[0]])
+    cost = torch.tensor([[10.0, 9.5, 12.0, 9.98]])  # saves 0.5, loses 2 (capped at 1), within the noise
+    mask = torch.tensor([[True, True, True, True]])
+    exact = torch.tensor([[3.0, 3.5, 2.0, 3.0]])
+    assert float(_deviation_loss(exact, mask, cost, base, cfg)) == pytest.approx(0.0, abs=1e-7)
+    for wrong in ([[3.0, 3.5, 3.5, 3.0]], [[3.0, 3.0, 2.0, 3.0]], [[3.0, 3.5, 2.0, 4.0]]):
+        assert float(_deviation_loss(torch.tensor(wrong), mask, cost, base, cfg)) > 0.01
+    hidden = torch.tensor([[True, True, False, True]])
+    assert float(_deviation_loss(torch.tensor([[3.0, 3.5, 9.0, 3.0]]), hidden, cost, base, cfg)) == pytest.approx(0.0)

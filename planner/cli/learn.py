@@ -113,6 +113,7 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     tg.add_argument("--rounds", type=_positive_int, default=2, help="rounds of rollouts and fitting")
     _add(tg, "--episodes", default=2, help="rollout episodes per mission")
     tg.add_argument("--steps", type=_positive_int, default=3000, help="fitting updates per round")
+    tg.add_argument("--eval-every", type=_positive_int, default=500, help="fitting updates between validations")
     tg.add_argument("--val-missions", type=_positive_int, default=12,
                     help="validation missions (generator seeds from 900000, never trained on)")  # fmt: skip
     _add(tg, "--seed")
@@ -337,7 +338,7 @@ def _cmd_train_general(args: argparse.Namespace) -> int:
 
     try:
         cfg = GeneralConfig(missions=args.missions, rounds=args.rounds, episodes=args.episodes, steps=args.steps,
-                            val_missions=args.val_missions, seed=args.seed)  # fmt: skip
+                            eval_every=args.eval_every, val_missions=args.val_missions, seed=args.seed)  # fmt: skip
     except ValueError as exc:
         raise CliError(str(exc)) from None
     s = train_general(Path(args.out), cfg, jobs=args.jobs, progress=sys.stderr.isatty() or args.progress)

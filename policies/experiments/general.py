@@ -16,17 +16,22 @@ ICML 2003; Lazaric, Ghavamzadeh and Munos, JMLR 2016):
    reference planner of that mission (by ``policies.experiments.generator.check``), and from
    round 1 on the general policy of the round before. Each priced UAV is a row: its
    size-free observation, the moves it was offered, their costs, and C, R and its rewards.
-2. **Cost-sensitive fit** of the shared network: on the fused score <w_t, Q> the policy acts on
-   (w_t from the network's own step weights, fused with alpha_k by the paper's delta_t), the
-   cheapest move must lead every move dearer by ``g`` slots by ``cost_per_slot * min(g,
-   cost_cap_slots)`` (moves within ``min_gap_slots`` of the cheapest are free); the step-level
-   head is fitted to HDWDRL's step target (policies/learner/weighting.py ``step_target``).
+2. **Cost-sensitive fit** of the shared network, on the fused score <w_t, Q> the policy acts on
+   (w_t from the network's own step weights, fused with alpha_k by the paper's delta_t).
+   Anchored (the default: the policy flies on the best reference planner, general_policy's
+   anchor, and the networks are shown its move), each move's lead over the anchor's move is
+   regressed onto the slots it saves (``_deviation_loss``: a lead is a predicted saving, and the
+   anchor margin a threshold in slots). Not anchored, the cheapest move must lead every move
+   dearer by ``g`` slots by ``cost_per_slot * min(g, cost_cap_slots)`` (moves within
+   ``min_gap_slots`` of the cheapest are free). The step-level head is fitted to HDWDRL's step
+   target (policies/learner/weighting.py ``step_target``).
    A minibatch is ``batch_rows`` rows of each of ``batch_missions`` missions (rows of one
    mission share their set lengths).
 3. **Selection.** Every ``eval_every`` updates the policy flies ``val_missions`` validation
    missions (generator training-side seeds from ``val_first_seed``, none trained on); the
-   measure is the mean margin T(policy) - T(best reference) over them; a round keeps its best
-   state, and a round that does not improve it ends the iteration.
+   measure is the mean margin T(policy) - T(best reference) over them, for each of the
+   ``anchor_margins`` (the best one is kept with the weights); a round keeps its best state,
+   and a round that does not improve it ends the iteration.
 
 The episode level is alpha_k = 0.5 here (the actor on the mission's parameters is flown when
 a checkpoint has one, but this trainer does not fit it yet). ``planner train-general`` runs it.
@@ -46,13 +51,13 @@ import numpy as np
 
 from policies.experiments.generator import draw
 from policies.learner.general_obs import observe
+from policies.learner.general_policy import choose_anchor, mean_T
 from policies.learner.lookahead import LookaheadPlanner
 from sim_bridge.world.mission import Mission
 from sim_bridge.world.model import N_ACTIONS, World
 
 OBS_FIELDS = ("local", "global", "scalars", "others", "others_mask", "users", "users_mask")
-ROW_FIELDS = (*OBS_FIELDS, "mask", "cost", "coverage", "comm", "reward")
-REFERENCES = ("lawnmower", "greedy", "coverage", "comm")
+ROW_FIELDS = (*OBS_FIELDS, "anchor", "mask", "cost", "coverage", "comm", "reward")
 
 
 @dataclass
@@ -82,6 +87,8 @@ class GeneralConfig:
     val_first_seed: int = 900_000  # training side of the split, never among the training missions
     val_episodes: int = 4
     hidden: int = 128
+    anchored: bool = True  # fly on the best reference planner (general_policy: the anchor)
+    anchor_margins: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0)  # validated; the best one is kept
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -105,20 +112,9 @@ def trained_ranges() -> dict[str, list[float]]:
 # --------------------------------------------------------------------------- bases
 def best_reference(mission: Mission, episodes: int = 4, seed: int = 0) -> tuple[str, float]:
     """The reference planner with the lowest mean T on ``mission`` (a miss counts as the budget's
-    end + 1), and that T."""
-    from policies.planners.reference import make_planner
-
-    scores = {name: mean_T(mission, make_planner(name, seed), episodes, seed) for name in REFERENCES}
-    name = min(scores, key=scores.get)
+    end + 1), and that T (the anchor an anchored policy flies on: ``choose_anchor``)."""
+    name, scores = choose_anchor(mission, episodes, seed)
     return name, scores[name]
-
-
-def mean_T(mission: Mission, planner: Any, episodes: int, seed: int) -> float:
-    """Mean completion slot over ``episodes`` world-model episodes; a miss: budget + 1."""
-    from policies.planners.rollout import run_episodes
-
-    r = run_episodes(mission, planner, episodes, seed)
-    return float(np.where(r.completion_slot >= 0, r.completion_slot, mission.slots_per_budget + 1).mean())
 
 
 class PricedLookahead(LookaheadPlanner):
@@ -155,6 +151,8 @@ def rollout_rows(mission: Mission, base, cfg: GeneralConfig, seed: int) -> dict[
         cov, comm = world.state.coverage.copy(), np.clip(world.state.comm_ratio, 0.0, 1.0)
         acts = planner.act(world)
         base, sc, priced = planner.base_acts, planner.candidate_scores, planner.priced
+        shown = getattr(planner.base, "last_anchor", None)  # a general base: its anchor's moves
+        anchor = base if shown is None else shown
         mask = _offered(world, base)[:, priced]  # (B, k, 4)
         B = base.shape[0]
         cost = np.empty((B, len(priced), 4))
@@ -168,6 +166,7 @@ def rollout_rows(mission: Mission, base, cfg: GeneralConfig, seed: int) -> dict[
         m_idx = priced[k_idx]
         for f in OBS_FIELDS:
             rows[f].append(getattr(obs, "global_" if f == "global" else f)[b_idx, m_idx])
+        rows["anchor"].append(anchor[b_idx, m_idx].astype(np.int64))
         rows["mask"].append(mask[b_idx, k_idx])
         rows["cost"].append(cost[b_idx, k_idx].astype(np.float32))
         rows["coverage"].append(cov[b_idx].astype(np.float32))
@@ -193,16 +192,21 @@ def _rows_task(task: tuple[int, GeneralConfig, str | None, int]) -> dict[str, An
         base = lambda: make_planner(name, seed)  # noqa: E731
     else:
         policy, _ = checkpoint.load_general(base_path)
-        base = lambda: GeneralPlanner(policy, m)  # noqa: E731
-        name = "general"
+        name, _ = best_reference(m, seed=seed)
+        base = lambda: GeneralPlanner(policy, m, anchor=name)  # noqa: E731
+        name = f"general on {name}"
     return {"seed": gen_seed, "base": name, "rows": rollout_rows(m, base, cfg, seed)}
 
 
 # --------------------------------------------------------------------------- 2. the fit
-def _tensors(rows: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, Any]:
+def _tensors(rows: dict[str, np.ndarray], idx: np.ndarray, anchored: bool = True) -> dict[str, Any]:
     import torch
 
-    return {k: torch.as_tensor(rows[k][idx]) for k in ROW_FIELDS}
+    from policies.learner.general_net import anchor_one_hot
+
+    out = {k: torch.as_tensor(rows[k][idx]) for k in ROW_FIELDS if k != "anchor"}
+    out["anchor"] = anchor_one_hot(rows["anchor"][idx] if anchored else None, (len(idx),))
+    return out
 
 
 def fit_step(policy, batch: list[dict[str, Any]], cfg: GeneralConfig, opt) -> dict[str, float]:
@@ -214,19 +218,22 @@ def fit_step(policy, batch: list[dict[str, Any]], cfg: GeneralConfig, opt) -> di
     hinge_sum, weight_sum = 0.0, 0.0
     opt.zero_grad(set_to_none=True)
     for b in batch:
-        q, w_st = policy.nets({k: b[k] for k in OBS_FIELDS})
+        q, w_st = policy.nets({k: b[k] for k in (*OBS_FIELDS, "anchor")})
         cov, comm = b["coverage"].numpy().astype(np.float64), b["comm"].numpy().astype(np.float64)
         # w_t as the planner flies it (no gradient through it: the step head has its own target)
         w_np = fuse(np.array([0.5, 0.5]), w_st.detach().numpy().astype(np.float64), policy.fusion.delta(cov, comm))
         w = torch.as_tensor(w_np, dtype=torch.float32)
         s = torch.einsum("nh,nha->na", w, q)
         mask, cost = b["mask"], b["cost"]
-        cost = torch.where(mask, cost, torch.full_like(cost, float("inf")))
-        best = cost.argmin(-1, keepdim=True)
-        gap = torch.where(mask, cost - cost.gather(1, best), torch.zeros_like(cost))
-        need = cfg.cost_per_slot * gap.clamp(max=cfg.cost_cap_slots)
-        counted = mask & (gap > cfg.min_gap_slots)
-        hinge = (torch.relu(s - s.gather(1, best) + need) * counted).sum(-1).mean()
+        if cfg.anchored:
+            hinge = _deviation_loss(s, mask, cost, b["anchor"].argmax(-1, keepdim=True), cfg)
+        else:
+            cost = torch.where(mask, cost, torch.full_like(cost, float("inf")))
+            best = cost.argmin(-1, keepdim=True)
+            gap = torch.where(mask, cost - cost.gather(1, best), torch.zeros_like(cost))
+            need = cfg.cost_per_slot * gap.clamp(max=cfg.cost_cap_slots)
+            counted = mask & (gap > cfg.min_gap_slots)
+            hinge = (torch.relu(s - s.gather(1, best) + need) * counted).sum(-1).mean()
         lam = _Lambdas(cfg.lambda_reward, cfg.lambda_deficit, cfg.lambda_episode)
         target = step_target(lam, b["reward"].numpy().astype(np.float64), cov, comm, np.array([0.5, 0.5]))
         weight = ((w_st - torch.as_tensor(target, dtype=torch.float32)) ** 2).sum(-1).mean()
@@ -236,6 +243,22 @@ def fit_step(policy, batch: list[dict[str, Any]], cfg: GeneralConfig, opt) -> di
         weight_sum += float(weight.detach())
     opt.step()
     return {"hinge": hinge_sum / len(batch), "step_weight": weight_sum / len(batch)}
+
+
+def _deviation_loss(s, mask, cost, base, cfg: GeneralConfig):
+    """Anchored: each offered move's score over the anchor's, ``s(a) - s(base)``, regressed
+    (Huber) onto the slots it saves, ``cost(base) - cost(a)`` clipped to +-``cost_cap_slots``
+    and 0 within ``min_gap_slots`` (the futures' noise), times ``cost_per_slot``. So a score
+    lead is a predicted saving in slots, and ``anchor_margin`` a threshold in slots; a move no
+    better than the anchor's is pushed below it rather than left free."""
+    import torch
+
+    ok = mask & mask.gather(1, base)  # rows whose anchor move was offered
+    gain = (cost.gather(1, base) - cost).clamp(-cfg.cost_cap_slots, cfg.cost_cap_slots)
+    gain = torch.where(gain.abs() < cfg.min_gap_slots, torch.zeros_like(gain), gain) * cfg.cost_per_slot
+    lead = s - s.gather(1, base)
+    err = torch.nn.functional.smooth_l1_loss(lead, gain, reduction="none", beta=0.1)
+    return (err * ok).sum(-1).mean()
 
 
 @dataclass(frozen=True)
@@ -248,12 +271,22 @@ class _Lambdas:
 
 
 # --------------------------------------------------------------------------- 3. the iteration
-def validation(policy, missions: list[Mission], refs: list[float], cfg: GeneralConfig) -> float:
-    """Mean margin T(policy) - T(best reference) over the validation missions (slots; < 0: better)."""
+def validation(
+    policy, missions: list[Mission], refs: list[tuple[str, float]], cfg: GeneralConfig
+) -> tuple[float, float | None, dict[float | None, float]]:
+    """The best mean margin T(policy) - T(best reference) over the validation missions (slots;
+    < 0: better), the anchor margin that gave it (each of ``cfg.anchor_margins`` is flown;
+    None: not anchored), and every anchor margin's mean margin."""
     from policies.learner.general_policy import GeneralPlanner
 
-    ts = [mean_T(m, GeneralPlanner(policy, m), cfg.val_episodes, 0) for m in missions]
-    return float(np.mean(np.array(ts) - np.array(refs)))
+    out: dict[float | None, float] = {}
+    for a in cfg.anchor_margins if cfg.anchored else (None,):
+        flown = dataclasses.replace(policy, anchor_margin=a)
+        ts = [mean_T(m, GeneralPlanner(flown, m, anchor=name), cfg.val_episodes, 0)
+              for m, (name, _) in zip(missions, refs, strict=True)]  # fmt: skip
+        out[a] = float(np.mean(np.array(ts) - np.array([ref[1] for ref in refs])))
+    best = min(out, key=out.get)
+    return out[best], best, out
 
 
 def train_general(out: str | Path, cfg: GeneralConfig | None = None, jobs: int = 2, backend: str = "pool",
@@ -278,46 +311,53 @@ def train_general(out: str | Path, cfg: GeneralConfig | None = None, jobs: int =
     t0 = time.perf_counter()
     policy = GeneralPolicy(GeneralAgentNets(hidden=cfg.hidden), ranges=trained_ranges())
     val = [draw(cfg.val_first_seed + k) for k in range(cfg.val_missions)]
-    refs = [best_reference(m, cfg.val_episodes)[1] for m in val]
+    refs = [best_reference(m, cfg.val_episodes) for m in val]
     writer = SummaryWriter(str(out / "tb"))
-    summary: dict[str, Any] = {"config": dataclasses.asdict(cfg), "val_reference_T": refs, "rounds": []}
+    summary: dict[str, Any] = {"config": dataclasses.asdict(cfg), "val_reference": refs, "rounds": []}
     best_margin, base_path = float("inf"), None
     with open(out / "train-general.csv", "w", newline="") as fh:
         table = csv.writer(fh)
-        table.writerow(["round", "step", "validation_margin", "hinge", "step_weight"])
+        table.writerow(
+            ["round", "step", "validation_margin", "anchor_margin", "by_anchor_margin", "hinge", "step_weight"]
+        )
         for r in range(cfg.rounds):
             tasks = [(cfg.first_seed + k, cfg, base_path, cfg.seed * 1000 + 100 * r + k) for k in range(cfg.missions)]
             parts = execute(_rows_task, tasks, jobs=jobs, backend=backend, progress=progress,
                             desc=f"round {r} missions")  # fmt: skip
             data = [p["rows"] for p in parts if len(p["rows"]["cost"])]
             opt = torch.optim.Adam(policy.nets.parameters(), lr=cfg.lr)
-            round_best = (validation(policy, val, refs, cfg) if r else float("inf"), None)
+            start = validation(policy, val, refs, cfg)[0] if r else float("inf")
+            round_best: tuple[float, Any, float | None] = (start, None, None)
             stats: dict[str, float] = {}
             policy.nets.train()
             for step in trange(1, cfg.steps + 1, desc=f"round {r} fit", disable=not progress):
                 picks = rng.choice(len(data), min(cfg.batch_missions, len(data)), replace=False)
-                batch = [_tensors(data[i], rng.integers(len(data[i]["cost"]), size=cfg.batch_rows)) for i in picks]
+                batch = [_tensors(data[i], rng.integers(len(data[i]["cost"]), size=cfg.batch_rows), cfg.anchored)
+                         for i in picks]  # fmt: skip
                 stats = fit_step(policy, batch, cfg, opt)
                 if step % cfg.eval_every == 0 or step == cfg.steps:
                     policy.nets.eval()
-                    margin = validation(policy, val, refs, cfg)
+                    margin, anchor_margin, each = validation(policy, val, refs, cfg)
                     policy.nets.train()
-                    table.writerow([r, step, margin, stats["hinge"], stats["step_weight"]])
+                    table.writerow([r, step, margin, anchor_margin, " ".join(f"{k}:{v:+.3f}" for k, v in each.items()),
+                                    stats["hinge"], stats["step_weight"]])  # fmt: skip
                     fh.flush()
                     writer.add_scalar("general/validation_margin", margin, r * cfg.steps + step)
                     writer.add_scalar("general/hinge", stats["hinge"], r * cfg.steps + step)
                     if margin < round_best[0]:
-                        round_best = (margin, {k: v.clone() for k, v in policy.nets.state_dict().items()})
+                        weights = {k: v.clone() for k, v in policy.nets.state_dict().items()}
+                        round_best = (margin, weights, anchor_margin)
             policy.nets.eval()
             kept = round_best[1] is not None and round_best[0] < best_margin
             summary["rounds"].append({"round": r, "rows": int(sum(len(d["cost"]) for d in data)),
                                       "bases": [p["base"] for p in parts], "validation_margin": round_best[0],
-                                      "kept": kept})  # fmt: skip
+                                      "anchor_margin": round_best[2], "kept": kept})  # fmt: skip
             if not kept:
                 if base_path is not None:
                     policy = checkpoint.load_general(base_path)[0]
                 break
             policy.nets.load_state_dict(round_best[1])
+            policy.anchor_margin = round_best[2]
             best_margin = round_best[0]
             base_path = str(checkpoint.save_general(out / f"round{r}.pt", policy, {"validation_margin": best_margin}))
     writer.close()

@@ -210,6 +210,7 @@ def save_general(path: str | Path, policy, extra: dict[str, Any] | None = None) 
         "actor_hidden": None if policy.actor is None else policy.actor[0].out_features,
         "fusion": dataclasses.asdict(policy.fusion),
         "ranges": policy.ranges,
+        "anchor_margin": policy.anchor_margin,
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
         **(extra or {}),
     }
@@ -256,7 +257,10 @@ def load_general(path: str | Path):
     except Exception as exc:  # torch raises many kinds for a bad file; all mean the same here
         raise CheckpointError(f"{pt}: unusable weights ({str(exc).splitlines()[0][:120]})") from None
     nets.eval()
-    return GeneralPolicy(nets, actor, fusion, LAYOUT, info.get("ranges")), info
+    margin = info.get("anchor_margin")
+    if margin is not None and not (isinstance(margin, (int, float)) and 0 <= margin < 1e3):
+        raise CheckpointError(f"{meta}: invalid general checkpoint (anchor_margin {margin!r})")
+    return GeneralPolicy(nets, actor, fusion, LAYOUT, info.get("ranges"), margin), info
 
 
 def is_general(path: str | Path) -> bool:

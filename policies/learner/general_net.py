@@ -3,7 +3,9 @@
 They read :class:`policies.learner.general_obs.GeneralObs`. An encoder turns one UAV's view into
 a fixed-size vector: two small convolutional stacks (the egocentric window, the resampled
 grid), a permutation-invariant pooling over the other UAVs and over the users (a shared
-per-element MLP, then the masked mean and the masked maximum: Deep Sets), and the scalars. On it
+per-element MLP, then the masked mean and the masked maximum: Deep Sets), and the scalars with
+the anchor planner's move for this UAV (one-hot; zeros without an anchor), so that the Q-values
+say what a move is worth against the move the anchor would fly (general_policy). On it
 sit HDWDRL's multi-head Q (one head per task, as ``policies.learner.networks.MultiHeadQ``: the
 coverage and the communication value of each of the four moves) and the step-level weighting
 network (its temperature-scaled softmax over the two tasks). The episode-level actor-critic
@@ -60,11 +62,12 @@ class GeneralEncoder(nn.Module):
         self.glob = _conv(len(GLOBAL_CHANNELS), GLOBAL_G, 64)
         self.others = SetPool(width)
         self.users = SetPool(width)
-        self.scalars = nn.Sequential(nn.Linear(len(SCALARS), 32), nn.ReLU())
+        self.scalars = nn.Sequential(nn.Linear(len(SCALARS) + N_ACTIONS, 32), nn.ReLU())
         self.trunk = nn.Sequential(nn.Linear(64 + 64 + 4 * width + 32, hidden), nn.ReLU())
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``obs``: the GeneralObs arrays as tensors, any leading shape (envs, UAVs)."""
+        """``obs``: the GeneralObs arrays as tensors, any leading shape (envs, UAVs), and
+        ``anchor`` (..., 4): the anchor planner's move, one-hot (zeros when there is none)."""
         lead = obs["scalars"].shape[:-1]
         flat = lambda a: a.reshape(-1, *a.shape[len(lead) :])  # noqa: E731
         parts = [
@@ -72,7 +75,7 @@ class GeneralEncoder(nn.Module):
             self.glob(flat(obs["global"])),
             self.others(flat(obs["others"]), flat(obs["others_mask"])),
             self.users(flat(obs["users"]), flat(obs["users_mask"])),
-            self.scalars(flat(obs["scalars"])),
+            self.scalars(torch.cat([flat(obs["scalars"]), flat(obs["anchor"])], dim=-1)),
         ]
         return self.trunk(torch.cat(parts, dim=-1)).reshape(*lead, -1)
 
@@ -102,9 +105,19 @@ def episode_actor(hidden: int = 32) -> nn.Sequential:
     return nn.Sequential(nn.Linear(len(EPISODE_FEATURES), hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
 
-def as_tensors(obs) -> dict[str, torch.Tensor]:
-    """A GeneralObs as the dict of tensors the networks read."""
+def anchor_one_hot(moves, lead: tuple[int, ...]) -> torch.Tensor:
+    """(lead..., 4) float32: the anchor's moves one-hot, or zeros for ``moves`` None."""
+    out = torch.zeros(*lead, N_ACTIONS)
+    if moves is not None:
+        out.scatter_(-1, torch.as_tensor(moves, dtype=torch.int64).reshape(*lead, 1), 1.0)
+    return out
+
+
+def as_tensors(obs, anchor=None) -> dict[str, torch.Tensor]:
+    """A GeneralObs as the dict of tensors the networks read; ``anchor`` (B, M) the anchor
+    planner's moves (None: no anchor)."""
     return {
+        "anchor": anchor_one_hot(anchor, obs.scalars.shape[:-1]),
         "local": torch.from_numpy(obs.local), "global": torch.from_numpy(obs.global_),
         "scalars": torch.from_numpy(obs.scalars), "others": torch.from_numpy(obs.others),
         "others_mask": torch.from_numpy(obs.others_mask), "users": torch.from_numpy(obs.users),

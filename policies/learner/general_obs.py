@@ -34,7 +34,7 @@ from sim_bridge.world.mission import Mission
 from sim_bridge.world.model import FleetState
 
 #: The observation layout's version (a checkpoint of another one is refused).
-LAYOUT = "general-1"
+LAYOUT = "general-2"  # 2: the anchor planner's move as an input (general_net)
 LOCAL_K = 9  # egocentric window, cells a side (odd: the UAV's own cell in the middle)
 GLOBAL_G = 8  # the resampled whole grid, blocks a side
 LOCAL_CHANNELS = ("uncaptured", "outside", "user_data", "uavs")

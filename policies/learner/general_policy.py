@@ -9,6 +9,15 @@ priority-ordered masked argmax of ``<w_t, Q(x)>``. :class:`GeneralPlanner` flies
 planning view (the world model offline, the service's fleet view in flight), as
 :class:`policies.learner.policy.LearnedPlanner` flies a per-mission policy.
 
+**The anchor** (the project's extension, docs/PAPER.md): a policy with ``anchor_margin`` set
+flies on top of a reference planner, the one of ``ANCHORS`` with the lowest mean T on this
+mission in a short world-model check at start (:func:`choose_anchor`). The networks read the
+anchor's move of each UAV, and a UAV flies another move only where its fused score leads the
+anchor's by more than ``anchor_margin`` (in the fit's units: about one per slot saved). Residual
+policy learning (Silver, Allen, Tenenbaum and Kaelbling, 2018; Johannink et al., ICRA 2019): a
+network that has never seen a mission falls back on a planner that completes it, and
+deviates where it has learned that a move saves slots.
+
 Nothing here depends on the mission's sizes: the same object flies 2 UAVs on 6 x 6 cells and
 100 on 20 x 20. A mission outside the ranges the checkpoint was
 trained on (its ``ranges``) still flies; the planner logs once that it is outside them.
@@ -22,11 +31,34 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from policies.learner.general_obs import LAYOUT, episode_features, observe
+from policies.learner.methods import TEACHER_CANDIDATES
 from policies.learner.weighting import fuse
 from policies.planners.protocol import Planner, PlanningView
 from sim_bridge.world.mission import Mission
 
 log = logging.getLogger("planner")
+
+#: The reference planners an anchored policy may fly on (those a per-mission teacher is chosen from).
+ANCHORS = TEACHER_CANDIDATES
+#: World-model episodes of the start-up check that picks the anchor (seeded: reproducible).
+ANCHOR_EPISODES = 4
+
+
+def mean_T(mission: Mission, planner: Planner, episodes: int, seed: int) -> float:
+    """Mean completion slot over ``episodes`` world-model episodes; a miss: budget + 1."""
+    from policies.planners.rollout import run_episodes
+
+    r = run_episodes(mission, planner, episodes, seed)
+    return float(np.where(r.completion_slot >= 0, r.completion_slot, mission.slots_per_budget + 1).mean())
+
+
+def choose_anchor(mission: Mission, episodes: int = ANCHOR_EPISODES, seed: int = 0) -> tuple[str, dict[str, float]]:
+    """The reference planner of ``ANCHORS`` with the lowest mean T on ``mission`` (ties: the
+    first), and every one's mean T."""
+    from policies.planners.reference import make_planner
+
+    scores = {name: mean_T(mission, make_planner(name, seed), episodes, seed) for name in ANCHORS}
+    return min(scores, key=scores.get), scores
 
 
 @dataclass(frozen=True)
@@ -73,6 +105,7 @@ class GeneralPolicy:
     fusion: Fusion = field(default_factory=Fusion)
     layout: str = LAYOUT
     ranges: dict | None = None  # what it was trained on (outside_ranges)
+    anchor_margin: float | None = None  # None: the networks alone; else fly on the anchor (module docstring)
 
     def alpha(self, mission: Mission) -> float:
         """alpha_k, the episode-level coverage weight, for this mission."""
@@ -84,14 +117,17 @@ class GeneralPolicy:
             z = self.actor(torch.from_numpy(episode_features(mission))[None])
         return float(torch.sigmoid(z).reshape(-1)[0])
 
-    def q_and_weights(self, state, mission: Mission, alpha: float) -> tuple[np.ndarray, np.ndarray]:
-        """(B, M, 2, 4) task Q-values and (B, M, 2) fused weights w_t for every UAV."""
+    def q_and_weights(
+        self, state, mission: Mission, alpha: float, anchor: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(B, M, 2, 4) task Q-values and (B, M, 2) fused weights w_t for every UAV; ``anchor``
+        (B, M): the anchor planner's moves, when it flies on one."""
         import torch
 
         from policies.learner.general_net import as_tensors
 
         with torch.no_grad():
-            q, w_st = self.nets(as_tensors(observe(state, mission)))
+            q, w_st = self.nets(as_tensors(observe(state, mission), anchor))
         cov, comm = state.coverage, np.clip(state.comm_ratio, 0.0, 1.0)
         w_ep = np.array([alpha, 1.0 - alpha])[None, None, :]
         w = fuse(w_ep, w_st.numpy().astype(np.float64), self.fusion.delta(cov, comm)[:, None])
@@ -99,23 +135,52 @@ class GeneralPolicy:
 
 
 class GeneralPlanner(Planner):
-    """A :class:`GeneralPolicy` as a planner: the greedy masked choice on ``<w_t, Q>``, in the
-    view's priority order (so collision-free as every planner); ``weights`` keeps the last w_t."""
+    """A :class:`GeneralPolicy` as a planner: the greedy masked choice on ``<w_t, Q>`` (plus
+    ``anchor_margin`` on the anchor's move, when it flies on one), in the view's priority order
+    (so collision-free as every planner); ``weights`` keeps the last w_t, ``deviations`` counts
+    the moves that differed from the anchor's.
 
-    def __init__(self, policy: GeneralPolicy, mission: Mission, name: str = "hdwdrl-general") -> None:
+    ``anchor``: the reference planner's name to fly on (default: :func:`choose_anchor`'s pick,
+    a second or two of world-model episodes at start; given, none are flown)."""
+
+    def __init__(self, policy: GeneralPolicy, mission: Mission, name: str = "hdwdrl-general",
+                 anchor: str | None = None) -> None:  # fmt: skip
+        from policies.planners.reference import make_planner
+
         self.policy, self.mission, self.name = policy, mission, name
         self.alpha = policy.alpha(mission)
         outside = outside_ranges(mission, policy.ranges)
         if outside:
             log.warning("mission '%s' lies outside what the general policy was trained on: %s; it flies all the same",
                         mission.mission.name, ", ".join(outside))  # fmt: skip
+        self.anchor_name, self.anchor = None, None
+        if policy.anchor_margin is not None:
+            if anchor is None:
+                anchor, scores = choose_anchor(mission)
+                t = ", ".join(f"{k} {v:.2f}" for k, v in scores.items())
+                log.info("general policy on mission '%s' flies on the %s planner (world-model T: %s)",
+                         mission.mission.name, anchor, t)  # fmt: skip
+            self.anchor_name, self.anchor = anchor, make_planner(anchor, 0)
+        self.deviations = 0
 
-    def scores(self, view: PlanningView) -> np.ndarray:
+    def reset(self, view: PlanningView) -> None:
+        if self.anchor is not None:
+            self.anchor.reset(view)
+        self.deviations = 0
+
+    def scores(self, view: PlanningView, anchor: np.ndarray | None = None) -> np.ndarray:
         """(B, M, 4) the scalarised Q of every move of every UAV (and sets ``weights``)."""
-        q, w = self.policy.q_and_weights(view.state, self.mission, self.alpha)
+        q, w = self.policy.q_and_weights(view.state, self.mission, self.alpha, anchor)
         self.weights = w
         return np.einsum("bmh,bmha->bma", w, q)
 
     def act(self, view: PlanningView) -> np.ndarray:
-        scalar = self.scores(view)
-        return view.decide(lambda m, mask: np.where(mask, scalar[:, m], -np.inf).argmax(axis=1))
+        base = None if self.anchor is None else np.asarray(self.anchor.act(view), np.int64)
+        scalar = self.scores(view, base)
+        if base is not None:
+            scalar = scalar + self.policy.anchor_margin * np.eye(scalar.shape[-1])[base]
+        acts = view.decide(lambda m, mask: np.where(mask, scalar[:, m], -np.inf).argmax(axis=1))
+        if base is not None:
+            self.deviations += int((acts != base).sum())
+        self.last_anchor = base  # what the networks were shown (the trainer's rows record it)
+        return acts
