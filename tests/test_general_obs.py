@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from policies.experiments.generator import draw
-from policies.learner.general_obs import GLOBAL_G, LOCAL_K, SCALARS, observe, resample
+from policies.learner.general_obs import GLOBAL_G, LOCAL_K, NEAREST_UAVS, NEAREST_USERS, SCALARS, observe, resample
 from sim_bridge.world.mission import mission_from_dict
 from sim_bridge.world.model import World
 
@@ -32,12 +32,34 @@ def test_every_mission_gets_the_same_shapes_and_bounded_values() -> None:
         B, M, N = 2, m.uav.count, m.users.count
         shapes.add((o.local.shape[2:], o.global_.shape[2:], o.scalars.shape[2:]))
         assert o.local.shape[:2] == o.global_.shape[:2] == o.scalars.shape[:2] == (B, M)
-        assert o.others.shape == (B, M, M, 4) and o.users.shape == (B, M, N, 4)
+        assert o.others.shape == (B, M, NEAREST_UAVS, 4) and o.users.shape == (B, M, NEAREST_USERS, 4)
         for a in (o.local, o.global_, o.scalars):
             assert a.dtype == np.float32 and a.min() >= 0.0 and a.max() <= 1.0
         assert np.abs(o.others).max() <= 1.0 and np.abs(o.users).max() <= 1.0
-        assert not o.others_mask[:, np.arange(M), np.arange(M)].any()  # a UAV is not its own neighbour
+        assert (o.others_mask.sum(-1) == min(M - 1, NEAREST_UAVS)).all()  # every other UAV up to K, never itself
+        assert (o.users_mask.sum(-1) <= min(N, NEAREST_USERS)).all()
     assert shapes == {((4, LOCAL_K, LOCAL_K), (4, GLOBAL_G, GLOBAL_G), (len(SCALARS),))}
+
+
+def test_the_sets_hold_the_nearest_users_with_data_and_the_nearest_other_uavs() -> None:
+    """Each UAV's user set is the NEAREST_USERS users nearest to it among those still holding
+    data (no farther one taken while a nearer one is left out), its UAV set the nearest others."""
+    m = draw(2)
+    w = _world(m)
+    w.state.gu_data[0, ::3] = 0.0  # a third of the users delivered everything: never in a set
+    o = observe(w.state, m)
+    span = max(m.area.rows, m.area.cols)
+    xy = w.state.cell[0, :, ::-1] + 0.5
+    uxy = w.state.gu_pos[0] / m.area.cell_m
+    live = w.state.gu_data[0] > 0
+    for u in range(m.uav.count):
+        d = np.hypot(*(uxy - xy[u]).T)
+        picked = np.sort(np.hypot(*o.users[0, u][o.users_mask[0, u], :2].T) * span)
+        np.testing.assert_allclose(picked, np.sort(d[live])[: len(picked)], atol=1e-4)
+        assert len(picked) == min(live.sum(), NEAREST_USERS)
+        od = np.delete(np.hypot(*(xy - xy[u]).T), u)
+        got = np.sort(np.hypot(*o.others[0, u][o.others_mask[0, u], :2].T) * span)
+        np.testing.assert_allclose(got, np.sort(od)[: len(got)], atol=1e-4)
 
 
 def _six_by_six():

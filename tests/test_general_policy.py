@@ -97,9 +97,9 @@ def test_a_checkpoint_of_another_layout_is_refused_by_name(saved, tmp_path) -> N
     pt, meta = checkpoint.paths(path)
     old = tmp_path / "old.pt"
     old.write_bytes(pt.read_bytes())
-    info = json.loads(meta.read_text()) | {"layout": "general-1"}
+    info = json.loads(meta.read_text()) | {"layout": "general-2"}
     old.with_suffix(".json").write_text(json.dumps(info))
-    with pytest.raises(CheckpointError, match=r"layout 'general-1', but this version reads 'general-2'") as exc:
+    with pytest.raises(CheckpointError, match=r"layout 'general-2', but this version reads 'general-3'") as exc:
         checkpoint.load_general(old)
     assert "\n" not in str(exc.value)
 
@@ -180,14 +180,14 @@ def test_an_anchored_policy_flies_its_anchor_until_a_move_leads_it_by_the_margin
     masks = np.zeros((2, m.uav.count, 4), bool)
     decide = world.decide
 
-    def recording(choose):  # the masks of the policy's own decision (the anchor's come first)
+    def recording(scores):  # the policy's own decision, as the loop it stands for, with its masks
         def c(k, mask):
             masks[:, k] = mask
-            return choose(k, mask)
+            return np.where(mask, scores[:, k], -np.inf).argmax(axis=1)
 
         return decide(c)
 
-    world.decide = recording
+    world.decide_greedy = recording
     eager.reset(world)
     deviated = 0
     for _ in range(6):

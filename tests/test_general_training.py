@@ -20,6 +20,7 @@ from policies.experiments.general import (
 from policies.experiments.generator import draw
 from policies.learner import checkpoint
 from policies.learner.general_net import GeneralAgentNets
+from policies.learner.general_obs import NEAREST_UAVS, NEAREST_USERS
 from policies.learner.general_policy import GeneralPlanner, GeneralPolicy
 from policies.planners.reference import make_planner
 from sim_bridge.world.model import World
@@ -45,12 +46,13 @@ def test_the_priced_lookahead_deviates_only_the_drawn_uavs() -> None:
 def test_rollout_rows_price_every_offered_move() -> None:
     """One mission's rows: every row's offered moves have finite costs (mean completion slots
     within the budget's reach), at least two moves are offered, and the observation arrays are
-    as long as the mission's sets."""
+    the nearest sets' lengths, with the anchor's (the base's) move of each row."""
     m = draw(18)
     cfg = GeneralConfig(**TINY)
     rows = rollout_rows(m, lambda: make_planner("lawnmower"), cfg, seed=3)
     n = len(rows["cost"])
-    assert n > 0 and rows["users"].shape == (n, m.users.count, 4) and rows["others"].shape == (n, m.uav.count, 4)
+    assert n > 0 and rows["users"].shape == (n, NEAREST_USERS, 4) and rows["others"].shape == (n, NEAREST_UAVS, 4)
+    assert rows["anchor"].shape == (n,) and set(np.unique(rows["anchor"])) <= {0, 1, 2, 3}  # the lawnmower's moves
     offered = rows["mask"]
     assert (offered.sum(-1) >= 2).all()
     c = rows["cost"][offered]

@@ -31,7 +31,7 @@ from sim_bridge.world.mission import MissionError, resolve_mission_path
 
 #: Commands whose runs go to a process pool (policies.experiments.runs.execute): Ctrl-C and SIGTERM end
 #: them, workers included, and leave at once.
-POOL_COMMANDS = ("train", "improve", "compare", "sweep")
+POOL_COMMANDS = ("train", "improve", "train-general", "zero-shot", "compare", "sweep")
 
 
 def _version() -> str:

@@ -121,6 +121,19 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     tg.add_argument("--progress", action="store_true", help="show progress bars even when not on a terminal")
     _add(tg, "--json")
     tg.set_defaults(func=_cmd_train_general)
+    zs = command("zero-shot", "the general policy against the best reference planner on missions it never saw")
+    zs.add_argument("--policy", metavar="FILE", help="a general checkpoint (default: the shipped general.pt)")
+    zs.add_argument("--held-out", type=_positive_int, default=50, metavar="N",
+                    help="generated missions of the held-out seeds 1000000 ... + N - 1")  # fmt: skip
+    zs.add_argument("--missions", nargs="*", metavar="FILE",
+                    help="mission files too (default: all in missions/; bare --missions: none)")  # fmt: skip
+    _add(zs, "--episodes", default=8, help="world-model episodes per mission, the same for every planner")
+    _add(zs, "--seed", default=1000, help="the episodes' first seed (the anchor is chosen on seed 0)")
+    zs.add_argument("--jobs", type=_positive_int, default=2, help="processes (a mission each)")
+    _add(zs, "--out", default="runs/zero-shot", help="output folder: zero-shot.csv/.json/.png")
+    zs.add_argument("--progress", action="store_true", help="show progress bars even when not on a terminal")
+    _add(zs, "--json")
+    zs.set_defaults(func=_cmd_zero_shot)
     cp = command("compare", "train every method on several seeds and compare (the paper's Fig. 2)")
     _add(cp, "--mission", required=True)
     cp.add_argument("--seeds", type=_positive_int, default=5, help="training seeds per method")
@@ -350,6 +363,37 @@ def _cmd_train_general(args: argparse.Namespace) -> int:
     for r in s["rounds"]:
         print(f"  round {r['round']}: {r['rows']} rows, margin {r['validation_margin']:+.2f} "
               f"({'kept' if r['kept'] else 'no gain: stopped'})")  # fmt: skip
+    return 0
+
+
+def _cmd_zero_shot(args: argparse.Namespace) -> int:
+    from policies.experiments.general import write_zero_shot, zero_shot
+    from policies.experiments.generator import HELD_OUT_BASE
+    from policies.learner import checkpoint
+    from sim_bridge.world.mission import resolve_mission_path, shipped_missions, shipped_missions_dir
+
+    path = Path(args.policy) if args.policy else checkpoint.shipped_general()
+    checkpoint.load_general(path)  # refused here with one line, before any mission flies
+    if args.missions is None:
+        files = [str(shipped_missions_dir() / f"{name}.toml") for name in shipped_missions()]
+    else:
+        files = [resolve_mission_path(f) for f in args.missions]
+    for f in files:
+        load_mission(f)  # a broken file: one line now, not a worker's traceback later
+    sources = [f"gen:{HELD_OUT_BASE + k}" for k in range(args.held_out)] + files
+    rows = zero_shot(path, sources, args.episodes, args.seed, args.jobs, sys.stderr.isatty() or args.progress)
+    s = write_zero_shot(rows, args.out)
+    if args.json:
+        print(json.dumps({"summary": s, "missions": rows}, default=float))
+        return 0
+    for r in rows:
+        print(f"{r['name']:>24} {r['grid']:>6} {r['uavs']:>3} UAVs {r['users']:>4} users: "
+              f"general T {r['general_T']:7.2f} "
+              f"({r['general_success']:.0%}) on {r['anchor']}, best reference {r['best_reference']} "
+              f"{r['best_reference_T']:7.2f}: margin {r['margin']:+.2f}")  # fmt: skip
+    print(f"{s['missions']} missions: success >= 99 % on {s['success_99']:.0%}, at or below the best reference on "
+          f"{s['at_or_below']:.0%}, strictly below on {s['strictly_below']:.0%}, mean margin {s['mean_margin']:+.3f} "
+          f"slots, worst {s['worst_margin']:+.2f} ({Path(args.out) / 'zero-shot.png'})")  # fmt: skip
     return 0
 
 

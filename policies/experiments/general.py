@@ -368,3 +368,94 @@ def train_general(out: str | Path, cfg: GeneralConfig | None = None, jobs: int =
     summary.update(best=str(path), validation_margin=best_margin, wall_s=time.perf_counter() - t0)
     (out / "train-general.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
     return summary
+
+
+# --------------------------------------------------------------------------- 4. zero-shot
+def _zero_shot_task(task: tuple[str, str, int, int]) -> dict[str, Any]:
+    """One mission in a worker: (general checkpoint, mission file or ``gen:<seed>``, episodes,
+    seed) -> the four reference planners' and the general policy's T and success on the same
+    episodes."""
+    import torch
+
+    from policies.learner import checkpoint
+    from policies.learner.general_policy import ANCHORS, GeneralPlanner
+    from policies.planners.reference import make_planner
+    from policies.planners.rollout import run_episodes
+    from sim_bridge.world.mission import load_mission
+
+    torch.set_num_threads(1)
+    path, source, episodes, seed = task
+    m = draw(int(source[4:])) if source.startswith("gen:") else load_mission(source)
+    policy, _ = checkpoint.load_general(path)
+    out: dict[str, Any] = {"mission": source, "name": m.mission.name, "uavs": m.uav.count, "users": m.users.count,
+                           "grid": f"{m.area.rows}x{m.area.cols}", "budget": m.slots_per_budget}  # fmt: skip
+    miss = m.slots_per_budget + 1
+    for name in ANCHORS:
+        r = run_episodes(m, make_planner(name, seed), episodes, seed)
+        ok = r.completion_slot >= 0
+        out[f"{name}_T"] = float(np.where(ok, r.completion_slot, miss).mean())
+        out[f"{name}_success"] = float(ok.mean())
+    t0 = time.perf_counter()
+    planner = GeneralPlanner(policy, m)
+    r = run_episodes(m, planner, episodes, seed)
+    ok = r.completion_slot >= 0
+    best = min(ANCHORS, key=lambda n: out[f"{n}_T"])
+    out |= {"general_T": float(np.where(ok, r.completion_slot, miss).mean()), "general_success": float(ok.mean()),
+            "anchor": planner.anchor_name, "deviations": planner.deviations, "best_reference": best,
+            "best_reference_T": out[f"{best}_T"], "wall_s": time.perf_counter() - t0}  # fmt: skip
+    out["margin"] = out["general_T"] - out["best_reference_T"]
+    return out
+
+
+def zero_shot(path: str | Path, sources: list[str], episodes: int = 8, seed: int = 1000, jobs: int = 2,
+              progress: bool = True) -> list[dict[str, Any]]:  # fmt: skip
+    """The general policy at ``path`` against the best of the reference planners on each mission
+    (``sources``: mission files, or ``gen:<seed>`` for a generated one), all flown on the same
+    ``episodes`` world-model episodes from ``seed`` (none of the seeds the anchor is chosen on).
+    The best reference is the best in hindsight on these very episodes: a stricter bar than the
+    anchor the policy picked at start."""
+    from policies.experiments.runs import execute
+
+    tasks = [(str(path), s, episodes, seed) for s in sources]
+    return execute(_zero_shot_task, tasks, jobs=jobs, backend="pool", progress=progress, desc="zero-shot missions")
+
+
+def zero_shot_summary(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """The issue's measures: the share of missions with success >= 99 %, with the general T at or
+    below the best reference's (within 1e-9), strictly below it, and the mean margin."""
+    n = max(len(rows), 1)
+    margins = np.array([r["margin"] for r in rows])
+    return {"missions": len(rows), "success_99": sum(r["general_success"] >= 0.99 for r in rows) / n,
+            "at_or_below": float((margins <= 1e-9).mean()), "strictly_below": float((margins < -1e-9).mean()),
+            "mean_margin": float(margins.mean()), "worst_margin": float(margins.max())}  # fmt: skip
+
+
+def write_zero_shot(rows: list[dict[str, Any]], out: str | Path) -> dict[str, Any]:
+    """``out/zero-shot.csv`` (a row per mission), ``out/zero-shot.json`` (rows and summary) and
+    ``out/zero-shot.png`` (each mission's margin, sorted); returns the summary."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = zero_shot_summary(rows)
+    with open(out / "zero-shot.csv", "w", newline="") as fh:
+        table = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        table.writeheader()
+        table.writerows(rows)
+    (out / "zero-shot.json").write_text(json.dumps({"summary": summary, "missions": rows}, indent=1) + "\n")
+    order = sorted(rows, key=lambda r: r["margin"])
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.22 * len(rows)), 3.6))
+    colours = ["tab:green" if r["margin"] < -1e-9 else "tab:grey" if r["margin"] <= 1e-9 else "tab:red" for r in order]
+    ax.bar(range(len(order)), [r["margin"] for r in order], color=colours)
+    ax.axhline(0.0, color="black", lw=0.8)
+    ax.set_xticks(range(len(order)), [r["name"] for r in order], rotation=90, fontsize=6)
+    ax.set_ylabel("T(general) - T(best reference), slots")
+    ax.set_title(f"zero-shot on {len(rows)} missions: below {summary['strictly_below']:.0%}, "
+                 f"at or below {summary['at_or_below']:.0%}", fontsize=9)  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(out / "zero-shot.png", dpi=120)
+    plt.close(fig)
+    return summary

@@ -13,10 +13,12 @@ any grid, fleet and user count, per UAV:
 * ``scalars`` (S,): the mission's parameters and progress: rho_c, rho_r, C, R, what each still
   lacks, the budget used and left, the fleet and user densities, the band (per UAV or fleet-wide,
   sub-channels per user), the grid's size, the UAV's own position, energy and take-off flag;
-* ``others`` (M, 4) and ``users`` (N, 4) with masks: every other UAV and every user relative to
-  this UAV (dx, dy in cells over the grid's longer side, and flags or data), for
-  permutation-invariant pooling or attention; their lengths are the mission's, masks say which
-  rows are real (this UAV's own row in ``others`` is masked).
+* ``others`` (K_O, 4) and ``users`` (K_U, 4) with masks: the ``NEAREST_UAVS`` nearest other
+  UAVs and the ``NEAREST_USERS`` nearest users still holding data, relative to this UAV (dx, dy
+  in cells over the grid's longer side, and flags or data), for permutation-invariant pooling;
+  masks say which rows are real (fewer than K of them: the rest masked). The far ones are in
+  the resampled maps already; cutting the sets to the nearest keeps a decision's cost bounded
+  by K, not by the fleet times the users (100 UAVs x 400 users was 20 ms of pooling).
 
 Everything is float32 in [-1, 1] (maps and scalars in [0, 1]); relative densities saturate at
 ``DENSITY_CAP`` times the mission mean. The layout's version is ``LAYOUT``: a checkpoint records
@@ -34,7 +36,7 @@ from sim_bridge.world.mission import Mission
 from sim_bridge.world.model import FleetState
 
 #: The observation layout's version (a checkpoint of another one is refused).
-LAYOUT = "general-2"  # 2: the anchor planner's move as an input (general_net)
+LAYOUT = "general-3"  # 2: the anchor planner's move as an input (general_net); 3: the nearest sets
 LOCAL_K = 9  # egocentric window, cells a side (odd: the UAV's own cell in the middle)
 GLOBAL_G = 8  # the resampled whole grid, blocks a side
 LOCAL_CHANNELS = ("uncaptured", "outside", "user_data", "uavs")
@@ -44,6 +46,8 @@ SCALARS = (
     "budget_left", "fleet_density", "user_density", "band_fleet", "subchannels_per_user", "rows", "cols",
     "own_row", "own_col", "energy_left", "departed",
 )  # fmt: skip
+#: The sets' lengths: this many nearest other UAVs, and nearest users holding data.
+NEAREST_UAVS, NEAREST_USERS = 8, 16
 #: Relative densities (data, UAVs per cell over the mission's mean) are clipped at this, then / it.
 DENSITY_CAP = 4.0
 #: Grid sides are given as a share of this (the generator's largest grid).
@@ -57,10 +61,10 @@ class GeneralObs:
     local: np.ndarray  # (B, M, C_L, K, K)
     global_: np.ndarray  # (B, M, C_G, G, G)
     scalars: np.ndarray  # (B, M, S)
-    others: np.ndarray  # (B, M, M, 4): dx, dy, departed, is-self
-    others_mask: np.ndarray  # (B, M, M) bool: a real other UAV
-    users: np.ndarray  # (B, M, N, 4): dx, dy, data left, present
-    users_mask: np.ndarray  # (B, M, N) bool: a user taking part
+    others: np.ndarray  # (B, M, K_O, 4): dx, dy, departed, 1 (a real row)
+    others_mask: np.ndarray  # (B, M, K_O) bool: a real other UAV
+    users: np.ndarray  # (B, M, K_U, 4): dx, dy, data left, present
+    users_mask: np.ndarray  # (B, M, K_U) bool: a user taking part and holding data
 
 
 @lru_cache(maxsize=64)
@@ -98,6 +102,21 @@ def _users_per_cell(state: FleetState, mission: Mission) -> tuple[np.ndarray, np
     per = np.zeros((B, H * W))
     np.add.at(per, (np.repeat(np.arange(B), left.shape[1]), (rc[..., 0] * W + rc[..., 1]).ravel()), left.ravel())
     return per.reshape(B, H, W), rc
+
+
+def _nearest(rel: np.ndarray, keep: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(B, M, k) indices of the ``k`` nearest rows of ``rel`` (B, M, n, 2) among those ``keep``
+    (B, M, n) allows (nearest first), and whether each is a real one."""
+    n = rel.shape[2]
+    d = np.where(keep, np.hypot(rel[..., 0], rel[..., 1]), np.inf)
+    idx = np.argpartition(d, k - 1, axis=-1)[..., :k] if n > k else np.broadcast_to(np.arange(n), d.shape).copy()
+    idx = np.take_along_axis(idx, np.take_along_axis(d, idx, -1).argsort(axis=-1, kind="stable"), -1)
+    real = np.isfinite(np.take_along_axis(d, idx, -1))
+    if n < k:
+        pad = k - n
+        idx = np.concatenate([idx, np.zeros((*idx.shape[:2], pad), idx.dtype)], axis=-1)
+        real = np.concatenate([real, np.zeros((*real.shape[:2], pad), bool)], axis=-1)
+    return idx, real
 
 
 def observe(state: FleetState, mission: Mission, k: int = LOCAL_K, g: int = GLOBAL_G) -> GeneralObs:
@@ -153,17 +172,21 @@ def observe(state: FleetState, mission: Mission, k: int = LOCAL_K, g: int = GLOB
     span = float(max(H, W))
     xy = (state.cell[..., ::-1] + 0.5).astype(np.float64)  # (col, row) = (x, y) in cells
     rel = (xy[:, None, :, :] - xy[:, :, None, :]) / span  # (B, M, M, 2): others relative to each UAV
-    eye = np.eye(M, dtype=bool)[None]
-    others = np.concatenate([rel, np.broadcast_to(up[:, None, :, None], (B, M, M, 1)),
-                             np.broadcast_to(eye[..., None], (B, M, M, 1))], axis=-1)  # fmt: skip
-    others_mask = np.broadcast_to(~eye, (B, M, M)).copy()
+    not_self = np.broadcast_to(~np.eye(M, dtype=bool)[None], (B, M, M))
+    oi, others_mask = _nearest(rel, not_self, NEAREST_UAVS)
+    b3 = np.arange(B)[:, None, None]
+    others = np.concatenate([np.take_along_axis(rel, oi[..., None], 2), up[b3, oi][..., None].astype(float),
+                             others_mask[..., None].astype(float)], axis=-1)  # fmt: skip
     uxy = state.gu_pos / mission.area.cell_m  # (B, N, 2) in cells
     urel = (uxy[:, None, :, :] - xy[:, :, None, :]) / span  # (B, M, N, 2)
     d0 = state.data0_total / max(N, 1)
     present = np.ones((B, N), bool) if state.present is None else state.present
-    ufeat = np.stack([np.clip(state.gu_data / d0, 0, 1), present.astype(float)], axis=-1)
-    users = np.concatenate([urel, np.broadcast_to(ufeat[:, None], (B, M, N, 2))], axis=-1)
-    users_mask = np.broadcast_to(present[:, None], (B, M, N)).copy()
+    live = present & (state.gu_data > 0)
+    ui, users_mask = _nearest(urel, np.broadcast_to(live[:, None], (B, M, N)), NEAREST_USERS)
+    ufeat = np.stack([np.clip(state.gu_data / d0, 0, 1), present.astype(float)], axis=-1)  # (B, N, 2)
+    users = np.concatenate([np.take_along_axis(urel, ui[..., None], 2), ufeat[b3, ui]], axis=-1)
+    others = np.where(others_mask[..., None], others, 0.0)
+    users = np.where(users_mask[..., None], users, 0.0)
     f32 = np.float32
     return GeneralObs(np.ascontiguousarray(local, f32), np.ascontiguousarray(glob, f32),
                       np.ascontiguousarray(scalars, f32), np.clip(others, -1, 1).astype(f32), others_mask,

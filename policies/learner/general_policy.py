@@ -179,7 +179,11 @@ class GeneralPlanner(Planner):
         scalar = self.scores(view, base)
         if base is not None:
             scalar = scalar + self.policy.anchor_margin * np.eye(scalar.shape[-1])[base]
-        acts = view.decide(lambda m, mask: np.where(mask, scalar[:, m], -np.inf).argmax(axis=1))
+        greedy = getattr(view, "decide_greedy", None)  # the same choice without M rounds of Python
+        if greedy is not None:
+            acts = greedy(scalar)
+        else:
+            acts = view.decide(lambda m, mask: np.where(mask, scalar[:, m], -np.inf).argmax(axis=1))
         if base is not None:
             self.deviations += int((acts != base).sum())
         self.last_anchor = base  # what the networks were shown (the trainer's rows record it)
