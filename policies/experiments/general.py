@@ -88,7 +88,8 @@ class GeneralConfig:
     val_episodes: int = 4
     hidden: int = 128
     anchored: bool = True  # fly on the best reference planner (general_policy: the anchor)
-    anchor_margins: tuple[float, ...] = (0.0, 0.25, 0.5, 1.0)  # validated; the best one is kept
+    anchor_margins: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)  # validated; the best one is kept
+    saving_weight: float = 4.0  # anchored: the weight of a row's error on a move that saves slots (they are ~2 %)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -248,7 +249,8 @@ def fit_step(policy, batch: list[dict[str, Any]], cfg: GeneralConfig, opt) -> di
 def _deviation_loss(s, mask, cost, base, cfg: GeneralConfig):
     """Anchored: each offered move's score over the anchor's, ``s(a) - s(base)``, regressed
     (Huber) onto the slots it saves, ``cost(base) - cost(a)`` clipped to +-``cost_cap_slots``
-    and 0 within ``min_gap_slots`` (the futures' noise), times ``cost_per_slot``. So a score
+    and 0 within ``min_gap_slots`` (the futures' noise), times ``cost_per_slot``; errors on a
+    move that saves slots weigh ``saving_weight`` (about 2 % of the moves priced). So a score
     lead is a predicted saving in slots, and ``anchor_margin`` a threshold in slots; a move no
     better than the anchor's is pushed below it rather than left free."""
     import torch
@@ -258,7 +260,8 @@ def _deviation_loss(s, mask, cost, base, cfg: GeneralConfig):
     gain = torch.where(gain.abs() < cfg.min_gap_slots, torch.zeros_like(gain), gain) * cfg.cost_per_slot
     lead = s - s.gather(1, base)
     err = torch.nn.functional.smooth_l1_loss(lead, gain, reduction="none", beta=0.1)
-    return (err * ok).sum(-1).mean()
+    weight = torch.where(gain > 0, cfg.saving_weight, 1.0)  # the rare savings are what the policy is for
+    return (err * weight * ok).sum(-1).mean()
 
 
 @dataclass(frozen=True)
@@ -325,6 +328,9 @@ def train_general(out: str | Path, cfg: GeneralConfig | None = None, jobs: int =
             parts = execute(_rows_task, tasks, jobs=jobs, backend=backend, progress=progress,
                             desc=f"round {r} missions")  # fmt: skip
             data = [p["rows"] for p in parts if len(p["rows"]["cost"])]
+            np.savez_compressed(
+                out / f"rows{r}.npz", **{f"{i}.{k}": v for i, d in enumerate(data) for k, v in d.items()}
+            )
             opt = torch.optim.Adam(policy.nets.parameters(), lr=cfg.lr)
             start = validation(policy, val, refs, cfg)[0] if r else float("inf")
             round_best: tuple[float, Any, float | None] = (start, None, None)

@@ -41,7 +41,7 @@ log = logging.getLogger("planner")
 #: The reference planners an anchored policy may fly on (those a per-mission teacher is chosen from).
 ANCHORS = TEACHER_CANDIDATES
 #: World-model episodes of the start-up check that picks the anchor (seeded: reproducible).
-ANCHOR_EPISODES = 4
+ANCHOR_EPISODES = 16
 
 
 def mean_T(mission: Mission, planner: Planner, episodes: int, seed: int) -> float:
