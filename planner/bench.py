@@ -237,11 +237,13 @@ def bench_upload(mission: Mission, items: int = 100, repeats: int = 10, port: in
 
 
 def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, share: bool = False,
-                 method: str | None = None) -> dict[str, Any]:  # fmt: skip
+                 method: str | None = None, general: str | None = None) -> dict[str, Any]:  # fmt: skip
     """Decision latency of one slot: observation + weights + policy + masking + waypoints + the
     MAVLink encoding of every guided target, on a fleet of ``uavs`` (a scaled copy of the
     mission with an untrained agent when it is not the shipped policy's fleet). ``method``: time
-    that planner instead (any ``--method``, on the mission's own fleet), as the service runs it."""
+    that planner instead (any ``--method``, on the mission's own fleet), as the service runs it.
+    ``general``: a general checkpoint, flown on the scaled mission (its anchor chosen before the
+    timing starts, as the service does at start-up)."""
     import torch
 
     from planner.decide import Decider
@@ -253,7 +255,14 @@ def bench_decide(mission: Mission, uavs: int, slots: int = 300, seed: int = 0, s
     from sim_bridge.world.mission import mission_from_dict, mission_to_dict
 
     torch.set_num_threads(1)
-    if uavs != mission.uav.count:
+    if general is not None:
+        from policies.learner.general_policy import GeneralPlanner
+
+        if uavs != mission.uav.count:
+            mission = scaled_mission(mission, uavs, max(mission.users.count, 4 * uavs))
+        planner = GeneralPlanner(checkpoint.load_general(general)[0], mission)
+        agent, policy = planner, f"general, one network for all UAVs, on {planner.anchor_name or 'no anchor'}"
+    elif uavs != mission.uav.count:
         d = mission_to_dict(mission)
         side = int(np.ceil(np.sqrt(max(4 * uavs, 100))))  # 4 cells per UAV, at least the paper's 10x10
         d["area"].update(width_m=side * d["area"]["cell_m"], height_m=side * d["area"]["cell_m"])

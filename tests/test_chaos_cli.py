@@ -1,7 +1,8 @@
 """`planner serve` and `planner sim` against operators' mistakes (issue 12): one service per
 mission, inputs that crashed or hung, signals, and a service with nobody to talk to.
 
-Everything runs on loopback; ports 29740-29769 (zenoh, and TCP ports nobody listens on) are this module's.
+Everything runs on loopback; ports 29740-29769 (zenoh, and TCP ports nobody listens on) and
+30800-30851 (a simulator) are this module's.
 """
 
 from __future__ import annotations
@@ -230,7 +231,7 @@ def test_sim_stops_within_2_s_of_a_signal(sig: int) -> None:
     """Ctrl-C or a service manager's SIGTERM: `planner sim` closes its vehicles, users and
     zenoh session and exits within 2 s."""
     proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "sim", "--mission", SMALL, "--speedup", "20",
-                             "--base-port", "29800", "--base-client-port", "29850",
+                             "--base-port", "30800", "--base-client-port", "30850",
                              "--zenoh", f"tcp/127.0.0.1:{_ZENOH + 6 + (sig == signal.SIGTERM)}"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
     try:

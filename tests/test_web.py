@@ -7,8 +7,8 @@ Without Chromium the browser tests skip, except where ``HDWDRL_REQUIRE_BROWSER``
 ``HDWDRL_SCREENSHOTS=DIR`` the demo's screenshots (take-off, mid-mission, landed) are kept there
 (docs/results/live-*.png were made so).
 
-Ports: 28110-28119 (web, zenoh, tiles), 33730-33731 (the demo's vehicles; their other links by
-port_layout, 33180-34731).
+Ports: 28110-28119 (web, zenoh, tiles), 41730-41731 (the demo's vehicles; their other links by
+port_layout, 41180-42431).
 """
 
 from __future__ import annotations
@@ -207,7 +207,7 @@ def flown(browser, tmp_path_factory):
     port = 28112
     url = f"http://127.0.0.1:{port}/"
     cmd = [sys.executable, "-m", "planner.cli", "demo", "--mission", str(MISSIONS / "small.toml"), "--web", str(port),
-           "--base-port", "33730", "--zenoh", "tcp/127.0.0.1:28113", "--out", str(out), "--speedup", "3"]  # fmt: skip
+           "--base-port", "41730", "--zenoh", "tcp/127.0.0.1:28113", "--out", str(out), "--speedup", "3"]  # fmt: skip
     demo = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
     seen: list[str] = []

@@ -61,7 +61,8 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     _add(be, "--firmware")
     _add(be, "--sitl")
     be.add_argument("--lockstep", action="store_true", help="bench fidelity: the simulator in lockstep")
-    be.add_argument("--policy", metavar="FILE", help="bench fidelity: a checkpoint instead of --method")
+    be.add_argument("--policy", metavar="FILE", help="bench fidelity: a checkpoint instead of --method; bench decide: "
+                    "a general checkpoint, timed on every --uavs fleet")  # fmt: skip
     be.add_argument("--plot", metavar="PNG", help="bench fidelity: draw C(t), R(t) and T, served against modelled")
     _add(be, "--base-port", default=24580, help="bench fidelity: UDP port of UAV 1")
     _add(be, "--episodes", help="training episodes (bench train; default: its own)")
@@ -160,7 +161,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "decide":
         from planner.bench import bench_decide
 
-        if args.method is not None:  # one planner on the mission's own fleet
+        if args.policy is not None:  # the general policy, on every fleet size
+            rows = [bench_decide(mission, n, general=args.policy) for n in args.uavs]
+        elif args.method is not None:  # one planner on the mission's own fleet
             rows = [bench_decide(mission, mission.uav.count, method=args.method)]
         else:
             rows = [bench_decide(mission, n) for n in args.uavs]
