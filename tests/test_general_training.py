@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import ROOT, variant
 
 from policies.experiments.general import (
     GeneralConfig,
@@ -107,3 +108,37 @@ def test_the_deviation_loss_reads_a_score_lead_as_slots_saved() -> None:
         assert float(_deviation_loss(torch.tensor(wrong), mask, cost, base, cfg)) > 0.01
     hidden = torch.tensor([[True, True, False, True]])
     assert float(_deviation_loss(torch.tensor([[3.0, 3.5, 9.0, 3.0]]), hidden, cost, base, cfg)) == pytest.approx(0.0)
+
+
+def test_zero_shot_compares_with_the_best_reference_in_hindsight(tmp_path) -> None:
+    """`zero_shot` on a held-out generated mission and a shipped one: every reference planner and
+    the general policy fly the same episodes; the best reference is the lowest of the four, the
+    margin the general T minus it, and the files (csv, json, png) hold those rows."""
+    from policies.experiments.general import write_zero_shot, zero_shot
+    from policies.learner.general_policy import ANCHORS
+
+    torch.manual_seed(0)
+    path = checkpoint.save_general(tmp_path / "g.pt", GeneralPolicy(GeneralAgentNets(hidden=32).eval(),
+                                                                    anchor_margin=100.0))  # fmt: skip
+    small = tmp_path / "small.toml"
+    small.write_text((ROOT / "missions" / "small.toml").read_text())
+    rows = zero_shot(path, ["gen:1000003", str(small)], episodes=2, seed=1000, jobs=1, progress=False)
+    assert [r["name"] for r in rows] == ["gen-1000003", variant("small").mission.name]
+    for r in rows:
+        best = min(r[f"{n}_T"] for n in ANCHORS)
+        assert r["best_reference_T"] == best and r["margin"] == pytest.approx(r["general_T"] - best)
+        assert r["deviations"] == 0 and r["general_T"] == r[f"{r['anchor']}_T"]  # a margin nothing reaches
+    s = write_zero_shot(rows, tmp_path / "out")
+    assert s["missions"] == 2 and s["strictly_below"] == 0.0
+    assert (tmp_path / "out" / "zero-shot.png").stat().st_size > 1000
+    assert len(json.loads((tmp_path / "out" / "zero-shot.json").read_text())["missions"]) == 2
+
+
+def test_zero_shot_refuses_a_per_mission_checkpoint_in_one_line(capsys) -> None:
+    """`planner zero-shot --policy` of a per-mission checkpoint: one line, exit 2, nothing flown."""
+    from planner.cli import main
+
+    assert main(["zero-shot", "--policy", str(ROOT / "policies" / "checkpoints" / "small-hdwdrl.pt"),
+                 "--held-out", "1"]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a general policy" in err[0]
