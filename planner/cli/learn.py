@@ -113,7 +113,7 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     tg.add_argument("--rounds", type=_positive_int, default=2, help="rounds of rollouts and fitting")
     _add(tg, "--episodes", default=2, help="rollout episodes per mission")
     tg.add_argument("--steps", type=_positive_int, default=3000, help="fitting updates per round")
-    tg.add_argument("--eval-every", type=_positive_int, default=500, help="fitting updates between validations")
+    _add(tg, "--eval-every", default=500, help="fitting updates between validations (0: only after the last)")
     tg.add_argument("--val-missions", type=_positive_int, default=12,
                     help="validation missions (generator seeds from 900000, never trained on)")  # fmt: skip
     _add(tg, "--seed")
@@ -125,8 +125,8 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
     zs.add_argument("--policy", metavar="FILE", help="a general checkpoint (default: the shipped general.pt)")
     zs.add_argument("--held-out", type=_positive_int, default=50, metavar="N",
                     help="generated missions of the held-out seeds 1000000 ... + N - 1")  # fmt: skip
-    zs.add_argument("--missions", nargs="*", metavar="FILE",
-                    help="mission files too (default: all in missions/; bare --missions: none)")  # fmt: skip
+    zs.add_argument("--mission-files", nargs="*", metavar="FILE",
+                    help="mission files too (default: all in missions/; bare --mission-files: none)")  # fmt: skip
     _add(zs, "--episodes", default=8, help="world-model episodes per mission, the same for every planner")
     _add(zs, "--seed", default=1000, help="the episodes' first seed (the anchor is chosen on seed 0)")
     zs.add_argument("--jobs", type=_positive_int, default=2, help="processes (a mission each)")
@@ -351,7 +351,8 @@ def _cmd_train_general(args: argparse.Namespace) -> int:
 
     try:
         cfg = GeneralConfig(missions=args.missions, rounds=args.rounds, episodes=args.episodes, steps=args.steps,
-                            eval_every=args.eval_every, val_missions=args.val_missions, seed=args.seed)  # fmt: skip
+                            eval_every=args.eval_every or args.steps, val_missions=args.val_missions,
+                            seed=args.seed)  # fmt: skip
     except ValueError as exc:
         raise CliError(str(exc)) from None
     s = train_general(Path(args.out), cfg, jobs=args.jobs, progress=sys.stderr.isatty() or args.progress)
@@ -374,10 +375,10 @@ def _cmd_zero_shot(args: argparse.Namespace) -> int:
 
     path = Path(args.policy) if args.policy else checkpoint.shipped_general()
     checkpoint.load_general(path)  # refused here with one line, before any mission flies
-    if args.missions is None:
+    if args.mission_files is None:
         files = [str(shipped_missions_dir() / f"{name}.toml") for name in shipped_missions()]
     else:
-        files = [resolve_mission_path(f) for f in args.missions]
+        files = [resolve_mission_path(f) for f in args.mission_files]
     for f in files:
         load_mission(f)  # a broken file: one line now, not a worker's traceback later
     sources = [f"gen:{HELD_OUT_BASE + k}" for k in range(args.held_out)] + files
