@@ -85,7 +85,7 @@ def resample(maps: np.ndarray, g: int = GLOBAL_G) -> np.ndarray:
     """(..., H, W) maps as (..., g, g) area-weighted block means (exact for any H, W; a grid
     smaller than g is spread over the blocks it covers)."""
     H, W = maps.shape[-2:]
-    return np.einsum("gh,...hw,kw->...gk", _block_weights(H, g), maps, _block_weights(W, g), optimize=True)
+    return _block_weights(H, g) @ maps @ _block_weights(W, g).T  # two matmuls: no einsum path search per call
 
 
 def _users_per_cell(state: FleetState, mission: Mission) -> tuple[np.ndarray, np.ndarray]:
