@@ -55,3 +55,35 @@ def test_the_personalities_are_siblings_over_an_abstract_base() -> None:
     assert not issubclass(ArduCopterUav, Px4Uav) and not issubclass(Px4Uav, ArduCopterUav)
     with pytest.raises(TypeError, match="abstract"):
         MavlinkVehicle(None)  # type: ignore[abstract]
+
+
+@pytest.mark.parametrize("base", [20000, 35000, 50000])
+@pytest.mark.parametrize("n", [1, 2, 24, 100, 200])
+def test_a_moved_fleet_keeps_its_port_groups_apart_inside_the_band(base: int, n: int) -> None:
+    """Away from PX4's 14580, a fleet of up to 200 vehicles on base B has its API links, their
+    clients, its GCS and onboard links, their far ends and a demo's zenoh (B + 900) on ports that
+    never coincide, all within [B - 1000, B + 1000]: two simulators 2,000 apart never meet."""
+    from sim_bridge.vehicles.px4 import port_layout
+
+    lay = port_layout(base)
+    groups = [
+        {base + i for i in range(n)},
+        {lay["base_client_port"] + i for i in range(n)},
+        {lay["base_gcs_port"] + i for i in range(n)},
+        {lay["base_onboard_port"] + i for i in range(n)},
+        {lay["base_onboard_client_port"] + i for i in range(n)},
+        {lay["gcs_client_port"]},
+        {base + 900},
+    ]
+    every = set().union(*groups)
+    assert len(every) == sum(map(len, groups))  # no port in two groups
+    assert base - 1000 <= min(every) and max(every) <= base + 1000
+
+
+def test_at_px4s_base_the_fleet_has_px4_sitls_own_ports() -> None:
+    """At 14580 a software fleet is where PX4 SITL's would be: clients 14540 + i, GCS links
+    18570 + i streaming to 14550, onboard links 14280 + i sending to 14030 + i."""
+    from sim_bridge.vehicles.px4 import port_layout
+
+    assert port_layout(14580) == {"base_client_port": 14540, "base_gcs_port": 18570, "gcs_client_port": 14550,
+                                  "base_onboard_port": 14280, "base_onboard_client_port": 14030}  # fmt: skip
