@@ -205,10 +205,17 @@ def test_an_anchored_policy_flies_its_anchor_until_a_move_leads_it_by_the_margin
 
 
 def test_the_anchor_is_the_best_reference_on_the_mission() -> None:
-    """`choose_anchor` flies each reference planner in the world model and picks the lowest mean T."""
+    """`choose_anchor` flies each reference planner in the world model and picks the lowest mean T:
+    its scores are those of the planners flown here on the same episodes (a miss counts as the
+    budget's end + 1)."""
     from policies.learner.general_policy import ANCHORS, choose_anchor
+    from policies.planners.reference import make_planner
 
-    name, scores = choose_anchor(draw(7), episodes=2)
+    m = draw(7)
+    name, scores = choose_anchor(m, episodes=2)
+    for n in ANCHORS:
+        t = run_episodes(m, make_planner(n, 0), 2, seed=0).completion_slot
+        assert scores[n] == pytest.approx(np.where(t >= 0, t, m.slots_per_budget + 1).mean())
     assert set(scores) == set(ANCHORS) and scores[name] == min(scores.values())
 
 

@@ -81,6 +81,8 @@ def test_a_tiny_training_writes_a_general_checkpoint_that_flies_unseen_missions(
     seeds it was trained and validated on, and flies a held-out mission of another size."""
     summary = train_general(tmp_path, GeneralConfig(**TINY), jobs=1, progress=False)
     policy, info = checkpoint.load_general(summary["best"])
+    report = summary["rows_report"]  # what the policy makes of its own rows, from rows0.npz
+    assert report["moves"] > 0 and 0 <= report["save_one_slot"] <= report["save_half_slot"] <= 1
     assert info["trained"]["generator_seeds"] == [16, 17] and info["trained"]["validation_seeds"] == [900_002] * 2
     assert json.loads((tmp_path / "train-general.json").read_text())["rounds"][0]["bases"][0] in (
         "lawnmower", "greedy", "coverage", "comm")  # fmt: skip

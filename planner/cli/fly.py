@@ -186,7 +186,6 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from sim_bridge.bus.contract import ZenohError
     from sim_bridge.simulator import SimulatedWorld
     from sim_bridge.vehicles.firmware import FirmwareError, FirmwareFleet, fleet_firmwares
-    from sim_bridge.vehicles.px4 import port_layout
 
     mission = load_mission(args.mission)
     fleet = None
@@ -205,9 +204,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         speedup=args.speedup,
         seed=args.seed,
         base_port=args.base_port,
-        base_client_port=port_layout(args.base_port)["base_client_port"]
-        if args.base_client_port is None
-        else args.base_client_port,
+        base_client_port=args.base_client_port,  # None: SimulatedWorld's port_layout
         zenoh_listen=tuple(_zenoh_endpoints(args)),
         zenoh_connect=tuple(args.zenoh_connect),
         zenoh_config=args.zenoh_config,

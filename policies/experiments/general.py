@@ -210,21 +210,30 @@ def _tensors(rows: dict[str, np.ndarray], idx: np.ndarray, anchored: bool = True
     return out
 
 
+def _fused(policy, b: dict[str, Any]):
+    """The rows' fused scores <w_t, Q> (n, 4), as the planner flies them (w_t carries no gradient:
+    the step head has its own target), and the step head's weights (n, 2)."""
+    import torch
+
+    from policies.learner.weighting import fuse
+
+    q, w_st = policy.nets({k: b[k] for k in (*OBS_FIELDS, "anchor")})
+    cov, comm = b["coverage"].numpy().astype(np.float64), b["comm"].numpy().astype(np.float64)
+    w_np = fuse(np.array([0.5, 0.5]), w_st.detach().numpy().astype(np.float64), policy.fusion.delta(cov, comm))
+    return torch.einsum("nh,nha->na", torch.as_tensor(w_np, dtype=torch.float32), q), w_st
+
+
 def fit_step(policy, batch: list[dict[str, Any]], cfg: GeneralConfig, opt) -> dict[str, float]:
     """One update on minibatches of several missions (module docstring, step 2)."""
     import torch
 
-    from policies.learner.weighting import fuse, step_target
+    from policies.learner.weighting import step_target
 
     hinge_sum, weight_sum = 0.0, 0.0
     opt.zero_grad(set_to_none=True)
     for b in batch:
-        q, w_st = policy.nets({k: b[k] for k in (*OBS_FIELDS, "anchor")})
+        s, w_st = _fused(policy, b)
         cov, comm = b["coverage"].numpy().astype(np.float64), b["comm"].numpy().astype(np.float64)
-        # w_t as the planner flies it (no gradient through it: the step head has its own target)
-        w_np = fuse(np.array([0.5, 0.5]), w_st.detach().numpy().astype(np.float64), policy.fusion.delta(cov, comm))
-        w = torch.as_tensor(w_np, dtype=torch.float32)
-        s = torch.einsum("nh,nha->na", w, q)
         mask, cost = b["mask"], b["cost"]
         if cfg.anchored:
             hinge = _deviation_loss(s, mask, cost, b["anchor"].argmax(-1, keepdim=True), cfg)
@@ -372,8 +381,45 @@ def train_general(out: str | Path, cfg: GeneralConfig | None = None, jobs: int =
                          "validation_margin": best_margin, "config": dataclasses.asdict(cfg)}}  # fmt: skip
     path = checkpoint.save_general(out / "general.pt", policy, extra)
     summary.update(best=str(path), validation_margin=best_margin, wall_s=time.perf_counter() - t0)
+    if cfg.anchored:
+        summary["rows_report"] = rows_report(out)
     (out / "train-general.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
     return summary
+
+
+def rows_report(out: str | Path, round_: int = 0, leads: tuple[float, ...] = (0.25, 0.5, 1.0)) -> dict[str, Any]:
+    """What a trained policy makes of its own training rows (``out/rows<round_>.npz`` and
+    ``out/general.pt``): over every offered move but the anchor's, the share that saves at least
+    half a slot and a whole one, how well the score's lead over the anchor's ranks the savers
+    (ROC AUC: the chance that a saver leads more than a non-saver), and for each lead threshold
+    how many moves pass it and what share of them save half a slot."""
+    import torch
+
+    from policies.learner import checkpoint
+
+    policy, _ = checkpoint.load_general(Path(out) / "general.pt")
+    z = np.load(Path(out) / f"rows{round_}.npz")
+    missions = sorted({k.split(".", 1)[0] for k in z.files}, key=int)
+    gains, lead_all = [], []
+    for i in missions:
+        rows = {f: z[f"{i}.{f}"] for f in ROW_FIELDS}
+        n = len(rows["cost"])
+        with torch.no_grad():
+            s = _fused(policy, _tensors(rows, np.arange(n)))[0].numpy()
+        base = rows["anchor"]
+        other = rows["mask"].copy()
+        other[np.arange(n), base] = False
+        gains.append((rows["cost"][np.arange(n), base][:, None] - rows["cost"])[other])
+        lead_all.append((s - s[np.arange(n), base][:, None])[other])
+    gain, lead = np.concatenate(gains), np.concatenate(lead_all)
+    saves = gain >= 0.5
+    rank = lead.argsort().argsort().astype(np.float64)
+    auc = (rank[saves].mean() - (saves.sum() - 1) / 2) / max((~saves).sum(), 1) if saves.any() else float("nan")
+    return {"moves": len(gain), "save_half_slot": float(saves.mean()), "save_one_slot": float((gain >= 1).mean()),
+            "roc_auc": float(auc),
+            "by_lead": {f"{t:g}": {"moves": int((lead > t).sum()),
+                                   "saving_share": float(saves[lead > t].mean()) if (lead > t).any() else None}
+                        for t in leads}}  # fmt: skip
 
 
 # --------------------------------------------------------------------------- 4. zero-shot

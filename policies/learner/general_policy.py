@@ -162,6 +162,7 @@ class GeneralPlanner(Planner):
                          mission.mission.name, anchor, t)  # fmt: skip
             self.anchor_name, self.anchor = anchor, make_planner(anchor, 0)
         self.deviations = 0
+        self.last_anchor: np.ndarray | None = None  # the anchor's moves the networks were last shown
 
     def reset(self, view: PlanningView) -> None:
         if self.anchor is not None:
@@ -186,5 +187,5 @@ class GeneralPlanner(Planner):
             acts = view.decide(lambda m, mask: np.where(mask, scalar[:, m], -np.inf).argmax(axis=1))
         if base is not None:
             self.deviations += int((acts != base).sum())
-        self.last_anchor = base  # what the networks were shown (the trainer's rows record it)
+        self.last_anchor = base  # (the trainer's rows record it)
         return acts
