@@ -137,3 +137,52 @@ def test_other_uavs_blocks_are_theirs_in_priority_order(uavs: int) -> None:
         others = [j for j in range(uavs) if j != k]
         assert np.array_equal(x[:, k, lay.other_pos], x[:, others, lay.own_pos].reshape(3, -1))
         assert np.array_equal(x[:, k, lay.other_users], x[:, others, lay.own_users].reshape(3, -1))
+
+
+@pytest.mark.skipif("numba" not in KERNELS, reason="numba is not installed")
+@pytest.mark.parametrize("name", ["greedy", "lawnmower", "coverage"])
+@pytest.mark.parametrize("source", ["paper-default", "paper-fleet-band", 3, 11, 1000042])
+def test_reference_planners_compiled_fly_the_moves_of_their_python(name: str, source, monkeypatch) -> None:
+    """The lawnmower, greedy and coverage planners run their target choice and priority loop
+    compiled once the kernels are loaded (a 100-UAV anchor decides in well under a
+    millisecond): slot by slot, in 3 worlds at once and through the fleet view (its masks
+    too), they must fly exactly the moves of their Python, episodes to the end."""
+    from policies.experiments.generator import draw
+    from policies.planners import reference
+    from policies.planners.reference import make_planner
+    from sim_bridge.world.model import warm_kernels
+
+    mission = variant(source) if isinstance(source, str) else draw(source)
+    assert warm_kernels(mission)
+    python = lambda: None  # noqa: E731  (kernels_ready() as in a process that never loaded them)
+    calls = []
+
+    class Spy:  # the loaded kernels, counting the compiled loop's calls
+        def __getattr__(self, attr):
+            if attr == "target_decide":
+                calls.append(1)
+            return getattr(_load_kernels(), attr)
+
+    monkeypatch.setattr(reference, "kernels_ready", Spy)
+    w = World(mission, 3, seed=7)
+    fast, slow = make_planner(name), make_planner(name)
+    fast.reset(w), slow.reset(w)
+    slots = 0
+    for slots in range(1, mission.slots_per_budget + 1):
+        with monkeypatch.context() as mp:
+            mp.setattr(reference, "kernels_ready", python)
+            want = slow.act(w)
+        got = fast.act(w)
+        assert np.array_equal(got, want)
+        can_fly = w.active & ~w.done[:, None]
+        views = [FleetView(mission, w.state, can_fly, w.state.departed & can_fly) for _ in range(2)]
+        one, two = make_planner(name), make_planner(name)
+        one.reset(views[0]), two.reset(views[1])
+        with monkeypatch.context() as mp:
+            mp.setattr(reference, "kernels_ready", python)
+            want = one.act(views[0])
+        assert np.array_equal(two.act(views[1]), want) and np.array_equal(views[0].masks, views[1].masks)
+        w.step(got)
+        if w.done.all():
+            break
+    assert len(calls) == 2 * slots  # every slot's fast moves were the compiled loop's

@@ -91,6 +91,11 @@ class FleetView:
             self.state.cell, self.blocking, self.can_fly, (self.H, self.W), recording, self.mission.uav.initial_cell
         )
 
+    def decision_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int] | None]:
+        """What ``decide`` decides on: the cells, blocking, can-fly and the launch cell (a planner
+        that runs the priority loop compiled writes ``masks`` itself)."""
+        return self.state.cell, self.blocking, self.can_fly, self.mission.uav.initial_cell
+
     def decide_greedy(self, scores: np.ndarray) -> np.ndarray:
         """``decide`` with each UAV's best-scoring legal move, vectorised (:func:`decide_greedy`)."""
         acts, self.masks[...] = decide_greedy(

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from policies.planners.protocol import Planner, move_toward
-from sim_bridge.world.model import World, large_scale_gain, qos_radius_m, rate_bps
+from sim_bridge.world.model import MOVES, World, kernels_ready, large_scale_gain, qos_radius_m, rate_bps
 
 
 class RandomPlanner(Planner):
@@ -113,6 +113,9 @@ class _TargetPlanner(Planner):
         taken_serve = np.zeros_like(uncaptured)
         # Cells within one step of a served cell count as taken for service, to spread UAVs.
         neigh = self._neighbourhood(world)
+        fast = self._compiled(world, uncaptured, data, neigh)
+        if fast is not None:
+            return fast
 
         def choose(m: int, mask: np.ndarray) -> np.ndarray:
             own, has_own = self._own_target(world, m, uncaptured & ~taken_cover)
@@ -129,6 +132,37 @@ class _TargetPlanner(Planner):
 
         return world.decide(choose)
 
+    #: The kind of target the compiled loop (sim_bridge/world/_kernels.py ``target_decide``)
+    #: computes for this planner: 0 greedy, 1 lawnmower, 2 coverage; None: no compiled loop.
+    _kernel_kind: int | None = None
+
+    def _compiled(self, world: World, uncaptured: np.ndarray, data: np.ndarray, neigh: np.ndarray) -> np.ndarray | None:
+        """The moves of ``act``, computed by the compiled loop where this process has loaded the
+        kernels and the view says what it decides on (the same moves and masks, tests/test_fast_decide.py:
+        100 UAVs in well under a millisecond instead of ~10 ms of Python); else None."""
+        inputs = getattr(world, "decision_inputs", None)
+        k = kernels_ready() if self._kernel_kind is not None and inputs is not None else None
+        if k is None:
+            return None
+        cell, blocking, can_fly, launch = inputs()
+        B, M = blocking.shape
+        pieces = getattr(self, "_piece", [np.zeros(0, np.int64)] * M)
+        start = np.concatenate([[0], np.cumsum([len(p) for p in pieces])]).astype(np.int64)
+        heading = getattr(self, "_heading_to_end", None)
+        head = np.zeros((B, M), bool) if heading is None else np.ascontiguousarray(heading)
+        acts, masks = np.empty((B, M), np.int64), np.empty((B, M, 4), bool)
+        pad = -1 if launch is None else launch[0] * world.W + launch[1]
+        k.target_decide(np.ascontiguousarray(cell, np.int64), np.ascontiguousarray(blocking, bool),
+                        np.ascontiguousarray(can_fly, bool), world.H, world.W, launch is not None, pad, MOVES,
+                        np.ascontiguousarray(uncaptured, bool), np.ascontiguousarray(data, np.float64), neigh,
+                        self._kernel_kind, np.concatenate([*pieces, np.zeros(0, np.int64)]).astype(np.int64), start,
+                        head, acts, masks)  # fmt: skip
+        if heading is not None:
+            heading[...] = head
+        if hasattr(world, "masks"):  # the fleet view records what each UAV was offered
+            world.masks[...] = masks
+        return acts
+
     def _neighbourhood(self, world: World) -> np.ndarray:
         """(HW, HW) cells within Chebyshev distance 2 of each cell (one UAV's service area)."""
         if getattr(self, "_neigh", None) is None or self._neigh.shape[0] != world.H * world.W:
@@ -139,6 +173,7 @@ class _TargetPlanner(Planner):
 
 class GreedyPlanner(_TargetPlanner):
     name = "greedy"
+    _kernel_kind = 0
 
     def _own_target(self, world: World, m: int, uncaptured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         none = np.zeros(world.B, bool)
@@ -147,6 +182,7 @@ class GreedyPlanner(_TargetPlanner):
 
 class LawnmowerPlanner(_TargetPlanner):
     name = "lawnmower"
+    _kernel_kind = 1
 
     def reset(self, world: World) -> None:
         super().reset(world)
@@ -174,6 +210,7 @@ class CoveragePlanner(LawnmowerPlanner):
 
     name = "coverage"
     sees_users = False
+    _kernel_kind = 2
 
     def reset(self, world: World) -> None:
         super().reset(world)

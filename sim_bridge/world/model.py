@@ -645,6 +645,12 @@ class World:
         s = self.state
         return decide_sequential(s.cell, s.departed & can_fly, can_fly, (self.H, self.W), choose, self.launch)
 
+    def decision_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int] | None]:
+        """What ``decide`` decides on: the cells, blocking, can-fly and the launch cell (for a
+        planner that runs the priority loop compiled, policies/planners/reference.py)."""
+        can_fly = self.active & ~self.done[:, None]
+        return self.state.cell, self.state.departed & can_fly, can_fly, self.launch
+
     def decide_greedy(self, scores: np.ndarray) -> np.ndarray:
         """``decide`` choosing each UAV's best-scoring legal move; see :func:`decide_greedy`."""
         can_fly = self.active & ~self.done[:, None]
