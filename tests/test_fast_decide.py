@@ -168,7 +168,8 @@ def test_reference_planners_compiled_fly_the_moves_of_their_python(name: str, so
     fast, slow = make_planner(name), make_planner(name)
     fast.reset(w), slow.reset(w)
     slots = 0
-    for slots in range(1, mission.slots_per_budget + 1):
+    while slots < mission.slots_per_budget:
+        slots += 1
         with monkeypatch.context() as mp:
             mp.setattr(reference, "kernels_ready", python)
             want = slow.act(w)
