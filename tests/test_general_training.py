@@ -144,3 +144,60 @@ def test_zero_shot_refuses_a_per_mission_checkpoint_in_one_line(capsys) -> None:
                  "--held-out", "1"]) == 2  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a general policy" in err[0]
+
+
+def test_a_fine_tune_trains_the_heads_and_keeps_what_validates_best(tmp_path) -> None:
+    """`planner train --init` on one mission: rows priced on the mission, the heads fitted on the
+    frozen encoder, and the kept policy validates at or below the policy as it came (which is
+    kept, weights and all, when no fit beats it); the checkpoint is a general one that says what
+    it was fine-tuned for, and flies any mission still."""
+    from policies.experiments.general import FineTuneConfig, fine_tune
+
+    torch.manual_seed(0)
+    init = checkpoint.save_general(tmp_path / "g.pt", GeneralPolicy(GeneralAgentNets(hidden=32).eval(),
+                                                                    anchor_margin=0.5))  # fmt: skip
+    small = variant("small")
+    cfg = FineTuneConfig(episodes=4, chunk=2, deviators=2, samples=1, steps=30, batch_rows=32, val_episodes=4)
+    s = fine_tune(small, init, tmp_path / "ft", cfg, jobs=1, progress=False)
+    assert s["rows"] > 0 and s["best_T"] <= s["start_T"] + 1e-9
+    assert set(s["by_anchor_margin"]) == {f"{a:g}" for a in cfg.anchor_margins}
+    before, _ = checkpoint.load_general(init)
+    after, info = checkpoint.load_general(s["best"])
+    assert info["fine_tuned"]["mission"] == small.mission.name and info["fine_tuned"]["anchor"] == s["anchor"]
+    old, new = before.nets.state_dict(), after.nets.state_dict()
+    assert all(torch.equal(old[k], new[k]) for k in old if k.startswith("encoder."))  # frozen
+    heads_moved = any(not torch.equal(old[k], new[k]) for k in old if not k.startswith("encoder."))
+    assert heads_moved == s["fine_tuned"]  # kept a fit, or the policy exactly as it came
+    assert s["anchor_margin"] == (after.anchor_margin if s["fine_tuned"] else 0.5)
+    held_out = draw(1_000_005)
+    world = World(held_out, 1, seed=0)
+    planner = GeneralPlanner(after, held_out)
+    planner.reset(world)
+    assert planner.act(world).shape == (1, held_out.uav.count)
+
+
+@pytest.mark.parametrize("extra,says", [
+    (["--method", "static"], "--method static cannot start from it"),
+    (["--set", "lr_dqn=1e-3"], "a setting of the per-mission learner"),
+    (["--resume", "somewhere"], "takes no --resume"),
+])  # fmt: skip
+def test_train_init_refuses_what_a_fine_tune_cannot_take_in_one_line(extra, says, capsys, tmp_path) -> None:
+    """`planner train --init general` with a per-mission option: one line naming it, exit 2."""
+    from planner.cli import main
+
+    argv = ["train", "--init", "general", "--mission", "small", "--out", str(tmp_path / "o"), *extra]
+    if "--resume" in extra:
+        argv = ["train", "--init", "general", *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0]
+
+
+def test_train_init_refuses_a_per_mission_checkpoint_in_one_line(capsys, tmp_path) -> None:
+    """`--init FILE` of a per-mission checkpoint: one line, exit 2, before any rollout."""
+    from planner.cli import main
+
+    pt = ROOT / "policies" / "checkpoints" / "small-hdwdrl.pt"
+    assert main(["train", "--init", str(pt), "--mission", "small", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a general policy" in err[0]

@@ -47,7 +47,14 @@ def add_commands(command: Callable[[str, str], argparse.ArgumentParser]) -> None
         metavar="NAME",
         help=f"learned method: {', '.join(METHODS)} (required unless --resume)",
     )
-    _add(tr, "--episodes", default=2500, help="training episodes (2500: a policy to fly; planner compare uses 300)")
+    _add(tr, "--episodes", default=None,
+         help="training episodes (default 2500: a policy to fly; planner compare uses 300); with --init, "
+         "rollout episodes of the general policy on the mission (default 300)")  # fmt: skip
+    tr.add_argument("--init", metavar="general|FILE",
+                    help="fine-tune the general policy (the shipped one, or a general checkpoint FILE) for this "
+                    "mission instead of training a per-mission one: rollouts priced move by move, the fit from its "
+                    "weights, the anchor margin validated (policies/experiments/general.py fine_tune); OUT/best.pt "
+                    "is the policy to fly, with --policy")  # fmt: skip
     _add(tr, "--seed")
     _add(tr, "--out", help="output folder: checkpoints, episodes.csv, TensorBoard (required unless --resume)")
     tr.add_argument("--resume", metavar="DIR",
@@ -228,6 +235,10 @@ def _resumed(args: argparse.Namespace) -> None:
 def _cmd_train(args: argparse.Namespace) -> int:
     from policies.learner.methods import METHODS
 
+    if args.init is not None:
+        return _fine_tune(args)
+    if args.episodes is None:
+        args.episodes = 2500
     if args.resume is not None:
         _resumed(args)
     missing = [f for f, v in (("--mission", args.mission), ("--method", args.method), ("--out", args.out)) if v is None]
@@ -315,6 +326,43 @@ def _cmd_train(args: argparse.Namespace) -> int:
     print(f"  checkpoints policy.pt / best.pt (+ .npz, .json), episodes.csv, TensorBoard tb/: {where}")
     if run["best"]:
         print(f"  best greedy evaluation at episode {run['best_episode']}: {out / 'best.pt'} (the one to fly)")
+    return 0
+
+
+def _fine_tune(args: argparse.Namespace) -> int:
+    """``planner train --init general|FILE``: the general policy fine-tuned for one mission."""
+    if args.resume is not None:
+        raise CliError("--init starts a fine-tune from the general policy; it takes no --resume")
+    missing = [f for f, v in (("--mission", args.mission), ("--out", args.out)) if v is None]
+    if missing:
+        raise CliError(f"the following arguments are required with --init: {', '.join(missing)}")
+    if args.method not in (None, "hdwdrl"):
+        raise CliError(f"--init fine-tunes the general hdwdrl policy; --method {args.method} cannot start from it")
+    ignored = [f for f, v in (("--set", args.set), ("--seeds", args.seeds != 2)) if v]
+    if ignored:
+        raise CliError(f"{', '.join(ignored)}: a setting of the per-mission learner, not of --init's fine-tune")
+    from policies.experiments.general import FineTuneConfig, fine_tune
+    from policies.learner import checkpoint
+
+    mission = load_mission(args.mission)
+    init = checkpoint.shipped_general() if args.init == "general" else Path(args.init)
+    if args.init == "general" and not checkpoint.paths(init)[0].exists():
+        raise CliError(f"--init general: no general policy shipped at {init}; train one with planner train-general")
+    checkpoint.load_general(init)  # refused here with one line (not a general checkpoint, another layout)
+    try:
+        cfg = FineTuneConfig(episodes=args.episodes or 300, seed=args.seed)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    s = fine_tune(mission, init, Path(args.out), cfg, jobs=args.jobs, progress=sys.stderr.isatty() or args.progress)
+    if args.json:
+        print(json.dumps(s, default=float))
+        return 0
+    how = f"fine-tuned, anchor margin {s['anchor_margin']:g}" if s["fine_tuned"] else "no gain: kept as it came"
+    print(f"fine-tuned {init} for {mission.mission.name} on the {s['anchor']} planner: {s['rows']} rows from "
+          f"{s['episodes']} episodes ({s['rollout_s']:.0f} s of rollouts), {s['wall_s']:.0f} s in all")  # fmt: skip
+    print(f"  validation T ({s['validation_episodes']} episodes of seed {s['validation_seed']}): "
+          f"{s['start_T']:.2f} as it came -> {s['best_T']:.2f} ({how})")  # fmt: skip
+    print(f"  the policy to fly: {s['best']} (planner evaluate --mission {args.mission} --policy {s['best']})")
     return 0
 
 

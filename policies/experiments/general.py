@@ -176,27 +176,27 @@ def rollout_rows(mission: Mission, base, cfg: GeneralConfig, seed: int) -> dict[
     return {k: np.concatenate(v) for k, v in rows.items()}
 
 
-def _rows_task(task: tuple[int, GeneralConfig, str | None, int]) -> dict[str, Any]:
-    """One mission's rollouts in a worker: generator seed, settings, the base (None: the best
-    reference; else a general checkpoint), the rollout seed."""
+def _rows_task(task: tuple) -> dict[str, Any]:
+    """One mission's rollouts in a worker: generator seed (or the mission as a dict), settings,
+    the base (None: the best reference; else a general checkpoint), the rollout seed, and
+    optionally the anchor to fly on (else the best reference in a short check)."""
     import torch
 
     from policies.learner import checkpoint
     from policies.learner.general_policy import GeneralPlanner
     from policies.planners.reference import make_planner
+    from sim_bridge.world.mission import mission_from_dict
 
     torch.set_num_threads(1)
-    gen_seed, cfg, base_path, seed = task
-    m = draw(gen_seed)
+    gen_seed, cfg, base_path, seed, *given = task
+    m = mission_from_dict(gen_seed) if isinstance(gen_seed, dict) else draw(gen_seed)
+    name = given[0] if given else best_reference(m, seed=seed)[0]
     if base_path is None:
-        name, _ = best_reference(m, seed=seed)
-        base = lambda: make_planner(name, seed)  # noqa: E731
+        base, flown = (lambda: make_planner(name, seed)), name
     else:
         policy, _ = checkpoint.load_general(base_path)
-        name, _ = best_reference(m, seed=seed)
-        base = lambda: GeneralPlanner(policy, m, anchor=name)  # noqa: E731
-        name = f"general on {name}"
-    return {"seed": gen_seed, "base": name, "rows": rollout_rows(m, base, cfg, seed)}
+        base, flown = (lambda: GeneralPlanner(policy, m, anchor=name)), f"general on {name}"
+    return {"seed": gen_seed, "base": flown, "rows": rollout_rows(m, base, cfg, seed)}
 
 
 # --------------------------------------------------------------------------- 2. the fit
@@ -212,12 +212,13 @@ def _tensors(rows: dict[str, np.ndarray], idx: np.ndarray, anchored: bool = True
 
 def _fused(policy, b: dict[str, Any]):
     """The rows' fused scores <w_t, Q> (n, 4), as the planner flies them (w_t carries no gradient:
-    the step head has its own target), and the step head's weights (n, 2)."""
+    the step head has its own target), and the step head's weights (n, 2); from the encoded
+    features ``b["h"]`` where the batch has them (a fine-tune's frozen encoder)."""
     import torch
 
     from policies.learner.weighting import fuse
 
-    q, w_st = policy.nets({k: b[k] for k in (*OBS_FIELDS, "anchor")})
+    q, w_st = policy.nets.heads(b["h"]) if "h" in b else policy.nets({k: b[k] for k in (*OBS_FIELDS, "anchor")})
     cov, comm = b["coverage"].numpy().astype(np.float64), b["comm"].numpy().astype(np.float64)
     w_np = fuse(np.array([0.5, 0.5]), w_st.detach().numpy().astype(np.float64), policy.fusion.delta(cov, comm))
     return torch.einsum("nh,nha->na", torch.as_tensor(w_np, dtype=torch.float32), q), w_st
@@ -422,7 +423,126 @@ def rows_report(out: str | Path, round_: int = 0, leads: tuple[float, ...] = (0.
                         for t in leads}}  # fmt: skip
 
 
-# --------------------------------------------------------------------------- 4. zero-shot
+# --------------------------------------------------------------------------- 4. fine-tuning
+@dataclass
+class FineTuneConfig:
+    """The settings of ``planner train --init general`` (:func:`fine_tune`)."""
+
+    episodes: int = 300  # rollout episodes priced on the mission
+    chunk: int = 8  # episodes a worker task flies (the pool's unit of work)
+    deviators: int = 4  # UAVs priced each slot (fewer when the fleet is smaller)
+    samples: int = 2
+    steps: int = 2000  # updates of the heads on the frozen encoder's features
+    batch_rows: int = 256
+    lr: float = 1e-3
+    val_episodes: int = 32
+    val_seed: int = 500_000  # none of the rollouts' seeds, nor the anchor check's, nor zero-shot's
+    anchor_margins: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "chunk", "deviators", "samples", "steps", "batch_rows", "val_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+
+
+def fine_tune(mission: Mission, init: str | Path, out: str | Path, cfg: FineTuneConfig | None = None,
+              jobs: int = 2, progress: bool = True) -> dict[str, Any]:  # fmt: skip
+    """The general policy at ``init`` fine-tuned for ``mission``: ``cfg.episodes`` rollout episodes
+    of its anchor (the reference planner it flies on there) with UAVs' moves priced against the
+    anchor's, the anchored fit on those rows from its weights, and the anchor margin chosen on
+    ``cfg.val_episodes`` held-out episodes of the mission, against the policy as it came (kept
+    if nothing beats it). Writes
+    ``out/best.pt`` (a general checkpoint: it still flies any mission), ``out/fine-tune.json``,
+    ``out/fine-tune.csv`` (validations) and TensorBoard scalars in ``out/tb``; returns the summary."""
+    import torch
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import trange
+
+    from policies.experiments.runs import execute
+    from policies.learner import checkpoint
+    from policies.learner.general_policy import GeneralPlanner
+    from sim_bridge.world.mission import mission_to_dict
+
+    cfg = cfg or FineTuneConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    policy, info = checkpoint.load_general(init)
+    anchor, scores = choose_anchor(mission)
+    # the rollouts: the policy as it flies (on its anchor), in chunks of episodes over the workers
+    gcfg = GeneralConfig(episodes=1, samples=cfg.samples, deviators=cfg.deviators, anchor_margins=cfg.anchor_margins)
+    chunks = [min(cfg.chunk, cfg.episodes - k) for k in range(0, cfg.episodes, cfg.chunk)]
+    d = mission_to_dict(mission)
+    # the anchor flies the rollouts (the networks' ~ms per slot in every simulated future would be
+    # most of the budget); a row prices a UAV's moves against the anchor's, as the fit reads them
+    tasks = [(d, dataclasses.replace(gcfg, episodes=n), None, cfg.seed * 100_003 + 17 * k, anchor)
+             for k, n in enumerate(chunks)]  # fmt: skip
+    parts = execute(_rows_task, tasks, jobs=jobs, backend="pool", progress=progress, desc="fine-tune rollouts")
+    rows = {k: np.concatenate([p["rows"][k] for p in parts]) for k in ROW_FIELDS}
+    rollout_s = time.perf_counter() - t0
+
+    def val_T(p) -> float:
+        return mean_T(mission, GeneralPlanner(p, mission, anchor=anchor), cfg.val_episodes, cfg.val_seed)
+
+    start_T = val_T(policy)
+    best = (start_T, policy.anchor_margin, None)  # the policy as it came is the bar
+    # The shared encoder stays as the many missions trained it; the heads (Q per task, step
+    # weights) learn this mission's savings on its features, encoded once: a step is then
+    # two small MLPs, not the encoder's forward and backward (~40x the time on two cores).
+    n = len(rows["cost"])
+    every = _tensors(rows, np.arange(n))
+    with torch.no_grad():
+        feats = torch.cat([policy.nets.encoder({k: every[k][i:i + 4096] for k in (*OBS_FIELDS, "anchor")})
+                           for i in range(0, n, 4096)]) if n else torch.zeros(0, policy.nets.hidden)  # fmt: skip
+    heads = [*policy.nets.q_heads.parameters(), *policy.nets.weight_net.parameters()]
+    opt = torch.optim.Adam(heads, lr=cfg.lr)
+    writer = SummaryWriter(str(out / "tb"))
+    stats: dict[str, float] = {}
+    for step in trange(1, cfg.steps + 1, desc="fine-tune fit", disable=not progress or n == 0):
+        if n == 0:
+            break
+        idx = torch.as_tensor(rng.integers(n, size=cfg.batch_rows))
+        batch = {k: v[idx] for k, v in every.items() if k not in OBS_FIELDS} | {"h": feats[idx]}
+        stats = fit_step(policy, [batch], gcfg, opt)
+        if step % 100 == 0:
+            writer.add_scalar("fine_tune/deviation_loss", stats["hinge"], step)
+    tried: dict[str, float] = {}
+    for a in cfg.anchor_margins:
+        t_a = val_T(dataclasses.replace(policy, anchor_margin=a))
+        tried[f"{a:g}"] = t_a
+        writer.add_scalar("fine_tune/validation_T", t_a, int(a * 100))
+        if t_a < best[0] - 1e-9:
+            best = (t_a, a, {k: v.clone() for k, v in policy.nets.state_dict().items()})
+    writer.close()
+    kept = best[2] is not None
+    if kept:
+        policy.nets.load_state_dict(best[2])
+        policy.anchor_margin = best[1]
+    else:
+        policy, _ = checkpoint.load_general(init)
+    summary: dict[str, Any] = {
+        "mission": mission.mission.name, "init": str(init), "anchor": anchor, "anchor_check_T": scores,
+        "rows": n, "episodes": cfg.episodes, "validation_episodes": cfg.val_episodes, "validation_seed": cfg.val_seed,
+        "start_T": start_T, "by_anchor_margin": tried, "best_T": best[0], "anchor_margin": policy.anchor_margin,
+        "fine_tuned": kept, "rollout_s": rollout_s, "config": dataclasses.asdict(cfg),
+    }  # fmt: skip
+    extra = {k: v for k, v in info.items() if k in ("trained",)}
+    extra["fine_tuned"] = {k: summary[k] for k in ("mission", "episodes", "anchor", "start_T", "best_T", "fine_tuned")}
+    path = checkpoint.save_general(out / "best.pt", policy, extra)
+    summary.update(best=str(path), wall_s=time.perf_counter() - t0)
+    (out / "fine-tune.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    with open(out / "fine-tune.csv", "w", newline="") as fh:
+        table = csv.writer(fh)
+        table.writerow(["anchor_margin", "validation_T"])
+        table.writerow(["as it came", start_T])
+        table.writerows([[a, T] for a, T in tried.items()])
+    return summary
+
+
+# --------------------------------------------------------------------------- 5. zero-shot
 def _zero_shot_task(task: tuple[str, str, int, int]) -> dict[str, Any]:
     """One mission in a worker: (general checkpoint, mission file or ``gen:<seed>``, episodes,
     seed) -> the four reference planners' and the general policy's T and success on the same

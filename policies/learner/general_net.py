@@ -93,7 +93,11 @@ class GeneralAgentNets(nn.Module):
         self.hidden, self.tau = hidden, tau
 
     def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.encoder(obs)
+        return self.heads(self.encoder(obs))
+
+    def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Q heads and the step weights on encoded features ``h`` (..., hidden): what a
+        fine-tune trains on a frozen encoder (policies/experiments/general.py ``fine_tune``)."""
         q = torch.stack([head(h) for head in self.q_heads], dim=-2)
         w = torch.softmax(self.weight_net(h) / self.tau, dim=-1)
         return q, w

@@ -91,27 +91,30 @@ def resample(maps: np.ndarray, g: int = GLOBAL_G) -> np.ndarray:
 def _users_per_cell(state: FleetState, mission: Mission) -> tuple[np.ndarray, np.ndarray]:
     """(B, H, W) the users' data left per cell (share of one user's initial data), and each
     user's (row, col)."""
-    B = state.captured.shape[0]
+    B, N = state.gu_data.shape
     H, W, L = mission.area.rows, mission.area.cols, mission.area.cell_m
     rc = np.stack([np.clip((state.gu_pos[..., 1] // L).astype(int), 0, H - 1),
                    np.clip((state.gu_pos[..., 0] // L).astype(int), 0, W - 1)], axis=-1)  # fmt: skip
-    d0 = state.data0_total / state.gu_data.shape[1]
+    d0 = state.data0_total / N
     left = state.gu_data / d0
     if state.present is not None:
         left = left * state.present
-    per = np.zeros((B, H * W))
-    np.add.at(per, (np.repeat(np.arange(B), left.shape[1]), (rc[..., 0] * W + rc[..., 1]).ravel()), left.ravel())
+    flat = (np.arange(B)[:, None] * (H * W) + rc[..., 0] * W + rc[..., 1]).ravel()
+    per = np.bincount(flat, weights=left.ravel(), minlength=B * H * W)  # summed in order, as np.add.at
     return per.reshape(B, H, W), rc
 
 
-def _nearest(rel: np.ndarray, keep: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(B, M, k) indices of the ``k`` nearest rows of ``rel`` (B, M, n, 2) among those ``keep``
-    (B, M, n) allows (nearest first), and whether each is a real one."""
-    n = rel.shape[2]
-    d = np.where(keep, np.hypot(rel[..., 0], rel[..., 1]), np.inf)
+def _nearest(d2: np.ndarray, keep: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(B, M, k) indices of the ``k`` nearest of n rows at squared distances ``d2`` (B, M, n)
+    among those ``keep`` (B, M, n) allows (nearest first; ties in the order argpartition leaves
+    them), and whether each is a real one."""
+    n = d2.shape[2]
+    d = np.where(keep, d2, np.inf)
     idx = np.argpartition(d, k - 1, axis=-1)[..., :k] if n > k else np.broadcast_to(np.arange(n), d.shape).copy()
-    idx = np.take_along_axis(idx, np.take_along_axis(d, idx, -1).argsort(axis=-1, kind="stable"), -1)
-    real = np.isfinite(np.take_along_axis(d, idx, -1))
+    near = np.take_along_axis(d, idx, -1)
+    order = near.argsort(axis=-1, kind="stable")
+    idx = np.take_along_axis(idx, order, -1)
+    real = np.isfinite(np.take_along_axis(near, order, -1))
     if n < k:
         pad = k - n
         idx = np.concatenate([idx, np.zeros((*idx.shape[:2], pad), idx.dtype)], axis=-1)
@@ -120,39 +123,45 @@ def _nearest(rel: np.ndarray, keep: np.ndarray, k: int) -> tuple[np.ndarray, np.
 
 
 def observe(state: FleetState, mission: Mission, k: int = LOCAL_K, g: int = GLOBAL_G) -> GeneralObs:
-    """The size-free observation of every UAV in every environment (module docstring)."""
+    """The size-free observation of every UAV in every environment (module docstring).
+
+    Array work of O(B (H W + M N)) without a per-UAV map: the windows are views into one padded
+    plane stack, a UAV's own resampled position is the outer product of two block-weight
+    columns (a one-hot map resampled), and the others' resampled map is the fleet's less its own
+    (resampling is linear); 100 UAVs x 400 users in about 2 ms (docs/BENCHMARKS.md)."""
     B, M = state.cell.shape[:2]
     H, W = mission.area.rows, mission.area.cols
     N = state.gu_data.shape[1]
     cells = H * W
     h = k // 2
+    r_, c_ = state.cell[..., 0], state.cell[..., 1]
     uncaptured = (~state.captured).astype(np.float64)
     data, _ = _users_per_cell(state, mission)
     data_rel = np.minimum(data / max(N / cells, 1e-9), DENSITY_CAP) / DENSITY_CAP
     up = state.departed
-    occupancy = np.zeros((B, H, W))
-    bi = np.repeat(np.arange(B), M)
-    np.add.at(occupancy, (bi, state.cell[..., 0].ravel(), state.cell[..., 1].ravel()), up.ravel().astype(float))
+    upf = up.astype(np.float64)
+    flat = (np.arange(B)[:, None] * cells + r_ * W + c_).ravel()
+    occupancy = np.bincount(flat, weights=upf.ravel(), minlength=B * cells).reshape(B, H, W)
     # Egocentric windows: the maps padded by h on every side (outside: captured, no users, no UAVs).
-    pad = lambda a, v: np.pad(a, ((0, 0), (h, h), (h, h)), constant_values=v)  # noqa: E731
-    planes = np.stack([pad(uncaptured, 0.0), pad(np.zeros((B, H, W)), 1.0), pad(data_rel, 0.0),
-                       pad(occupancy, 0.0)], axis=1)  # (B, 4, H + 2h, W + 2h)  # fmt: skip
-    r = state.cell[..., 0][:, :, None, None] + np.arange(k)[None, None, :, None]  # rows of the window (south first)
-    c = state.cell[..., 1][:, :, None, None] + np.arange(k)[None, None, None, :]
-    local = planes[np.arange(B)[:, None, None, None, None], np.arange(4)[None, None, :, None, None],
-                   r[:, :, None], c[:, :, None]]  # (B, M, 4, k, k)  # fmt: skip
-    own = np.zeros((B, M, H, W))
-    own[np.arange(B)[:, None], np.arange(M)[None, :], state.cell[..., 0], state.cell[..., 1]] = 1.0
+    planes = np.zeros((B, 4, H + 2 * h, W + 2 * h))
+    planes[:, 1] = 1.0
+    inner = (slice(None), slice(h, h + H), slice(h, h + W))
+    planes[:, 0][inner], planes[:, 1][inner], planes[:, 2][inner], planes[:, 3][inner] = (
+        uncaptured, 0.0, data_rel, occupancy)  # fmt: skip
+    windows = np.lib.stride_tricks.sliding_window_view(planes, (k, k), axis=(2, 3))  # (B, 4, H, W, k, k)
+    local = windows[np.arange(B)[:, None], :, r_, c_]  # (B, M, 4, k, k), rows south first
     # The others, excluding the UAV itself when it is up (its own cell is the window's centre).
     local[:, :, 3, h, h] -= up
     local[:, :, 3] = np.minimum(local[:, :, 3], DENSITY_CAP) / DENSITY_CAP
     local = local[:, :, :, ::-1, :]  # rows north to south, as a map is read
-    others_map = occupancy[:, None] - own * up[..., None, None]
+    wr, wc = _block_weights(H, g), _block_weights(W, g)
+    own = wr.T[r_][..., :, None] * wc.T[c_][..., None, :]  # (B, M, g, g): the one-hot map resampled, exactly
+    others_rs = resample(occupancy, g)[:, None] - own * upf[..., None, None]
     glob = np.stack([
         np.broadcast_to(resample(uncaptured, g)[:, None], (B, M, g, g)),
         np.broadcast_to(resample(data_rel, g)[:, None], (B, M, g, g)),
-        np.minimum(resample(others_map, g) / max(M / cells, 1e-9), DENSITY_CAP) / DENSITY_CAP,
-        resample(own, g) / np.maximum(resample(own, g).max(axis=(-2, -1), keepdims=True), 1e-12),
+        np.minimum(np.maximum(others_rs, 0.0) / max(M / cells, 1e-9), DENSITY_CAP) / DENSITY_CAP,
+        own / np.maximum(own.max(axis=(-2, -1), keepdims=True), 1e-12),
     ], axis=2)[:, :, :, ::-1, :]  # fmt: skip
     cov, comm = state.coverage, np.clip(state.comm_ratio, 0.0, 1.0)
     t = (state.t if state.t is not None else np.zeros(B)) / max(mission.slots_per_budget, 1)
@@ -165,26 +174,26 @@ def observe(state: FleetState, mission: Mission, k: int = LOCAL_K, g: int = GLOB
         np.full(B, min(H / SIDE_SCALE, 1.0)), np.full(B, min(W / SIDE_SCALE, 1.0)),
     ], axis=-1)  # fmt: skip
     per_uav = np.stack([
-        (state.cell[..., 0] + 0.5) / H, (state.cell[..., 1] + 0.5) / W,
-        np.clip(state.energy_j / mission.uav.energy_budget_j, 0, 1), up.astype(float),
+        (r_ + 0.5) / H, (c_ + 0.5) / W, np.clip(state.energy_j / mission.uav.energy_budget_j, 0, 1), upf,
     ], axis=-1)  # fmt: skip
     scalars = np.concatenate([np.broadcast_to(per_env[:, None], (B, M, per_env.shape[-1])), per_uav], axis=-1)
     span = float(max(H, W))
-    xy = (state.cell[..., ::-1] + 0.5).astype(np.float64)  # (col, row) = (x, y) in cells
-    rel = (xy[:, None, :, :] - xy[:, :, None, :]) / span  # (B, M, M, 2): others relative to each UAV
+    x, y = c_ + 0.5, r_ + 0.5  # (B, M) in cells
+    ox, oy = (x[:, None, :] - x[:, :, None]) / span, (y[:, None, :] - y[:, :, None]) / span  # (B, M, M)
     not_self = np.broadcast_to(~np.eye(M, dtype=bool)[None], (B, M, M))
-    oi, others_mask = _nearest(rel, not_self, NEAREST_UAVS)
+    di, dj = r_[:, None, :] - r_[:, :, None], c_[:, None, :] - c_[:, :, None]  # whole cells: exact ties
+    oi, others_mask = _nearest(di * di + dj * dj, not_self, NEAREST_UAVS)
     b3 = np.arange(B)[:, None, None]
-    others = np.concatenate([np.take_along_axis(rel, oi[..., None], 2), up[b3, oi][..., None].astype(float),
-                             others_mask[..., None].astype(float)], axis=-1)  # fmt: skip
-    uxy = state.gu_pos / mission.area.cell_m  # (B, N, 2) in cells
-    urel = (uxy[:, None, :, :] - xy[:, :, None, :]) / span  # (B, M, N, 2)
+    take = lambda a, i: np.take_along_axis(a, i, 2)  # noqa: E731
+    others = np.stack([take(ox, oi), take(oy, oi), upf[b3, oi], others_mask.astype(np.float64)], axis=-1)
+    ux, uy = state.gu_pos[..., 0] / mission.area.cell_m, state.gu_pos[..., 1] / mission.area.cell_m  # (B, N)
+    udx, udy = (ux[:, None, :] - x[..., None]) / span, (uy[:, None, :] - y[..., None]) / span  # (B, M, N)
     d0 = state.data0_total / max(N, 1)
     present = np.ones((B, N), bool) if state.present is None else state.present
     live = present & (state.gu_data > 0)
-    ui, users_mask = _nearest(urel, np.broadcast_to(live[:, None], (B, M, N)), NEAREST_USERS)
-    ufeat = np.stack([np.clip(state.gu_data / d0, 0, 1), present.astype(float)], axis=-1)  # (B, N, 2)
-    users = np.concatenate([np.take_along_axis(urel, ui[..., None], 2), ufeat[b3, ui]], axis=-1)
+    ui, users_mask = _nearest(udx * udx + udy * udy, np.broadcast_to(live[:, None], (B, M, N)), NEAREST_USERS)
+    users = np.stack([take(udx, ui), take(udy, ui), np.clip(state.gu_data / d0, 0, 1)[b3, ui],
+                      present.astype(np.float64)[b3, ui]], axis=-1)  # fmt: skip
     others = np.where(others_mask[..., None], others, 0.0)
     users = np.where(users_mask[..., None], users, 0.0)
     f32 = np.float32
