@@ -228,3 +228,28 @@ def test_a_general_checkpoint_keeps_its_anchor_margin_and_refuses_a_bad_one(tmp_
     meta.write_text(json.dumps(json.loads(meta.read_text()) | {"anchor_margin": -1}))
     with pytest.raises(CheckpointError, match="anchor_margin -1"):
         checkpoint.load_general(path)
+
+
+def test_the_shipped_general_policy_flies_a_mission_without_its_own(tmp_path, capsys, caplog) -> None:
+    """What an operator sees with a mission of their own (a generated one: no policy was shipped
+    for it): `planner evaluate --method hdwdrl` flies the shipped general policy to completion,
+    with one log line saying so and naming the reference planner it flies on; `export-plan`
+    plans it the same way. The shipped checkpoint reads this version's layout and is <= 5 MB."""
+    from planner.cli import main
+
+    pt, _ = checkpoint.paths(checkpoint.shipped_general())
+    assert pt.stat().st_size <= 5 * 2**20
+    checkpoint.load_general(pt)
+    assert main(["generate", "--seed", "1000030", "--out", str(tmp_path)]) == 0
+    mission = next(tmp_path.glob("gen-1000030.toml"))
+    capsys.readouterr()
+    with caplog.at_level(logging.INFO, logger="planner"):
+        code = main(["evaluate", "--mission", str(mission), "--method", "hdwdrl", "--episodes", "2", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["success_rate"] == 1.0
+    said = [r.getMessage() for r in caplog.records]
+    assert sum("flying the general policy" in s for s in said) == 1
+    assert sum("flies on the" in s for s in said) == 1
+    plans = tmp_path / "plans"
+    assert main(["export-plan", "--mission", str(mission), "--method", "hdwdrl", "--out", str(plans)]) == 0
+    assert len(list(plans.glob("*.plan"))) == draw(1_000_030).uav.count

@@ -40,8 +40,12 @@ log = logging.getLogger("planner")
 
 #: The reference planners an anchored policy may fly on (those a per-mission teacher is chosen from).
 ANCHORS = TEACHER_CANDIDATES
-#: World-model episodes of the start-up check that picks the anchor (seeded: reproducible).
-ANCHOR_EPISODES = 16
+#: World-model episodes of the start-up check that picks the anchor (seeded: reproducible): 64,
+#: since the lawnmower, greedy and coverage planners often lie within a fraction of a slot of
+#: each other and decide compiled (a second for 64 episodes of 24 UAVs); the comm planner, whose
+#: target choice is an (cells x users) sum per UAV in numpy (~50x their time), flies 16.
+ANCHOR_EPISODES = 64
+SLOW_ANCHORS = {"comm": 16}
 
 
 def mean_T(mission: Mission, planner: Planner, episodes: int, seed: int) -> float:
@@ -52,12 +56,14 @@ def mean_T(mission: Mission, planner: Planner, episodes: int, seed: int) -> floa
     return float(np.where(r.completion_slot >= 0, r.completion_slot, mission.slots_per_budget + 1).mean())
 
 
-def choose_anchor(mission: Mission, episodes: int = ANCHOR_EPISODES, seed: int = 0) -> tuple[str, dict[str, float]]:
+def choose_anchor(mission: Mission, episodes: int | None = None, seed: int = 0) -> tuple[str, dict[str, float]]:
     """The reference planner of ``ANCHORS`` with the lowest mean T on ``mission`` (ties: the
-    first), and every one's mean T."""
+    first), and every one's mean T; ``episodes`` each (None: ``ANCHOR_EPISODES``, fewer for
+    ``SLOW_ANCHORS``)."""
     from policies.planners.reference import make_planner
 
-    scores = {name: mean_T(mission, make_planner(name, seed), episodes, seed) for name in ANCHORS}
+    n = {name: episodes or SLOW_ANCHORS.get(name, ANCHOR_EPISODES) for name in ANCHORS}
+    scores = {name: mean_T(mission, make_planner(name, seed), n[name], seed) for name in ANCHORS}
     return min(scores, key=scores.get), scores
 
 
