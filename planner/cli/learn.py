@@ -329,6 +329,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _settings(cls, **values):
+    """A settings dataclass of ``values``; what its own checks refuse, as a one-line error."""
+    try:
+        return cls(**values)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
 def _fine_tune(args: argparse.Namespace) -> int:
     """``planner train --init general|FILE``: the general policy fine-tuned for one mission."""
     if args.resume is not None:
@@ -349,10 +357,7 @@ def _fine_tune(args: argparse.Namespace) -> int:
     if args.init == "general" and not checkpoint.paths(init)[0].exists():
         raise CliError(f"--init general: no general policy shipped at {init}; train one with planner train-general")
     checkpoint.load_general(init)  # refused here with one line (not a general checkpoint, another layout)
-    try:
-        cfg = FineTuneConfig(episodes=args.episodes or 300, seed=args.seed)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    cfg = _settings(FineTuneConfig, episodes=args.episodes or 300, seed=args.seed)
     s = fine_tune(mission, init, Path(args.out), cfg, jobs=args.jobs, progress=sys.stderr.isatty() or args.progress)
     if args.json:
         print(json.dumps(s, default=float))
@@ -375,11 +380,8 @@ def _cmd_improve(args: argparse.Namespace) -> int:
     if not checkpoint.paths(policy)[0].exists():
         raise CliError(f"--policy {policy}: no such checkpoint (train one with planner train)")
     checkpoint.load_policy(policy, mission)  # refuse a checkpoint of another mission before any rollout
-    try:
-        cfg = ImproveConfig(rounds=args.rounds, episodes=args.episodes, seed=args.seed, steps=args.steps,
-                            val_episodes=args.val_episodes)  # fmt: skip
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    cfg = _settings(ImproveConfig, rounds=args.rounds, episodes=args.episodes, seed=args.seed, steps=args.steps,
+                    val_episodes=args.val_episodes)  # fmt: skip
     s = improve(mission, policy, Path(args.out), cfg, jobs=args.jobs, progress=sys.stderr.isatty() or args.progress)
     if args.json:
         print(json.dumps(s, default=float))
@@ -397,12 +399,9 @@ def _cmd_improve(args: argparse.Namespace) -> int:
 def _cmd_train_general(args: argparse.Namespace) -> int:
     from policies.experiments.general import GeneralConfig, train_general
 
-    try:
-        cfg = GeneralConfig(missions=args.missions, rounds=args.rounds, episodes=args.episodes, steps=args.steps,
-                            eval_every=args.eval_every or args.steps, val_missions=args.val_missions,
-                            seed=args.seed)  # fmt: skip
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    cfg = _settings(GeneralConfig, missions=args.missions, rounds=args.rounds, episodes=args.episodes,
+                    steps=args.steps, eval_every=args.eval_every or args.steps, val_missions=args.val_missions,
+                    seed=args.seed)  # fmt: skip
     s = train_general(Path(args.out), cfg, jobs=args.jobs, progress=sys.stderr.isatty() or args.progress)
     if args.json:
         print(json.dumps(s, default=float))

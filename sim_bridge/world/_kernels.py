@@ -919,6 +919,40 @@ def fill_normal(rng: np.random.Generator, out: np.ndarray, min_size: int = MIN_C
 
 
 # ------------------------------------------------------------------ greedy decision
+@_jit_inline
+def _slot_start(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, b: int, W: int, flat: np.ndarray,
+                block: np.ndarray) -> bool:  # fmt: skip
+    """The priority loop's start in environment b: every UAV's flat cell and whether it holds it
+    in the air (``flat``, ``block``); returns whether UAVs still wait on the launch cell."""
+    waiting = False
+    for j in range(flat.shape[0]):
+        flat[j] = cell[b, j, 0] * W + cell[b, j, 1]
+        block[j] = blocking[b, j]
+        if can_fly[b, j] and not blocking[b, j]:
+            waiting = True
+    return waiting
+
+
+@_jit_inline
+def _legal(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, b: int, m: int, k: int, moves: np.ndarray,
+           H: int, W: int, has_launch: bool, waiting: bool, pad: int, block: np.ndarray,
+           flat: np.ndarray) -> bool:  # fmt: skip
+    """Whether move k of UAV m (environment b) is legal in the priority loop: on the grid, the UAV
+    flying, not onto the launch cell while UAVs wait there, and not into a cell another UAV holds
+    (``flat``/``block``: the predecessors' new cells, the successors' current ones)."""
+    r = cell[b, m, 0] + moves[k, 0]
+    c = cell[b, m, 1] + moves[k, 1]
+    t = r * W + c
+    if not (0 <= r < H and 0 <= c < W and can_fly[b, m]):
+        return False
+    if has_launch and waiting and blocking[b, m] and t == pad:
+        return False
+    for j in range(flat.shape[0]):  # noqa: SIM110 (numba compiles no generator for all())
+        if j != m and block[j] and flat[j] == t:
+            return False
+    return True
+
+
 @_jit
 def greedy_decide(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, H: int, W: int, scores: np.ndarray,
                   has_launch: bool, pad: int, moves: np.ndarray, actions: np.ndarray,
@@ -931,28 +965,13 @@ def greedy_decide(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, H
     flat = np.empty(M, np.int64)
     block = np.empty(M, np.bool_)
     for b in range(B):
-        waiting = False
-        for j in range(M):
-            flat[j] = cell[b, j, 0] * W + cell[b, j, 1]
-            block[j] = blocking[b, j]
-            if can_fly[b, j] and not blocking[b, j]:
-                waiting = True
+        waiting = _slot_start(cell, blocking, can_fly, b, W, flat, block)
         for m in range(M):
             best = 0
             best_v = -np.inf
             found_nan = False
             for k in range(4):
-                r = cell[b, m, 0] + moves[k, 0]
-                c = cell[b, m, 1] + moves[k, 1]
-                t = r * W + c
-                legal = 0 <= r < H and 0 <= c < W and can_fly[b, m]
-                if legal and has_launch and waiting and blocking[b, m] and t == pad:
-                    legal = False
-                if legal:
-                    for j in range(M):
-                        if j != m and block[j] and flat[j] == t:
-                            legal = False
-                            break
+                legal = _legal(cell, blocking, can_fly, b, m, k, moves, H, W, has_launch, waiting, pad, block, flat)
                 masks[b, m, k] = legal
                 v = scores[b, m, k] if legal else -np.inf
                 if not found_nan:
@@ -986,12 +1005,7 @@ def target_decide(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, H
     left = np.empty(HW, np.bool_)
     taken_serve = np.empty(HW, np.bool_)
     for b in range(B):
-        waiting = False
-        for j in range(M):
-            flat[j] = cell[b, j, 0] * W + cell[b, j, 1]
-            block[j] = blocking[b, j]
-            if can_fly[b, j] and not blocking[b, j]:
-                waiting = True
+        waiting = _slot_start(cell, blocking, can_fly, b, W, flat, block)
         dmax = -np.inf
         for c in range(HW):
             left[c] = uncaptured[b, c]
@@ -1001,18 +1015,8 @@ def target_decide(cell: np.ndarray, blocking: np.ndarray, can_fly: np.ndarray, H
         for m in range(M):
             r0, c0 = cell[b, m, 0], cell[b, m, 1]
             for k in range(4):
-                r = r0 + moves[k, 0]
-                c = c0 + moves[k, 1]
-                t = r * W + c
-                legal = 0 <= r < H and 0 <= c < W and can_fly[b, m]
-                if legal and has_launch and waiting and blocking[b, m] and t == pad:
-                    legal = False
-                if legal:
-                    for j in range(M):
-                        if j != m and block[j] and flat[j] == t:
-                            legal = False
-                            break
-                masks[b, m, k] = legal
+                masks[b, m, k] = _legal(cell, blocking, can_fly, b, m, k, moves, H, W, has_launch, waiting, pad, block,
+                                        flat)  # fmt: skip
             # the planner's own target (the first uncaptured, unclaimed cell of its piece)
             has_own = False
             own = 0
