@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.planners.protocol import Planner, move_toward
+from policies.planners.protocol import FleetView, Planner, move_toward
 from sim_bridge.world.model import MOVES, World, kernels_ready, large_scale_gain, qos_radius_m, rate_bps
 
 
@@ -138,10 +138,14 @@ class _TargetPlanner(Planner):
 
     def _compiled(self, world: World, uncaptured: np.ndarray, data: np.ndarray, neigh: np.ndarray) -> np.ndarray | None:
         """The moves of ``act``, computed by the compiled loop where this process has loaded the
-        kernels and the view says what it decides on (the same moves and masks, tests/test_fast_decide.py:
-        100 UAVs in well under a millisecond instead of ~10 ms of Python); else None."""
+        kernels and the view says what it decides on and decides as its class does (the same
+        moves and masks, tests/test_fast_decide.py: 100 UAVs in well under a millisecond instead
+        of ~10 ms of Python); else None."""
         inputs = getattr(world, "decision_inputs", None)
-        k = kernels_ready() if self._kernel_kind is not None and inputs is not None else None
+        # Only where ``decide`` is the view's own: a view whose decide is wrapped (the teacher's
+        # replay records each UAV's mask through it) must see every ``choose`` call.
+        plain = getattr(getattr(world, "decide", None), "__func__", None) in (World.decide, FleetView.decide)
+        k = kernels_ready() if self._kernel_kind is not None and inputs is not None and plain else None
         if k is None:
             return None
         cell, blocking, can_fly, launch = inputs()
