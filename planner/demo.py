@@ -174,7 +174,8 @@ def plot_flight(service: PlannerService, path: Path) -> Path:
     cr.set_xlabel("slot")
     cr.set_ylim(0, 1.02)
     cr.set_title("coverage and communication (dashed: thresholds)", fontsize=9)
-    cr.legend(fontsize=7, loc="lower right")
+    if cr.get_legend_handles_labels()[0]:  # a flight stopped before its first slot has no curve yet
+        cr.legend(fontsize=7, loc="lower right")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
