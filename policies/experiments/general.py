@@ -188,15 +188,19 @@ def _rows_task(task: tuple) -> dict[str, Any]:
     from sim_bridge.world.mission import mission_from_dict
 
     torch.set_num_threads(1)
-    gen_seed, cfg, base_path, seed, *given = task
-    m = mission_from_dict(gen_seed) if isinstance(gen_seed, dict) else draw(gen_seed)
+    source, cfg, base_path, seed, *given = task
+    m = mission_from_dict(source) if isinstance(source, dict) else draw(source)
     name = given[0] if given else best_reference(m, seed=seed)[0]
     if base_path is None:
         base, flown = (lambda: make_planner(name, seed)), name
     else:
         policy, _ = checkpoint.load_general(base_path)
         base, flown = (lambda: GeneralPlanner(policy, m, anchor=name)), f"general on {name}"
-    return {"seed": gen_seed, "base": flown, "rows": rollout_rows(m, base, cfg, seed)}
+    return {
+        "seed": source if isinstance(source, int) else None,
+        "base": flown,
+        "rows": rollout_rows(m, base, cfg, seed),
+    }
 
 
 # --------------------------------------------------------------------------- 2. the fit
@@ -472,12 +476,12 @@ def fine_tune(mission: Mission, init: str | Path, out: str | Path, cfg: FineTune
     rng = np.random.default_rng(cfg.seed)
     policy, info = checkpoint.load_general(init)
     anchor, scores = choose_anchor(mission)
-    # the rollouts: the policy as it flies (on its anchor), in chunks of episodes over the workers
     gcfg = GeneralConfig(episodes=1, samples=cfg.samples, deviators=cfg.deviators, anchor_margins=cfg.anchor_margins)
     chunks = [min(cfg.chunk, cfg.episodes - k) for k in range(0, cfg.episodes, cfg.chunk)]
     d = mission_to_dict(mission)
-    # the anchor flies the rollouts (the networks' ~ms per slot in every simulated future would be
-    # most of the budget); a row prices a UAV's moves against the anchor's, as the fit reads them
+    # the anchor flies the rollouts, in chunks of episodes over the workers (the networks' ~ms per
+    # slot in every simulated future would be most of the budget); a row prices a UAV's moves
+    # against the anchor's, as the fit reads them
     tasks = [(d, dataclasses.replace(gcfg, episodes=n), None, cfg.seed * 100_003 + 17 * k, anchor)
              for k, n in enumerate(chunks)]  # fmt: skip
     parts = execute(_rows_task, tasks, jobs=jobs, backend="pool", progress=progress, desc="fine-tune rollouts")

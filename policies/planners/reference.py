@@ -65,6 +65,7 @@ class _TargetPlanner(Planner):
         H, W = world.H, world.W
         rr, cc = np.divmod(np.arange(H * W), W)
         self._cells = np.stack([rr, cc], axis=1)  # (HW, 2)
+        self._packed = None  # the compiled loop's copy of the sweep's pieces (``_compiled``)
 
     def _distances(self, world: World, m: int) -> np.ndarray:
         """(B, HW) Manhattan distance from UAV m to every cell."""
@@ -109,13 +110,13 @@ class _TargetPlanner(Planner):
         s = world.state
         uncaptured = ~s.captured.reshape(world.B, -1)
         data = self._user_data_per_cell(world) if self.sees_users else np.zeros(uncaptured.shape)
-        taken_cover = np.zeros_like(uncaptured)
-        taken_serve = np.zeros_like(uncaptured)
         # Cells within one step of a served cell count as taken for service, to spread UAVs.
         neigh = self._neighbourhood(world)
         fast = self._compiled(world, uncaptured, data, neigh)
         if fast is not None:
             return fast
+        taken_cover = np.zeros_like(uncaptured)
+        taken_serve = np.zeros_like(uncaptured)
 
         def choose(m: int, mask: np.ndarray) -> np.ndarray:
             own, has_own = self._own_target(world, m, uncaptured & ~taken_cover)
@@ -132,7 +133,7 @@ class _TargetPlanner(Planner):
 
         return world.decide(choose)
 
-    #: The kind of target the compiled loop (sim_bridge/world/_kernels.py ``target_decide``)
+    #: The kind of target the compiled loop (sim_bridge/world/_decide_kernels.py ``target_decide``)
     #: computes for this planner: 0 greedy, 1 lawnmower, 2 coverage; None: no compiled loop.
     _kernel_kind: int | None = None
 
@@ -150,8 +151,12 @@ class _TargetPlanner(Planner):
             return None
         cell, blocking, can_fly, launch = inputs()
         B, M = blocking.shape
-        pieces = getattr(self, "_piece", [np.zeros(0, np.int64)] * M)
-        start = np.concatenate([[0], np.cumsum([len(p) for p in pieces])]).astype(np.int64)
+        pieces = getattr(self, "_piece", None)
+        if getattr(self, "_packed", None) is None or self._packed[0] is not pieces:  # once a mission
+            parts = pieces or [np.zeros(0, np.int64)] * M
+            start = np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
+            self._packed = (pieces, np.concatenate([*parts, np.zeros(0, np.int64)]).astype(np.int64), start)
+        _, flat, start = self._packed
         heading = getattr(self, "_heading_to_end", None)
         head = np.zeros((B, M), bool) if heading is None else np.ascontiguousarray(heading)
         acts, masks = np.empty((B, M), np.int64), np.empty((B, M, 4), bool)
@@ -159,8 +164,7 @@ class _TargetPlanner(Planner):
         k.target_decide(np.ascontiguousarray(cell, np.int64), np.ascontiguousarray(blocking, bool),
                         np.ascontiguousarray(can_fly, bool), world.H, world.W, launch is not None, pad, MOVES,
                         np.ascontiguousarray(uncaptured, bool), np.ascontiguousarray(data, np.float64), neigh,
-                        self._kernel_kind, np.concatenate([*pieces, np.zeros(0, np.int64)]).astype(np.int64), start,
-                        head, acts, masks)  # fmt: skip
+                        self._kernel_kind, flat, start, head, acts, masks)  # fmt: skip
         if heading is not None:
             heading[...] = head
         if hasattr(world, "masks"):  # the fleet view records what each UAV was offered
